@@ -1,0 +1,634 @@
+//! Kinematics of the 7-DOF serial arm that carries the magnet (thesis section 4.2.2).
+//!
+//! The arm is described URDF-style (each joint: an origin in its parent's frame and a rotation
+//! axis in its own frame) by an [`ArmConfig`], parsed from TOML with unknown fields rejected and
+//! then checked once into an [`ArmModel`]. The default is KUKA's LBR Med 14 R820
+//! (`config/lbr_med14_r820.toml`), with the joint directions of KUKA's own description.
+//!
+//! - Forward kinematics to the flange and to the magnet centre ([`ArmModel::forward`]).
+//! - The 6×7 geometric Jacobian, rows `vx vy vz wx wy wz` (thesis eq. 4.1).
+//! - Damped least squares `δq = Jᵀ (J Jᵀ + λ² I)⁻¹ δx` (thesis eq. 4.2 with damping), with λ
+//!   growing as the smallest singular value falls below a threshold ([`DlsConfig`]).
+//! - The null-space projector `N = I − J⁺ J`.
+//!
+//! Joint angles are radians, lengths metres, twists `[m/s or m; rad/s or rad]`.
+
+use nalgebra::{
+    Isometry3, Matrix6, Point3, SMatrix, SVector, Translation3, Unit, UnitQuaternion, Vector3,
+    Vector6,
+};
+use serde::Deserialize;
+
+/// Number of joints.
+pub const DOF: usize = 7;
+/// A joint-space vector (positions, velocities or increments).
+pub type JointVector = SVector<f64, DOF>;
+/// The geometric Jacobian, rows `vx vy vz wx wy wz`.
+pub type Jacobian = SMatrix<f64, 6, DOF>;
+/// A Cartesian twist or increment `[vx vy vz wx wy wz]`.
+pub type Twist = Vector6<f64>;
+/// A 7×7 joint-space matrix.
+pub type JointMatrix = SMatrix<f64, DOF, DOF>;
+
+/// The default arm description, KUKA LBR Med 14 R820.
+pub const DEFAULT_ARM_TOML: &str = include_str!("../config/lbr_med14_r820.toml");
+
+/// Errors in an arm description.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ArmConfigError {
+    /// The TOML did not parse or had unknown or missing fields.
+    #[error("arm description: {0}")]
+    Parse(String),
+    /// The arm does not have exactly seven joints.
+    #[error("arm description has {0} joints; this gateway drives 7-DOF arms")]
+    JointCount(usize),
+    /// A number is NaN or infinite.
+    #[error("joint {joint}: {field} is not finite")]
+    NonFinite { joint: String, field: &'static str },
+    /// An axis or the magnet's moment direction has zero length.
+    #[error("{what}: axis has zero length")]
+    ZeroAxis { what: String },
+    /// A joint's lower limit is not below its upper limit.
+    #[error("joint {joint}: lower limit {lower}° is not below upper limit {upper}°")]
+    BadRange {
+        joint: String,
+        lower: f64,
+        upper: f64,
+    },
+    /// A joint speed is not positive.
+    #[error("joint {joint}: max_velocity_deg_s must be > 0, got {value}")]
+    BadVelocity { joint: String, value: f64 },
+}
+
+/// One revolute joint, as in a URDF `<joint type="revolute">`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointConfig {
+    /// Joint name (KUKA: A1 … A7).
+    pub name: String,
+    /// Origin of the joint frame in the parent frame, metres (URDF `origin xyz`).
+    pub origin_m: [f64; 3],
+    /// Orientation of the joint frame in the parent frame, roll-pitch-yaw radians
+    /// (URDF `origin rpy`). Default zero, as in KUKA's description.
+    #[serde(default)]
+    pub origin_rpy_rad: [f64; 3],
+    /// Rotation axis in the joint frame (URDF `axis`); normalized on load.
+    pub axis: [f64; 3],
+    /// Lower position limit, degrees (datasheet).
+    pub lower_deg: f64,
+    /// Upper position limit, degrees (datasheet).
+    pub upper_deg: f64,
+    /// Maximum joint speed, degrees per second (datasheet).
+    pub max_velocity_deg_s: f64,
+}
+
+/// The flange (mounting face) relative to the last joint frame.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlangeConfig {
+    /// Flange origin in the last joint's frame, metres.
+    pub origin_m: [f64; 3],
+}
+
+/// Where the magnet sits on the flange.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MagnetMountConfig {
+    /// Magnet centre in the flange frame, metres.
+    pub center_m: [f64; 3],
+    /// Magnetization direction (south → north) in the flange frame; perpendicular to the last
+    /// joint's axis by default (thesis 4.3.6). Normalized on load.
+    pub moment_axis: [f64; 3],
+}
+
+/// A 7-DOF arm description as written in TOML.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmConfig {
+    /// Model name, for logs and recordings.
+    pub name: String,
+    /// The joints from base to flange; exactly seven.
+    pub joints: Vec<JointConfig>,
+    /// The flange relative to the last joint.
+    pub flange: FlangeConfig,
+    /// The magnet relative to the flange.
+    pub magnet_mount: MagnetMountConfig,
+}
+
+impl ArmConfig {
+    /// Parse a TOML arm description (unknown fields are errors).
+    pub fn from_toml(text: &str) -> Result<Self, ArmConfigError> {
+        toml::from_str(text).map_err(|e| ArmConfigError::Parse(e.to_string()))
+    }
+}
+
+/// A validated 7-DOF arm: joint origins and axes, limits, flange and magnet mount.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmModel {
+    name: String,
+    joint_names: [String; DOF],
+    origins: [Isometry3<f64>; DOF],
+    axes: [Unit<Vector3<f64>>; DOF],
+    flange: Isometry3<f64>,
+    magnet_mount: Isometry3<f64>,
+    lower: JointVector,
+    upper: JointVector,
+    max_velocity: JointVector,
+}
+
+fn finite3(v: &[f64; 3], joint: &str, field: &'static str) -> Result<Vector3<f64>, ArmConfigError> {
+    if v.iter().all(|c| c.is_finite()) {
+        Ok(Vector3::new(v[0], v[1], v[2]))
+    } else {
+        Err(ArmConfigError::NonFinite {
+            joint: joint.to_string(),
+            field,
+        })
+    }
+}
+
+fn unit(v: Vector3<f64>, what: &str) -> Result<Unit<Vector3<f64>>, ArmConfigError> {
+    Unit::try_new(v, 1e-12).ok_or_else(|| ArmConfigError::ZeroAxis {
+        what: what.to_string(),
+    })
+}
+
+impl TryFrom<&ArmConfig> for ArmModel {
+    type Error = ArmConfigError;
+
+    fn try_from(c: &ArmConfig) -> Result<Self, Self::Error> {
+        if c.joints.len() != DOF {
+            return Err(ArmConfigError::JointCount(c.joints.len()));
+        }
+        let mut origins = [Isometry3::identity(); DOF];
+        let mut axes = [Vector3::z_axis(); DOF];
+        let mut lower = JointVector::zeros();
+        let mut upper = JointVector::zeros();
+        let mut max_velocity = JointVector::zeros();
+        for (i, j) in c.joints.iter().enumerate() {
+            let xyz = finite3(&j.origin_m, &j.name, "origin_m")?;
+            let rpy = finite3(&j.origin_rpy_rad, &j.name, "origin_rpy_rad")?;
+            let axis = finite3(&j.axis, &j.name, "axis")?;
+            // URDF rpy: fixed-axis roll about x, then pitch about y, then yaw about z.
+            let rotation = UnitQuaternion::from_euler_angles(rpy.x, rpy.y, rpy.z);
+            origins[i] = Isometry3::from_parts(Translation3::from(xyz), rotation);
+            axes[i] = unit(axis, &format!("joint {}", j.name))?;
+            for (field, value) in [
+                ("lower_deg", j.lower_deg),
+                ("upper_deg", j.upper_deg),
+                ("max_velocity_deg_s", j.max_velocity_deg_s),
+            ] {
+                if !value.is_finite() {
+                    return Err(ArmConfigError::NonFinite {
+                        joint: j.name.clone(),
+                        field,
+                    });
+                }
+            }
+            if j.lower_deg >= j.upper_deg {
+                return Err(ArmConfigError::BadRange {
+                    joint: j.name.clone(),
+                    lower: j.lower_deg,
+                    upper: j.upper_deg,
+                });
+            }
+            if j.max_velocity_deg_s <= 0.0 {
+                return Err(ArmConfigError::BadVelocity {
+                    joint: j.name.clone(),
+                    value: j.max_velocity_deg_s,
+                });
+            }
+            lower[i] = j.lower_deg.to_radians();
+            upper[i] = j.upper_deg.to_radians();
+            max_velocity[i] = j.max_velocity_deg_s.to_radians();
+        }
+        let flange = Isometry3::from_parts(
+            Translation3::from(finite3(&c.flange.origin_m, "flange", "origin_m")?),
+            UnitQuaternion::identity(),
+        );
+        let center = finite3(&c.magnet_mount.center_m, "magnet_mount", "center_m")?;
+        let moment = unit(
+            finite3(&c.magnet_mount.moment_axis, "magnet_mount", "moment_axis")?,
+            "magnet_mount.moment_axis",
+        )?;
+        let magnet_mount = crate::magnet::pose_from_axis(Point3::from(center), &moment)
+            .ok_or_else(|| ArmConfigError::ZeroAxis {
+                what: "magnet_mount.moment_axis".into(),
+            })?;
+        Ok(ArmModel {
+            name: c.name.clone(),
+            joint_names: std::array::from_fn(|i| c.joints[i].name.clone()),
+            origins,
+            axes,
+            flange,
+            magnet_mount,
+            lower,
+            upper,
+            max_velocity,
+        })
+    }
+}
+
+impl Default for ArmModel {
+    /// The KUKA LBR Med 14 R820 of `config/lbr_med14_r820.toml`.
+    fn default() -> Self {
+        let config = ArmConfig::from_toml(DEFAULT_ARM_TOML).expect("the bundled arm TOML parses");
+        ArmModel::try_from(&config).expect("the bundled arm TOML is valid")
+    }
+}
+
+/// Poses computed by forward kinematics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ForwardKinematics {
+    /// World position of each joint's axis (the joint frame's origin).
+    pub joint_origins: [Point3<f64>; DOF],
+    /// World direction of each joint's axis.
+    pub joint_axes: [Unit<Vector3<f64>>; DOF],
+    /// Flange pose in the base frame.
+    pub flange: Isometry3<f64>,
+    /// Magnet pose in the base frame (origin at the magnet's centre, +z along its moment).
+    pub magnet: Isometry3<f64>,
+}
+
+impl ForwardKinematics {
+    /// The geometric Jacobian for the point `p` rigidly attached to the last link:
+    /// column i = `[zᵢ × (p − oᵢ); zᵢ]`.
+    pub fn jacobian_at(&self, p: &Point3<f64>) -> Jacobian {
+        let mut j = Jacobian::zeros();
+        for i in 0..DOF {
+            let z = self.joint_axes[i].into_inner();
+            let v = z.cross(&(p - self.joint_origins[i]));
+            j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
+            j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);
+        }
+        j
+    }
+
+    /// The Jacobian at the flange origin (the `plan jacobian` output).
+    pub fn flange_jacobian(&self) -> Jacobian {
+        self.jacobian_at(&Point3::from(self.flange.translation.vector))
+    }
+
+    /// The Jacobian at the magnet centre (what teleoperation of the magnet uses).
+    pub fn magnet_jacobian(&self) -> Jacobian {
+        self.jacobian_at(&Point3::from(self.magnet.translation.vector))
+    }
+}
+
+impl ArmModel {
+    /// Model name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Joint names, base to flange.
+    pub fn joint_names(&self) -> &[String; DOF] {
+        &self.joint_names
+    }
+
+    /// Lower joint limits, radians.
+    pub fn lower_limits(&self) -> &JointVector {
+        &self.lower
+    }
+
+    /// Upper joint limits, radians.
+    pub fn upper_limits(&self) -> &JointVector {
+        &self.upper
+    }
+
+    /// Hardware maximum joint speeds, rad/s.
+    pub fn max_velocity(&self) -> &JointVector {
+        &self.max_velocity
+    }
+
+    /// The magnet's pose relative to the flange.
+    pub fn magnet_mount(&self) -> &Isometry3<f64> {
+        &self.magnet_mount
+    }
+
+    /// Forward kinematics at joint angles `q` (radians).
+    pub fn forward(&self, q: &JointVector) -> ForwardKinematics {
+        let mut t = Isometry3::identity();
+        let mut joint_origins = [Point3::origin(); DOF];
+        let mut joint_axes = [Vector3::z_axis(); DOF];
+        for i in 0..DOF {
+            t *= self.origins[i];
+            joint_origins[i] = Point3::from(t.translation.vector);
+            joint_axes[i] = t.rotation * self.axes[i];
+            t *= UnitQuaternion::from_axis_angle(&self.axes[i], q[i]);
+        }
+        let flange = t * self.flange;
+        let magnet = flange * self.magnet_mount;
+        ForwardKinematics {
+            joint_origins,
+            joint_axes,
+            flange,
+            magnet,
+        }
+    }
+}
+
+/// Damping of the least-squares inverse near singularities.
+///
+/// `λ² = λ_max² (1 − (σ_min/ε)²)` when `σ_min < ε`, else 0: the numerical filter of
+/// Maciejewski & Klein (1988) and Chiaverini (1997, IEEE Trans. Robot. Autom. 13(3)), which leaves
+/// the exact pseudo-inverse (thesis eq. 4.2) untouched away from singularities and bounds
+/// `|δq| ≤ |δx| / (2λ_max)` at them.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DlsConfig {
+    /// Singular-value threshold ε below which damping starts. Default 0.05 (the LBR's smallest
+    /// singular value in its usual working poses is 0.1–0.4 with the mixed m / rad Jacobian).
+    pub sigma_threshold: f64,
+    /// Maximum damping λ_max, reached at an exact singularity. Default 0.05 (Chiaverini 1997 uses
+    /// the same order as ε).
+    pub max_damping: f64,
+}
+
+impl Default for DlsConfig {
+    fn default() -> Self {
+        Self {
+            sigma_threshold: 0.05,
+            max_damping: 0.05,
+        }
+    }
+}
+
+/// The eigen-decomposition of `J Jᵀ`, shared by the DLS solve, the condition number and the
+/// null-space projector so that each control tick decomposes once.
+#[derive(Debug, Clone)]
+pub struct JacobianDecomposition {
+    jacobian: Jacobian,
+    eigenvectors: Matrix6<f64>,
+    /// Eigenvalues of `J Jᵀ` (squared singular values of J), clamped at 0.
+    eigenvalues: Vector6<f64>,
+}
+
+/// The result of one damped least-squares solve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DlsSolution {
+    /// The joint increment or velocity.
+    pub dq: JointVector,
+    /// The damping λ used.
+    pub damping: f64,
+}
+
+impl JacobianDecomposition {
+    /// Decompose `J Jᵀ` (symmetric 6×6).
+    pub fn new(jacobian: Jacobian) -> Self {
+        let jjt = jacobian * jacobian.transpose();
+        let eig = nalgebra::SymmetricEigen::new(jjt);
+        Self {
+            jacobian,
+            eigenvectors: eig.eigenvectors,
+            eigenvalues: eig.eigenvalues.map(|e| e.max(0.0)),
+        }
+    }
+
+    /// The Jacobian.
+    pub fn jacobian(&self) -> &Jacobian {
+        &self.jacobian
+    }
+
+    /// Singular values of J, unordered.
+    pub fn singular_values(&self) -> Vector6<f64> {
+        self.eigenvalues.map(f64::sqrt)
+    }
+
+    /// Smallest singular value σ_min.
+    pub fn sigma_min(&self) -> f64 {
+        self.eigenvalues.min().sqrt()
+    }
+
+    /// Condition number σ_max/σ_min (infinite at an exact singularity), the measure MoveIt Servo
+    /// slows and halts on.
+    pub fn condition_number(&self) -> f64 {
+        let min = self.eigenvalues.min();
+        if min <= 0.0 {
+            f64::INFINITY
+        } else {
+            (self.eigenvalues.max() / min).sqrt()
+        }
+    }
+
+    /// Yoshikawa's manipulability `w = √det(J Jᵀ)`.
+    pub fn manipulability(&self) -> f64 {
+        self.eigenvalues.iter().product::<f64>().sqrt()
+    }
+
+    /// `δq = Jᵀ (J Jᵀ + λ² I)⁻¹ δx` with λ from [`DlsConfig`].
+    pub fn dls(&self, dx: &Twist, config: &DlsConfig) -> DlsSolution {
+        let sigma_min = self.sigma_min();
+        let eps = config.sigma_threshold;
+        let lambda2 = if sigma_min < eps {
+            config.max_damping.powi(2) * (1.0 - (sigma_min / eps).powi(2))
+        } else {
+            0.0
+        };
+        let v = &self.eigenvectors;
+        let mut y = v.transpose() * dx;
+        for i in 0..6 {
+            let d = self.eigenvalues[i] + lambda2;
+            y[i] = if d > 0.0 { y[i] / d } else { 0.0 };
+        }
+        DlsSolution {
+            dq: self.jacobian.transpose() * (v * y),
+            damping: lambda2.sqrt(),
+        }
+    }
+
+    /// The null-space projector `N = I − J⁺ J`, built as `Σ vᵢ vᵢᵀ` over the eigenvectors of
+    /// `JᵀJ` whose singular value is below `1e-6 σ_max` (the numerical kernel of J). Built that
+    /// way it is an orthogonal projector to rounding error even close to a singularity, where
+    /// forming `J⁺` would square the condition number.
+    pub fn null_space_projector(&self) -> JointMatrix {
+        let jtj = self.jacobian.transpose() * self.jacobian;
+        let eig = nalgebra::SymmetricEigen::new(jtj);
+        let cutoff = eig.eigenvalues.max().max(0.0) * 1e-12;
+        let mut n = JointMatrix::zeros();
+        for i in 0..DOF {
+            if eig.eigenvalues[i] <= cutoff {
+                let v = eig.eigenvectors.column(i);
+                n += v * v.transpose();
+            }
+        }
+        n
+    }
+}
+
+/// The orientation difference `log(R_b R_aᵀ)` as a rotation vector (world frame): the angular
+/// part of the twist that takes pose `a` to pose `b`.
+pub fn rotation_error(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> Vector3<f64> {
+    (b * a.inverse()).scaled_axis()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix4;
+
+    /// Standard DH of the LBR iiwa 14 (α = −90, 90, 90, −90, −90, 90, 0°; d = 0.36, 0, 0.42, 0,
+    /// 0.40, 0, 0.126 m): an independent formulation used as a reference.
+    fn dh_flange(q: &JointVector) -> Matrix4<f64> {
+        let alpha = [-90.0_f64, 90.0, 90.0, -90.0, -90.0, 90.0, 0.0];
+        let d = [0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126];
+        let mut t = Matrix4::identity();
+        for i in 0..DOF {
+            let (st, ct) = q[i].sin_cos();
+            let (sa, ca) = alpha[i].to_radians().sin_cos();
+            let a = Matrix4::new(
+                ct,
+                -st * ca,
+                st * sa,
+                0.0,
+                st,
+                ct * ca,
+                -ct * sa,
+                0.0,
+                0.0,
+                sa,
+                ca,
+                d[i],
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            );
+            t *= a;
+        }
+        t
+    }
+
+    #[test]
+    fn bundled_description_is_the_lbr_med_14() {
+        let arm = ArmModel::default();
+        assert_eq!(arm.name(), "KUKA LBR Med 14 R820");
+        let fk = arm.forward(&JointVector::zeros());
+        let p = fk.flange.translation.vector;
+        assert!((p - Vector3::new(0.0, 0.0, 1.306)).norm() < 1e-12, "{p}");
+        let limits: Vec<f64> = arm
+            .upper_limits()
+            .iter()
+            .map(|r| r.to_degrees().round())
+            .collect();
+        assert_eq!(limits, [170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0]);
+        let speeds: Vec<f64> = arm
+            .max_velocity()
+            .iter()
+            .map(|r| r.to_degrees().round())
+            .collect();
+        assert_eq!(speeds, [85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0]);
+    }
+
+    #[test]
+    fn forward_kinematics_agrees_with_dh_reference() {
+        let arm = ArmModel::default();
+        for k in 0..50 {
+            let q = JointVector::from_fn(|i, _| ((k * 7 + i) as f64 * 0.731).sin() * 2.0);
+            let fk = arm.forward(&q);
+            let dh = dh_flange(&q);
+            let r = fk.flange.rotation.to_rotation_matrix();
+            for row in 0..3 {
+                assert!((fk.flange.translation.vector[row] - dh[(row, 3)]).abs() < 1e-12);
+                for col in 0..3 {
+                    assert!((r[(row, col)] - dh[(row, col)]).abs() < 1e-12, "q = {q}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn magnet_moment_is_perpendicular_to_a7() {
+        let arm = ArmModel::default();
+        let q = JointVector::from_column_slice(&[0.3, 0.5, -0.2, -1.2, 0.4, 0.9, 0.1]);
+        let fk = arm.forward(&q);
+        let moment = fk.magnet.rotation * Vector3::z();
+        assert!(moment.dot(&fk.joint_axes[6]).abs() < 1e-12);
+        // A half turn of A7 reverses the moment (attraction ↔ repulsion).
+        let mut flipped = q;
+        flipped[6] += std::f64::consts::PI;
+        let m2 = arm.forward(&flipped).magnet.rotation * Vector3::z();
+        assert!((moment + m2).norm() < 1e-12);
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        let arm = ArmModel::default();
+        let q = JointVector::from_column_slice(&[0.2, 0.7, -0.4, -1.4, 0.3, 1.0, -0.5]);
+        let fk = arm.forward(&q);
+        let j = fk.flange_jacobian();
+        let h = 1e-6;
+        for i in 0..DOF {
+            let mut qp = q;
+            let mut qm = q;
+            qp[i] += h;
+            qm[i] -= h;
+            let (a, b) = (arm.forward(&qm).flange, arm.forward(&qp).flange);
+            let dv = (b.translation.vector - a.translation.vector) / (2.0 * h);
+            let dw = rotation_error(&a.rotation, &b.rotation) / (2.0 * h);
+            for r in 0..3 {
+                assert!((j[(r, i)] - dv[r]).abs() < 1e-8, "v col {i}");
+                assert!((j[(r + 3, i)] - dw[r]).abs() < 1e-8, "w col {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn dls_is_the_exact_pseudo_inverse_away_from_singularities() {
+        let arm = ArmModel::default();
+        let q = JointVector::from_column_slice(&[0.2, 0.7, -0.4, -1.4, 0.3, 1.0, -0.5]);
+        let dec = JacobianDecomposition::new(arm.forward(&q).flange_jacobian());
+        assert!(dec.sigma_min() > DlsConfig::default().sigma_threshold);
+        let dx = Twist::new(0.01, -0.02, 0.005, 0.01, 0.0, -0.02);
+        let sol = dec.dls(&dx, &DlsConfig::default());
+        assert_eq!(sol.damping, 0.0);
+        assert!((dec.jacobian() * sol.dq - dx).norm() < 1e-12);
+        // Minimum norm: no component in the null space.
+        let n = dec.null_space_projector();
+        assert!((n * sol.dq).norm() < 1e-12);
+        assert!((dec.jacobian() * n).norm() < 1e-10);
+    }
+
+    #[test]
+    fn damping_engages_at_the_upright_singularity() {
+        let arm = ArmModel::default();
+        let dec = JacobianDecomposition::new(arm.forward(&JointVector::zeros()).flange_jacobian());
+        assert!(dec.condition_number() > 1e6 || dec.condition_number().is_infinite());
+        let dx = Twist::new(0.0, 0.0, 0.01, 0.0, 0.0, 0.0); // along the stretched arm: unreachable
+        let sol = dec.dls(&dx, &DlsConfig::default());
+        assert!(sol.damping > 0.04);
+        assert!(sol.dq.norm() <= dx.norm() / (2.0 * DlsConfig::default().max_damping) + 1e-12);
+    }
+
+    #[test]
+    fn bad_descriptions_are_rejected_with_a_reason() {
+        let base = ArmConfig::from_toml(DEFAULT_ARM_TOML).unwrap();
+        let mut six = base.clone();
+        six.joints.pop();
+        assert_eq!(ArmModel::try_from(&six), Err(ArmConfigError::JointCount(6)));
+        let mut zero_axis = base.clone();
+        zero_axis.joints[2].axis = [0.0; 3];
+        assert!(matches!(
+            ArmModel::try_from(&zero_axis),
+            Err(ArmConfigError::ZeroAxis { .. })
+        ));
+        let mut range = base.clone();
+        range.joints[0].lower_deg = 200.0;
+        assert!(matches!(
+            ArmModel::try_from(&range),
+            Err(ArmConfigError::BadRange { .. })
+        ));
+        let mut nan = base;
+        nan.joints[1].origin_m[2] = f64::NAN;
+        assert!(matches!(
+            ArmModel::try_from(&nan),
+            Err(ArmConfigError::NonFinite { .. })
+        ));
+        let unknown = format!("{DEFAULT_ARM_TOML}\nextra_field = 1\n");
+        assert!(matches!(
+            ArmConfig::from_toml(&unknown),
+            Err(ArmConfigError::Parse(_))
+        ));
+    }
+}

@@ -1,0 +1,30 @@
+//! # gateway-core
+//!
+//! The sans-IO heart of the telesurgery gateway for magnetic stroke intervention: everything both
+//! gateways share and everything the site decides, with no I/O of any kind.
+//!
+//! ## Invariants
+//!
+//! - **No I/O, no clock, no randomness.** Nothing in this crate reads a clock, a socket, a file or
+//!   a random source. Time enters as an argument; decisions leave as return values. `clippy.toml`
+//!   forbids `Instant::now` and `SystemTime::now` here.
+//! - **No async runtime, no transport.** The gateways are thin shells that feed this crate.
+//! - **Nothing panics on bad input.** Models return typed errors for non-finite or out-of-domain
+//!   values; configuration is parsed with unknown fields rejected and then validated into types
+//!   that cannot hold an invalid value.
+//! - **SI units inside** (metres, radians, tesla, seconds); units appear in field names at the
+//!   boundaries (`_mm`, `_deg`, `_mt`).
+//!
+//! ## Module map
+//!
+//! | module | what |
+//! |---|---|
+//! | [`kinematics`] | the 7-DOF arm: forward kinematics, geometric Jacobian, damped least squares, null-space projector (thesis 4.2.2) |
+//! | [`magnet`] | exact field and gradient of the axially magnetized cylinder magnet (thesis 4.3.2, eq. 4.3–4.4) |
+//! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
+//! | [`elliptic`] | the elliptic integrals those models are built on |
+
+pub mod elliptic;
+pub mod guidewire;
+pub mod kinematics;
+pub mod magnet;
