@@ -23,8 +23,18 @@
 //! | [`magnet`] | exact field and gradient of the axially magnetized cylinder magnet (thesis 4.3.2, eq. 4.3–4.4) |
 //! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
+//! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
+//! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
+//! | [`protocol`] | the messages between the gateways, by direction |
+//! | [`time`] | site time and remote time as values, never clock reads |
+//! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
 pub mod elliptic;
 pub mod guidewire;
 pub mod kinematics;
+pub mod latency;
 pub mod magnet;
+pub mod protocol;
+pub mod sim;
+pub mod supervisor;
+pub mod time;

@@ -1,0 +1,68 @@
+//! Remote → site: what the expert's gateway sends.
+
+use super::SessionId;
+use crate::time::RemoteTime;
+
+/// Operation mode the operator asks for (thesis 4.2.2–4.2.3). The site decides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ModeRequest {
+    /// Position control of the magnet: the twist moves the magnet (default).
+    #[default]
+    Position,
+    /// Null-space reconfiguration: the arm's elbow moves, the magnet pose stays fixed; the first
+    /// twist axis sets the speed along the null space.
+    NullSpace,
+    /// Go to the pre-planned magnet pose with this index, speed-limited, while the deadman is held.
+    GoToPose(u8),
+}
+
+/// The newest fluoroscopy frame the expert's console has shown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShownFrame {
+    /// Imaging plane (0 = A, 1 = B).
+    pub plane: u8,
+    /// Frame identifier assigned by the site when the frame was captured.
+    pub id: u64,
+}
+
+/// One teleoperation command, sent at a fixed rate (default 200 Hz) whether or not the operator
+/// moves, so that silence means loss.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeleopCommand {
+    /// The sending session.
+    pub session: SessionId,
+    /// Strictly increasing per session.
+    pub seq: u64,
+    /// Remote clock when sent.
+    pub sent_at: RemoteTime,
+    /// The enabling (deadman) control is held.
+    pub deadman: bool,
+    /// Normalized twist `[vx vy vz wx wy wz]`, each in [−1, 1], in the robot base frame
+    /// (angular part about the magnet centre).
+    pub twist: [f64; 6],
+    /// Normalized guidewire drive velocity in [−1, 1] (+ advances).
+    pub guidewire: f64,
+    /// Normalized microcatheter drive velocity in [−1, 1] (+ advances).
+    pub catheter: f64,
+    /// Requested mode.
+    pub mode: ModeRequest,
+    /// Newest frame shown on the console, if any.
+    pub shown_frame: Option<ShownFrame>,
+}
+
+impl TeleopCommand {
+    /// A command that holds still with the deadman in the given state.
+    pub fn idle(session: SessionId, seq: u64, sent_at: RemoteTime, deadman: bool) -> Self {
+        Self {
+            session,
+            seq,
+            sent_at,
+            deadman,
+            twist: [0.0; 6],
+            guidewire: 0.0,
+            catheter: 0.0,
+            mode: ModeRequest::Position,
+            shown_frame: None,
+        }
+    }
+}

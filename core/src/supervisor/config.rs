@@ -1,0 +1,758 @@
+//! Supervisor configuration: a TOML-facing raw form with unknown fields rejected and documented
+//! defaults, checked once into [`Settings`], which cannot hold an invalid value.
+
+use nalgebra::{Point3, Vector3};
+use serde::Deserialize;
+use std::time::Duration;
+
+use crate::kinematics::{ArmModel, JointVector, DOF};
+use crate::magnet::CylinderMagnet;
+
+use super::keepout::Obstacle;
+
+/// A configuration value that cannot be used, with the field's path.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("supervisor config: {field}: {reason}")]
+pub struct ConfigError {
+    /// Dotted path of the offending field.
+    pub field: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+fn err(field: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError {
+        field: field.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// Timing of the control loop and of command acceptance.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TimingConfig {
+    /// Control period in microseconds. Default 2000 µs (500 Hz; MISSION.md "site control loop").
+    pub control_period_us: u64,
+    /// Time-to-live of the last accepted command before a controlled stop, ms. Default 100 ms
+    /// (MoveIt Servo halts after 0.1 s without commands; MISSION.md).
+    pub command_ttl_ms: u64,
+    /// Largest accepted command age (site receive time − send time on the site clock), ms.
+    /// Default 250 ms: the one-way delay at the 400 ms RTT hold limit (200 ms) plus 50 ms for
+    /// jitter and the clock-offset error bound.
+    pub command_max_age_ms: u64,
+    /// How far in the future (negative age) a command may appear before it is refused as coming
+    /// from a stepped or wrong clock, ms. Default 20 ms (the offset estimate's error bound on a
+    /// clean link is half the smallest RTT, below 20 ms up to 40 ms RTT; larger bounds are added).
+    pub future_tolerance_ms: u64,
+}
+
+impl Default for TimingConfig {
+    fn default() -> Self {
+        Self {
+            control_period_us: 2000,
+            command_ttl_ms: 100,
+            command_max_age_ms: 250,
+            future_tolerance_ms: 20,
+        }
+    }
+}
+
+/// The latency policy (MISSION.md safety rule 4).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LatencyConfig {
+    /// Full speed up to this RTT, ms. Default 100 ms (Nankaku 2022: ≤ 100 ms acceptable).
+    pub full_speed_rtt_ms: f64,
+    /// RTT at which the speed reaches its floor, ms. Default 250 ms (AJNR 2025 neurovascular
+    /// robot study: 250 ms the most tolerable).
+    pub floor_rtt_ms: f64,
+    /// Speed scale at and beyond the floor RTT. Default 0.25 (engineering choice: a quarter of
+    /// full speed keeps fine steering possible while the operator's loop is slow).
+    pub floor_scale: f64,
+    /// RTT beyond which motion holds (a stop that needs re-arming), ms. Default 400 ms (AJNR 2025:
+    /// dangerous movements from 450 ms; MISSION.md).
+    pub hold_rtt_ms: f64,
+    /// RTT below which a latency hold may be re-armed, ms (hysteresis). Default 350 ms.
+    pub resume_rtt_ms: f64,
+}
+
+impl Default for LatencyConfig {
+    fn default() -> Self {
+        Self {
+            full_speed_rtt_ms: 100.0,
+            floor_rtt_ms: 250.0,
+            floor_scale: 0.25,
+            hold_rtt_ms: 400.0,
+            resume_rtt_ms: 350.0,
+        }
+    }
+}
+
+/// The stale-view policy (MISSION.md safety rule 5).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewConfig {
+    /// Whether remote motion needs a fresh fluoroscopy frame on the console. Default true
+    /// (MISSION.md rule 5). Turn off only for bench tests without imaging.
+    pub require_fresh_view: bool,
+    /// View age up to which motion runs at full speed, ms. Default 200 ms (a 15 p/s frame
+    /// interval of 67 ms plus a 100 ms one-way path and encoding, thesis 5.1, MISSION.md).
+    pub full_speed_age_ms: f64,
+    /// View age at which motion scales to zero, ms. Default 300 ms (MISSION.md).
+    pub stale_age_ms: f64,
+}
+
+impl Default for ViewConfig {
+    fn default() -> Self {
+        Self {
+            require_fresh_view: true,
+            full_speed_age_ms: 200.0,
+            stale_age_ms: 300.0,
+        }
+    }
+}
+
+/// How the remote's request for authority is answered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum AuthorityPolicy {
+    /// Granted at once when on-site staff are not in local control (default: the staff still
+    /// arm the system, and can revoke at any time).
+    #[default]
+    AutoGrant,
+    /// Granted only by an explicit staff action.
+    StaffGrant,
+}
+
+/// Authority settings (MISSION.md safety rule 6).
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuthorityConfig {
+    /// Grant policy. Default `auto-grant`.
+    pub policy: AuthorityPolicy,
+}
+
+/// Cartesian and joint motion limits (MISSION.md safety rule 7).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionConfig {
+    /// Magnet speed at full stick deflection, mm/s. Default 20 mm/s (engineering choice for a
+    /// magnet next to the head: a tenth of ISO 10218-1's 250 mm/s reduced speed).
+    pub max_linear_mm_s: f64,
+    /// Magnet angular speed at full deflection, deg/s. Default 15 °/s (a 180° flip of A7 for
+    /// attraction ↔ repulsion, thesis 4.3.4, takes 12 s).
+    pub max_angular_deg_s: f64,
+    /// Joint speed limit as a fraction of the datasheet maximum. Default 0.3.
+    pub joint_velocity_fraction: f64,
+    /// Joint acceleration limit, deg/s². Default 60 °/s² (engineering choice; stops from the
+    /// joint speed limit in under 0.5 s).
+    pub joint_acceleration_deg_s2: f64,
+    /// Margin inside each joint's range where motion deeper is blocked, deg. Default 5°.
+    pub joint_margin_deg: f64,
+    /// Condition number from which motion toward a singularity slows. Default 17 (MoveIt Servo's
+    /// `lower_singularity_threshold`).
+    pub singularity_slow_condition: f64,
+    /// Condition number at which motion toward a singularity halts. Default 30 (MoveIt Servo's
+    /// `hard_stop_singularity_threshold`).
+    pub singularity_halt_condition: f64,
+    /// Null-space reconfiguration speed at full deflection, deg/s (joint-space norm). Default 10.
+    pub null_space_speed_deg_s: f64,
+    /// Joint-limit avoidance acts within this distance of the margin, deg. Default 20°.
+    pub limit_avoidance_zone_deg: f64,
+    /// Joint-limit avoidance speed at the margin, deg/s. Default 5 °/s.
+    pub limit_avoidance_speed_deg_s: f64,
+    /// Measured-vs-commanded joint difference that is a fault, deg. Default 5°.
+    pub tracking_fault_deg: f64,
+    /// Go-to-pose linear speed limit, mm/s. Default 10 mm/s.
+    pub goto_linear_mm_s: f64,
+    /// Go-to-pose angular speed limit, deg/s. Default 10 °/s.
+    pub goto_angular_deg_s: f64,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        Self {
+            max_linear_mm_s: 20.0,
+            max_angular_deg_s: 15.0,
+            joint_velocity_fraction: 0.3,
+            joint_acceleration_deg_s2: 60.0,
+            joint_margin_deg: 5.0,
+            singularity_slow_condition: 17.0,
+            singularity_halt_condition: 30.0,
+            null_space_speed_deg_s: 10.0,
+            limit_avoidance_zone_deg: 20.0,
+            limit_avoidance_speed_deg_s: 5.0,
+            tracking_fault_deg: 5.0,
+            goto_linear_mm_s: 10.0,
+            goto_angular_deg_s: 10.0,
+        }
+    }
+}
+
+/// An axis-aligned ellipsoid (the patient's head).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EllipsoidConfig {
+    /// Centre in the robot base frame, m.
+    pub center_m: [f64; 3],
+    /// Semi-axes along base x, y, z, mm.
+    pub semi_axes_mm: [f64; 3],
+}
+
+/// An axis-aligned box (the table).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoxConfig {
+    /// Centre in the base frame, m.
+    pub center_m: [f64; 3],
+    /// Half extents along base x, y, z, mm.
+    pub half_extents_mm: [f64; 3],
+}
+
+/// A capsule (a C-arm's detector or source housing).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CapsuleConfig {
+    /// One end of the axis, base frame, m.
+    pub a_m: [f64; 3],
+    /// The other end, m.
+    pub b_m: [f64; 3],
+    /// Radius, mm.
+    pub radius_mm: f64,
+}
+
+/// Keep-out volumes around which the magnet may not come (MISSION.md "virtual task space").
+/// The defaults are an example layout consistent with the default arm pose; every site must
+/// configure its own from the room and the patient.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KeepOutConfig {
+    /// Clearance that must always remain between the magnet and every obstacle, mm. Default
+    /// 20 mm (MISSION.md and thesis 4.3.6: ≥ ~20 mm between magnet surface and head).
+    pub clearance_mm: f64,
+    /// Extra distance beyond the clearance where approach stops, mm. Default 5 mm (absorbs the
+    /// braking distance, under 1 mm at the default speeds).
+    pub stop_buffer_mm: f64,
+    /// Width of the slow-down zone outside the stop distance, mm. Default 40 mm.
+    pub slow_zone_mm: f64,
+    /// The patient's head. Default: semi-axes 115 × 75 × 95 mm (an average adult head lying
+    /// supine along x, cf. thesis 4.3.3) centred at (0.61, 0, 0.25) m.
+    pub head: Option<EllipsoidConfig>,
+    /// The table. Default: 2 × 0.6 × 0.05 m box under the head.
+    pub table: Option<BoxConfig>,
+    /// The C-arms (one or two). Default: one lateral detector capsule.
+    pub c_arms: Vec<CapsuleConfig>,
+}
+
+impl Default for KeepOutConfig {
+    fn default() -> Self {
+        Self {
+            clearance_mm: 20.0,
+            stop_buffer_mm: 5.0,
+            slow_zone_mm: 40.0,
+            head: Some(EllipsoidConfig {
+                center_m: [0.61, 0.0, 0.25],
+                semi_axes_mm: [115.0, 75.0, 95.0],
+            }),
+            table: Some(BoxConfig {
+                center_m: [0.9, 0.0, 0.13],
+                half_extents_mm: [1000.0, 300.0, 25.0],
+            }),
+            c_arms: vec![CapsuleConfig {
+                a_m: [0.61, -0.60, 0.25],
+                b_m: [0.61, -0.40, 0.25],
+                radius_mm: 150.0,
+            }],
+        }
+    }
+}
+
+/// The magnet-to-target bound (thesis 4.3: at most 80 mT needed at the tip).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FieldConfig {
+    /// Target point (the guidewire tip's working region) in the base frame, m. Default inside
+    /// the default head, 70 mm below its top.
+    pub target_m: [f64; 3],
+    /// Largest field allowed at the target, mT. Default 80 mT (thesis 4.3.6; MISSION.md).
+    pub max_field_mt: f64,
+    /// Field from which approach slows, mT. Default 72 mT (90 % of the bound).
+    pub slow_from_mt: f64,
+    /// Approach stops this far below the bound, mT, so that braking within the acceleration
+    /// limits never crosses it. Default 0.5 mT.
+    pub stop_buffer_mt: f64,
+}
+
+impl Default for FieldConfig {
+    fn default() -> Self {
+        Self {
+            target_m: [0.61, 0.0, 0.275],
+            max_field_mt: 80.0,
+            slow_from_mt: 72.0,
+            stop_buffer_mt: 0.5,
+        }
+    }
+}
+
+/// One linear drive (guidewire or microcatheter).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DriveConfig {
+    /// Speed at full deflection, mm/s. Default 3 mm/s (a careful manual advance rate).
+    pub max_speed_mm_s: f64,
+    /// Acceleration limit, mm/s². Default 20 mm/s².
+    pub acceleration_mm_s2: f64,
+    /// Travel range of the drive, mm. Default [0, 300] mm.
+    pub travel_mm: [f64; 2],
+    /// Motor current above which the guidewire meets high resistance or buckles: the drive stops
+    /// and only retraction is allowed until it is commanded back. Default 0.8 A (set from the
+    /// drive's calibration; the simulator's clot raises current past it).
+    pub current_limit_a: f64,
+}
+
+impl Default for DriveConfig {
+    fn default() -> Self {
+        Self {
+            max_speed_mm_s: 3.0,
+            acceleration_mm_s2: 20.0,
+            travel_mm: [0.0, 300.0],
+            current_limit_a: 0.8,
+        }
+    }
+}
+
+/// Both drives and their ordering rule.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DrivesConfig {
+    /// The guidewire drive.
+    pub guidewire: DriveConfig,
+    /// The microcatheter drive.
+    pub catheter: DriveConfig,
+    /// If set, the microcatheter tip must stay at least this far behind the guidewire tip, mm
+    /// (catheter-over-guidewire); both drive positions are measured from the same reference.
+    /// Default 10 mm. Remove the key to disable the rule.
+    pub catheter_min_lag_mm: Option<f64>,
+}
+
+impl Default for DrivesConfig {
+    fn default() -> Self {
+        Self {
+            guidewire: DriveConfig::default(),
+            catheter: DriveConfig::default(),
+            catheter_min_lag_mm: Some(10.0),
+        }
+    }
+}
+
+/// A pre-planned magnet pose reachable on the operator's command.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannedPoseConfig {
+    /// Name shown to the operator.
+    pub name: String,
+    /// Magnet centre, base frame, m.
+    pub position_m: [f64; 3],
+    /// Magnetization direction, base frame (normalized).
+    pub moment_axis: [f64; 3],
+}
+
+/// The whole supervisor configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    /// Loop and command timing.
+    pub timing: TimingConfig,
+    /// Latency policy.
+    pub latency: LatencyConfig,
+    /// Stale-view policy.
+    pub view: ViewConfig,
+    /// Authority policy.
+    pub authority: AuthorityConfig,
+    /// Motion limits.
+    pub motion: MotionConfig,
+    /// Keep-out volumes.
+    pub keep_out: KeepOutConfig,
+    /// Field bound.
+    pub field: FieldConfig,
+    /// Linear drives.
+    pub drives: DrivesConfig,
+    /// Pre-planned magnet poses.
+    pub planned_poses: Vec<PlannedPoseConfig>,
+}
+
+impl SupervisorConfig {
+    /// Parse TOML (unknown fields are errors).
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| err("(toml)", e.to_string()))
+    }
+}
+
+/// Validated drive limits, SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveLimits {
+    /// m/s.
+    pub max_speed: f64,
+    /// m/s².
+    pub acceleration: f64,
+    /// m.
+    pub travel_min: f64,
+    /// m.
+    pub travel_max: f64,
+    /// A.
+    pub current_limit: f64,
+}
+
+/// A validated pre-planned pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedPose {
+    /// Name.
+    pub name: String,
+    /// Magnet centre, m.
+    pub position: Point3<f64>,
+    /// Unit moment direction.
+    pub moment_axis: Vector3<f64>,
+}
+
+/// Validated settings, SI units, every invariant checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Settings {
+    /// Control period.
+    pub period: Duration,
+    /// Command time-to-live.
+    pub command_ttl: Duration,
+    /// Largest command age.
+    pub command_max_age: Duration,
+    /// Tolerated negative age.
+    pub future_tolerance: Duration,
+    /// Latency policy, seconds.
+    pub rtt_full: f64,
+    /// Seconds.
+    pub rtt_floor: f64,
+    /// Scale at the floor.
+    pub floor_scale: f64,
+    /// Seconds.
+    pub rtt_hold: f64,
+    /// Seconds.
+    pub rtt_resume: f64,
+    /// Whether a fresh view is needed.
+    pub require_fresh_view: bool,
+    /// Seconds.
+    pub view_full: f64,
+    /// Seconds.
+    pub view_stale: f64,
+    /// Authority policy.
+    pub authority_policy: AuthorityPolicy,
+    /// m/s.
+    pub max_linear: f64,
+    /// rad/s.
+    pub max_angular: f64,
+    /// rad/s per joint.
+    pub joint_velocity: JointVector,
+    /// rad/s² per joint.
+    pub joint_acceleration: JointVector,
+    /// Hard lower joint limits (the arm's range), rad.
+    pub joint_lower: JointVector,
+    /// Hard upper joint limits, rad.
+    pub joint_upper: JointVector,
+    /// Margin inside the range, rad.
+    pub joint_margin: f64,
+    /// Condition numbers.
+    pub singularity_slow: f64,
+    /// Halt.
+    pub singularity_halt: f64,
+    /// rad/s.
+    pub null_space_speed: f64,
+    /// rad.
+    pub avoidance_zone: f64,
+    /// rad/s.
+    pub avoidance_speed: f64,
+    /// rad.
+    pub tracking_fault: f64,
+    /// m/s.
+    pub goto_linear: f64,
+    /// rad/s.
+    pub goto_angular: f64,
+    /// The obstacles.
+    pub obstacles: Vec<Obstacle>,
+    /// m.
+    pub clearance: f64,
+    /// m.
+    pub stop_distance: f64,
+    /// m.
+    pub slow_zone: f64,
+    /// Field target.
+    pub field_target: Point3<f64>,
+    /// T.
+    pub max_field: f64,
+    /// T.
+    pub field_slow_from: f64,
+    /// T: where approach stops (the bound minus the buffer).
+    pub field_stop: f64,
+    /// Guidewire drive.
+    pub guidewire: DriveLimits,
+    /// Catheter drive.
+    pub catheter: DriveLimits,
+    /// m.
+    pub catheter_min_lag: Option<f64>,
+    /// Planned poses.
+    pub planned_poses: Vec<PlannedPose>,
+    /// The magnet (for the field bound and its bounding sphere).
+    pub magnet: CylinderMagnet,
+}
+
+fn positive(field: &str, v: f64) -> Result<f64, ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(err(
+            field,
+            format!("must be a positive finite number, got {v}"),
+        ))
+    }
+}
+
+fn point(field: &str, v: &[f64; 3]) -> Result<Point3<f64>, ConfigError> {
+    if v.iter().all(|c| c.is_finite()) {
+        Ok(Point3::new(v[0], v[1], v[2]))
+    } else {
+        Err(err(field, "must be finite"))
+    }
+}
+
+fn drive(field: &str, c: &DriveConfig) -> Result<DriveLimits, ConfigError> {
+    let [lo, hi] = c.travel_mm;
+    if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+        return Err(err(
+            &format!("{field}.travel_mm"),
+            "must be [min, max] with min < max",
+        ));
+    }
+    Ok(DriveLimits {
+        max_speed: positive(&format!("{field}.max_speed_mm_s"), c.max_speed_mm_s)? * 1e-3,
+        acceleration: positive(&format!("{field}.acceleration_mm_s2"), c.acceleration_mm_s2)?
+            * 1e-3,
+        travel_min: lo * 1e-3,
+        travel_max: hi * 1e-3,
+        current_limit: positive(&format!("{field}.current_limit_a"), c.current_limit_a)?,
+    })
+}
+
+impl Settings {
+    /// Check a configuration against the arm and the magnet it will drive.
+    pub fn new(
+        c: &SupervisorConfig,
+        arm: &ArmModel,
+        magnet: CylinderMagnet,
+    ) -> Result<Self, ConfigError> {
+        let t = &c.timing;
+        if t.control_period_us < 250 || t.control_period_us > 20_000 {
+            return Err(err(
+                "timing.control_period_us",
+                "must be within 250..=20000 (50 Hz to 4 kHz)",
+            ));
+        }
+        if t.command_ttl_ms == 0 || t.command_ttl_ms > 1000 {
+            return Err(err("timing.command_ttl_ms", "must be within 1..=1000"));
+        }
+        if t.command_ttl_ms * 1000 < t.control_period_us {
+            return Err(err(
+                "timing.command_ttl_ms",
+                "must be at least one control period",
+            ));
+        }
+        if t.command_max_age_ms == 0 || t.command_max_age_ms > 2000 {
+            return Err(err("timing.command_max_age_ms", "must be within 1..=2000"));
+        }
+        let l = &c.latency;
+        let full = positive("latency.full_speed_rtt_ms", l.full_speed_rtt_ms)?;
+        let floor = positive("latency.floor_rtt_ms", l.floor_rtt_ms)?;
+        let hold = positive("latency.hold_rtt_ms", l.hold_rtt_ms)?;
+        let resume = positive("latency.resume_rtt_ms", l.resume_rtt_ms)?;
+        if !(full < floor && floor <= hold && resume <= hold) {
+            return Err(err(
+                "latency",
+                "need full_speed_rtt_ms < floor_rtt_ms <= hold_rtt_ms and resume_rtt_ms <= hold_rtt_ms",
+            ));
+        }
+        if !(l.floor_scale.is_finite() && l.floor_scale > 0.0 && l.floor_scale <= 1.0) {
+            return Err(err("latency.floor_scale", "must be within (0, 1]"));
+        }
+        let v = &c.view;
+        let view_full = positive("view.full_speed_age_ms", v.full_speed_age_ms)?;
+        let view_stale = positive("view.stale_age_ms", v.stale_age_ms)?;
+        if view_full >= view_stale {
+            return Err(err("view", "full_speed_age_ms must be below stale_age_ms"));
+        }
+        let m = &c.motion;
+        let fraction = positive("motion.joint_velocity_fraction", m.joint_velocity_fraction)?;
+        if fraction > 1.0 {
+            return Err(err(
+                "motion.joint_velocity_fraction",
+                "must not exceed 1 (the datasheet maximum)",
+            ));
+        }
+        let margin = positive("motion.joint_margin_deg", m.joint_margin_deg)?.to_radians();
+        for i in 0..DOF {
+            if arm.upper_limits()[i] - arm.lower_limits()[i] <= 2.0 * margin {
+                return Err(err(
+                    "motion.joint_margin_deg",
+                    format!("leaves no range on joint {}", i + 1),
+                ));
+            }
+        }
+        let slow = positive(
+            "motion.singularity_slow_condition",
+            m.singularity_slow_condition,
+        )?;
+        let halt = positive(
+            "motion.singularity_halt_condition",
+            m.singularity_halt_condition,
+        )?;
+        if slow >= halt {
+            return Err(err(
+                "motion",
+                "singularity_slow_condition must be below singularity_halt_condition",
+            ));
+        }
+        let k = &c.keep_out;
+        let clearance = positive("keep_out.clearance_mm", k.clearance_mm)? * 1e-3;
+        let buffer = positive("keep_out.stop_buffer_mm", k.stop_buffer_mm)? * 1e-3;
+        let slow_zone = positive("keep_out.slow_zone_mm", k.slow_zone_mm)? * 1e-3;
+        let mut obstacles = Vec::new();
+        if let Some(h) = &k.head {
+            let axes = h.semi_axes_mm;
+            for (i, a) in axes.iter().enumerate() {
+                positive(&format!("keep_out.head.semi_axes_mm[{i}]"), *a)?;
+            }
+            obstacles.push(Obstacle::Ellipsoid {
+                center: point("keep_out.head.center_m", &h.center_m)?,
+                semi_axes: Vector3::new(axes[0], axes[1], axes[2]) * 1e-3,
+            });
+        }
+        if let Some(b) = &k.table {
+            let h = b.half_extents_mm;
+            for (i, a) in h.iter().enumerate() {
+                positive(&format!("keep_out.table.half_extents_mm[{i}]"), *a)?;
+            }
+            obstacles.push(Obstacle::Box {
+                center: point("keep_out.table.center_m", &b.center_m)?,
+                half_extents: Vector3::new(h[0], h[1], h[2]) * 1e-3,
+            });
+        }
+        if k.c_arms.len() > 2 {
+            return Err(err("keep_out.c_arms", "at most two C-arms (biplane)"));
+        }
+        for (i, cap) in k.c_arms.iter().enumerate() {
+            obstacles.push(Obstacle::Capsule {
+                a: point(&format!("keep_out.c_arms[{i}].a_m"), &cap.a_m)?,
+                b: point(&format!("keep_out.c_arms[{i}].b_m"), &cap.b_m)?,
+                radius: positive(&format!("keep_out.c_arms[{i}].radius_mm"), cap.radius_mm)? * 1e-3,
+            });
+        }
+        let f = &c.field;
+        let max_field = positive("field.max_field_mt", f.max_field_mt)? * 1e-3;
+        let field_slow_from = positive("field.slow_from_mt", f.slow_from_mt)? * 1e-3;
+        let field_stop = max_field - positive("field.stop_buffer_mt", f.stop_buffer_mt)? * 1e-3;
+        if field_slow_from >= field_stop {
+            return Err(err(
+                "field.slow_from_mt",
+                "must be below max_field_mt − stop_buffer_mt",
+            ));
+        }
+        let lag = match c.drives.catheter_min_lag_mm {
+            Some(v) if v.is_finite() && v >= 0.0 => Some(v * 1e-3),
+            Some(v) => {
+                return Err(err(
+                    "drives.catheter_min_lag_mm",
+                    format!("must be ≥ 0, got {v}"),
+                ))
+            }
+            None => None,
+        };
+        if c.planned_poses.len() > usize::from(u8::MAX) {
+            return Err(err("planned_poses", "at most 255 poses"));
+        }
+        let mut planned_poses = Vec::new();
+        for (i, p) in c.planned_poses.iter().enumerate() {
+            let axis = point(&format!("planned_poses[{i}].moment_axis"), &p.moment_axis)?.coords;
+            let n = axis.norm();
+            if n < 1e-9 {
+                return Err(err(
+                    &format!("planned_poses[{i}].moment_axis"),
+                    "must be non-zero",
+                ));
+            }
+            planned_poses.push(PlannedPose {
+                name: p.name.clone(),
+                position: point(&format!("planned_poses[{i}].position_m"), &p.position_m)?,
+                moment_axis: axis / n,
+            });
+        }
+        Ok(Settings {
+            period: Duration::from_micros(t.control_period_us),
+            command_ttl: Duration::from_millis(t.command_ttl_ms),
+            command_max_age: Duration::from_millis(t.command_max_age_ms),
+            future_tolerance: Duration::from_millis(t.future_tolerance_ms),
+            rtt_full: full * 1e-3,
+            rtt_floor: floor * 1e-3,
+            floor_scale: l.floor_scale,
+            rtt_hold: hold * 1e-3,
+            rtt_resume: resume * 1e-3,
+            require_fresh_view: v.require_fresh_view,
+            view_full: view_full * 1e-3,
+            view_stale: view_stale * 1e-3,
+            authority_policy: c.authority.policy,
+            max_linear: positive("motion.max_linear_mm_s", m.max_linear_mm_s)? * 1e-3,
+            max_angular: positive("motion.max_angular_deg_s", m.max_angular_deg_s)?.to_radians(),
+            joint_velocity: arm.max_velocity() * fraction,
+            joint_acceleration: JointVector::from_element(
+                positive(
+                    "motion.joint_acceleration_deg_s2",
+                    m.joint_acceleration_deg_s2,
+                )?
+                .to_radians(),
+            ),
+            joint_lower: *arm.lower_limits(),
+            joint_upper: *arm.upper_limits(),
+            joint_margin: margin,
+            singularity_slow: slow,
+            singularity_halt: halt,
+            null_space_speed: positive("motion.null_space_speed_deg_s", m.null_space_speed_deg_s)?
+                .to_radians(),
+            avoidance_zone: positive(
+                "motion.limit_avoidance_zone_deg",
+                m.limit_avoidance_zone_deg,
+            )?
+            .to_radians(),
+            avoidance_speed: positive(
+                "motion.limit_avoidance_speed_deg_s",
+                m.limit_avoidance_speed_deg_s,
+            )?
+            .to_radians(),
+            tracking_fault: positive("motion.tracking_fault_deg", m.tracking_fault_deg)?
+                .to_radians(),
+            goto_linear: positive("motion.goto_linear_mm_s", m.goto_linear_mm_s)? * 1e-3,
+            goto_angular: positive("motion.goto_angular_deg_s", m.goto_angular_deg_s)?.to_radians(),
+            obstacles,
+            clearance,
+            stop_distance: clearance + buffer,
+            slow_zone,
+            field_target: point("field.target_m", &f.target_m)?,
+            max_field,
+            field_slow_from,
+            field_stop,
+            guidewire: drive("drives.guidewire", &c.drives.guidewire)?,
+            catheter: drive("drives.catheter", &c.drives.catheter)?,
+            catheter_min_lag: lag,
+            planned_poses,
+            magnet,
+        })
+    }
+
+    /// Defaults for the default arm and magnet.
+    pub fn default_for(arm: &ArmModel) -> Self {
+        Settings::new(&SupervisorConfig::default(), arm, CylinderMagnet::default())
+            .expect("the default supervisor config is valid")
+    }
+}
