@@ -734,3 +734,50 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
     }
     println!("remote killed: worst stop after last command = {worst:?} (TTL 100 ms + 2 ms tick)");
 }
+
+#[test]
+fn a_tracking_error_or_driver_fault_is_a_fault_cleared_only_when_gone() {
+    let (mut sup, _) = synced(no_view_config());
+    let t = Time::from_millis(1000);
+    let mut off = home();
+    off[3] += 10f64.to_radians();
+    let out = sup.tick(
+        t,
+        &Measured {
+            q: Some(off),
+            ..Default::default()
+        },
+    );
+    assert_eq!(out.status.state, State::Fault);
+    assert_eq!(out.setpoint.arm_mode, ArmMode::Brake);
+    assert_eq!(
+        sup.on_staff(t, StaffAction::ClearFault),
+        Err(ActionError::FaultPresent)
+    );
+    sup.tick(
+        t + ms(2),
+        &Measured {
+            q: Some(home()),
+            ..Default::default()
+        },
+    );
+    sup.on_staff(t + ms(2), StaffAction::ClearFault).unwrap();
+    assert_eq!(sup.state(), State::Disarmed);
+    sup.tick(
+        t + ms(4),
+        &Measured {
+            driver_fault: true,
+            ..Default::default()
+        },
+    );
+    assert_eq!(sup.state(), State::Fault);
+    let nan = Measured {
+        guidewire_current_a: f64::NAN,
+        ..Default::default()
+    };
+    sup.tick(t + ms(6), &nan);
+    assert_eq!(
+        sup.on_staff(t + ms(6), StaffAction::ClearFault),
+        Err(ActionError::FaultPresent)
+    );
+}

@@ -756,3 +756,59 @@ impl Settings {
             .expect("the default supervisor config is valid")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(text: &str) -> Result<Settings, ConfigError> {
+        let c = SupervisorConfig::from_toml(text)?;
+        Settings::new(&c, &ArmModel::default(), CylinderMagnet::default())
+    }
+
+    #[test]
+    fn empty_toml_gives_the_documented_defaults() {
+        let s = settings("").unwrap();
+        assert_eq!(s.period, Duration::from_millis(2));
+        assert_eq!(s.command_ttl, Duration::from_millis(100));
+        assert_eq!(s.command_max_age, Duration::from_millis(250));
+        for (got, want) in [
+            (s.rtt_full, 0.1),
+            (s.rtt_floor, 0.25),
+            (s.rtt_hold, 0.4),
+            (s.rtt_resume, 0.35),
+        ] {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+        assert!((s.view_full - 0.2).abs() < 1e-12 && (s.view_stale - 0.3).abs() < 1e-12);
+        assert!((s.max_field - 0.080).abs() < 1e-15);
+        assert!((s.clearance - 0.020).abs() < 1e-15);
+        assert_eq!(s.obstacles.len(), 3);
+        assert_eq!(s.catheter_min_lag, Some(0.01));
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_values_are_refused_with_their_path() {
+        let unknown = settings("[timing]\ncommand_ttl = 100\n").unwrap_err();
+        assert!(unknown.reason.contains("unknown field"), "{unknown}");
+        for (text, field) in [
+            ("[timing]\ncommand_ttl_ms = 0\n", "timing.command_ttl_ms"),
+            ("[timing]\ncontrol_period_us = 100\n", "timing.control_period_us"),
+            ("[latency]\nfloor_rtt_ms = 50.0\n", "latency"),
+            ("[latency]\nfloor_scale = 1.5\n", "latency.floor_scale"),
+            ("[view]\nstale_age_ms = 100.0\n", "view"),
+            ("[motion]\njoint_velocity_fraction = 2.0\n", "motion.joint_velocity_fraction"),
+            ("[motion]\nmax_linear_mm_s = nan\n", "motion.max_linear_mm_s"),
+            ("[field]\nslow_from_mt = 90.0\n", "field.slow_from_mt"),
+            ("[drives.guidewire]\ntravel_mm = [10.0, 5.0]\n", "drives.guidewire.travel_mm"),
+            ("[keep_out]\nhead = { center_m = [0.6, 0.0, 0.3], semi_axes_mm = [100.0, -1.0, 90.0] }\n", "keep_out.head.semi_axes_mm[1]"),
+        ] {
+            let e = settings(text).unwrap_err();
+            assert_eq!(e.field, field, "{text}: {e}");
+        }
+        let policy =
+            SupervisorConfig::from_toml("[authority]\npolicy = \"staff-grant\"\n").unwrap();
+        assert_eq!(policy.authority.policy, AuthorityPolicy::StaffGrant);
+        assert!(SupervisorConfig::from_toml("[authority]\npolicy = \"anyone\"\n").is_err());
+    }
+}

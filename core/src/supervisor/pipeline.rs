@@ -281,17 +281,32 @@ fn braking_end(q: &JointVector, v: &JointVector, settings: &Settings, dt: f64) -
 
 fn within_position_limits(
     q_now: &JointVector,
-    q_next: &JointVector,
+    end: &JointVector,
     v: &JointVector,
     settings: &Settings,
-    dt: f64,
 ) -> bool {
-    let end = braking_end(q_next, v, settings, dt);
     (0..DOF).all(|i| {
         let hi = (settings.joint_upper[i] - settings.joint_margin).max(q_now[i]);
         let lo = (settings.joint_lower[i] + settings.joint_margin).min(q_now[i]);
         (v[i] <= 0.0 || end[i] <= hi) && (v[i] >= 0.0 || end[i] >= lo)
     })
+}
+
+/// The Cartesian bounds at a braking end pose: clearance at least the clearance plus half the
+/// stop buffer and the target field at most the bound minus half its buffer, or no worse than
+/// now. Half the buffers go to the twist stages (which stop approach at the full buffer), half
+/// to acceleration-limited transients, which the twist stages cannot see.
+fn within_cartesian_bounds(
+    arm: &ArmModel,
+    end: &JointVector,
+    now: &PoseCheck,
+    settings: &Settings,
+) -> bool {
+    let c = check_pose(arm, end, settings);
+    let min_clearance = settings.clearance + (settings.stop_distance - settings.clearance) / 2.0;
+    let max_field = settings.max_field - (settings.max_field - settings.field_stop) / 2.0;
+    (c.clearance >= min_clearance || c.clearance >= now.clearance)
+        && (c.field <= max_field || c.field <= now.field)
 }
 
 /// The joint filter: the setpoint velocity `v` satisfies, for every joint,
@@ -303,16 +318,23 @@ fn within_position_limits(
 ///   previous direction;
 /// - position: the proportional braking from the next setpoint ends inside
 ///   `[lo + margin, hi − margin]`, or no deeper than now for a joint already in its margin, so
-///   motion out of a margin is always allowed and motion deeper never is.
+///   motion out of a margin is always allowed and motion deeper never is;
+/// - Cartesian: the magnet at that braking end keeps the clearance and field bounds
+///   (`within_cartesian_bounds`), so acceleration-limited transients cannot carry the magnet
+///   across a bound that the twist stages respected.
 ///
-/// If no `k` meets the position rule (halving from the largest allowed), the previous velocity
-/// is braked proportionally, which meets all three rules by construction (see docs/supervisor.md).
+/// If no `k` meets the position and Cartesian rules (halving from the largest allowed), the
+/// previous velocity is braked proportionally, which meets all rules by construction: its
+/// braking end is the one checked on the previous tick (see docs/supervisor.md).
+#[allow(clippy::too_many_arguments)]
 pub fn joint_filter(
+    arm: &ArmModel,
     q: &JointVector,
     v_prev: &JointVector,
     v_des: &JointVector,
     dt: f64,
     settings: &Settings,
+    now: &PoseCheck,
     flags: &mut Limit,
 ) -> JointVector {
     let mut v_des = *v_des;
@@ -337,22 +359,35 @@ pub fn joint_filter(
     if k_acc < 1.0 {
         *flags |= Limit::JOINT_ACCELERATION;
     }
+    let feasible = |v: &JointVector, flags: &mut Limit| {
+        let end = braking_end(&(q + v * dt), v, settings, dt);
+        if !within_position_limits(q, &end, v, settings) {
+            *flags |= Limit::JOINT_POSITION;
+            return false;
+        }
+        if v.iter().all(|x| *x == 0.0) {
+            return true;
+        }
+        if !within_cartesian_bounds(arm, &end, now, settings) {
+            *flags |= Limit::CARTESIAN_BRAKE;
+            return false;
+        }
+        true
+    };
     let mut k = k_acc;
+    let mut probe_flags = Limit::empty();
     for _ in 0..12 {
         let v = v_prev + delta * k;
-        if within_position_limits(q, &(q + v * dt), &v, settings, dt) {
-            if k < k_acc {
-                *flags |= Limit::JOINT_POSITION;
-            }
+        if feasible(&v, &mut probe_flags) {
+            *flags |= probe_flags;
             return v;
         }
         k *= 0.5;
     }
-    if within_position_limits(q, &(q + v_prev * dt), v_prev, settings, dt) {
-        *flags |= Limit::JOINT_POSITION;
+    *flags |= probe_flags;
+    if feasible(v_prev, &mut Limit::empty()) {
         return *v_prev;
     }
-    *flags |= Limit::JOINT_POSITION;
     brake(v_prev, dt, settings)
 }
 
@@ -467,8 +502,17 @@ pub fn arm_step(
         };
         v_des += null_space_term(&dec, &input.q, settings, input.reconfigure, prev_kernel) * scale;
     }
-    let v = joint_filter(&input.q, &input.v_prev, &v_des, dt, settings, &mut limits);
     let now_check = check_magnet(&fk.magnet, settings);
+    let v = joint_filter(
+        arm,
+        &input.q,
+        &input.v_prev,
+        &v_des,
+        dt,
+        settings,
+        &now_check,
+        &mut limits,
+    );
     let candidate = input.q + v * dt;
     let next_check = check_pose(arm, &candidate, settings);
     if guard(&now_check, &next_check, settings) {

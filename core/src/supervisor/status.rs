@@ -77,6 +77,8 @@ flag_set! {
         DRIVE_ORDER = 12,
         /// A drive's acceleration limit acted.
         DRIVE_ACCELERATION = 13,
+        /// The joint filter slowed a transient whose braking end would cross a Cartesian bound.
+        CARTESIAN_BRAKE = 14,
     }
 }
 
