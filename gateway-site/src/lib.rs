@@ -8,9 +8,16 @@
 //!
 //! | module | what |
 //! |---|---|
-//! | [`plan`] | `gateway-site plan …`: pre-procedural planning from the core models, JSON on stdout |
+//! | [`config`] | the TOML configuration, unknown fields refused, checked once |
+//! | [`drivers`] | hardware traits and the simulator behind them |
+//! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
+//! | [`panel`] | the on-site override panel in the terminal |
+//! | [`plan`] | `gateway-site plan …`: pre-procedural planning from the core models |
 //!
-//! The control loop, transport and drivers arrive with issues #3, #4 and #7; until then the binary
-//! offers the planning commands only.
+//! Every decision is the supervisor's; this crate moves bytes, time and setpoints.
 
+pub mod config;
+pub mod drivers;
+pub mod panel;
 pub mod plan;
+pub mod site;

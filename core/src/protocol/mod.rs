@@ -4,7 +4,9 @@
 //! remote sends (finite values, normalized inputs) are made by the supervisor when a command is
 //! accepted, so a hostile or buggy remote cannot bypass them by skipping a decoder.
 
+pub mod keys;
 pub mod remote_to_site;
+pub mod wire;
 
 /// Identifies one authenticated remote session (a fresh random nonce per connection, bound to the
 /// peer's certificate by the transport layer). Commands carrying another session's id are refused.

@@ -1,0 +1,126 @@
+//! Verifying a peer's certificate and reading its role.
+//!
+//! Checks, in order: the certificate parses; it is signed by the trusted CA (ECDSA, verified by
+//! x509-parser with ring); it is within its validity period at `now`; it carries the ClientAuth
+//! or ServerAuth usage the caller needs; its common name is a [`Role`]. Revocation is handled
+//! operationally (short validity and re-issuing the CA, `docs/security.md`): no CRL or OCSP is
+//! consulted.
+
+use x509_parser::prelude::*;
+
+use crate::{CertError, Role};
+
+/// A verified peer.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PeerIdentity {
+    /// Its role.
+    pub role: Role,
+    /// The subject's public key (uncompressed P-256 point), for handshake signatures.
+    pub public_key: Vec<u8>,
+}
+
+/// Which usage the peer must have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Usage {
+    /// A connecting client (the remote).
+    Client,
+    /// A listening server (the site).
+    Server,
+}
+
+/// Verify `peer_der` against the CA certificate `ca_der` at UNIX time `now_secs`.
+pub fn verify_peer(
+    peer_der: &[u8],
+    ca_der: &[u8],
+    now_secs: i64,
+    usage: Usage,
+) -> Result<PeerIdentity, CertError> {
+    let (_, ca) = parse_x509_certificate(ca_der)
+        .map_err(|e| CertError::Parse(format!("CA certificate: {e}")))?;
+    let (rest, cert) = parse_x509_certificate(peer_der)
+        .map_err(|e| CertError::Parse(format!("peer certificate: {e}")))?;
+    if !rest.is_empty() {
+        return Err(CertError::Parse(
+            "trailing bytes after the peer certificate".into(),
+        ));
+    }
+    if cert.issuer() != ca.subject() {
+        return Err(CertError::UnknownIssuer);
+    }
+    cert.verify_signature(Some(ca.public_key()))
+        .map_err(|_| CertError::UnknownIssuer)?;
+    let now = ASN1Time::from_timestamp(now_secs).map_err(|e| CertError::Parse(e.to_string()))?;
+    if !cert.validity().is_valid_at(now) {
+        return Err(CertError::Expired);
+    }
+    let eku = cert
+        .extended_key_usage()
+        .map_err(|e| CertError::Parse(e.to_string()))?
+        .ok_or(CertError::Usage("extended key"))?;
+    match usage {
+        Usage::Client if !eku.value.client_auth => return Err(CertError::Usage("ClientAuth")),
+        Usage::Server if !eku.value.server_auth => return Err(CertError::Usage("ServerAuth")),
+        _ => {}
+    }
+    let cn = cert
+        .subject()
+        .iter_common_name()
+        .next()
+        .and_then(|cn| cn.as_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let role = Role::from_common_name(&cn).ok_or(CertError::NoRole(cn))?;
+    Ok(PeerIdentity {
+        role,
+        public_key: cert.public_key().subject_public_key.data.to_vec(),
+    })
+}
+
+/// Seconds since the UNIX epoch, for certificate validity (wall time is right here: validity is
+/// defined in wall time).
+pub fn unix_now() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pki::Pki;
+
+    #[test]
+    fn roles_are_read_and_foreign_or_expired_certificates_refused() {
+        let pki = Pki::create("test CA", 10).unwrap();
+        let ca = pki.ca().cert_der().unwrap();
+        for role in Role::ALL {
+            let id = pki.issue(role, 10, &[]).unwrap();
+            let peer =
+                verify_peer(&id.cert_der().unwrap(), &ca, unix_now(), Usage::Client).unwrap();
+            assert_eq!(peer.role, role);
+            assert_eq!(peer.public_key.len(), 65);
+        }
+        let foreign = Pki::create("test CA", 10).unwrap();
+        let stranger = foreign.issue(Role::Operator, 10, &[]).unwrap();
+        assert!(matches!(
+            verify_peer(
+                &stranger.cert_der().unwrap(),
+                &ca,
+                unix_now(),
+                Usage::Client
+            ),
+            Err(CertError::UnknownIssuer)
+        ));
+        let expired = pki
+            .issue_with_validity(Role::Operator, -10, 2, &[])
+            .unwrap();
+        assert!(matches!(
+            verify_peer(&expired.cert_der().unwrap(), &ca, unix_now(), Usage::Client),
+            Err(CertError::Expired)
+        ));
+        assert!(verify_peer(b"garbage", &ca, unix_now(), Usage::Client).is_err());
+        // The CA itself is not a role certificate.
+        assert!(verify_peer(&ca, &ca, unix_now(), Usage::Client).is_err());
+    }
+}

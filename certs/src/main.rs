@@ -1,0 +1,105 @@
+//! `certs`: create and inspect the gateways' PKI.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Create the CA and per-role certificates for the telesurgery gateways.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Create a CA and one certificate per role (site, operator, staff, observer) in DIR.
+    Create {
+        /// Output folder (created; keys are written with mode 0600).
+        #[arg(long)]
+        out: PathBuf,
+        /// Validity in days.
+        #[arg(long, default_value_t = 30)]
+        days: i64,
+    },
+    /// Issue one more certificate from an existing CA folder.
+    Issue {
+        /// The CA folder (ca.pem, ca.key).
+        #[arg(long)]
+        ca_dir: PathBuf,
+        /// Role: site, operator, staff or observer.
+        #[arg(long)]
+        role: String,
+        /// Output name (writes NAME.pem and NAME.key into the CA folder).
+        #[arg(long)]
+        name: String,
+        /// Validity in days.
+        #[arg(long, default_value_t = 30)]
+        days: i64,
+        /// Extra subject alternative names (DNS names or IP addresses).
+        #[arg(long)]
+        san: Vec<String>,
+    },
+    /// Verify a certificate against a CA and print its role.
+    Verify {
+        /// The CA certificate (PEM).
+        #[arg(long)]
+        ca: PathBuf,
+        /// The certificate to check (PEM).
+        cert: PathBuf,
+    },
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Create { out, days } => {
+            certs::Pki::create_dir(&out, days)?;
+            println!(
+                "created CA and site/operator/staff/observer certificates in {}",
+                out.display()
+            );
+        }
+        Command::Issue {
+            ca_dir,
+            role,
+            name,
+            days,
+            san,
+        } => {
+            let role = certs::Role::from_common_name(&role).ok_or_else(|| {
+                anyhow::anyhow!("unknown role {role:?}: site, operator, staff or observer")
+            })?;
+            let pki = certs::Pki::load(&ca_dir)?;
+            let id = pki.issue(role, days, &san)?;
+            let (cert, key) = certs::pki::write_identity(&ca_dir, &name, &id)?;
+            println!("wrote {} and {}", cert.display(), key.display());
+        }
+        Command::Verify { ca, cert } => {
+            let read = |p: &PathBuf| {
+                std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+            };
+            let ca_der = certs::pki::pem_to_der(&read(&ca)?, "CERTIFICATE")?;
+            let der = certs::pki::pem_to_der(&read(&cert)?, "CERTIFICATE")?;
+            let peer = certs::verify_peer(
+                &der,
+                &ca_der,
+                certs::identity::unix_now(),
+                certs::identity::Usage::Client,
+            )?;
+            println!("valid; role {}", peer.role.common_name());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

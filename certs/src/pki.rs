@@ -1,0 +1,307 @@
+//! Creating and loading the CA and the role certificates.
+//!
+//! Layout of a PKI folder (`certs create --out DIR`):
+//!
+//! ```text
+//! DIR/ca.pem  DIR/ca.key                     the CA (the key is only needed to issue more)
+//! DIR/<role>.pem  DIR/<role>.key             one leaf per role: site, operator, staff, observer
+//! ```
+//!
+//! Private keys are PKCS#8 PEM written with mode 0600. Leaves are ECDSA P-256 (rcgen's default,
+//! which rustls and zenoh accept), valid for `days` from now, with the role as common name,
+//! ServerAuth + ClientAuth usages, and the subject alternative names `localhost`, `127.0.0.1`
+//! and `::1` (plus any given), so zenoh's name verification works on loopback.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use rcgen::{
+    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa,
+    Issuer, KeyPair, KeyUsagePurpose,
+};
+
+use crate::{CertError, Role};
+
+/// A certificate and its private key, PEM.
+#[derive(Debug, Clone)]
+pub struct Identity {
+    /// Certificate, PEM.
+    pub cert_pem: String,
+    /// PKCS#8 private key, PEM.
+    pub key_pem: String,
+}
+
+impl Identity {
+    /// The certificate as DER.
+    pub fn cert_der(&self) -> Result<Vec<u8>, CertError> {
+        pem_to_der(&self.cert_pem, "CERTIFICATE")
+    }
+
+    /// The private key as PKCS#8 DER.
+    pub fn key_der(&self) -> Result<Vec<u8>, CertError> {
+        pem_to_der(&self.key_pem, "PRIVATE KEY")
+    }
+}
+
+/// Decode the first PEM block with the given label.
+pub fn pem_to_der(pem: &str, label: &str) -> Result<Vec<u8>, CertError> {
+    let begin = format!("-----BEGIN {label}-----");
+    let end = format!("-----END {label}-----");
+    let start = pem
+        .find(&begin)
+        .ok_or_else(|| CertError::Parse(format!("no {label} PEM block")))?;
+    let rest = &pem[start + begin.len()..];
+    let stop = rest
+        .find(&end)
+        .ok_or_else(|| CertError::Parse(format!("unterminated {label} PEM block")))?;
+    let b64: String = rest[..stop]
+        .chars()
+        .filter(|c| !c.is_whitespace())
+        .collect();
+    base64_decode(&b64).ok_or_else(|| CertError::Parse(format!("bad base64 in {label} PEM block")))
+}
+
+fn base64_decode(s: &str) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(s.len() * 3 / 4);
+    let mut acc = 0u32;
+    let mut bits = 0;
+    for c in s.bytes() {
+        let v = match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            b'=' => break,
+            _ => return None,
+        };
+        acc = (acc << 6) | u32::from(v);
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+            acc &= (1 << bits) - 1;
+        }
+    }
+    Some(out)
+}
+
+/// A CA with which role certificates are issued.
+pub struct Pki {
+    ca: Identity,
+    issuer: Issuer<'static, KeyPair>,
+}
+
+fn ca_params(name: &str, days: i64) -> Result<CertificateParams, CertError> {
+    let mut p = CertificateParams::new(Vec::<String>::new())?;
+    let mut dn = DistinguishedName::new();
+    dn.push(DnType::CommonName, name);
+    dn.push(DnType::OrganizationName, "Telesurgery gateway");
+    p.distinguished_name = dn;
+    p.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
+    p.key_usages = vec![
+        KeyUsagePurpose::KeyCertSign,
+        KeyUsagePurpose::CrlSign,
+        KeyUsagePurpose::DigitalSignature,
+    ];
+    let now = time_now();
+    p.not_before = now - rcgen_duration_days(1);
+    p.not_after = now + rcgen_duration_days(days);
+    Ok(p)
+}
+
+fn time_now() -> time::OffsetDateTime {
+    time::OffsetDateTime::now_utc()
+}
+
+fn rcgen_duration_days(days: i64) -> time::Duration {
+    time::Duration::days(days)
+}
+
+impl Pki {
+    /// A new self-signed CA named `name`, valid for `days`.
+    pub fn create(name: &str, days: i64) -> Result<Self, CertError> {
+        let params = ca_params(name, days)?;
+        let key = KeyPair::generate_for(&rcgen::PKCS_ECDSA_P256_SHA256)?;
+        let cert = params.self_signed(&key)?;
+        let ca = Identity {
+            cert_pem: cert.pem(),
+            key_pem: key.serialize_pem(),
+        };
+        Ok(Pki {
+            ca,
+            issuer: Issuer::new(params, key),
+        })
+    }
+
+    /// Load a CA (certificate and key) to issue more certificates.
+    pub fn load(dir: &Path) -> Result<Self, CertError> {
+        let ca = Identity {
+            cert_pem: read(&dir.join("ca.pem"))?,
+            key_pem: read(&dir.join("ca.key"))?,
+        };
+        let key = KeyPair::from_pem(&ca.key_pem)?;
+        let issuer = Issuer::from_ca_cert_pem(&ca.cert_pem, key)?;
+        Ok(Pki { ca, issuer })
+    }
+
+    /// The CA's certificate and key.
+    pub fn ca(&self) -> &Identity {
+        &self.ca
+    }
+
+    /// Issue a certificate for `role`, valid from `not_before_days` (negative: in the past) for
+    /// `days`, with extra subject alternative names.
+    pub fn issue(
+        &self,
+        role: Role,
+        days: i64,
+        extra_names: &[String],
+    ) -> Result<Identity, CertError> {
+        self.issue_with_validity(role, -1, days, extra_names)
+    }
+
+    /// As [`Pki::issue`], with an explicit start (days from now), e.g. to make an expired one.
+    pub fn issue_with_validity(
+        &self,
+        role: Role,
+        not_before_days: i64,
+        days: i64,
+        extra_names: &[String],
+    ) -> Result<Identity, CertError> {
+        let mut names = vec![
+            "localhost".to_string(),
+            "127.0.0.1".to_string(),
+            "::1".to_string(),
+        ];
+        names.extend_from_slice(extra_names);
+        let mut p = CertificateParams::new(names)?;
+        let mut dn = DistinguishedName::new();
+        dn.push(DnType::CommonName, role.common_name());
+        dn.push(DnType::OrganizationName, "Telesurgery gateway");
+        p.distinguished_name = dn;
+        p.key_usages = vec![
+            KeyUsagePurpose::DigitalSignature,
+            KeyUsagePurpose::KeyEncipherment,
+        ];
+        p.extended_key_usages = vec![
+            ExtendedKeyUsagePurpose::ServerAuth,
+            ExtendedKeyUsagePurpose::ClientAuth,
+        ];
+        p.use_authority_key_identifier_extension = true;
+        let now = time_now();
+        p.not_before = now + rcgen_duration_days(not_before_days);
+        p.not_after = now + rcgen_duration_days(not_before_days + days);
+        let key = KeyPair::generate_for(&rcgen::PKCS_ECDSA_P256_SHA256)?;
+        let cert = p.signed_by(&key, &self.issuer)?;
+        Ok(Identity {
+            cert_pem: cert.pem(),
+            key_pem: key.serialize_pem(),
+        })
+    }
+
+    /// Create a full PKI folder: the CA and one certificate per role.
+    pub fn create_dir(dir: &Path, days: i64) -> Result<Self, CertError> {
+        let pki = Pki::create("Telesurgery gateway CA", days)?;
+        fs::create_dir_all(dir).map_err(|source| io_err(dir, source))?;
+        write_identity(dir, "ca", pki.ca())?;
+        for role in Role::ALL {
+            write_identity(dir, role.common_name(), &pki.issue(role, days, &[])?)?;
+        }
+        Ok(pki)
+    }
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> CertError {
+    CertError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn read(path: &Path) -> Result<String, CertError> {
+    fs::read_to_string(path).map_err(|e| io_err(path, e))
+}
+
+/// Write `<name>.pem` and `<name>.key` (mode 0600) into `dir`.
+pub fn write_identity(
+    dir: &Path,
+    name: &str,
+    id: &Identity,
+) -> Result<(PathBuf, PathBuf), CertError> {
+    let cert = dir.join(format!("{name}.pem"));
+    let key = dir.join(format!("{name}.key"));
+    fs::write(&cert, &id.cert_pem).map_err(|e| io_err(&cert, e))?;
+    write_private(&key, id.key_pem.as_bytes())?;
+    Ok((cert, key))
+}
+
+fn write_private(path: &Path, bytes: &[u8]) -> Result<(), CertError> {
+    let mut options = fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.mode(0o600);
+    }
+    let mut f = options.open(path).map_err(|e| io_err(path, e))?;
+    // The mode applies only on creation: tighten an existing file too.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        fs::set_permissions(path, fs::Permissions::from_mode(0o600))
+            .map_err(|e| io_err(path, e))?;
+    }
+    f.write_all(bytes).map_err(|e| io_err(path, e))
+}
+
+/// Load `<name>.pem` and `<name>.key` from `dir`.
+pub fn load_identity(dir: &Path, name: &str) -> Result<Identity, CertError> {
+    Ok(Identity {
+        cert_pem: read(&dir.join(format!("{name}.pem")))?,
+        key_pem: read(&dir.join(format!("{name}.key")))?,
+    })
+}
+
+/// Make sure a PKI folder exists: create it on first use (the demo's dev certificates).
+/// Returns whether it was created.
+pub fn ensure_dev_pki(dir: &Path) -> Result<bool, CertError> {
+    if dir.join("ca.pem").exists()
+        && Role::ALL
+            .iter()
+            .all(|r| dir.join(format!("{}.pem", r.common_name())).exists())
+    {
+        return Ok(false);
+    }
+    Pki::create_dir(dir, 30)?;
+    Ok(true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pem_round_trips_and_keys_are_private() {
+        let dir = std::env::temp_dir().join(format!("certs-test-{}", std::process::id()));
+        let pki = Pki::create_dir(&dir, 7).unwrap();
+        let site = load_identity(&dir, "site").unwrap();
+        assert!(site.cert_der().unwrap().len() > 200);
+        assert!(site.key_der().unwrap().len() > 100);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = fs::metadata(dir.join("operator.key"))
+                .unwrap()
+                .permissions()
+                .mode();
+            assert_eq!(mode & 0o777, 0o600);
+        }
+        let again = Pki::load(&dir).unwrap();
+        assert_eq!(again.ca().cert_pem, pki.ca().cert_pem);
+        assert!(!ensure_dev_pki(&dir).unwrap(), "existing folder is reused");
+        fs::remove_dir_all(&dir).unwrap();
+        assert!(pem_to_der("nothing here", "CERTIFICATE").is_err());
+    }
+}

@@ -1,0 +1,115 @@
+//! The zenoh configuration for the gateways: only the QUIC link, mutual TLS with this PKI,
+//! multicast and gossip scouting off, a bounded connect timeout, and at the site an access
+//! control list that limits each role (by certificate common name) to its key expressions.
+//!
+//! Keys and pitfalls (zenoh 1.10, `shared/TRANSPORT-NOTES.md`): `enable_mtls` must be true on
+//! both sides; `verify_name_on_connect` checks the site's certificate name against the connect
+//! address (`localhost`, `127.0.0.1` and `::1` are in every certificate); `connect.timeout_ms`
+//! must be set or `zenoh::open()` can hang after a refused handshake; a put denied by access
+//! control fails silently, so the tests check that denied traffic does not arrive.
+
+use std::path::Path;
+
+use serde_json::{json, Value};
+
+use gateway_core::protocol::keys;
+
+/// Paths of the PEM files a gateway presents and trusts.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    /// The trusted CA.
+    pub ca: String,
+    /// This gateway's certificate.
+    pub cert: String,
+    /// This gateway's private key.
+    pub key: String,
+}
+
+impl TlsFiles {
+    /// `DIR/ca.pem`, `DIR/<name>.pem`, `DIR/<name>.key`.
+    pub fn in_dir(dir: &Path, name: &str) -> Self {
+        let p = |f: String| dir.join(f).display().to_string();
+        TlsFiles {
+            ca: p("ca.pem".into()),
+            cert: p(format!("{name}.pem")),
+            key: p(format!("{name}.key")),
+        }
+    }
+}
+
+fn tls(files: &TlsFiles) -> Value {
+    json!({
+        "root_ca_certificate": files.ca,
+        "listen_private_key": files.key,
+        "listen_certificate": files.cert,
+        "connect_private_key": files.key,
+        "connect_certificate": files.cert,
+        "enable_mtls": true,
+        "verify_name_on_connect": true,
+    })
+}
+
+fn base(files: &TlsFiles) -> Value {
+    json!({
+        "mode": "peer",
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        "transport": { "link": { "tls": tls(files) } },
+    })
+}
+
+/// The access-control list enforced at the site.
+///
+/// | subject (CN) | may |
+/// |---|---|
+/// | operator | query the handshake, put on `tsg/up`, subscribe to `tsg/down/**`, hold a liveliness token |
+/// | observer | query the handshake, subscribe to `tsg/down/**`, hold a liveliness token — never put on `tsg/up` |
+/// | staff | subscribe to `tsg/down/**` (the on-site panel is local to the site process) |
+///
+/// Nobody but the site publishes on `tsg/down/**`: no ingress put there is allowed.
+pub fn site_access_control() -> Value {
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": [
+            { "id": "handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
+              "permission": "allow", "key_exprs": [keys::HANDSHAKE] },
+            { "id": "commands", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP] },
+            // The site's subscriber on tsg/up must be declared to the operator, or its
+            // publisher has no route and sends nothing.
+            { "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP] },
+            { "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
+            { "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
+            { "id": "presence", "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+              "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [keys::ALIVE_ALL] },
+        ],
+        "subjects": [
+            { "id": "operator", "cert_common_names": ["operator"] },
+            { "id": "observer", "cert_common_names": ["observer"] },
+            { "id": "staff", "cert_common_names": ["staff"] },
+        ],
+        "policies": [
+            { "rules": ["handshake", "commands", "commands-route", "watch", "deliver", "presence"], "subjects": ["operator"] },
+            { "rules": ["handshake", "watch", "deliver", "presence"], "subjects": ["observer"] },
+            { "rules": ["watch", "deliver", "presence"], "subjects": ["staff"] },
+        ],
+    })
+}
+
+/// The site: listen on `endpoints` (e.g. `quic/127.0.0.1:7447`), with the access-control list.
+pub fn site(files: &TlsFiles, endpoints: &[String], lease_ms: u64) -> Value {
+    let mut c = base(files);
+    c["listen"] = json!({ "endpoints": endpoints });
+    c["access_control"] = site_access_control();
+    c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
+    c
+}
+
+/// A remote: connect to `endpoints`, giving up after `timeout_ms` instead of hanging.
+pub fn remote(files: &TlsFiles, endpoints: &[String], timeout_ms: u64, lease_ms: u64) -> Value {
+    let mut c = base(files);
+    c["connect"] =
+        json!({ "endpoints": endpoints, "timeout_ms": timeout_ms, "exit_on_failure": true });
+    c["listen"] = json!({ "endpoints": [] });
+    c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
+    c
+}

@@ -1,0 +1,718 @@
+//! The wire format: one encode and one decode entry point per direction, a protocol version,
+//! unknown versions and message types refused, trailing bytes refused, lengths bounded.
+//!
+//! Every message starts with the 2-byte magic `TS`, the version byte [`VERSION`] and a type
+//! byte. Integers and floats are little-endian. Byte strings carry a u16 length. Layouts are in
+//! `docs/protocol.md`.
+//!
+//! After the session handshake, every remote → site message travels in an [`Authenticated`]
+//! envelope: `header | session id | body | HMAC-SHA256 tag`, the tag over everything before it,
+//! keyed with the session key both ends derived in the handshake (`certs::session`). The site
+//! checks the tag ([`verify_tag`]) before it believes anything in the body, so a zenoh router
+//! between the gateways cannot forge or alter commands, and the sequence numbers plus the
+//! per-session key defeat replay across and within sessions.
+//!
+//! The decoders never panic, whatever the input (tested with random and mutated bytes).
+
+use super::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
+use super::SessionId;
+use crate::time::RemoteTime;
+
+/// The protocol version this build speaks.
+pub const VERSION: u8 = 1;
+/// Magic bytes at the start of every message.
+pub const MAGIC: [u8; 2] = *b"TS";
+/// Length of the HMAC-SHA256 tag.
+pub const TAG_LEN: usize = 32;
+/// Largest certificate accepted in a handshake message.
+pub const MAX_CERT_LEN: usize = 8192;
+/// Largest signature accepted in a handshake message.
+pub const MAX_SIGNATURE_LEN: usize = 256;
+
+/// Why bytes could not be decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum WireError {
+    /// The message ended early.
+    #[error("message truncated")]
+    Truncated,
+    /// Not one of our messages.
+    #[error("bad magic bytes")]
+    BadMagic,
+    /// A protocol version this build does not speak.
+    #[error("unknown protocol version {0} (this build speaks {VERSION})")]
+    UnknownVersion(u8),
+    /// An unknown message type.
+    #[error("unknown message type {0}")]
+    UnknownType(u8),
+    /// An enumeration field holds an unknown value.
+    #[error("invalid value in field {0}")]
+    InvalidField(&'static str),
+    /// A length field exceeds its bound.
+    #[error("field {0} too long")]
+    TooLong(&'static str),
+    /// Bytes after the end of the message.
+    #[error("{0} trailing bytes")]
+    TrailingBytes(usize),
+    /// The authentication tag does not match.
+    #[error("authentication tag mismatch")]
+    BadTag,
+    /// An authenticated message was to be encoded without a session key.
+    #[error("no session key to authenticate the message")]
+    MissingKey,
+}
+
+/// Client side of the session handshake (see `certs::session`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Hello {
+    /// Fresh random nonce.
+    pub client_nonce: [u8; 32],
+    /// Ephemeral X25519 public key.
+    pub ephemeral_public: [u8; 32],
+    /// The sender's certificate (DER).
+    pub certificate: Vec<u8>,
+    /// ECDSA P-256 signature over the handshake transcript.
+    pub signature: Vec<u8>,
+}
+
+/// Server side of the session handshake.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Accept {
+    /// The session id the site assigned.
+    pub session: SessionId,
+    /// The client's nonce, echoed.
+    pub client_nonce: [u8; 32],
+    /// Fresh random nonce.
+    pub server_nonce: [u8; 32],
+    /// Ephemeral X25519 public key.
+    pub ephemeral_public: [u8; 32],
+    /// The site's certificate (DER).
+    pub certificate: Vec<u8>,
+    /// ECDSA P-256 signature over the handshake transcript.
+    pub signature: Vec<u8>,
+}
+
+/// The body of an authenticated remote → site message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RemoteBody {
+    /// A teleoperation command (its `session` equals the envelope's).
+    Command(TeleopCommand),
+    /// Reply to a site probe.
+    ProbeReply {
+        /// Probe id.
+        id: u64,
+        /// Remote receive time.
+        t2: RemoteTime,
+        /// Remote send time.
+        t3: RemoteTime,
+    },
+    /// Ask for authority.
+    RequestAuthority,
+    /// The remote is leaving.
+    Goodbye,
+}
+
+/// An authenticated envelope as decoded, before its tag is checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Authenticated {
+    /// The session whose key must verify the tag.
+    pub session: SessionId,
+    /// The body.
+    pub body: RemoteBody,
+}
+
+/// Remote → site messages.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RemoteToSite {
+    /// Handshake request.
+    Hello(Hello),
+    /// Anything after the handshake.
+    Authenticated(Authenticated),
+}
+
+/// A probe the site sends for the four-timestamp exchange.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ProbeMsg {
+    /// Session the probe is for.
+    pub session: SessionId,
+    /// Probe id.
+    pub id: u64,
+    /// Site send time, ns.
+    pub t1_ns: u64,
+}
+
+/// The site's state as published for the console (a summary of the supervisor's `Status`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SiteState {
+    /// Publication counter.
+    pub seq: u64,
+    /// Site time, ns.
+    pub site_time_ns: u64,
+    /// Supervisor state, as `State as u8` in declaration order.
+    pub state: u8,
+    /// Authority holder: `None` for staff.
+    pub authority: Option<SessionId>,
+    /// Reason bits.
+    pub reasons: u32,
+    /// Limit bits.
+    pub limits: u32,
+    /// Speed scale applied.
+    pub speed_scale: f64,
+    /// Latency scale.
+    pub latency_scale: f64,
+    /// View scale.
+    pub view_scale: f64,
+    /// Site-measured RTT, ns.
+    pub rtt_ns: Option<u64>,
+    /// View age at the newest command, ns.
+    pub view_age_ns: Option<u64>,
+    /// Joint setpoints, rad.
+    pub q: [f64; 7],
+    /// Magnet centre, m.
+    pub magnet_position: [f64; 3],
+    /// Magnet moment axis (unit).
+    pub magnet_axis: [f64; 3],
+    /// Guidewire position and velocity (m, m/s).
+    pub guidewire: [f64; 2],
+    /// Catheter position and velocity.
+    pub catheter: [f64; 2],
+    /// |B| at the target, T.
+    pub target_field_t: f64,
+    /// Clearance, m.
+    pub clearance_m: f64,
+    /// Condition number.
+    pub condition_number: f64,
+    /// Highest sequence number the site accepted from the receiving operator.
+    pub last_accepted_seq: u64,
+    /// Commands accepted.
+    pub accepted: u64,
+    /// Commands refused by reason (supervisor `Rejection` order).
+    pub rejected: [u64; 8],
+}
+
+/// Site → remote messages.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SiteToRemote {
+    /// Handshake answer.
+    Accept(Accept),
+    /// Handshake refused, with a reason for the operator.
+    Reject(String),
+    /// Clock-sync probe.
+    Probe(ProbeMsg),
+    /// State for the console.
+    State(Box<SiteState>),
+}
+
+// Message type bytes.
+const T_HELLO: u8 = 1;
+const T_AUTH: u8 = 2;
+const T_ACCEPT: u8 = 16;
+const T_REJECT: u8 = 17;
+const T_PROBE: u8 = 18;
+const T_STATE: u8 = 19;
+// Authenticated body kinds.
+const B_COMMAND: u8 = 1;
+const B_PROBE_REPLY: u8 = 2;
+const B_REQUEST_AUTHORITY: u8 = 3;
+const B_GOODBYE: u8 = 4;
+
+struct Writer(Vec<u8>);
+
+impl Writer {
+    fn new(kind: u8) -> Self {
+        let mut v = Vec::with_capacity(160);
+        v.extend_from_slice(&MAGIC);
+        v.push(VERSION);
+        v.push(kind);
+        Writer(v)
+    }
+    fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
+    fn u16(&mut self, v: u16) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u32(&mut self, v: u32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn i64(&mut self, v: i64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn bytes(&mut self, b: &[u8]) {
+        self.0.extend_from_slice(b);
+    }
+    fn blob(&mut self, b: &[u8]) {
+        // Encoders only see our own bounded values; clamp rather than panic regardless.
+        let n = b.len().min(u16::MAX as usize);
+        self.u16(n as u16);
+        self.0.extend_from_slice(&b[..n]);
+    }
+    fn opt_u64(&mut self, v: Option<u64>) {
+        match v {
+            Some(x) => {
+                self.u8(1);
+                self.u64(x);
+            }
+            None => {
+                self.u8(0);
+                self.u64(0);
+            }
+        }
+    }
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], WireError> {
+        let end = self.at.checked_add(n).ok_or(WireError::Truncated)?;
+        let s = self.b.get(self.at..end).ok_or(WireError::Truncated)?;
+        self.at = end;
+        Ok(s)
+    }
+    fn array<const N: usize>(&mut self) -> Result<[u8; N], WireError> {
+        let mut out = [0u8; N];
+        out.copy_from_slice(self.take(N)?);
+        Ok(out)
+    }
+    fn u8(&mut self) -> Result<u8, WireError> {
+        Ok(self.take(1)?[0])
+    }
+    fn u16(&mut self) -> Result<u16, WireError> {
+        Ok(u16::from_le_bytes(self.array()?))
+    }
+    fn u32(&mut self) -> Result<u32, WireError> {
+        Ok(u32::from_le_bytes(self.array()?))
+    }
+    fn u64(&mut self) -> Result<u64, WireError> {
+        Ok(u64::from_le_bytes(self.array()?))
+    }
+    fn i64(&mut self) -> Result<i64, WireError> {
+        Ok(i64::from_le_bytes(self.array()?))
+    }
+    fn f64(&mut self) -> Result<f64, WireError> {
+        Ok(f64::from_le_bytes(self.array()?))
+    }
+    fn blob(&mut self, field: &'static str, max: usize) -> Result<Vec<u8>, WireError> {
+        let n = self.u16()? as usize;
+        if n > max {
+            return Err(WireError::TooLong(field));
+        }
+        Ok(self.take(n)?.to_vec())
+    }
+    fn bool(&mut self, field: &'static str) -> Result<bool, WireError> {
+        match self.u8()? {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(WireError::InvalidField(field)),
+        }
+    }
+    fn opt_u64(&mut self, field: &'static str) -> Result<Option<u64>, WireError> {
+        let present = self.bool(field)?;
+        let v = self.u64()?;
+        Ok(present.then_some(v))
+    }
+    fn f64s<const N: usize>(&mut self) -> Result<[f64; N], WireError> {
+        let mut out = [0.0; N];
+        for v in &mut out {
+            *v = self.f64()?;
+        }
+        Ok(out)
+    }
+    fn finish(&self) -> Result<(), WireError> {
+        match self.b.len() - self.at {
+            0 => Ok(()),
+            n => Err(WireError::TrailingBytes(n)),
+        }
+    }
+}
+
+/// Check magic and version and return the message type and a reader after the header.
+fn header(bytes: &[u8]) -> Result<(u8, Reader<'_>), WireError> {
+    let mut r = Reader { b: bytes, at: 0 };
+    if r.array::<2>()? != MAGIC {
+        return Err(WireError::BadMagic);
+    }
+    let version = r.u8()?;
+    if version != VERSION {
+        return Err(WireError::UnknownVersion(version));
+    }
+    let kind = r.u8()?;
+    Ok((kind, r))
+}
+
+fn write_command(w: &mut Writer, c: &TeleopCommand) {
+    w.u64(c.seq);
+    w.i64(c.sent_at.0);
+    w.u8(u8::from(c.deadman));
+    for v in c.twist {
+        w.f64(v);
+    }
+    w.f64(c.guidewire);
+    w.f64(c.catheter);
+    match c.mode {
+        ModeRequest::Position => {
+            w.u8(0);
+            w.u8(0)
+        }
+        ModeRequest::NullSpace => {
+            w.u8(1);
+            w.u8(0)
+        }
+        ModeRequest::GoToPose(i) => {
+            w.u8(2);
+            w.u8(i)
+        }
+    }
+    match c.shown_frame {
+        Some(f) => {
+            w.u8(1);
+            w.u8(f.plane);
+            w.u64(f.id);
+        }
+        None => {
+            w.u8(0);
+            w.u8(0);
+            w.u64(0);
+        }
+    }
+}
+
+fn read_command(r: &mut Reader<'_>, session: SessionId) -> Result<TeleopCommand, WireError> {
+    let seq = r.u64()?;
+    let sent_at = RemoteTime(r.i64()?);
+    let deadman = r.bool("deadman")?;
+    let twist = r.f64s::<6>()?;
+    let guidewire = r.f64()?;
+    let catheter = r.f64()?;
+    let mode = match (r.u8()?, r.u8()?) {
+        (0, 0) => ModeRequest::Position,
+        (1, 0) => ModeRequest::NullSpace,
+        (2, i) => ModeRequest::GoToPose(i),
+        _ => return Err(WireError::InvalidField("mode")),
+    };
+    let has_frame = r.bool("shown_frame")?;
+    let plane = r.u8()?;
+    let id = r.u64()?;
+    Ok(TeleopCommand {
+        session,
+        seq,
+        sent_at,
+        deadman,
+        twist,
+        guidewire,
+        catheter,
+        mode,
+        shown_frame: has_frame.then_some(ShownFrame { plane, id }),
+    })
+}
+
+/// Encode a remote → site message. For [`RemoteToSite::Authenticated`] the tag is computed
+/// with `key`, the session key, which is then required (a `Hello` ignores it).
+pub fn encode_remote_to_site(
+    msg: &RemoteToSite,
+    key: Option<&ring::hmac::Key>,
+) -> Result<Vec<u8>, WireError> {
+    Ok(match msg {
+        RemoteToSite::Hello(h) => {
+            let mut w = Writer::new(T_HELLO);
+            w.bytes(&h.client_nonce);
+            w.bytes(&h.ephemeral_public);
+            w.blob(&h.certificate);
+            w.blob(&h.signature);
+            w.0
+        }
+        RemoteToSite::Authenticated(a) => {
+            let key = key.ok_or(WireError::MissingKey)?;
+            let mut w = Writer::new(T_AUTH);
+            w.u64(a.session.0);
+            match &a.body {
+                RemoteBody::Command(c) => {
+                    w.u8(B_COMMAND);
+                    write_command(&mut w, c);
+                }
+                RemoteBody::ProbeReply { id, t2, t3 } => {
+                    w.u8(B_PROBE_REPLY);
+                    w.u64(*id);
+                    w.i64(t2.0);
+                    w.i64(t3.0);
+                }
+                RemoteBody::RequestAuthority => w.u8(B_REQUEST_AUTHORITY),
+                RemoteBody::Goodbye => w.u8(B_GOODBYE),
+            }
+            let tag = ring::hmac::sign(key, &w.0);
+            w.bytes(tag.as_ref());
+            w.0
+        }
+    })
+}
+
+/// Decode a remote → site message (the tag of an authenticated one is *not* checked here; call
+/// [`verify_tag`] with the session's key first).
+pub fn decode_remote_to_site(bytes: &[u8]) -> Result<RemoteToSite, WireError> {
+    let (kind, mut r) = header(bytes)?;
+    let msg = match kind {
+        T_HELLO => RemoteToSite::Hello(Hello {
+            client_nonce: r.array()?,
+            ephemeral_public: r.array()?,
+            certificate: r.blob("certificate", MAX_CERT_LEN)?,
+            signature: r.blob("signature", MAX_SIGNATURE_LEN)?,
+        }),
+        T_AUTH => {
+            if bytes.len() < 4 + 8 + 1 + TAG_LEN {
+                return Err(WireError::Truncated);
+            }
+            // Parse the body within the signed part only; the tag is the last TAG_LEN bytes.
+            let signed = &bytes[..bytes.len() - TAG_LEN];
+            let mut r = Reader { b: signed, at: 4 };
+            let session = SessionId(r.u64()?);
+            let body = match r.u8()? {
+                B_COMMAND => RemoteBody::Command(read_command(&mut r, session)?),
+                B_PROBE_REPLY => RemoteBody::ProbeReply {
+                    id: r.u64()?,
+                    t2: RemoteTime(r.i64()?),
+                    t3: RemoteTime(r.i64()?),
+                },
+                B_REQUEST_AUTHORITY => RemoteBody::RequestAuthority,
+                B_GOODBYE => RemoteBody::Goodbye,
+                other => return Err(WireError::UnknownType(other)),
+            };
+            r.finish()?;
+            return Ok(RemoteToSite::Authenticated(Authenticated { session, body }));
+        }
+        other => return Err(WireError::UnknownType(other)),
+    };
+    r.finish()?;
+    Ok(msg)
+}
+
+/// The session id of an authenticated envelope, read without decoding the rest (to find the
+/// key that must verify it).
+pub fn envelope_session(bytes: &[u8]) -> Result<SessionId, WireError> {
+    let (kind, mut r) = header(bytes)?;
+    if kind != T_AUTH {
+        return Err(WireError::UnknownType(kind));
+    }
+    Ok(SessionId(r.u64()?))
+}
+
+/// Check an authenticated envelope's HMAC-SHA256 tag (constant-time comparison by ring).
+pub fn verify_tag(key: &ring::hmac::Key, bytes: &[u8]) -> Result<(), WireError> {
+    if bytes.len() < 4 + TAG_LEN {
+        return Err(WireError::Truncated);
+    }
+    let (signed, tag) = bytes.split_at(bytes.len() - TAG_LEN);
+    ring::hmac::verify(key, signed, tag).map_err(|_| WireError::BadTag)
+}
+
+/// Encode a site → remote message.
+pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
+    match msg {
+        SiteToRemote::Accept(a) => {
+            let mut w = Writer::new(T_ACCEPT);
+            w.u64(a.session.0);
+            w.bytes(&a.client_nonce);
+            w.bytes(&a.server_nonce);
+            w.bytes(&a.ephemeral_public);
+            w.blob(&a.certificate);
+            w.blob(&a.signature);
+            w.0
+        }
+        SiteToRemote::Reject(reason) => {
+            let mut w = Writer::new(T_REJECT);
+            let b = reason.as_bytes();
+            w.blob(&b[..b.len().min(1024)]);
+            w.0
+        }
+        SiteToRemote::Probe(p) => {
+            let mut w = Writer::new(T_PROBE);
+            w.u64(p.session.0);
+            w.u64(p.id);
+            w.u64(p.t1_ns);
+            w.0
+        }
+        SiteToRemote::State(s) => {
+            let mut w = Writer::new(T_STATE);
+            w.u64(s.seq);
+            w.u64(s.site_time_ns);
+            w.u8(s.state);
+            w.opt_u64(s.authority.map(|a| a.0));
+            w.u32(s.reasons);
+            w.u32(s.limits);
+            w.f64(s.speed_scale);
+            w.f64(s.latency_scale);
+            w.f64(s.view_scale);
+            w.opt_u64(s.rtt_ns);
+            w.opt_u64(s.view_age_ns);
+            for v in s.q.iter().chain(&s.magnet_position).chain(&s.magnet_axis) {
+                w.f64(*v);
+            }
+            for v in s.guidewire.iter().chain(&s.catheter) {
+                w.f64(*v);
+            }
+            w.f64(s.target_field_t);
+            w.f64(s.clearance_m);
+            w.f64(s.condition_number);
+            w.u64(s.last_accepted_seq);
+            w.u64(s.accepted);
+            for v in s.rejected {
+                w.u64(v);
+            }
+            w.0
+        }
+    }
+}
+
+/// Decode a site → remote message.
+pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
+    let (kind, mut r) = header(bytes)?;
+    let msg = match kind {
+        T_ACCEPT => SiteToRemote::Accept(Accept {
+            session: SessionId(r.u64()?),
+            client_nonce: r.array()?,
+            server_nonce: r.array()?,
+            ephemeral_public: r.array()?,
+            certificate: r.blob("certificate", MAX_CERT_LEN)?,
+            signature: r.blob("signature", MAX_SIGNATURE_LEN)?,
+        }),
+        T_REJECT => {
+            let b = r.blob("reason", 1024)?;
+            SiteToRemote::Reject(String::from_utf8_lossy(&b).into_owned())
+        }
+        T_PROBE => SiteToRemote::Probe(ProbeMsg {
+            session: SessionId(r.u64()?),
+            id: r.u64()?,
+            t1_ns: r.u64()?,
+        }),
+        T_STATE => SiteToRemote::State(Box::new(SiteState {
+            seq: r.u64()?,
+            site_time_ns: r.u64()?,
+            state: r.u8()?,
+            authority: r.opt_u64("authority")?.map(SessionId),
+            reasons: r.u32()?,
+            limits: r.u32()?,
+            speed_scale: r.f64()?,
+            latency_scale: r.f64()?,
+            view_scale: r.f64()?,
+            rtt_ns: r.opt_u64("rtt")?,
+            view_age_ns: r.opt_u64("view_age")?,
+            q: r.f64s()?,
+            magnet_position: r.f64s()?,
+            magnet_axis: r.f64s()?,
+            guidewire: r.f64s()?,
+            catheter: r.f64s()?,
+            target_field_t: r.f64()?,
+            clearance_m: r.f64()?,
+            condition_number: r.f64()?,
+            last_accepted_seq: r.u64()?,
+            accepted: r.u64()?,
+            rejected: {
+                let mut v = [0u64; 8];
+                for x in &mut v {
+                    *x = r.u64()?;
+                }
+                v
+            },
+        })),
+        other => return Err(WireError::UnknownType(other)),
+    };
+    r.finish()?;
+    Ok(msg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn key() -> ring::hmac::Key {
+        ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[7u8; 32])
+    }
+
+    fn command() -> TeleopCommand {
+        TeleopCommand {
+            session: SessionId(9),
+            seq: 42,
+            sent_at: RemoteTime(-5),
+            deadman: true,
+            twist: [0.1, -0.2, 0.3, 0.0, 1.0, -1.0],
+            guidewire: 0.5,
+            catheter: -0.25,
+            mode: ModeRequest::GoToPose(3),
+            shown_frame: Some(ShownFrame { plane: 1, id: 77 }),
+        }
+    }
+
+    #[test]
+    fn authenticated_command_round_trips_and_verifies() {
+        let msg = RemoteToSite::Authenticated(Authenticated {
+            session: SessionId(9),
+            body: RemoteBody::Command(command()),
+        });
+        let bytes = encode_remote_to_site(&msg, Some(&key())).unwrap();
+        assert_eq!(decode_remote_to_site(&bytes).unwrap(), msg);
+        assert_eq!(
+            encode_remote_to_site(&msg, None),
+            Err(WireError::MissingKey)
+        );
+        assert_eq!(envelope_session(&bytes).unwrap(), SessionId(9));
+        verify_tag(&key(), &bytes).unwrap();
+        let other = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[8u8; 32]);
+        assert_eq!(verify_tag(&other, &bytes), Err(WireError::BadTag));
+        // Any single altered byte fails verification.
+        for i in 0..bytes.len() {
+            let mut b = bytes.clone();
+            b[i] ^= 0x01;
+            assert_eq!(verify_tag(&key(), &b), Err(WireError::BadTag), "byte {i}");
+        }
+    }
+
+    #[test]
+    fn versions_types_and_trailing_bytes_are_refused() {
+        let bytes = encode_remote_to_site(
+            &RemoteToSite::Authenticated(Authenticated {
+                session: SessionId(1),
+                body: RemoteBody::Goodbye,
+            }),
+            Some(&key()),
+        )
+        .unwrap();
+        let mut v2 = bytes.clone();
+        v2[2] = 2;
+        assert_eq!(
+            decode_remote_to_site(&v2),
+            Err(WireError::UnknownVersion(2))
+        );
+        let mut t = bytes.clone();
+        t[3] = 99;
+        assert_eq!(decode_remote_to_site(&t), Err(WireError::UnknownType(99)));
+        let probe = encode_site_to_remote(&SiteToRemote::Probe(ProbeMsg {
+            session: SessionId(1),
+            id: 2,
+            t1_ns: 3,
+        }));
+        let mut long = probe.clone();
+        long.push(0);
+        assert_eq!(
+            decode_site_to_remote(&long),
+            Err(WireError::TrailingBytes(1))
+        );
+        assert_eq!(
+            decode_site_to_remote(&probe[..probe.len() - 1]),
+            Err(WireError::Truncated)
+        );
+        assert_eq!(
+            decode_site_to_remote(b"XX\x01\x12"),
+            Err(WireError::BadMagic)
+        );
+        assert_eq!(decode_site_to_remote(b""), Err(WireError::Truncated));
+    }
+}

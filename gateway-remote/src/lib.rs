@@ -1,0 +1,15 @@
+//! # gateway-remote
+//!
+//! The expert-side gateway: reads operator input, sends authenticated teleoperation commands at
+//! a fixed rate carrying the deadman state, answers the site's clock probes, and shows the site's
+//! state, RTT and reasons on a status line.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`input`] | input sources: scripted trajectory, keyboard |
+//! | [`remote`] | the connection, the session handshake and the command loop |
+//!
+//! The remote decides nothing about safety: the site enforces every limit whatever arrives.
+
+pub mod input;
+pub mod remote;

@@ -1,0 +1,407 @@
+//! The remote gateway's shell: operator input → authenticated commands at a fixed rate over
+//! zenoh/QUIC with mutual TLS; probe replies; the status line.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::sync_channel;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use serde::Serialize;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use certs::session::{ClientHandshake, Signer};
+use certs::zenoh_config::TlsFiles;
+use gateway_core::protocol::keys;
+use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
+use gateway_core::protocol::wire::{
+    self, Authenticated, RemoteBody, RemoteToSite, SiteState, SiteToRemote,
+};
+use gateway_core::supervisor::{Reason, State};
+use gateway_core::time::RemoteTime;
+
+use crate::input::InputSource;
+
+/// Fault injection for the end-to-end tests: what a man in the middle would do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Inject {
+    /// Nothing.
+    #[default]
+    None,
+    /// Re-send each command again 300 ms later (a captured command replayed).
+    Replay,
+    /// Flip one bit in every tenth command after it is authenticated (altered in flight).
+    Tamper,
+}
+
+/// The remote's settings.
+#[derive(Debug, Clone)]
+pub struct RemoteConfig {
+    /// Site endpoints, e.g. `quic/127.0.0.1:7447`.
+    pub connect: Vec<String>,
+    /// Folder with `ca.pem`, `<identity>.pem`, `<identity>.key`.
+    pub pki_dir: PathBuf,
+    /// Certificate name in the folder (`operator` or `observer`).
+    pub identity: String,
+    /// Command rate, Hz. Default 200 (MISSION.md: 100–250 Hz).
+    pub rate_hz: f64,
+    /// Lease announced to the site, ms (how soon the site's transport notices this remote is
+    /// gone; the safety stop is the site's command TTL, independent of it).
+    pub lease_ms: u64,
+    /// How long to try to connect, ms.
+    pub connect_timeout_ms: u64,
+    /// Status line period (None: quiet).
+    pub status_every: Option<Duration>,
+    /// Fault injection.
+    pub inject: Inject,
+    /// Stop after this long (None: until shutdown).
+    pub duration: Option<Duration>,
+    /// Where to write the report.
+    pub report: Option<PathBuf>,
+}
+
+impl Default for RemoteConfig {
+    fn default() -> Self {
+        Self {
+            connect: vec!["quic/127.0.0.1:7447".into()],
+            pki_dir: PathBuf::from("dev-certs"),
+            identity: "operator".into(),
+            rate_hz: 200.0,
+            lease_ms: 500,
+            connect_timeout_ms: 5000,
+            status_every: Some(Duration::from_millis(250)),
+            inject: Inject::None,
+            duration: None,
+            report: None,
+        }
+    }
+}
+
+/// What the remote saw, written as JSON at exit.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RemoteReport {
+    /// The session id the site assigned.
+    pub session: String,
+    /// Commands sent.
+    pub commands_sent: u64,
+    /// State messages received.
+    pub states_received: u64,
+    /// Probes answered.
+    pub probes_answered: u64,
+    /// Frames seen.
+    pub frames_seen: u64,
+    /// Whether this session ever held authority.
+    pub had_authority: bool,
+    /// Site states seen, in order.
+    pub states: Vec<&'static str>,
+    /// Control-path round trip (command sent → site state acknowledging it), ms: p50, p99, max.
+    pub control_rtt_ms: [f64; 3],
+    /// The site's last measured RTT, ms.
+    pub site_rtt_ms: Option<f64>,
+    /// Commands the site reported accepted (all sessions).
+    pub site_accepted: u64,
+    /// Commands the site reported refused by reason (all sessions).
+    pub site_rejected: [u64; 8],
+}
+
+const STATES: [State; 8] = [
+    State::Disarmed,
+    State::Ready,
+    State::Teleop,
+    State::LocalControl,
+    State::Stopping,
+    State::Hold,
+    State::EStop,
+    State::Fault,
+];
+
+fn state_name(code: u8) -> &'static str {
+    STATES.get(usize::from(code)).map_or("?", |s| s.name())
+}
+
+/// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
+pub fn run(
+    config: RemoteConfig,
+    mut input: Box<dyn InputSource>,
+    shutdown: Arc<AtomicBool>,
+) -> anyhow::Result<RemoteReport> {
+    let files = TlsFiles::in_dir(&config.pki_dir, &config.identity);
+    for f in [&files.ca, &files.cert, &files.key] {
+        if !std::path::Path::new(f).is_file() {
+            bail!("missing certificate file {f}");
+        }
+    }
+    let identity = certs::pki::load_identity(&config.pki_dir, &config.identity)?;
+    let signer = Signer::new(&identity)?;
+    let ca_der = certs::pki::pem_to_der(&std::fs::read_to_string(&files.ca)?, "CERTIFICATE")?;
+    let zc = certs::zenoh_config::remote(
+        &files,
+        &config.connect,
+        config.connect_timeout_ms,
+        config.lease_ms,
+    );
+    let zc = zenoh::Config::from_json5(&zc.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    let z = zenoh::open(zc).wait().map_err(|e| {
+        anyhow::anyhow!(
+            "could not connect to the site at {:?}: {e} (is it running, and do both use certificates from the same CA?)",
+            config.connect
+        )
+    })?;
+
+    // Handshake: a Hello in a query, an Accept in the reply.
+    let (client, hello) = ClientHandshake::start(&signer)?;
+    let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
+    let established = {
+        let deadline = Instant::now() + Duration::from_millis(config.connect_timeout_ms);
+        let mut answer = None;
+        while answer.is_none() && Instant::now() < deadline {
+            let replies = z
+                .get(keys::HANDSHAKE)
+                .payload(hello_bytes.clone())
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("handshake query: {e}"))?;
+            if let Ok(Some(reply)) = replies.recv_timeout(Duration::from_secs(2)) {
+                if let Ok(sample) = reply.result() {
+                    answer = Some(sample.payload().to_bytes().into_owned());
+                }
+            }
+            if answer.is_none() {
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        }
+        let bytes = answer.context("the site did not answer the session handshake")?;
+        match wire::decode_site_to_remote(&bytes)? {
+            SiteToRemote::Accept(a) => client.finish(&a, &ca_der, certs::identity::unix_now())?,
+            SiteToRemote::Reject(reason) => bail!("the site refused the session: {reason}"),
+            _ => bail!("unexpected handshake answer"),
+        }
+    };
+    let session = established.session;
+    let key = Arc::new(established.key);
+    let _token = z
+        .liveliness()
+        .declare_token(format!("{}/{:016x}", keys::ALIVE_REMOTE_PREFIX, session.0))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness: {e}"))?;
+    let up = Arc::new(
+        z.declare_publisher(keys::UP)
+            .priority(Priority::RealTime)
+            .express(true)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?,
+    );
+    let start = Instant::now();
+    let remote_now = move || RemoteTime(start.elapsed().as_nanos() as i64);
+
+    // Probes: answered at once from a dedicated thread (the callback only hands them over).
+    let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);
+    let _probes = z
+        .declare_subscriber(keys::PROBE)
+        .callback(move |sample| {
+            let t2 = remote_now();
+            if let Ok(SiteToRemote::Probe(p)) =
+                wire::decode_site_to_remote(&sample.payload().to_bytes())
+            {
+                if p.session == session {
+                    let _ = probe_tx.try_send((p.id, t2));
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
+    let probes_answered = Arc::new(AtomicU64::new(0));
+    {
+        let up = up.clone();
+        let key = key.clone();
+        let answered = probes_answered.clone();
+        std::thread::spawn(move || {
+            while let Ok((id, t2)) = probe_rx.recv() {
+                let msg = RemoteToSite::Authenticated(Authenticated {
+                    session,
+                    body: RemoteBody::ProbeReply {
+                        id,
+                        t2,
+                        t3: remote_now(),
+                    },
+                });
+                if let Ok(bytes) = wire::encode_remote_to_site(&msg, Some(&key)) {
+                    let _ = up.put(bytes).wait();
+                    answered.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        });
+    }
+    let latest_state: Arc<Mutex<Option<(SiteState, Instant)>>> = Arc::new(Mutex::new(None));
+    let states_received = Arc::new(AtomicU64::new(0));
+    let _states = {
+        let latest = latest_state.clone();
+        let count = states_received.clone();
+        z.declare_subscriber(keys::STATE)
+            .callback(move |sample| {
+                if let Ok(SiteToRemote::State(s)) =
+                    wire::decode_site_to_remote(&sample.payload().to_bytes())
+                {
+                    count.fetch_add(1, Ordering::Relaxed);
+                    if let Ok(mut l) = latest.lock() {
+                        *l = Some((*s, Instant::now()));
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+    };
+    let latest_frame = Arc::new(AtomicU64::new(0));
+    let _frames = {
+        let latest = latest_frame.clone();
+        z.declare_subscriber(format!("{}/*", keys::FLUORO_PREFIX))
+            .callback(move |sample| {
+                let b = sample.payload().to_bytes();
+                if b.len() == 8 {
+                    let mut id = [0u8; 8];
+                    id.copy_from_slice(&b);
+                    latest.store(u64::from_le_bytes(id), Ordering::Relaxed);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+    };
+
+    let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
+        let bytes = wire::encode_remote_to_site(
+            &RemoteToSite::Authenticated(Authenticated { session, body }),
+            Some(&key),
+        )?;
+        Ok(bytes)
+    };
+    let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+
+    let period = Duration::from_secs_f64(1.0 / config.rate_hz);
+    let mut next = Instant::now();
+    let mut seq = 0u64;
+    let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(4096);
+    let mut rtts: Vec<f64> = Vec::new();
+    let mut last_acked = 0u64;
+    let mut replay: VecDeque<(Instant, Vec<u8>)> = VecDeque::new();
+    let mut report = RemoteReport {
+        session: format!("{:016x}", session.0),
+        ..Default::default()
+    };
+    let mut frames_seen = 0u64;
+    let mut last_frame = 0u64;
+    let mut next_status = Instant::now();
+    let mut next_authority_request = Instant::now() + Duration::from_secs(1);
+    let is_operator = config.identity != "observer";
+    while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
+        let now = Instant::now();
+        if now < next {
+            std::thread::sleep(next - now);
+        }
+        next += period;
+        let sample = input.sample(start.elapsed());
+        let frame = latest_frame.load(Ordering::Relaxed);
+        if frame != last_frame {
+            frames_seen += 1;
+            last_frame = frame;
+        }
+        seq += 1;
+        let command = TeleopCommand {
+            session,
+            seq,
+            sent_at: remote_now(),
+            deadman: sample.deadman,
+            twist: sample.twist,
+            guidewire: sample.guidewire,
+            catheter: sample.catheter,
+            mode: sample.mode,
+            shown_frame: (frame > 0).then_some(ShownFrame {
+                plane: 0,
+                id: frame,
+            }),
+        };
+        let mut bytes = send(RemoteBody::Command(command))?;
+        if config.inject == Inject::Tamper && seq.is_multiple_of(10) {
+            let i = bytes.len() / 2;
+            bytes[i] ^= 0x04;
+        }
+        if config.inject == Inject::Replay {
+            replay.push_back((Instant::now() + Duration::from_millis(300), bytes.clone()));
+        }
+        let _ = up.put(bytes).wait();
+        while replay.front().is_some_and(|(t, _)| *t <= Instant::now()) {
+            if let Some((_, b)) = replay.pop_front() {
+                let _ = up.put(b).wait();
+            }
+        }
+        report.commands_sent += 1;
+        sent_at.push_back((seq, Instant::now()));
+        while sent_at.len() > 4000 {
+            sent_at.pop_front();
+        }
+        let latest = latest_state.lock().ok().and_then(|l| l.clone());
+        if let Some((s, received)) = &latest {
+            let mine = s.authority == Some(session);
+            report.had_authority |= mine;
+            let name = state_name(s.state);
+            if report.states.last() != Some(&name) {
+                report.states.push(name);
+            }
+            if mine && s.last_accepted_seq > last_acked {
+                last_acked = s.last_accepted_seq;
+                if let Some((_, t)) = sent_at.iter().find(|(q, _)| *q == s.last_accepted_seq) {
+                    rtts.push(received.saturating_duration_since(*t).as_secs_f64() * 1e3);
+                }
+            }
+            if is_operator
+                && !mine
+                && s.authority.is_none()
+                && Instant::now() >= next_authority_request
+            {
+                next_authority_request = Instant::now() + Duration::from_secs(1);
+                let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+            }
+            report.site_rtt_ms = s.rtt_ns.map(|n| n as f64 * 1e-6);
+            report.site_accepted = s.accepted;
+            report.site_rejected = s.rejected;
+        }
+        if let Some(every) = config.status_every {
+            if Instant::now() >= next_status {
+                next_status += every;
+                match &latest {
+                    Some((s, received)) => eprintln!(
+                        "remote[{}]: site {:<12} scale {:.2} rtt {} one-way ~{} view {} link {} deadman {} [{}]",
+                        input.name(),
+                        state_name(s.state),
+                        s.speed_scale,
+                        s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 1e-6)),
+                        s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 0.5e-6)),
+                        s.view_age_ns.map_or("-".into(), |n| format!("{:.0}ms", n as f64 * 1e-6)),
+                        if received.elapsed() < Duration::from_millis(500) { "up" } else { "STALE" },
+                        if sample.deadman { "held" } else { "released" },
+                        Reason::from_bits_truncate(s.reasons).names().join(",")
+                    ),
+                    None => eprintln!("remote[{}]: waiting for site state", input.name()),
+                }
+            }
+        }
+    }
+    let _ = up.put(send(RemoteBody::Goodbye)?).wait();
+    report.states_received = states_received.load(Ordering::Relaxed);
+    report.probes_answered = probes_answered.load(Ordering::Relaxed);
+    report.frames_seen = frames_seen;
+    rtts.sort_by(f64::total_cmp);
+    if !rtts.is_empty() {
+        let pick = |p: f64| rtts[((rtts.len() - 1) as f64 * p).round() as usize];
+        report.control_rtt_ms = [pick(0.5), pick(0.99), rtts[rtts.len() - 1]];
+    }
+    if let Some(path) = &config.report {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)?;
+    }
+    let _ = z.close().wait();
+    Ok(report)
+}

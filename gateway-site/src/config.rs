@@ -1,0 +1,265 @@
+//! The site's configuration file (TOML). Unknown fields are refused; every field has a default
+//! with its source; [`SiteConfig::load`] checks it once, including that the certificate files
+//! exist, and fails with the field's name.
+//!
+//! ```toml
+//! [network]
+//! listen = ["quic/127.0.0.1:7447"]
+//! pki_dir = "dev-certs"
+//!
+//! [supervisor.timing]
+//! command_ttl_ms = 100
+//! ```
+//!
+//! `config/site.example.toml` lists every field; a test parses it.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use gateway_core::kinematics::{ArmConfig, ArmModel, JointVector, DEFAULT_ARM_TOML};
+use gateway_core::magnet::{CylinderMagnet, CylinderMagnetConfig};
+use gateway_core::supervisor::{Settings, SupervisorConfig};
+
+/// Network settings.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// Zenoh endpoints the site listens on. Only QUIC is built in. Default
+    /// `quic/127.0.0.1:7447` (loopback; a hospital deployment sets its own address).
+    pub listen: Vec<String>,
+    /// Folder with `ca.pem`, `site.pem`, `site.key`. Default `dev-certs` (created by the demo).
+    pub pki_dir: PathBuf,
+    /// Zenoh lease the site announces, ms. Default 1000 ms: the transport notices a dead site
+    /// within about a second (the safety stop does not depend on it: the command TTL does).
+    pub lease_ms: u64,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self {
+            listen: vec!["quic/127.0.0.1:7447".into()],
+            pki_dir: PathBuf::from("dev-certs"),
+            lease_ms: 1000,
+        }
+    }
+}
+
+/// The simulated hardware (the default driver; issue #7 deepens it).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Start pose of the arm, degrees. Default (0, 30, 0, −60, 0, 90, 0): the magnet above the
+    /// default head position, clear of every limit.
+    pub start_joints_deg: [f64; 7],
+    /// First-order lag of the simulated joint servos, ms. Default 20 ms.
+    pub servo_lag_ms: f64,
+    /// Simulated fluoroscopy frame rate per plane, Hz. Default 15 (thesis 5.1: 15 pulses/s).
+    pub fluoro_rate_hz: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            start_joints_deg: [0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0],
+            servo_lag_ms: 20.0,
+            fluoro_rate_hz: 15.0,
+        }
+    }
+}
+
+/// Publication of the site state.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StateConfig {
+    /// State messages per second. Default 100 Hz (every fifth 500 Hz tick).
+    pub rate_hz: f64,
+}
+
+impl Default for StateConfig {
+    fn default() -> Self {
+        Self { rate_hz: 100.0 }
+    }
+}
+
+/// The whole site configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SiteConfigFile {
+    /// Network.
+    pub network: NetworkConfig,
+    /// Optional arm description (TOML); default the bundled KUKA LBR Med 14 R820.
+    pub arm_file: Option<PathBuf>,
+    /// The magnet.
+    pub magnet: CylinderMagnetConfig,
+    /// The supervisor (limits, policies).
+    pub supervisor: SupervisorConfig,
+    /// The simulator.
+    pub sim: SimConfig,
+    /// State publication.
+    pub state: StateConfig,
+}
+
+/// A checked configuration.
+#[derive(Debug, Clone)]
+pub struct SiteConfig {
+    /// The file as parsed.
+    pub file: SiteConfigFile,
+    /// The arm.
+    pub arm: ArmModel,
+    /// Supervisor settings.
+    pub settings: Settings,
+    /// Start pose, rad.
+    pub start: JointVector,
+}
+
+/// A configuration problem, with the field or file it concerns.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+impl SiteConfig {
+    /// Parse and check a TOML text; relative paths are resolved against `base`.
+    pub fn from_toml(text: &str, base: &Path) -> Result<Self, ConfigError> {
+        let mut file: SiteConfigFile =
+            toml::from_str(text).map_err(|e| ConfigError(format!("site config: {e}")))?;
+        if !file.network.pki_dir.is_absolute() {
+            file.network.pki_dir = base.join(&file.network.pki_dir);
+        }
+        if file.network.listen.is_empty() {
+            return Err(ConfigError(
+                "network.listen: at least one endpoint is needed".into(),
+            ));
+        }
+        for e in &file.network.listen {
+            if !e.starts_with("quic/") {
+                return Err(ConfigError(format!(
+                    "network.listen: {e:?}: only quic/ endpoints are supported (mutual TLS on QUIC)"
+                )));
+            }
+        }
+        if !(100..=60_000).contains(&file.network.lease_ms) {
+            return Err(ConfigError(
+                "network.lease_ms: must be within 100..=60000".into(),
+            ));
+        }
+        let arm_text = match &file.arm_file {
+            Some(p) => {
+                let p = if p.is_absolute() {
+                    p.clone()
+                } else {
+                    base.join(p)
+                };
+                std::fs::read_to_string(&p)
+                    .map_err(|e| ConfigError(format!("arm_file {}: {e}", p.display())))?
+            }
+            None => DEFAULT_ARM_TOML.to_string(),
+        };
+        let arm = ArmConfig::from_toml(&arm_text)
+            .and_then(|c| ArmModel::try_from(&c))
+            .map_err(|e| ConfigError(e.to_string()))?;
+        let magnet = CylinderMagnet::try_from(&file.magnet)
+            .map_err(|e| ConfigError(format!("magnet: {e}")))?;
+        let settings = Settings::new(&file.supervisor, &arm, magnet)
+            .map_err(|e| ConfigError(e.to_string()))?;
+        if !(file.sim.servo_lag_ms.is_finite() && file.sim.servo_lag_ms >= 0.0) {
+            return Err(ConfigError("sim.servo_lag_ms: must be ≥ 0".into()));
+        }
+        if !(file.sim.fluoro_rate_hz.is_finite()
+            && file.sim.fluoro_rate_hz > 0.0
+            && file.sim.fluoro_rate_hz <= 60.0)
+        {
+            return Err(ConfigError(
+                "sim.fluoro_rate_hz: must be within (0, 60]".into(),
+            ));
+        }
+        if !(file.state.rate_hz.is_finite()
+            && file.state.rate_hz > 0.0
+            && file.state.rate_hz <= 1000.0)
+        {
+            return Err(ConfigError(
+                "state.rate_hz: must be within (0, 1000]".into(),
+            ));
+        }
+        let start = JointVector::from_fn(|i, _| file.sim.start_joints_deg[i].to_radians());
+        for i in 0..7 {
+            let margin = settings.joint_margin;
+            if start[i] < arm.lower_limits()[i] + margin
+                || start[i] > arm.upper_limits()[i] - margin
+            {
+                return Err(ConfigError(format!(
+                    "sim.start_joints_deg[{i}]: {}° is outside the joint range minus its margin",
+                    file.sim.start_joints_deg[i]
+                )));
+            }
+        }
+        Ok(SiteConfig {
+            file,
+            arm,
+            settings,
+            start,
+        })
+    }
+
+    /// Read and check a file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError(format!("{}: {e}", path.display())))?;
+        let base = path.parent().unwrap_or_else(|| Path::new("."));
+        Self::from_toml(&text, base)
+    }
+
+    /// Check that the site's certificate files exist (after the demo may have created them).
+    pub fn check_pki(&self) -> Result<(), ConfigError> {
+        for f in ["ca.pem", "site.pem", "site.key"] {
+            let p = self.file.network.pki_dir.join(f);
+            if !p.is_file() {
+                return Err(ConfigError(format!(
+                    "network.pki_dir: missing certificate file {} (create one with `certs create --out {}`)",
+                    p.display(),
+                    self.file.network.pki_dir.display()
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_example_file_parses_and_matches_the_defaults() {
+        let text = include_str!("../config/site.example.toml");
+        let c = SiteConfig::from_toml(text, Path::new("/tmp")).unwrap();
+        let d = SiteConfig::from_toml("", Path::new("/tmp")).unwrap();
+        assert_eq!(c.file, d.file);
+    }
+
+    #[test]
+    fn bad_files_fail_with_the_field() {
+        for (text, needle) in [
+            (
+                "[network]\nlisten = [\"tcp/127.0.0.1:7447\"]\n",
+                "only quic",
+            ),
+            ("[network]\nlease = 5\n", "unknown field"),
+            (
+                "[sim]\nstart_joints_deg = [0.0, 119.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n",
+                "start_joints_deg[1]",
+            ),
+            (
+                "[supervisor.timing]\ncommand_ttl_ms = 0\n",
+                "command_ttl_ms",
+            ),
+            ("arm_file = \"/nonexistent.toml\"\n", "arm_file"),
+            ("[magnet]\ndiameter_mm = -1.0\n", "magnet"),
+        ] {
+            let e = SiteConfig::from_toml(text, Path::new("/tmp"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(needle), "{text}: {e}");
+        }
+    }
+}

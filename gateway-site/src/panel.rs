@@ -1,0 +1,62 @@
+//! The on-site override panel, in the terminal: one key per line on stdin.
+//!
+//! `e` e-stop · `r` reset e-stop · `a` arm · `h` hold · `l` take local control ·
+//! `g` grant / hand back to the remote · `v` revoke the remote · `c` clear fault · `q` quit
+//!
+//! (The web panel comes later; a physical e-stop is a driver input, `drivers::EStopInput`.)
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::SyncSender;
+use std::sync::Arc;
+
+use gateway_core::supervisor::StaffAction;
+
+/// The panel's help line.
+pub const HELP: &str =
+    "staff panel: e e-stop | r reset | a arm | h hold | l take local | g grant/hand back | v revoke | c clear fault | q quit";
+
+/// Map one key to an action (`None` for quit or unknown keys).
+pub fn action_for(key: char) -> Option<StaffAction> {
+    Some(match key {
+        'e' => StaffAction::EStop,
+        'r' => StaffAction::ResetEStop,
+        'a' => StaffAction::Arm,
+        'h' => StaffAction::Hold,
+        'l' => StaffAction::TakeLocal,
+        'g' => StaffAction::GrantRemote,
+        'v' => StaffAction::RevokeRemote,
+        'c' => StaffAction::ClearFault,
+        _ => return None,
+    })
+}
+
+/// Read stdin on a thread; `q` (or end of input, if `quit_on_eof`) sets `shutdown`.
+pub fn spawn(tx: SyncSender<StaffAction>, shutdown: Arc<AtomicBool>, quit_on_eof: bool) {
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        loop {
+            line.clear();
+            match std::io::stdin().read_line(&mut line) {
+                Ok(0) | Err(_) => {
+                    if quit_on_eof {
+                        shutdown.store(true, Ordering::Relaxed);
+                    }
+                    return;
+                }
+                Ok(_) => {}
+            }
+            for key in line.trim().chars() {
+                if key == 'q' {
+                    shutdown.store(true, Ordering::Relaxed);
+                    return;
+                }
+                match action_for(key) {
+                    Some(a) => {
+                        let _ = tx.try_send(a);
+                    }
+                    None => eprintln!("{HELP}"),
+                }
+            }
+        }
+    });
+}

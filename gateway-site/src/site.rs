@@ -1,0 +1,591 @@
+//! The site gateway's shell: zenoh on QUIC with mutual TLS around the sans-IO supervisor.
+//!
+//! Threads: the **control loop** (this module's [`run`], fixed rate, owns the supervisor and the
+//! drivers), the **handshake** thread (verifies Hellos, replies, hands new sessions to the loop)
+//! and zenoh's own. Zenoh callbacks only stamp the arrival time and hand bytes to a bounded
+//! channel; every decision is made by the supervisor in the control loop.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use certs::session::{self, Signer};
+use certs::zenoh_config::TlsFiles;
+use certs::Role;
+use gateway_core::latency::ProbeReply;
+use gateway_core::protocol::keys;
+use gateway_core::protocol::wire::{self, RemoteBody, RemoteToSite, SiteState, SiteToRemote};
+use gateway_core::protocol::SessionId;
+use gateway_core::supervisor::{
+    self, Decision, EventKind, Measured, Reason, StaffAction, State, Supervisor,
+};
+use gateway_core::time::Time;
+
+use crate::config::SiteConfig;
+use crate::drivers::Drivers;
+
+/// What the zenoh side hands to the control loop.
+enum Inbound {
+    /// An authenticated envelope and its arrival time.
+    Up(Vec<u8>, Instant),
+    /// A session the handshake thread established.
+    Session {
+        session: SessionId,
+        role: Role,
+        key: ring::hmac::Key,
+    },
+    /// A remote's liveliness token appeared (true) or vanished (false).
+    Alive(SessionId, bool),
+}
+
+/// One stop as the site saw it.
+#[derive(Debug, Clone, Serialize)]
+pub struct StopRecord {
+    /// Site time of the stop, s.
+    pub at_s: f64,
+    /// The reason flags' names.
+    pub cause: Vec<&'static str>,
+    /// Time since the last accepted command, ms.
+    pub since_last_command_ms: f64,
+}
+
+/// What the site did, written as JSON at exit (`--report`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SiteReport {
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Commands accepted.
+    pub accepted: u64,
+    /// Commands refused, by reason name.
+    pub rejected: HashMap<&'static str, u64>,
+    /// Envelopes whose HMAC tag failed (altered or forged).
+    pub bad_tags: u64,
+    /// Envelopes for sessions the site does not know.
+    pub unknown_sessions: u64,
+    /// Envelopes that did not decode.
+    pub malformed: u64,
+    /// Hellos refused (bad certificate, role or signature).
+    pub handshakes_refused: u64,
+    /// TLS handshakes zenoh refused, observed from its WARN log lines.
+    pub tls_refused: u64,
+    /// Sessions established, by role.
+    pub sessions: HashMap<&'static str, u64>,
+    /// Inbound messages dropped because the loop's queue was full.
+    pub inbound_dropped: u64,
+    /// Stops (entries into Stopping or Hold from Teleop).
+    pub stops: Vec<StopRecord>,
+    /// States visited, in order (consecutive duplicates collapsed).
+    pub states: Vec<&'static str>,
+    /// Control period statistics, µs.
+    pub period_us: PeriodStats,
+    /// Largest magnet displacement from the start pose, m.
+    pub max_magnet_travel_m: f64,
+}
+
+/// Period statistics of the control loop.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PeriodStats {
+    /// Nominal period.
+    pub nominal: f64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+/// A tracing layer that counts zenoh's WARN lines about refused TLS handshakes: zenoh does not
+/// surface them to the application (zenoh #2712, #2720), only to its log.
+pub struct TlsFailureLayer {
+    counter: Arc<AtomicU64>,
+}
+
+impl TlsFailureLayer {
+    /// A layer counting into `counter`.
+    pub fn new(counter: Arc<AtomicU64>) -> Self {
+        Self { counter }
+    }
+}
+
+struct MessageVisitor(String);
+
+impl tracing::field::Visit for MessageVisitor {
+    fn record_debug(&mut self, _field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        use std::fmt::Write;
+        let _ = write!(self.0, "{value:?} ");
+    }
+}
+
+/// Fragments of zenoh/rustls messages that mean a peer's TLS handshake was refused.
+const TLS_FAILURE_MARKERS: [&str; 6] = [
+    "UnknownIssuer",
+    "peer sent no certificates",
+    "Expired",
+    "BadCertificate",
+    "certificate",
+    "handshake",
+];
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for TlsFailureLayer {
+    fn on_event(
+        &self,
+        event: &tracing::Event<'_>,
+        _ctx: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        let meta = event.metadata();
+        if *meta.level() > tracing::Level::WARN || !meta.target().starts_with("zenoh") {
+            return;
+        }
+        let mut v = MessageVisitor(String::new());
+        event.record(&mut v);
+        if TLS_FAILURE_MARKERS.iter().any(|m| v.0.contains(m)) {
+            self.counter.fetch_add(1, Ordering::Relaxed);
+            eprintln!("site: refused a peer's TLS handshake: {}", v.0.trim());
+        }
+    }
+}
+
+fn reasons_names(r: Reason) -> Vec<&'static str> {
+    r.names()
+}
+
+/// Everything `run` needs besides the configuration.
+pub struct SiteIo {
+    /// The drivers.
+    pub drivers: Drivers,
+    /// Staff actions from the on-site panel.
+    pub staff: Receiver<StaffAction>,
+    /// Set to stop the loop.
+    pub shutdown: Arc<AtomicBool>,
+    /// Counter of TLS handshakes zenoh refused (fed by [`TlsFailureLayer`]).
+    pub tls_refused: Arc<AtomicU64>,
+    /// Print a status line to stderr every this often (None: quiet).
+    pub status_every: Option<Duration>,
+    /// Where to write the report at exit.
+    pub report: Option<PathBuf>,
+}
+
+/// Run the site until `shutdown` is set. Returns the report.
+pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
+    config.check_pki().map_err(|e| anyhow::anyhow!(e.0))?;
+    let pki = &config.file.network.pki_dir;
+    let files = TlsFiles::in_dir(pki, "site");
+    let identity =
+        certs::pki::load_identity(pki, "site").context("loading the site certificate")?;
+    let signer = Arc::new(Signer::new(&identity).context("loading the site key")?);
+    let ca_der = certs::pki::pem_to_der(
+        &std::fs::read_to_string(&files.ca).with_context(|| files.ca.clone())?,
+        "CERTIFICATE",
+    )?;
+    let zconfig = certs::zenoh_config::site(
+        &files,
+        &config.file.network.listen,
+        config.file.network.lease_ms,
+    );
+    let zconfig = zenoh::Config::from_json5(&zconfig.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    let z = zenoh::open(zconfig)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh open: {e}"))?;
+
+    let (tx, rx) = sync_channel::<Inbound>(8192);
+    let dropped = Arc::new(AtomicU64::new(0));
+    let start = Instant::now();
+
+    let up_tx = tx.clone();
+    let up_dropped = dropped.clone();
+    let _up = z
+        .declare_subscriber(keys::UP)
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes().into_owned();
+            if up_tx.try_send(Inbound::Up(bytes, Instant::now())).is_err() {
+                up_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
+
+    let alive_tx = tx.clone();
+    let _alive = z
+        .liveliness()
+        .declare_subscriber(format!("{}/*", keys::ALIVE_REMOTE_PREFIX))
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            let Some(hex) = key.rsplit('/').next() else {
+                return;
+            };
+            let Ok(id) = u64::from_str_radix(hex, 16) else {
+                return;
+            };
+            let present = sample.kind() == zenoh::sample::SampleKind::Put;
+            let _ = alive_tx.try_send(Inbound::Alive(SessionId(id), present));
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+
+    let handshakes_refused = Arc::new(AtomicU64::new(0));
+    let queryable = z
+        .declare_queryable(keys::HANDSHAKE)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("queryable: {e}"))?;
+    let hs_signer = signer.clone();
+    let hs_tx: SyncSender<Inbound> = tx.clone();
+    let hs_refused = handshakes_refused.clone();
+    let hs_shutdown = io.shutdown.clone();
+    let handshake_thread =
+        std::thread::Builder::new()
+            .name("handshake".into())
+            .spawn(move || {
+                while !hs_shutdown.load(Ordering::Relaxed) {
+                    let Ok(Some(query)) = queryable.recv_timeout(Duration::from_millis(100)) else {
+                        continue;
+                    };
+                    let payload = query
+                        .payload()
+                        .map(|p| p.to_bytes().into_owned())
+                        .unwrap_or_default();
+                    let answer = match wire::decode_remote_to_site(&payload) {
+                        Ok(RemoteToSite::Hello(hello)) => {
+                            match session::new_session_id().and_then(|id| {
+                                session::accept(
+                                    &hs_signer,
+                                    &hello,
+                                    &ca_der,
+                                    certs::identity::unix_now(),
+                                    id,
+                                )
+                            }) {
+                                Ok((accept, est))
+                                    if matches!(est.peer.role, Role::Operator | Role::Observer) =>
+                                {
+                                    let _ = hs_tx.send(Inbound::Session {
+                                        session: est.session,
+                                        role: est.peer.role,
+                                        key: est.key,
+                                    });
+                                    SiteToRemote::Accept(accept)
+                                }
+                                Ok((_, est)) => {
+                                    hs_refused.fetch_add(1, Ordering::Relaxed);
+                                    SiteToRemote::Reject(format!(
+                                        "role {} may not open a remote session",
+                                        est.peer.role.common_name()
+                                    ))
+                                }
+                                Err(e) => {
+                                    hs_refused.fetch_add(1, Ordering::Relaxed);
+                                    eprintln!("site: refused a session handshake: {e}");
+                                    SiteToRemote::Reject(format!("handshake refused: {e}"))
+                                }
+                            }
+                        }
+                        _ => {
+                            hs_refused.fetch_add(1, Ordering::Relaxed);
+                            SiteToRemote::Reject("expected a Hello".into())
+                        }
+                    };
+                    let _ = query
+                        .reply(keys::HANDSHAKE, wire::encode_site_to_remote(&answer))
+                        .wait();
+                }
+            })?;
+
+    let probe_pub = z
+        .declare_publisher(keys::PROBE)
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let state_pub = z
+        .declare_publisher(keys::STATE)
+        .priority(Priority::InteractiveHigh)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let fluoro_pub = z
+        .declare_publisher(format!("{}/A", keys::FLUORO_PREFIX))
+        .priority(Priority::DataLow)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let _token = z
+        .liveliness()
+        .declare_token(keys::ALIVE_SITE)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+
+    let mut drivers = io.drivers;
+    let settings = config.settings.clone();
+    let period = settings.period;
+    let dt = period.as_secs_f64();
+    let mut sup = Supervisor::new(
+        settings,
+        config.arm.clone(),
+        drivers.arm.joints(),
+        (drivers.guidewire.position(), drivers.catheter.position()),
+    );
+    let start_magnet = config.arm.forward(&config.start).magnet.translation.vector;
+    let mut keys_by_session: HashMap<SessionId, (ring::hmac::Key, Role)> = HashMap::new();
+    let mut probe_target: Option<SessionId> = None;
+    let mut report = SiteReport {
+        period_us: PeriodStats {
+            nominal: dt * 1e6,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut last_accept: Option<Time> = None;
+    let mut last_accepted_seq = 0u64;
+    let mut periods: Vec<f64> = Vec::with_capacity(1 << 16);
+    let mut last_tick: Option<Instant> = None;
+    let state_every = ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64;
+    let frame_every = Duration::from_secs_f64(1.0 / config.file.sim.fluoro_rate_hz);
+    let mut next_frame = Instant::now();
+    let mut frame_id = 0u64;
+    let mut state_seq = 0u64;
+    let mut next_status = Instant::now();
+    let mut prev_state = sup.state();
+    let mut next_tick = Instant::now();
+    let site_time =
+        |i: Instant| Time::from_nanos(i.saturating_duration_since(start).as_nanos() as u64);
+
+    while !io.shutdown.load(Ordering::Relaxed) {
+        // Sleep to the next tick; spin the last 200 µs for a steady period.
+        loop {
+            let now = Instant::now();
+            if now >= next_tick {
+                break;
+            }
+            let left = next_tick - now;
+            if left > Duration::from_micros(200) {
+                std::thread::sleep(left - Duration::from_micros(200));
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        next_tick += period;
+        let tick_start = Instant::now();
+        if let Some(prev) = last_tick {
+            periods.push((tick_start - prev).as_secs_f64() * 1e6);
+        }
+        last_tick = Some(tick_start);
+        if tick_start > next_tick + period * 10 {
+            next_tick = tick_start + period; // far behind (e.g. SIGSTOP): do not burst
+        }
+
+        loop {
+            match rx.try_recv() {
+                Ok(Inbound::Up(bytes, at)) => {
+                    let at = site_time(at);
+                    let Ok(session) = wire::envelope_session(&bytes) else {
+                        report.malformed += 1;
+                        continue;
+                    };
+                    let Some((key, _)) = keys_by_session.get(&session) else {
+                        report.unknown_sessions += 1;
+                        continue;
+                    };
+                    if wire::verify_tag(key, &bytes).is_err() {
+                        report.bad_tags += 1;
+                        continue;
+                    }
+                    match wire::decode_remote_to_site(&bytes) {
+                        Ok(RemoteToSite::Authenticated(a)) => match a.body {
+                            RemoteBody::Command(c) => {
+                                if let Decision::Accepted { .. } = sup.on_command(at, &c) {
+                                    last_accept = Some(at);
+                                    last_accepted_seq = c.seq;
+                                }
+                            }
+                            RemoteBody::ProbeReply { id, t2, t3 } => {
+                                let _ = sup.on_probe_reply(at, &ProbeReply { id, t2, t3 });
+                            }
+                            RemoteBody::RequestAuthority => {
+                                let _ = sup.request_authority(at, a.session);
+                                probe_target = Some(a.session);
+                            }
+                            RemoteBody::Goodbye => {
+                                sup.close_session(at, a.session);
+                                keys_by_session.remove(&a.session);
+                            }
+                        },
+                        _ => report.malformed += 1,
+                    }
+                }
+                Ok(Inbound::Session { session, role, key }) => {
+                    let now = site_time(Instant::now());
+                    let sup_role = if role == Role::Operator {
+                        supervisor::Role::Operator
+                    } else {
+                        supervisor::Role::Observer
+                    };
+                    sup.register_session(now, session, sup_role);
+                    keys_by_session.insert(session, (key, role));
+                    *report.sessions.entry(role.common_name()).or_default() += 1;
+                    if role == Role::Operator {
+                        probe_target = Some(session);
+                    }
+                }
+                Ok(Inbound::Alive(session, false)) => {
+                    sup.close_session(site_time(Instant::now()), session);
+                    keys_by_session.remove(&session);
+                }
+                Ok(Inbound::Alive(_, true)) => {}
+                Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break,
+            }
+        }
+        let now = site_time(Instant::now());
+        while let Ok(action) = io.staff.try_recv() {
+            if let Err(e) = sup.on_staff(now, action) {
+                eprintln!("site: staff action {action:?} refused: {e}");
+            }
+        }
+        sup.on_estop_input(now, drivers.estop.pressed());
+        let measured = Measured {
+            q: Some(drivers.arm.joints()),
+            guidewire_current_a: drivers.guidewire.current(),
+            catheter_current_a: drivers.catheter.current(),
+            driver_fault: drivers.arm.fault(),
+        };
+        let out = sup.tick(now, &measured);
+        drivers.arm.command(&out.setpoint, dt);
+        drivers
+            .guidewire
+            .command_velocity(out.setpoint.guidewire_velocity, dt);
+        drivers
+            .catheter
+            .command_velocity(out.setpoint.catheter_velocity, dt);
+        report.ticks += 1;
+
+        let state = out.status.state;
+        if state != prev_state {
+            if report.states.last() != Some(&state.name()) {
+                report.states.push(state.name());
+            }
+            if prev_state == State::Teleop && matches!(state, State::Stopping | State::Hold) {
+                report.stops.push(StopRecord {
+                    at_s: now.as_secs_f64(),
+                    cause: reasons_names(out.status.reasons),
+                    since_last_command_ms: last_accept
+                        .map_or(f64::NAN, |t| now.saturating_since(t).as_secs_f64() * 1e3),
+                });
+            }
+            prev_state = state;
+        }
+        while let Some(ev) = sup.poll_event() {
+            if let EventKind::StateChanged { from, to, reason } = ev.kind {
+                eprintln!(
+                    "site: {} → {} ({})",
+                    from.name(),
+                    to.name(),
+                    reason.names().join(",")
+                );
+            }
+        }
+        let fk = config.arm.forward(&out.setpoint.q);
+        let travel = (fk.magnet.translation.vector - start_magnet).norm();
+        report.max_magnet_travel_m = report.max_magnet_travel_m.max(travel);
+
+        if let (Some(target), Some(p)) = (probe_target, sup.poll_probe(now)) {
+            let msg = SiteToRemote::Probe(wire::ProbeMsg {
+                session: target,
+                id: p.id,
+                t1_ns: p.t1.as_nanos(),
+            });
+            let _ = probe_pub.put(wire::encode_site_to_remote(&msg)).wait();
+        }
+        if Instant::now() >= next_frame {
+            next_frame += frame_every;
+            frame_id += 1;
+            sup.on_frame_captured(0, frame_id, now);
+            let _ = fluoro_pub.put(frame_id.to_le_bytes().to_vec()).wait();
+        }
+        if report.ticks.is_multiple_of(state_every) {
+            state_seq += 1;
+            let s = &out.status;
+            let axis = fk.magnet.rotation * nalgebra::Vector3::z();
+            let msg = SiteToRemote::State(Box::new(SiteState {
+                seq: state_seq,
+                site_time_ns: now.as_nanos(),
+                state: state as u8,
+                authority: match s.authority {
+                    supervisor::Authority::Remote(id) => Some(id),
+                    supervisor::Authority::Staff => None,
+                },
+                reasons: s.reasons.bits(),
+                limits: s.limits.bits(),
+                speed_scale: s.speed_scale,
+                latency_scale: s.latency_scale,
+                view_scale: s.view_scale,
+                rtt_ns: s.rtt.map(|d| d.as_nanos() as u64),
+                view_age_ns: s.view_age.map(|d| d.as_nanos() as u64),
+                q: std::array::from_fn(|i| s.q[i]),
+                magnet_position: [
+                    fk.magnet.translation.vector.x,
+                    fk.magnet.translation.vector.y,
+                    fk.magnet.translation.vector.z,
+                ],
+                magnet_axis: [axis.x, axis.y, axis.z],
+                guidewire: [s.guidewire.0, s.guidewire.1],
+                catheter: [s.catheter.0, s.catheter.1],
+                target_field_t: s.target_field_t,
+                clearance_m: s.clearance_m,
+                condition_number: s.condition_number,
+                last_accepted_seq,
+                accepted: s.accepted,
+                rejected: s.rejected.0,
+            }));
+            let _ = state_pub.put(wire::encode_site_to_remote(&msg)).wait();
+        }
+        if let Some(every) = io.status_every {
+            if Instant::now() >= next_status {
+                next_status += every;
+                let s = &out.status;
+                eprintln!(
+                    "site: {:<12} scale {:.2} rtt {:>6} view {:>6} clearance {:5.1} mm field {:5.1} mT accepted {} refused {} [{}]",
+                    state.name(),
+                    s.speed_scale,
+                    s.rtt.map_or("-".into(), |d| format!("{:.1}ms", d.as_secs_f64() * 1e3)),
+                    s.view_age.map_or("-".into(), |d| format!("{:.0}ms", d.as_secs_f64() * 1e3)),
+                    s.clearance_m * 1e3,
+                    s.target_field_t * 1e3,
+                    s.accepted,
+                    s.rejected.total(),
+                    s.reasons.names().join(",")
+                );
+            }
+        }
+    }
+
+    let _ = handshake_thread.join();
+    report.accepted = sup.accepted();
+    for r in supervisor::Rejection::ALL {
+        report.rejected.insert(r.name(), sup.rejected().get(r));
+    }
+    report.handshakes_refused = handshakes_refused.load(Ordering::Relaxed);
+    report.tls_refused = io.tls_refused.load(Ordering::Relaxed);
+    report.inbound_dropped = dropped.load(Ordering::Relaxed);
+    periods.sort_by(f64::total_cmp);
+    if !periods.is_empty() {
+        let pick = |p: f64| periods[((periods.len() - 1) as f64 * p).round() as usize];
+        report.period_us.p50 = pick(0.5);
+        report.period_us.p99 = pick(0.99);
+        report.period_us.max = periods[periods.len() - 1];
+    }
+    if let Some(path) = &io.report {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| path.display().to_string())?;
+    }
+    let _ = z.close().wait();
+    Ok(report)
+}
