@@ -6,10 +6,12 @@
 //!
 //! | module | what |
 //! |---|---|
+//! | [`cli`] | the command line (shared with `gateway-site remote`) |
 //! | [`input`] | input sources: scripted trajectory, keyboard |
 //! | [`remote`] | the connection, the session handshake and the command loop |
 //!
 //! The remote decides nothing about safety: the site enforces every limit whatever arrives.
 
+pub mod cli;
 pub mod input;
 pub mod remote;

@@ -1,128 +1,15 @@
 //! gateway-remote binary: a thin shell over the library.
 
-use std::path::PathBuf;
-use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::Duration;
-
-use clap::{Parser, ValueEnum};
-use gateway_remote::input::{InputSource, KeyboardInput, ScriptInput, DEMO_SCRIPT};
-use gateway_remote::remote::{self, Inject, RemoteConfig};
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum InputKind {
-    /// A scripted trajectory (`--script`, or the built-in demo script).
-    Script,
-    /// Line-buffered keys on stdin (w/s a/d r/f q/e move, i/k o/l drives, empty line releases).
-    Keyboard,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum InjectKind {
-    None,
-    Replay,
-    Tamper,
-}
+use clap::Parser;
 
 /// Expert-side gateway: operator input to authenticated commands over zenoh/QUIC with mTLS.
 #[derive(Debug, Parser)]
 #[command(version, about)]
-struct Cli {
-    /// Site endpoint(s).
-    #[arg(long, default_value = "quic/127.0.0.1:7447")]
-    connect: Vec<String>,
-    /// PKI folder (ca.pem and the identity's .pem/.key).
-    #[arg(long, default_value = "dev-certs")]
-    pki_dir: PathBuf,
-    /// Certificate to present: operator or observer.
-    #[arg(long, default_value = "operator")]
-    identity: String,
-    /// Command rate, Hz (100–250 typical).
-    #[arg(long, default_value_t = 200.0)]
-    rate_hz: f64,
-    /// Input source.
-    #[arg(long, value_enum, default_value_t = InputKind::Script)]
-    input: InputKind,
-    /// Script file (TOML) for `--input script`; default the built-in demo.
-    #[arg(long)]
-    script: Option<PathBuf>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    duration_s: Option<f64>,
-    /// Write a JSON report here at exit.
-    #[arg(long)]
-    report: Option<PathBuf>,
-    /// Lease announced to the site, ms.
-    #[arg(long, default_value_t = 500)]
-    lease_ms: u64,
-    /// Connect timeout, ms.
-    #[arg(long, default_value_t = 5000)]
-    connect_timeout_ms: u64,
-    /// No status line.
-    #[arg(long)]
-    quiet: bool,
-    /// Fault injection for tests (replay captured commands, or alter them in flight).
-    #[arg(long, value_enum, default_value_t = InjectKind::None)]
-    inject: InjectKind,
+struct Args {
+    #[command(flatten)]
+    cli: gateway_remote::cli::Cli,
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    if !(cli.rate_hz.is_finite() && (10.0..=1000.0).contains(&cli.rate_hz)) {
-        eprintln!("error: --rate-hz must be within 10..=1000");
-        return ExitCode::from(2);
-    }
-    let input: Box<dyn InputSource> = match cli.input {
-        InputKind::Keyboard => Box::new(KeyboardInput::spawn()),
-        InputKind::Script => {
-            let script = match &cli.script {
-                Some(p) => ScriptInput::load(p),
-                None => ScriptInput::from_toml(DEMO_SCRIPT),
-            };
-            match script {
-                Ok(s) => Box::new(s),
-                Err(e) => {
-                    eprintln!("error: {e}");
-                    return ExitCode::from(2);
-                }
-            }
-        }
-    };
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let flag = shutdown.clone();
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                let _ = tokio::signal::ctrl_c().await;
-            });
-            flag.store(true, Ordering::Relaxed);
-        }
-    });
-    let config = RemoteConfig {
-        connect: cli.connect,
-        pki_dir: cli.pki_dir,
-        identity: cli.identity,
-        rate_hz: cli.rate_hz,
-        lease_ms: cli.lease_ms,
-        connect_timeout_ms: cli.connect_timeout_ms,
-        status_every: (!cli.quiet).then_some(Duration::from_millis(250)),
-        inject: match cli.inject {
-            InjectKind::None => Inject::None,
-            InjectKind::Replay => Inject::Replay,
-            InjectKind::Tamper => Inject::Tamper,
-        },
-        duration: cli.duration_s.map(Duration::from_secs_f64),
-        report: cli.report,
-    };
-    match remote::run(config, input, shutdown) {
-        Ok(_) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(1)
-        }
-    }
+fn main() -> std::process::ExitCode {
+    gateway_remote::cli::run_cli(Args::parse().cli)
 }

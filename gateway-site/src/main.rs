@@ -62,6 +62,8 @@ enum Command {
         #[arg(long, default_value_t = 7447)]
         port: u16,
     },
+    /// Run the expert-side gateway (the same as the `gateway-remote` binary).
+    Remote(gateway_remote::cli::Cli),
     /// Pre-procedural planning from the arm, magnet and guidewire models (JSON on stdout).
     Plan {
         #[command(subcommand)]
@@ -176,6 +178,7 @@ fn main() -> ExitCode {
             pki_dir,
             port,
         } => demo(duration_s, pki_dir, port),
+        Command::Remote(cli) => gateway_remote::cli::run_cli(cli),
     }
 }
 

@@ -46,6 +46,16 @@ enum Inbound {
     Alive(SessionId, bool),
 }
 
+/// What the control loop publishes.
+#[derive(Debug, Clone, Copy)]
+enum Outbound {
+    Probe,
+    State,
+    Frame,
+    /// A log line (printing can block on the stderr lock, so the loop does not print itself).
+    Log,
+}
+
 /// One stop as the site saw it.
 #[derive(Debug, Clone, Serialize)]
 pub struct StopRecord {
@@ -80,6 +90,10 @@ pub struct SiteReport {
     pub sessions: HashMap<&'static str, u64>,
     /// Inbound messages dropped because the loop's queue was full.
     pub inbound_dropped: u64,
+    /// Outbound messages dropped because the publisher's queue was full.
+    pub outbound_dropped: u64,
+    /// Whether the control loop ran with real-time priority.
+    pub realtime: bool,
     /// Stops (entries into Stopping or Hold from Teleop).
     pub stops: Vec<StopRecord>,
     /// States visited, in order (consecutive duplicates collapsed).
@@ -156,6 +170,22 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for TlsFailureLayer {
 
 fn reasons_names(r: Reason) -> Vec<&'static str> {
     r.names()
+}
+
+/// Ask for SCHED_FIFO priority 50 for the calling (control) thread, so that zenoh's and other
+/// threads cannot delay a tick: on a loaded 2-core machine a normal-priority loop was seen to
+/// start the TTL stop up to 30 ms late. Needs CAP_SYS_NICE (root here); returns whether it worked.
+fn set_realtime_priority() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 50 };
+        // SAFETY: plain syscall on the current thread with a valid parameter struct.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        false
+    }
 }
 
 /// Everything `run` needs besides the configuration.
@@ -299,25 +329,56 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 }
             })?;
 
-    let probe_pub = z
-        .declare_publisher(keys::PROBE)
-        .priority(Priority::RealTime)
-        .express(true)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
-    let state_pub = z
-        .declare_publisher(keys::STATE)
-        .priority(Priority::InteractiveHigh)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
-    let fluoro_pub = z
-        .declare_publisher(format!("{}/A", keys::FLUORO_PREFIX))
-        .priority(Priority::DataLow)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    // Publications leave the control thread through a bounded queue: a zenoh put can wait on
+    // locks shared with zenoh's own threads, and the real-time loop must never wait on them.
+    let (out_tx, out_rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
+    let publish_shutdown = io.shutdown.clone();
+    let publishers = {
+        let probe_pub = z
+            .declare_publisher(keys::PROBE)
+            .priority(Priority::RealTime)
+            .express(true)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+        let state_pub = z
+            .declare_publisher(keys::STATE)
+            .priority(Priority::InteractiveHigh)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+        let fluoro_pub = z
+            .declare_publisher(format!("{}/A", keys::FLUORO_PREFIX))
+            .priority(Priority::DataLow)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+        std::thread::Builder::new()
+            .name("publish".into())
+            .spawn(move || {
+                while !publish_shutdown.load(Ordering::Relaxed) {
+                    let Ok((kind, bytes)) = out_rx.recv_timeout(Duration::from_millis(100)) else {
+                        continue;
+                    };
+                    let publisher = match kind {
+                        Outbound::Probe => &probe_pub,
+                        Outbound::State => &state_pub,
+                        Outbound::Frame => &fluoro_pub,
+                        Outbound::Log => {
+                            eprintln!("{}", String::from_utf8_lossy(&bytes));
+                            continue;
+                        }
+                    };
+                    let _ = publisher.put(bytes).wait();
+                }
+            })?
+    };
+    let mut outbound_dropped = 0u64;
+    let mut publish = |kind: Outbound, bytes: Vec<u8>| {
+        if out_tx.try_send((kind, bytes)).is_err() {
+            outbound_dropped += 1;
+        }
+    };
     let _token = z
         .liveliness()
         .declare_token(keys::ALIVE_SITE)
@@ -348,6 +409,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let mut last_accepted_seq = 0u64;
     let mut periods: Vec<f64> = Vec::with_capacity(1 << 16);
     let mut last_tick: Option<Instant> = None;
+    let mut last_tick_time = Time::ZERO;
     let state_every = ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64;
     let frame_every = Duration::from_secs_f64(1.0 / config.file.sim.fluoro_rate_hz);
     let mut next_frame = Instant::now();
@@ -359,24 +421,27 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let site_time =
         |i: Instant| Time::from_nanos(i.saturating_duration_since(start).as_nanos() as u64);
 
+    let realtime = set_realtime_priority();
+    report.realtime = realtime;
+    if !realtime {
+        eprintln!("site: could not get real-time priority (SCHED_FIFO) for the control loop; running at normal priority");
+    }
     while !io.shutdown.load(Ordering::Relaxed) {
-        // Sleep to the next tick; spin the last 200 µs for a steady period.
-        loop {
-            let now = Instant::now();
-            if now >= next_tick {
-                break;
-            }
-            let left = next_tick - now;
-            if left > Duration::from_micros(200) {
-                std::thread::sleep(left - Duration::from_micros(200));
-            } else {
-                std::hint::spin_loop();
-            }
+        let now = Instant::now();
+        if now < next_tick {
+            std::thread::sleep(next_tick - now);
         }
         next_tick += period;
         let tick_start = Instant::now();
         if let Some(prev) = last_tick {
-            periods.push((tick_start - prev).as_secs_f64() * 1e6);
+            let us = (tick_start - prev).as_secs_f64() * 1e6;
+            if us > 5_000.0 && std::env::var_os("SITE_DEBUG_PERIODS").is_some() {
+                publish(
+                    Outbound::Log,
+                    format!("site: long period {us:.0} µs at tick {}", report.ticks).into_bytes(),
+                );
+            }
+            periods.push(us);
         }
         last_tick = Some(tick_start);
         if tick_start > next_tick + period * 10 {
@@ -447,7 +512,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         let now = site_time(Instant::now());
         while let Ok(action) = io.staff.try_recv() {
             if let Err(e) = sup.on_staff(now, action) {
-                eprintln!("site: staff action {action:?} refused: {e}");
+                publish(
+                    Outbound::Log,
+                    format!("site: staff action {action:?} refused: {e}").into_bytes(),
+                );
             }
         }
         sup.on_estop_input(now, drivers.estop.pressed());
@@ -458,6 +526,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             driver_fault: drivers.arm.fault(),
         };
         let out = sup.tick(now, &measured);
+        let prev_tick_time = std::mem::replace(&mut last_tick_time, now);
         drivers.arm.command(&out.setpoint, dt);
         drivers
             .guidewire
@@ -473,22 +542,33 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 report.states.push(state.name());
             }
             if prev_state == State::Teleop && matches!(state, State::Stopping | State::Hold) {
+                let since =
+                    last_accept.map_or(f64::NAN, |t| now.saturating_since(t).as_secs_f64() * 1e3);
+                let tick_ms = now.saturating_since(prev_tick_time).as_secs_f64() * 1e3;
+                publish(
+                    Outbound::Log,
+                    format!("site: stop after last command {since:.2} ms (this tick came {tick_ms:.2} ms after the previous)")
+                        .into_bytes(),
+                );
                 report.stops.push(StopRecord {
                     at_s: now.as_secs_f64(),
                     cause: reasons_names(out.status.reasons),
-                    since_last_command_ms: last_accept
-                        .map_or(f64::NAN, |t| now.saturating_since(t).as_secs_f64() * 1e3),
+                    since_last_command_ms: since,
                 });
             }
             prev_state = state;
         }
         while let Some(ev) = sup.poll_event() {
             if let EventKind::StateChanged { from, to, reason } = ev.kind {
-                eprintln!(
-                    "site: {} → {} ({})",
-                    from.name(),
-                    to.name(),
-                    reason.names().join(",")
+                publish(
+                    Outbound::Log,
+                    format!(
+                        "site: {} → {} ({})",
+                        from.name(),
+                        to.name(),
+                        reason.names().join(",")
+                    )
+                    .into_bytes(),
                 );
             }
         }
@@ -502,13 +582,13 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 id: p.id,
                 t1_ns: p.t1.as_nanos(),
             });
-            let _ = probe_pub.put(wire::encode_site_to_remote(&msg)).wait();
+            publish(Outbound::Probe, wire::encode_site_to_remote(&msg));
         }
         if Instant::now() >= next_frame {
             next_frame += frame_every;
             frame_id += 1;
             sup.on_frame_captured(0, frame_id, now);
-            let _ = fluoro_pub.put(frame_id.to_le_bytes().to_vec()).wait();
+            publish(Outbound::Frame, frame_id.to_le_bytes().to_vec());
         }
         if report.ticks.is_multiple_of(state_every) {
             state_seq += 1;
@@ -545,13 +625,13 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 accepted: s.accepted,
                 rejected: s.rejected.0,
             }));
-            let _ = state_pub.put(wire::encode_site_to_remote(&msg)).wait();
+            publish(Outbound::State, wire::encode_site_to_remote(&msg));
         }
         if let Some(every) = io.status_every {
             if Instant::now() >= next_status {
                 next_status += every;
                 let s = &out.status;
-                eprintln!(
+                publish(Outbound::Log, format!(
                     "site: {:<12} scale {:.2} rtt {:>6} view {:>6} clearance {:5.1} mm field {:5.1} mT accepted {} refused {} [{}]",
                     state.name(),
                     s.speed_scale,
@@ -562,12 +642,14 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     s.accepted,
                     s.rejected.total(),
                     s.reasons.names().join(",")
-                );
+                ).into_bytes());
             }
         }
     }
 
     let _ = handshake_thread.join();
+    let _ = publishers.join();
+    report.outbound_dropped = outbound_dropped;
     report.accepted = sup.accepted();
     for r in supervisor::Rejection::ALL {
         report.rejected.insert(r.name(), sup.rejected().get(r));

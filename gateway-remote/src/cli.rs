@@ -1,0 +1,133 @@
+//! The expert-side gateway's command line (used by the `gateway-remote` binary and by
+//! `gateway-site remote`, which the end-to-end tests spawn).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::input::{InputSource, KeyboardInput, ScriptInput, DEMO_SCRIPT};
+use crate::remote::{self, Inject, RemoteConfig};
+use clap::ValueEnum;
+
+/// Where operator input comes from.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum InputKind {
+    /// A scripted trajectory (`--script`, or the built-in demo script).
+    Script,
+    /// Line-buffered keys on stdin (w/s a/d r/f q/e move, i/k o/l drives, empty line releases).
+    Keyboard,
+}
+
+/// Fault injection for the end-to-end tests.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum InjectKind {
+    /// None.
+    None,
+    /// Re-send every command 300 ms later.
+    Replay,
+    /// Flip a bit in every tenth command.
+    Tamper,
+}
+
+/// Expert-side gateway: operator input to authenticated commands over zenoh/QUIC with mTLS.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Cli {
+    /// Site endpoint(s).
+    #[arg(long, default_value = "quic/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// PKI folder (ca.pem and the identity's .pem/.key).
+    #[arg(long, default_value = "dev-certs")]
+    pub pki_dir: PathBuf,
+    /// Certificate to present: operator or observer.
+    #[arg(long, default_value = "operator")]
+    pub identity: String,
+    /// Command rate, Hz (100–250 typical).
+    #[arg(long, default_value_t = 200.0)]
+    pub rate_hz: f64,
+    /// Input source.
+    #[arg(long, value_enum, default_value_t = InputKind::Script)]
+    pub input: InputKind,
+    /// Script file (TOML) for `--input script`; default the built-in demo.
+    #[arg(long)]
+    pub script: Option<PathBuf>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Write a JSON report here at exit.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Lease announced to the site, ms.
+    #[arg(long, default_value_t = 500)]
+    pub lease_ms: u64,
+    /// Connect timeout, ms.
+    #[arg(long, default_value_t = 5000)]
+    pub connect_timeout_ms: u64,
+    /// No status line.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Fault injection for tests (replay captured commands, or alter them in flight).
+    #[arg(long, value_enum, default_value_t = InjectKind::None)]
+    pub inject: InjectKind,
+}
+
+/// Run the remote from parsed arguments.
+pub fn run_cli(cli: Cli) -> ExitCode {
+    if !(cli.rate_hz.is_finite() && (10.0..=1000.0).contains(&cli.rate_hz)) {
+        eprintln!("error: --rate-hz must be within 10..=1000");
+        return ExitCode::from(2);
+    }
+    let input: Box<dyn InputSource> = match cli.input {
+        InputKind::Keyboard => Box::new(KeyboardInput::spawn()),
+        InputKind::Script => {
+            let script = match &cli.script {
+                Some(p) => ScriptInput::load(p),
+                None => ScriptInput::from_toml(DEMO_SCRIPT),
+            };
+            match script {
+                Ok(s) => Box::new(s),
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            }
+        }
+    };
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let flag = shutdown.clone();
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(async {
+                let _ = tokio::signal::ctrl_c().await;
+            });
+            flag.store(true, Ordering::Relaxed);
+        }
+    });
+    let config = RemoteConfig {
+        connect: cli.connect,
+        pki_dir: cli.pki_dir,
+        identity: cli.identity,
+        rate_hz: cli.rate_hz,
+        lease_ms: cli.lease_ms,
+        connect_timeout_ms: cli.connect_timeout_ms,
+        status_every: (!cli.quiet).then_some(Duration::from_millis(250)),
+        inject: match cli.inject {
+            InjectKind::None => Inject::None,
+            InjectKind::Replay => Inject::Replay,
+            InjectKind::Tamper => Inject::Tamper,
+        },
+        duration: cli.duration_s.map(Duration::from_secs_f64),
+        report: cli.report,
+    };
+    match remote::run(config, input, shutdown) {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

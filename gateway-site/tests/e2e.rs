@@ -1,0 +1,508 @@
+//! End to end over real sockets on loopback: real site and remote processes, QUIC with mutual
+//! TLS, certificates made per test.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_gateway-site")
+}
+
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("e2e-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        TempDir(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A free UDP port on loopback (bound and released; QUIC listens on UDP).
+fn free_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn site_config(dir: &Path, port: u16, extra: &str) -> PathBuf {
+    let path = dir.join("site.toml");
+    std::fs::write(
+        &path,
+        format!("[network]\nlisten = [\"quic/127.0.0.1:{port}\"]\npki_dir = \"pki\"\n{extra}"),
+    )
+    .unwrap();
+    path
+}
+
+fn pki(dir: &Path) -> PathBuf {
+    let p = dir.join("pki");
+    certs::Pki::create_dir(&p, 5).unwrap();
+    p
+}
+
+/// A script: released for `release_s`, then the deadman held and +x motion.
+fn script(dir: &Path, release_s: f64) -> PathBuf {
+    let path = dir.join("script.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = {release_s}\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = 0.5\n"
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A running site whose stderr lines are collected with their arrival times.
+struct Site {
+    child: Child,
+    lines: Arc<Mutex<Vec<(Instant, String)>>>,
+}
+
+impl Site {
+    fn start(config: &Path, report: &Path, duration_s: f64) -> Site {
+        let mut child = Command::new(exe())
+            .args(["run", "--arm", "--quiet", "--config"])
+            .arg(config)
+            .arg("--report")
+            .arg(report)
+            .args(["--duration-s", &duration_s.to_string()])
+            .stdin(Stdio::piped())
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let sink = lines.clone();
+        let stderr = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                sink.lock().unwrap().push((Instant::now(), line));
+            }
+        });
+        std::thread::sleep(Duration::from_millis(700));
+        Site { child, lines }
+    }
+
+    fn finish(mut self, report: &Path) -> Value {
+        let status = self.child.wait().unwrap();
+        assert!(
+            status.success(),
+            "site exited with {status}: {:#?}",
+            self.lines.lock().unwrap()
+        );
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap()
+    }
+}
+
+fn remote(
+    port: u16,
+    pki: &Path,
+    identity: &str,
+    script: &Path,
+    duration_s: f64,
+    report: &Path,
+    extra: &[&str],
+) -> Child {
+    Command::new(exe())
+        .args([
+            "remote",
+            "--quiet",
+            "--connect",
+            &format!("quic/127.0.0.1:{port}"),
+            "--identity",
+            identity,
+        ])
+        .arg("--pki-dir")
+        .arg(pki)
+        .arg("--script")
+        .arg(script)
+        .args([
+            "--duration-s",
+            &duration_s.to_string(),
+            "--connect-timeout-ms",
+            "3000",
+        ])
+        .arg("--report")
+        .arg(report)
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn read(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn num(v: &Value, path: &[&str]) -> f64 {
+    let mut v = v;
+    for p in path {
+        v = &v[*p];
+    }
+    v.as_f64().unwrap_or_else(|| panic!("{path:?} in {v}"))
+}
+
+#[test]
+fn commands_flow_move_the_arm_and_state_returns() {
+    let dir = TempDir::new("flow");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        7.0,
+    );
+    let r = remote(
+        port,
+        &pki,
+        "operator",
+        &script(&dir.0, 1.0),
+        5.0,
+        &dir.0.join("remote.json"),
+        &[],
+    );
+    let out = r.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = site.finish(&dir.0.join("site.json"));
+    let rm = read(&dir.0.join("remote.json"));
+    assert!(num(&s, &["accepted"]) > 400.0, "{s}");
+    assert!(num(&s, &["max_magnet_travel_m"]) > 0.01, "{s}");
+    assert!(
+        s["states"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|v| v == "Teleop"),
+        "{s}"
+    );
+    assert_eq!(num(&s, &["bad_tags"]), 0.0);
+    assert_eq!(rm["had_authority"], true, "{rm}");
+    assert!(num(&rm, &["states_received"]) > 200.0, "{rm}");
+    assert!(num(&rm, &["probes_answered"]) > 20.0, "{rm}");
+    assert!(num(&rm, &["frames_seen"]) > 30.0, "{rm}");
+    let rtt = &rm["control_rtt_ms"];
+    println!(
+        "control-path RTT on loopback (command → acknowledging state), ms: p50 {} p99 {} max {}",
+        rtt[0], rtt[1], rtt[2]
+    );
+    println!("site loop period µs: {}", s["period_us"]);
+}
+
+#[test]
+fn an_observer_cannot_command() {
+    let dir = TempDir::new("observer");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        5.0,
+    );
+    let r = remote(
+        port,
+        &pki,
+        "observer",
+        &script(&dir.0, 0.5),
+        3.0,
+        &dir.0.join("remote.json"),
+        &[],
+    );
+    let out = r.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = site.finish(&dir.0.join("site.json"));
+    let rm = read(&dir.0.join("remote.json"));
+    assert_eq!(num(&s, &["accepted"]), 0.0, "{s}");
+    assert_eq!(num(&s, &["max_magnet_travel_m"]), 0.0, "{s}");
+    assert_eq!(num(&s, &["sessions", "observer"]), 1.0, "{s}");
+    assert!(
+        !s["states"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|v| v == "Teleop"),
+        "{s}"
+    );
+    // The observer watches: state reaches it.
+    assert!(num(&rm, &["states_received"]) > 100.0, "{rm}");
+    assert_eq!(rm["had_authority"], false);
+}
+
+#[test]
+fn foreign_expired_and_missing_certificates_are_refused() {
+    let dir = TempDir::new("foreign");
+    let pki_dir = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        9.0,
+    );
+    // A certificate from another CA (the remote also trusts only that CA).
+    let foreign = dir.0.join("foreign");
+    certs::Pki::create_dir(&foreign, 5).unwrap();
+    // An expired operator certificate from the right CA.
+    let expired = dir.0.join("expired");
+    std::fs::create_dir_all(&expired).unwrap();
+    std::fs::copy(pki_dir.join("ca.pem"), expired.join("ca.pem")).unwrap();
+    let ca = certs::Pki::load(&pki_dir).unwrap();
+    let old = ca
+        .issue_with_validity(certs::Role::Operator, -10, 2, &[])
+        .unwrap();
+    certs::pki::write_identity(&expired, "operator", &old).unwrap();
+    let sc = script(&dir.0, 0.5);
+    for (name, pki) in [("foreign", &foreign), ("expired", &expired)] {
+        let start = Instant::now();
+        let out = remote(
+            port,
+            pki,
+            "operator",
+            &sc,
+            2.0,
+            &dir.0.join(format!("{name}.json")),
+            &[],
+        )
+        .wait_with_output()
+        .unwrap();
+        assert!(!out.status.success(), "{name}: connected");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("could not connect"), "{name}: {err}");
+        assert!(
+            start.elapsed() < Duration::from_secs(8),
+            "{name}: did not give up in time"
+        );
+    }
+    // No certificate at all.
+    let empty = dir.0.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = remote(
+        port,
+        &empty,
+        "operator",
+        &sc,
+        2.0,
+        &dir.0.join("none.json"),
+        &[],
+    )
+    .wait_with_output()
+    .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing certificate file"));
+    let s = site.finish(&dir.0.join("site.json"));
+    assert!(s["sessions"].as_object().unwrap().is_empty(), "{s}");
+    assert_eq!(num(&s, &["accepted"]), 0.0);
+    println!("TLS refusals the site observed: {}", s["tls_refused"]);
+    assert!(
+        num(&s, &["tls_refused"]) >= 2.0,
+        "the site logged the refused handshakes: {s}"
+    );
+}
+
+#[test]
+fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
+    let dir = TempDir::new("kill");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let wanted = 20;
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        300.0,
+    );
+    // A long release: authority passes to the new session only once the killed one's lease has
+    // expired, and a deadman already held when authority arrives does not count (re-arm).
+    let sc = script(&dir.0, 2.5);
+    let last_state_line = |site: &Site| {
+        site.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .rev()
+            .find(|(_, l)| l.contains(" → "))
+            .map(|(_, l)| l.clone())
+            .unwrap_or_default()
+    };
+    let mut stops = Vec::new();
+    let mut false_stops = 0;
+    for attempt in 0..2 * wanted {
+        if stops.len() == wanted {
+            break;
+        }
+        let mut r = remote(
+            port,
+            &pki,
+            "operator",
+            &sc,
+            60.0,
+            &dir.0.join("r.json"),
+            &[],
+        );
+        let start = Instant::now();
+        while !last_state_line(&site).ends_with("→ Teleop ()")
+            && start.elapsed() < Duration::from_secs(10)
+        {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert!(
+            last_state_line(&site).ends_with("→ Teleop ()"),
+            "attempt {attempt}: never reached Teleop: {:#?}",
+            {
+                let l = site.lines.lock().unwrap();
+                l[l.len().saturating_sub(20)..]
+                    .iter()
+                    .map(|(_, s)| s.clone())
+                    .collect::<Vec<_>>()
+            }
+        );
+        std::thread::sleep(Duration::from_millis(300 + 37 * (attempt as u64 % 10)));
+        let mark = site.lines.lock().unwrap().len();
+        let still_teleop = last_state_line(&site).ends_with("→ Teleop ()");
+        r.kill().unwrap(); // SIGKILL
+        let _ = r.wait();
+        if !still_teleop {
+            false_stops += 1; // stopped while the remote was alive: not a kill measurement
+        } else {
+            let t = Instant::now();
+            let mut value = None;
+            while value.is_none() && t.elapsed() < Duration::from_secs(3) {
+                value = site.lines.lock().unwrap()[mark..]
+                    .iter()
+                    .find_map(|(_, l)| {
+                        l.split("stop after last command ")
+                            .nth(1)
+                            .map(|v| v.to_string())
+                    });
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            let v = value.unwrap_or_else(|| panic!("attempt {attempt}: no stop after the kill"));
+            // "X ms (this tick came Y ms after the previous)"
+            let x: f64 = v.split(" ms").next().unwrap().parse().unwrap();
+            let y: f64 = v
+                .split("came ")
+                .nth(1)
+                .unwrap()
+                .split(" ms")
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap();
+            stops.push((x, y));
+        }
+        // The next remote gets authority once this session is gone (its 500 ms lease).
+        std::thread::sleep(Duration::from_millis(900));
+    }
+    let mut site = site;
+    let _ = site.child.kill();
+    let _ = site.child.wait();
+    assert_eq!(stops.len(), wanted, "false stops {false_stops}");
+    let worst = stops.iter().map(|s| s.0).fold(0.0_f64, f64::max);
+    let late_ticks = stops.iter().filter(|s| s.1 > 2.5).count();
+    println!(
+        "killed the remote {} times: stop after the last accepted command, ms (tick interval): {stops:?}; worst {worst:.2} ms; \
+         {late_ticks} stop ticks came late (the VM stalled the loop); false stops while alive: {false_stops}",
+        stops.len()
+    );
+    // The stop is the first tick after the TTL: never later than TTL + that tick's interval
+    // (2 ms nominal; longer only when the machine stalls the real-time loop itself).
+    for (x, y) in &stops {
+        assert!(
+            *x <= 100.0 + y + 0.05,
+            "stop {x} ms with a {y} ms tick: not the first tick after the TTL"
+        );
+    }
+    assert!(
+        stops.iter().filter(|s| s.0 <= 102.05).count() >= wanted * 3 / 4,
+        "most stops within TTL + one nominal tick: {stops:?}"
+    );
+}
+
+#[test]
+fn replayed_and_altered_commands_are_refused_and_counted() {
+    let dir = TempDir::new("replay");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        8.0,
+    );
+    let sc = script(&dir.0, 0.5);
+    for inject in ["replay", "tamper"] {
+        let out = remote(
+            port,
+            &pki,
+            "operator",
+            &sc,
+            2.5,
+            &dir.0.join(format!("{inject}.json")),
+            &["--inject", inject],
+        )
+        .wait_with_output()
+        .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::thread::sleep(Duration::from_millis(800));
+    }
+    let s = site.finish(&dir.0.join("site.json"));
+    let replays = num(&s, &["rejected", "OutOfOrder"])
+        + num(&s, &["rejected", "Duplicate"])
+        + num(&s, &["rejected", "TooOld"]);
+    println!(
+        "replayed commands refused: {replays}; altered commands refused (bad tag): {}",
+        s["bad_tags"]
+    );
+    assert!(replays > 300.0, "{s}");
+    assert!(num(&s, &["bad_tags"]) > 30.0, "{s}");
+    assert!(
+        num(&s, &["accepted"]) > 300.0,
+        "genuine commands still flow: {s}"
+    );
+}
+
+#[test]
+fn bad_configuration_fails_at_start_with_a_clear_message() {
+    let dir = TempDir::new("badconfig");
+    let port = free_port();
+    for (extra, needle) in [
+        ("[supervisor.timing]\ncommand_ttl = 100\n", "unknown field"),
+        ("[supervisor.latency]\nfloor_scale = 3.0\n", "floor_scale"),
+        ("", "missing certificate file"),
+    ] {
+        let cfg = site_config(&dir.0, port, extra);
+        let out = Command::new(exe())
+            .args(["run", "--quiet", "--config"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{extra}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{extra}: {err}");
+    }
+}
