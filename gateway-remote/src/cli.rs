@@ -122,6 +122,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         },
         duration: cli.duration_s.map(Duration::from_secs_f64),
         report: cli.report,
+        epoch: None,
     };
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,

@@ -61,6 +61,9 @@ pub struct RemoteConfig {
     pub duration: Option<Duration>,
     /// Where to write the report.
     pub report: Option<PathBuf>,
+    /// The instant the remote clock counts from (default: start-up). A benchmark running site
+    /// and remote in one process passes the site's epoch so one-way delays can be measured.
+    pub epoch: Option<Instant>,
 }
 
 impl Default for RemoteConfig {
@@ -76,6 +79,7 @@ impl Default for RemoteConfig {
             inject: Inject::None,
             duration: None,
             report: None,
+            epoch: None,
         }
     }
 }
@@ -197,7 +201,8 @@ pub fn run(
             .map_err(|e| anyhow::anyhow!("publisher: {e}"))?,
     );
     let start = Instant::now();
-    let remote_now = move || RemoteTime(start.elapsed().as_nanos() as i64);
+    let epoch = config.epoch.unwrap_or(start);
+    let remote_now = move || RemoteTime(epoch.elapsed().as_nanos() as i64);
 
     // Probes: answered at once from a dedicated thread (the callback only hands them over).
     let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);

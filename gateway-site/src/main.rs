@@ -164,6 +164,8 @@ fn main() -> ExitCode {
                 tls_refused,
                 status_every: (!quiet).then_some(Duration::from_millis(500)),
                 report,
+                epoch: None,
+                apply_latency_ms: None,
             };
             match site::run(config, io) {
                 Ok(_) => ExitCode::SUCCESS,
@@ -245,6 +247,8 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
         tls_refused,
         status_every: Some(Duration::from_millis(1000)),
         report: None,
+        epoch: None,
+        apply_latency_ms: None,
     };
     let result = site::run(config, io);
     shutdown.store(true, Ordering::Relaxed);

@@ -202,6 +202,12 @@ pub struct SiteIo {
     pub status_every: Option<Duration>,
     /// Where to write the report at exit.
     pub report: Option<PathBuf>,
+    /// The instant site time counts from (default: start-up).
+    pub epoch: Option<Instant>,
+    /// If set, for every accepted command the time from its `sent_at` to the end of the tick
+    /// that first applied it, in ms — meaningful only when the remote's clock shares `epoch`
+    /// (an in-process benchmark).
+    pub apply_latency_ms: Option<Arc<std::sync::Mutex<Vec<f64>>>>,
 }
 
 /// Run the site until `shutdown` is set. Returns the report.
@@ -229,7 +235,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
 
     let (tx, rx) = sync_channel::<Inbound>(8192);
     let dropped = Arc::new(AtomicU64::new(0));
-    let start = Instant::now();
+    let start = io.epoch.unwrap_or_else(Instant::now);
+    let mut pending_sent: Vec<i64> = Vec::new();
 
     let up_tx = tx.clone();
     let up_dropped = dropped.clone();
@@ -470,6 +477,9 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                                 if let Decision::Accepted { .. } = sup.on_command(at, &c) {
                                     last_accept = Some(at);
                                     last_accepted_seq = c.seq;
+                                    if io.apply_latency_ms.is_some() {
+                                        pending_sent.push(c.sent_at.0);
+                                    }
                                 }
                             }
                             RemoteBody::ProbeReply { id, t2, t3 } => {
@@ -528,6 +538,16 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         let out = sup.tick(now, &measured);
         let prev_tick_time = std::mem::replace(&mut last_tick_time, now);
         drivers.arm.command(&out.setpoint, dt);
+        if let Some(log) = &io.apply_latency_ms {
+            let applied = start.elapsed().as_nanos() as i64;
+            if let Ok(mut log) = log.lock() {
+                log.extend(
+                    pending_sent
+                        .drain(..)
+                        .map(|sent| (applied - sent) as f64 * 1e-6),
+                );
+            }
+        }
         drivers
             .guidewire
             .command_velocity(out.setpoint.guidewire_velocity, dt);

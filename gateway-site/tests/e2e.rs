@@ -9,6 +9,14 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// The tests run real gateways with a 500 Hz real-time loop: one at a time, so that they do not
+/// compete for the 2 cores and measure each other.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_gateway-site")
 }
@@ -161,6 +169,7 @@ fn num(v: &Value, path: &[&str]) -> f64 {
 
 #[test]
 fn commands_flow_move_the_arm_and_state_returns() {
+    let _serial = serial();
     let dir = TempDir::new("flow");
     let pki = pki(&dir.0);
     let port = free_port();
@@ -211,6 +220,7 @@ fn commands_flow_move_the_arm_and_state_returns() {
 
 #[test]
 fn an_observer_cannot_command() {
+    let _serial = serial();
     let dir = TempDir::new("observer");
     let pki = pki(&dir.0);
     let port = free_port();
@@ -254,6 +264,7 @@ fn an_observer_cannot_command() {
 
 #[test]
 fn foreign_expired_and_missing_certificates_are_refused() {
+    let _serial = serial();
     let dir = TempDir::new("foreign");
     let pki_dir = pki(&dir.0);
     let port = free_port();
@@ -324,6 +335,7 @@ fn foreign_expired_and_missing_certificates_are_refused() {
 
 #[test]
 fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
+    let _serial = serial();
     let dir = TempDir::new("kill");
     let pki = pki(&dir.0);
     let port = free_port();
@@ -442,6 +454,7 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
 
 #[test]
 fn replayed_and_altered_commands_are_refused_and_counted() {
+    let _serial = serial();
     let dir = TempDir::new("replay");
     let pki = pki(&dir.0);
     let port = free_port();
@@ -488,6 +501,7 @@ fn replayed_and_altered_commands_are_refused_and_counted() {
 
 #[test]
 fn bad_configuration_fails_at_start_with_a_clear_message() {
+    let _serial = serial();
     let dir = TempDir::new("badconfig");
     let port = free_port();
     for (extra, needle) in [

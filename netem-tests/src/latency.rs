@@ -1,0 +1,197 @@
+//! The control-path latency benchmark (issue #4): the real site loop and the real remote in one
+//! process, sharing one monotonic epoch so that one-way delays are exact, over QUIC with mutual
+//! TLS on loopback; then a raw zenoh ping-pong with the same TLS configuration as the baseline.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use certs::zenoh_config::TlsFiles;
+use gateway_site::config::SiteConfig;
+use gateway_site::drivers::Drivers;
+use gateway_site::site::{SiteIo, SiteReport};
+
+/// Percentiles in ms.
+#[derive(Debug, Clone, Serialize)]
+pub struct Stats {
+    /// Samples.
+    pub n: usize,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+fn stats(mut v: Vec<f64>) -> Stats {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return Stats {
+            n: 0,
+            p50: f64::NAN,
+            p99: f64::NAN,
+            max: f64::NAN,
+        };
+    }
+    let pick = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Stats {
+        n: v.len(),
+        p50: pick(0.5),
+        p99: pick(0.99),
+        max: v[v.len() - 1],
+    }
+}
+
+/// The benchmark's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct LatencyResult {
+    /// Operator input sample → end of the site tick that applied it.
+    pub control_path_ms: Stats,
+    /// Raw zenoh one-way delay (half the ping-pong round trip), 64-byte payload, RealTime, express.
+    pub raw_zenoh_one_way_ms: Stats,
+    /// control_path p50 / raw one-way p50.
+    pub ratio_p50: f64,
+    /// control_path p99 / raw one-way p99.
+    pub ratio_p99: f64,
+    /// The site loop's period, µs.
+    pub site_period_us: [f64; 3],
+    /// Commands the site accepted.
+    pub accepted: u64,
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::UdpSocket::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// Run the benchmark: `seconds` of teleoperation, then `pings` raw round trips.
+pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
+    let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
+    let pki = dir.join("pki");
+    certs::Pki::create_dir(&pki, 2)?;
+    let port = free_port()?;
+    let endpoint = format!("quic/127.0.0.1:{port}");
+    let text = format!(
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = true\n",
+        pki.display()
+    );
+    let config = SiteConfig::from_toml(&text, &dir).map_err(|e| anyhow::anyhow!(e.0))?;
+    let epoch = Instant::now();
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let (tx, rx) = std::sync::mpsc::sync_channel(4);
+    tx.send(gateway_core::supervisor::StaffAction::Arm)?;
+    let io = SiteIo {
+        drivers: Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3),
+        staff: rx,
+        shutdown: shutdown.clone(),
+        tls_refused: Arc::new(AtomicU64::new(0)),
+        status_every: None,
+        report: None,
+        epoch: Some(epoch),
+        apply_latency_ms: Some(log.clone()),
+    };
+    let site = std::thread::spawn(move || gateway_site::site::run(config, io));
+    std::thread::sleep(Duration::from_millis(500));
+    let script = "repeat_s = 4.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 1.0\ndeadman = true\ntwist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n";
+    let remote_config = gateway_remote::remote::RemoteConfig {
+        connect: vec![endpoint],
+        pki_dir: pki.clone(),
+        status_every: None,
+        duration: Some(Duration::from_secs_f64(seconds)),
+        epoch: Some(epoch),
+        ..Default::default()
+    };
+    let input =
+        gateway_remote::input::ScriptInput::from_toml(script).map_err(|e| anyhow::anyhow!(e.0))?;
+    gateway_remote::remote::run(remote_config, Box::new(input), shutdown.clone())
+        .context("remote")?;
+    shutdown.store(true, Ordering::Relaxed);
+    let report: SiteReport = site
+        .join()
+        .map_err(|_| anyhow::anyhow!("site thread panicked"))??;
+    let control = stats(std::mem::take(
+        &mut *log.lock().map_err(|_| anyhow::anyhow!("lock"))?,
+    ));
+
+    // Baseline: 64-byte ping-pong between two fresh sessions with the same TLS settings.
+    let port = free_port()?;
+    let endpoint = vec![format!("quic/127.0.0.1:{port}")];
+    let mut listen = certs::zenoh_config::site(&TlsFiles::in_dir(&pki, "site"), &endpoint, 1000);
+    listen.as_object_mut().map(|o| o.remove("access_control"));
+    let connect =
+        certs::zenoh_config::remote(&TlsFiles::in_dir(&pki, "operator"), &endpoint, 5000, 1000);
+    let a = zenoh::open(
+        zenoh::Config::from_json5(&listen.to_string()).map_err(|e| anyhow::anyhow!("{e}"))?,
+    )
+    .wait()
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let b = zenoh::open(
+        zenoh::Config::from_json5(&connect.to_string()).map_err(|e| anyhow::anyhow!("{e}"))?,
+    )
+    .wait()
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pong = a
+        .declare_publisher("bench/pong")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let _echo = a
+        .declare_subscriber("bench/ping")
+        .callback(move |s| {
+            let _ = pong.put(s.payload().clone()).wait();
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (ptx, prx) = std::sync::mpsc::sync_channel::<Instant>(16);
+    let _back = b
+        .declare_subscriber("bench/pong")
+        .callback(move |_| {
+            let _ = ptx.try_send(Instant::now());
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ping = b
+        .declare_publisher("bench/ping")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    std::thread::sleep(Duration::from_millis(500));
+    let mut raw = Vec::with_capacity(pings);
+    for _ in 0..pings {
+        let t = Instant::now();
+        ping.put(vec![0u8; 64])
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Ok(back) = prx.recv_timeout(Duration::from_secs(1)) {
+            raw.push(back.duration_since(t).as_secs_f64() * 1e3 / 2.0);
+        }
+    }
+    let _ = b.close().wait();
+    let _ = a.close().wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    let raw = stats(raw);
+    Ok(LatencyResult {
+        ratio_p50: control.p50 / raw.p50,
+        ratio_p99: control.p99 / raw.p99,
+        control_path_ms: control,
+        raw_zenoh_one_way_ms: raw,
+        site_period_us: [
+            report.period_us.p50,
+            report.period_us.p99,
+            report.period_us.max,
+        ],
+        accepted: report.accepted,
+    })
+}
