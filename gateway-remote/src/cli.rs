@@ -18,6 +18,8 @@ pub enum InputKind {
     Script,
     /// Line-buffered keys on stdin (w/s a/d r/f q/e move, i/k o/l drives, empty line releases).
     Keyboard,
+    /// A gamepad through gilrs (build with `--features gamepad`); `--gamepad-mapping` sets the map.
+    Gamepad,
 }
 
 /// Fault injection for the end-to-end tests.
@@ -49,6 +51,10 @@ pub struct Cli {
     /// Input source.
     #[arg(long, value_enum, default_value_t = InputKind::Script)]
     pub input: InputKind,
+    /// Gamepad mapping (TOML) for `--input gamepad`; default: sticks → twist, left shoulder →
+    /// deadman, D-pad → drives, North → null-space toggle.
+    #[arg(long)]
+    pub gamepad_mapping: Option<PathBuf>,
     /// Script file (TOML) for `--input script`; default the built-in demo.
     #[arg(long)]
     pub script: Option<PathBuf>,
@@ -80,6 +86,13 @@ pub fn run_cli(cli: Cli) -> ExitCode {
     }
     let input: Box<dyn InputSource> = match cli.input {
         InputKind::Keyboard => Box::new(KeyboardInput::spawn()),
+        InputKind::Gamepad => match gamepad(&cli.gamepad_mapping) {
+            Ok(g) => g,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(2);
+            }
+        },
         InputKind::Script => {
             let script = match &cli.script {
                 Some(p) => ScriptInput::load(p),
@@ -131,4 +144,22 @@ pub fn run_cli(cli: Cli) -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+#[cfg(feature = "gamepad")]
+fn gamepad(mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
+    use crate::gamepad::{GamepadInput, GamepadMapping};
+    let mapping = match mapping {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str::<GamepadMapping>(&text).map_err(|e| format!("gamepad mapping: {e}"))?
+        }
+        None => GamepadMapping::default(),
+    };
+    Ok(Box::new(GamepadInput::spawn(&mapping)?))
+}
+
+#[cfg(not(feature = "gamepad"))]
+fn gamepad(_mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
+    Err("this build has no gamepad support: rebuild gateway-remote with `--features gamepad` (needs libudev-dev on Linux)".into())
 }

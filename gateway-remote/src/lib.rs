@@ -8,10 +8,13 @@
 //! |---|---|
 //! | [`cli`] | the command line (shared with `gateway-site remote`) |
 //! | [`input`] | input sources: scripted trajectory, keyboard |
+//! | `gamepad` | gamepad/joystick input through gilrs, with a configurable mapping (feature `gamepad`) |
 //! | [`remote`] | the connection, the session handshake and the command loop |
 //!
 //! The remote decides nothing about safety: the site enforces every limit whatever arrives.
 
 pub mod cli;
+#[cfg(feature = "gamepad")]
+pub mod gamepad;
 pub mod input;
 pub mod remote;
