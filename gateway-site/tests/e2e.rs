@@ -347,7 +347,14 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
     );
     // A long release: authority passes to the new session only once the killed one's lease has
     // expired, and a deadman already held when authority arrives does not count (re-arm).
-    let sc = script(&dir.0, 2.5);
+    // Repeating, so that a re-arm missed because of a stall (the site then rightly waits for a
+    // release) comes round again.
+    let sc = dir.0.join("cycle.toml");
+    std::fs::write(
+        &sc,
+        "repeat_s = 6.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\n",
+    )
+    .unwrap();
     let last_state_line = |site: &Site| {
         site.lines
             .lock()
