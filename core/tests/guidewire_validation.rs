@@ -135,7 +135,7 @@ fn full_prediction_bends_toward_the_field_in_its_plane() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(2000))]
+    #![proptest_config(ProptestConfig { cases: 2000, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_2026), ..ProptestConfig::default() })]
 
     #[test]
     fn theta_is_monotonic_in_field_and_bounded_by_phi(

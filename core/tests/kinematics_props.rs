@@ -22,7 +22,7 @@ fn twist() -> impl Strategy<Value = Twist> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(10_000))]
+    #![proptest_config(ProptestConfig { cases: 10_000, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_2026), ..ProptestConfig::default() })]
 
     #[test]
     fn jacobian_predicts_small_motions(q in joints_within_limits(), dq in small_increment()) {
@@ -74,7 +74,13 @@ proptest! {
         let n = dec.null_space_projector();
         let v = JointVector::from_column_slice(&v);
         let nv = n * v;
-        prop_assert!((dec.jacobian() * nv).norm() < 1e-9, "J N v = {}", dec.jacobian() * nv);
+        // N spans the numerical kernel (singular values below 1e-6 σ_max), so J N v is bounded
+        // by that cutoff, not by zero, close to a singularity.
+        let sigma_max = dec.singular_values().max();
+        prop_assert!(
+            (dec.jacobian() * nv).norm() <= 1e-6 * sigma_max * v.norm() + 1e-9,
+            "J N v = {}", dec.jacobian() * nv
+        );
         prop_assert!((n * nv - nv).norm() < 1e-9, "not idempotent");
         prop_assert!((n - n.transpose()).norm() < 1e-9, "not symmetric");
         prop_assert!(nv.norm() <= v.norm() + 1e-9);

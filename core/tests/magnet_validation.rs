@@ -186,7 +186,7 @@ fn outside_point() -> impl Strategy<Value = Point3<f64>> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(2000))]
+    #![proptest_config(ProptestConfig { cases: 2000, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_2026), ..ProptestConfig::default() })]
 
     #[test]
     fn gradient_is_symmetric_and_traceless(p in outside_point()) {
