@@ -249,6 +249,19 @@ fn an_observer_cannot_command() {
     assert_eq!(num(&s, &["accepted"]), 0.0, "{s}");
     assert_eq!(num(&s, &["max_magnet_travel_m"]), 0.0, "{s}");
     assert_eq!(num(&s, &["sessions", "observer"]), 1.0, "{s}");
+    // The observer's remote sends commands all the time; zenoh's access control must stop them
+    // before they reach the site (the supervisor would refuse them too, as NoAuthority).
+    assert!(num(&rm, &["commands_sent"]) > 300.0, "{rm}");
+    assert_eq!(
+        num(&s, &["rejected", "NoAuthority"]),
+        0.0,
+        "observer commands got through the ACL: {s}"
+    );
+    assert_eq!(
+        num(&s, &["bad_tags"]) + num(&s, &["unknown_sessions"]),
+        0.0,
+        "{s}"
+    );
     assert!(
         !s["states"]
             .as_array()
