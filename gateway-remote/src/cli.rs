@@ -108,18 +108,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         }
     };
     let shutdown = Arc::new(AtomicBool::new(false));
-    let flag = shutdown.clone();
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                let _ = tokio::signal::ctrl_c().await;
-            });
-            flag.store(true, Ordering::Relaxed);
-        }
-    });
+    stop_on_ctrl_c(shutdown.clone());
     let config = RemoteConfig {
         connect: cli.connect,
         pki_dir: cli.pki_dir,
@@ -162,4 +151,19 @@ fn gamepad(mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
 #[cfg(not(feature = "gamepad"))]
 fn gamepad(_mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
     Err("this build has no gamepad support: rebuild gateway-remote with `--features gamepad` (needs libudev-dev on Linux)".into())
+}
+
+/// Set `shutdown` when Ctrl-C arrives (both gateways' binaries use this).
+pub fn stop_on_ctrl_c(shutdown: Arc<AtomicBool>) {
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(async {
+                let _ = tokio::signal::ctrl_c().await;
+            });
+            shutdown.store(true, Ordering::Relaxed);
+        }
+    });
 }

@@ -81,18 +81,25 @@ fn init_logging(tls_refused: Arc<AtomicU64>) {
         .try_init();
 }
 
-fn ctrl_c(shutdown: Arc<AtomicBool>) {
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                let _ = tokio::signal::ctrl_c().await;
-            });
-            shutdown.store(true, Ordering::Relaxed);
-        }
-    });
+/// The simulator-backed I/O both `run` and `demo` hand to the site.
+fn simulated_io(
+    config: &SiteConfig,
+    staff: std::sync::mpsc::Receiver<StaffAction>,
+    shutdown: Arc<AtomicBool>,
+    tls_refused: Arc<AtomicU64>,
+    status_every: Option<Duration>,
+    report: Option<PathBuf>,
+) -> SiteIo {
+    SiteIo {
+        drivers: Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3),
+        staff,
+        shutdown,
+        tls_refused,
+        status_every,
+        report,
+        epoch: None,
+        apply_latency_ms: None,
+    }
 }
 
 fn timer(shutdown: Arc<AtomicBool>, after: Option<f64>) {
@@ -146,7 +153,7 @@ fn main() -> ExitCode {
             let tls_refused = Arc::new(AtomicU64::new(0));
             init_logging(tls_refused.clone());
             let shutdown = Arc::new(AtomicBool::new(false));
-            ctrl_c(shutdown.clone());
+            gateway_remote::cli::stop_on_ctrl_c(shutdown.clone());
             timer(shutdown.clone(), duration_s);
             let (tx, rx) = sync_channel(64);
             if arm {
@@ -156,17 +163,8 @@ fn main() -> ExitCode {
             if !quiet {
                 eprintln!("{}", panel::HELP);
             }
-            let drivers = Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3);
-            let io = SiteIo {
-                drivers,
-                staff: rx,
-                shutdown,
-                tls_refused,
-                status_every: (!quiet).then_some(Duration::from_millis(500)),
-                report,
-                epoch: None,
-                apply_latency_ms: None,
-            };
+            let status_every = (!quiet).then_some(Duration::from_millis(500));
+            let io = simulated_io(&config, rx, shutdown, tls_refused, status_every, report);
             match site::run(config, io) {
                 Ok(_) => ExitCode::SUCCESS,
                 Err(e) => {
@@ -211,7 +209,7 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
     let tls_refused = Arc::new(AtomicU64::new(0));
     init_logging(tls_refused.clone());
     let shutdown = Arc::new(AtomicBool::new(false));
-    ctrl_c(shutdown.clone());
+    gateway_remote::cli::stop_on_ctrl_c(shutdown.clone());
     timer(shutdown.clone(), duration_s);
     let (tx, rx) = sync_channel(64);
     let _ = tx.try_send(StaffAction::Arm);
@@ -239,17 +237,14 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
             Err(e) => eprintln!("demo: {e}"),
         }
     });
-    let drivers = Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3);
-    let io = SiteIo {
-        drivers,
-        staff: rx,
-        shutdown: shutdown.clone(),
+    let io = simulated_io(
+        &config,
+        rx,
+        shutdown.clone(),
         tls_refused,
-        status_every: Some(Duration::from_millis(1000)),
-        report: None,
-        epoch: None,
-        apply_latency_ms: None,
-    };
+        Some(Duration::from_secs(1)),
+        None,
+    );
     let result = site::run(config, io);
     shutdown.store(true, Ordering::Relaxed);
     let _ = remote.join();
