@@ -34,7 +34,7 @@ use std::time::Duration;
 use crate::time::{duration_nanos, RemoteTime, Time};
 
 /// A probe the site sends.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Probe {
     /// Probe identifier, echoed in the reply.
     pub id: u64,
@@ -43,7 +43,7 @@ pub struct Probe {
 }
 
 /// The remote's answer to a [`Probe`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ProbeReply {
     /// The probe's identifier.
     pub id: u64,
@@ -54,7 +54,7 @@ pub struct ProbeReply {
 }
 
 /// One accepted round-trip sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct LinkSample {
     /// Site receive time t4.
     pub at: Time,
@@ -65,7 +65,9 @@ pub struct LinkSample {
 }
 
 /// Why a probe reply was not used.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, thiserror::Error, serde::Serialize, serde::Deserialize,
+)]
 #[non_exhaustive]
 pub enum ReplyError {
     /// No outstanding probe has this id (late, duplicated or forged).

@@ -9,7 +9,19 @@ use std::ops::{Add, Sub};
 use std::time::Duration;
 
 /// A point on the site's monotonic clock, nanoseconds since the site's epoch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 pub struct Time(u64);
 
 impl Time {
@@ -73,7 +85,19 @@ impl Sub<Duration> for Time {
 }
 
 /// A reading of the remote gateway's clock (nanoseconds on its own, unsynchronized timeline).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 pub struct RemoteTime(pub i64);
 
 /// Saturating conversion of a duration to signed nanoseconds.

@@ -10,5 +10,7 @@ pub mod wire;
 
 /// Identifies one authenticated remote session (a fresh random nonce per connection, bound to the
 /// peer's certificate by the transport layer). Commands carrying another session's id are refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 pub struct SessionId(pub u64);

@@ -4,7 +4,7 @@ use super::SessionId;
 use crate::time::RemoteTime;
 
 /// Operation mode the operator asks for (thesis 4.2.2–4.2.3). The site decides.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum ModeRequest {
     /// Position control of the magnet: the twist moves the magnet (default).
     #[default]
@@ -17,7 +17,7 @@ pub enum ModeRequest {
 }
 
 /// The newest fluoroscopy frame the expert's console has shown.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ShownFrame {
     /// Imaging plane (0 = A, 1 = B).
     pub plane: u8,
@@ -27,7 +27,7 @@ pub struct ShownFrame {
 
 /// One teleoperation command, sent at a fixed rate (default 200 Hz) whether or not the operator
 /// moves, so that silence means loss.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TeleopCommand {
     /// The sending session.
     pub session: SessionId,
@@ -39,10 +39,13 @@ pub struct TeleopCommand {
     pub deadman: bool,
     /// Normalized twist `[vx vy vz wx wy wz]`, each in [−1, 1], in the robot base frame
     /// (angular part about the magnet centre).
+    #[serde(with = "crate::serde_util::float_array")]
     pub twist: [f64; 6],
     /// Normalized guidewire drive velocity in [−1, 1] (+ advances).
+    #[serde(with = "crate::serde_util::float")]
     pub guidewire: f64,
     /// Normalized microcatheter drive velocity in [−1, 1] (+ advances).
+    #[serde(with = "crate::serde_util::float")]
     pub catheter: f64,
     /// Requested mode.
     pub mode: ModeRequest,

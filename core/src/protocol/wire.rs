@@ -142,7 +142,7 @@ pub struct ProbeMsg {
 }
 
 /// The site's state as published for the console (a summary of the supervisor's `Status`).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SiteState {
     /// Publication counter.
     pub seq: u64,

@@ -33,7 +33,7 @@ use drives::{DriveInput, DriveState};
 use pipeline::{arm_step, scale_twist, ArmStepInput};
 
 /// What a registered remote session may do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Role {
     /// The off-site expert: may request authority and command motion.
     Operator,
@@ -42,7 +42,7 @@ pub enum Role {
 }
 
 /// Actions from the on-site override panel (never from the network).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum StaffAction {
     /// Arm the system after start-up, an e-stop reset or a fault clear.
     Arm,
@@ -66,22 +66,27 @@ pub enum StaffAction {
 }
 
 /// Motion input from the on-site panel.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct LocalCommand {
     /// The local enabling control is held.
     pub enable: bool,
     /// Normalized twist, as in [`TeleopCommand::twist`].
+    #[serde(with = "crate::serde_util::float_array")]
     pub twist: [f64; 6],
     /// Normalized guidewire velocity.
+    #[serde(with = "crate::serde_util::float")]
     pub guidewire: f64,
     /// Normalized catheter velocity.
+    #[serde(with = "crate::serde_util::float")]
     pub catheter: f64,
     /// Hand-guiding: the arm driver runs its compliance mode and the setpoint follows the arm.
     pub hand_guiding: bool,
 }
 
 /// Why a staff action or an authority request was refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, thiserror::Error, serde::Serialize, serde::Deserialize,
+)]
 #[non_exhaustive]
 pub enum ActionError {
     /// The action does not apply in the current state.
@@ -114,7 +119,7 @@ pub enum ActionError {
 }
 
 /// What the arm driver is asked to do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum ArmMode {
     /// Follow the joint setpoints.
     Position,
@@ -125,20 +130,23 @@ pub enum ArmMode {
 }
 
 /// What the drivers measured this tick.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Measured {
     /// Measured joint positions, if the arm reports them.
+    #[serde(with = "crate::serde_util::joints_opt")]
     pub q: Option<JointVector>,
     /// Guidewire drive motor current, A.
+    #[serde(with = "crate::serde_util::float")]
     pub guidewire_current_a: f64,
     /// Catheter drive motor current, A.
+    #[serde(with = "crate::serde_util::float")]
     pub catheter_current_a: f64,
     /// A driver reports a fault.
     pub driver_fault: bool,
 }
 
 /// The setpoints for the drivers.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Setpoint {
     /// Joint positions, rad.
     pub q: JointVector,
@@ -153,7 +161,7 @@ pub struct Setpoint {
 }
 
 /// One tick's output.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TickOutput {
     /// Setpoints.
     pub setpoint: Setpoint,
@@ -162,7 +170,7 @@ pub struct TickOutput {
 }
 
 /// Something worth recording.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum EventKind {
     /// The state changed.
     StateChanged {
@@ -203,7 +211,7 @@ pub enum EventKind {
 }
 
 /// A timestamped event.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Event {
     /// When.
     pub at: Time,

@@ -35,6 +35,28 @@ macro_rules! flag_set {
             }
         }
 
+        /// Recorded as the list of flag names, so a recording reads without the bit table.
+        impl serde::Serialize for $name {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.collect_seq(self.names())
+            }
+        }
+
+        impl<'de> serde::Deserialize<'de> for $name {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let names = <Vec<String> as serde::Deserialize>::deserialize(d)?;
+                let mut out = $name::empty();
+                for n in names {
+                    out |= match n.as_str() {
+                        $(stringify!($flag) => $name::$flag,)*
+                        other => return Err(serde::de::Error::custom(format!(
+                            concat!("unknown ", stringify!($name), " flag {}"), other))),
+                    };
+                }
+                Ok(out)
+            }
+        }
+
         impl std::ops::BitOr for $name {
             type Output = $name;
             fn bitor(self, o: $name) -> $name { $name(self.0 | o.0) }
@@ -129,7 +151,7 @@ flag_set! {
 }
 
 /// The supervisor's state (see docs/supervisor.md for every transition).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum State {
     /// Start-up, or after an e-stop reset or fault clear: nothing moves until staff arm.
     Disarmed,
@@ -166,7 +188,7 @@ impl State {
 }
 
 /// Who may command motion.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Authority {
     /// On-site staff (the default holder).
     Staff,
@@ -175,7 +197,7 @@ pub enum Authority {
 }
 
 /// Why a command was refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Rejection {
     /// The session is not a registered remote session (stale, foreign or replayed from another).
     WrongSession,
@@ -229,7 +251,7 @@ impl Rejection {
 }
 
 /// Counters of refused commands by reason.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct RejectCounters(pub [u64; 8]);
 
 impl RejectCounters {
@@ -245,7 +267,7 @@ impl RejectCounters {
 }
 
 /// What the supervisor decided about one command.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Decision {
     /// Accepted; `age` is its age on arrival.
     Accepted {
@@ -257,7 +279,7 @@ pub enum Decision {
 }
 
 /// The status published every tick.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Status {
     /// State.
     pub state: State,
