@@ -7,7 +7,8 @@
 //!
 //! - **No I/O, no clock, no randomness.** Nothing in this crate reads a clock, a socket, a file or
 //!   a random source. Time enters as an argument; decisions leave as return values. `clippy.toml`
-//!   forbids `Instant::now` and `SystemTime::now` here.
+//!   forbids `Instant::now` and `SystemTime::now` here. [`record`] writes into a `Write + Seek`
+//!   sink the caller opened and signs through a callback.
 //! - **No async runtime, no transport.** The gateways are thin shells that feed this crate.
 //! - **Nothing panics on bad input.** Models return typed errors for non-finite or out-of-domain
 //!   values; configuration is parsed with unknown fields rejected and then validated into types
@@ -26,6 +27,7 @@
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
 //! | [`protocol`] | the messages between the gateways, by direction |
+//! | [`record`] | the recording format: channels, hash chain and signatures, verify, recover, the supervisor journal and replay |
 //! | [`time`] | site time and remote time as values, never clock reads |
 //! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
@@ -35,6 +37,9 @@ pub mod kinematics;
 pub mod latency;
 pub mod magnet;
 pub mod protocol;
+pub mod record;
 pub mod sim;
 pub mod supervisor;
 pub mod time;
+
+mod serde_util;

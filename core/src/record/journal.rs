@@ -1,0 +1,330 @@
+//! The supervisor's journal: every call into the supervisor as a value, with what it returned.
+//!
+//! The site never calls the supervisor directly; it builds an [`Input`] and calls [`apply`], then
+//! records the input with the [`Output`]. A recording therefore holds everything the supervisor
+//! saw, in the order it saw it, so [`replay`](crate::record::journal::Replay) can feed the same
+//! inputs to a fresh supervisor and compare every output bit for bit: the supervisor is
+//! deterministic (no clock, no randomness), so any difference is a divergence worth reporting
+//! (a changed build, a changed configuration, or an altered recording).
+
+use serde::{Deserialize, Serialize};
+
+use crate::latency::{LinkSample, Probe, ProbeReply, ReplyError};
+use crate::protocol::remote_to_site::TeleopCommand;
+use crate::protocol::SessionId;
+use crate::supervisor::TickOutput;
+use crate::supervisor::{ActionError, Decision, Event, Measured, Role, StaffAction, Supervisor};
+use crate::time::Time;
+
+/// One call into the supervisor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Input {
+    /// A remote session was established (`register_session`).
+    Session {
+        /// When.
+        at: Time,
+        /// The session.
+        session: SessionId,
+        /// Its role.
+        role: Role,
+    },
+    /// A session ended: goodbye or lost liveliness (`close_session`).
+    Close {
+        /// When.
+        at: Time,
+        /// The session.
+        session: SessionId,
+    },
+    /// A session asked for authority (`request_authority`).
+    RequestAuthority {
+        /// When.
+        at: Time,
+        /// The session.
+        session: SessionId,
+    },
+    /// A teleoperation command arrived (`on_command`).
+    Command {
+        /// Arrival time.
+        at: Time,
+        /// The command as decoded.
+        command: TeleopCommand,
+    },
+    /// A probe reply arrived (`on_probe_reply`).
+    ProbeReply {
+        /// Arrival time.
+        at: Time,
+        /// The reply.
+        reply: ProbeReply,
+    },
+    /// A staff action from the panel (`on_staff`).
+    Staff {
+        /// When.
+        at: Time,
+        /// The action.
+        action: StaffAction,
+    },
+    /// A fluoroscopy frame was captured (`on_frame_captured`).
+    Frame {
+        /// Capture time.
+        at: Time,
+        /// Plane (0 = A, 1 = B).
+        plane: u8,
+        /// Frame id.
+        id: u64,
+    },
+    /// One control tick: the e-stop input, the tick itself and the probe poll, in that order.
+    Tick {
+        /// Tick time.
+        at: Time,
+        /// The physical e-stop input.
+        estop_pressed: bool,
+        /// What the drivers measured.
+        measured: Measured,
+    },
+}
+
+/// What the supervisor returned for an [`Input`].
+// The tick variant is the large one and also the common one (every control tick): boxing it
+// would add an allocation per tick to make the rare variants smaller.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Output {
+    /// Nothing to return (`register_session`, `close_session`, `on_frame_captured`).
+    Done,
+    /// The decision on a command.
+    Decision(Decision),
+    /// The outcome of a staff action or authority request.
+    Action(Result<(), ActionError>),
+    /// The outcome of a probe reply.
+    Sample(Result<LinkSample, ReplyError>),
+    /// The tick's setpoint and status, and the probe to send, if any.
+    Tick {
+        /// Setpoint and status.
+        output: TickOutput,
+        /// A probe to send now.
+        probe: Option<Probe>,
+    },
+}
+
+impl Input {
+    /// The input's time.
+    pub fn at(&self) -> Time {
+        match self {
+            Input::Session { at, .. }
+            | Input::Close { at, .. }
+            | Input::RequestAuthority { at, .. }
+            | Input::Command { at, .. }
+            | Input::ProbeReply { at, .. }
+            | Input::Staff { at, .. }
+            | Input::Frame { at, .. }
+            | Input::Tick { at, .. } => *at,
+        }
+    }
+
+    /// The recording channel this input goes to (see `docs/recording.md`).
+    pub fn topic(&self) -> &'static str {
+        use super::topics;
+        match self {
+            Input::Session { .. } | Input::Close { .. } | Input::RequestAuthority { .. } => {
+                topics::SITE_SESSION
+            }
+            Input::Command { .. } => topics::SITE_COMMAND,
+            Input::ProbeReply { .. } => topics::SITE_LATENCY,
+            Input::Staff { .. } => topics::SITE_STAFF,
+            Input::Frame { .. } => topics::SITE_FRAME,
+            Input::Tick { .. } => topics::SITE_TICK,
+        }
+    }
+}
+
+/// One journal entry as recorded: the input and the output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Entry {
+    /// The call.
+    pub input: Input,
+    /// What it returned.
+    pub output: Output,
+}
+
+/// Make the call `input` describes.
+pub fn apply(sup: &mut Supervisor, input: &Input) -> Output {
+    match input {
+        Input::Session { at, session, role } => {
+            sup.register_session(*at, *session, *role);
+            Output::Done
+        }
+        Input::Close { at, session } => {
+            sup.close_session(*at, *session);
+            Output::Done
+        }
+        Input::RequestAuthority { at, session } => {
+            Output::Action(sup.request_authority(*at, *session))
+        }
+        Input::Command { at, command } => Output::Decision(sup.on_command(*at, command)),
+        Input::ProbeReply { at, reply } => Output::Sample(sup.on_probe_reply(*at, reply)),
+        Input::Staff { at, action } => Output::Action(sup.on_staff(*at, *action)),
+        Input::Frame { at, plane, id } => {
+            sup.on_frame_captured(*plane, *id, *at);
+            Output::Done
+        }
+        Input::Tick {
+            at,
+            estop_pressed,
+            measured,
+        } => {
+            let (output, probe) = tick(sup, *at, *estop_pressed, measured);
+            Output::Tick { output, probe }
+        }
+    }
+}
+
+/// The calls of one [`Input::Tick`], returning its parts (for the control loop, which needs them
+/// typed).
+pub fn tick(
+    sup: &mut Supervisor,
+    at: Time,
+    estop_pressed: bool,
+    measured: &Measured,
+) -> (TickOutput, Option<Probe>) {
+    sup.on_estop_input(at, estop_pressed);
+    let output = sup.tick(at, measured);
+    let probe = sup.poll_probe(at);
+    (output, probe)
+}
+
+/// A difference between a replayed and a recorded output.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Divergence {
+    /// Index of the entry (or event) in recording order.
+    pub index: u64,
+    /// The input's time, ns.
+    pub at_ns: u64,
+    /// What differs.
+    pub what: String,
+    /// Recorded value (JSON).
+    pub recorded: serde_json::Value,
+    /// Replayed value (JSON).
+    pub replayed: serde_json::Value,
+}
+
+/// Feeds recorded entries and events through a fresh supervisor and compares.
+///
+/// Outputs are compared as JSON values produced by the same serializer on both sides, so the
+/// comparison is exact for every finite float and treats a non-finite status value (written as
+/// `null`) consistently.
+pub struct Replay {
+    sup: Supervisor,
+    entries: u64,
+    events: u64,
+    pending_events: std::collections::VecDeque<serde_json::Value>,
+    divergences: Vec<Divergence>,
+    /// Keep at most this many divergences (the count is still exact).
+    keep: usize,
+    diverged: u64,
+}
+
+impl Replay {
+    /// Start from a supervisor built exactly as the recorded one was.
+    pub fn new(sup: Supervisor) -> Self {
+        Self {
+            sup,
+            entries: 0,
+            events: 0,
+            pending_events: Default::default(),
+            divergences: Vec::new(),
+            keep: 50,
+            diverged: 0,
+        }
+    }
+
+    fn diverge(&mut self, d: Divergence) {
+        self.diverged += 1;
+        if self.divergences.len() < self.keep {
+            self.divergences.push(d);
+        }
+    }
+
+    /// Replay one recorded entry.
+    pub fn entry(&mut self, entry: &Entry) {
+        let index = self.entries;
+        self.entries += 1;
+        let replayed = apply(&mut self.sup, &entry.input);
+        while let Some(ev) = self.sup.poll_event() {
+            self.pending_events.push_back(to_value(&ev));
+        }
+        let (a, b) = (to_value(&entry.output), to_value(&replayed));
+        if a != b {
+            self.diverge(Divergence {
+                index,
+                at_ns: entry.input.at().as_nanos(),
+                what: format!("output of {}", entry.input.topic()),
+                recorded: a,
+                replayed: b,
+            });
+        }
+    }
+
+    /// Compare one recorded event with the next event the replay produced.
+    pub fn event(&mut self, event: &serde_json::Value) {
+        let index = self.events;
+        self.events += 1;
+        match self.pending_events.pop_front() {
+            Some(mine) if &mine == event => {}
+            mine => {
+                let at_ns = event.get("at").and_then(|v| v.as_u64()).unwrap_or(0);
+                self.diverge(Divergence {
+                    index,
+                    at_ns,
+                    what: "event".into(),
+                    recorded: event.clone(),
+                    replayed: mine.unwrap_or(serde_json::Value::Null),
+                });
+            }
+        }
+    }
+
+    /// Finish: events the replay produced that the recording does not have are divergences too.
+    pub fn finish(mut self) -> ReplayReport {
+        while let Some(extra) = self.pending_events.pop_front() {
+            let index = self.events;
+            self.events += 1;
+            self.diverge(Divergence {
+                index,
+                at_ns: extra.get("at").and_then(|v| v.as_u64()).unwrap_or(0),
+                what: "event not in the recording".into(),
+                recorded: serde_json::Value::Null,
+                replayed: extra,
+            });
+        }
+        ReplayReport {
+            entries: self.entries,
+            events: self.events,
+            diverged: self.diverged,
+            divergences: self.divergences,
+        }
+    }
+}
+
+/// The result of a replay.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReplayReport {
+    /// Entries replayed.
+    pub entries: u64,
+    /// Events compared.
+    pub events: u64,
+    /// Outputs or events that differ.
+    pub diverged: u64,
+    /// The first differences.
+    pub divergences: Vec<Divergence>,
+}
+
+fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
+}
+
+/// An event as recorded (the supervisor's [`Event`] in its serde form).
+pub fn event_value(ev: &Event) -> serde_json::Value {
+    to_value(ev)
+}

@@ -1,0 +1,219 @@
+//! Channel declarations and their JSON Schemas.
+//!
+//! Foxglove decodes `json` messages whose channel has a `jsonschema` schema; its own schemas
+//! (`foxglove.FrameTransforms`, `foxglove.Log`, `foxglove.CompressedImage`) are matched by name,
+//! so the 3D, Log and Image panels work on a recording directly
+//! (<https://docs.foxglove.dev/docs/visualization/message-schemas/introduction>). Our own channels
+//! use descriptive schemas of the serde form of the core types (documented in
+//! `docs/recording.md`).
+
+use super::{topics, ChannelSpec};
+
+macro_rules! time {
+    () => {
+        r#"{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#
+    };
+}
+
+macro_rules! entry_schema {
+    ($title:literal, $desc:literal) => {
+        concat!(
+            r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":""#,
+            $title,
+            r#"","description":""#,
+            $desc,
+            r#"","type":"object","required":["input","output"],"properties":{"input":{"type":"object","description":"the supervisor call (gateway_core::record::journal::Input)"},"output":{"description":"what it returned (gateway_core::record::journal::Output)"}}}"#
+        )
+    };
+}
+
+/// [`topics::SESSION`].
+pub const SESSION: ChannelSpec = ChannelSpec {
+    topic: topics::SESSION,
+    schema_name: "tsg.RecordHeader",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordHeader","type":"object","required":["format","file_id","gateway","epoch_unix_ns","public_key","certificate","extra"],"properties":{"format":{"type":"string"},"file_id":{"type":"string"},"gateway":{"type":"string"},"epoch_unix_ns":{"type":"integer"},"public_key":{"type":"string"},"certificate":{"type":"string"},"extra":{"type":"object"}}}"#,
+};
+
+/// [`topics::CHAIN`].
+pub const CHAIN: ChannelSpec = ChannelSpec {
+    topic: topics::CHAIN,
+    schema_name: "tsg.Checkpoint",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.Checkpoint","type":"object","required":["count","head","final","signature"],"properties":{"count":{"type":"integer"},"head":{"type":"string"},"final":{"type":"boolean"},"signature":{"type":"string"}}}"#,
+};
+
+/// [`topics::GAP`].
+pub const GAP: ChannelSpec = ChannelSpec {
+    topic: topics::GAP,
+    schema_name: "tsg.RecordGap",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordGap","type":"object","properties":{"dropped_bulk":{"type":"integer","description":"frames and poses dropped (disk slow) since the last gap record"},"lost_critical":{"type":"integer","description":"commands, decisions, state or events lost (queue overflow) since the last gap record"},"reason":{"type":"string"}}}"#,
+};
+
+/// Site [`topics::SITE_COMMAND`].
+pub const SITE_COMMAND: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_COMMAND,
+    schema_name: "tsg.CommandEntry",
+    schema: entry_schema!(
+        "tsg.CommandEntry",
+        "a command received and the supervisor's decision"
+    ),
+};
+
+/// Site [`topics::SITE_TICK`].
+pub const SITE_TICK: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_TICK,
+    schema_name: "tsg.TickEntry",
+    schema: entry_schema!(
+        "tsg.TickEntry",
+        "one control tick: measured input, setpoint, status, probe"
+    ),
+};
+
+/// Site [`topics::SITE_SESSION`].
+pub const SITE_SESSION: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_SESSION,
+    schema_name: "tsg.SessionEntry",
+    schema: entry_schema!(
+        "tsg.SessionEntry",
+        "session registration, close, authority request"
+    ),
+};
+
+/// Site [`topics::SITE_STAFF`].
+pub const SITE_STAFF: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_STAFF,
+    schema_name: "tsg.StaffEntry",
+    schema: entry_schema!("tsg.StaffEntry", "a staff action and its outcome"),
+};
+
+/// Site [`topics::SITE_LATENCY`].
+pub const SITE_LATENCY: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_LATENCY,
+    schema_name: "tsg.LatencyEntry",
+    schema: entry_schema!(
+        "tsg.LatencyEntry",
+        "a probe reply and the RTT and clock offset computed from it"
+    ),
+};
+
+/// Site [`topics::SITE_FRAME`].
+pub const SITE_FRAME: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_FRAME,
+    schema_name: "tsg.FrameEntry",
+    schema: entry_schema!(
+        "tsg.FrameEntry",
+        "a fluoroscopy frame captured (plane, id, capture time)"
+    ),
+};
+
+const LOG_SCHEMA: &str = concat!(
+    r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.Log","type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","level":{"type":"integer","enum":[0,1,2,3,4,5]},"message":{"type":"string"},"name":{"type":"string"},"file":{"type":"string"},"line":{"type":"integer","minimum":0},"event":{"description":"the structured event (gateway_core::supervisor::Event or a security record)"}}}"#
+);
+
+/// Site [`topics::SITE_EVENT`] (`foxglove.Log` with the structured event under `event`).
+pub const SITE_EVENT: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_EVENT,
+    schema_name: "foxglove.Log",
+    schema: LOG_SCHEMA,
+};
+
+/// Site [`topics::SITE_SECURITY`] (`foxglove.Log`).
+pub const SITE_SECURITY: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_SECURITY,
+    schema_name: "foxglove.Log",
+    schema: LOG_SCHEMA,
+};
+
+/// [`topics::TF`]: `foxglove.FrameTransforms`.
+pub const TF: ChannelSpec = ChannelSpec {
+    topic: topics::TF,
+    schema_name: "foxglove.FrameTransforms",
+    schema: concat!(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.FrameTransforms","type":"object","properties":{"transforms":{"type":"array","items":{"title":"foxglove.FrameTransform","type":"object","properties":{"timestamp":"#,
+        time!(),
+        r#","parent_frame_id":{"type":"string"},"child_frame_id":{"type":"string"},"translation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"rotation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}}"#
+    ),
+};
+
+/// `foxglove.CompressedImage` (fluoroscopy images; `data` base64 in JSON).
+pub const COMPRESSED_IMAGE: &str = concat!(
+    r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#
+);
+
+/// Remote [`topics::REMOTE_COMMAND`].
+pub const REMOTE_COMMAND: ChannelSpec = ChannelSpec {
+    topic: topics::REMOTE_COMMAND,
+    schema_name: "tsg.SentCommand",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SentCommand","type":"object","properties":{"command":{"type":"object","description":"gateway_core::protocol::remote_to_site::TeleopCommand"}}}"#,
+};
+
+/// Remote [`topics::REMOTE_SITE_STATE`].
+pub const REMOTE_SITE_STATE: ChannelSpec = ChannelSpec {
+    topic: topics::REMOTE_SITE_STATE,
+    schema_name: "tsg.SiteState",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SiteState","type":"object","description":"gateway_core::protocol::wire::SiteState as received"}"#,
+};
+
+/// Remote [`topics::REMOTE_LATENCY`].
+pub const REMOTE_LATENCY: ChannelSpec = ChannelSpec {
+    topic: topics::REMOTE_LATENCY,
+    schema_name: "tsg.RemoteLatency",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RemoteLatency","type":"object","properties":{"probe_id":{"type":"integer"},"control_rtt_ms":{"type":"number"}}}"#,
+};
+
+/// Remote [`topics::REMOTE_EVENT`].
+pub const REMOTE_EVENT: ChannelSpec = ChannelSpec {
+    topic: topics::REMOTE_EVENT,
+    schema_name: "foxglove.Log",
+    schema: LOG_SCHEMA,
+};
+
+/// Remote [`topics::REMOTE_FRAME`].
+pub const REMOTE_FRAME: ChannelSpec = ChannelSpec {
+    topic: topics::REMOTE_FRAME,
+    schema_name: "tsg.ShownFrame",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.ShownFrame","type":"object","properties":{"plane":{"type":"integer"},"id":{"type":"integer"},"bytes":{"type":"integer"}}}"#,
+};
+
+/// Everything the site records.
+pub const SITE_CHANNELS: [ChannelSpec; 9] = [
+    SITE_COMMAND,
+    SITE_TICK,
+    SITE_EVENT,
+    SITE_SESSION,
+    SITE_STAFF,
+    SITE_LATENCY,
+    SITE_FRAME,
+    SITE_SECURITY,
+    TF,
+];
+
+/// Everything the remote records.
+pub const REMOTE_CHANNELS: [ChannelSpec; 5] = [
+    REMOTE_COMMAND,
+    REMOTE_SITE_STATE,
+    REMOTE_LATENCY,
+    REMOTE_EVENT,
+    REMOTE_FRAME,
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_schema_is_json() {
+        let all = SITE_CHANNELS
+            .iter()
+            .chain(&REMOTE_CHANNELS)
+            .chain(&[SESSION, CHAIN, GAP]);
+        for c in all {
+            let v: serde_json::Value =
+                serde_json::from_str(c.schema).unwrap_or_else(|e| panic!("{}: {e}", c.topic));
+            assert_eq!(v["title"], c.schema_name, "{}", c.topic);
+        }
+    }
+}

@@ -1,0 +1,452 @@
+//! The recording format: round trip, crash truncation, recovery, tamper evidence, and replay.
+
+use std::io::Cursor;
+
+use gateway_core::kinematics::{ArmModel, JointVector};
+use gateway_core::latency::ProbeReply;
+use gateway_core::protocol::remote_to_site::TeleopCommand;
+use gateway_core::protocol::SessionId;
+use gateway_core::record::journal::{apply, Entry, Input, Output, Replay};
+use gateway_core::record::{self, schema, topics, Header, Integrity, RecordWriter};
+use gateway_core::supervisor::{
+    Measured, Role, Settings, StaffAction, Supervisor, SupervisorConfig,
+};
+use gateway_core::time::{RemoteTime, Time};
+use ring::rand::SystemRandom;
+use ring::signature::{EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1_SIGNING};
+
+struct Key {
+    pair: EcdsaKeyPair,
+    rng: SystemRandom,
+}
+
+impl Key {
+    fn new() -> Self {
+        let rng = SystemRandom::new();
+        let pkcs8 = EcdsaKeyPair::generate_pkcs8(&ECDSA_P256_SHA256_ASN1_SIGNING, &rng).unwrap();
+        let pair = EcdsaKeyPair::from_pkcs8(&ECDSA_P256_SHA256_ASN1_SIGNING, pkcs8.as_ref(), &rng)
+            .unwrap();
+        Self { pair, rng }
+    }
+
+    fn sign(&self, msg: &[u8]) -> Vec<u8> {
+        self.pair.sign(&self.rng, msg).unwrap().as_ref().to_vec()
+    }
+
+    fn header(&self) -> Header {
+        Header {
+            format: record::FORMAT.into(),
+            file_id: record::hex(&[7u8; 16]),
+            gateway: "site".into(),
+            epoch_unix_ns: 1_800_000_000_000_000_000,
+            public_key: record::hex(self.pair.public_key().as_ref()),
+            certificate: record::hex(b"not a certificate"),
+            extra: serde_json::json!({}),
+        }
+    }
+}
+
+const T0: u64 = 1_800_000_000_000_000_000;
+
+/// A closed recording of `n` tick-like messages with a checkpoint every `every` messages.
+fn recording(key: &Key, n: u64, every: u64) -> Vec<u8> {
+    let mut w = RecordWriter::create(
+        Cursor::new(Vec::new()),
+        [7u8; 16],
+        &schema::SITE_CHANNELS,
+        &key.header(),
+        T0,
+    )
+    .unwrap();
+    for i in 0..n {
+        let t = T0 + i * 2_000_000;
+        let topic = if i % 10 == 3 {
+            topics::SITE_COMMAND
+        } else {
+            topics::SITE_TICK
+        };
+        let data = serde_json::to_vec(&serde_json::json!({"i": i, "pad": "x".repeat(64)})).unwrap();
+        w.write(topic, t, &data).unwrap();
+        if (i + 1) % every == 0 {
+            w.checkpoint(t, &|m| key.sign(m)).unwrap();
+        }
+    }
+    w.finish(T0 + n * 2_000_000, &|m| key.sign(m))
+        .unwrap()
+        .into_inner()
+}
+
+/// Offset of the DataEnd record (opcode 0x0F) of a closed file.
+fn data_end(buf: &[u8]) -> usize {
+    let footer = mcap::read::footer(buf).unwrap();
+    footer.summary_start as usize - 13
+}
+
+#[test]
+fn a_closed_recording_reads_back_and_verifies() {
+    let key = Key::new();
+    let buf = recording(&key, 1000, 100);
+    let scan = record::scan(&buf);
+    assert!(scan.closed);
+    assert_eq!(scan.error, None);
+    let ticks = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == topics::SITE_TICK)
+        .count();
+    let commands = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == topics::SITE_COMMAND)
+        .count();
+    assert_eq!((ticks, commands), (900, 100));
+    // 10 checkpoints plus the final one.
+    let chain = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == topics::CHAIN)
+        .count();
+    assert_eq!(chain, 11);
+    let v = record::verify(&buf);
+    assert_eq!(v.integrity, Integrity::Intact, "{}", v.detail);
+    assert_eq!(v.messages, 1001); // + the header
+    assert_eq!(v.verified_messages, 1001);
+    // The independent reader in the mcap crate agrees on the count (it reads the summary too).
+    let summary = mcap::read::Summary::read(&buf).unwrap().unwrap();
+    let stats = summary.stats.unwrap();
+    assert_eq!(stats.message_count, 1001 + 11);
+}
+
+#[test]
+fn every_cut_of_a_file_is_truncated_never_intact_and_keeps_checkpointed_data() {
+    let key = Key::new();
+    let full = recording(&key, 600, 50);
+    let end = data_end(&full);
+    let mut truncated = 0;
+    for cut in (0..full.len()).step_by(97).chain([end, full.len() - 1]) {
+        let v = record::verify(&full[..cut]);
+        assert_ne!(v.integrity, Integrity::Intact, "cut at {cut}");
+        if v.integrity == Integrity::Truncated {
+            truncated += 1;
+        }
+        // Whatever verifies is a multiple of the checkpoint spacing (+ the header).
+        assert!(v.verified_messages == 0 || (v.verified_messages - 1).is_multiple_of(50));
+    }
+    assert!(truncated > 0);
+    // A cut just before the summary keeps every message and every checkpoint but the final one.
+    let v = record::verify(&full[..end]);
+    assert_eq!(v.integrity, Integrity::Truncated, "{}", v.detail);
+    assert_eq!(v.verified_messages, 601);
+}
+
+#[test]
+fn recover_makes_a_valid_file_from_a_crashed_one() {
+    let key = Key::new();
+    let full = recording(&key, 777, 100);
+    // A file cut in the middle of a chunk, as a kill -9 during a write leaves it.
+    let cut = data_end(&full) * 3 / 5;
+    let crashed = &full[..cut];
+    let before = record::verify(crashed);
+    assert_eq!(before.integrity, Integrity::Truncated, "{}", before.detail);
+    assert!(before.verified_messages >= 201, "{}", before.detail);
+    let scan_before = record::scan(crashed);
+    assert!(!scan_before.closed);
+    let (out, rec) = record::recover(crashed, Cursor::new(Vec::new())).unwrap();
+    let out = out.into_inner();
+    assert_eq!(rec.messages as usize, scan_before.messages.len());
+    let scan_after = record::scan(&out);
+    assert!(scan_after.closed);
+    assert_eq!(scan_after.error, None);
+    assert_eq!(scan_after.messages, scan_before.messages);
+    // The recovered file is valid MCAP (the crate's summary reader accepts it) and its chain
+    // verifies up to the last checkpoint the crashed file had.
+    assert!(mcap::read::Summary::read(&out).unwrap().is_some());
+    let v = record::verify(&out);
+    assert_eq!(v.integrity, Integrity::Truncated, "{}", v.detail);
+    assert_eq!(v.verified_messages, before.verified_messages);
+}
+
+#[test]
+fn a_flipped_byte_anywhere_fails_verification() {
+    let key = Key::new();
+    let buf = recording(&key, 300, 50);
+    let mut failed = 0;
+    for pos in (0..buf.len()).step_by(13) {
+        let mut b = buf.clone();
+        b[pos] ^= 0x20;
+        let v = record::verify(&b);
+        assert_ne!(
+            v.integrity,
+            Integrity::Intact,
+            "flip at {pos} of {}",
+            buf.len()
+        );
+        failed += 1;
+    }
+    assert!(failed > 100);
+}
+
+/// Rewrite a recording message by message (fresh CRCs, as a forger would), changing messages
+/// with `edit`.
+fn rewrite(
+    buf: &[u8],
+    mut edit: impl FnMut(usize, &mut record::RecordedMessage) -> bool,
+) -> Vec<u8> {
+    let scan = record::scan(buf);
+    let mut w = mcap::WriteOptions::new()
+        .create(Cursor::new(Vec::new()))
+        .unwrap();
+    let mut ids = std::collections::HashMap::new();
+    for c in &scan.channels {
+        let (name, enc, data) = c.schema.clone().unwrap();
+        let s = w.add_schema(&name, &enc, &data).unwrap();
+        let id = w
+            .add_channel(s, &c.topic, &c.message_encoding, &Default::default())
+            .unwrap();
+        ids.insert(c.topic.clone(), id);
+    }
+    for (i, mut m) in scan.messages.into_iter().enumerate() {
+        if !edit(i, &mut m) {
+            continue;
+        }
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: ids[&m.topic],
+                sequence: i as u32,
+                log_time: m.log_time,
+                publish_time: m.log_time,
+            },
+            &m.data,
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+    w.into_inner().into_inner()
+}
+
+#[test]
+fn a_forged_edit_with_valid_crcs_breaks_the_chain() {
+    let key = Key::new();
+    let buf = recording(&key, 300, 50);
+    // Identity rewrite verifies: the chain does not depend on MCAP framing.
+    let same = rewrite(&buf, |_, _| true);
+    assert_eq!(record::verify(&same).integrity, Integrity::Intact);
+    // Change one command's payload.
+    let edited = rewrite(&buf, |i, m| {
+        if i == 120 {
+            m.data = m
+                .data
+                .iter()
+                .map(|b| if *b == b'x' { b'y' } else { *b })
+                .collect();
+        }
+        true
+    });
+    let v = record::verify(&edited);
+    assert_eq!(v.integrity, Integrity::Altered, "{}", v.detail);
+    // Remove one message.
+    let removed = rewrite(&buf, |i, _| i != 200);
+    assert_eq!(record::verify(&removed).integrity, Integrity::Altered);
+    // Shift one message in time.
+    let shifted = rewrite(&buf, |i, m| {
+        if i == 42 {
+            m.log_time += 1;
+        }
+        true
+    });
+    assert_eq!(record::verify(&shifted).integrity, Integrity::Altered);
+    // Re-sign with another key: the embedded key no longer matches the signatures.
+    let other = Key::new();
+    let forged = recording(&other, 300, 50);
+    let spliced = rewrite(&forged, |i, m| {
+        if i == 0 {
+            m.data = serde_json::to_vec(&key.header()).unwrap();
+        }
+        true
+    });
+    assert_eq!(record::verify(&spliced).integrity, Integrity::Altered);
+}
+
+fn supervisor() -> Supervisor {
+    let arm = ArmModel::default();
+    let mut config = SupervisorConfig::default();
+    config.view.require_fresh_view = false;
+    let settings = Settings::new(&config, &arm, Default::default()).unwrap();
+    let q0 =
+        JointVector::from_fn(|i, _| f64::to_radians([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0][i]));
+    Supervisor::new(settings, arm, q0, (0.1, 0.05))
+}
+
+/// A scripted session through `apply`, as the site runs it, returning the journal as JSON.
+fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
+    let mut sup = supervisor();
+    let session = SessionId(0xABCD);
+    let mut journal = Vec::new();
+    let mut events = Vec::new();
+    let mut run = |sup: &mut Supervisor, input: Input| -> Output {
+        let output = apply(sup, &input);
+        journal.push(
+            serde_json::to_string(&Entry {
+                input,
+                output: output.clone(),
+            })
+            .unwrap(),
+        );
+        while let Some(e) = sup.poll_event() {
+            events.push(gateway_core::record::journal::event_value(&e));
+        }
+        output
+    };
+    let ms = |t: u64| Time::from_millis(t);
+    let offset = 5_000_000_000i64;
+    run(
+        &mut sup,
+        Input::Session {
+            at: ms(1),
+            session,
+            role: Role::Operator,
+        },
+    );
+    run(&mut sup, Input::RequestAuthority { at: ms(1), session });
+    run(
+        &mut sup,
+        Input::Staff {
+            at: ms(1),
+            action: StaffAction::Arm,
+        },
+    );
+    let mut seq = 0;
+    let mut q = None;
+    for tick in 1..=1500u64 {
+        let now = ms(2 * tick);
+        if tick % 2 == 0 && tick < 1200 {
+            seq += 1;
+            let mut c = TeleopCommand::idle(
+                session,
+                seq,
+                RemoteTime((now.as_nanos() as i64) + offset - 20_000_000),
+                tick > 50,
+            );
+            c.twist = [0.3, 0.0, -0.2, 0.0, 0.1, 0.0];
+            c.guidewire = 0.5;
+            if tick == 600 {
+                c.twist[0] = f64::NAN; // a hostile value: refused, and recorded exactly
+            }
+            run(
+                &mut sup,
+                Input::Command {
+                    at: now,
+                    command: c,
+                },
+            );
+            if tick == 700 {
+                // Duplicate.
+                run(
+                    &mut sup,
+                    Input::Command {
+                        at: now,
+                        command: c,
+                    },
+                );
+            }
+        }
+        let measured = Measured {
+            q,
+            guidewire_current_a: 0.1,
+            catheter_current_a: 0.1,
+            driver_fault: false,
+        };
+        let out = run(
+            &mut sup,
+            Input::Tick {
+                at: now,
+                estop_pressed: tick == 1400,
+                measured,
+            },
+        );
+        if let Output::Tick { output, probe } = out {
+            q = Some(output.setpoint.q);
+            if let Some(p) = probe {
+                let t2 = RemoteTime(p.t1.as_nanos() as i64 + offset + 10_000_000);
+                let reply = ProbeReply {
+                    id: p.id,
+                    t2,
+                    t3: RemoteTime(t2.0 + 100_000),
+                };
+                run(
+                    &mut sup,
+                    Input::ProbeReply {
+                        at: now + std::time::Duration::from_millis(20),
+                        reply,
+                    },
+                );
+            }
+        }
+        if tick % 33 == 0 {
+            run(
+                &mut sup,
+                Input::Frame {
+                    at: now,
+                    plane: 0,
+                    id: tick,
+                },
+            );
+        }
+    }
+    (journal, events)
+}
+
+fn replay(
+    journal: &[String],
+    events: &[serde_json::Value],
+) -> gateway_core::record::journal::ReplayReport {
+    let mut r = Replay::new(supervisor());
+    for line in journal {
+        let entry: Entry = serde_json::from_str(line).unwrap();
+        r.entry(&entry);
+    }
+    for e in events {
+        r.event(e);
+    }
+    r.finish()
+}
+
+#[test]
+fn replaying_a_journal_reproduces_every_output() {
+    let (journal, events) = session_journal();
+    // The session did something worth replaying.
+    let accepted = journal
+        .iter()
+        .filter(|l| l.contains("\"decision\":{\"Accepted\""))
+        .count();
+    assert!(accepted > 400, "accepted {accepted}");
+    assert!(journal.iter().any(|l| l.contains("\"NaN\"")));
+    assert!(journal
+        .iter()
+        .any(|l| l.contains("invalid_value") || l.contains("InvalidValue")));
+    assert!(events.len() >= 3, "{events:?}");
+    let report = replay(&journal, &events);
+    assert_eq!(report.diverged, 0, "{:#?}", report.divergences);
+    assert_eq!(report.entries as usize, journal.len());
+}
+
+#[test]
+fn replay_reports_an_altered_decision_and_a_missing_event() {
+    let (mut journal, mut events) = session_journal();
+    let i = journal
+        .iter()
+        .position(|l| l.contains("\"command\"") && l.contains("\"Accepted\""))
+        .unwrap();
+    let entry: Entry = serde_json::from_str(&journal[i]).unwrap();
+    let altered = Entry {
+        output: Output::Decision(gateway_core::supervisor::Decision::Rejected(
+            gateway_core::supervisor::Rejection::TooOld,
+        )),
+        ..entry
+    };
+    journal[i] = serde_json::to_string(&altered).unwrap();
+    events.remove(1);
+    let report = replay(&journal, &events);
+    assert!(report.diverged >= 2, "{report:#?}");
+    assert_eq!(report.divergences[0].index as usize, i);
+}
