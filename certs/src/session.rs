@@ -68,6 +68,17 @@ impl Signer {
     pub fn public_key(&self) -> &[u8] {
         self.key.public_key().as_ref()
     }
+
+    /// The certificate (DER).
+    pub fn cert_der(&self) -> &[u8] {
+        &self.cert_der
+    }
+
+    /// Sign a recording checkpoint (ECDSA P-256 SHA-256, ASN.1 DER). The message already carries
+    /// the recording's own domain label (`gateway_core::record`), distinct from the handshake's.
+    pub fn sign_record(&self, msg: &[u8]) -> Result<Vec<u8>, CertError> {
+        self.sign(&[msg])
+    }
 }
 
 fn verify_signature(public_key: &[u8], parts: &[&[u8]], signature: &[u8]) -> Result<(), CertError> {

@@ -76,6 +76,12 @@ pub struct Cli {
     /// Fault injection for tests (replay captured commands, or alter them in flight).
     #[arg(long, value_enum, default_value_t = InjectKind::None)]
     pub inject: InjectKind,
+    /// Folder for this gateway's recording (one signed MCAP file per run).
+    #[arg(long, default_value = "recordings")]
+    pub record_dir: PathBuf,
+    /// Do not record.
+    #[arg(long)]
+    pub no_record: bool,
 }
 
 /// Run the remote from parsed arguments.
@@ -125,6 +131,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         duration: cli.duration_s.map(Duration::from_secs_f64),
         report: cli.report,
         epoch: None,
+        record_dir: (!cli.no_record).then_some(cli.record_dir),
     };
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,

@@ -20,10 +20,12 @@ use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, SiteState, SiteToRemote,
 };
+use gateway_core::record::{self, schema, topics};
 use gateway_core::supervisor::{Reason, State};
-use gateway_core::time::RemoteTime;
+use gateway_core::time::{RemoteTime, Time};
 
 use crate::input::InputSource;
+use crate::recorder::{self, Recorder, RecorderOptions, RecorderStats};
 
 /// Fault injection for the end-to-end tests: what a man in the middle would do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -64,6 +66,9 @@ pub struct RemoteConfig {
     /// The instant the remote clock counts from (default: start-up). A benchmark running site
     /// and remote in one process passes the site's epoch so one-way delays can be measured.
     pub epoch: Option<Instant>,
+    /// Folder for this gateway's recording (None: do not record). Default `recordings`
+    /// (issue #5: both gateways record by default).
+    pub record_dir: Option<PathBuf>,
 }
 
 impl Default for RemoteConfig {
@@ -80,6 +85,7 @@ impl Default for RemoteConfig {
             duration: None,
             report: None,
             epoch: None,
+            record_dir: Some(PathBuf::from("recordings")),
         }
     }
 }
@@ -103,6 +109,8 @@ pub struct RemoteReport {
     pub states: Vec<&'static str>,
     /// Control-path round trip (command sent → site state acknowledging it), ms: p50, p99, max.
     pub control_rtt_ms: [f64; 3],
+    /// The recording (None: not recording).
+    pub recording: Option<RecorderStats>,
     /// The site's last measured RTT, ms.
     pub site_rtt_ms: Option<f64>,
     /// Commands the site reported accepted (all sessions).
@@ -139,7 +147,7 @@ pub fn run(
         }
     }
     let identity = certs::pki::load_identity(&config.pki_dir, &config.identity)?;
-    let signer = Signer::new(&identity)?;
+    let signer = Arc::new(Signer::new(&identity)?);
     let ca_der = certs::pki::pem_to_der(&std::fs::read_to_string(&files.ca)?, "CERTIFICATE")?;
     let zc = certs::zenoh_config::remote(
         &files,
@@ -203,6 +211,51 @@ pub fn run(
     let start = Instant::now();
     let epoch = config.epoch.unwrap_or(start);
     let remote_now = move || RemoteTime(epoch.elapsed().as_nanos() as i64);
+    let local_time = move || Time::from_nanos(epoch.elapsed().as_nanos() as u64);
+    let recorder = match &config.record_dir {
+        Some(dir) => {
+            let path = recorder::new_path(dir, "remote");
+            let extra = serde_json::json!({
+                "session": format!("{:016x}", session.0),
+                "identity": config.identity,
+                "connect": config.connect,
+                "rate_hz": config.rate_hz,
+                "version": env!("CARGO_PKG_VERSION"),
+            });
+            let r = Recorder::start(
+                &path,
+                "remote",
+                &schema::REMOTE_CHANNELS,
+                extra,
+                signer.clone(),
+                epoch,
+                RecorderOptions::default(),
+            )?;
+            if config.status_every.is_some() {
+                eprintln!("remote: recording to {}", r.path().display());
+            }
+            Some(r)
+        }
+        None => None,
+    };
+    let rec = recorder.as_ref().map(Recorder::handle);
+    let log_event = {
+        let rec = rec.clone();
+        move |level: u8, text: String| {
+            if let Some(rec) = &rec {
+                let at = local_time();
+                rec.record(
+                    topics::REMOTE_EVENT,
+                    at,
+                    record::foxglove_log(rec.log_time(at), level, "remote", &text, None),
+                );
+            }
+        }
+    };
+    log_event(
+        2,
+        format!("session {:016x} established with the site", session.0),
+    );
 
     // Probes: answered at once from a dedicated thread (the callback only hands them over).
     let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);
@@ -225,19 +278,21 @@ pub fn run(
         let up = up.clone();
         let key = key.clone();
         let answered = probes_answered.clone();
+        let rec = rec.clone();
         std::thread::spawn(move || {
             while let Ok((id, t2)) = probe_rx.recv() {
+                let t3 = remote_now();
                 let msg = RemoteToSite::Authenticated(Authenticated {
                     session,
-                    body: RemoteBody::ProbeReply {
-                        id,
-                        t2,
-                        t3: remote_now(),
-                    },
+                    body: RemoteBody::ProbeReply { id, t2, t3 },
                 });
                 if let Ok(bytes) = wire::encode_remote_to_site(&msg, Some(&key)) {
                     let _ = up.put(bytes).wait();
                     answered.fetch_add(1, Ordering::Relaxed);
+                }
+                if let Some(rec) = &rec {
+                    let value = serde_json::json!({ "probe_id": id, "t2_ns": t2.0, "t3_ns": t3.0 });
+                    rec.record(topics::REMOTE_LATENCY, local_time(), value);
                 }
             }
         });
@@ -247,12 +302,16 @@ pub fn run(
     let _states = {
         let latest = latest_state.clone();
         let count = states_received.clone();
+        let rec = rec.clone();
         z.declare_subscriber(keys::STATE)
             .callback(move |sample| {
                 if let Ok(SiteToRemote::State(s)) =
                     wire::decode_site_to_remote(&sample.payload().to_bytes())
                 {
                     count.fetch_add(1, Ordering::Relaxed);
+                    if let Some(rec) = &rec {
+                        rec.record(topics::REMOTE_SITE_STATE, local_time(), (*s).clone());
+                    }
                     if let Ok(mut l) = latest.lock() {
                         *l = Some((*s, Instant::now()));
                     }
@@ -313,6 +372,10 @@ pub fn run(
         if frame != last_frame {
             frames_seen += 1;
             last_frame = frame;
+            if let Some(rec) = &rec {
+                let value = serde_json::json!({ "plane": 0, "id": frame });
+                rec.record_bulk(topics::REMOTE_FRAME, local_time(), value);
+            }
         }
         seq += 1;
         let command = TeleopCommand {
@@ -344,6 +407,10 @@ pub fn run(
             }
         }
         report.commands_sent += 1;
+        if let Some(rec) = &rec {
+            let value = serde_json::json!({ "command": command });
+            rec.record(topics::REMOTE_COMMAND, local_time(), value);
+        }
         sent_at.push_back((seq, Instant::now()));
         while sent_at.len() > 4000 {
             sent_at.pop_front();
@@ -359,7 +426,12 @@ pub fn run(
             if mine && s.last_accepted_seq > last_acked {
                 last_acked = s.last_accepted_seq;
                 if let Some((_, t)) = sent_at.iter().find(|(q, _)| *q == s.last_accepted_seq) {
-                    rtts.push(received.saturating_duration_since(*t).as_secs_f64() * 1e3);
+                    let rtt = received.saturating_duration_since(*t).as_secs_f64() * 1e3;
+                    rtts.push(rtt);
+                    if let Some(rec) = &rec {
+                        let value = serde_json::json!({ "control_rtt_ms": rtt, "seq": s.last_accepted_seq });
+                        rec.record(topics::REMOTE_LATENCY, local_time(), value);
+                    }
                 }
             }
             if is_operator
@@ -396,6 +468,8 @@ pub fn run(
         }
     }
     let _ = up.put(send(RemoteBody::Goodbye)?).wait();
+    log_event(2, "goodbye sent; session ends".into());
+    report.recording = recorder.map(Recorder::finish);
     report.states_received = states_received.load(Ordering::Relaxed);
     report.probes_answered = probes_answered.load(Ordering::Relaxed);
     report.frames_seen = frames_seen;

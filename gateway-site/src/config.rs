@@ -82,6 +82,38 @@ impl Default for StateConfig {
     }
 }
 
+/// The black box (issue #5, MISSION.md rule 8: everything recorded, a crash leaves a readable
+/// record).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// Record this run. Default true: the site always records unless told not to.
+    pub enabled: bool,
+    /// Folder for recordings (one MCAP file per run). Default `recordings`, relative to the
+    /// configuration file's folder.
+    pub dir: PathBuf,
+    /// Signed checkpoint and chunk period, ms. Default 500 ms; at most 1000 (issue #5: chunks of
+    /// at most one second, so a crash loses at most that).
+    pub chunk_ms: u64,
+    /// Arm and magnet poses (`/tf`) per second. Default 50 Hz: smooth in Foxglove's 3D panel; the
+    /// joint setpoints are in every tick record at the full rate anyway.
+    pub pose_rate_hz: f64,
+    /// fsync at every checkpoint (power-loss safety). Default true.
+    pub fsync: bool,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            dir: PathBuf::from("recordings"),
+            chunk_ms: 500,
+            pose_rate_hz: 50.0,
+            fsync: true,
+        }
+    }
+}
+
 /// The whole site configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -98,6 +130,8 @@ pub struct SiteConfigFile {
     pub sim: SimConfig,
     /// State publication.
     pub state: StateConfig,
+    /// Recording.
+    pub record: RecordConfig,
 }
 
 /// A checked configuration.
@@ -111,6 +145,10 @@ pub struct SiteConfig {
     pub settings: Settings,
     /// Start pose, rad.
     pub start: JointVector,
+    /// The configuration text as given (recorded, so a replay builds the same supervisor).
+    pub source_toml: String,
+    /// The arm description text in use (recorded for the same reason).
+    pub arm_toml: String,
 }
 
 /// A configuration problem, with the field or file it concerns.
@@ -121,6 +159,16 @@ pub struct ConfigError(pub String);
 impl SiteConfig {
     /// Parse and check a TOML text; relative paths are resolved against `base`.
     pub fn from_toml(text: &str, base: &Path) -> Result<Self, ConfigError> {
+        Self::from_toml_with_arm(text, base, None)
+    }
+
+    /// As [`from_toml`](Self::from_toml), with the arm description given as text instead of
+    /// `arm_file` (a replay uses the recorded text).
+    pub fn from_toml_with_arm(
+        text: &str,
+        base: &Path,
+        arm_override: Option<&str>,
+    ) -> Result<Self, ConfigError> {
         let mut file: SiteConfigFile =
             toml::from_str(text).map_err(|e| ConfigError(format!("site config: {e}")))?;
         if !file.network.pki_dir.is_absolute() {
@@ -143,8 +191,25 @@ impl SiteConfig {
                 "network.lease_ms: must be within 100..=60000".into(),
             ));
         }
-        let arm_text = match &file.arm_file {
-            Some(p) => {
+        if !file.record.dir.is_absolute() {
+            file.record.dir = base.join(&file.record.dir);
+        }
+        if !(1..=1000).contains(&file.record.chunk_ms) {
+            return Err(ConfigError(
+                "record.chunk_ms: must be within 1..=1000".into(),
+            ));
+        }
+        if !(file.record.pose_rate_hz.is_finite()
+            && file.record.pose_rate_hz > 0.0
+            && file.record.pose_rate_hz <= 500.0)
+        {
+            return Err(ConfigError(
+                "record.pose_rate_hz: must be within (0, 500]".into(),
+            ));
+        }
+        let arm_text = match (&file.arm_file, arm_override) {
+            (_, Some(text)) => text.to_string(),
+            (Some(p), None) => {
                 let p = if p.is_absolute() {
                     p.clone()
                 } else {
@@ -153,7 +218,7 @@ impl SiteConfig {
                 std::fs::read_to_string(&p)
                     .map_err(|e| ConfigError(format!("arm_file {}: {e}", p.display())))?
             }
-            None => DEFAULT_ARM_TOML.to_string(),
+            (None, None) => DEFAULT_ARM_TOML.to_string(),
         };
         let arm = ArmConfig::from_toml(&arm_text)
             .and_then(|c| ArmModel::try_from(&c))
@@ -198,6 +263,8 @@ impl SiteConfig {
             arm,
             settings,
             start,
+            source_toml: text.to_string(),
+            arm_toml: arm_text,
         })
     }
 
@@ -255,6 +322,8 @@ mod tests {
             ),
             ("arm_file = \"/nonexistent.toml\"\n", "arm_file"),
             ("[magnet]\ndiameter_mm = -1.0\n", "magnet"),
+            ("[record]\nchunk_ms = 5000\n", "record.chunk_ms"),
+            ("[record]\npath = \"x\"\n", "unknown field"),
         ] {
             let e = SiteConfig::from_toml(text, Path::new("/tmp"))
                 .unwrap_err()

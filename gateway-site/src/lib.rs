@@ -13,6 +13,7 @@
 //! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
 //! | [`panel`] | the on-site override panel in the terminal |
 //! | [`plan`] | `gateway-site plan …`: pre-procedural planning from the core models |
+//! | [`record_cli`] | `gateway-site record …`: info, verify, recover, export, replay of recordings |
 //!
 //! Every decision is the supervisor's; this crate moves bytes, time and setpoints.
 
@@ -20,4 +21,5 @@ pub mod config;
 pub mod drivers;
 pub mod panel;
 pub mod plan;
+pub mod record_cli;
 pub mod site;

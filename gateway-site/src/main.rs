@@ -69,6 +69,11 @@ enum Command {
         #[command(subcommand)]
         command: plan::PlanCommand,
     },
+    /// The black box's tools: info, verify, recover, export, replay (docs/recording.md).
+    Record {
+        #[command(subcommand)]
+        command: gateway_site::record_cli::RecordCommand,
+    },
 }
 
 fn init_logging(tls_refused: Arc<AtomicU64>) {
@@ -121,6 +126,7 @@ fn load_config(path: &Option<PathBuf>) -> Result<SiteConfig, String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Record { command } => gateway_site::record_cli::run(&command),
         Command::Plan { command } => match plan::run(&command) {
             Ok(value) => {
                 println!(

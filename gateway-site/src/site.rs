@@ -24,10 +24,13 @@ use gateway_core::latency::ProbeReply;
 use gateway_core::protocol::keys;
 use gateway_core::protocol::wire::{self, RemoteBody, RemoteToSite, SiteState, SiteToRemote};
 use gateway_core::protocol::SessionId;
+use gateway_core::record::journal::{self, Entry, Input, Output};
+use gateway_core::record::{foxglove_log, foxglove_time, schema, topics};
 use gateway_core::supervisor::{
-    self, Decision, EventKind, Measured, Reason, StaffAction, State, Supervisor,
+    self, Decision, Event, EventKind, Measured, Reason, StaffAction, State, Supervisor,
 };
 use gateway_core::time::Time;
+use gateway_remote::recorder::{self, RecordHandle, Recorder, RecorderOptions, RecorderStats};
 
 use crate::config::SiteConfig;
 use crate::drivers::Drivers;
@@ -102,6 +105,8 @@ pub struct SiteReport {
     pub period_us: PeriodStats,
     /// Largest magnet displacement from the start pose, m.
     pub max_magnet_travel_m: f64,
+    /// The recording (None: recording disabled).
+    pub recording: Option<RecorderStats>,
 }
 
 /// Period statistics of the control loop.
@@ -188,6 +193,122 @@ fn set_realtime_priority() -> bool {
     }
 }
 
+/// Make one supervisor call and record it with its result (the journal replay reads back).
+fn call(sup: &mut Supervisor, rec: Option<&RecordHandle>, input: Input) -> Output {
+    let output = journal::apply(sup, &input);
+    if let Some(rec) = rec {
+        let topic = input.topic();
+        let at = input.at();
+        rec.record(
+            topic,
+            at,
+            Entry {
+                input,
+                output: output.clone(),
+            },
+        );
+    }
+    output
+}
+
+/// Record a supervisor event as `foxglove.Log` with the structured event attached.
+fn record_event(rec: &RecordHandle, ev: &Event) {
+    let (level, text) = match &ev.kind {
+        EventKind::StateChanged { from, to, reason } => (
+            match to {
+                State::EStop | State::Fault => 4,
+                State::Stopping | State::Hold => 3,
+                _ => 2,
+            },
+            format!(
+                "{} → {} ({})",
+                from.name(),
+                to.name(),
+                reason.names().join(",")
+            ),
+        ),
+        EventKind::Staff { action, result } => (
+            if result.is_ok() { 2 } else { 3 },
+            format!("staff {action:?}: {result:?}"),
+        ),
+        EventKind::LimitEngaged(l) => (3, format!("limit engaged: {}", l.names().join(","))),
+        EventKind::EStopInput(p) => (if *p { 4 } else { 2 }, format!("e-stop input pressed={p}")),
+        other => (2, format!("{other:?}")),
+    };
+    let at = ev.at;
+    let value = foxglove_log(
+        rec.log_time(at),
+        level,
+        "supervisor",
+        &text,
+        Some(journal::event_value(ev)),
+    );
+    rec.record(topics::SITE_EVENT, at, value);
+}
+
+/// Security records with a budget, so that a flood of forged packets cannot fill the
+/// recorder's critical queue: at most `PER_SECOND` individual records per second, the rest
+/// counted into the next one.
+struct SecurityLog {
+    window_start: Time,
+    in_window: u32,
+    suppressed: u64,
+}
+
+impl SecurityLog {
+    const PER_SECOND: u32 = 20;
+
+    fn new() -> Self {
+        Self {
+            window_start: Time::ZERO,
+            in_window: 0,
+            suppressed: 0,
+        }
+    }
+
+    fn record(&mut self, rec: Option<&RecordHandle>, at: Time, kind: &str, detail: String) {
+        let Some(rec) = rec else { return };
+        if at.saturating_since(self.window_start) >= Duration::from_secs(1) {
+            self.window_start = at;
+            self.in_window = 0;
+        }
+        if self.in_window >= Self::PER_SECOND {
+            self.suppressed += 1;
+            return;
+        }
+        self.in_window += 1;
+        let suppressed = std::mem::take(&mut self.suppressed);
+        let text = if suppressed > 0 {
+            format!("{kind}: {detail} (+{suppressed} similar not recorded individually)")
+        } else {
+            format!("{kind}: {detail}")
+        };
+        let value = foxglove_log(
+            rec.log_time(at),
+            3,
+            "security",
+            &text,
+            Some(serde_json::json!({ "kind": kind, "suppressed_before": suppressed })),
+        );
+        rec.record(topics::SITE_SECURITY, at, value);
+    }
+}
+
+/// `/tf`: the flange and magnet poses in the robot base frame, as `foxglove.FrameTransforms`.
+fn poses(ns: u64, fk: &gateway_core::kinematics::ForwardKinematics) -> serde_json::Value {
+    let tf = |child: &str, p: &nalgebra::Isometry3<f64>| {
+        let (t, r) = (p.translation.vector, p.rotation);
+        serde_json::json!({
+            "timestamp": foxglove_time(ns),
+            "parent_frame_id": "robot_base",
+            "child_frame_id": child,
+            "translation": {"x": t.x, "y": t.y, "z": t.z},
+            "rotation": {"x": r.i, "y": r.j, "z": r.k, "w": r.w},
+        })
+    };
+    serde_json::json!({ "transforms": [tf("flange", &fk.flange), tf("magnet", &fk.magnet)] })
+}
+
 /// Everything `run` needs besides the configuration.
 pub struct SiteIo {
     /// The drivers.
@@ -236,6 +357,43 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let (tx, rx) = sync_channel::<Inbound>(8192);
     let dropped = Arc::new(AtomicU64::new(0));
     let start = io.epoch.unwrap_or_else(Instant::now);
+    let site_time =
+        |i: Instant| Time::from_nanos(i.saturating_duration_since(start).as_nanos() as u64);
+    let mut drivers = io.drivers;
+    let q0 = drivers.arm.joints();
+    let drives0 = (drivers.guidewire.position(), drivers.catheter.position());
+    let rc = &config.file.record;
+    let recorder = if rc.enabled {
+        let path = recorder::new_path(&rc.dir, "site");
+        let extra = serde_json::json!({
+            "config_toml": config.source_toml,
+            "arm_toml": config.arm_toml,
+            "q0": q0.as_slice(),
+            "drives0": [drives0.0, drives0.1],
+            "version": env!("CARGO_PKG_VERSION"),
+        });
+        let options = RecorderOptions {
+            chunk_period: Duration::from_millis(rc.chunk_ms),
+            fsync: rc.fsync,
+            ..Default::default()
+        };
+        let r = Recorder::start(
+            &path,
+            "site",
+            &schema::SITE_CHANNELS,
+            extra,
+            signer.clone(),
+            start,
+            options,
+        )
+        .with_context(|| format!("starting the recording in {}", rc.dir.display()))?;
+        eprintln!("site: recording to {}", r.path().display());
+        Some(r)
+    } else {
+        None
+    };
+    let rec_handle = recorder.as_ref().map(Recorder::handle);
+    let rec = rec_handle.as_ref();
     let mut pending_sent: Vec<i64> = Vec::new();
 
     let up_tx = tx.clone();
@@ -278,6 +436,21 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let hs_tx: SyncSender<Inbound> = tx.clone();
     let hs_refused = handshakes_refused.clone();
     let hs_shutdown = io.shutdown.clone();
+    let hs_rec = rec_handle.clone();
+    let hs_refused_log = move |detail: String| {
+        eprintln!("site: refused a session handshake: {detail}");
+        if let Some(rec) = &hs_rec {
+            let at = Time::from_nanos(start.elapsed().as_nanos() as u64);
+            let value = foxglove_log(
+                rec.log_time(at),
+                3,
+                "security",
+                &format!("handshake refused: {detail}"),
+                Some(serde_json::json!({ "kind": "handshake_refused" })),
+            );
+            rec.record(topics::SITE_SECURITY, at, value);
+        }
+    };
     let handshake_thread =
         std::thread::Builder::new()
             .name("handshake".into())
@@ -313,20 +486,23 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                                 }
                                 Ok((_, est)) => {
                                     hs_refused.fetch_add(1, Ordering::Relaxed);
-                                    SiteToRemote::Reject(format!(
+                                    let why = format!(
                                         "role {} may not open a remote session",
                                         est.peer.role.common_name()
-                                    ))
+                                    );
+                                    hs_refused_log(why.clone());
+                                    SiteToRemote::Reject(why)
                                 }
                                 Err(e) => {
                                     hs_refused.fetch_add(1, Ordering::Relaxed);
-                                    eprintln!("site: refused a session handshake: {e}");
+                                    hs_refused_log(e.to_string());
                                     SiteToRemote::Reject(format!("handshake refused: {e}"))
                                 }
                             }
                         }
                         _ => {
                             hs_refused.fetch_add(1, Ordering::Relaxed);
+                            hs_refused_log("expected a Hello".into());
                             SiteToRemote::Reject("expected a Hello".into())
                         }
                     };
@@ -392,16 +568,15 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
 
-    let mut drivers = io.drivers;
     let settings = config.settings.clone();
     let period = settings.period;
     let dt = period.as_secs_f64();
-    let mut sup = Supervisor::new(
-        settings,
-        config.arm.clone(),
-        drivers.arm.joints(),
-        (drivers.guidewire.position(), drivers.catheter.position()),
-    );
+    let mut sup = Supervisor::new(settings, config.arm.clone(), q0, drives0);
+    let mut security = SecurityLog::new();
+    let mut tls_seen = 0u64;
+    let pose_every = Duration::from_secs_f64(1.0 / config.file.record.pose_rate_hz);
+    let mut next_pose = Instant::now();
+    let mut recorder_failed = false;
     let start_magnet = config.arm.forward(&config.start).magnet.translation.vector;
     let mut keys_by_session: HashMap<SessionId, (ring::hmac::Key, Role)> = HashMap::new();
     let mut probe_target: Option<SessionId> = None;
@@ -425,8 +600,6 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let mut next_status = Instant::now();
     let mut prev_state = sup.state();
     let mut next_tick = Instant::now();
-    let site_time =
-        |i: Instant| Time::from_nanos(i.saturating_duration_since(start).as_nanos() as u64);
 
     let realtime = set_realtime_priority();
     report.realtime = realtime;
@@ -461,40 +634,63 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     let at = site_time(at);
                     let Ok(session) = wire::envelope_session(&bytes) else {
                         report.malformed += 1;
+                        security.record(rec, at, "malformed", format!("{} bytes", bytes.len()));
                         continue;
                     };
                     let Some((key, _)) = keys_by_session.get(&session) else {
                         report.unknown_sessions += 1;
+                        security.record(rec, at, "unknown_session", format!("{:016x}", session.0));
                         continue;
                     };
                     if wire::verify_tag(key, &bytes).is_err() {
                         report.bad_tags += 1;
+                        security.record(rec, at, "bad_tag", format!("session {:016x}", session.0));
                         continue;
                     }
                     match wire::decode_remote_to_site(&bytes) {
                         Ok(RemoteToSite::Authenticated(a)) => match a.body {
-                            RemoteBody::Command(c) => {
-                                if let Decision::Accepted { .. } = sup.on_command(at, &c) {
+                            RemoteBody::Command(command) => {
+                                let seq = command.seq;
+                                let sent = command.sent_at.0;
+                                let out = call(&mut sup, rec, Input::Command { at, command });
+                                if let Output::Decision(Decision::Accepted { .. }) = out {
                                     last_accept = Some(at);
-                                    last_accepted_seq = c.seq;
+                                    last_accepted_seq = seq;
                                     if io.apply_latency_ms.is_some() {
-                                        pending_sent.push(c.sent_at.0);
+                                        pending_sent.push(sent);
                                     }
                                 }
                             }
                             RemoteBody::ProbeReply { id, t2, t3 } => {
-                                let _ = sup.on_probe_reply(at, &ProbeReply { id, t2, t3 });
+                                let reply = ProbeReply { id, t2, t3 };
+                                call(&mut sup, rec, Input::ProbeReply { at, reply });
                             }
                             RemoteBody::RequestAuthority => {
-                                let _ = sup.request_authority(at, a.session);
+                                let session = a.session;
+                                call(&mut sup, rec, Input::RequestAuthority { at, session });
                                 probe_target = Some(a.session);
                             }
                             RemoteBody::Goodbye => {
-                                sup.close_session(at, a.session);
+                                call(
+                                    &mut sup,
+                                    rec,
+                                    Input::Close {
+                                        at,
+                                        session: a.session,
+                                    },
+                                );
                                 keys_by_session.remove(&a.session);
                             }
                         },
-                        _ => report.malformed += 1,
+                        _ => {
+                            report.malformed += 1;
+                            security.record(
+                                rec,
+                                at,
+                                "malformed",
+                                "authenticated but undecodable".into(),
+                            );
+                        }
                     }
                 }
                 Ok(Inbound::Session { session, role, key }) => {
@@ -504,7 +700,15 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     } else {
                         supervisor::Role::Observer
                     };
-                    sup.register_session(now, session, sup_role);
+                    call(
+                        &mut sup,
+                        rec,
+                        Input::Session {
+                            at: now,
+                            session,
+                            role: sup_role,
+                        },
+                    );
                     keys_by_session.insert(session, (key, role));
                     *report.sessions.entry(role.common_name()).or_default() += 1;
                     if role == Role::Operator {
@@ -512,7 +716,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     }
                 }
                 Ok(Inbound::Alive(session, false)) => {
-                    sup.close_session(site_time(Instant::now()), session);
+                    let at = site_time(Instant::now());
+                    call(&mut sup, rec, Input::Close { at, session });
                     keys_by_session.remove(&session);
                 }
                 Ok(Inbound::Alive(_, true)) => {}
@@ -521,21 +726,44 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         }
         let now = site_time(Instant::now());
         while let Ok(action) = io.staff.try_recv() {
-            if let Err(e) = sup.on_staff(now, action) {
+            if let Output::Action(Err(e)) = call(&mut sup, rec, Input::Staff { at: now, action }) {
                 publish(
                     Outbound::Log,
                     format!("site: staff action {action:?} refused: {e}").into_bytes(),
                 );
             }
         }
-        sup.on_estop_input(now, drivers.estop.pressed());
+        let tls = io.tls_refused.load(Ordering::Relaxed);
+        if tls != tls_seen {
+            let detail = format!(
+                "{} TLS handshake(s) refused by the transport",
+                tls - tls_seen
+            );
+            security.record(rec, now, "tls_refused", detail);
+            tls_seen = tls;
+        }
         let measured = Measured {
             q: Some(drivers.arm.joints()),
             guidewire_current_a: drivers.guidewire.current(),
             catheter_current_a: drivers.catheter.current(),
             driver_fault: drivers.arm.fault(),
         };
-        let out = sup.tick(now, &measured);
+        let estop_pressed = drivers.estop.pressed();
+        let (out, probe) = journal::tick(&mut sup, now, estop_pressed, &measured);
+        if let Some(rec) = rec {
+            let entry = Entry {
+                input: Input::Tick {
+                    at: now,
+                    estop_pressed,
+                    measured,
+                },
+                output: Output::Tick {
+                    output: out.clone(),
+                    probe,
+                },
+            };
+            rec.record(topics::SITE_TICK, now, entry);
+        }
         let prev_tick_time = std::mem::replace(&mut last_tick_time, now);
         drivers.arm.command(&out.setpoint, dt);
         if let Some(log) = &io.apply_latency_ms {
@@ -579,6 +807,9 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             prev_state = state;
         }
         while let Some(ev) = sup.poll_event() {
+            if let Some(rec) = rec {
+                record_event(rec, &ev);
+            }
             if let EventKind::StateChanged { from, to, reason } = ev.kind {
                 publish(
                     Outbound::Log,
@@ -596,7 +827,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         let travel = (fk.magnet.translation.vector - start_magnet).norm();
         report.max_magnet_travel_m = report.max_magnet_travel_m.max(travel);
 
-        if let (Some(target), Some(p)) = (probe_target, sup.poll_probe(now)) {
+        if let (Some(target), Some(p)) = (probe_target, probe) {
             let msg = SiteToRemote::Probe(wire::ProbeMsg {
                 session: target,
                 id: p.id,
@@ -607,8 +838,37 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         if Instant::now() >= next_frame {
             next_frame += frame_every;
             frame_id += 1;
-            sup.on_frame_captured(0, frame_id, now);
+            call(
+                &mut sup,
+                rec,
+                Input::Frame {
+                    at: now,
+                    plane: 0,
+                    id: frame_id,
+                },
+            );
             publish(Outbound::Frame, frame_id.to_le_bytes().to_vec());
+        }
+        if let Some(rec) = rec {
+            if Instant::now() >= next_pose {
+                next_pose += pose_every;
+                rec.record_bulk(topics::TF, now, poses(rec.log_time(now), &fk));
+            }
+            if !recorder_failed && rec.health().failed.load(Ordering::Relaxed) {
+                recorder_failed = true;
+                let why = rec
+                    .health()
+                    .error
+                    .lock()
+                    .ok()
+                    .and_then(|e| e.clone())
+                    .unwrap_or_default();
+                publish(
+                    Outbound::Log,
+                    format!("site: RECORDING STOPPED ({why}); control continues, tell staff")
+                        .into_bytes(),
+                );
+            }
         }
         if report.ticks.is_multiple_of(state_every) {
             state_seq += 1;
@@ -669,6 +929,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
 
     let _ = handshake_thread.join();
     let _ = publishers.join();
+    report.recording = recorder.map(Recorder::finish);
     report.outbound_dropped = outbound_dropped;
     report.accepted = sup.accepted();
     for r in supervisor::Rejection::ALL {

@@ -148,6 +148,8 @@ fn remote(
         ])
         .arg("--report")
         .arg(report)
+        .arg("--record-dir")
+        .arg(pki.parent().unwrap_or(pki).join("remote-recordings"))
         .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -539,4 +541,358 @@ fn bad_configuration_fails_at_start_with_a_clear_message() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{extra}: {err}");
     }
+}
+
+// ----- recording (issue #5) -------------------------------------------------------------------
+
+/// The only `.mcap` file in `dir`.
+fn recording_in(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files[0].clone()
+}
+
+fn topic_counts(buf: &[u8]) -> std::collections::BTreeMap<String, u64> {
+    let mut counts = std::collections::BTreeMap::new();
+    for m in gateway_core::record::scan(buf).messages {
+        *counts.entry(m.topic).or_insert(0) += 1;
+    }
+    counts
+}
+
+/// `python3` with the PyPI `mcap` reader importable: the installed one, or one installed once
+/// into this build's target folder (no system-wide install; `.ci/run` does the same).
+fn python_mcap() -> Command {
+    let deps = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pydeps");
+    let probe = |with_path: bool| {
+        let mut c = Command::new("python3");
+        if with_path {
+            c.env("PYTHONPATH", &deps);
+        }
+        c.args(["-c", "import mcap.reader, zstandard"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !probe(true) {
+        let status = Command::new("python3")
+            .args(["-m", "pip", "install", "--quiet", "--target"])
+            .arg(&deps)
+            .args(["mcap==1.6.0", "zstandard", "lz4"])
+            .status()
+            .expect("python3 is needed to check recordings with the independent mcap reader");
+        assert!(status.success(), "pip install mcap failed");
+        assert!(probe(true), "mcap not importable after installing it");
+    }
+    let mut c = Command::new("python3");
+    c.env("PYTHONPATH", &deps);
+    c
+}
+
+fn python_read(path: &Path) -> Value {
+    let out = python_mcap()
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py"))
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "python mcap could not read {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn record_tool(args: &[&str], file: &Path) -> (i32, Value) {
+    let out = Command::new(exe())
+        .arg("record")
+        .arg(args[0])
+        .arg(file)
+        .args(&args[1..])
+        .output()
+        .unwrap();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (out.status.code().unwrap_or(-1), v)
+}
+
+#[test]
+fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence() {
+    let _serial = serial();
+    let dir = TempDir::new("record");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        5.0,
+    );
+    let rr = dir.0.join("remote.json");
+    let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 3.5, &rr, &[]);
+    assert!(r.wait().unwrap().success());
+    let site_report = site.finish(&dir.0.join("site.json"));
+    let remote_report = read(&rr);
+    let ca = pki.join("ca.pem");
+
+    // The site's file: every channel with the expected counts.
+    let site_file = recording_in(&dir.0.join("recordings"));
+    let buf = std::fs::read(&site_file).unwrap();
+    let counts = topic_counts(&buf);
+    let rejected: f64 = site_report["rejected"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_f64().unwrap())
+        .sum();
+    let accepted = num(&site_report, &["accepted"]);
+    assert!(accepted > 300.0, "{site_report}");
+    assert_eq!(counts["/site/tick"] as f64, num(&site_report, &["ticks"]));
+    assert_eq!(counts["/site/command"] as f64, accepted + rejected);
+    assert!(counts["/site/event"] >= 2, "{counts:?}");
+    assert!(counts["/site/session"] >= 2, "{counts:?}"); // session + authority request
+    assert!(counts["/site/latency"] >= 10, "{counts:?}");
+    assert!(counts["/site/frame"] >= 40, "{counts:?}");
+    assert!(counts["/tf"] >= 100, "{counts:?}");
+    assert!(counts["/record/chain"] >= 8, "{counts:?}"); // ≥ one per 500 ms over 5 s
+    assert_eq!(counts["/record/session"], 1);
+    let stats = &site_report["recording"];
+    assert_eq!(stats["closed"], true, "{stats}");
+    assert_eq!(num(stats, &["lost_critical"]), 0.0);
+
+    // The remote's file.
+    let remote_file = recording_in(&dir.0.join("remote-recordings"));
+    let rbuf = std::fs::read(&remote_file).unwrap();
+    let rcounts = topic_counts(&rbuf);
+    assert_eq!(
+        rcounts["/remote/command"] as f64,
+        num(&remote_report, &["commands_sent"])
+    );
+    assert!(rcounts["/remote/site_state"] > 100, "{rcounts:?}");
+    assert!(rcounts["/remote/latency"] > 10, "{rcounts:?}");
+
+    // The independent reader agrees on every channel's count, and on the summary.
+    for (file, counts) in [(&site_file, &counts), (&remote_file, &rcounts)] {
+        let py = python_read(file);
+        for (topic, n) in counts {
+            assert_eq!(py["topics"][topic].as_u64(), Some(*n), "{topic} in {py}");
+        }
+        assert_eq!(
+            py["summary_messages"].as_u64(),
+            Some(counts.values().sum::<u64>())
+        );
+        assert_eq!(py["json_errors"], 0);
+    }
+
+    // Both verify, signed by certificates of the right roles from this CA.
+    let ca_arg = ca.to_str().unwrap();
+    let (code, v) = record_tool(&["verify", "--ca", ca_arg], &site_file);
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(v["integrity"], "intact");
+    assert!(v["signer"].as_str().unwrap().contains("role site"), "{v}");
+    let (code, v) = record_tool(&["verify", "--ca", ca_arg], &remote_file);
+    assert_eq!(code, 0, "{v}");
+    assert!(
+        v["signer"].as_str().unwrap().contains("role operator"),
+        "{v}"
+    );
+    // Against another CA the signer is not trusted.
+    let other = certs::Pki::create_dir(&dir.0.join("other-pki"), 5).unwrap();
+    drop(other);
+    let other_ca = dir.0.join("other-pki").join("ca.pem");
+    let (code, v) = record_tool(&["verify", "--ca", other_ca.to_str().unwrap()], &site_file);
+    assert_eq!(code, 1, "{v}");
+    assert_eq!(v["signer_trusted"], false);
+
+    // Replay: every recorded decision, tick output and event reproduced.
+    let (code, v) = record_tool(&["replay"], &site_file);
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(v["diverged"], 0);
+    assert_eq!(
+        v["entries"].as_u64().unwrap(),
+        counts["/site/command"]
+            + counts["/site/tick"]
+            + counts["/site/session"]
+            + counts["/site/staff"]
+            + counts["/site/latency"]
+            + counts["/site/frame"]
+    );
+
+    // One flipped byte in the middle: verify fails.
+    let mut flipped = buf.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x01;
+    let bad = dir.0.join("flipped.mcap");
+    std::fs::write(&bad, &flipped).unwrap();
+    let (code, v) = record_tool(&["verify", "--ca", ca_arg], &bad);
+    assert_eq!(code, 1, "{v}");
+    assert_eq!(v["integrity"], "altered");
+}
+
+#[test]
+fn kill_9_leaves_a_recording_whose_completed_chunks_read_back_and_recover() {
+    let _serial = serial();
+    let dir = TempDir::new("record-kill");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let mut site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        30.0,
+    );
+    let rr = dir.0.join("remote.json");
+    let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 10.0, &rr, &[]);
+    std::thread::sleep(Duration::from_millis(3000));
+    site.child.kill().unwrap(); // SIGKILL
+    let killed_at = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
+    let _ = site.child.wait();
+    let _ = r.kill();
+    let _ = r.wait();
+
+    let file = recording_in(&dir.0.join("recordings"));
+    let buf = std::fs::read(&file).unwrap();
+    let scan = gateway_core::record::scan(&buf);
+    assert!(!scan.closed);
+    let ticks = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/site/tick")
+        .count();
+    // About 3.7 s of 500 Hz ticks ran; with 500 ms chunks at most ~0.5 s (+ a stall) is lost.
+    assert!(ticks > 1000, "only {ticks} ticks readable after kill -9");
+    let (code, v) = record_tool(
+        &["verify", "--ca", pki.join("ca.pem").to_str().unwrap()],
+        &file,
+    );
+    assert_eq!(code, 3, "{v}");
+    assert_eq!(v["integrity"], "truncated");
+    let verified_until = v["verified_until_ns"].as_u64().unwrap();
+    let lost_s = killed_at.saturating_sub(verified_until) as f64 * 1e-9;
+    assert!(
+        lost_s < 1.5,
+        "the last signed checkpoint is {lost_s:.2} s before the kill"
+    );
+
+    let out = dir.0.join("recovered.mcap");
+    let o = Command::new(exe())
+        .args(["record", "recover"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recovered = std::fs::read(&out).unwrap();
+    let rscan = gateway_core::record::scan(&recovered);
+    assert!(rscan.closed && rscan.error.is_none());
+    assert_eq!(rscan.messages.len(), scan.messages.len());
+    // The independent reader reads the recovered file in full.
+    let py = python_read(&out);
+    assert_eq!(
+        py["topics"]["/site/tick"].as_u64(),
+        Some(ticks as u64),
+        "{py}"
+    );
+    // Still authentic up to the same checkpoint, and honest about the rest.
+    let (code, v2) = record_tool(
+        &["verify", "--ca", pki.join("ca.pem").to_str().unwrap()],
+        &out,
+    );
+    assert_eq!(code, 3, "{v2}");
+    assert_eq!(v2["verified_messages"], v["verified_messages"]);
+    // And the recovered journal still replays without divergence.
+    let (code, v3) = record_tool(&["replay"], &out);
+    assert_eq!(code, 0, "{v3}");
+}
+
+#[test]
+fn a_full_disk_stops_the_recording_not_control() {
+    use std::os::unix::process::CommandExt;
+    let _serial = serial();
+    let dir = TempDir::new("record-full");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let config = site_config(&dir.0, port, "");
+    let report = dir.0.join("site.json");
+    // A file-size limit of 256 KiB for the site: the recording hits it after about a second.
+    let mut cmd = Command::new(exe());
+    cmd.args(["run", "--arm", "--quiet", "--config"])
+        .arg(&config)
+        .arg("--report")
+        .arg(&report)
+        .args(["--duration-s", "5"])
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null());
+    // SAFETY: setrlimit is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            let lim = libc::rlimit {
+                rlim_cur: 256 * 1024,
+                rlim_max: 256 * 1024,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let lines = std::thread::spawn(move || {
+        BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+    });
+    std::thread::sleep(Duration::from_millis(700));
+    let rr = dir.0.join("remote.json");
+    let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 3.5, &rr, &[]);
+    assert!(r.wait().unwrap().success());
+    let status = child.wait().unwrap();
+    let lines = lines.join().unwrap();
+    assert!(status.success(), "site exited with {status}: {lines:#?}");
+    let site = read(&report);
+    let remote = read(&rr);
+
+    // The recording stopped with the error, and staff were told.
+    let rec = &site["recording"];
+    assert!(
+        rec["error"].as_str().is_some_and(|e| !e.is_empty()),
+        "{rec}"
+    );
+    assert_eq!(rec["closed"], false);
+    assert!(
+        lines.iter().any(|l| l.contains("RECORDING STOPPED")),
+        "{lines:#?}"
+    );
+    // Control went on: the loop kept its rate, commands were applied, the magnet moved.
+    let ticks = num(&site, &["ticks"]);
+    assert!(ticks > 0.9 * 5.0 * 500.0 - 400.0, "ticks {ticks}");
+    let sent = num(&remote, &["commands_sent"]);
+    let accepted = num(&site, &["accepted"]);
+    assert!(
+        accepted > 0.9 * sent - 50.0,
+        "accepted {accepted} of {sent}"
+    );
+    assert!(num(&site, &["max_magnet_travel_m"]) > 0.005, "{site}");
+    assert!(num(&site, &["period_us", "p99"]) < 10_000.0, "{site}");
+    // What was written before the limit is readable and authentic up to its last checkpoint.
+    let file = recording_in(&dir.0.join("recordings"));
+    assert!(std::fs::metadata(&file).unwrap().len() <= 256 * 1024);
+    let v = gateway_core::record::verify(&std::fs::read(&file).unwrap());
+    assert_eq!(
+        v.integrity,
+        gateway_core::record::Integrity::Truncated,
+        "{}",
+        v.detail
+    );
+    assert!(v.verified_messages > 100, "{}", v.detail);
 }

@@ -63,6 +63,16 @@ pub struct LatencyResult {
     pub site_period_us: [f64; 3],
     /// Commands the site accepted.
     pub accepted: u64,
+    /// The same session without recording (baseline for the recorder's cost, issue #5).
+    pub control_path_unrecorded_ms: Stats,
+    /// Site loop period without recording, µs: p50, p99, max.
+    pub site_period_unrecorded_us: [f64; 3],
+    /// Control-path p99 with recording / without.
+    pub recording_ratio_p99: f64,
+    /// Site loop period p99 with recording / without.
+    pub recording_period_ratio_p99: f64,
+    /// Bytes of JSON the site recorded (before compression).
+    pub recorded_bytes: u64,
 }
 
 fn free_port() -> anyhow::Result<u16> {
@@ -71,18 +81,22 @@ fn free_port() -> anyhow::Result<u16> {
         .port())
 }
 
-/// Run the benchmark: `seconds` of teleoperation, then `pings` raw round trips.
-pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
-    let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
-    let pki = dir.join("pki");
-    certs::Pki::create_dir(&pki, 2)?;
+/// One in-process teleoperation session of `seconds`: the control-path samples and the site's
+/// report. `record` turns the site's and the remote's recorders on (the default in production).
+fn teleop_session(
+    dir: &std::path::Path,
+    pki: &std::path::Path,
+    seconds: f64,
+    record: bool,
+) -> anyhow::Result<(Stats, SiteReport)> {
     let port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = true\n",
-        pki.display()
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = true\n[record]\nenabled = {record}\ndir = \"{}\"\n",
+        pki.display(),
+        dir.join("recordings").display()
     );
-    let config = SiteConfig::from_toml(&text, &dir).map_err(|e| anyhow::anyhow!(e.0))?;
+    let config = SiteConfig::from_toml(&text, dir).map_err(|e| anyhow::anyhow!(e.0))?;
     let epoch = Instant::now();
     let shutdown = Arc::new(AtomicBool::new(false));
     let log = Arc::new(Mutex::new(Vec::new()));
@@ -103,10 +117,11 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let script = "repeat_s = 4.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 1.0\ndeadman = true\ntwist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n";
     let remote_config = gateway_remote::remote::RemoteConfig {
         connect: vec![endpoint],
-        pki_dir: pki.clone(),
+        pki_dir: pki.to_path_buf(),
         status_every: None,
         duration: Some(Duration::from_secs_f64(seconds)),
         epoch: Some(epoch),
+        record_dir: record.then(|| dir.join("recordings")),
         ..Default::default()
     };
     let input =
@@ -120,6 +135,18 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let control = stats(std::mem::take(
         &mut *log.lock().map_err(|_| anyhow::anyhow!("lock"))?,
     ));
+    Ok((control, report))
+}
+
+/// Run the benchmark: `seconds` of teleoperation without and then with recording, then `pings`
+/// raw round trips.
+pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
+    let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
+    let pki = dir.join("pki");
+    certs::Pki::create_dir(&pki, 2)?;
+    let (unrecorded, unrecorded_report) = teleop_session(&dir, &pki, seconds, false)?;
+    let (control, report) = teleop_session(&dir, &pki, seconds, true)?;
+    let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 
     // Baseline: 64-byte ping-pong between two fresh sessions with the same TLS settings.
     let port = free_port()?;
@@ -183,6 +210,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let _ = std::fs::remove_dir_all(&dir);
     let raw = stats(raw);
     Ok(LatencyResult {
+        recording_ratio_p99: control.p99 / unrecorded.p99,
         ratio_p50: control.p50 / raw.p50,
         ratio_p99: control.p99 / raw.p99,
         control_path_ms: control,
@@ -193,5 +221,13 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
             report.period_us.max,
         ],
         accepted: report.accepted,
+        recording_period_ratio_p99: report.period_us.p99 / unrecorded_report.period_us.p99,
+        control_path_unrecorded_ms: unrecorded,
+        site_period_unrecorded_us: [
+            unrecorded_report.period_us.p50,
+            unrecorded_report.period_us.p99,
+            unrecorded_report.period_us.max,
+        ],
+        recorded_bytes,
     })
 }

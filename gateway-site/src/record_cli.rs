@@ -1,0 +1,274 @@
+//! `gateway-site record info | verify | recover | export | replay`: the black box's tools.
+//!
+//! Exit codes: 0 fine; 1 the recording is altered or damaged, its signer is not trusted, or a
+//! replay diverged; 2 bad usage or an unreadable file; 3 (verify) truncated — authentic up to its
+//! last checkpoint, nothing after it.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use gateway_core::record::journal::{Entry, Replay, ReplayReport};
+use gateway_core::record::{self, topics, Integrity};
+use gateway_core::supervisor::Supervisor;
+
+use crate::config::SiteConfig;
+
+/// The record tools.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum RecordCommand {
+    /// Channels, message counts, duration, header (JSON).
+    Info {
+        /// The recording.
+        file: PathBuf,
+    },
+    /// Check the hash chain and signatures; with `--ca`, also that the signer's certificate was
+    /// issued by that CA (without it, only self-consistency is checked).
+    Verify {
+        /// The recording.
+        file: PathBuf,
+        /// The CA certificate (PEM) the signer's certificate must chain to.
+        #[arg(long)]
+        ca: Option<PathBuf>,
+    },
+    /// Rewrite a truncated recording (after a crash) into a valid, closed file.
+    Recover {
+        /// The damaged recording.
+        file: PathBuf,
+        /// Where to write the recovered file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Messages as JSON lines: `{"topic", "log_time_ns", "message"}`.
+    Export {
+        /// The recording.
+        file: PathBuf,
+        /// Only this topic (repeatable).
+        #[arg(long)]
+        topic: Vec<String>,
+    },
+    /// Feed a site recording's inputs through a fresh supervisor built from the recorded
+    /// configuration and report every output or event that differs.
+    Replay {
+        /// The (site) recording.
+        file: PathBuf,
+    },
+}
+
+/// Run one record tool.
+pub fn run(cmd: &RecordCommand) -> ExitCode {
+    let path = match cmd {
+        RecordCommand::Info { file }
+        | RecordCommand::Verify { file, .. }
+        | RecordCommand::Recover { file, .. }
+        | RecordCommand::Export { file, .. }
+        | RecordCommand::Replay { file } => file,
+    };
+    let buf = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            return ExitCode::from(2);
+        }
+    };
+    match cmd {
+        RecordCommand::Info { .. } => print_json(&record::info(&buf), ExitCode::SUCCESS),
+        RecordCommand::Verify { ca, .. } => verify(&buf, ca.as_deref()),
+        RecordCommand::Recover { out, .. } => recover(&buf, out),
+        RecordCommand::Export { topic, .. } => export(&buf, topic),
+        RecordCommand::Replay { .. } => match replay(&buf) {
+            Ok(report) => {
+                let code = if report.diverged == 0 {
+                    ExitCode::SUCCESS
+                } else {
+                    ExitCode::from(1)
+                };
+                print_json(&report, code)
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::from(2)
+            }
+        },
+    }
+}
+
+fn print_json<T: serde::Serialize>(v: &T, code: ExitCode) -> ExitCode {
+    match serde_json::to_string_pretty(v) {
+        Ok(s) => {
+            println!("{s}");
+            code
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+#[derive(serde::Serialize)]
+struct VerifyOutput {
+    #[serde(flatten)]
+    verification: record::Verification,
+    /// What was concluded about the signer's certificate.
+    signer: String,
+    /// Whether the signer is trusted (issued by `--ca`, its key the signing key).
+    signer_trusted: Option<bool>,
+}
+
+fn verify(buf: &[u8], ca: Option<&Path>) -> ExitCode {
+    let v = record::verify(buf);
+    let (signer, trusted) = match ca {
+        None => (
+            "not checked (pass --ca to check the signer)".to_string(),
+            None,
+        ),
+        Some(ca) => match check_signer(&v, ca, buf) {
+            Ok(role) => (
+                format!("certificate of role {role} issued by the CA"),
+                Some(true),
+            ),
+            Err(e) => (format!("NOT TRUSTED: {e}"), Some(false)),
+        },
+    };
+    let code = match (v.integrity, trusted) {
+        (_, Some(false)) | (Integrity::Altered, _) => ExitCode::from(1),
+        (Integrity::Truncated, _) => ExitCode::from(3),
+        (Integrity::Intact, _) => ExitCode::SUCCESS,
+    };
+    print_json(
+        &VerifyOutput {
+            verification: v,
+            signer,
+            signer_trusted: trusted,
+        },
+        code,
+    )
+}
+
+fn check_signer(v: &record::Verification, ca: &Path, buf: &[u8]) -> Result<String, String> {
+    let pem = std::fs::read_to_string(ca).map_err(|e| format!("{}: {e}", ca.display()))?;
+    let ca_der = certs::pki::pem_to_der(&pem, "CERTIFICATE").map_err(|e| e.to_string())?;
+    // The certificate must have been valid when the recording was made.
+    let at = record::info(buf)
+        .header
+        .map_or(0, |h| (h.epoch_unix_ns / 1_000_000_000) as i64);
+    let usage = if v.gateway == "site" {
+        certs::identity::Usage::Server
+    } else {
+        certs::identity::Usage::Client
+    };
+    let peer = certs::identity::verify_peer(&v.certificate, &ca_der, at, usage)
+        .map_err(|e| e.to_string())?;
+    if peer.public_key != v.public_key {
+        return Err("the signing key is not the certificate's key".into());
+    }
+    Ok(peer.role.common_name().to_string())
+}
+
+fn recover(buf: &[u8], out: &Path) -> ExitCode {
+    let file = match std::fs::File::create(out) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: {}: {e}", out.display());
+            return ExitCode::from(2);
+        }
+    };
+    match record::recover(buf, std::io::BufWriter::new(file)) {
+        Ok((mut w, r)) => {
+            if let Err(e) = std::io::Write::flush(&mut w) {
+                eprintln!("error: {}: {e}", out.display());
+                return ExitCode::from(2);
+            }
+            print_json(&r, ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn export(buf: &[u8], only: &[String]) -> ExitCode {
+    use std::io::Write;
+    let scan = record::scan(buf);
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for m in &scan.messages {
+        if !only.is_empty() && !only.contains(&m.topic) {
+            continue;
+        }
+        let message: serde_json::Value = serde_json::from_slice(&m.data)
+            .unwrap_or_else(|_| serde_json::Value::String(record::hex(&m.data)));
+        let line =
+            serde_json::json!({ "topic": m.topic, "log_time_ns": m.log_time, "message": message });
+        if writeln!(out, "{line}").is_err() {
+            return ExitCode::from(2);
+        }
+    }
+    if let Some(e) = scan.error {
+        eprintln!("warning: reading stopped early: {e}");
+    }
+    ExitCode::SUCCESS
+}
+
+/// Replay a site recording (also used by the tests and the harness).
+pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
+    let scan = record::scan(buf);
+    let header: record::Header = scan
+        .messages
+        .first()
+        .filter(|m| m.topic == topics::SESSION)
+        .and_then(|m| serde_json::from_slice(&m.data).ok())
+        .ok_or("no recording header")?;
+    if header.gateway != "site" {
+        return Err(format!(
+            "a {} recording has no supervisor journal to replay",
+            header.gateway
+        ));
+    }
+    let extra = &header.extra;
+    let text = |k: &str| {
+        extra
+            .get(k)
+            .and_then(|v| v.as_str())
+            .ok_or(format!("the header lacks {k}"))
+    };
+    let config = SiteConfig::from_toml_with_arm(
+        text("config_toml")?,
+        Path::new("."),
+        Some(text("arm_toml")?),
+    )
+    .map_err(|e| format!("recorded configuration: {e}"))?;
+    let q0: Vec<f64> = serde_json::from_value(extra["q0"].clone()).map_err(|e| e.to_string())?;
+    let drives0: [f64; 2] =
+        serde_json::from_value(extra["drives0"].clone()).map_err(|e| e.to_string())?;
+    if q0.len() != 7 {
+        return Err("q0 must have 7 joints".into());
+    }
+    let q0 = gateway_core::kinematics::JointVector::from_column_slice(&q0);
+    let sup = Supervisor::new(config.settings, config.arm, q0, (drives0[0], drives0[1]));
+    let mut r = Replay::new(sup);
+    let entry_topics = [
+        topics::SITE_COMMAND,
+        topics::SITE_TICK,
+        topics::SITE_SESSION,
+        topics::SITE_STAFF,
+        topics::SITE_LATENCY,
+        topics::SITE_FRAME,
+    ];
+    let mut events = Vec::new();
+    for m in &scan.messages {
+        if entry_topics.contains(&m.topic.as_str()) {
+            let entry: Entry = serde_json::from_slice(&m.data)
+                .map_err(|e| format!("{} at {}: {e}", m.topic, m.log_time))?;
+            r.entry(&entry);
+        } else if m.topic == topics::SITE_EVENT {
+            let v: serde_json::Value =
+                serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
+            events.push(v.get("event").cloned().unwrap_or_default());
+        }
+    }
+    for e in &events {
+        r.event(e);
+    }
+    Ok(r.finish())
+}
