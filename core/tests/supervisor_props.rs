@@ -52,6 +52,7 @@ fn link(rng: &mut SimRng, harsh: bool) -> LinkProfile {
         reorder: rng.uniform() * 0.1 * scale,
         reorder_extra: Duration::from_secs_f64(rng.uniform() * 0.05 * scale),
         blackouts: Vec::new(),
+        ..Default::default()
     }
 }
 
