@@ -82,6 +82,13 @@ pub struct Cli {
     /// Do not record.
     #[arg(long)]
     pub no_record: bool,
+    /// Fault injection: after this many seconds, step the remote's message clock by
+    /// `--clock-step-s`.
+    #[arg(long, requires = "clock_step_s")]
+    pub clock_step_at_s: Option<f64>,
+    /// The clock step, s (±).
+    #[arg(long, allow_hyphen_values = true)]
+    pub clock_step_s: Option<f64>,
 }
 
 /// Run the remote from parsed arguments.
@@ -132,6 +139,16 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         report: cli.report,
         epoch: None,
         record_dir: (!cli.no_record).then_some(cli.record_dir),
+        clock_step: match (cli.clock_step_at_s, cli.clock_step_s) {
+            (Some(at), Some(step)) if at.is_finite() && at >= 0.0 && step.is_finite() => {
+                Some((Duration::from_secs_f64(at), (step * 1e9) as i64))
+            }
+            (None, None) => None,
+            _ => {
+                eprintln!("error: --clock-step-at-s needs --clock-step-s, both finite, at ≥ 0");
+                return ExitCode::from(2);
+            }
+        },
     };
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,

@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::sync_channel;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -15,11 +15,11 @@ use zenoh::Wait;
 
 use certs::session::{ClientHandshake, Signer};
 use certs::zenoh_config::TlsFiles;
-use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, SiteState, SiteToRemote,
 };
+use gateway_core::protocol::{keys, SessionId};
 use gateway_core::record::{self, schema, topics};
 use gateway_core::supervisor::{Reason, State};
 use gateway_core::time::{RemoteTime, Time};
@@ -69,6 +69,9 @@ pub struct RemoteConfig {
     /// Folder for this gateway's recording (None: do not record). Default `recordings`
     /// (issue #5: both gateways record by default).
     pub record_dir: Option<PathBuf>,
+    /// Fault injection: step the clock the remote stamps its messages with by this many ns
+    /// once this long has passed (the harness's "remote clock stepped" scenario).
+    pub clock_step: Option<(Duration, i64)>,
 }
 
 impl Default for RemoteConfig {
@@ -86,6 +89,7 @@ impl Default for RemoteConfig {
             report: None,
             epoch: None,
             record_dir: Some(PathBuf::from("recordings")),
+            clock_step: None,
         }
     }
 }
@@ -103,6 +107,8 @@ pub struct RemoteReport {
     pub probes_answered: u64,
     /// Frames seen.
     pub frames_seen: u64,
+    /// Sessions opened (1 + re-handshakes after the site closed the session on a lost link).
+    pub sessions_established: u64,
     /// Whether this session ever held authority.
     pub had_authority: bool,
     /// Site states seen, in order.
@@ -164,42 +170,33 @@ pub fn run(
         )
     })?;
 
-    // Handshake: a Hello in a query, an Accept in the reply.
-    let (client, hello) = ClientHandshake::start(&signer)?;
-    let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
-    let established = {
-        let deadline = Instant::now() + Duration::from_millis(config.connect_timeout_ms);
-        let mut answer = None;
-        while answer.is_none() && Instant::now() < deadline {
-            let replies = z
-                .get(keys::HANDSHAKE)
-                .payload(hello_bytes.clone())
-                .timeout(Duration::from_secs(2))
-                .wait()
-                .map_err(|e| anyhow::anyhow!("handshake query: {e}"))?;
-            if let Ok(Some(reply)) = replies.recv_timeout(Duration::from_secs(2)) {
-                if let Ok(sample) = reply.result() {
-                    answer = Some(sample.payload().to_bytes().into_owned());
+    let first = handshake(
+        &z,
+        &signer,
+        &ca_der,
+        Duration::from_millis(config.connect_timeout_ms),
+    )?;
+    let mut session = first.session;
+    let current = Arc::new(RwLock::new(Current {
+        session: first.session,
+        key: Arc::new(first.key),
+    }));
+    let mut token = Some(alive_token(&z, session)?);
+    // The site's liveliness: when its token goes away the transport was lost for longer than the
+    // lease, and the site has closed this session; a fresh handshake is needed to go on.
+    let site_lost = Arc::new(AtomicBool::new(false));
+    let _site_alive = {
+        let lost = site_lost.clone();
+        z.liveliness()
+            .declare_subscriber(keys::ALIVE_SITE)
+            .callback(move |sample| {
+                if sample.kind() == zenoh::sample::SampleKind::Delete {
+                    lost.store(true, Ordering::Relaxed);
                 }
-            }
-            if answer.is_none() {
-                std::thread::sleep(Duration::from_millis(200));
-            }
-        }
-        let bytes = answer.context("the site did not answer the session handshake")?;
-        match wire::decode_site_to_remote(&bytes)? {
-            SiteToRemote::Accept(a) => client.finish(&a, &ca_der, certs::identity::unix_now())?,
-            SiteToRemote::Reject(reason) => bail!("the site refused the session: {reason}"),
-            _ => bail!("unexpected handshake answer"),
-        }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?
     };
-    let session = established.session;
-    let key = Arc::new(established.key);
-    let _token = z
-        .liveliness()
-        .declare_token(format!("{}/{:016x}", keys::ALIVE_REMOTE_PREFIX, session.0))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("liveliness: {e}"))?;
     let up = Arc::new(
         z.declare_publisher(keys::UP)
             .priority(Priority::RealTime)
@@ -210,7 +207,12 @@ pub fn run(
     );
     let start = Instant::now();
     let epoch = config.epoch.unwrap_or(start);
-    let remote_now = move || RemoteTime(epoch.elapsed().as_nanos() as i64);
+    let clock_step = config.clock_step;
+    let remote_now = move || {
+        let e = epoch.elapsed();
+        let step = clock_step.map_or(0, |(at, ns)| if e >= at { ns } else { 0 });
+        RemoteTime(e.as_nanos() as i64 + step)
+    };
     let local_time = move || Time::from_nanos(epoch.elapsed().as_nanos() as u64);
     let recorder = match &config.record_dir {
         Some(dir) => {
@@ -259,6 +261,7 @@ pub fn run(
 
     // Probes: answered at once from a dedicated thread (the callback only hands them over).
     let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);
+    let probe_current = current.clone();
     let _probes = z
         .declare_subscriber(keys::PROBE)
         .callback(move |sample| {
@@ -266,7 +269,7 @@ pub fn run(
             if let Ok(SiteToRemote::Probe(p)) =
                 wire::decode_site_to_remote(&sample.payload().to_bytes())
             {
-                if p.session == session {
+                if p.session == probe_current.read().map_or(SessionId(0), |c| c.session) {
                     let _ = probe_tx.try_send((p.id, t2));
                 }
             }
@@ -276,12 +279,15 @@ pub fn run(
     let probes_answered = Arc::new(AtomicU64::new(0));
     {
         let up = up.clone();
-        let key = key.clone();
+        let current = current.clone();
         let answered = probes_answered.clone();
         let rec = rec.clone();
         std::thread::spawn(move || {
             while let Ok((id, t2)) = probe_rx.recv() {
                 let t3 = remote_now();
+                let Ok((session, key)) = current.read().map(|c| (c.session, c.key.clone())) else {
+                    break;
+                };
                 let msg = RemoteToSite::Authenticated(Authenticated {
                     session,
                     body: RemoteBody::ProbeReply { id, t2, t3 },
@@ -337,6 +343,10 @@ pub fn run(
     };
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
+        let (session, key) = current
+            .read()
+            .map(|c| (c.session, c.key.clone()))
+            .map_err(|_| anyhow::anyhow!("session lock poisoned"))?;
         let bytes = wire::encode_remote_to_site(
             &RemoteToSite::Authenticated(Authenticated { session, body }),
             Some(&key),
@@ -361,12 +371,71 @@ pub fn run(
     let mut next_status = Instant::now();
     let mut next_authority_request = Instant::now() + Duration::from_secs(1);
     let is_operator = config.identity != "observer";
+    let mut next_reconnect = Instant::now();
+    let mut reconnect: Option<
+        std::sync::mpsc::Receiver<anyhow::Result<certs::session::Established>>,
+    > = None;
+    let realtime = set_realtime_priority(40);
+    if !realtime && config.status_every.is_some() {
+        eprintln!("remote: no real-time priority for the command loop; running at normal priority");
+    }
+    report.sessions_established = 1;
     while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
         let now = Instant::now();
         if now < next {
             std::thread::sleep(next - now);
         }
         next += period;
+        // The site closed this session when the link went down for longer than the lease: open
+        // a new one on a helper thread (a handshake can take seconds on a bad link, and the
+        // command stream must not wait for it), then switch to it. The operator re-arms anyway.
+        if site_lost.load(Ordering::Relaxed)
+            && reconnect.is_none()
+            && Instant::now() >= next_reconnect
+        {
+            let (tx, rx) = sync_channel(1);
+            let (z2, signer2, ca2) = (z.clone(), signer.clone(), ca_der.clone());
+            std::thread::spawn(move || {
+                let _ = tx.send(handshake(&z2, &signer2, &ca2, Duration::from_millis(3000)));
+            });
+            reconnect = Some(rx);
+        }
+        let finished = reconnect.as_ref().and_then(|rx| rx.try_recv().ok());
+        if let Some(result) = finished {
+            reconnect = None;
+            next_reconnect = Instant::now() + Duration::from_millis(500);
+            match result {
+                Ok(est) => {
+                    site_lost.store(false, Ordering::Relaxed);
+                    token = None;
+                    match alive_token(&z, est.session) {
+                        Ok(t) => token = Some(t),
+                        Err(e) => log_event(3, format!("liveliness token: {e}")),
+                    }
+                    session = est.session;
+                    if let Ok(mut c) = current.write() {
+                        *c = Current {
+                            session,
+                            key: Arc::new(est.key),
+                        };
+                    }
+                    last_acked = 0;
+                    report.sessions_established += 1;
+                    log_event(
+                        2,
+                        format!(
+                            "session {:016x} re-established after the link was lost",
+                            session.0
+                        ),
+                    );
+                    if config.status_every.is_some() {
+                        eprintln!("remote: link lost and back: new session {:016x}", session.0);
+                    }
+                    let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+                }
+                Err(e) => log_event(3, format!("re-handshake failed: {e:#}")),
+            }
+        }
         let sample = input.sample(start.elapsed());
         let frame = latest_frame.load(Ordering::Relaxed);
         if frame != last_frame {
@@ -468,6 +537,7 @@ pub fn run(
         }
     }
     let _ = up.put(send(RemoteBody::Goodbye)?).wait();
+    drop(token);
     log_event(2, "goodbye sent; session ends".into());
     report.recording = recorder.map(Recorder::finish);
     report.states_received = states_received.load(Ordering::Relaxed);
@@ -483,4 +553,78 @@ pub fn run(
     }
     let _ = z.close().wait();
     Ok(report)
+}
+
+/// The session in use (replaced after a re-handshake).
+struct Current {
+    session: SessionId,
+    key: Arc<ring::hmac::Key>,
+}
+
+/// The session handshake: a Hello in a query, an Accept in the reply.
+fn handshake(
+    z: &zenoh::Session,
+    signer: &Signer,
+    ca_der: &[u8],
+    timeout: Duration,
+) -> anyhow::Result<certs::session::Established> {
+    let (client, hello) = ClientHandshake::start(signer)?;
+    let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
+    let deadline = Instant::now() + timeout;
+    let mut answer = None;
+    while answer.is_none() && Instant::now() < deadline {
+        let wait = deadline
+            .saturating_duration_since(Instant::now())
+            .clamp(Duration::from_millis(200), Duration::from_secs(2));
+        let replies = z
+            .get(keys::HANDSHAKE)
+            .payload(hello_bytes.clone())
+            .timeout(wait)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("handshake query: {e}"))?;
+        if let Ok(Some(reply)) = replies.recv_timeout(wait) {
+            if let Ok(sample) = reply.result() {
+                answer = Some(sample.payload().to_bytes().into_owned());
+            }
+        }
+        if answer.is_none() {
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+    let bytes = answer.context("the site did not answer the session handshake")?;
+    match wire::decode_site_to_remote(&bytes)? {
+        SiteToRemote::Accept(a) => Ok(client.finish(&a, ca_der, certs::identity::unix_now())?),
+        SiteToRemote::Reject(reason) => bail!("the site refused the session: {reason}"),
+        _ => bail!("unexpected handshake answer"),
+    }
+}
+
+fn alive_token(
+    z: &zenoh::Session,
+    session: SessionId,
+) -> anyhow::Result<zenoh::liveliness::LivelinessToken> {
+    z.liveliness()
+        .declare_token(format!("{}/{:016x}", keys::ALIVE_REMOTE_PREFIX, session.0))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness: {e}"))
+}
+
+/// Ask for SCHED_FIFO at `priority` for the calling thread, so a loaded machine does not delay
+/// it behind normal threads (the site's loop uses 50, the harness relay 45, the remote's command
+/// loop 40: at normal priority this 2-core VM opened gaps longer than the site's 100 ms TTL in the
+/// command stream). Needs CAP_SYS_NICE; returns whether it worked.
+pub fn set_realtime_priority(priority: i32) -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: plain syscall on the current thread with a valid parameter struct.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = priority;
+        false
+    }
 }

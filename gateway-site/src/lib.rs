@@ -8,6 +8,7 @@
 //!
 //! | module | what |
 //! |---|---|
+//! | [`cli`] | `gateway-site run`'s arguments and entry point (the harness spawns it too) |
 //! | [`config`] | the TOML configuration, unknown fields refused, checked once |
 //! | [`drivers`] | hardware traits and the simulator behind them |
 //! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
@@ -17,6 +18,7 @@
 //!
 //! Every decision is the supervisor's; this crate moves bytes, time and setpoints.
 
+pub mod cli;
 pub mod config;
 pub mod drivers;
 pub mod panel;

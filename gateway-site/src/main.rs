@@ -10,11 +10,8 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use gateway_core::supervisor::StaffAction;
 use gateway_site::config::SiteConfig;
-use gateway_site::drivers::Drivers;
-use gateway_site::site::{self, SiteIo, TlsFailureLayer};
+use gateway_site::site;
 use gateway_site::{panel, plan};
-use tracing_subscriber::layer::SubscriberExt;
-use tracing_subscriber::util::SubscriberInitExt;
 
 /// Hospital-site gateway for magnetic stroke intervention: the only authority over motion.
 ///
@@ -32,23 +29,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the site gateway.
-    Run {
-        /// Configuration file (TOML). Without it, the defaults (see config/site.example.toml).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Write a JSON report here at exit.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Arm the system at start (as if staff pressed `a`).
-        #[arg(long)]
-        arm: bool,
-        /// Stop after this many seconds.
-        #[arg(long)]
-        duration_s: Option<f64>,
-        /// No status line.
-        #[arg(long)]
-        quiet: bool,
-    },
+    Run(gateway_site::cli::RunArgs),
     /// The local demo: dev certificates (created on first run in ./dev-certs), the site with the
     /// simulator, and a scripted remote, over QUIC with mutual TLS on loopback. Ctrl-C stops both.
     Demo {
@@ -76,53 +57,6 @@ enum Command {
     },
 }
 
-fn init_logging(tls_refused: Arc<AtomicU64>) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| "warn,zenoh::net::routing::hat::peer=error".into());
-    let _ = tracing_subscriber::registry()
-        .with(filter)
-        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
-        .with(TlsFailureLayer::new(tls_refused))
-        .try_init();
-}
-
-/// The simulator-backed I/O both `run` and `demo` hand to the site.
-fn simulated_io(
-    config: &SiteConfig,
-    staff: std::sync::mpsc::Receiver<StaffAction>,
-    shutdown: Arc<AtomicBool>,
-    tls_refused: Arc<AtomicU64>,
-    status_every: Option<Duration>,
-    report: Option<PathBuf>,
-) -> SiteIo {
-    SiteIo {
-        drivers: Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3),
-        staff,
-        shutdown,
-        tls_refused,
-        status_every,
-        report,
-        epoch: None,
-        apply_latency_ms: None,
-    }
-}
-
-fn timer(shutdown: Arc<AtomicBool>, after: Option<f64>) {
-    if let Some(s) = after {
-        std::thread::spawn(move || {
-            std::thread::sleep(Duration::from_secs_f64(s.max(0.0)));
-            shutdown.store(true, Ordering::Relaxed);
-        });
-    }
-}
-
-fn load_config(path: &Option<PathBuf>) -> Result<SiteConfig, String> {
-    match path {
-        Some(p) => SiteConfig::load(p).map_err(|e| e.to_string()),
-        None => SiteConfig::from_toml("", Path::new(".")).map_err(|e| e.to_string()),
-    }
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
@@ -140,45 +74,7 @@ fn main() -> ExitCode {
                 ExitCode::from(2)
             }
         },
-        Command::Run {
-            config,
-            report,
-            arm,
-            duration_s,
-            quiet,
-        } => {
-            let config = match load_config(&config)
-                .and_then(|c| c.check_pki().map(|_| c).map_err(|e| e.to_string()))
-            {
-                Ok(c) => c,
-                Err(e) => {
-                    eprintln!("error: {e}");
-                    return ExitCode::from(2);
-                }
-            };
-            let tls_refused = Arc::new(AtomicU64::new(0));
-            init_logging(tls_refused.clone());
-            let shutdown = Arc::new(AtomicBool::new(false));
-            gateway_remote::cli::stop_on_ctrl_c(shutdown.clone());
-            timer(shutdown.clone(), duration_s);
-            let (tx, rx) = sync_channel(64);
-            if arm {
-                let _ = tx.try_send(StaffAction::Arm);
-            }
-            panel::spawn(tx, shutdown.clone(), false);
-            if !quiet {
-                eprintln!("{}", panel::HELP);
-            }
-            let status_every = (!quiet).then_some(Duration::from_millis(500));
-            let io = simulated_io(&config, rx, shutdown, tls_refused, status_every, report);
-            match site::run(config, io) {
-                Ok(_) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("error: {e:#}");
-                    ExitCode::from(1)
-                }
-            }
-        }
+        Command::Run(args) => gateway_site::cli::run_site(args),
         Command::Demo {
             duration_s,
             pki_dir,
@@ -213,10 +109,10 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
         }
     };
     let tls_refused = Arc::new(AtomicU64::new(0));
-    init_logging(tls_refused.clone());
+    gateway_site::cli::init_logging(tls_refused.clone());
     let shutdown = Arc::new(AtomicBool::new(false));
     gateway_remote::cli::stop_on_ctrl_c(shutdown.clone());
-    timer(shutdown.clone(), duration_s);
+    gateway_site::cli::timer(shutdown.clone(), duration_s);
     let (tx, rx) = sync_channel(64);
     let _ = tx.try_send(StaffAction::Arm);
     panel::spawn(tx, shutdown.clone(), false);
@@ -243,7 +139,7 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
             Err(e) => eprintln!("demo: {e}"),
         }
     });
-    let io = simulated_io(
+    let io = gateway_site::cli::simulated_io(
         &config,
         rx,
         shutdown.clone(),

@@ -177,22 +177,6 @@ fn reasons_names(r: Reason) -> Vec<&'static str> {
     r.names()
 }
 
-/// Ask for SCHED_FIFO priority 50 for the calling (control) thread, so that zenoh's and other
-/// threads cannot delay a tick: on a loaded 2-core machine a normal-priority loop was seen to
-/// start the TTL stop up to 30 ms late. Needs CAP_SYS_NICE (root here); returns whether it worked.
-fn set_realtime_priority() -> bool {
-    #[cfg(target_os = "linux")]
-    {
-        let param = libc::sched_param { sched_priority: 50 };
-        // SAFETY: plain syscall on the current thread with a valid parameter struct.
-        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
-    }
-    #[cfg(not(target_os = "linux"))]
-    {
-        false
-    }
-}
-
 /// Make one supervisor call and record it with its result (the journal replay reads back).
 fn call(sup: &mut Supervisor, rec: Option<&RecordHandle>, input: Input) -> Output {
     let output = journal::apply(sup, &input);
@@ -601,7 +585,9 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let mut prev_state = sup.state();
     let mut next_tick = Instant::now();
 
-    let realtime = set_realtime_priority();
+    // SCHED_FIFO 50: on a loaded 2-core machine a normal-priority loop was seen to start the
+    // TTL stop up to 30 ms late.
+    let realtime = gateway_remote::remote::set_realtime_priority(50);
     report.realtime = realtime;
     if !realtime {
         eprintln!("site: could not get real-time priority (SCHED_FIFO) for the control loop; running at normal priority");
