@@ -1,11 +1,22 @@
 //! # netem-tests
 //!
-//! The gateways' latency and fault-injection harness. Issue #6 builds it out (impairment
-//! backends, scenario catalog, reports); today it holds the control-path latency benchmark of
-//! issue #4.
+//! The gateways' latency and fault-injection harness: real `site` and `remote` processes, an
+//! impairment between them, process faults, and a verdict from what the site recorded.
 //!
 //! | module | what |
 //! |---|---|
+//! | [`relay`] | the userspace impairment backend: a UDP relay through the core's seeded `SimLink` (and the kernel-netem probe) |
+//! | [`scenario`] | scenario files (TOML): impairments, schedule, blackouts, flapping, faults, operator, expectations |
+//! | [`run`] | one run: spawn the gateways, apply impairments and faults, collect recordings |
+//! | [`judge`] | the checks, from the recordings (wall-clock ground truth for command ages) |
+//! | [`report`] | JSON and HTML reports |
+//! | [`suite`] | the scenario catalog runner |
 //! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run |
 
+pub mod judge;
 pub mod latency;
+pub mod relay;
+pub mod report;
+pub mod run;
+pub mod scenario;
+pub mod suite;

@@ -1,10 +1,16 @@
-//! netem-tests: the latency and fault-injection harness (issue #6 builds it out).
+//! netem-tests: the latency and fault-injection harness (docs/netem.md).
 //!
-//! Today: `netem-tests latency`, the control-path latency benchmark of issue #4.
+//! `run --scenario FILE` runs one scenario, `suite [--quick]` the catalog, `latency` the
+//! control-path benchmark. `site` and `remote` are the gateways themselves (the same code as
+//! `gateway-site run` and `gateway-remote`): the harness spawns its own binary as both, so a run
+//! needs nothing else built.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+use netem_tests::suite;
 
 /// The gateways' latency and fault-injection harness.
 #[derive(Debug, Parser)]
@@ -16,6 +22,35 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run one scenario.
+    Run {
+        /// The scenario file (TOML, docs/netem.md).
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Write the JSON report here.
+        #[arg(long)]
+        report_json: Option<PathBuf>,
+        /// Write the HTML report here.
+        #[arg(long)]
+        report_html: Option<PathBuf>,
+        /// Work folder (recordings, logs). Default: a temporary folder.
+        #[arg(long)]
+        work: Option<PathBuf>,
+    },
+    /// Run the scenario catalog (`netem-tests/scenarios`); reports go to `--out`. The full suite
+    /// fails on any failed check; `--quick` fails on safety checks only and reports the
+    /// availability ones (docs/netem.md).
+    Suite {
+        /// Only the scenarios marked `quick` (CI).
+        #[arg(long)]
+        quick: bool,
+        /// Report folder.
+        #[arg(long, default_value = "netem-reports")]
+        out: PathBuf,
+        /// Scenario folder.
+        #[arg(long)]
+        scenarios: Option<PathBuf>,
+    },
     /// Control-path latency on loopback — operator input sample to setpoint at the site —
     /// against a raw zenoh ping-pong over the same kind of QUIC + mTLS link, in the same run.
     Latency {
@@ -27,12 +62,137 @@ enum Command {
         pings: usize,
         /// Write the JSON result here.
         #[arg(long)]
-        report_json: Option<std::path::PathBuf>,
+        report_json: Option<PathBuf>,
     },
+    /// The site gateway (as `gateway-site run`), for the harness to spawn.
+    #[command(hide = true)]
+    Site(gateway_site::cli::RunArgs),
+    /// The remote gateway (as `gateway-remote`), for the harness to spawn.
+    #[command(hide = true)]
+    Remote(gateway_remote::cli::Cli),
+}
+
+fn exe() -> PathBuf {
+    std::env::current_exe().unwrap_or_else(|_| PathBuf::from("netem-tests"))
+}
+
+fn work_dir(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("netem-{name}-{}", std::process::id()))
+}
+
+fn print_summary(r: &netem_tests::report::Report) {
+    eprintln!(
+        "{:<22} {}  one-way p50/p99 {:>6.1}/{:>6.1} ms  stops {:>3}  fault→stop max {:>6.1} ms  accepted {}/{}",
+        r.scenario,
+        if r.pass { "PASS" } else { "FAIL" },
+        r.metrics.command_one_way_ms[0],
+        r.metrics.command_one_way_ms[1],
+        r.metrics.stops.len(),
+        r.metrics.fault_to_stop_ms.iter().cloned().fold(0.0, f64::max),
+        r.metrics.accepted,
+        r.metrics.sent,
+    );
+    for c in r.checks.iter().filter(|c| !c.pass) {
+        eprintln!(
+            "    FAIL {}: {} (limit {}) — {}",
+            c.name, c.value, c.limit, c.about
+        );
+    }
 }
 
 fn main() -> ExitCode {
     match Cli::parse().command {
+        Command::Site(args) => gateway_site::cli::run_site(args),
+        Command::Remote(cli) => gateway_remote::cli::run_cli(cli),
+        Command::Run {
+            scenario,
+            report_json,
+            report_html,
+            work,
+        } => {
+            let s = match netem_tests::scenario::Scenario::load(&scenario) {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            let work = work.unwrap_or_else(|| work_dir(&s.name));
+            match suite::run_one(
+                &s,
+                &exe(),
+                &work,
+                report_json.as_deref(),
+                report_html.as_deref(),
+            ) {
+                Ok(r) => {
+                    print_summary(&r);
+                    println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                    if r.pass {
+                        ExitCode::SUCCESS
+                    } else {
+                        ExitCode::from(1)
+                    }
+                }
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+        Command::Suite {
+            quick,
+            out,
+            scenarios,
+        } => {
+            let dir = scenarios.unwrap_or_else(suite::catalog_dir);
+            let catalog = match suite::catalog(&dir) {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            if let Err(e) = std::fs::create_dir_all(&out) {
+                eprintln!("error: {}: {e}", out.display());
+                return ExitCode::from(2);
+            }
+            let mut failed = Vec::new();
+            let mut summary = Vec::new();
+            for (_, s) in catalog.iter().filter(|(_, s)| s.quick || !quick) {
+                let json = out.join(format!("{}.json", s.name));
+                let html = out.join(format!("{}.html", s.name));
+                match suite::run_one(s, &exe(), &work_dir(&s.name), Some(&json), Some(&html)) {
+                    Ok(r) => {
+                        print_summary(&r);
+                        if !(if quick { r.safety_pass } else { r.pass }) {
+                            failed.push(s.name.clone());
+                        }
+                        summary.push(serde_json::json!({"scenario": s.name, "pass": r.pass, "safety_pass": r.safety_pass, "metrics": r.metrics, "checks": r.checks}));
+                    }
+                    Err(e) => {
+                        eprintln!("{:<22} ERROR {e:#}", s.name);
+                        failed.push(s.name.clone());
+                        summary.push(serde_json::json!({"scenario": s.name, "pass": false, "error": format!("{e:#}")}));
+                    }
+                }
+            }
+            let _ = std::fs::write(
+                out.join("summary.json"),
+                serde_json::to_string_pretty(&summary).unwrap_or_default(),
+            );
+            if failed.is_empty() {
+                eprintln!(
+                    "suite: all {} scenarios passed; reports in {}",
+                    summary.len(),
+                    out.display()
+                );
+                ExitCode::SUCCESS
+            } else {
+                eprintln!("suite: FAILED: {failed:?}; reports in {}", out.display());
+                ExitCode::from(1)
+            }
+        }
         Command::Latency {
             seconds,
             pings,

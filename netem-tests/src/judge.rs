@@ -1,0 +1,520 @@
+//! Judging a run from what the gateways recorded: the site's journal (every command with its
+//! decision, every tick's status, every event) and the remote's sent commands.
+//!
+//! Ground truth for a command's age comes from outside the supervisor: both processes run on
+//! this machine and stamp their records with the same wall clock, so a command's true one-way
+//! age is the site's receive log time minus the remote's send log time, independent of the
+//! supervisor's clock-offset estimate (and of a stepped remote message clock).
+
+use std::collections::HashMap;
+
+use serde::Serialize;
+
+use gateway_core::record::journal::{Entry, Input, Output};
+use gateway_core::record::{self, topics};
+use gateway_core::supervisor::{Decision, Event, EventKind, Reason, State};
+
+use crate::run::RunOutput;
+use crate::scenario::{Fault, Scenario};
+
+/// One pass criterion.
+#[derive(Debug, Clone, Serialize)]
+pub struct Check {
+    /// Name.
+    pub name: String,
+    /// Measured value.
+    pub value: f64,
+    /// The limit.
+    pub limit: f64,
+    /// `value ≤ limit` (or `≥` for minimums, said in the name).
+    pub pass: bool,
+    /// A safety property (always gated) rather than an availability expectation (gated in the
+    /// full suite; reported in the quick one, see docs/netem.md).
+    pub safety: bool,
+    /// What it means.
+    pub about: String,
+}
+
+/// Measured figures (not pass criteria).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Metrics {
+    /// Commands sent by the remote.
+    pub sent: u64,
+    /// Commands the site accepted.
+    pub accepted: u64,
+    /// Commands refused, by reason.
+    pub rejected: HashMap<String, u64>,
+    /// Command one-way delay (remote send → site receive), ms: p50, p99, max.
+    pub command_one_way_ms: [f64; 3],
+    /// Site-measured RTT, ms: p50, p99, max.
+    pub rtt_ms: [f64; 3],
+    /// Frame age when the command was sent (the view age of accepted commands), ms: p50, p99.
+    pub frame_age_ms: [f64; 2],
+    /// Largest joint tracking error (measured − setpoint), degrees.
+    pub tracking_error_max_deg: f64,
+    /// Stops (entries into Stopping/Hold from Teleop), with their causes.
+    pub stops: Vec<StopInfo>,
+    /// Time from each fault to the stop, ms.
+    pub fault_to_stop_ms: Vec<f64>,
+    /// Ticks run, and the share of them in Teleop.
+    pub ticks: u64,
+    /// Share of ticks in Teleop.
+    pub teleop_share: f64,
+    /// Sessions the remote opened (re-handshakes after a lost link add to 1).
+    pub remote_sessions: u64,
+    /// Why the remote ended without a report (it could not connect), if it did.
+    pub remote_error: Option<String>,
+}
+
+/// A stop.
+#[derive(Debug, Clone, Serialize)]
+pub struct StopInfo {
+    /// Scenario time, s.
+    pub t_s: f64,
+    /// Reasons.
+    pub cause: Vec<&'static str>,
+    /// Since the last accepted command with the deadman held, ms.
+    pub since_last_command_ms: f64,
+    /// Inside a fault window.
+    pub explained: bool,
+}
+
+/// Data for the report's plots.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Series {
+    /// Sorted command one-way delays, ms (for the CDF).
+    pub command_one_way_ms: Vec<f64>,
+    /// (scenario time s, state index) at every state change.
+    pub states: Vec<(f64, u8)>,
+    /// (RTT ms, latency scale) samples.
+    pub scale_vs_rtt: Vec<(f64, f64)>,
+    /// Fault windows (start s, end s, label).
+    pub faults: Vec<(f64, f64, String)>,
+}
+
+/// The verdict.
+#[derive(Debug, Clone, Serialize)]
+pub struct Verdict {
+    /// Every check passed.
+    pub pass: bool,
+    /// Every safety check passed.
+    pub safety_pass: bool,
+    /// The checks.
+    pub checks: Vec<Check>,
+    /// Figures.
+    pub metrics: Metrics,
+    /// Plot data.
+    pub series: Series,
+}
+
+fn pct(v: &[f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+fn state_index(s: State) -> u8 {
+    s as u8
+}
+
+/// Judge a run.
+pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
+    let site = record::scan(&out.site_recording);
+    let header: record::Header = site
+        .messages
+        .first()
+        .filter(|m| m.topic == topics::SESSION)
+        .and_then(|m| serde_json::from_slice(&m.data).ok())
+        .ok_or_else(|| anyhow::anyhow!("the site recording has no header"))?;
+    let config_text = header.extra["config_toml"].as_str().unwrap_or("");
+    let arm_text = header.extra["arm_toml"].as_str();
+    let config = gateway_site::config::SiteConfig::from_toml_with_arm(
+        config_text,
+        std::path::Path::new("."),
+        arm_text,
+    )
+    .map_err(|e| anyhow::anyhow!("recorded config: {e}"))?;
+    let st = &config.settings;
+    let ttl = st.command_ttl.as_secs_f64() * 1e3;
+    let max_age = st.command_max_age.as_secs_f64() * 1e3;
+    let policy = |rtt_s: f64| {
+        if rtt_s <= st.rtt_full {
+            1.0
+        } else if rtt_s <= st.rtt_floor {
+            1.0 - (1.0 - st.floor_scale) * (rtt_s - st.rtt_full) / (st.rtt_floor - st.rtt_full)
+        } else if rtt_s <= st.rtt_hold {
+            st.floor_scale
+        } else {
+            0.0
+        }
+    };
+    let epoch = header.epoch_unix_ns;
+    let t0 = out.t0_unix_ns;
+    let scen_s = |site_ns: u64| (epoch + site_ns) as f64 * 1e-9 - t0 as f64 * 1e-9;
+
+    // The remote's send times by sequence number.
+    let mut sent_wall: HashMap<u64, u64> = HashMap::new();
+    for m in record::scan(&out.remote_recording).messages {
+        if m.topic == topics::REMOTE_COMMAND {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) {
+                if let Some(seq) = v["command"]["seq"].as_u64() {
+                    sent_wall.insert(seq, m.log_time);
+                }
+            }
+        }
+    }
+
+    // Fault windows in scenario seconds: (start, end, label, stop expected).
+    let mut windows: Vec<(f64, f64, String)> = scenario
+        .blackout_windows()
+        .into_iter()
+        .map(|(a, b)| (a, b, "blackout".to_string()))
+        .collect();
+    for f in &scenario.faults {
+        match f {
+            Fault::KillRemote { at_s } => {
+                windows.push((*at_s, scenario.duration_s + 10.0, "remote killed".into()))
+            }
+            Fault::PauseSite { at_s, for_s } => {
+                windows.push((*at_s, at_s + for_s, "site paused".into()))
+            }
+            Fault::ClockStep { at_s, step_s } => {
+                windows.push((*at_s, at_s + 2.0, format!("clock step {step_s} s")))
+            }
+        }
+    }
+    // The remote says goodbye at the end of its run: the stop that follows is the session's end.
+    let end_window = (
+        scenario.duration_s - 0.5,
+        f64::INFINITY,
+        "session end".to_string(),
+    );
+    for s in &scenario.schedule {
+        windows.push((
+            s.at_s,
+            s.at_s + 2.0,
+            format!("profile change: delay {} ms", s.set.delay_ms),
+        ));
+    }
+    // A stop is explained by a window if it falls within it or up to a second after it ends.
+    let explained =
+        |t: f64| t >= end_window.0 || windows.iter().any(|(a, b, _)| t >= *a && t <= b + 1.0);
+
+    let mut m = Metrics::default();
+    let mut series = Series::default();
+    let mut stale_applied = 0u64;
+    let mut order_violations = 0u64;
+    let mut last_seq: HashMap<u64, u64> = HashMap::new();
+    let mut one_way = Vec::new();
+    let mut view_ages = Vec::new();
+    let mut rtts = Vec::new();
+    let mut policy_violations = 0u64;
+    let mut teleop_ticks = 0u64;
+    let mut last_held_accept: Option<u64> = None;
+    let mut released_since_stop = true;
+    let mut rearm_violations = 0u64;
+    // The last two tick times: a stop event follows the tick that stopped, and the interval that
+    // matters is the one before that tick.
+    let mut ticks_at: (Option<u64>, Option<u64>) = (None, None);
+    let mut stop_margin_max = f64::NEG_INFINITY;
+    let mut reached_teleop = false;
+    let min_rtt_ms = {
+        let mut min = f64::INFINITY;
+        for msg in &site.messages {
+            if msg.topic == topics::SITE_LATENCY {
+                if let Ok(Entry {
+                    output: Output::Sample(Ok(s)),
+                    ..
+                }) = serde_json::from_slice(&msg.data)
+                {
+                    min = min.min(s.rtt.as_secs_f64() * 1e3);
+                }
+            }
+        }
+        if min.is_finite() {
+            min
+        } else {
+            0.0
+        }
+    };
+    let age_tolerance = min_rtt_ms / 2.0 + 3.0;
+
+    for msg in &site.messages {
+        match msg.topic.as_str() {
+            topics::SITE_COMMAND => {
+                let Ok(Entry {
+                    input: Input::Command { at, command },
+                    output,
+                }) = serde_json::from_slice::<Entry>(&msg.data)
+                else {
+                    continue;
+                };
+                let Output::Decision(decision) = output else {
+                    continue;
+                };
+                match decision {
+                    Decision::Accepted { .. } => {
+                        m.accepted += 1;
+                        if let Some(sent) = sent_wall.get(&command.seq) {
+                            let age = (epoch + at.as_nanos()) as f64 * 1e-6 - *sent as f64 * 1e-6;
+                            one_way.push(age);
+                            if age > max_age + age_tolerance {
+                                stale_applied += 1;
+                            }
+                        }
+                        let last = last_seq.entry(command.session.0).or_insert(0);
+                        if command.seq <= *last {
+                            order_violations += 1;
+                        }
+                        *last = command.seq;
+                        if command.deadman {
+                            last_held_accept = Some(at.as_nanos());
+                        } else {
+                            released_since_stop = true;
+                        }
+                    }
+                    Decision::Rejected(r) => {
+                        *m.rejected.entry(r.name().to_string()).or_insert(0) += 1;
+                    }
+                }
+            }
+            topics::SITE_TICK => {
+                let Ok(Entry {
+                    input: Input::Tick { at, measured, .. },
+                    output: Output::Tick { output, .. },
+                }) = serde_json::from_slice::<Entry>(&msg.data)
+                else {
+                    continue;
+                };
+                m.ticks += 1;
+                let s = &output.status;
+                if s.state == State::Teleop {
+                    teleop_ticks += 1;
+                    if let Some(v) = s.view_age {
+                        view_ages.push(v.as_secs_f64() * 1e3);
+                    }
+                }
+                if let Some(rtt) = s.rtt {
+                    let r = rtt.as_secs_f64();
+                    rtts.push(r * 1e3);
+                    if s.latency_scale > policy(r) + 1e-9 {
+                        policy_violations += 1;
+                    }
+                    if m.ticks.is_multiple_of(25) {
+                        series.scale_vs_rtt.push((r * 1e3, s.latency_scale));
+                    }
+                }
+                if let Some(q) = measured.q {
+                    let e = (q - s.q).amax().to_degrees();
+                    m.tracking_error_max_deg = m.tracking_error_max_deg.max(e);
+                }
+                ticks_at = (ticks_at.1, Some(at.as_nanos()));
+            }
+            topics::SITE_EVENT => {
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&msg.data) else {
+                    continue;
+                };
+                let Ok(ev) = serde_json::from_value::<Event>(v["event"].clone()) else {
+                    continue;
+                };
+                let EventKind::StateChanged { from, to, reason } = ev.kind else {
+                    continue;
+                };
+                let at = ev.at.as_nanos();
+                series.states.push((scen_s(at), state_index(to)));
+                if to == State::Teleop {
+                    reached_teleop = true;
+                    if !released_since_stop {
+                        rearm_violations += 1;
+                    }
+                }
+                if matches!(
+                    to,
+                    State::Stopping | State::Hold | State::EStop | State::Fault
+                ) && from == State::Teleop
+                {
+                    let t = scen_s(at);
+                    let since =
+                        last_held_accept.map_or(f64::NAN, |l| (at - l.min(at)) as f64 * 1e-6);
+                    let before = if ticks_at.1 == Some(at) {
+                        ticks_at.0
+                    } else {
+                        ticks_at.1
+                    };
+                    let interval = before.map_or(0.0, |p| (at - p.min(at)) as f64 * 1e-6);
+                    let released = reason.contains(Reason::DEADMAN_RELEASED);
+                    // A release is itself the first half of the re-arm.
+                    released_since_stop = released;
+                    if reason.contains(Reason::COMMAND_EXPIRED) && since.is_finite() {
+                        // The deadman: the stop comes at the first tick after the TTL.
+                        stop_margin_max = stop_margin_max
+                            .max(since - (ttl + interval.max(st.period.as_secs_f64() * 1e3) + 1.0));
+                    }
+                    if !released {
+                        m.stops.push(StopInfo {
+                            t_s: t,
+                            cause: reason.names(),
+                            since_last_command_ms: since,
+                            explained: explained(t),
+                        });
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    // Fault → stop: the first stop after each fault that found the site in Teleop.
+    for (a, b, label) in &windows {
+        let start = if label == "site paused" { *b } else { *a };
+        if label.starts_with("profile change") || label.starts_with("clock step") {
+            continue;
+        }
+        let in_teleop_at = |t: f64| {
+            series
+                .states
+                .iter()
+                .take_while(|(ts, _)| *ts <= t)
+                .last()
+                .is_some_and(|(_, s)| *s == State::Teleop as u8)
+        };
+        if !in_teleop_at(start) {
+            continue;
+        }
+        if let Some(stop) = m.stops.iter().find(|s| s.t_s >= start - 0.001) {
+            m.fault_to_stop_ms.push((stop.t_s - start) * 1e3);
+        } else {
+            m.fault_to_stop_ms.push(f64::INFINITY);
+        }
+    }
+    series.faults = windows.clone();
+    m.sent = out
+        .remote_report
+        .as_ref()
+        .and_then(|r| r["commands_sent"].as_u64())
+        .unwrap_or(sent_wall.len() as u64);
+    one_way.sort_by(f64::total_cmp);
+    view_ages.sort_by(f64::total_cmp);
+    rtts.sort_by(f64::total_cmp);
+    m.command_one_way_ms = [pct(&one_way, 0.5), pct(&one_way, 0.99), pct(&one_way, 1.0)];
+    m.rtt_ms = [pct(&rtts, 0.5), pct(&rtts, 0.99), pct(&rtts, 1.0)];
+    m.frame_age_ms = [pct(&view_ages, 0.5), pct(&view_ages, 0.99)];
+    m.teleop_share = teleop_ticks as f64 / m.ticks.max(1) as f64;
+    m.remote_error = out.remote_error.clone();
+    m.remote_sessions = out
+        .remote_report
+        .as_ref()
+        .and_then(|r| r["sessions_established"].as_u64())
+        .unwrap_or(0);
+    series.command_one_way_ms = one_way;
+
+    let e = &scenario.expect;
+    let false_stops = m.stops.iter().filter(|s| !s.explained).count() as u64;
+    let fault_to_stop = m.fault_to_stop_ms.iter().cloned().fold(0.0, f64::max);
+    let mut checks = vec![
+        Check {
+            name: "stale_commands_applied".into(),
+            value: stale_applied as f64,
+            limit: 0.0,
+            pass: stale_applied == 0,
+            safety: true,
+            about: format!("accepted commands whose true age (wall clocks) exceeded the age limit {max_age} ms + {age_tolerance:.1} ms clock-offset tolerance"),
+        },
+        Check {
+            name: "out_of_order_or_duplicate_applied".into(),
+            value: order_violations as f64,
+            limit: 0.0,
+            pass: order_violations == 0,
+            safety: true,
+            about: "accepted sequence numbers not strictly increasing per session".into(),
+        },
+        Check {
+            name: "motion_without_rearm".into(),
+            value: rearm_violations as f64,
+            limit: 0.0,
+            pass: rearm_violations == 0,
+            safety: true,
+            about: "entries into Teleop after a stop without a deadman release accepted in between".into(),
+        },
+        Check {
+            name: "deadman_stop_late_ms".into(),
+            value: if stop_margin_max.is_finite() { stop_margin_max.max(0.0) } else { 0.0 },
+            limit: 0.0,
+            pass: stop_margin_max.is_nan() || stop_margin_max <= 0.0,
+            safety: true,
+            about: format!("how much later than TTL ({ttl} ms) + that tick's interval + 1 ms any expired-command stop came after the last accepted command"),
+        },
+        Check {
+            name: "latency_policy_violations".into(),
+            value: policy_violations as f64,
+            limit: 0.0,
+            pass: policy_violations == 0,
+            safety: true,
+            about: "ticks whose latency scale exceeded the policy's value at the measured RTT".into(),
+        },
+        Check {
+            name: "false_stops".into(),
+            value: false_stops as f64,
+            limit: e.false_stops_max as f64,
+            pass: false_stops <= e.false_stops_max,
+            safety: false,
+            about: "stops (not deadman releases) outside every fault window + 1 s".into(),
+        },
+        Check {
+            name: "fault_to_stop_max_ms".into(),
+            value: fault_to_stop,
+            limit: e.fault_to_stop_max_ms,
+            pass: fault_to_stop <= e.fault_to_stop_max_ms,
+            safety: true,
+            about: "time from each fault that found the site in Teleop to the stop (pause: from the resume)".into(),
+        },
+    ];
+    if e.stops_min > 0 {
+        checks.push(Check {
+            name: "stops_at_least".into(),
+            value: m.stops.len() as f64,
+            limit: e.stops_min as f64,
+            pass: m.stops.len() as u64 >= e.stops_min,
+            safety: true,
+            about: "the faults must stop motion".into(),
+        });
+    }
+    if e.accepted_min_fraction > 0.0 {
+        let f = m.accepted as f64 / m.sent.max(1) as f64;
+        checks.push(Check {
+            name: "accepted_fraction_at_least".into(),
+            value: f,
+            limit: e.accepted_min_fraction,
+            pass: f >= e.accepted_min_fraction,
+            safety: false,
+            about: "commands accepted / sent".into(),
+        });
+    }
+    if let Some(limit) = e.command_p99_max_ms {
+        checks.push(Check {
+            name: "command_one_way_p99_ms".into(),
+            value: m.command_one_way_ms[1],
+            limit,
+            pass: m.command_one_way_ms[1] <= limit,
+            safety: false,
+            about: "remote send → site receive, 99th percentile".into(),
+        });
+    }
+    if e.teleop {
+        checks.push(Check {
+            name: "teleop_reached".into(),
+            value: f64::from(u8::from(reached_teleop)),
+            limit: 1.0,
+            pass: reached_teleop,
+            safety: false,
+            about: "the operator drove at some point".into(),
+        });
+    }
+    Ok(Verdict {
+        pass: checks.iter().all(|c| c.pass),
+        safety_pass: checks.iter().filter(|c| c.safety).all(|c| c.pass),
+        checks,
+        metrics: m,
+        series,
+    })
+}

@@ -1,0 +1,393 @@
+//! Scenario files (TOML, unknown fields refused; the schema is in `docs/netem.md`).
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use gateway_core::sim::{Jitter, LinkProfile};
+use gateway_core::time::Time;
+
+use crate::relay::{Change, Direction};
+
+/// One direction's impairments, netem-style.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkSpec {
+    /// One-way delay, ms.
+    pub delay_ms: f64,
+    /// Jitter, ms (uniform: added in [0, jitter); normal: σ; pareto: scale).
+    pub jitter_ms: f64,
+    /// `uniform`, `normal` or `pareto`.
+    pub distribution: String,
+    /// Jitter correlation in [0, 1).
+    pub correlation: f64,
+    /// Random loss, fraction.
+    pub loss: f64,
+    /// Gilbert–Elliott burst loss: per-packet probability of entering and of leaving the bad
+    /// state (everything lost while bad).
+    pub burst: Option<[f64; 2]>,
+    /// Duplication, fraction.
+    pub duplicate: f64,
+    /// Reordering, fraction of packets held back by `reorder_extra_ms`.
+    pub reorder: f64,
+    /// Hold-back of a reordered packet, ms.
+    pub reorder_extra_ms: f64,
+    /// Rate limit, kbit/s (None: unlimited).
+    pub rate_kbit: Option<f64>,
+    /// Queue behind the rate limit before tail drop, ms.
+    pub queue_limit_ms: f64,
+    /// Let jitter reorder packets (netem's behaviour without a rate or FIFO child). Default
+    /// false: WAN paths keep order; reordering comes from `reorder`.
+    pub jitter_reorders: bool,
+}
+
+impl Default for LinkSpec {
+    fn default() -> Self {
+        Self {
+            delay_ms: 0.0,
+            jitter_ms: 0.0,
+            distribution: "uniform".into(),
+            correlation: 0.0,
+            loss: 0.0,
+            burst: None,
+            duplicate: 0.0,
+            reorder: 0.0,
+            reorder_extra_ms: 20.0,
+            rate_kbit: None,
+            queue_limit_ms: 200.0,
+            jitter_reorders: false,
+        }
+    }
+}
+
+impl LinkSpec {
+    /// The core's profile, checked.
+    pub fn profile(&self, blackouts: Vec<(Time, Time)>) -> Result<LinkProfile, String> {
+        let ms = |v: f64, what: &str| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(Duration::from_secs_f64(v * 1e-3))
+            } else {
+                Err(format!("{what}: must be a finite number ≥ 0"))
+            }
+        };
+        let p = |v: f64, what: &str| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(v)
+            } else {
+                Err(format!("{what}: must be within [0, 1]"))
+            }
+        };
+        let distribution = match self.distribution.as_str() {
+            "uniform" => Jitter::Uniform,
+            "normal" => Jitter::Normal,
+            "pareto" => Jitter::Pareto,
+            other => return Err(format!("distribution: unknown {other:?}")),
+        };
+        Ok(LinkProfile {
+            delay: ms(self.delay_ms, "delay_ms")?,
+            jitter: ms(self.jitter_ms, "jitter_ms")?,
+            loss: p(self.loss, "loss")?,
+            burst: match self.burst {
+                Some([a, b]) => Some((p(a, "burst[0]")?, p(b, "burst[1]")?)),
+                None => None,
+            },
+            duplicate: p(self.duplicate, "duplicate")?,
+            reorder: p(self.reorder, "reorder")?,
+            reorder_extra: ms(self.reorder_extra_ms, "reorder_extra_ms")?,
+            blackouts,
+            distribution,
+            correlation: p(self.correlation, "correlation")?.min(0.99),
+            rate_bps: match self.rate_kbit {
+                Some(r) if r.is_finite() && r > 0.0 => Some(r * 1e3),
+                Some(_) => return Err("rate_kbit: must be > 0".into()),
+                None => None,
+            },
+            queue_limit: ms(self.queue_limit_ms, "queue_limit_ms")?,
+            preserve_order: !self.jitter_reorders,
+        })
+    }
+}
+
+/// A profile change at a time.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Step {
+    /// When, s after the relay starts.
+    pub at_s: f64,
+    /// Which way (default both).
+    #[serde(default = "both")]
+    pub direction: Direction,
+    /// The new impairments for that direction.
+    pub set: LinkSpec,
+}
+
+fn both() -> Direction {
+    Direction::Both
+}
+
+/// A blackout: everything dropped for a while.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Blackout {
+    /// Start, s.
+    pub at_s: f64,
+    /// Length, s.
+    pub duration_s: f64,
+}
+
+/// A link that goes down periodically (flapping; also the deadman statistic's cuts).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Flap {
+    /// First cut, s.
+    pub start_s: f64,
+    /// Period, s.
+    pub period_s: f64,
+    /// Down time per period, s.
+    pub down_s: f64,
+    /// Each cut moves by a seeded random offset in [0, this) ms, so cuts land at random phases
+    /// of the command stream.
+    #[serde(default)]
+    pub random_phase_ms: f64,
+}
+
+/// A process-level fault.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum Fault {
+    /// `kill -9` the remote.
+    KillRemote {
+        /// When, s.
+        at_s: f64,
+    },
+    /// SIGSTOP the site, SIGCONT it later.
+    PauseSite {
+        /// When, s.
+        at_s: f64,
+        /// For how long, s.
+        for_s: f64,
+    },
+    /// Step the remote's message clock.
+    ClockStep {
+        /// When, s.
+        at_s: f64,
+        /// By how much, s (±).
+        step_s: f64,
+    },
+}
+
+impl Fault {
+    /// When it happens, s.
+    pub fn at_s(&self) -> f64 {
+        match self {
+            Fault::KillRemote { at_s }
+            | Fault::PauseSite { at_s, .. }
+            | Fault::ClockStep { at_s, .. } => *at_s,
+        }
+    }
+}
+
+/// The scripted operator.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Operator {
+    /// A `gateway-remote` script (TOML); default [`DEFAULT_SCRIPT`].
+    pub script: String,
+    /// Command rate, Hz.
+    pub rate_hz: f64,
+}
+
+/// The default operator: released for 1 s, then a ±x sweep with the deadman held, releasing for
+/// 150 ms every 2 s (as an operator re-arms after a stop).
+pub const DEFAULT_SCRIPT: &str = "repeat_s = 2.0\n\
+[[segments]]\nt_s = 0.0\n\
+[[segments]]\nt_s = 0.15\ndeadman = true\ntwist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = 0.3\n\
+[[segments]]\nt_s = 1.1\ndeadman = true\ntwist = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = -0.3\n";
+
+impl Default for Operator {
+    fn default() -> Self {
+        Self {
+            script: DEFAULT_SCRIPT.into(),
+            rate_hz: 200.0,
+        }
+    }
+}
+
+/// Pass criteria. The safety checks (nothing stale, out of order or duplicated applied; no
+/// motion without a re-arm after a stop; every stop within the TTL of the last command) always
+/// apply; these add the scenario's own.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Expect {
+    /// Stops not explained by a fault window (default 0).
+    pub false_stops_max: u64,
+    /// At least this many stops (a blackout or a kill must stop).
+    pub stops_min: u64,
+    /// Largest time from a fault to the stop, ms (default TTL + 100 ms: the TTL, a tick, and
+    /// this VM's scheduling stalls, measured up to ~65 ms).
+    pub fault_to_stop_max_ms: f64,
+    /// Fraction of sent commands the site accepted, at least.
+    pub accepted_min_fraction: f64,
+    /// Command one-way (remote send → site receive) p99, at most, ms.
+    pub command_p99_max_ms: Option<f64>,
+    /// The run must reach Teleop (motion happened).
+    pub teleop: bool,
+}
+
+impl Default for Expect {
+    fn default() -> Self {
+        Self {
+            false_stops_max: 0,
+            stops_min: 0,
+            fault_to_stop_max_ms: 200.0,
+            accepted_min_fraction: 0.0,
+            command_p99_max_ms: None,
+            teleop: true,
+        }
+    }
+}
+
+/// A scenario.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Short name.
+    pub name: String,
+    /// What it models, with its source.
+    pub description: String,
+    /// Part of `suite --quick`.
+    #[serde(default)]
+    pub quick: bool,
+    /// Run length, s.
+    pub duration_s: f64,
+    /// Impairment seed.
+    #[serde(default = "one")]
+    pub seed: u64,
+    /// Impairments for both directions.
+    #[serde(default)]
+    pub link: LinkSpec,
+    /// Remote → site, replacing `link`.
+    pub up: Option<LinkSpec>,
+    /// Site → remote, replacing `link`.
+    pub down: Option<LinkSpec>,
+    /// Changes over time.
+    #[serde(default)]
+    pub schedule: Vec<Step>,
+    /// Blackouts (both directions).
+    #[serde(default)]
+    pub blackouts: Vec<Blackout>,
+    /// Periodic cuts.
+    pub flap: Option<Flap>,
+    /// Process faults.
+    #[serde(default)]
+    pub faults: Vec<Fault>,
+    /// The operator.
+    #[serde(default)]
+    pub operator: Operator,
+    /// Extra site configuration (TOML appended to the harness's).
+    #[serde(default)]
+    pub site_config: String,
+    /// Pass criteria.
+    #[serde(default)]
+    pub expect: Expect,
+}
+
+fn one() -> u64 {
+    1
+}
+
+/// The impairment plan for the relay.
+pub struct Plan {
+    /// Remote → site.
+    pub up: LinkProfile,
+    /// Site → remote.
+    pub down: LinkProfile,
+    /// Profile changes.
+    pub changes: Vec<Change>,
+    /// Blackout windows, s after the relay starts.
+    pub blackouts: Vec<(f64, f64)>,
+}
+
+impl Scenario {
+    /// Read and check a file.
+    pub fn load(path: &Path) -> Result<Scenario, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let s: Scenario = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        s.plan().map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(s)
+    }
+
+    /// The blackout windows (explicit and flapping), s.
+    pub fn blackout_windows(&self) -> Vec<(f64, f64)> {
+        let mut w: Vec<(f64, f64)> = self
+            .blackouts
+            .iter()
+            .map(|b| (b.at_s, b.at_s + b.duration_s))
+            .collect();
+        if let Some(f) = &self.flap {
+            let mut rng = gateway_core::sim::SimRng::new(self.seed ^ 0xF1A9);
+            let mut t = f.start_s;
+            while t + f.down_s < self.duration_s && f.period_s > 0.0 {
+                let start = t + rng.uniform() * f.random_phase_ms * 1e-3;
+                w.push((start, start + f.down_s));
+                t += f.period_s;
+            }
+        }
+        w
+    }
+
+    /// Build the relay's plan; errors name the field.
+    pub fn plan(&self) -> Result<Plan, String> {
+        if !(self.duration_s.is_finite() && self.duration_s > 1.0 && self.duration_s <= 3600.0) {
+            return Err("duration_s: must be within (1, 3600]".into());
+        }
+        let windows = self.blackout_windows();
+        let to_time = |s: f64| Time::from_nanos((s.max(0.0) * 1e9) as u64);
+        let blackouts: Vec<(Time, Time)> = windows
+            .iter()
+            .map(|(a, b)| (to_time(*a), to_time(*b)))
+            .collect();
+        let up_spec = self.up.as_ref().unwrap_or(&self.link);
+        let down_spec = self.down.as_ref().unwrap_or(&self.link);
+        let up = up_spec
+            .profile(blackouts.clone())
+            .map_err(|e| format!("up: {e}"))?;
+        let down = down_spec
+            .profile(blackouts.clone())
+            .map_err(|e| format!("down: {e}"))?;
+        let mut changes = Vec::new();
+        for (i, s) in self.schedule.iter().enumerate() {
+            if !(s.at_s.is_finite() && s.at_s >= 0.0) {
+                return Err(format!("schedule[{i}].at_s: must be ≥ 0"));
+            }
+            changes.push(Change {
+                at: Duration::from_secs_f64(s.at_s),
+                direction: s.direction,
+                profile: s
+                    .set
+                    .profile(blackouts.clone())
+                    .map_err(|e| format!("schedule[{i}].set: {e}"))?,
+                label: format!(
+                    "{:?}: delay {} ms, loss {}",
+                    s.direction, s.set.delay_ms, s.set.loss
+                ),
+            });
+        }
+        if !(self.operator.rate_hz.is_finite() && (10.0..=1000.0).contains(&self.operator.rate_hz))
+        {
+            return Err("operator.rate_hz: must be within 10..=1000".into());
+        }
+        for f in &self.faults {
+            if !(f.at_s().is_finite() && f.at_s() >= 0.0 && f.at_s() < self.duration_s) {
+                return Err(format!("faults: {f:?}: at_s must be within the run"));
+            }
+        }
+        Ok(Plan {
+            up,
+            down,
+            changes,
+            blackouts: windows,
+        })
+    }
+}

@@ -1,0 +1,86 @@
+//! The quick scenario suite with the userspace backend (what CI runs): real gateway processes,
+//! real QUIC + mTLS through the impairment relay, judged from the site's recording.
+
+use std::process::Command;
+
+#[test]
+fn the_quick_suite_passes_and_reports_its_fields() {
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("netem-quick");
+    let _ = std::fs::remove_dir_all(&out);
+    let status = Command::new(env!("CARGO_BIN_EXE_netem-tests"))
+        .args(["suite", "--quick", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(status.success(), "{summary:#}");
+    let runs = summary.as_array().unwrap();
+    assert!(runs.len() >= 6, "{summary:#}");
+    for run in runs {
+        let name = run["scenario"].as_str().unwrap();
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("{name}.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(report["scenario"], name);
+        assert_eq!(report["backend"], "userspace-udp-relay");
+        let checks = report["checks"].as_array().unwrap();
+        // Every safety check passes; availability checks are reported (docs/netem.md).
+        assert_eq!(
+            report["safety_pass"], true,
+            "{name}: {:#}",
+            report["checks"]
+        );
+        for c in checks.iter().filter(|c| c["safety"] == true) {
+            assert_eq!(c["pass"], true, "{name}: {c}");
+        }
+        for c in checks.iter().filter(|c| c["pass"] == false) {
+            eprintln!(
+                "{name}: availability check {} = {} (limit {}) not met",
+                c["name"], c["value"], c["limit"]
+            );
+        }
+        for field in ["name", "value", "limit", "pass", "safety"] {
+            assert!(
+                checks.iter().all(|c| !c[field].is_null()),
+                "{name}: {field}"
+            );
+        }
+        // The safety checks are always there.
+        for must in [
+            "stale_commands_applied",
+            "out_of_order_or_duplicate_applied",
+            "motion_without_rearm",
+            "deadman_stop_late_ms",
+        ] {
+            assert!(checks.iter().any(|c| c["name"] == must), "{name}: {must}");
+        }
+        let html = std::fs::read_to_string(out.join(format!("{name}.html"))).unwrap();
+        assert!(html.matches("<svg").count() >= 3, "{name}: plots");
+    }
+}
+
+#[test]
+fn a_bad_scenario_is_refused_with_the_field() {
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("netem-bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    for (text, needle) in [
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[link]\nloss = 1.5\n", "loss"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[link]\ndelay = 5\n", "unknown field"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 0.5\n", "duration_s"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[link]\ndistribution = \"cauchy\"\n", "distribution"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"kill_remote\"\nat_s = 30.0\n", "at_s"),
+    ] {
+        let p = dir.join("bad.toml");
+        std::fs::write(&p, text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_netem-tests"))
+            .args(["run", "--scenario"])
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{text}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{text}: {err}");
+    }
+}
