@@ -68,7 +68,13 @@ pub fn run_site(args: RunArgs) -> ExitCode {
         eprintln!("{}", panel::HELP);
     }
     let status_every = (!quiet).then_some(Duration::from_millis(500));
-    let io = simulated_io(&config, rx, shutdown, tls_refused, status_every, report);
+    let io = match simulated_io(&config, rx, shutdown, tls_refused, status_every, report) {
+        Ok(io) => io,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
     match site::run(config, io) {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
@@ -89,7 +95,8 @@ pub fn init_logging(tls_refused: Arc<AtomicU64>) {
         .try_init();
 }
 
-/// The simulator-backed I/O both `run` and `demo` hand to the site.
+/// The I/O both `run` and `demo` hand to the site: the configured drivers (the simulator by
+/// default), the panel, the shutdown flag.
 pub fn simulated_io(
     config: &SiteConfig,
     staff: std::sync::mpsc::Receiver<StaffAction>,
@@ -97,9 +104,9 @@ pub fn simulated_io(
     tls_refused: Arc<AtomicU64>,
     status_every: Option<Duration>,
     report: Option<PathBuf>,
-) -> SiteIo {
-    SiteIo {
-        drivers: Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3),
+) -> Result<SiteIo, crate::drivers::DriverError> {
+    Ok(SiteIo {
+        drivers: Drivers::from_config(config)?,
         staff,
         shutdown,
         tls_refused,
@@ -107,7 +114,7 @@ pub fn simulated_io(
         report,
         epoch: None,
         apply_latency_ms: None,
-    }
+    })
 }
 
 /// Set `shutdown` after `after` seconds.

@@ -114,6 +114,28 @@ impl Default for RecordConfig {
     }
 }
 
+/// Which drivers to use. The simulator is the default for everything; a configured device that
+/// cannot be opened stops start-up with an error naming it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DriversConfig {
+    /// The physical e-stop's serial line (e.g. `/dev/ttyUSB0`; protocol in
+    /// `drivers::SerialEStop`). Default none: no physical e-stop (the panel's still works).
+    pub estop_serial: Option<PathBuf>,
+    /// The e-stop reads as pressed when no valid line arrived for this long, ms. Default 200 ms:
+    /// four of the box's 50 ms heartbeats, well inside the 100 ms TTL + stop the remote gets.
+    pub estop_heartbeat_ms: u64,
+}
+
+impl Default for DriversConfig {
+    fn default() -> Self {
+        Self {
+            estop_serial: None,
+            estop_heartbeat_ms: 200,
+        }
+    }
+}
+
 /// The whole site configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -132,6 +154,8 @@ pub struct SiteConfigFile {
     pub state: StateConfig,
     /// Recording.
     pub record: RecordConfig,
+    /// Drivers.
+    pub drivers: DriversConfig,
 }
 
 /// A checked configuration.
@@ -193,6 +217,11 @@ impl SiteConfig {
         }
         if !file.record.dir.is_absolute() {
             file.record.dir = base.join(&file.record.dir);
+        }
+        if !(20..=2000).contains(&file.drivers.estop_heartbeat_ms) {
+            return Err(ConfigError(
+                "drivers.estop_heartbeat_ms: must be within 20..=2000".into(),
+            ));
         }
         if !(1..=1000).contains(&file.record.chunk_ms) {
             return Err(ConfigError(
@@ -324,6 +353,10 @@ mod tests {
             ("[magnet]\ndiameter_mm = -1.0\n", "magnet"),
             ("[record]\nchunk_ms = 5000\n", "record.chunk_ms"),
             ("[record]\npath = \"x\"\n", "unknown field"),
+            (
+                "[drivers]\nestop_heartbeat_ms = 5\n",
+                "drivers.estop_heartbeat_ms",
+            ),
         ] {
             let e = SiteConfig::from_toml(text, Path::new("/tmp"))
                 .unwrap_err()

@@ -1,9 +1,9 @@
 //! Hardware behind small traits, with the simulator as the default implementation.
 //!
 //! The supervisor never talks to hardware: the control loop reads the drivers into a
-//! `Measured`, ticks the supervisor, and writes its `Setpoint` back. Issue #7 deepens the
-//! simulator (vessel phantom, guidewire along centerlines, fluoroscopy images) and adds the
-//! real e-stop line; these traits are the seam.
+//! `Measured`, ticks the supervisor, and writes its `Setpoint` back. The physical e-stop has a
+//! real implementation ([`SerialEStop`]); issue #7 deepens the simulator (vessel phantom,
+//! guidewire along centerlines, fluoroscopy images); these traits are the seam.
 
 use gateway_core::kinematics::JointVector;
 use gateway_core::supervisor::{ArmMode, Setpoint};
@@ -126,6 +126,17 @@ pub struct Drivers {
 }
 
 impl Drivers {
+    /// The drivers `config` asks for: the simulator for the arm and drives, and the physical
+    /// e-stop if one is configured (an error names a device that cannot be opened).
+    pub fn from_config(config: &crate::config::SiteConfig) -> Result<Self, DriverError> {
+        let mut d = Self::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3);
+        if let Some(path) = &config.file.drivers.estop_serial {
+            let timeout = std::time::Duration::from_millis(config.file.drivers.estop_heartbeat_ms);
+            d.estop = Box::new(SerialEStop::open(path, timeout)?);
+        }
+        Ok(d)
+    }
+
     /// The full simulator at `q0`.
     pub fn simulated(q0: JointVector, lag_s: f64) -> Self {
         Drivers {
@@ -135,4 +146,217 @@ impl Drivers {
             estop: Box::new(NoEStop),
         }
     }
+}
+
+/// A driver that could not be opened (start-up stops with this).
+#[derive(Debug, thiserror::Error)]
+#[error("{what}: {why}")]
+pub struct DriverError {
+    /// Which driver and device.
+    pub what: String,
+    /// Why.
+    pub why: String,
+}
+
+/// The physical e-stop on a serial line.
+///
+/// Protocol (what the e-stop box's microcontroller sends, 115200 8N1, one line every ≤ 50 ms):
+/// `OK` while the button is released, `ESTOP` while it is pressed. The input is **fail-safe**:
+/// it reads as pressed while the last line was `ESTOP`, and also when no valid line arrived for
+/// `heartbeat_timeout` (cable cut, box unpowered, port gone). Anything else on the line is
+/// counted and ignored (it does not count as a heartbeat). A reader thread owns the port; the
+/// control loop only reads two atomics.
+pub struct SerialEStop {
+    shared: std::sync::Arc<SerialShared>,
+    epoch: std::time::Instant,
+    heartbeat_timeout: std::time::Duration,
+}
+
+#[derive(Default)]
+struct SerialShared {
+    /// µs since `epoch` of the last valid line (0: none yet).
+    last_line_us: std::sync::atomic::AtomicU64,
+    /// The last valid line said pressed.
+    pressed: std::sync::atomic::AtomicBool,
+    /// Lines that were neither `OK` nor `ESTOP`.
+    garbage: std::sync::atomic::AtomicU64,
+}
+
+impl SerialEStop {
+    /// Open `path` (a tty) and start reading it.
+    pub fn open(
+        path: &std::path::Path,
+        heartbeat_timeout: std::time::Duration,
+    ) -> Result<Self, DriverError> {
+        use std::io::BufRead;
+        use std::sync::atomic::Ordering;
+        let err = |why: String| DriverError {
+            what: format!("drivers.estop_serial = {}", path.display()),
+            why,
+        };
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .open(path)
+            .map_err(|e| err(e.to_string()))?;
+        set_raw_115200(&file).map_err(err)?;
+        let shared = std::sync::Arc::new(SerialShared::default());
+        let epoch = std::time::Instant::now();
+        let reader_shared = shared.clone();
+        std::thread::Builder::new()
+            .name("estop-serial".into())
+            .spawn(move || {
+                let mut lines = std::io::BufReader::new(file);
+                let mut line = Vec::new();
+                loop {
+                    line.clear();
+                    // A read error or end of file ends the thread; the heartbeat then times
+                    // out and the input reads as pressed.
+                    match lines.read_until(b'\n', &mut line) {
+                        Ok(0) | Err(_) => break,
+                        Ok(_) => {}
+                    }
+                    let text = String::from_utf8_lossy(&line);
+                    let pressed = match text.trim() {
+                        "OK" => false,
+                        "ESTOP" => true,
+                        _ => {
+                            reader_shared.garbage.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        }
+                    };
+                    reader_shared.pressed.store(pressed, Ordering::Relaxed);
+                    let us = epoch.elapsed().as_micros().max(1) as u64;
+                    reader_shared.last_line_us.store(us, Ordering::Relaxed);
+                }
+            })
+            .map_err(|e| err(e.to_string()))?;
+        Ok(Self {
+            shared,
+            epoch,
+            heartbeat_timeout,
+        })
+    }
+
+    /// Lines that were neither `OK` nor `ESTOP`.
+    pub fn garbage_lines(&self) -> u64 {
+        self.shared
+            .garbage
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+impl EStopInput for SerialEStop {
+    fn pressed(&mut self) -> bool {
+        use std::sync::atomic::Ordering;
+        let last = self.shared.last_line_us.load(Ordering::Relaxed);
+        let now = self.epoch.elapsed().as_micros() as u64;
+        let stale =
+            last == 0 || now.saturating_sub(last) > self.heartbeat_timeout.as_micros() as u64;
+        stale || self.shared.pressed.load(Ordering::Relaxed)
+    }
+}
+
+/// Raw mode at 115200 baud (a pseudo-terminal accepts and ignores the speed).
+fn set_raw_115200(file: &std::fs::File) -> Result<(), String> {
+    use std::os::fd::AsRawFd;
+    let fd = file.as_raw_fd();
+    // SAFETY: termios is plain data; tcgetattr fills it for a valid fd, which `file` owns.
+    unsafe {
+        let mut t: libc::termios = std::mem::zeroed();
+        if libc::tcgetattr(fd, &mut t) != 0 {
+            return Err(format!(
+                "not a serial line: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+        libc::cfmakeraw(&mut t);
+        libc::cfsetispeed(&mut t, libc::B115200);
+        libc::cfsetospeed(&mut t, libc::B115200);
+        if libc::tcsetattr(fd, libc::TCSANOW, &t) != 0 {
+            return Err(format!("configuring: {}", std::io::Error::last_os_error()));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+    use std::os::fd::FromRawFd;
+    use std::time::{Duration, Instant};
+
+    /// A pseudo-terminal: (the controller's end to write to, the device path for the driver).
+    fn pty() -> (std::fs::File, std::path::PathBuf) {
+        let (mut master, mut slave) = (0, 0);
+        // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
+        let rc = unsafe {
+            libc::openpty(
+                &mut master,
+                &mut slave,
+                std::ptr::null_mut(),
+                std::ptr::null(),
+                std::ptr::null(),
+            )
+        };
+        assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
+        let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).unwrap();
+        // SAFETY: both fds are fresh and owned here; the slave stays open so the pty lives.
+        let master = unsafe { std::fs::File::from_raw_fd(master) };
+        std::mem::forget(unsafe { std::fs::File::from_raw_fd(slave) });
+        (master, path)
+    }
+
+    fn wait_for(e: &mut SerialEStop, want: bool, within: Duration) -> Duration {
+        let t = Instant::now();
+        while e.pressed() != want {
+            assert!(t.elapsed() < within, "not {want} within {within:?}");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        t.elapsed()
+    }
+
+    #[test]
+    fn the_serial_estop_follows_the_line_and_fails_safe() {
+        let (mut box_end, path) = pty();
+        let mut e = SerialEStop::open(&path, Duration::from_millis(200)).unwrap();
+        // Nothing received yet: pressed (fail-safe).
+        assert!(e.pressed());
+        writeln!(box_end, "OK").unwrap();
+        wait_for(&mut e, false, Duration::from_millis(100));
+        // The button: pressed within a few ms of the line.
+        writeln!(box_end, "ESTOP").unwrap();
+        let t = wait_for(&mut e, true, Duration::from_millis(100));
+        assert!(t < Duration::from_millis(50), "{t:?}");
+        writeln!(box_end, "OK").unwrap();
+        wait_for(&mut e, false, Duration::from_millis(100));
+        // Garbage is not a heartbeat: after the timeout the input reads pressed.
+        let t = Instant::now();
+        for _ in 0..30 {
+            writeln!(box_end, "O K?").unwrap();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert!(e.pressed(), "garbage kept it released");
+        assert!(t.elapsed() >= Duration::from_millis(200));
+        assert!(e.garbage_lines() >= 30);
+        // Heartbeats again, then silence (cable cut): pressed after the timeout, not before.
+        writeln!(box_end, "OK").unwrap();
+        wait_for(&mut e, false, Duration::from_millis(100));
+        let t = wait_for(&mut e, true, Duration::from_millis(400));
+        assert!(t >= Duration::from_millis(150), "{t:?}");
+    }
+
+    #[test]
+    fn a_missing_or_wrong_device_is_a_clear_error() {
+        let e = SerialEStop::open(Path::new("/dev/does-not-exist"), Duration::from_millis(200))
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("/dev/does-not-exist"), "{e}");
+        let e = SerialEStop::open(Path::new("/dev/null"), Duration::from_millis(200))
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("not a serial line"), "{e}");
+    }
+
+    use std::path::Path;
 }

@@ -139,14 +139,20 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
             Err(e) => eprintln!("demo: {e}"),
         }
     });
-    let io = gateway_site::cli::simulated_io(
+    let io = match gateway_site::cli::simulated_io(
         &config,
         rx,
         shutdown.clone(),
         tls_refused,
         Some(Duration::from_secs(1)),
         None,
-    );
+    ) {
+        Ok(io) => io,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
     let result = site::run(config, io);
     shutdown.store(true, Ordering::Relaxed);
     let _ = remote.join();

@@ -541,6 +541,96 @@ fn bad_configuration_fails_at_start_with_a_clear_message() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{extra}: {err}");
     }
+    // A configured driver that is not there stops start-up, naming it.
+    pki(&dir.0);
+    let cfg = site_config(
+        &dir.0,
+        port,
+        "[drivers]\nestop_serial = \"/dev/tsg-no-such-estop\"\n",
+    );
+    let out = Command::new(exe())
+        .args(["run", "--quiet", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("drivers.estop_serial = /dev/tsg-no-such-estop"),
+        "{err}"
+    );
+}
+
+/// A pseudo-terminal standing in for the e-stop box: (its end, the device path).
+fn pty() -> (std::fs::File, PathBuf) {
+    use std::os::fd::FromRawFd;
+    let (mut master, mut slave) = (0, 0);
+    // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
+    let rc = unsafe {
+        libc::openpty(
+            &mut master,
+            &mut slave,
+            std::ptr::null_mut(),
+            std::ptr::null(),
+            std::ptr::null(),
+        )
+    };
+    assert_eq!(rc, 0);
+    let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).unwrap();
+    // SAFETY: fresh fds owned here; the slave stays open (leaked) so the pty lives.
+    let master = unsafe { std::fs::File::from_raw_fd(master) };
+    std::mem::forget(unsafe { std::fs::File::from_raw_fd(slave) });
+    (master, path)
+}
+
+#[test]
+fn the_physical_serial_estop_stops_teleop_and_stays_latched() {
+    use std::io::Write;
+    let _serial = serial();
+    let dir = TempDir::new("estop");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let (mut estop_box, device) = pty();
+    // The box: released heartbeats every 20 ms, pressed from t = 2.5 s.
+    let box_thread = std::thread::spawn(move || {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(6) {
+            let line = if start.elapsed() < Duration::from_millis(2500) {
+                "OK"
+            } else {
+                "ESTOP"
+            };
+            if writeln!(estop_box, "{line}").is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    });
+    let extra = format!("[drivers]\nestop_serial = \"{}\"\n", device.display());
+    let site = Site::start(
+        &site_config(&dir.0, port, &extra),
+        &dir.0.join("site.json"),
+        5.0,
+    );
+    let rr = dir.0.join("remote.json");
+    let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 3.5, &rr, &[]);
+    assert!(r.wait().unwrap().success());
+    let s = site.finish(&dir.0.join("site.json"));
+    box_thread.join().unwrap();
+    let states: Vec<&str> = s["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    // Driving before the press, e-stop after it, and nothing the remote sends clears it.
+    let teleop = states.iter().position(|s| *s == "Teleop");
+    let estop = states.iter().position(|s| *s == "EStop");
+    assert!(
+        teleop.is_some() && estop.is_some() && teleop < estop,
+        "{states:?}"
+    );
+    assert_eq!(states.last(), Some(&"EStop"), "{states:?}");
 }
 
 // ----- recording (issue #5) -------------------------------------------------------------------
