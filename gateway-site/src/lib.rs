@@ -10,6 +10,7 @@
 //! |---|---|
 //! | [`cli`] | `gateway-site run`'s arguments and entry point (the harness spawns it too) |
 //! | [`config`] | the TOML configuration, unknown fields refused, checked once |
+//! | [`fluoro`] | synthetic fluoroscopy: C-arm projection of the vessel phantom, guidewire, marker and magnet into 12-bit frames (issue #7, not yet relayed) |
 //! | [`drivers`] | hardware traits and the simulator behind them |
 //! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
 //! | [`panel`] | the on-site override panel in the terminal |
@@ -21,6 +22,7 @@
 pub mod cli;
 pub mod config;
 pub mod drivers;
+pub mod fluoro;
 pub mod panel;
 pub mod plan;
 pub mod record_cli;

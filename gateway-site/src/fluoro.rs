@@ -1,0 +1,322 @@
+//! Synthetic fluoroscopy (issue #7, first part): a C-arm's projection of the scene into a
+//! 12-bit image, as the simulator's fluoroscopy source will produce it.
+//!
+//! Geometry: a point source and a flat detector on a C-arm rotating about the isocentre; the
+//! angles are the clinical ones (LAO/RAO about the patient's long axis, cranial/caudal about the
+//! left–right axis; e.g. CRA 28° / RAO 12.5°). Image formation: a 12-bit background, each object
+//! attenuating the pixels it covers (the vessel roadmap faintly, as a DSA-like roadmap; the
+//! radiopaque guidewire and the catheter marker darkly; the magnet almost completely), then
+//! quantum noise drawn from a seeded generator (Gaussian approximation of Poisson statistics at
+//! the configured photon count), so a frame repeats exactly from its seed.
+
+use nalgebra::{Point3, Rotation3, Vector3};
+
+use gateway_core::sim::SimRng;
+
+/// A C-arm plane's geometry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CArm {
+    /// Rotation about the patient's long (head–foot) axis, degrees: + LAO, − RAO.
+    pub lao_deg: f64,
+    /// Rotation about the left–right axis, degrees: + cranial, − caudal.
+    pub cranial_deg: f64,
+    /// Source to isocentre, m. Default 0.75 m (typical neuro C-arm).
+    pub source_iso_m: f64,
+    /// Source to detector, m. Default 1.2 m.
+    pub source_detector_m: f64,
+    /// Detector size (square), m. Default 0.30 m (a 30 cm flat panel).
+    pub detector_m: f64,
+    /// Pixels per side. Default 1024 (thesis 5.1).
+    pub pixels: usize,
+}
+
+impl Default for CArm {
+    fn default() -> Self {
+        Self {
+            lao_deg: 0.0,
+            cranial_deg: 0.0,
+            source_iso_m: 0.75,
+            source_detector_m: 1.2,
+            detector_m: 0.30,
+            pixels: 1024,
+        }
+    }
+}
+
+/// Objects in the scene, in the patient frame (metres; x left, y posterior→anterior beam axis
+/// at 0°, z head).
+#[derive(Debug, Clone, Default)]
+pub struct Scene {
+    /// Vessel centerlines with their radius, m.
+    pub vessels: Vec<(Vec<Point3<f64>>, f64)>,
+    /// The guidewire's points (inserted part).
+    pub guidewire: Vec<Point3<f64>>,
+    /// The microcatheter's radiopaque marker.
+    pub catheter_marker: Option<Point3<f64>>,
+    /// The magnet: centre and radius (when in the field of view it darkens the image).
+    pub magnet: Option<(Point3<f64>, f64)>,
+}
+
+/// Exposure settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Exposure {
+    /// Background level, 12-bit counts. Default 3000.
+    pub background: f64,
+    /// Photons per pixel at the background level (sets the quantum noise: σ = level/√n).
+    /// Default 400 (σ ≈ 5 % at background, visibly noisy like low-dose fluoroscopy).
+    pub photons: f64,
+    /// Roadmap transmission. Default 0.9 (faint).
+    pub vessel: f64,
+    /// Guidewire transmission. Default 0.45 (dark).
+    pub guidewire: f64,
+    /// Marker transmission. Default 0.3.
+    pub marker: f64,
+    /// Magnet transmission. Default 0.05.
+    pub magnet: f64,
+}
+
+impl Default for Exposure {
+    fn default() -> Self {
+        Self {
+            background: 3000.0,
+            photons: 400.0,
+            vessel: 0.9,
+            guidewire: 0.45,
+            marker: 0.3,
+            magnet: 0.05,
+        }
+    }
+}
+
+impl CArm {
+    fn rotation(&self) -> Rotation3<f64> {
+        Rotation3::from_axis_angle(&Vector3::z_axis(), self.lao_deg.to_radians())
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), self.cranial_deg.to_radians())
+    }
+
+    /// Project a point (relative to the isocentre) to pixel coordinates (column, row), or None
+    /// behind the source. At 0°/0° the beam runs along +y (source posterior), the image's
+    /// columns along x and rows down along −z.
+    pub fn project(&self, p: &Point3<f64>) -> Option<(f64, f64)> {
+        let local = self.rotation().inverse() * p.coords;
+        let depth = self.source_iso_m + local.y; // distance from the source along the beam
+        if depth <= 1e-6 {
+            return None;
+        }
+        let magnification = self.source_detector_m / depth;
+        let pitch = self.detector_m / self.pixels as f64;
+        let c = self.pixels as f64 / 2.0;
+        Some((
+            c + local.x * magnification / pitch,
+            c - local.z * magnification / pitch,
+        ))
+    }
+
+    /// The magnification at the isocentre (detector size over the imaged field there).
+    pub fn magnification(&self) -> f64 {
+        self.source_detector_m / self.source_iso_m
+    }
+}
+
+/// Multiply `img` by `t` inside radius `r_px` of segment a–b (pixel coordinates).
+fn stamp_segment(img: &mut [f64], n: usize, a: (f64, f64), b: (f64, f64), r_px: f64, t: f64) {
+    let r = r_px.max(0.5);
+    let (x0, x1) = (a.0.min(b.0) - r, a.0.max(b.0) + r);
+    let (y0, y1) = (a.1.min(b.1) - r, a.1.max(b.1) + r);
+    let clamp = |v: f64| v.max(0.0).min((n - 1) as f64) as usize;
+    if x1 < 0.0 || y1 < 0.0 || x0 > (n - 1) as f64 || y0 > (n - 1) as f64 {
+        return;
+    }
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let len2 = dx * dx + dy * dy;
+    for y in clamp(y0)..=clamp(y1) {
+        for x in clamp(x0)..=clamp(x1) {
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let s = if len2 > 0.0 {
+                (((px - a.0) * dx + (py - a.1) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let (qx, qy) = (a.0 + s * dx - px, a.1 + s * dy - py);
+            if qx * qx + qy * qy <= r * r {
+                img[y * n + x] *= t;
+            }
+        }
+    }
+}
+
+/// Render one frame: 12-bit values (0–4095), row-major, `carm.pixels`² of them.
+pub fn render(
+    carm: &CArm,
+    isocentre: &Point3<f64>,
+    scene: &Scene,
+    exposure: &Exposure,
+    seed: u64,
+) -> Vec<u16> {
+    let n = carm.pixels;
+    let mut img = vec![1.0f64; n * n];
+    let pitch = carm.detector_m / n as f64;
+    let px = |p: &Point3<f64>| carm.project(&Point3::from(p - isocentre));
+    let radius_px = |p: &Point3<f64>, r: f64| {
+        let local = carm.rotation().inverse() * (p - isocentre);
+        r * carm.source_detector_m / (carm.source_iso_m + local.y) / pitch
+    };
+    let polyline = |img: &mut Vec<f64>, pts: &[Point3<f64>], r: f64, t: f64| {
+        for w in pts.windows(2) {
+            if let (Some(a), Some(b)) = (px(&w[0]), px(&w[1])) {
+                stamp_segment(img, n, a, b, radius_px(&w[0], r), t);
+            }
+        }
+    };
+    for (line, r) in &scene.vessels {
+        polyline(&mut img, line, *r, exposure.vessel);
+    }
+    // The guidewire is 0.4 mm thick (MISSION.md); at least a pixel wide on the detector.
+    polyline(&mut img, &scene.guidewire, 0.2e-3, exposure.guidewire);
+    if let Some(m) = &scene.catheter_marker {
+        if let Some(c) = px(m) {
+            stamp_segment(&mut img, n, c, c, radius_px(m, 0.6e-3), exposure.marker);
+        }
+    }
+    if let Some((c, r)) = &scene.magnet {
+        if let Some(p) = px(c) {
+            stamp_segment(&mut img, n, p, p, radius_px(c, *r), exposure.magnet);
+        }
+    }
+    let mut rng = SimRng::new(seed);
+    img.iter()
+        .map(|t| {
+            let level = exposure.background * t;
+            // Quantum noise: Poisson with mean photons·t, scaled to the level (Gaussian
+            // approximation, Box–Muller).
+            let (u1, u2) = (rng.uniform().max(1e-12), rng.uniform());
+            let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+            let sigma = level / (exposure.photons * t).max(1.0).sqrt();
+            (level + sigma * z).round().clamp(0.0, 4095.0) as u16
+        })
+        .collect()
+}
+
+/// The vessel phantom modelled on the thesis' left ICA → MCA path (Fig. 5-1, 5-9): the cervical
+/// and petrous ICA rising, the cavernous siphon, the terminus, then the M1 segment running
+/// laterally with a bifurcation into superior and inferior M2 trunks and a small aneurysm at the
+/// terminus. Coordinates in the patient frame relative to the Circle of Willis, metres; radii
+/// from typical adult diameters (ICA 4 mm, M1 3 mm, M2 2 mm).
+pub fn left_ica_mca_phantom() -> Vec<(Vec<Point3<f64>>, f64)> {
+    let p = |x: f64, y: f64, z: f64| Point3::new(x * 1e-3, y * 1e-3, z * 1e-3);
+    let ica = vec![
+        p(20.0, 10.0, -90.0),
+        p(20.0, 8.0, -60.0),
+        p(18.0, 5.0, -35.0),
+        p(16.0, -5.0, -20.0),
+        p(15.0, -12.0, -12.0),
+        p(16.0, -8.0, -4.0),
+        p(17.0, 0.0, -8.0),
+        p(18.0, 4.0, -2.0),
+        p(18.0, 2.0, 4.0),
+    ];
+    let m1 = vec![
+        p(18.0, 2.0, 4.0),
+        p(30.0, 1.0, 6.0),
+        p(42.0, 0.0, 8.0),
+        p(50.0, 0.0, 9.0),
+    ];
+    let m2_sup = vec![p(50.0, 0.0, 9.0), p(58.0, -2.0, 18.0), p(64.0, -4.0, 30.0)];
+    let m2_inf = vec![p(50.0, 0.0, 9.0), p(60.0, 2.0, 4.0), p(68.0, 4.0, -4.0)];
+    let aca = vec![p(18.0, 2.0, 4.0), p(10.0, 8.0, 10.0), p(4.0, 14.0, 20.0)];
+    let aneurysm = vec![p(18.0, 2.0, 4.0), p(17.0, 1.0, 9.0)];
+    vec![
+        (ica, 2.0e-3),
+        (m1, 1.5e-3),
+        (m2_sup, 1.0e-3),
+        (m2_inf, 1.0e-3),
+        (aca, 1.0e-3),
+        (aneurysm, 2.5e-3),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_follows_the_c_arm_geometry() {
+        let c = CArm::default();
+        let (u, v) = c.project(&Point3::origin()).unwrap();
+        assert!((u - 512.0).abs() < 1e-9 && (v - 512.0).abs() < 1e-9);
+        // 10 mm to the left of the isocentre, magnified 1.2/0.75 = 1.6, 0.293 mm pixels.
+        let (u, _) = c.project(&Point3::new(0.01, 0.0, 0.0)).unwrap();
+        let expected = 512.0 + 0.01 * 1.6 / (0.30 / 1024.0);
+        assert!((u - expected).abs() < 1e-6, "{u} vs {expected}");
+        // Along the beam a point stays on the central ray; nearer the source it magnifies more.
+        let (u, v) = c.project(&Point3::new(0.0, -0.2, 0.0)).unwrap();
+        assert!((u - 512.0).abs() < 1e-9 && (v - 512.0).abs() < 1e-9);
+        let near = c.project(&Point3::new(0.01, -0.2, 0.0)).unwrap().0 - 512.0;
+        let far = c.project(&Point3::new(0.01, 0.2, 0.0)).unwrap().0 - 512.0;
+        assert!(near > far && far > 0.0);
+        // Head up is image up (smaller row).
+        assert!(c.project(&Point3::new(0.0, 0.0, 0.01)).unwrap().1 < 512.0);
+        // LAO 90°: the beam runs along x, so a lateral offset stays central.
+        let lateral = CArm {
+            lao_deg: 90.0,
+            ..CArm::default()
+        };
+        let (u, _) = lateral.project(&Point3::new(0.05, 0.0, 0.0)).unwrap();
+        assert!((u - 512.0).abs() < 1e-6, "{u}");
+        // Behind the source: not imaged.
+        assert!(c.project(&Point3::new(0.0, -0.8, 0.0)).is_none());
+    }
+
+    #[test]
+    fn a_frame_shows_the_objects_with_noise_and_repeats_from_its_seed() {
+        let carm = CArm {
+            lao_deg: -12.5,
+            cranial_deg: 28.0,
+            pixels: 256,
+            ..CArm::default()
+        };
+        let iso = Point3::origin();
+        let vessels = left_ica_mca_phantom();
+        let guidewire: Vec<Point3<f64>> = vessels[0].0.clone();
+        let scene = Scene {
+            vessels,
+            guidewire: guidewire.clone(),
+            catheter_marker: Some(guidewire[4]),
+            magnet: None,
+        };
+        let e = Exposure::default();
+        let a = render(&carm, &iso, &scene, &e, 7);
+        let b = render(&carm, &iso, &scene, &e, 7);
+        let c = render(&carm, &iso, &scene, &e, 8);
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert_eq!(a.len(), 256 * 256);
+        assert!(a.iter().all(|v| *v <= 4095));
+        // Background: a corner, mean ≈ 3000, noise σ ≈ 3000/√400 = 150.
+        let corner: Vec<f64> = (0..40)
+            .flat_map(|y| (0..40).map(move |x| (x, y)))
+            .map(|(x, y)| f64::from(a[y * 256 + x]))
+            .collect();
+        let mean = corner.iter().sum::<f64>() / corner.len() as f64;
+        let sd =
+            (corner.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / corner.len() as f64).sqrt();
+        assert!((mean - 3000.0).abs() < 15.0, "{mean}");
+        assert!((sd - 150.0).abs() < 15.0, "{sd}");
+        // On the guidewire (inside the ICA roadmap) the image is dark: ≈ 3000·0.9·0.45.
+        let (u, v) = carm.project(&guidewire[2]).unwrap();
+        let (u, v) = (u as usize, v as usize);
+        let mut on_wire: Vec<f64> = Vec::new();
+        for y in v - 1..=v + 1 {
+            for x in u - 1..=u + 1 {
+                on_wire.push(f64::from(a[y * 256 + x]));
+            }
+        }
+        let darkest = on_wire.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(darkest < 3000.0 * 0.9 * 0.45 + 400.0, "{on_wire:?}");
+        // Without noise the levels are exact.
+        let clean = Exposure { photons: 1e12, ..e };
+        let z = render(&carm, &iso, &scene, &clean, 1);
+        assert_eq!(z[0], 3000);
+        assert!(z.contains(&((3000.0 * 0.9f64 * 0.45).round() as u16)));
+    }
+}
