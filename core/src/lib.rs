@@ -23,6 +23,7 @@
 //! | [`kinematics`] | the 7-DOF arm: forward kinematics, geometric Jacobian, damped least squares, null-space projector (thesis 4.2.2) |
 //! | [`magnet`] | exact field and gradient of the axially magnetized cylinder magnet (thesis 4.3.2, eq. 4.3–4.4) |
 //! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
+//! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
@@ -32,6 +33,7 @@
 //! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
 pub mod elliptic;
+pub mod estop;
 pub mod guidewire;
 pub mod kinematics;
 pub mod latency;

@@ -68,7 +68,7 @@ pub fn run_site(args: RunArgs) -> ExitCode {
         eprintln!("{}", panel::HELP);
     }
     let status_every = (!quiet).then_some(Duration::from_millis(500));
-    let io = match simulated_io(&config, rx, shutdown, tls_refused, status_every, report) {
+    let io = match site_io(&config, rx, shutdown, tls_refused, status_every, report) {
         Ok(io) => io,
         Err(e) => {
             eprintln!("error: {e}");
@@ -97,7 +97,7 @@ pub fn init_logging(tls_refused: Arc<AtomicU64>) {
 
 /// The I/O both `run` and `demo` hand to the site: the configured drivers (the simulator by
 /// default), the panel, the shutdown flag.
-pub fn simulated_io(
+pub fn site_io(
     config: &SiteConfig,
     staff: std::sync::mpsc::Receiver<StaffAction>,
     shutdown: Arc<AtomicBool>,

@@ -158,14 +158,12 @@ pub struct DriverError {
     pub why: String,
 }
 
-/// The physical e-stop on a serial line.
+/// The physical e-stop on a serial line (protocol and fail-safe reading in
+/// [`gateway_core::estop`]: `OK`/`ESTOP` lines at least every 50 ms, 115200 8N1; pressed on
+/// `ESTOP`, and whenever no valid line arrived for `heartbeat_timeout`).
 ///
-/// Protocol (what the e-stop box's microcontroller sends, 115200 8N1, one line every ≤ 50 ms):
-/// `OK` while the button is released, `ESTOP` while it is pressed. The input is **fail-safe**:
-/// it reads as pressed while the last line was `ESTOP`, and also when no valid line arrived for
-/// `heartbeat_timeout` (cable cut, box unpowered, port gone). Anything else on the line is
-/// counted and ignored (it does not count as a heartbeat). A reader thread owns the port; the
-/// control loop only reads two atomics.
+/// A reader thread owns the port and stamps each valid line; the control loop only reads two
+/// atomics and asks the core's rule.
 pub struct SerialEStop {
     shared: std::sync::Arc<SerialShared>,
     epoch: std::time::Instant,
@@ -174,8 +172,8 @@ pub struct SerialEStop {
 
 #[derive(Default)]
 struct SerialShared {
-    /// µs since `epoch` of the last valid line (0: none yet).
-    last_line_us: std::sync::atomic::AtomicU64,
+    /// ns since `epoch` of the last valid line, plus one (0: none yet).
+    last_line: std::sync::atomic::AtomicU64,
     /// The last valid line said pressed.
     pressed: std::sync::atomic::AtomicBool,
     /// Lines that were neither `OK` nor `ESTOP`.
@@ -215,18 +213,16 @@ impl SerialEStop {
                         Ok(0) | Err(_) => break,
                         Ok(_) => {}
                     }
-                    let text = String::from_utf8_lossy(&line);
-                    let pressed = match text.trim() {
-                        "OK" => false,
-                        "ESTOP" => true,
-                        _ => {
-                            reader_shared.garbage.fetch_add(1, Ordering::Relaxed);
-                            continue;
+                    match gateway_core::estop::parse_line(&String::from_utf8_lossy(&line)) {
+                        Some(pressed) => {
+                            reader_shared.pressed.store(pressed, Ordering::Relaxed);
+                            let ns = epoch.elapsed().as_nanos() as u64 + 1;
+                            reader_shared.last_line.store(ns, Ordering::Relaxed);
                         }
-                    };
-                    reader_shared.pressed.store(pressed, Ordering::Relaxed);
-                    let us = epoch.elapsed().as_micros().max(1) as u64;
-                    reader_shared.last_line_us.store(us, Ordering::Relaxed);
+                        None => {
+                            reader_shared.garbage.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
                 }
             })
             .map_err(|e| err(e.to_string()))?;
@@ -247,12 +243,17 @@ impl SerialEStop {
 
 impl EStopInput for SerialEStop {
     fn pressed(&mut self) -> bool {
+        use gateway_core::time::Time;
         use std::sync::atomic::Ordering;
-        let last = self.shared.last_line_us.load(Ordering::Relaxed);
-        let now = self.epoch.elapsed().as_micros() as u64;
-        let stale =
-            last == 0 || now.saturating_sub(last) > self.heartbeat_timeout.as_micros() as u64;
-        stale || self.shared.pressed.load(Ordering::Relaxed)
+        let last = self.shared.last_line.load(Ordering::Relaxed);
+        let last_valid = (last > 0).then(|| Time::from_nanos(last - 1));
+        let now = Time::from_nanos(self.epoch.elapsed().as_nanos() as u64);
+        gateway_core::estop::reads_pressed(
+            last_valid,
+            self.shared.pressed.load(Ordering::Relaxed),
+            now,
+            self.heartbeat_timeout,
+        )
     }
 }
 

@@ -139,7 +139,7 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
             Err(e) => eprintln!("demo: {e}"),
         }
     });
-    let io = match gateway_site::cli::simulated_io(
+    let io = match gateway_site::cli::site_io(
         &config,
         rx,
         shutdown.clone(),

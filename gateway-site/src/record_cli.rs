@@ -122,7 +122,7 @@ fn verify(buf: &[u8], ca: Option<&Path>) -> ExitCode {
             "not checked (pass --ca to check the signer)".to_string(),
             None,
         ),
-        Some(ca) => match check_signer(&v, ca, buf) {
+        Some(ca) => match check_signer(&v, ca) {
             Ok(role) => (
                 format!("certificate of role {role} issued by the CA"),
                 Some(true),
@@ -145,13 +145,11 @@ fn verify(buf: &[u8], ca: Option<&Path>) -> ExitCode {
     )
 }
 
-fn check_signer(v: &record::Verification, ca: &Path, buf: &[u8]) -> Result<String, String> {
+fn check_signer(v: &record::Verification, ca: &Path) -> Result<String, String> {
     let pem = std::fs::read_to_string(ca).map_err(|e| format!("{}: {e}", ca.display()))?;
     let ca_der = certs::pki::pem_to_der(&pem, "CERTIFICATE").map_err(|e| e.to_string())?;
     // The certificate must have been valid when the recording was made.
-    let at = record::info(buf)
-        .header
-        .map_or(0, |h| (h.epoch_unix_ns / 1_000_000_000) as i64);
+    let at = (v.started_unix_ns / 1_000_000_000) as i64;
     let usage = if v.gateway == "site" {
         certs::identity::Usage::Server
     } else {

@@ -496,6 +496,9 @@ pub struct Verification {
     pub verified_messages: u64,
     /// Log time of the last valid checkpoint, ns since the Unix epoch.
     pub verified_until_ns: u64,
+    /// When the recording started (the header's epoch), ns since the Unix epoch: the time the
+    /// signer's certificate must have been valid at.
+    pub started_unix_ns: u64,
     /// The signer's certificate (DER) from the header, for the caller to check against a CA.
     #[serde(skip)]
     pub certificate: Vec<u8>,
@@ -516,6 +519,7 @@ pub fn verify(buf: &[u8]) -> Verification {
         checkpoints: 0,
         verified_messages: 0,
         verified_until_ns: 0,
+        started_unix_ns: 0,
         certificate: Vec::new(),
         public_key: Vec::new(),
     };
@@ -537,6 +541,7 @@ pub fn verify(buf: &[u8]) -> Verification {
         }
     };
     v.gateway = header.gateway.clone();
+    v.started_unix_ns = header.epoch_unix_ns;
     let (Some(file_id), Some(public_key), Some(certificate)) = (
         unhex(&header.file_id).and_then(|b| <[u8; 16]>::try_from(b).ok()),
         unhex(&header.public_key),
