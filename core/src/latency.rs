@@ -240,7 +240,7 @@ impl ClockSync {
         }
         let threshold = duration_nanos(self.settings.step_threshold);
         match self.estimate {
-            Some(est) if (sample.offset_ns - est.offset_ns).abs() > threshold => {
+            Some(est) if is_step(&sample, &est, threshold) => {
                 // Possible step: wait for confirmation by consistent samples.
                 if let Some(first) = self.suspects.first() {
                     if (sample.offset_ns - first.offset_ns).abs() > threshold {
@@ -350,6 +350,22 @@ impl ChannelStats {
     }
 }
 
+/// Whether `sample` disagrees with the estimate by more than a path can explain.
+///
+/// A four-timestamp sample with round trip `r` only bounds the offset to within ±r/2 (the
+/// split of the round trip between the two directions is unknown). If the two samples'
+/// intervals overlap, no clock step is needed to explain them: a delay change in one
+/// direction, or a probe whose legs straddle a delay change, shifts a sample's offset by up to
+/// half its round trip. The harness's `delay-steps` scenario showed that: three probes
+/// straddling a 125 → 225 ms step were "consistent" 50 ms off, re-seeded the estimate, and the
+/// site judged commands 50 ms younger than they were. A real step (seconds, not tens of ms)
+/// leaves the intervals disjoint.
+fn is_step(sample: &LinkSample, est: &LinkSample, threshold: i64) -> bool {
+    let d = (i128::from(sample.offset_ns) - i128::from(est.offset_ns)).abs();
+    let explainable = (sample.rtt.as_nanos() + est.rtt.as_nanos()) as i128 / 2;
+    d > i128::from(threshold) && d > explainable
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -420,6 +436,30 @@ mod tests {
         exchange(&mut sync, &mut now, 5_000_000_000, 10, 10);
         assert_eq!(sync.offset().unwrap().0, -5_000_000_000);
         assert_eq!(sync.steps_detected, 1);
+    }
+
+    #[test]
+    fn probes_straddling_a_delay_step_do_not_reseed_the_offset() {
+        // The harness's delay-steps scenario: 25 ms each way, then probes whose site → remote
+        // leg took 125 ms and whose remote → site leg took 245 ms (a step mid-flight). Their
+        // offsets agree with each other, 60 ms off (past the 50 ms threshold), but a path explains
+        // them: no clock step.
+        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut now = Time::from_millis(1000);
+        for _ in 0..5 {
+            exchange(&mut sync, &mut now, 0, 25, 25);
+        }
+        for _ in 0..5 {
+            exchange(&mut sync, &mut now, 0, 125, 245);
+        }
+        assert_eq!(sync.steps_detected, 0);
+        assert_eq!(sync.offset().unwrap().0, 0);
+        // A real step of seconds under the same long round trips is still found.
+        for _ in 0..3 {
+            exchange(&mut sync, &mut now, 5_000_000_000, 225, 225);
+        }
+        assert_eq!(sync.steps_detected, 1);
+        assert!((sync.offset().unwrap().0 + 5_000_000_000).abs() < 1_000_000);
     }
 
     #[test]

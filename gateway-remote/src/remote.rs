@@ -611,8 +611,8 @@ fn alive_token(
 
 /// Ask for SCHED_FIFO at `priority` for the calling thread, so a loaded machine does not delay
 /// it behind normal threads (the site's loop uses 50, the harness relay 45, the remote's command
-/// loop 40: at normal priority this 2-core VM opened gaps longer than the site's 100 ms TTL in the
-/// command stream). Needs CAP_SYS_NICE; returns whether it worked.
+/// loop 40; a 103 ms gap in the command stream was seen on this 2-core VM, cause not
+/// established). Needs CAP_SYS_NICE; returns whether it worked.
 pub fn set_realtime_priority(priority: i32) -> bool {
     #[cfg(target_os = "linux")]
     {
