@@ -23,6 +23,8 @@
 //! | [`kinematics`] | the 7-DOF arm: forward kinematics, geometric Jacobian, damped least squares, null-space projector (thesis 4.2.2) |
 //! | [`magnet`] | exact field and gradient of the axially magnetized cylinder magnet (thesis 4.3.2, eq. 4.3–4.4) |
 //! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
+//! | [`vessel`] | the vessel phantom (centerline tree, left ICA → MCA) and the guidewire's route through it, steered by the tip model at bifurcations |
+//! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, rate/quality adaptation, the remote's site-clock estimate for frame age |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
@@ -34,6 +36,7 @@
 
 pub mod elliptic;
 pub mod estop;
+pub mod fluoro;
 pub mod guidewire;
 pub mod kinematics;
 pub mod latency;
@@ -43,5 +46,6 @@ pub mod record;
 pub mod sim;
 pub mod supervisor;
 pub mod time;
+pub mod vessel;
 
 mod serde_util;

@@ -89,6 +89,12 @@ pub struct Cli {
     /// The clock step, s (±).
     #[arg(long, allow_hyphen_values = true)]
     pub clock_step_s: Option<f64>,
+    /// Serve the fluoroscopy viewer (a web page with both planes) on this loopback address.
+    #[arg(long, default_value = "127.0.0.1:8090")]
+    pub viewer: std::net::SocketAddr,
+    /// No viewer.
+    #[arg(long)]
+    pub no_viewer: bool,
 }
 
 /// Run the remote from parsed arguments.
@@ -120,6 +126,10 @@ pub fn run_cli(cli: Cli) -> ExitCode {
             }
         }
     };
+    if !cli.no_viewer && !cli.viewer.ip().is_loopback() {
+        eprintln!("error: --viewer must be a loopback address (the page is not authenticated)");
+        return ExitCode::from(2);
+    }
     let shutdown = Arc::new(AtomicBool::new(false));
     stop_on_ctrl_c(shutdown.clone());
     let config = RemoteConfig {
@@ -149,6 +159,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
                 return ExitCode::from(2);
             }
         },
+        viewer: (!cli.no_viewer).then_some(cli.viewer),
     };
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,

@@ -10,6 +10,7 @@
 //! | [`input`] | input sources: scripted trajectory, keyboard |
 //! | `gamepad` | gamepad/joystick input through gilrs, with a configurable mapping (feature `gamepad`) |
 //! | [`remote`] | the connection, the session handshake and the command loop |
+//! | [`viewer`] | fluoroscopy: receive, check, latest-frame-wins, decode, age when shown; the local viewer page |
 //! | [`recorder`] | the black box both gateways use: bounded queues, a writer thread, a signed MCAP file |
 //!
 //! The remote decides nothing about safety: the site enforces every limit whatever arrives.
@@ -20,3 +21,4 @@ pub mod gamepad;
 pub mod input;
 pub mod recorder;
 pub mod remote;
+pub mod viewer;

@@ -72,6 +72,8 @@ pub struct RemoteConfig {
     /// Fault injection: step the clock the remote stamps its messages with by this many ns
     /// once this long has passed (the harness's "remote clock stepped" scenario).
     pub clock_step: Option<(Duration, i64)>,
+    /// Serve the fluoroscopy viewer page here (None: no viewer). Loopback only.
+    pub viewer: Option<std::net::SocketAddr>,
 }
 
 impl Default for RemoteConfig {
@@ -90,6 +92,7 @@ impl Default for RemoteConfig {
             epoch: None,
             record_dir: Some(PathBuf::from("recordings")),
             clock_step: None,
+            viewer: None,
         }
     }
 }
@@ -105,8 +108,13 @@ pub struct RemoteReport {
     pub states_received: u64,
     /// Probes answered.
     pub probes_answered: u64,
-    /// Frames seen.
+    /// Distinct newest frames the command loop reported (a frame is reported until a newer one
+    /// is shown).
     pub frames_seen: u64,
+    /// The fluoroscopy viewer's counters: received, shown, dropped by reason, age when shown.
+    pub fluoro: crate::viewer::ViewStats,
+    /// Where the viewer was served.
+    pub viewer: Option<String>,
     /// Sessions opened (1 + re-handshakes after the site closed the session on a lost link).
     pub sessions_established: u64,
     /// Whether this session ever held authority.
@@ -207,6 +215,10 @@ pub fn run(
     );
     let start = Instant::now();
     let epoch = config.epoch.unwrap_or(start);
+    let mut report = RemoteReport {
+        session: format!("{:016x}", session.0),
+        ..Default::default()
+    };
     let clock_step = config.clock_step;
     let remote_now = move || {
         let e = epoch.elapsed();
@@ -305,16 +317,20 @@ pub fn run(
     }
     let latest_state: Arc<Mutex<Option<(SiteState, Instant)>>> = Arc::new(Mutex::new(None));
     let states_received = Arc::new(AtomicU64::new(0));
+    let sink = crate::viewer::FrameSink::new();
+    let local_ns = move |i: Instant| i.saturating_duration_since(epoch).as_nanos() as u64;
     let _states = {
         let latest = latest_state.clone();
         let count = states_received.clone();
         let rec = rec.clone();
+        let sink = sink.clone();
         z.declare_subscriber(keys::STATE)
             .callback(move |sample| {
                 if let Ok(SiteToRemote::State(s)) =
                     wire::decode_site_to_remote(&sample.payload().to_bytes())
                 {
                     count.fetch_add(1, Ordering::Relaxed);
+                    sink.on_state(s.site_time_ns, local_ns(Instant::now()), s.rtt_ns);
                     if let Some(rec) = &rec {
                         rec.record(topics::REMOTE_SITE_STATE, local_time(), (*s).clone());
                     }
@@ -326,21 +342,42 @@ pub fn run(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
-    let latest_frame = Arc::new(AtomicU64::new(0));
     let _frames = {
-        let latest = latest_frame.clone();
+        let sink = sink.clone();
         z.declare_subscriber(format!("{}/*", keys::FLUORO_PREFIX))
             .callback(move |sample| {
-                let b = sample.payload().to_bytes();
-                if b.len() == 8 {
-                    let mut id = [0u8; 8];
-                    id.copy_from_slice(&b);
-                    latest.store(u64::from_le_bytes(id), Ordering::Relaxed);
-                }
+                sink.ingest(sample.payload().to_bytes().into_owned(), Instant::now())
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
+    let decoder_stop = Arc::new(AtomicBool::new(false));
+    let decoder = {
+        let rec = rec.clone();
+        sink.spawn_decoder(decoder_stop.clone(), local_ns, move |f| {
+            if let Some(rec) = &rec {
+                let value = serde_json::json!({
+                    "plane": f.header.plane,
+                    "id": f.header.id,
+                    "kind": f.header.kind,
+                    "bytes": f.pixels.len(),
+                    "age_ms": f.age_ms,
+                });
+                rec.record_bulk(topics::REMOTE_FRAME, local_time(), value);
+            }
+        })?
+    };
+    if let Some(addr) = config.viewer {
+        match crate::viewer::serve(addr, sink.clone(), decoder_stop.clone()) {
+            Ok(bound) => {
+                report.viewer = Some(format!("http://{bound}/"));
+                if config.status_every.is_some() {
+                    eprintln!("remote: fluoroscopy viewer at http://{bound}/");
+                }
+            }
+            Err(e) => eprintln!("remote: no viewer on {addr}: {e}"),
+        }
+    }
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
         let (session, key) = current
@@ -362,12 +399,8 @@ pub fn run(
     let mut rtts: Vec<f64> = Vec::new();
     let mut last_acked = 0u64;
     let mut replay: VecDeque<(Instant, Vec<u8>)> = VecDeque::new();
-    let mut report = RemoteReport {
-        session: format!("{:016x}", session.0),
-        ..Default::default()
-    };
     let mut frames_seen = 0u64;
-    let mut last_frame = 0u64;
+    let mut last_frame: Option<ShownFrame> = None;
     let mut next_status = Instant::now();
     let mut next_authority_request = Instant::now() + Duration::from_secs(1);
     let is_operator = config.identity != "observer";
@@ -437,14 +470,10 @@ pub fn run(
             }
         }
         let sample = input.sample(start.elapsed());
-        let frame = latest_frame.load(Ordering::Relaxed);
-        if frame != last_frame {
+        let shown_frame = sink.newest_shown();
+        if shown_frame != last_frame {
             frames_seen += 1;
-            last_frame = frame;
-            if let Some(rec) = &rec {
-                let value = serde_json::json!({ "plane": 0, "id": frame });
-                rec.record_bulk(topics::REMOTE_FRAME, local_time(), value);
-            }
+            last_frame = shown_frame;
         }
         seq += 1;
         let command = TeleopCommand {
@@ -456,10 +485,7 @@ pub fn run(
             guidewire: sample.guidewire,
             catheter: sample.catheter,
             mode: sample.mode,
-            shown_frame: (frame > 0).then_some(ShownFrame {
-                plane: 0,
-                id: frame,
-            }),
+            shown_frame,
         };
         let mut bytes = send(RemoteBody::Command(command))?;
         if config.inject == Inject::Tamper && seq.is_multiple_of(10) {
@@ -539,10 +565,13 @@ pub fn run(
     let _ = up.put(send(RemoteBody::Goodbye)?).wait();
     drop(token);
     log_event(2, "goodbye sent; session ends".into());
+    decoder_stop.store(true, Ordering::Relaxed);
+    let _ = decoder.join();
     report.recording = recorder.map(Recorder::finish);
     report.states_received = states_received.load(Ordering::Relaxed);
     report.probes_answered = probes_answered.load(Ordering::Relaxed);
     report.frames_seen = frames_seen;
+    report.fluoro = sink.stats();
     rtts.sort_by(f64::total_cmp);
     if !rtts.is_empty() {
         let pick = |p: f64| rtts[((rtts.len() - 1) as f64 * p).round() as usize];

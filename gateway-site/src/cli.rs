@@ -63,12 +63,21 @@ pub fn run_site(args: RunArgs) -> ExitCode {
     if arm {
         let _ = tx.try_send(StaffAction::Arm);
     }
-    panel::spawn(tx, shutdown.clone(), false);
+    let xray_on = Arc::new(AtomicBool::new(true));
+    panel::spawn(tx, xray_on.clone(), shutdown.clone(), false);
     if !quiet {
         eprintln!("{}", panel::HELP);
     }
     let status_every = (!quiet).then_some(Duration::from_millis(500));
-    let io = match site_io(&config, rx, shutdown, tls_refused, status_every, report) {
+    let io = match site_io(
+        &config,
+        rx,
+        xray_on,
+        shutdown,
+        tls_refused,
+        status_every,
+        report,
+    ) {
         Ok(io) => io,
         Err(e) => {
             eprintln!("error: {e}");
@@ -96,10 +105,11 @@ pub fn init_logging(tls_refused: Arc<AtomicU64>) {
 }
 
 /// The I/O both `run` and `demo` hand to the site: the configured drivers (the simulator by
-/// default), the panel, the shutdown flag.
+/// default), the panel and its x-ray switch, the shutdown flag.
 pub fn site_io(
     config: &SiteConfig,
     staff: std::sync::mpsc::Receiver<StaffAction>,
+    xray_on: Arc<AtomicBool>,
     shutdown: Arc<AtomicBool>,
     tls_refused: Arc<AtomicU64>,
     status_every: Option<Duration>,
@@ -109,6 +119,7 @@ pub fn site_io(
         drivers: Drivers::from_config(config)?,
         staff,
         shutdown,
+        xray_on,
         tls_refused,
         status_every,
         report,

@@ -54,8 +54,17 @@ pub struct SimConfig {
     pub start_joints_deg: [f64; 7],
     /// First-order lag of the simulated joint servos, ms. Default 20 ms.
     pub servo_lag_ms: f64,
-    /// Simulated fluoroscopy frame rate per plane, Hz. Default 15 (thesis 5.1: 15 pulses/s).
-    pub fluoro_rate_hz: f64,
+    /// Drive position of the vessel phantom's entry, mm: a drive at position p has its tip at arc
+    /// length p − entry_offset_mm along the centerline. Default 0: the guidewire drive starts at
+    /// 100 mm, so the wire starts 27 mm below the ICA terminus, and the microcatheter (50 mm)
+    /// 50 mm behind it.
+    pub entry_offset_mm: f64,
+    /// A clot: advancing the guidewire drive past this position (mm) adds `clot_current_a` to
+    /// its motor current, which trips the supervisor's force limit. Default none.
+    pub clot_at_mm: Option<f64>,
+    /// The clot's extra current, A. Default 1.0 A: with the 0.22 A of a 3 mm/s advance it passes
+    /// the default 0.8 A limit (`supervisor.drives.guidewire.current_limit_a`).
+    pub clot_current_a: f64,
 }
 
 impl Default for SimConfig {
@@ -63,7 +72,99 @@ impl Default for SimConfig {
         Self {
             start_joints_deg: [0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0],
             servo_lag_ms: 20.0,
-            fluoro_rate_hz: 15.0,
+            entry_offset_mm: 0.0,
+            clot_at_mm: None,
+            clot_current_a: 1.0,
+        }
+    }
+}
+
+/// Where fluoroscopy frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FluoroSourceKind {
+    /// The simulator's biplane C-arm (the digital twin).
+    Sim,
+    /// A folder of 8/16-bit grayscale PNG frames (`png_dir`; subfolders `A` and `B` for two
+    /// planes), a recorded run relayed as if live.
+    Png,
+}
+
+/// One C-arm plane's angulation.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlaneConfig {
+    /// Rotation about the patient's long axis, degrees: + LAO, − RAO.
+    pub lao_deg: f64,
+    /// Rotation about the left–right axis, degrees: + cranial, − caudal.
+    pub cranial_deg: f64,
+}
+
+/// Fluoroscopy: source, planes, relay (issue #7; MISSION.md "Imaging").
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FluoroConfig {
+    /// Relay fluoroscopy. Default true. (Off, the remote has no view, and with
+    /// `supervisor.view.require_fresh_view` the supervisor allows no motion.)
+    pub enabled: bool,
+    /// Source. Default `sim`.
+    pub source: FluoroSourceKind,
+    /// Pulses per second per plane. Default 15 (thesis 5.1, MISSION.md: 15 pulses/s; up to 30).
+    pub rate_hz: f64,
+    /// Lowest rate the adaptation may fall to under a slow link, Hz. Default 2.
+    pub min_rate_hz: f64,
+    /// Simulated image side, pixels. Default 1024 (MISSION.md: 1024×1024).
+    pub pixels: usize,
+    /// Codec: `jpeg` (lossy, low latency; default) or `png` (lossless 16-bit).
+    pub codec: gateway_core::fluoro::Codec,
+    /// JPEG quality at a healthy link. Default 80 (visually clean fluoroscopy in the codec test).
+    pub quality: u8,
+    /// Lowest JPEG quality the adaptation may use before it lowers the rate. Default 30.
+    pub min_quality: u8,
+    /// The planes: the first is A, the second B. Default A frontal at CRA 28° / RAO 12.5° (a
+    /// working projection for the left MCA, the issue's example) and B lateral (LAO 90°).
+    pub planes: Vec<PlaneConfig>,
+    /// Isocentre in the phantom frame (origin at the Circle of Willis), mm. Default
+    /// (36, 0, −20): the middle of the ICA → M2 path, so the whole phantom is in view.
+    pub isocentre_mm: [f64; 3],
+    /// Send each plane's DSA roadmap this often, ms (a console that joins late gets it too).
+    /// Default 5000.
+    pub roadmap_every_ms: u64,
+    /// Frames for `source = "png"`, relative to the configuration file's folder.
+    pub png_dir: Option<PathBuf>,
+    /// Start over at the end of the PNG folder. Default false: the source stops, and the view
+    /// goes stale on the remote.
+    pub png_loop: bool,
+    /// Seed of the simulated quantum noise. Default 1.
+    pub seed: u64,
+}
+
+impl Default for FluoroConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            source: FluoroSourceKind::Sim,
+            rate_hz: 15.0,
+            min_rate_hz: 2.0,
+            pixels: 1024,
+            codec: gateway_core::fluoro::Codec::Jpeg,
+            quality: 80,
+            min_quality: 30,
+            planes: vec![
+                PlaneConfig {
+                    lao_deg: -12.5,
+                    cranial_deg: 28.0,
+                },
+                PlaneConfig {
+                    lao_deg: 90.0,
+                    cranial_deg: 0.0,
+                },
+            ],
+            isocentre_mm: [36.0, 0.0, -20.0],
+            roadmap_every_ms: 5000,
+            png_dir: None,
+            png_loop: false,
+            seed: 1,
         }
     }
 }
@@ -156,6 +257,47 @@ pub struct SiteConfigFile {
     pub record: RecordConfig,
     /// Drivers.
     pub drivers: DriversConfig,
+    /// Fluoroscopy.
+    pub fluoro: FluoroConfig,
+}
+
+fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigError> {
+    let f = &mut file.fluoro;
+    let e = |m: &str| Err(ConfigError(format!("fluoro.{m}")));
+    if !(f.rate_hz.is_finite() && f.rate_hz > 0.0 && f.rate_hz <= 30.0) {
+        return e("rate_hz: must be within (0, 30]");
+    }
+    if !(f.min_rate_hz.is_finite() && f.min_rate_hz > 0.0 && f.min_rate_hz <= f.rate_hz) {
+        return e("min_rate_hz: must be within (0, rate_hz]");
+    }
+    if !(64..=2048).contains(&f.pixels) {
+        return e("pixels: must be within 64..=2048");
+    }
+    if !(1..=100).contains(&f.quality) || !(1..=f.quality).contains(&f.min_quality) {
+        return e("quality / min_quality: must satisfy 1 ≤ min_quality ≤ quality ≤ 100");
+    }
+    if f.planes.is_empty() || f.planes.len() > 2 {
+        return e("planes: one or two planes (A, B)");
+    }
+    for (i, p) in f.planes.iter().enumerate() {
+        if !(p.lao_deg.abs() <= 180.0 && p.cranial_deg.abs() <= 90.0) {
+            return e(&format!(
+                "planes[{i}]: lao_deg within ±180 and cranial_deg within ±90"
+            ));
+        }
+    }
+    if !f.isocentre_mm.iter().all(|v| v.is_finite()) {
+        return e("isocentre_mm: must be finite");
+    }
+    if !(100..=600_000).contains(&f.roadmap_every_ms) {
+        return e("roadmap_every_ms: must be within 100..=600000");
+    }
+    match (f.source, &mut f.png_dir) {
+        (FluoroSourceKind::Png, None) => return e("png_dir: needed with source = \"png\""),
+        (_, Some(d)) if !d.is_absolute() => *d = base.join(&*d),
+        _ => {}
+    }
+    Ok(())
 }
 
 /// A checked configuration.
@@ -259,12 +401,15 @@ impl SiteConfig {
         if !(file.sim.servo_lag_ms.is_finite() && file.sim.servo_lag_ms >= 0.0) {
             return Err(ConfigError("sim.servo_lag_ms: must be ≥ 0".into()));
         }
-        if !(file.sim.fluoro_rate_hz.is_finite()
-            && file.sim.fluoro_rate_hz > 0.0
-            && file.sim.fluoro_rate_hz <= 60.0)
+        check_fluoro(&mut file, base)?;
+        if !file.sim.entry_offset_mm.is_finite() {
+            return Err(ConfigError("sim.entry_offset_mm: must be finite".into()));
+        }
+        if file.sim.clot_at_mm.is_some_and(|c| !c.is_finite())
+            || !(file.sim.clot_current_a.is_finite() && file.sim.clot_current_a >= 0.0)
         {
             return Err(ConfigError(
-                "sim.fluoro_rate_hz: must be within (0, 60]".into(),
+                "sim.clot_at_mm / sim.clot_current_a: must be finite (current ≥ 0)".into(),
             ));
         }
         if !(file.state.rate_hz.is_finite()

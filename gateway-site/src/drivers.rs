@@ -2,8 +2,9 @@
 //!
 //! The supervisor never talks to hardware: the control loop reads the drivers into a
 //! `Measured`, ticks the supervisor, and writes its `Setpoint` back. The physical e-stop has a
-//! real implementation ([`SerialEStop`]); issue #7 deepens the simulator (vessel phantom,
-//! guidewire along centerlines, fluoroscopy images); these traits are the seam.
+//! real implementation ([`SerialEStop`]); fluoroscopy comes from a [`FluoroSource`] (the
+//! simulator's biplane C-arm in `twin`, or a replayed run in `replay`), read by the relay
+//! thread, never by the control loop.
 
 use gateway_core::kinematics::JointVector;
 use gateway_core::supervisor::{ArmMode, Setpoint};
@@ -26,6 +27,50 @@ pub trait LinearDrive: Send {
     fn position(&self) -> f64;
     /// Motor current, A.
     fn current(&self) -> f64;
+}
+
+/// One image of one plane from a fluoroscopy source.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceFrame {
+    /// 0 = plane A, 1 = plane B.
+    pub plane: u8,
+    /// Width, pixels.
+    pub width: u16,
+    /// Height, pixels.
+    pub height: u16,
+    /// Significant bits of the values (8–16).
+    pub bits: u8,
+    /// Display window (source value shown black, shown white).
+    pub window: (u16, u16),
+    /// Row-major values, `width × height`.
+    pub pixels: Vec<u16>,
+}
+
+/// What a simulated source needs to draw a pulse: the arm's measured joints and the drives'
+/// measured positions (the control loop publishes them every tick).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwinInput {
+    /// Measured joints, rad.
+    pub q: JointVector,
+    /// Guidewire drive position, m.
+    pub guidewire_m: f64,
+    /// Microcatheter drive position, m.
+    pub catheter_m: f64,
+}
+
+/// A fluoroscopy source: the simulator's C-arm ([`crate::twin::SimFluoro`]), a replayed run
+/// ([`crate::replay::PngFolder`]), or a frame grabber on a real C-arm. The relay thread calls
+/// [`pulse`](FluoroSource::pulse) at the pulse rate and stamps the capture time itself.
+pub trait FluoroSource: Send {
+    /// Planes this source delivers (1 or 2).
+    fn planes(&self) -> u8;
+    /// One pulse: a frame per plane; empty when the source has nothing more (a replay that
+    /// ended, a grabber that lost its signal), which makes the view go stale on the remote.
+    fn pulse(&mut self, input: &TwinInput) -> Vec<SourceFrame>;
+    /// The DSA roadmap of each plane, if the source has one.
+    fn roadmaps(&mut self) -> Vec<SourceFrame> {
+        Vec::new()
+    }
 }
 
 /// A physical e-stop input.
@@ -71,8 +116,8 @@ impl ArmDriver for SimArm {
 pub struct SimDrive {
     position: f64,
     velocity: f64,
-    /// Extra resistance (A) added while advancing past `resistance_at` (a clot); issue #7 makes
-    /// this a scenario parameter.
+    /// A clot: extra current (A, the second value) while advancing past a position (m, the
+    /// first), from `[sim] clot_at_mm` and `clot_current_a`.
     pub resistance: Option<(f64, f64)>,
 }
 
@@ -113,6 +158,12 @@ impl EStopInput for NoEStop {
     }
 }
 
+/// The simulated guidewire drive's start position, m (its travel is 0–300 mm, the supervisor's
+/// default `drives.guidewire.travel_mm`).
+pub const SIM_GUIDEWIRE_START_M: f64 = 0.1;
+/// The simulated microcatheter drive's start position, m.
+pub const SIM_CATHETER_START_M: f64 = 0.05;
+
 /// The drivers the control loop uses.
 pub struct Drivers {
     /// The arm.
@@ -123,13 +174,30 @@ pub struct Drivers {
     pub catheter: Box<dyn LinearDrive>,
     /// Physical e-stop.
     pub estop: Box<dyn EStopInput>,
+    /// Fluoroscopy (None: no imaging relayed).
+    pub fluoro: Option<Box<dyn FluoroSource>>,
 }
 
 impl Drivers {
     /// The drivers `config` asks for: the simulator for the arm and drives, and the physical
     /// e-stop if one is configured (an error names a device that cannot be opened).
     pub fn from_config(config: &crate::config::SiteConfig) -> Result<Self, DriverError> {
-        let mut d = Self::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3);
+        let sim = &config.file.sim;
+        let mut d = Self::simulated(config.start, sim.servo_lag_ms * 1e-3);
+        if let Some(at) = sim.clot_at_mm {
+            let mut drive = SimDrive::new(SIM_GUIDEWIRE_START_M);
+            drive.resistance = Some((at * 1e-3, sim.clot_current_a));
+            d.guidewire = Box::new(drive);
+        }
+        let f = &config.file.fluoro;
+        if f.enabled {
+            d.fluoro = Some(match (f.source, &f.png_dir) {
+                (crate::config::FluoroSourceKind::Png, Some(dir)) => {
+                    Box::new(crate::replay::PngFolder::open(dir, f.png_loop)?)
+                }
+                _ => Box::new(crate::twin::SimFluoro::new(config)),
+            });
+        }
         if let Some(path) = &config.file.drivers.estop_serial {
             let timeout = std::time::Duration::from_millis(config.file.drivers.estop_heartbeat_ms);
             d.estop = Box::new(SerialEStop::open(path, timeout)?);
@@ -137,13 +205,14 @@ impl Drivers {
         Ok(d)
     }
 
-    /// The full simulator at `q0`.
+    /// The simulated arm, drives and e-stop at `q0`, without imaging.
     pub fn simulated(q0: JointVector, lag_s: f64) -> Self {
         Drivers {
             arm: Box::new(SimArm::new(q0, lag_s)),
-            guidewire: Box::new(SimDrive::new(0.1)),
-            catheter: Box::new(SimDrive::new(0.05)),
+            guidewire: Box::new(SimDrive::new(SIM_GUIDEWIRE_START_M)),
+            catheter: Box::new(SimDrive::new(SIM_CATHETER_START_M)),
             estop: Box::new(NoEStop),
+            fluoro: None,
         }
     }
 }

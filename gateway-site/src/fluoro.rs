@@ -89,7 +89,7 @@ impl Default for Exposure {
 }
 
 impl CArm {
-    fn rotation(&self) -> Rotation3<f64> {
+    pub(crate) fn rotation(&self) -> Rotation3<f64> {
         Rotation3::from_axis_angle(&Vector3::z_axis(), self.lao_deg.to_radians())
             * Rotation3::from_axis_angle(&Vector3::x_axis(), self.cranial_deg.to_radians())
     }
@@ -119,7 +119,7 @@ impl CArm {
 }
 
 /// Multiply `img` by `t` inside radius `r_px` of segment a–b (pixel coordinates).
-fn stamp_segment(img: &mut [f64], n: usize, a: (f64, f64), b: (f64, f64), r_px: f64, t: f64) {
+fn stamp_segment(img: &mut [f32], n: usize, a: (f64, f64), b: (f64, f64), r_px: f64, t: f32) {
     let r = r_px.max(0.5);
     let (x0, x1) = (a.0.min(b.0) - r, a.0.max(b.0) + r);
     let (y0, y1) = (a.1.min(b.1) - r, a.1.max(b.1) + r);
@@ -145,7 +145,139 @@ fn stamp_segment(img: &mut [f64], n: usize, a: (f64, f64), b: (f64, f64), r_px: 
     }
 }
 
-/// Render one frame: 12-bit values (0–4095), row-major, `carm.pixels`² of them.
+/// The image formation for one plane: the static part (the vessel roadmap's transmission) is
+/// computed once, and the quantum noise is drawn from a table of standard normal deviates made
+/// once from the seed, read at a random offset per frame. Per frame only the moving objects
+/// (guidewire, marker, magnet) are drawn and the noise applied: a few ms per 1024² frame instead
+/// of a Box–Muller draw per pixel (the `fluoro` benchmark has the figures).
+pub struct Renderer {
+    carm: CArm,
+    isocentre: Point3<f64>,
+    exposure: Exposure,
+    vessels: Vec<f32>,
+    noise: Vec<f32>,
+    rng: SimRng,
+}
+
+impl Renderer {
+    /// A renderer for `carm` looking at `isocentre`, with the static `vessels` (centerlines and
+    /// radii, patient frame) and the noise table drawn from `seed`.
+    pub fn new(
+        carm: CArm,
+        isocentre: Point3<f64>,
+        vessels: &[(Vec<Point3<f64>>, f64)],
+        exposure: Exposure,
+        seed: u64,
+    ) -> Self {
+        let n = carm.pixels;
+        let mut img = vec![1.0f32; n * n];
+        let mut r = Self {
+            carm,
+            isocentre,
+            exposure,
+            vessels: Vec::new(),
+            noise: Vec::new(),
+            rng: SimRng::new(seed),
+        };
+        for (line, radius) in vessels {
+            r.polyline(&mut img, line, *radius, r.exposure.vessel as f32);
+        }
+        r.vessels = img;
+        // Two frames' worth of N(0, 1), Box–Muller.
+        let mut table = SimRng::new(seed ^ 0x5EED_F1A0_0000_0001);
+        r.noise = (0..2 * n * n)
+            .map(|_| {
+                let (u1, u2) = (table.uniform().max(1e-12), table.uniform());
+                ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+            })
+            .collect();
+        r
+    }
+
+    /// The geometry.
+    pub fn carm(&self) -> &CArm {
+        &self.carm
+    }
+
+    fn px(&self, p: &Point3<f64>) -> Option<(f64, f64)> {
+        self.carm.project(&Point3::from(p - self.isocentre))
+    }
+
+    fn radius_px(&self, p: &Point3<f64>, r: f64) -> f64 {
+        let local = self.carm.rotation().inverse() * (p - self.isocentre);
+        let pitch = self.carm.detector_m / self.carm.pixels as f64;
+        r * self.carm.source_detector_m / (self.carm.source_iso_m + local.y) / pitch
+    }
+
+    fn polyline(&self, img: &mut [f32], pts: &[Point3<f64>], r: f64, t: f32) {
+        for w in pts.windows(2) {
+            if let (Some(a), Some(b)) = (self.px(&w[0]), self.px(&w[1])) {
+                stamp_segment(img, self.carm.pixels, a, b, self.radius_px(&w[0], r), t);
+            }
+        }
+    }
+
+    fn spot(&self, img: &mut [f32], c: &Point3<f64>, r: f64, t: f64) {
+        if let Some(p) = self.px(c) {
+            stamp_segment(img, self.carm.pixels, p, p, self.radius_px(c, r), t as f32);
+        }
+    }
+
+    /// One live frame: 12-bit values (0–4095), row-major, `pixels`² of them. `scene.vessels`
+    /// is ignored (the static vessels were given to [`Renderer::new`]).
+    pub fn frame(&mut self, scene: &Scene) -> Vec<u16> {
+        let n = self.carm.pixels;
+        let mut img = self.vessels.clone();
+        // The guidewire is 0.4 mm thick (MISSION.md); at least a pixel wide on the detector.
+        self.polyline(
+            &mut img,
+            &scene.guidewire,
+            0.2e-3,
+            self.exposure.guidewire as f32,
+        );
+        if let Some(m) = &scene.catheter_marker {
+            self.spot(&mut img, m, 0.6e-3, self.exposure.marker);
+        }
+        if let Some((c, r)) = &scene.magnet {
+            self.spot(&mut img, c, *r, self.exposure.magnet);
+        }
+        let offset = (self.rng.next_u64() % (n * n) as u64) as usize;
+        let noise = &self.noise[offset..offset + n * n];
+        let bg = self.exposure.background as f32;
+        let photons = self.exposure.photons as f32;
+        img.iter()
+            .zip(noise)
+            .map(|(t, z)| {
+                // Quantum noise: Poisson with mean photons·t, scaled to the level (Gaussian
+                // approximation): σ = level / √(photons·t).
+                let level = bg * t;
+                let sigma = level / (photons * t).max(1.0).sqrt();
+                (level + sigma * z).round().clamp(0.0, 4095.0) as u16
+            })
+            .collect()
+    }
+
+    /// The plane's DSA roadmap: the contrast-filled vessels dark on a flat background, without
+    /// noise (a subtracted, averaged image), same size and window as the live frames.
+    pub fn roadmap(&self) -> Vec<u16> {
+        let bg = self.exposure.background as f32;
+        let v = self.exposure.vessel as f32;
+        self.vessels
+            .iter()
+            .map(|t| {
+                // Map the faint live transmission (v) to strong roadmap contrast (0.4).
+                let contrast = if *t < 1.0 {
+                    1.0 - (1.0 - *t) / (1.0 - v) * 0.6
+                } else {
+                    1.0
+                };
+                (bg * contrast.max(0.0)).round().clamp(0.0, 4095.0) as u16
+            })
+            .collect()
+    }
+}
+
+/// Render one frame from scratch (vessels included), as [`Renderer`] does: for tests and tools.
 pub fn render(
     carm: &CArm,
     isocentre: &Point3<f64>,
@@ -153,86 +285,21 @@ pub fn render(
     exposure: &Exposure,
     seed: u64,
 ) -> Vec<u16> {
-    let n = carm.pixels;
-    let mut img = vec![1.0f64; n * n];
-    let pitch = carm.detector_m / n as f64;
-    let px = |p: &Point3<f64>| carm.project(&Point3::from(p - isocentre));
-    let radius_px = |p: &Point3<f64>, r: f64| {
-        let local = carm.rotation().inverse() * (p - isocentre);
-        r * carm.source_detector_m / (carm.source_iso_m + local.y) / pitch
-    };
-    let polyline = |img: &mut Vec<f64>, pts: &[Point3<f64>], r: f64, t: f64| {
-        for w in pts.windows(2) {
-            if let (Some(a), Some(b)) = (px(&w[0]), px(&w[1])) {
-                stamp_segment(img, n, a, b, radius_px(&w[0], r), t);
-            }
-        }
-    };
-    for (line, r) in &scene.vessels {
-        polyline(&mut img, line, *r, exposure.vessel);
-    }
-    // The guidewire is 0.4 mm thick (MISSION.md); at least a pixel wide on the detector.
-    polyline(&mut img, &scene.guidewire, 0.2e-3, exposure.guidewire);
-    if let Some(m) = &scene.catheter_marker {
-        if let Some(c) = px(m) {
-            stamp_segment(&mut img, n, c, c, radius_px(m, 0.6e-3), exposure.marker);
-        }
-    }
-    if let Some((c, r)) = &scene.magnet {
-        if let Some(p) = px(c) {
-            stamp_segment(&mut img, n, p, p, radius_px(c, *r), exposure.magnet);
-        }
-    }
-    let mut rng = SimRng::new(seed);
-    img.iter()
-        .map(|t| {
-            let level = exposure.background * t;
-            // Quantum noise: Poisson with mean photons·t, scaled to the level (Gaussian
-            // approximation, Box–Muller).
-            let (u1, u2) = (rng.uniform().max(1e-12), rng.uniform());
-            let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-            let sigma = level / (exposure.photons * t).max(1.0).sqrt();
-            (level + sigma * z).round().clamp(0.0, 4095.0) as u16
-        })
-        .collect()
+    Renderer::new(carm.clone(), *isocentre, &scene.vessels, *exposure, seed).frame(scene)
 }
 
-/// The vessel phantom modelled on the thesis' left ICA → MCA path (Fig. 5-1, 5-9): the cervical
-/// and petrous ICA rising, the cavernous siphon, the terminus, then the M1 segment running
-/// laterally with a bifurcation into superior and inferior M2 trunks and a small aneurysm at the
-/// terminus. Coordinates in the patient frame relative to the Circle of Willis, metres; radii
-/// from typical adult diameters (ICA 4 mm, M1 3 mm, M2 2 mm).
+/// The vessel phantom modelled on the thesis' left ICA → MCA path (Fig. 5-1, 5-9), as
+/// centerlines with radii for drawing ([`gateway_core::vessel::VesselTree::left_ica_mca`]).
 pub fn left_ica_mca_phantom() -> Vec<(Vec<Point3<f64>>, f64)> {
-    let p = |x: f64, y: f64, z: f64| Point3::new(x * 1e-3, y * 1e-3, z * 1e-3);
-    let ica = vec![
-        p(20.0, 10.0, -90.0),
-        p(20.0, 8.0, -60.0),
-        p(18.0, 5.0, -35.0),
-        p(16.0, -5.0, -20.0),
-        p(15.0, -12.0, -12.0),
-        p(16.0, -8.0, -4.0),
-        p(17.0, 0.0, -8.0),
-        p(18.0, 4.0, -2.0),
-        p(18.0, 2.0, 4.0),
-    ];
-    let m1 = vec![
-        p(18.0, 2.0, 4.0),
-        p(30.0, 1.0, 6.0),
-        p(42.0, 0.0, 8.0),
-        p(50.0, 0.0, 9.0),
-    ];
-    let m2_sup = vec![p(50.0, 0.0, 9.0), p(58.0, -2.0, 18.0), p(64.0, -4.0, 30.0)];
-    let m2_inf = vec![p(50.0, 0.0, 9.0), p(60.0, 2.0, 4.0), p(68.0, 4.0, -4.0)];
-    let aca = vec![p(18.0, 2.0, 4.0), p(10.0, 8.0, 10.0), p(4.0, 14.0, 20.0)];
-    let aneurysm = vec![p(18.0, 2.0, 4.0), p(17.0, 1.0, 9.0)];
-    vec![
-        (ica, 2.0e-3),
-        (m1, 1.5e-3),
-        (m2_sup, 1.0e-3),
-        (m2_inf, 1.0e-3),
-        (aca, 1.0e-3),
-        (aneurysm, 2.5e-3),
-    ]
+    vessel_lines(&gateway_core::vessel::VesselTree::left_ica_mca())
+}
+
+/// A vessel tree's segments as centerlines with radii.
+pub fn vessel_lines(tree: &gateway_core::vessel::VesselTree) -> Vec<(Vec<Point3<f64>>, f64)> {
+    tree.segments()
+        .iter()
+        .map(|s| (s.points.clone(), s.radius_m))
+        .collect()
 }
 
 #[cfg(test)]

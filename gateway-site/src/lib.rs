@@ -26,4 +26,7 @@ pub mod fluoro;
 pub mod panel;
 pub mod plan;
 pub mod record_cli;
+pub mod relay;
+pub mod replay;
 pub mod site;
+pub mod twin;

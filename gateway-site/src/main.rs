@@ -42,6 +42,9 @@ enum Command {
         /// Port on 127.0.0.1.
         #[arg(long, default_value_t = 7447)]
         port: u16,
+        /// The remote's fluoroscopy viewer page on 127.0.0.1 at this port.
+        #[arg(long, default_value_t = 8090)]
+        viewer_port: u16,
     },
     /// Run the expert-side gateway (the same as the `gateway-remote` binary).
     Remote(gateway_remote::cli::Cli),
@@ -79,12 +82,13 @@ fn main() -> ExitCode {
             duration_s,
             pki_dir,
             port,
-        } => demo(duration_s, pki_dir, port),
+            viewer_port,
+        } => demo(duration_s, pki_dir, port, viewer_port),
         Command::Remote(cli) => gateway_remote::cli::run_cli(cli),
     }
 }
 
-fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
+fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16, viewer_port: u16) -> ExitCode {
     match certs::pki::ensure_dev_pki(&pki_dir) {
         Ok(true) => eprintln!(
             "demo: created development certificates in {}",
@@ -115,7 +119,8 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
     gateway_site::cli::timer(shutdown.clone(), duration_s);
     let (tx, rx) = sync_channel(64);
     let _ = tx.try_send(StaffAction::Arm);
-    panel::spawn(tx, shutdown.clone(), false);
+    let xray_on = Arc::new(AtomicBool::new(true));
+    panel::spawn(tx, xray_on.clone(), shutdown.clone(), false);
     eprintln!("{}", panel::HELP);
     let remote_shutdown = shutdown.clone();
     let remote_pki = pki_dir.clone();
@@ -124,6 +129,7 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
         let config = gateway_remote::remote::RemoteConfig {
             connect: vec![endpoint],
             pki_dir: remote_pki,
+            viewer: Some(std::net::SocketAddr::from(([127, 0, 0, 1], viewer_port))),
             ..Default::default()
         };
         let input =
@@ -142,6 +148,7 @@ fn demo(duration_s: Option<f64>, pki_dir: PathBuf, port: u16) -> ExitCode {
     let io = match gateway_site::cli::site_io(
         &config,
         rx,
+        xray_on,
         shutdown.clone(),
         tls_refused,
         Some(Duration::from_secs(1)),

@@ -1,7 +1,8 @@
 //! The on-site override panel, in the terminal: one key per line on stdin.
 //!
 //! `e` e-stop · `r` reset e-stop · `a` arm · `h` hold · `l` take local control ·
-//! `g` grant / hand back to the remote · `v` revoke the remote · `c` clear fault · `q` quit
+//! `g` grant / hand back to the remote · `v` revoke the remote · `c` clear fault ·
+//! `x` pause / resume x-ray · `q` quit
 //!
 //! (The web panel comes later; a physical e-stop is a driver input, `drivers::EStopInput`.)
 
@@ -13,7 +14,7 @@ use gateway_core::supervisor::StaffAction;
 
 /// The panel's help line.
 pub const HELP: &str =
-    "staff panel: e e-stop | r reset | a arm | h hold | l take local | g grant/hand back | v revoke | c clear fault | q quit";
+    "staff panel: e e-stop | r reset | a arm | h hold | l take local | g grant/hand back | v revoke | c clear fault | x pause/resume x-ray | q quit";
 
 /// Map one key to an action (`None` for quit or unknown keys).
 pub fn action_for(key: char) -> Option<StaffAction> {
@@ -30,8 +31,14 @@ pub fn action_for(key: char) -> Option<StaffAction> {
     })
 }
 
-/// Read stdin on a thread; `q` (or end of input, if `quit_on_eof`) sets `shutdown`.
-pub fn spawn(tx: SyncSender<StaffAction>, shutdown: Arc<AtomicBool>, quit_on_eof: bool) {
+/// Read stdin on a thread; `x` toggles `xray_on`; `q` (or end of input, if `quit_on_eof`) sets
+/// `shutdown`.
+pub fn spawn(
+    tx: SyncSender<StaffAction>,
+    xray_on: Arc<AtomicBool>,
+    shutdown: Arc<AtomicBool>,
+    quit_on_eof: bool,
+) {
     std::thread::spawn(move || {
         let mut line = String::new();
         loop {
@@ -49,6 +56,11 @@ pub fn spawn(tx: SyncSender<StaffAction>, shutdown: Arc<AtomicBool>, quit_on_eof
                 if key == 'q' {
                     shutdown.store(true, Ordering::Relaxed);
                     return;
+                }
+                if key == 'x' {
+                    let on = !xray_on.fetch_xor(true, Ordering::Relaxed);
+                    eprintln!("site: x-ray {}", if on { "resumed" } else { "PAUSED" });
+                    continue;
                 }
                 match action_for(key) {
                     Some(a) => {

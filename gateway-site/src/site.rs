@@ -47,6 +47,8 @@ enum Inbound {
     },
     /// A remote's liveliness token appeared (true) or vanished (false).
     Alive(SessionId, bool),
+    /// The fluoroscopy relay captured a frame.
+    Frame { plane: u8, id: u64, at: Instant },
 }
 
 /// What the control loop publishes.
@@ -54,7 +56,6 @@ enum Inbound {
 enum Outbound {
     Probe,
     State,
-    Frame,
     /// A log line (printing can block on the stderr lock, so the loop does not print itself).
     Log,
 }
@@ -107,6 +108,8 @@ pub struct SiteReport {
     pub max_magnet_travel_m: f64,
     /// The recording (None: recording disabled).
     pub recording: Option<RecorderStats>,
+    /// The fluoroscopy relay (None: no imaging).
+    pub fluoro: Option<crate::relay::RelayStats>,
 }
 
 /// Period statistics of the control loop.
@@ -301,6 +304,8 @@ pub struct SiteIo {
     pub staff: Receiver<StaffAction>,
     /// Set to stop the loop.
     pub shutdown: Arc<AtomicBool>,
+    /// X-ray on; staff pause and resume fluoroscopy through it (the panel's `x`).
+    pub xray_on: Arc<AtomicBool>,
     /// Counter of TLS handshakes zenoh refused (fed by [`TlsFailureLayer`]).
     pub tls_refused: Arc<AtomicU64>,
     /// Print a status line to stderr every this often (None: quiet).
@@ -514,12 +519,6 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             .congestion_control(CongestionControl::Drop)
             .wait()
             .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
-        let fluoro_pub = z
-            .declare_publisher(format!("{}/A", keys::FLUORO_PREFIX))
-            .priority(Priority::DataLow)
-            .congestion_control(CongestionControl::Drop)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
         std::thread::Builder::new()
             .name("publish".into())
             .spawn(move || {
@@ -530,7 +529,6 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     let publisher = match kind {
                         Outbound::Probe => &probe_pub,
                         Outbound::State => &state_pub,
-                        Outbound::Frame => &fluoro_pub,
                         Outbound::Log => {
                             eprintln!("{}", String::from_utf8_lossy(&bytes));
                             continue;
@@ -577,9 +575,45 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let mut last_tick: Option<Instant> = None;
     let mut last_tick_time = Time::ZERO;
     let state_every = ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64;
-    let frame_every = Duration::from_secs_f64(1.0 / config.file.sim.fluoro_rate_hz);
-    let mut next_frame = Instant::now();
-    let mut frame_id = 0u64;
+    // The fluoroscopy relay runs on its own thread; the loop only learns of captures (for the
+    // supervisor's frame log) and hands it the twin's input and the operator's shown frame.
+    let twin = Arc::new(std::sync::Mutex::new(crate::drivers::TwinInput {
+        q: q0,
+        guidewire_m: drives0.0,
+        catheter_m: drives0.1,
+    }));
+    let shown_pulses = Arc::new(AtomicU64::new(0));
+    let mut newest_shown_pulse = 0u64;
+    let roadmap_request = Arc::new(AtomicBool::new(false));
+    let relay = match drivers.fluoro.take() {
+        Some(source) => {
+            let frames_tx = tx.clone();
+            let frames_dropped = dropped.clone();
+            Some(crate::relay::spawn(
+                &z,
+                &config.file.fluoro,
+                crate::relay::RelayIo {
+                    source,
+                    twin: twin.clone(),
+                    xray_on: io.xray_on.clone(),
+                    shown_pulses: shown_pulses.clone(),
+                    roadmap_request: roadmap_request.clone(),
+                    on_capture: Box::new(move |plane, id, at| {
+                        if frames_tx
+                            .try_send(Inbound::Frame { plane, id, at })
+                            .is_err()
+                        {
+                            frames_dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }),
+                    shutdown: io.shutdown.clone(),
+                    recorder: rec_handle.clone(),
+                    epoch: start,
+                },
+            )?)
+        }
+        None => None,
+    };
     let mut state_seq = 0u64;
     let mut next_status = Instant::now();
     let mut prev_state = sup.state();
@@ -638,10 +672,16 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                             RemoteBody::Command(command) => {
                                 let seq = command.seq;
                                 let sent = command.sent_at.0;
+                                let shown_id = command.shown_frame.map(|f| f.id);
                                 let out = call(&mut sup, rec, Input::Command { at, command });
                                 if let Output::Decision(Decision::Accepted { .. }) = out {
                                     last_accept = Some(at);
                                     last_accepted_seq = seq;
+                                    let pulse = shown_id.map(gateway_core::fluoro::pulse_of);
+                                    if let Some(p) = pulse.filter(|p| *p > newest_shown_pulse) {
+                                        newest_shown_pulse = p;
+                                        shown_pulses.fetch_add(1, Ordering::Relaxed);
+                                    }
                                     if io.apply_latency_ms.is_some() {
                                         pending_sent.push(sent);
                                     }
@@ -696,6 +736,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                         },
                     );
                     keys_by_session.insert(session, (key, role));
+                    roadmap_request.store(true, Ordering::Relaxed);
                     *report.sessions.entry(role.common_name()).or_default() += 1;
                     if role == Role::Operator {
                         probe_target = Some(session);
@@ -707,6 +748,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     keys_by_session.remove(&session);
                 }
                 Ok(Inbound::Alive(_, true)) => {}
+                Ok(Inbound::Frame { plane, id, at }) => {
+                    let at = site_time(at);
+                    call(&mut sup, rec, Input::Frame { at, plane, id });
+                }
                 Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break,
             }
         }
@@ -768,6 +813,13 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         drivers
             .catheter
             .command_velocity(out.setpoint.catheter_velocity, dt);
+        if let Ok(mut t) = twin.try_lock() {
+            *t = crate::drivers::TwinInput {
+                q: drivers.arm.joints(),
+                guidewire_m: drivers.guidewire.position(),
+                catheter_m: drivers.catheter.position(),
+            };
+        }
         report.ticks += 1;
 
         let state = out.status.state;
@@ -820,20 +872,6 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 t1_ns: p.t1.as_nanos(),
             });
             publish(Outbound::Probe, wire::encode_site_to_remote(&msg));
-        }
-        if Instant::now() >= next_frame {
-            next_frame += frame_every;
-            frame_id += 1;
-            call(
-                &mut sup,
-                rec,
-                Input::Frame {
-                    at: now,
-                    plane: 0,
-                    id: frame_id,
-                },
-            );
-            publish(Outbound::Frame, frame_id.to_le_bytes().to_vec());
         }
         if let Some(rec) = rec {
             if Instant::now() >= next_pose {
@@ -915,6 +953,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
 
     let _ = handshake_thread.join();
     let _ = publishers.join();
+    report.fluoro = relay.and_then(|r| r.join().ok());
     report.recording = recorder.map(Recorder::finish);
     report.outbound_dropped = outbound_dropped;
     report.accepted = sup.accepted();

@@ -150,6 +150,11 @@ fn remote(
         .arg(report)
         .arg("--record-dir")
         .arg(pki.parent().unwrap_or(pki).join("remote-recordings"))
+        .args(if extra.contains(&"--viewer") {
+            &[][..]
+        } else {
+            &["--no-viewer"][..]
+        })
         .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -747,6 +752,16 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     assert!(counts["/site/session"] >= 2, "{counts:?}"); // session + authority request
     assert!(counts["/site/latency"] >= 10, "{counts:?}");
     assert!(counts["/site/frame"] >= 40, "{counts:?}");
+    // Both planes' images as foxglove.CompressedImage, and the roadmaps (sent at start).
+    assert_eq!(
+        counts["/site/fluoro/A"] + counts["/site/fluoro/B"],
+        counts["/site/frame"]
+    );
+    assert!(
+        counts["/site/fluoro/A"] >= 40 && counts["/site/fluoro/B"] >= 40,
+        "{counts:?}"
+    );
+    assert!(counts["/site/fluoro/roadmap"] >= 2, "{counts:?}");
     assert!(counts["/tf"] >= 100, "{counts:?}");
     assert!(counts["/record/chain"] >= 8, "{counts:?}"); // ≥ one per 500 ms over 5 s
     assert_eq!(counts["/record/session"], 1);
@@ -764,6 +779,7 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     );
     assert!(rcounts["/remote/site_state"] > 100, "{rcounts:?}");
     assert!(rcounts["/remote/latency"] > 10, "{rcounts:?}");
+    assert!(rcounts["/remote/frame"] > 40, "{rcounts:?}");
 
     // The independent reader agrees on every channel's count, and on the summary.
     for (file, counts) in [(&site_file, &counts), (&remote_file, &rcounts)] {
@@ -985,4 +1001,214 @@ fn a_full_disk_stops_the_recording_not_control() {
         v.detail
     );
     assert!(v.verified_messages > 100, "{}", v.detail);
+}
+
+/// A free TCP port on loopback (the viewer serves HTTP).
+fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn http_get(port: u16, path: &str) -> (String, Vec<u8>) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n").unwrap();
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).unwrap();
+    let split = out
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("an HTTP response");
+    (
+        String::from_utf8_lossy(&out[..split]).to_string(),
+        out[split + 4..].to_vec(),
+    )
+}
+
+#[test]
+fn biplane_fluoroscopy_reaches_the_viewer_with_its_age() {
+    let _serial = serial();
+    let dir = TempDir::new("fluoro");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        7.0,
+    );
+    let viewer = free_tcp_port();
+    let viewer_arg = format!("127.0.0.1:{viewer}");
+    let r = remote(
+        port,
+        &pki,
+        "operator",
+        &script(&dir.0, 1.0),
+        5.0,
+        &dir.0.join("remote.json"),
+        &["--viewer", &viewer_arg],
+    );
+    std::thread::sleep(Duration::from_millis(3000));
+    // The page, both planes at 1024², and the roadmap.
+    let (head, page) = http_get(viewer, "/");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(String::from_utf8_lossy(&page).contains("plane B"));
+    for plane in ["A", "B"] {
+        let (head, body) = http_get(viewer, &format!("/frame/{plane}"));
+        assert!(head.starts_with("HTTP/1.1 200"), "{plane}: {head}");
+        assert_eq!(body.len(), 16 + 1024 * 1024, "{plane}");
+        let age = f32::from_le_bytes(body[12..16].try_into().unwrap());
+        assert!(
+            age.is_finite() && age > 0.0 && age < 500.0,
+            "{plane}: age {age} ms"
+        );
+        // Not a blank image: the frame has the dark wire and the bright background.
+        let px = &body[16..];
+        assert!(
+            px.iter().any(|v| *v < 120) && px.iter().any(|v| *v > 180),
+            "{plane}"
+        );
+        let (head, _) = http_get(viewer, &format!("/roadmap/{plane}"));
+        assert!(head.starts_with("HTTP/1.1 200"), "{plane} roadmap: {head}");
+    }
+    let out = r.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = site.finish(&dir.0.join("site.json"));
+    let rm = read(&dir.0.join("remote.json"));
+    let f = &rm["fluoro"];
+    println!("site relay: {}", s["fluoro"]);
+    println!("remote viewer: {f}");
+    // 15 pulses/s per plane for ~5 s: at least 3 s worth shown on each plane, none dropped as bad.
+    assert!(f["shown"][0].as_f64().unwrap() >= 45.0, "{f}");
+    assert!(f["shown"][1].as_f64().unwrap() >= 45.0, "{f}");
+    for reason in [
+        "too_short",
+        "bad_magic",
+        "length",
+        "decode",
+        "wrong_size",
+        "codec",
+    ] {
+        assert!(f["dropped"].get(reason).is_none(), "{reason}: {f}");
+    }
+    // Age when shown on loopback: capture → render → encode → send → decode.
+    let age_p50 = f["age_ms"][0].as_f64().unwrap();
+    assert!(age_p50 > 1.0 && age_p50 < 150.0, "{f}");
+    // Every command carried a shown frame, so the supervisor judged the view fresh and moved.
+    assert!(num(&s, &["max_magnet_travel_m"]) > 0.01, "{s}");
+    let sent = &s["fluoro"]["frames_sent"];
+    assert!(
+        sent[0].as_f64().unwrap() >= 60.0 && sent[1].as_f64().unwrap() >= 60.0,
+        "{s}"
+    );
+}
+
+/// Sum of |x| over every number in a JSON value (NaN if there is none).
+fn abs_sum(v: &Value) -> f64 {
+    fn walk(v: &Value, acc: &mut (f64, usize)) {
+        match v {
+            Value::Number(n) => {
+                acc.0 += n.as_f64().unwrap_or(f64::NAN).abs();
+                acc.1 += 1;
+            }
+            Value::Array(a) => a.iter().for_each(|x| walk(x, acc)),
+            _ => {}
+        }
+    }
+    let mut acc = (0.0, 0);
+    walk(v, &mut acc);
+    if acc.1 == 0 {
+        f64::NAN
+    } else {
+        acc.0
+    }
+}
+
+fn find_key<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
+    match v {
+        Value::Object(m) => m
+            .get(key)
+            .or_else(|| m.values().find_map(|x| find_key(x, key))),
+        Value::Array(a) => a.iter().find_map(|x| find_key(x, key)),
+        _ => None,
+    }
+}
+
+#[test]
+fn pausing_x_ray_makes_the_view_stale_and_stops_motion_until_it_resumes() {
+    let _serial = serial();
+    let dir = TempDir::new("xray");
+    let pki = pki(&dir.0);
+    let port = free_port();
+    let mut site = Site::start(
+        &site_config(&dir.0, port, ""),
+        &dir.0.join("site.json"),
+        7.5,
+    );
+    let r = remote(
+        port,
+        &pki,
+        "operator",
+        &script(&dir.0, 1.0),
+        6.0,
+        &dir.0.join("remote.json"),
+        &[],
+    );
+    // Teleop from ~1 s; x-ray paused at ~2.5 s for 1.5 s.
+    std::thread::sleep(Duration::from_millis(2500));
+    let stdin = site.child.stdin.as_mut().unwrap();
+    use std::io::Write;
+    writeln!(stdin, "x").unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    writeln!(stdin, "x").unwrap();
+    let out = r.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let s = site.finish(&dir.0.join("site.json"));
+    assert!(num(&s, &["fluoro", "paused_pulses"]) >= 15.0, "{s}");
+    // The ticks: view scale 1 in teleop before the pause, 0 (stale) during it with no joint
+    // motion, 1 again after it.
+    let buf = std::fs::read(recording_in(&dir.0.join("recordings"))).unwrap();
+    let mut phases: Vec<(bool, f64, f64)> = Vec::new(); // (stale, view_scale, |qdot|)
+    for m in gateway_core::record::scan(&buf).messages {
+        if m.topic != "/site/tick" {
+            continue;
+        }
+        let v: Value = serde_json::from_slice(&m.data).unwrap();
+        let status = find_key(&v, "status").unwrap();
+        if status["state"] != "Teleop" {
+            continue;
+        }
+        let view = status["view_scale"].as_f64().unwrap();
+        let qdot = abs_sum(&status["qdot"]);
+        assert!(qdot.is_finite(), "{}", status["qdot"]);
+        phases.push((view == 0.0, view, qdot));
+    }
+    let first_stale = phases
+        .iter()
+        .position(|p| p.0)
+        .expect("the view went stale");
+    let last_stale = phases.iter().rposition(|p| p.0).unwrap();
+    assert!(
+        phases[..first_stale].iter().any(|p| p.1 == 1.0),
+        "fresh before the pause"
+    );
+    assert!(
+        phases[last_stale + 1..].iter().any(|p| p.1 == 1.0),
+        "fresh again after the resume"
+    );
+    // Stale for about the pause less the 300 ms stale age (500 Hz ticks): 1.0–1.5 s.
+    let stale_ticks = phases.iter().filter(|p| p.0).count();
+    assert!(
+        (400..=800).contains(&stale_ticks),
+        "{stale_ticks} stale ticks"
+    );
+    // No joint motion commanded while stale (after the stop ramp of a few ticks).
+    let still = phases.iter().filter(|p| p.0).skip(100).all(|p| p.2 < 1e-9);
+    assert!(still, "moved while the view was stale");
 }

@@ -73,6 +73,23 @@ pub struct LatencyResult {
     pub recording_period_ratio_p99: f64,
     /// Bytes of JSON the site recorded (before compression).
     pub recorded_bytes: u64,
+    /// The same session, recorded, without fluoroscopy (issue #7: video must not hurt control).
+    pub control_path_video_off_ms: Stats,
+    /// Control-path p99 with video / without.
+    pub video_ratio_p99: f64,
+    /// Command sent → site state acknowledging it, ms, with video: p50, p99, max (crosses the
+    /// direction the frames travel).
+    pub control_rtt_video_ms: [f64; 3],
+    /// The same without video.
+    pub control_rtt_no_video_ms: [f64; 3],
+    /// Control round trip p99 with video / without.
+    pub video_rtt_ratio_p99: f64,
+    /// Capture to shown on the remote, ms: p50, p99, max (both planes, 1024², JPEG).
+    pub frame_age_ms: [f64; 3],
+    /// Frames shown on the remote per plane, and frames the site sent per plane.
+    pub frames_shown_sent: [u64; 4],
+    /// Mean encoded frame size, bytes.
+    pub mean_frame_bytes: f64,
 }
 
 fn free_port() -> anyhow::Result<u16> {
@@ -88,11 +105,12 @@ fn teleop_session(
     pki: &std::path::Path,
     seconds: f64,
     record: bool,
-) -> anyhow::Result<(Stats, SiteReport)> {
+    video: bool,
+) -> anyhow::Result<(Stats, SiteReport, gateway_remote::remote::RemoteReport)> {
     let port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = true\n[record]\nenabled = {record}\ndir = \"{}\"\n",
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\n[record]\nenabled = {record}\ndir = \"{}\"\n",
         pki.display(),
         dir.join("recordings").display()
     );
@@ -103,9 +121,10 @@ fn teleop_session(
     let (tx, rx) = std::sync::mpsc::sync_channel(4);
     tx.send(gateway_core::supervisor::StaffAction::Arm)?;
     let io = SiteIo {
-        drivers: Drivers::simulated(config.start, config.file.sim.servo_lag_ms * 1e-3),
+        drivers: Drivers::from_config(&config)?,
         staff: rx,
         shutdown: shutdown.clone(),
+        xray_on: Arc::new(AtomicBool::new(true)),
         tls_refused: Arc::new(AtomicU64::new(0)),
         status_every: None,
         report: None,
@@ -126,7 +145,7 @@ fn teleop_session(
     };
     let input =
         gateway_remote::input::ScriptInput::from_toml(script).map_err(|e| anyhow::anyhow!(e.0))?;
-    gateway_remote::remote::run(remote_config, Box::new(input), shutdown.clone())
+    let remote = gateway_remote::remote::run(remote_config, Box::new(input), shutdown.clone())
         .context("remote")?;
     shutdown.store(true, Ordering::Relaxed);
     let report: SiteReport = site
@@ -135,17 +154,19 @@ fn teleop_session(
     let control = stats(std::mem::take(
         &mut *log.lock().map_err(|_| anyhow::anyhow!("lock"))?,
     ));
-    Ok((control, report))
+    Ok((control, report, remote))
 }
 
-/// Run the benchmark: `seconds` of teleoperation without and then with recording, then `pings`
-/// raw round trips.
+/// Run the benchmark: `seconds` of teleoperation without recording, with recording, and with
+/// recording but without fluoroscopy, then `pings` raw round trips.
 pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
-    let (unrecorded, unrecorded_report) = teleop_session(&dir, &pki, seconds, false)?;
-    let (control, report) = teleop_session(&dir, &pki, seconds, true)?;
+    let (unrecorded, unrecorded_report, _) = teleop_session(&dir, &pki, seconds, false, true)?;
+    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true)?;
+    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false)?;
+    let fluoro = report.fluoro.clone().unwrap_or_default();
     let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 
     // Baseline: 64-byte ping-pong between two fresh sessions with the same TLS settings.
@@ -209,6 +230,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let _ = a.close().wait();
     let _ = std::fs::remove_dir_all(&dir);
     let raw = stats(raw);
+    let video_ratio_p99 = control.p99 / no_video.p99;
     Ok(LatencyResult {
         recording_ratio_p99: control.p99 / unrecorded.p99,
         ratio_p50: control.p50 / raw.p50,
@@ -229,5 +251,18 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
             unrecorded_report.period_us.max,
         ],
         recorded_bytes,
+        video_ratio_p99,
+        control_path_video_off_ms: no_video,
+        control_rtt_video_ms: remote.control_rtt_ms,
+        control_rtt_no_video_ms: no_video_remote.control_rtt_ms,
+        video_rtt_ratio_p99: remote.control_rtt_ms[1] / no_video_remote.control_rtt_ms[1],
+        frame_age_ms: remote.fluoro.age_ms,
+        frames_shown_sent: [
+            remote.fluoro.shown[0],
+            remote.fluoro.shown[1],
+            fluoro.frames_sent[0],
+            fluoro.frames_sent[1],
+        ],
+        mean_frame_bytes: fluoro.mean_frame_bytes,
     })
 }

@@ -129,7 +129,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let t0_unix_ns = wall_ns();
     let mut remote_cmd = Command::new(exe);
     remote_cmd
-        .args(["remote", "--quiet", "--connect"])
+        .args(["remote", "--quiet", "--no-viewer", "--connect"])
         .arg(format!("quic/{}", relay.addr))
         .arg("--pki-dir")
         .arg(&pki)

@@ -49,6 +49,12 @@ pub mod topics {
     pub const SITE_LATENCY: &str = "/site/latency";
     /// Site: fluoroscopy frames captured.
     pub const SITE_FRAME: &str = "/site/frame";
+    /// Site: plane A's fluoroscopy images as sent (`foxglove.CompressedImage`).
+    pub const SITE_FLUORO_A: &str = "/site/fluoro/A";
+    /// Site: plane B's fluoroscopy images as sent.
+    pub const SITE_FLUORO_B: &str = "/site/fluoro/B";
+    /// Site: the DSA roadmaps sent (`frame_id` names the plane).
+    pub const SITE_ROADMAP: &str = "/site/fluoro/roadmap";
     /// Site: refused envelopes, handshakes and TLS connections.
     pub const SITE_SECURITY: &str = "/site/security";
     /// Both: arm and magnet poses as `foxglove.FrameTransforms`.

@@ -175,11 +175,32 @@ pub const REMOTE_EVENT: ChannelSpec = ChannelSpec {
 pub const REMOTE_FRAME: ChannelSpec = ChannelSpec {
     topic: topics::REMOTE_FRAME,
     schema_name: "tsg.ShownFrame",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.ShownFrame","type":"object","properties":{"plane":{"type":"integer"},"id":{"type":"integer"},"bytes":{"type":"integer"}}}"#,
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.ShownFrame","type":"object","properties":{"plane":{"type":"integer"},"id":{"type":"integer"},"bytes":{"type":"integer"},"age_ms":{"type":"number","description":"capture to shown, on the remote's estimate of site time"}}}"#,
+};
+
+/// Site [`topics::SITE_FLUORO_A`].
+pub const SITE_FLUORO_A: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_FLUORO_A,
+    schema_name: "foxglove.CompressedImage",
+    schema: COMPRESSED_IMAGE,
+};
+
+/// Site [`topics::SITE_FLUORO_B`].
+pub const SITE_FLUORO_B: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_FLUORO_B,
+    schema_name: "foxglove.CompressedImage",
+    schema: COMPRESSED_IMAGE,
+};
+
+/// Site [`topics::SITE_ROADMAP`].
+pub const SITE_ROADMAP: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_ROADMAP,
+    schema_name: "foxglove.CompressedImage",
+    schema: COMPRESSED_IMAGE,
 };
 
 /// Everything the site records.
-pub const SITE_CHANNELS: [ChannelSpec; 9] = [
+pub const SITE_CHANNELS: [ChannelSpec; 12] = [
     SITE_COMMAND,
     SITE_TICK,
     SITE_EVENT,
@@ -189,6 +210,9 @@ pub const SITE_CHANNELS: [ChannelSpec; 9] = [
     SITE_FRAME,
     SITE_SECURITY,
     TF,
+    SITE_FLUORO_A,
+    SITE_FLUORO_B,
+    SITE_ROADMAP,
 ];
 
 /// Everything the remote records.

@@ -1,0 +1,698 @@
+//! The fluoroscopy relay's sans-IO parts (issue #7): the frame message, the remote's
+//! latest-frame-wins filter, the site's rate and quality adaptation, and the remote's estimate of
+//! site time (for a frame's age when shown).
+//!
+//! ## The frame message (`tsg/down/fluoro/<plane>`)
+//!
+//! A fixed 64-byte little-endian header, then the encoded image:
+//!
+//! | bytes | field | meaning |
+//! |---|---|---|
+//! | 0–3 | magic | `TSGF` |
+//! | 4 | version | 1 |
+//! | 5 | plane | 0 = A, 1 = B |
+//! | 6 | kind | 0 live frame, 1 DSA roadmap |
+//! | 7 | codec | [`Codec`] |
+//! | 8 | bits | significant bits of the source (8–16; 12 for the simulator) |
+//! | 9 | quality | the lossy codec's quality (1–100), 0 for lossless |
+//! | 10–11 | width | pixels, 1–4096 |
+//! | 12–13 | height | pixels, 1–4096 |
+//! | 14–15 | window_lo | source value shown black |
+//! | 16–17 | window_hi | source value shown white (> window_lo) |
+//! | 18–23 | reserved | zero |
+//! | 24–31 | stream | random per source run: a new stream resets the remote's ordering |
+//! | 32–39 | id | frame id: 2 × pulse number + plane ([`frame_id`]), increasing within a stream |
+//! | 40–47 | captured_ns | site time of the pulse |
+//! | 48–55 | encoded_ns | site time the encoding finished |
+//! | 56–59 | payload_len | bytes after the header |
+//! | 60–63 | reserved | zero |
+//!
+//! The frame is not authenticated by the site's session key (the key is per remote session and
+//! frames are published once for all viewers); a forged frame can only make the view look fresh,
+//! and the age the supervisor uses is computed at the site from its own capture log, by the id
+//! the remote reports (docs/security.md).
+
+pub mod codec;
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use serde::Serialize;
+
+use crate::time::Time;
+
+/// Header length in bytes.
+pub const HEADER_LEN: usize = 64;
+const MAGIC: [u8; 4] = *b"TSGF";
+const VERSION: u8 = 1;
+/// Largest width or height accepted (a 40 cm detector at 0.1 mm pitch).
+pub const MAX_SIDE: u16 = 4096;
+
+/// How the image is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Codec {
+    /// PNG, 16-bit grayscale, the source's values unchanged (lossless).
+    Png = 1,
+    /// Baseline JPEG of the windowed 8-bit image (lossy, low latency).
+    Jpeg = 2,
+}
+
+impl Codec {
+    fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            1 => Some(Codec::Png),
+            2 => Some(Codec::Jpeg),
+            _ => None,
+        }
+    }
+
+    /// The `format` of a `foxglove.CompressedImage`.
+    pub fn format(self) -> &'static str {
+        match self {
+            Codec::Png => "png",
+            Codec::Jpeg => "jpeg",
+        }
+    }
+}
+
+/// What a frame is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Kind {
+    /// A live fluoroscopy pulse.
+    Live = 0,
+    /// The DSA roadmap of the plane (vessels only), overlaid on live frames.
+    Roadmap = 1,
+}
+
+/// A frame's header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct FrameHeader {
+    /// 0 = plane A, 1 = plane B.
+    pub plane: u8,
+    /// Live or roadmap.
+    pub kind: Kind,
+    /// How the payload is encoded.
+    pub codec: Codec,
+    /// Significant bits of the source.
+    pub bits: u8,
+    /// Lossy quality (0 for lossless).
+    pub quality: u8,
+    /// Width, pixels.
+    pub width: u16,
+    /// Height, pixels.
+    pub height: u16,
+    /// Display window: source value shown black.
+    pub window_lo: u16,
+    /// Display window: source value shown white.
+    pub window_hi: u16,
+    /// Source run.
+    pub stream: u64,
+    /// Frame id.
+    pub id: u64,
+    /// Site time of capture.
+    pub captured: Time,
+    /// Site time encoding finished.
+    pub encoded: Time,
+}
+
+/// Why a frame was dropped (counted by name on the remote).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error, Serialize)]
+pub enum FrameError {
+    /// Shorter than the header.
+    #[error("frame shorter than its header")]
+    TooShort,
+    /// Not a frame message (magic).
+    #[error("not a frame (bad magic)")]
+    BadMagic,
+    /// A version this build does not read.
+    #[error("unknown frame version {0}")]
+    Version(u8),
+    /// Plane other than A or B.
+    #[error("unknown plane {0}")]
+    Plane(u8),
+    /// Unknown kind byte.
+    #[error("unknown frame kind {0}")]
+    Kind(u8),
+    /// Unknown codec byte.
+    #[error("unknown codec {0}")]
+    Codec(u8),
+    /// Bits outside 8–16.
+    #[error("bit depth {0} outside 8–16")]
+    Bits(u8),
+    /// Width or height zero or above [`MAX_SIDE`].
+    #[error("size {0}×{1} outside 1–4096")]
+    Size(u16, u16),
+    /// Window empty or beyond the bit depth.
+    #[error("display window empty or beyond the bit depth")]
+    Window,
+    /// The payload length disagrees with the message.
+    #[error("payload length {declared} but {actual} bytes follow")]
+    Length {
+        /// Declared in the header.
+        declared: u32,
+        /// Present.
+        actual: usize,
+    },
+    /// The codec could not decode the payload.
+    #[error("payload does not decode")]
+    Decode,
+    /// The decoded image is not the size or depth the header says.
+    #[error("decoded image does not match the header")]
+    WrongSize,
+    /// Older than or the same as a frame already accepted from this stream and plane.
+    #[error("superseded by a newer frame")]
+    Superseded,
+}
+
+impl FrameError {
+    /// Stable name for counters and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameError::TooShort => "too_short",
+            FrameError::BadMagic => "bad_magic",
+            FrameError::Version(_) => "version",
+            FrameError::Plane(_) => "plane",
+            FrameError::Kind(_) => "kind",
+            FrameError::Codec(_) => "codec",
+            FrameError::Bits(_) => "bits",
+            FrameError::Size(..) => "size",
+            FrameError::Window => "window",
+            FrameError::Length { .. } => "length",
+            FrameError::Decode => "decode",
+            FrameError::WrongSize => "wrong_size",
+            FrameError::Superseded => "superseded",
+        }
+    }
+}
+
+impl FrameHeader {
+    /// Encode the header followed by `payload`.
+    pub fn encode(&self, payload: &[u8]) -> Vec<u8> {
+        let mut b = Vec::with_capacity(HEADER_LEN + payload.len());
+        b.extend_from_slice(&MAGIC);
+        b.extend_from_slice(&[
+            VERSION,
+            self.plane,
+            self.kind as u8,
+            self.codec as u8,
+            self.bits,
+            self.quality,
+        ]);
+        for v in [self.width, self.height, self.window_lo, self.window_hi] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(&[0; 6]);
+        b.extend_from_slice(&self.stream.to_le_bytes());
+        b.extend_from_slice(&self.id.to_le_bytes());
+        b.extend_from_slice(&self.captured.as_nanos().to_le_bytes());
+        b.extend_from_slice(&self.encoded.as_nanos().to_le_bytes());
+        b.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        b.extend_from_slice(&[0; 4]);
+        debug_assert_eq!(b.len(), HEADER_LEN);
+        b.extend_from_slice(payload);
+        b
+    }
+
+    /// Decode and check a message: the header and the payload slice.
+    pub fn decode(msg: &[u8]) -> Result<(FrameHeader, &[u8]), FrameError> {
+        if msg.len() < HEADER_LEN {
+            return Err(FrameError::TooShort);
+        }
+        if msg[0..4] != MAGIC {
+            return Err(FrameError::BadMagic);
+        }
+        if msg[4] != VERSION {
+            return Err(FrameError::Version(msg[4]));
+        }
+        let u16_at = |i: usize| u16::from_le_bytes([msg[i], msg[i + 1]]);
+        let u64_at = |i: usize| {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(&msg[i..i + 8]);
+            u64::from_le_bytes(a)
+        };
+        let plane = msg[5];
+        if plane > 1 {
+            return Err(FrameError::Plane(plane));
+        }
+        let kind = match msg[6] {
+            0 => Kind::Live,
+            1 => Kind::Roadmap,
+            k => return Err(FrameError::Kind(k)),
+        };
+        let codec = Codec::from_u8(msg[7]).ok_or(FrameError::Codec(msg[7]))?;
+        let bits = msg[8];
+        if !(8..=16).contains(&bits) {
+            return Err(FrameError::Bits(bits));
+        }
+        let (width, height) = (u16_at(10), u16_at(12));
+        if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+            return Err(FrameError::Size(width, height));
+        }
+        let (window_lo, window_hi) = (u16_at(14), u16_at(16));
+        let max = ((1u32 << bits) - 1) as u16;
+        if window_lo >= window_hi || window_hi > max {
+            return Err(FrameError::Window);
+        }
+        let declared = u32::from_le_bytes([msg[56], msg[57], msg[58], msg[59]]);
+        let payload = &msg[HEADER_LEN..];
+        if declared as usize != payload.len() {
+            return Err(FrameError::Length {
+                declared,
+                actual: payload.len(),
+            });
+        }
+        Ok((
+            FrameHeader {
+                plane,
+                kind,
+                codec,
+                bits,
+                quality: msg[9],
+                width,
+                height,
+                window_lo,
+                window_hi,
+                stream: u64_at(24),
+                id: u64_at(32),
+                captured: Time::from_nanos(u64_at(40)),
+                encoded: Time::from_nanos(u64_at(48)),
+            },
+            payload,
+        ))
+    }
+
+    /// Map a source value to a display level 0–255 through the window.
+    pub fn display(&self, v: u16) -> u8 {
+        window(v, self.window_lo, self.window_hi)
+    }
+}
+
+/// Linear display window: `lo` → 0, `hi` → 255, clamped.
+pub fn window(v: u16, lo: u16, hi: u16) -> u8 {
+    if v <= lo {
+        0
+    } else if v >= hi {
+        255
+    } else {
+        ((u32::from(v - lo) * 255 + u32::from(hi - lo) / 2) / u32::from(hi - lo)) as u8
+    }
+}
+
+/// The remote's latest-frame-wins rule, per plane and kind: a frame is shown only if it is newer
+/// than every frame already accepted from its stream; a new stream (the site or its source
+/// restarted) starts over.
+#[derive(Debug, Clone, Default)]
+pub struct LatestWins {
+    last: [[Option<(u64, u64)>; 2]; 2],
+}
+
+impl LatestWins {
+    /// Accept or refuse a decoded header.
+    pub fn admit(&mut self, h: &FrameHeader) -> Result<(), FrameError> {
+        let slot = &mut self.last[usize::from(h.plane.min(1))][h.kind as usize];
+        match slot {
+            Some((stream, id)) if *stream == h.stream && h.id <= *id => Err(FrameError::Superseded),
+            _ => {
+                *slot = Some((h.stream, h.id));
+                Ok(())
+            }
+        }
+    }
+}
+
+/// The site's frame rate and quality adaptation (additive increase, multiplicative decrease),
+/// driven by how many of the pulses it sent the remote reports having shown.
+///
+/// Frame ids are [`frame_id`]`(pulse, plane)`, so the pulse a reported frame belongs to is
+/// [`pulse_of`] its id; the control loop counts the distinct pulses the accepted commands
+/// report (at the command rate, many times per pulse, so none is missed) and hands the running
+/// total to [`Adapter::on_shown_total`]. Every `window` the adapter compares pulses sent with
+/// pulses shown. Shown ≥ 90 %: quality rises by 5 up to the configured one, then
+/// the rate back up to the configured one. Shown < 70 %: quality falls by a third down to
+/// `min_quality`, and once there the rate halves down to `min_rate`. In between nothing changes.
+/// Without a remote showing frames at all (no session, or one that shows none) nothing changes,
+/// so a console that is not looking does not degrade the stream for the next one.
+#[derive(Debug, Clone)]
+pub struct Adapter {
+    max_quality: u8,
+    min_quality: u8,
+    max_rate: f64,
+    min_rate: f64,
+    window: Duration,
+    quality: u8,
+    rate: f64,
+    window_start: Option<Time>,
+    sent: u32,
+    shown: u32,
+    shown_total: u64,
+}
+
+/// The adapter's current choice.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Adaptation {
+    /// Lossy quality to encode with.
+    pub quality: u8,
+    /// Frames per second per plane.
+    pub rate_hz: f64,
+}
+
+impl Adapter {
+    /// Start at the configured `quality` and `rate_hz`.
+    pub fn new(quality: u8, min_quality: u8, rate_hz: f64, min_rate_hz: f64) -> Self {
+        let max_quality = quality.clamp(1, 100);
+        Self {
+            max_quality,
+            min_quality: min_quality.clamp(1, max_quality),
+            max_rate: rate_hz,
+            min_rate: min_rate_hz.min(rate_hz),
+            window: Duration::from_secs(1),
+            quality: max_quality,
+            rate: rate_hz,
+            window_start: None,
+            sent: 0,
+            shown: 0,
+            shown_total: 0,
+        }
+    }
+
+    /// The current choice.
+    pub fn current(&self) -> Adaptation {
+        Adaptation {
+            quality: self.quality,
+            rate_hz: self.rate,
+        }
+    }
+
+    /// A pulse (its frames on every plane) was sent at `now`.
+    pub fn on_sent(&mut self, now: Time) {
+        self.window_start.get_or_insert(now);
+        self.sent += 1;
+    }
+
+    /// The running count of distinct pulses the remote has reported shown.
+    pub fn on_shown_total(&mut self, total: u64) {
+        if total > self.shown_total {
+            self.shown += (total - self.shown_total).min(u64::from(u32::MAX)) as u32;
+            self.shown_total = total;
+        }
+    }
+
+    /// Re-evaluate at `now`; returns the new choice when it changed.
+    pub fn tick(&mut self, now: Time) -> Option<Adaptation> {
+        let start = self.window_start?;
+        if now.saturating_since(start) < self.window {
+            return None;
+        }
+        let before = self.current();
+        if self.sent > 0 && self.shown > 0 {
+            let ratio = f64::from(self.shown) / f64::from(self.sent);
+            if ratio >= 0.9 {
+                if self.quality < self.max_quality {
+                    self.quality = (self.quality + 5).min(self.max_quality);
+                } else {
+                    self.rate = (self.rate * 1.25).min(self.max_rate);
+                }
+            } else if ratio < 0.7 {
+                if self.quality > self.min_quality {
+                    self.quality =
+                        (u32::from(self.quality) * 2 / 3).max(u32::from(self.min_quality)) as u8;
+                } else {
+                    self.rate = (self.rate / 2.0).max(self.min_rate);
+                }
+            }
+        }
+        self.window_start = Some(now);
+        self.sent = 0;
+        self.shown = 0;
+        let after = self.current();
+        (after != before).then_some(after)
+    }
+}
+
+/// The id of `plane`'s frame of pulse `pulse` (ids grow with the pulse, and both planes of a pulse
+/// share its number).
+pub fn frame_id(pulse: u64, plane: u8) -> u64 {
+    pulse
+        .saturating_mul(2)
+        .saturating_add(u64::from(plane.min(1)))
+}
+
+/// The pulse a frame id belongs to.
+pub fn pulse_of(id: u64) -> u64 {
+    id / 2
+}
+
+/// The remote's estimate of site time, from the state messages: each gives
+/// `local_receive − site_time = offset + one-way delay`; the smallest of the recent ones, less
+/// half the site-measured RTT, estimates the offset (symmetric paths assumed). Used only to show
+/// a frame's age on the console; the supervisor computes its own from the site clock.
+#[derive(Debug, Clone, Default)]
+pub struct SiteClock {
+    samples: VecDeque<i128>,
+    half_rtt_ns: i128,
+}
+
+impl SiteClock {
+    /// Samples kept (about 0.6 s of state at 100 Hz, so a clock step is followed quickly).
+    const KEEP: usize = 64;
+
+    /// A state stamped `site_ns` arrived at local time `local_ns`; the site measured `rtt_ns`.
+    pub fn on_state(&mut self, site_ns: u64, local_ns: u64, rtt_ns: Option<u64>) {
+        if self.samples.len() == Self::KEEP {
+            self.samples.pop_front();
+        }
+        self.samples
+            .push_back(i128::from(local_ns) - i128::from(site_ns));
+        if let Some(r) = rtt_ns {
+            self.half_rtt_ns = i128::from(r / 2);
+        }
+    }
+
+    /// Local time of a site instant, ns (None before any state).
+    pub fn to_local(&self, site: Time) -> Option<i128> {
+        let min = self.samples.iter().min()?;
+        Some(i128::from(site.as_nanos()) + min - self.half_rtt_ns)
+    }
+
+    /// Age at local time `local_ns` of something the site stamped `site` (clamped at zero).
+    pub fn age(&self, site: Time, local_ns: u64) -> Option<Duration> {
+        let at = self.to_local(site)?;
+        let age = (i128::from(local_ns) - at).max(0);
+        Some(Duration::from_nanos(age.min(i128::from(u64::MAX)) as u64))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header() -> FrameHeader {
+        FrameHeader {
+            plane: 1,
+            kind: Kind::Live,
+            codec: Codec::Jpeg,
+            bits: 12,
+            quality: 80,
+            width: 1024,
+            height: 1024,
+            window_lo: 0,
+            window_hi: 3600,
+            stream: 0xfeed,
+            id: 42,
+            captured: Time::from_nanos(1_000_000),
+            encoded: Time::from_nanos(3_000_000),
+        }
+    }
+
+    #[test]
+    fn the_header_round_trips_and_every_bad_field_is_named() {
+        let h = header();
+        let msg = h.encode(b"payload");
+        assert_eq!(msg.len(), HEADER_LEN + 7);
+        let (back, payload) = FrameHeader::decode(&msg).unwrap();
+        assert_eq!(back, h);
+        assert_eq!(payload, b"payload");
+        let with = |i: usize, v: u8| {
+            let mut m = msg.clone();
+            m[i] = v;
+            FrameHeader::decode(&m).err()
+        };
+        assert_eq!(
+            FrameHeader::decode(&msg[..10]).err(),
+            Some(FrameError::TooShort)
+        );
+        assert_eq!(with(0, b'X'), Some(FrameError::BadMagic));
+        assert_eq!(with(4, 9), Some(FrameError::Version(9)));
+        assert_eq!(with(5, 2), Some(FrameError::Plane(2)));
+        assert_eq!(with(6, 7), Some(FrameError::Kind(7)));
+        assert_eq!(with(7, 0), Some(FrameError::Codec(0)));
+        assert_eq!(with(8, 17), Some(FrameError::Bits(17)));
+        assert_eq!(with(8, 7), Some(FrameError::Bits(7)));
+        // Width 1024 is bytes [0x00, 0x04]: a high byte of 0x20 makes it 8192.
+        assert_eq!(with(11, 0x20), Some(FrameError::Size(8192, 1024)));
+        let mut m = msg.clone();
+        m[10] = 0;
+        m[11] = 0;
+        assert_eq!(
+            FrameHeader::decode(&m).err(),
+            Some(FrameError::Size(0, 1024))
+        );
+        // Window: empty, or beyond 12 bits.
+        let mut m = msg.clone();
+        m[14..16].copy_from_slice(&3600u16.to_le_bytes());
+        assert_eq!(FrameHeader::decode(&m).err(), Some(FrameError::Window));
+        let mut m = msg.clone();
+        m[16..18].copy_from_slice(&5000u16.to_le_bytes());
+        assert_eq!(FrameHeader::decode(&m).err(), Some(FrameError::Window));
+        // Truncated or padded payloads.
+        assert_eq!(
+            FrameHeader::decode(&msg[..msg.len() - 1]).err(),
+            Some(FrameError::Length {
+                declared: 7,
+                actual: 6
+            })
+        );
+        let mut m = msg.clone();
+        m.push(0);
+        assert!(matches!(
+            FrameHeader::decode(&m),
+            Err(FrameError::Length { .. })
+        ));
+    }
+
+    #[test]
+    fn no_byte_string_panics_the_decoder() {
+        let msg = header().encode(&[1, 2, 3]);
+        let mut rng = crate::sim::SimRng::new(5);
+        for _ in 0..20_000 {
+            let mut m = msg.clone();
+            let n = (rng.next_u64() % 4) as usize + 1;
+            for _ in 0..n {
+                let i = (rng.next_u64() as usize) % m.len();
+                m[i] = rng.next_u64() as u8;
+            }
+            let cut = (rng.next_u64() as usize) % (m.len() + 1);
+            let _ = FrameHeader::decode(&m[..cut]);
+            let _ = FrameHeader::decode(&m);
+        }
+    }
+
+    #[test]
+    fn the_window_maps_to_display_levels() {
+        assert_eq!(window(0, 100, 3600), 0);
+        assert_eq!(window(100, 100, 3600), 0);
+        assert_eq!(window(3600, 100, 3600), 255);
+        assert_eq!(window(4095, 100, 3600), 255);
+        assert_eq!(window(1850, 100, 3600), 128);
+    }
+
+    #[test]
+    fn latest_frame_wins_per_plane_and_stream() {
+        let mut f = LatestWins::default();
+        let mut h = header();
+        assert_eq!(f.admit(&h), Ok(()));
+        assert_eq!(f.admit(&h), Err(FrameError::Superseded)); // duplicate
+        h.id = 41;
+        assert_eq!(f.admit(&h), Err(FrameError::Superseded)); // late
+        h.plane = 0;
+        assert_eq!(f.admit(&h), Ok(())); // the other plane is independent
+        h.plane = 1;
+        h.kind = Kind::Roadmap;
+        assert_eq!(f.admit(&h), Ok(())); // so is the roadmap
+        h.kind = Kind::Live;
+        h.id = 43;
+        assert_eq!(f.admit(&h), Ok(()));
+        // The site restarted: a new stream's ids start again.
+        h.stream = 7;
+        h.id = 1;
+        assert_eq!(f.admit(&h), Ok(()));
+    }
+
+    #[test]
+    fn the_adapter_backs_off_under_loss_and_recovers() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0);
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        let mut pulse = 0;
+        let mut shown = 0;
+        let mut second = |a: &mut Adapter, s: f64, shown_every: u64| {
+            for k in 0..15 {
+                pulse += 1;
+                a.on_sent(t(s + f64::from(k) / 15.0));
+                if pulse % shown_every == 0 {
+                    shown += 1;
+                    a.on_shown_total(shown);
+                }
+            }
+            a.tick(t(s + 1.0))
+        };
+        // Everything shown: stays at the configured quality and rate.
+        assert_eq!(second(&mut a, 0.0, 1), None);
+        // Half shown: quality 80 → 53 → 35 → 30, then the rate halves down to 2.
+        let q: Vec<_> = (1..=6)
+            .map(|s| second(&mut a, f64::from(s), 2).unwrap())
+            .collect();
+        assert_eq!(
+            q.iter().map(|x| x.quality).collect::<Vec<_>>(),
+            [53, 35, 30, 30, 30, 30]
+        );
+        assert_eq!(
+            q.iter().map(|x| x.rate_hz).collect::<Vec<_>>(),
+            [15.0, 15.0, 15.0, 7.5, 3.75, 2.0]
+        );
+        // At both floors nothing changes any more.
+        assert_eq!(second(&mut a, 7.0, 2), None);
+        // Healthy again: quality climbs back by 5 first, then the rate.
+        let mut last = a.current();
+        for s in 8..30 {
+            if let Some(x) = second(&mut a, f64::from(s), 1) {
+                assert!(x.quality >= last.quality && x.rate_hz >= last.rate_hz);
+                last = x;
+            }
+        }
+        assert_eq!(
+            a.current(),
+            Adaptation {
+                quality: 80,
+                rate_hz: 15.0
+            }
+        );
+        // Nobody showing anything: no change.
+        let before = a.current();
+        for s in 30..35 {
+            assert_eq!(second(&mut a, f64::from(s), u64::MAX), None);
+        }
+        assert_eq!(a.current(), before);
+    }
+
+    #[test]
+    fn both_planes_of_a_pulse_share_its_number() {
+        assert_eq!(frame_id(7, 0), 14);
+        assert_eq!(frame_id(7, 1), 15);
+        assert_eq!(pulse_of(frame_id(7, 0)), pulse_of(frame_id(7, 1)));
+        assert!(frame_id(8, 0) > frame_id(7, 1));
+        assert_eq!(frame_id(u64::MAX, 1), u64::MAX);
+    }
+
+    #[test]
+    fn the_site_clock_estimate_recovers_the_offset() {
+        let mut c = SiteClock::default();
+        assert_eq!(c.age(Time::from_nanos(5), 10), None);
+        // Local clock = site + 7 s; one-way delay 20 ms ± 0..5 ms; RTT 40 ms.
+        let offset = 7_000_000_000u64;
+        let mut rng = crate::sim::SimRng::new(3);
+        for k in 0..200u64 {
+            let site = k * 10_000_000;
+            let delay = 20_000_000 + (rng.uniform() * 5e6) as u64;
+            c.on_state(site, site + offset + delay, Some(40_000_000));
+        }
+        let local = c.to_local(Time::from_nanos(1_000_000_000)).unwrap();
+        let err = local - i128::from(1_000_000_000 + offset);
+        assert!(err.abs() < 1_000_000, "{err} ns");
+        // A frame captured at site 1.0 s, shown at local 1.0 s + offset + 65 ms: 65 ms old.
+        let age = c
+            .age(Time::from_nanos(1_000_000_000), 1_065_000_000 + offset)
+            .unwrap();
+        assert!((age.as_secs_f64() - 0.065).abs() < 0.001, "{age:?}");
+    }
+}

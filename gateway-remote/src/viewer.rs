@@ -1,0 +1,546 @@
+//! The remote's fluoroscopy side: receive, check, decode, show — and a local web page to look at
+//! it.
+//!
+//! Zenoh's callback only checks the frame header ([`FrameHeader::decode`]) and puts the message
+//! into its plane's single slot: a newer frame overwrites one not yet decoded (latest frame wins,
+//! counted as `overwritten`), so no queue of old frames can build up. A decoder thread takes the
+//! slots, refuses anything older than what is already shown ([`LatestWins`]), decodes
+//! ([`codec::decode`]), windows to 8-bit and shows it. The newest live frame shown is what every
+//! command reports ([`FrameSink::newest_shown`]); its age when shown is capture (site time,
+//! mapped to local time by [`SiteClock`]) to shown. Bad frames are dropped with a counted reason.
+//!
+//! The viewer ([`serve`]) is a small HTTP server on a loopback address: `/` is a page with both
+//! planes drawn on canvases (the DSA roadmap overlaid if wanted), each frame's age, the counters;
+//! `/frame/A` and `/frame/B` give the newest frame (16-byte header: width u16, height u16, id u64,
+//! age ms f32, little-endian; then the 8-bit pixels), `/roadmap/A|B` the roadmap, `/stats` JSON.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use gateway_core::fluoro::{codec, FrameError, FrameHeader, Kind, LatestWins, SiteClock};
+use gateway_core::protocol::remote_to_site::ShownFrame;
+use gateway_core::time::Time;
+
+/// A frame on screen.
+#[derive(Debug, Clone)]
+pub struct Shown {
+    /// Its header.
+    pub header: FrameHeader,
+    /// Display levels, row-major.
+    pub pixels: Arc<Vec<u8>>,
+    /// Capture to shown, ms (None before the site clock is estimated).
+    pub age_ms: Option<f64>,
+    /// When it was shown.
+    pub at: Instant,
+}
+
+/// What the viewer counted.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ViewStats {
+    /// Messages received on the fluoroscopy keys, per plane (after the header check).
+    pub received: [u64; 2],
+    /// Live frames shown, per plane.
+    pub shown: [u64; 2],
+    /// Roadmaps shown.
+    pub roadmaps: u64,
+    /// Frames overwritten in their slot by a newer one before being decoded (latest wins).
+    pub overwritten: u64,
+    /// Frames dropped, by reason ([`FrameError::name`]).
+    pub dropped: BTreeMap<&'static str, u64>,
+    /// Capture to shown, ms: p50, p99, max (live frames).
+    pub age_ms: [f64; 3],
+    /// Decode time, ms: p50, p99, max.
+    pub decode_ms: [f64; 3],
+}
+
+#[derive(Default)]
+struct State {
+    slots: [Option<(Vec<u8>, Instant)>; 4],
+    live: [Option<Shown>; 2],
+    roadmap: [Option<Shown>; 2],
+    newest: Option<(Time, ShownFrame)>,
+    stats: ViewStats,
+    ages: Vec<f64>,
+    decodes: Vec<f64>,
+}
+
+/// Receives frames and keeps what is shown.
+#[derive(Clone, Default)]
+pub struct FrameSink {
+    state: Arc<(Mutex<State>, Condvar)>,
+    clock: Arc<Mutex<SiteClock>>,
+}
+
+const KEEP_SAMPLES: usize = 200_000;
+
+fn percentiles(v: &[f64]) -> [f64; 3] {
+    if v.is_empty() {
+        return [f64::NAN; 3];
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let pick = |p: f64| s[((s.len() - 1) as f64 * p).round() as usize];
+    [pick(0.5), pick(0.99), s[s.len() - 1]]
+}
+
+impl FrameSink {
+    /// An empty sink.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A message arrived on a fluoroscopy key (zenoh's callback: cheap, never blocks long).
+    pub fn ingest(&self, msg: Vec<u8>, at: Instant) {
+        let (lock, cv) = &*self.state;
+        let Ok(mut s) = lock.lock() else { return };
+        match FrameHeader::decode(&msg) {
+            Err(e) => *s.stats.dropped.entry(e.name()).or_default() += 1,
+            Ok((h, _)) => {
+                let plane = usize::from(h.plane);
+                s.stats.received[plane] += 1;
+                let slot = plane * 2 + h.kind as usize;
+                if s.slots[slot].replace((msg, at)).is_some() {
+                    s.stats.overwritten += 1;
+                }
+                cv.notify_one();
+            }
+        }
+    }
+
+    /// A site state arrived (for the site-clock estimate).
+    pub fn on_state(&self, site_ns: u64, local_ns: u64, rtt_ns: Option<u64>) {
+        if let Ok(mut c) = self.clock.lock() {
+            c.on_state(site_ns, local_ns, rtt_ns);
+        }
+    }
+
+    /// The newest live frame shown (what commands report).
+    pub fn newest_shown(&self) -> Option<ShownFrame> {
+        self.state.0.lock().ok().and_then(|s| s.newest.map(|n| n.1))
+    }
+
+    /// The newest live frame of a plane.
+    pub fn live(&self, plane: usize) -> Option<Shown> {
+        self.state
+            .0
+            .lock()
+            .ok()
+            .and_then(|s| s.live.get(plane).cloned().flatten())
+    }
+
+    /// The roadmap of a plane.
+    pub fn roadmap(&self, plane: usize) -> Option<Shown> {
+        self.state
+            .0
+            .lock()
+            .ok()
+            .and_then(|s| s.roadmap.get(plane).cloned().flatten())
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> ViewStats {
+        match self.state.0.lock() {
+            Ok(s) => {
+                let mut st = s.stats.clone();
+                st.age_ms = percentiles(&s.ages);
+                st.decode_ms = percentiles(&s.decodes);
+                st
+            }
+            Err(_) => ViewStats::default(),
+        }
+    }
+
+    fn drop_reason(&self, e: FrameError) {
+        if let Ok(mut s) = self.state.0.lock() {
+            *s.stats.dropped.entry(e.name()).or_default() += 1;
+        }
+    }
+
+    /// Decode what is waiting, once: returns the frames shown. `local_ns` gives the local clock
+    /// (the same one [`on_state`](Self::on_state) is fed with).
+    pub fn decode_pending(
+        &self,
+        filter: &mut LatestWins,
+        local_ns: &dyn Fn(Instant) -> u64,
+    ) -> Vec<Shown> {
+        let taken: Vec<(Vec<u8>, Instant)> = match self.state.0.lock() {
+            Ok(mut s) => s.slots.iter_mut().filter_map(Option::take).collect(),
+            Err(_) => return Vec::new(),
+        };
+        let mut shown = Vec::new();
+        for (msg, _arrived) in taken {
+            let Ok((h, payload)) = FrameHeader::decode(&msg) else {
+                continue; // checked on arrival
+            };
+            if let Err(e) = filter.admit(&h) {
+                self.drop_reason(e);
+                continue;
+            }
+            let t0 = Instant::now();
+            let pixels = match codec::decode(&h, payload) {
+                Ok(p) => p.to_display(&h),
+                Err(e) => {
+                    self.drop_reason(e);
+                    continue;
+                }
+            };
+            let at = Instant::now();
+            let decode_ms = (at - t0).as_secs_f64() * 1e3;
+            let age_ms = self
+                .clock
+                .lock()
+                .ok()
+                .and_then(|c| c.age(h.captured, local_ns(at)))
+                .map(|d| d.as_secs_f64() * 1e3);
+            let frame = Shown {
+                header: h,
+                pixels: Arc::new(pixels),
+                age_ms,
+                at,
+            };
+            if let Ok(mut s) = self.state.0.lock() {
+                let plane = usize::from(h.plane);
+                if s.decodes.len() < KEEP_SAMPLES {
+                    s.decodes.push(decode_ms);
+                }
+                match h.kind {
+                    Kind::Live => {
+                        s.stats.shown[plane] += 1;
+                        if let Some(a) = age_ms {
+                            if s.ages.len() < KEEP_SAMPLES {
+                                s.ages.push(a);
+                            }
+                        }
+                        // The newest capture across planes is what commands report.
+                        if s.newest.is_none_or(|(t, _)| h.captured >= t) {
+                            s.newest = Some((
+                                h.captured,
+                                ShownFrame {
+                                    plane: h.plane,
+                                    id: h.id,
+                                },
+                            ));
+                        }
+                        s.live[plane] = Some(frame.clone());
+                    }
+                    Kind::Roadmap => {
+                        s.stats.roadmaps += 1;
+                        s.roadmap[plane] = Some(frame.clone());
+                    }
+                }
+            }
+            shown.push(frame);
+        }
+        shown
+    }
+
+    /// Run the decoder until `shutdown`; `on_shown` is told of every frame shown.
+    pub fn spawn_decoder(
+        &self,
+        shutdown: Arc<AtomicBool>,
+        local_ns: impl Fn(Instant) -> u64 + Send + 'static,
+        on_shown: impl Fn(&Shown) + Send + 'static,
+    ) -> std::io::Result<JoinHandle<()>> {
+        let sink = self.clone();
+        std::thread::Builder::new()
+            .name("fluoro-decode".into())
+            .spawn(move || {
+                let mut filter = LatestWins::default();
+                while !shutdown.load(Ordering::Relaxed) {
+                    {
+                        let (lock, cv) = &*sink.state;
+                        let Ok(guard) = lock.lock() else { return };
+                        let waiting = guard.slots.iter().any(Option::is_some);
+                        if !waiting {
+                            let _ = cv.wait_timeout(guard, Duration::from_millis(100));
+                        }
+                    }
+                    for f in sink.decode_pending(&mut filter, &local_ns) {
+                        on_shown(&f);
+                    }
+                }
+            })
+    }
+}
+
+/// Serve the viewer on `addr` (loopback) until `shutdown`; returns the bound address.
+pub fn serve(
+    addr: SocketAddr,
+    sink: FrameSink,
+    shutdown: Arc<AtomicBool>,
+) -> std::io::Result<SocketAddr> {
+    let listener = TcpListener::bind(addr)?;
+    let bound = listener.local_addr()?;
+    listener.set_nonblocking(true)?;
+    std::thread::Builder::new()
+        .name("viewer".into())
+        .spawn(move || {
+            while !shutdown.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((stream, _)) => {
+                        let _ = handle(stream, &sink);
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(50)),
+                }
+            }
+        })?;
+    Ok(bound)
+}
+
+fn respond(stream: &mut TcpStream, status: &str, kind: &str, body: &[u8]) -> std::io::Result<()> {
+    write!(
+        stream,
+        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nConnection: close\r\n\r\n",
+        body.len()
+    )?;
+    stream.write_all(body)
+}
+
+fn frame_body(f: &Shown) -> Vec<u8> {
+    let mut b = Vec::with_capacity(16 + f.pixels.len());
+    b.extend_from_slice(&f.header.width.to_le_bytes());
+    b.extend_from_slice(&f.header.height.to_le_bytes());
+    b.extend_from_slice(&f.header.id.to_le_bytes());
+    b.extend_from_slice(&(f.age_ms.unwrap_or(f64::NAN) as f32).to_le_bytes());
+    b.extend_from_slice(&f.pixels);
+    b
+}
+
+fn handle(mut stream: TcpStream, sink: &FrameSink) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_read_timeout(Some(Duration::from_millis(500)))?;
+    let mut buf = [0u8; 2048];
+    let mut n = 0;
+    // Read the request head (only GET is served; the body, if any, is ignored).
+    while n < buf.len() {
+        let k = stream.read(&mut buf[n..])?;
+        if k == 0 {
+            break;
+        }
+        n += k;
+        if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
+            break;
+        }
+    }
+    let head = String::from_utf8_lossy(&buf[..n]);
+    let mut parts = head.split_whitespace();
+    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    if method != "GET" {
+        return respond(
+            &mut stream,
+            "405 Method Not Allowed",
+            "text/plain",
+            b"GET only",
+        );
+    }
+    let (path, query) = target.split_once('?').unwrap_or((target, ""));
+    let have: Option<u64> = query
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("have="))
+        .and_then(|v| v.parse().ok());
+    let plane = |name: &str| match name {
+        "A" => Some(0),
+        "B" => Some(1),
+        _ => None,
+    };
+    match path {
+        "/" => respond(
+            &mut stream,
+            "200 OK",
+            "text/html; charset=utf-8",
+            PAGE.as_bytes(),
+        ),
+        "/stats" => {
+            let body = serde_json::to_vec(&sink.stats()).unwrap_or_default();
+            respond(&mut stream, "200 OK", "application/json", &body)
+        }
+        p => {
+            let (kind, name) = match (p.strip_prefix("/frame/"), p.strip_prefix("/roadmap/")) {
+                (Some(n), _) => (Kind::Live, n),
+                (_, Some(n)) => (Kind::Roadmap, n),
+                _ => return respond(&mut stream, "404 Not Found", "text/plain", b"not found"),
+            };
+            let Some(i) = plane(name) else {
+                return respond(
+                    &mut stream,
+                    "404 Not Found",
+                    "text/plain",
+                    b"planes are A and B",
+                );
+            };
+            let f = match kind {
+                Kind::Live => sink.live(i),
+                Kind::Roadmap => sink.roadmap(i),
+            };
+            match f {
+                Some(f) if Some(f.header.id) != have => respond(
+                    &mut stream,
+                    "200 OK",
+                    "application/octet-stream",
+                    &frame_body(&f),
+                ),
+                Some(_) => respond(&mut stream, "204 No Content", "text/plain", b""),
+                None => respond(&mut stream, "404 Not Found", "text/plain", b"no frame yet"),
+            }
+        }
+    }
+}
+
+const PAGE: &str = r#"<!doctype html>
+<html><head><meta charset="utf-8"><title>Fluoroscopy — remote viewer</title>
+<style>
+body{background:#111;color:#ddd;font:14px system-ui,sans-serif;margin:12px}
+.planes{display:flex;gap:12px;flex-wrap:wrap}
+figure{margin:0}canvas{width:min(46vw,640px);aspect-ratio:1;background:#000;display:block}
+figcaption{margin-top:4px}.stale{color:#f55;font-weight:bold}pre{font-size:12px;color:#aaa}
+</style></head><body>
+<h3>Live fluoroscopy (latest frame wins) <label><input type="checkbox" id="overlay"> DSA roadmap overlay</label></h3>
+<div class="planes">
+<figure><canvas id="cA"></canvas><figcaption id="iA">plane A: waiting</figcaption></figure>
+<figure><canvas id="cB"></canvas><figcaption id="iB">plane B: waiting</figcaption></figure>
+</div>
+<pre id="stats"></pre>
+<script>
+const planes = {A:{id:null, road:null, shownAt:0, age:NaN}, B:{id:null, road:null, shownAt:0, age:NaN}};
+function parse(buf){const d=new DataView(buf);return {w:d.getUint16(0,true),h:d.getUint16(2,true),
+  id:Number(d.getBigUint64(4,true)),age:d.getFloat32(12,true),px:new Uint8Array(buf,16)};}
+function draw(name,f){const c=document.getElementById('c'+name);if(c.width!==f.w){c.width=f.w;c.height=f.h;}
+  const ctx=c.getContext('2d');const img=ctx.createImageData(f.w,f.h);const road=planes[name].road;
+  const ov=document.getElementById('overlay').checked&&road&&road.px.length===f.px.length;
+  for(let i=0;i<f.px.length;i++){let v=f.px[i];if(ov){v=v*(0.55+0.45*road.px[i]/255);}
+    img.data[4*i]=v;img.data[4*i+1]=v;img.data[4*i+2]=ov&&road.px[i]<200?Math.min(255,v+40):v;img.data[4*i+3]=255;}
+  ctx.putImageData(img,0,0);}
+async function poll(name){
+  try{const p=planes[name];const r=await fetch('/frame/'+name+(p.id!==null?'?have='+p.id:''));
+    if(r.status===200){const f=parse(await r.arrayBuffer());p.id=f.id;p.age=f.age;p.shownAt=performance.now();draw(name,f);}
+  }catch(e){}
+  const p=planes[name];const since=p.shownAt?performance.now()-p.shownAt:NaN;
+  const el=document.getElementById('i'+name);
+  el.textContent='plane '+name+': frame '+(p.id??'-')+', age when shown '+(isNaN(p.age)?'-':p.age.toFixed(0)+' ms')+
+    ', last update '+(isNaN(since)?'-':since.toFixed(0)+' ms ago');
+  el.className=since>300||isNaN(since)?'stale':'';
+  setTimeout(()=>poll(name),15);}
+async function roadmaps(){for(const n of ['A','B']){try{const r=await fetch('/roadmap/'+n);
+  if(r.status===200){planes[n].road=parse(await r.arrayBuffer());}}catch(e){}}setTimeout(roadmaps,5000);}
+async function stats(){try{const s=await (await fetch('/stats')).json();
+  document.getElementById('stats').textContent=JSON.stringify(s,null,1);}catch(e){}setTimeout(stats,1000);}
+poll('A');poll('B');roadmaps();stats();
+</script></body></html>
+"#;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gateway_core::fluoro::{Codec, FrameHeader};
+
+    fn frame(plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
+        let pixels: Vec<u16> = (0..usize::from(w) * 8).map(|i| (i % 4000) as u16).collect();
+        let payload = codec::encode(codec, &pixels, w, 8, (0, 3600), 70).unwrap();
+        FrameHeader {
+            plane,
+            kind: Kind::Live,
+            codec,
+            bits: 12,
+            quality: 70,
+            width: w,
+            height: 8,
+            window_lo: 0,
+            window_hi: 3600,
+            stream: 9,
+            id,
+            captured: Time::from_nanos(id * 1_000_000),
+            encoded: Time::from_nanos(id * 1_000_000),
+        }
+        .encode(&payload)
+    }
+
+    #[test]
+    fn bad_frames_are_dropped_with_a_counted_reason_and_good_ones_shown() {
+        let sink = FrameSink::new();
+        let mut filter = LatestWins::default();
+        let local = |_: Instant| 0u64;
+        let now = Instant::now();
+        // Garbage, a truncated frame, an unknown codec.
+        sink.ingest(b"hello".to_vec(), now);
+        let good = frame(0, 5, Codec::Jpeg, 16);
+        sink.ingest(good[..good.len() - 3].to_vec(), now);
+        let mut bad_codec = good.clone();
+        bad_codec[7] = 9;
+        sink.ingest(bad_codec, now);
+        // A header that says 32 pixels wide on a 16-pixel image: decodes to the wrong size.
+        let mut wrong = frame(1, 6, Codec::Png, 16);
+        wrong[10..12].copy_from_slice(&32u16.to_le_bytes());
+        sink.ingest(wrong, now);
+        assert!(sink.decode_pending(&mut filter, &local).is_empty());
+        // A good frame is shown; an older one after it is superseded.
+        sink.ingest(good.clone(), now);
+        assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
+        sink.ingest(frame(0, 4, Codec::Jpeg, 16), now);
+        assert!(sink.decode_pending(&mut filter, &local).is_empty());
+        // Two arrive before the decoder runs: only the newer is decoded.
+        sink.ingest(frame(0, 7, Codec::Png, 16), now);
+        sink.ingest(frame(0, 8, Codec::Png, 16), now);
+        let shown = sink.decode_pending(&mut filter, &local);
+        assert_eq!(shown.len(), 1);
+        assert_eq!(shown[0].header.id, 8);
+        let s = sink.stats();
+        assert_eq!(s.dropped.get("too_short"), Some(&1));
+        assert_eq!(s.dropped.get("length"), Some(&1));
+        assert_eq!(s.dropped.get("codec"), Some(&1));
+        assert_eq!(s.dropped.get("wrong_size"), Some(&1));
+        assert_eq!(s.dropped.get("superseded"), Some(&1));
+        assert_eq!(s.overwritten, 1);
+        assert_eq!(s.shown, [2, 0]);
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 8 }));
+    }
+
+    #[test]
+    fn the_viewer_serves_the_page_the_frames_and_the_counters() {
+        let sink = FrameSink::new();
+        let mut filter = LatestWins::default();
+        sink.on_state(0, 0, Some(0));
+        sink.ingest(frame(1, 3, Codec::Png, 16), Instant::now());
+        sink.decode_pending(&mut filter, &|_| 10_000_000);
+        let stop = Arc::new(AtomicBool::new(false));
+        let addr = serve("127.0.0.1:0".parse().unwrap(), sink, stop.clone()).unwrap();
+        let get = |path: &str| {
+            let mut s = TcpStream::connect(addr).unwrap();
+            write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            let mut out = Vec::new();
+            s.read_to_end(&mut out).unwrap();
+            let split = out.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+            (
+                String::from_utf8_lossy(&out[..split]).to_string(),
+                out[split + 4..].to_vec(),
+            )
+        };
+        let (head, body) = get("/");
+        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+        assert!(String::from_utf8_lossy(&body).contains("canvas"));
+        let (head, body) = get("/frame/B");
+        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+        assert_eq!(body.len(), 16 + 16 * 8);
+        assert_eq!(u16::from_le_bytes([body[0], body[1]]), 16);
+        assert_eq!(u64::from_le_bytes(body[4..12].try_into().unwrap()), 3);
+        // Captured at 3 ms site time, shown at 10 ms local, offset 0: 7 ms old.
+        let age = f32::from_le_bytes(body[12..16].try_into().unwrap());
+        assert!((age - 7.0).abs() < 0.01, "{age}");
+        assert!(get("/frame/B?have=3").0.starts_with("HTTP/1.1 204"));
+        assert!(get("/frame/A").0.starts_with("HTTP/1.1 404"));
+        assert!(get("/frame/C").0.starts_with("HTTP/1.1 404"));
+        let (_, body) = get("/stats");
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(v["shown"][1], 1);
+        stop.store(true, Ordering::Relaxed);
+    }
+}

@@ -1,0 +1,308 @@
+//! The fluoroscopy relay's site side: a thread of its own that pulses the source, encodes each
+//! plane's frame and publishes it on `tsg/down/fluoro/A` or `/B` at zenoh priority `DataLow`
+//! with congestion control `Drop`, so frames never wait in front of (or block) control and
+//! state, and a frame that cannot go out is dropped rather than queued.
+//!
+//! Latest frame wins on this side too: the thread never catches up on missed pulses (a late
+//! pulse is skipped and counted), and nothing is queued between capture and send. Each capture
+//! is reported to the control loop (the supervisor's frame log, for the stale-view policy) before
+//! the frame is published. The rate and JPEG quality follow [`Adapter`], fed with the newest
+//! frame id the operator's accepted commands report shown. Every frame sent is recorded as a
+//! `foxglove.CompressedImage` (bulk: dropped first if the disk is slow).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use gateway_core::fluoro::{codec, frame_id, Adapter, Codec, FrameHeader, Kind};
+use gateway_core::protocol::keys;
+use gateway_core::record::{foxglove_time, topics};
+use gateway_core::time::Time;
+use gateway_remote::recorder::RecordHandle;
+
+use crate::config::FluoroConfig;
+use crate::drivers::{FluoroSource, SourceFrame, TwinInput};
+
+/// What the relay thread shares with the control loop.
+pub struct RelayIo {
+    /// The source.
+    pub source: Box<dyn FluoroSource>,
+    /// The twin's input, written by the control loop every tick (without waiting).
+    pub twin: Arc<Mutex<TwinInput>>,
+    /// X-ray on (staff can pause and resume it: `x` on the panel).
+    pub xray_on: Arc<AtomicBool>,
+    /// Distinct pulses the operator's accepted commands reported shown, so far (the control loop
+    /// counts them: [`gateway_core::fluoro::pulse_of`]).
+    pub shown_pulses: Arc<AtomicU64>,
+    /// Set by the control loop when a remote session opens: the roadmaps go out again a second
+    /// later (once the new console's subscription has reached the site).
+    pub roadmap_request: Arc<AtomicBool>,
+    /// Called at each capture with (plane, id, capture instant), before the frame is sent.
+    pub on_capture: Box<dyn Fn(u8, u64, Instant) + Send>,
+    /// Stop.
+    pub shutdown: Arc<AtomicBool>,
+    /// The recording, if any.
+    pub recorder: Option<RecordHandle>,
+    /// Site time's epoch.
+    pub epoch: Instant,
+}
+
+/// What the relay did (part of the site's report).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RelayStats {
+    /// Pulses taken (both planes in one pulse).
+    pub pulses: u64,
+    /// Frames published, per plane.
+    pub frames_sent: [u64; 2],
+    /// Roadmaps published.
+    pub roadmaps_sent: u64,
+    /// Bytes published (headers included).
+    pub bytes_sent: u64,
+    /// Pulses skipped because the thread was late (latest wins: no catching up).
+    pub late_skipped: u64,
+    /// Pulses with nothing from the source (ended or failing).
+    pub source_empty: u64,
+    /// Pulses not taken while x-ray was paused.
+    pub paused_pulses: u64,
+    /// Frames that failed to encode.
+    pub encode_errors: u64,
+    /// Time from capture to the end of encoding, ms: p50, p99, max.
+    pub capture_to_encoded_ms: [f64; 3],
+    /// Bytes per frame: mean.
+    pub mean_frame_bytes: f64,
+    /// Adaptation changes, in order: (site time s, quality, rate Hz).
+    pub adaptations: Vec<(f64, u8, f64)>,
+}
+
+/// `foxglove.CompressedImage`, the image bytes base64-encoded when the recorder serializes it
+/// (on its own thread).
+#[derive(Serialize)]
+struct CompressedImage {
+    timestamp: serde_json::Value,
+    frame_id: &'static str,
+    #[serde(serialize_with = "base64_bytes")]
+    data: Vec<u8>,
+    format: &'static str,
+}
+
+fn base64_bytes<S: serde::Serializer>(b: &[u8], s: S) -> Result<S::Ok, S::Error> {
+    use base64::Engine;
+    s.serialize_str(&base64::engine::general_purpose::STANDARD.encode(b))
+}
+
+const PLANE_NAMES: [&str; 2] = ["A", "B"];
+
+fn random_stream() -> u64 {
+    use ring::rand::SecureRandom;
+    let mut b = [0u8; 8];
+    let _ = ring::rand::SystemRandom::new().fill(&mut b);
+    u64::from_le_bytes(b)
+}
+
+/// Start the relay thread.
+pub fn spawn(
+    z: &zenoh::Session,
+    config: &FluoroConfig,
+    io: RelayIo,
+) -> anyhow::Result<JoinHandle<RelayStats>> {
+    let publishers = (0..io.source.planes().min(2))
+        .map(|p| {
+            z.declare_publisher(format!(
+                "{}/{}",
+                keys::FLUORO_PREFIX,
+                PLANE_NAMES[usize::from(p)]
+            ))
+            .priority(Priority::DataLow)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fluoroscopy publisher: {e}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let config = config.clone();
+    let thread = std::thread::Builder::new()
+        .name("fluoro-relay".into())
+        .spawn(move || relay_loop(config, io, publishers))?;
+    Ok(thread)
+}
+
+fn relay_loop(
+    config: FluoroConfig,
+    mut io: RelayIo,
+    publishers: Vec<zenoh::pubsub::Publisher<'static>>,
+) -> RelayStats {
+    let mut stats = RelayStats::default();
+    let site_now = |epoch: Instant| Time::from_nanos(epoch.elapsed().as_nanos() as u64);
+    let lossless = config.codec == Codec::Png;
+    let mut adapter = Adapter::new(
+        config.quality,
+        if lossless {
+            config.quality
+        } else {
+            config.min_quality
+        },
+        config.rate_hz,
+        config.min_rate_hz,
+    );
+    let stream = random_stream();
+    let mut pulse = 0u64;
+    let mut encode_ms: Vec<f64> = Vec::new();
+    let mut frame_bytes = 0u64;
+    let mut next = Instant::now();
+    let mut next_roadmap = Instant::now();
+    let roadmap_every = Duration::from_millis(config.roadmap_every_ms);
+    let send = |frame: &SourceFrame,
+                kind: Kind,
+                id: u64,
+                captured: Instant,
+                quality: u8,
+                stats: &mut RelayStats|
+     -> Option<(Vec<u8>, f64)> {
+        let payload = match codec::encode(
+            config.codec,
+            &frame.pixels,
+            frame.width,
+            frame.height,
+            frame.window,
+            quality,
+        ) {
+            Ok(p) => p,
+            Err(_) => {
+                stats.encode_errors += 1;
+                return None;
+            }
+        };
+        let encoded = Instant::now();
+        let t =
+            |i: Instant| Time::from_nanos(i.saturating_duration_since(io.epoch).as_nanos() as u64);
+        let header = FrameHeader {
+            plane: frame.plane,
+            kind,
+            codec: config.codec,
+            bits: frame.bits,
+            quality: if lossless { 0 } else { quality },
+            width: frame.width,
+            height: frame.height,
+            window_lo: frame.window.0,
+            window_hi: frame.window.1,
+            stream,
+            id,
+            captured: t(captured),
+            encoded: t(encoded),
+        };
+        let msg = header.encode(&payload);
+        stats.bytes_sent += msg.len() as u64;
+        if let Some(p) = publishers.get(usize::from(frame.plane)) {
+            let _ = p.put(msg).wait();
+        }
+        Some((payload, (encoded - captured).as_secs_f64() * 1e3))
+    };
+    while !io.shutdown.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        if now < next {
+            std::thread::sleep(next - now);
+        }
+        let period = Duration::from_secs_f64(1.0 / adapter.current().rate_hz);
+        next += period;
+        if Instant::now() > next {
+            // Later than a whole period: skip the missed pulses instead of bursting.
+            stats.late_skipped += 1;
+            next = Instant::now() + period;
+        }
+        adapter.on_shown_total(io.shown_pulses.load(Ordering::Relaxed));
+        let at = site_now(io.epoch);
+        if let Some(a) = adapter.tick(at) {
+            stats
+                .adaptations
+                .push((at.as_secs_f64(), a.quality, a.rate_hz));
+        }
+        if !io.xray_on.load(Ordering::Relaxed) {
+            stats.paused_pulses += 1;
+            continue;
+        }
+        let quality = adapter.current().quality;
+        if io.roadmap_request.swap(false, Ordering::Relaxed) {
+            next_roadmap = next_roadmap.min(Instant::now() + Duration::from_secs(1));
+        }
+        if Instant::now() >= next_roadmap {
+            next_roadmap = Instant::now() + roadmap_every;
+            for rm in io.source.roadmaps() {
+                let id = frame_id(pulse, rm.plane);
+                if let Some((payload, _)) =
+                    send(&rm, Kind::Roadmap, id, Instant::now(), quality, &mut stats)
+                {
+                    stats.roadmaps_sent += 1;
+                    if let Some(rec) = &io.recorder {
+                        record_image(
+                            rec,
+                            topics::SITE_ROADMAP,
+                            site_now(io.epoch),
+                            rm.plane,
+                            payload,
+                            config.codec,
+                        );
+                    }
+                }
+            }
+        }
+        let input = io.twin.lock().map(|t| *t).ok();
+        let Some(input) = input else { break };
+        let captured = Instant::now();
+        let frames = io.source.pulse(&input);
+        stats.pulses += 1;
+        if frames.is_empty() {
+            stats.source_empty += 1;
+            continue;
+        }
+        pulse += 1;
+        adapter.on_sent(site_now(io.epoch));
+        for f in frames {
+            let id = frame_id(pulse, f.plane);
+            (io.on_capture)(f.plane, id, captured);
+            if let Some((payload, ms)) = send(&f, Kind::Live, id, captured, quality, &mut stats) {
+                stats.frames_sent[usize::from(f.plane.min(1))] += 1;
+                frame_bytes += payload.len() as u64;
+                encode_ms.push(ms);
+                if let Some(rec) = &io.recorder {
+                    let topic =
+                        [topics::SITE_FLUORO_A, topics::SITE_FLUORO_B][usize::from(f.plane.min(1))];
+                    let at = Time::from_nanos(
+                        captured.saturating_duration_since(io.epoch).as_nanos() as u64,
+                    );
+                    record_image(rec, topic, at, f.plane, payload, config.codec);
+                }
+            }
+        }
+    }
+    let sent = stats.frames_sent[0] + stats.frames_sent[1];
+    if sent > 0 {
+        stats.mean_frame_bytes = frame_bytes as f64 / sent as f64;
+    }
+    encode_ms.sort_by(f64::total_cmp);
+    if let Some(max) = encode_ms.last() {
+        let pick = |p: f64| encode_ms[((encode_ms.len() - 1) as f64 * p).round() as usize];
+        stats.capture_to_encoded_ms = [pick(0.5), pick(0.99), *max];
+    }
+    stats
+}
+
+fn record_image(
+    rec: &RecordHandle,
+    topic: &'static str,
+    at: Time,
+    plane: u8,
+    data: Vec<u8>,
+    codec: Codec,
+) {
+    let value = CompressedImage {
+        timestamp: foxglove_time(rec.log_time(at)),
+        frame_id: ["plane_A", "plane_B"][usize::from(plane.min(1))],
+        data,
+        format: codec.format(),
+    };
+    rec.record_bulk(topic, at, value);
+}
