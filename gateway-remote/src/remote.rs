@@ -638,6 +638,25 @@ fn alive_token(
         .map_err(|e| anyhow::anyhow!("liveliness: {e}"))
 }
 
+/// Lower the calling thread to nice 10: the fluoroscopy threads (render, encode, decode) use
+/// what CPU is left, and on a loaded 2-core machine zenoh's network threads (nice 0) come
+/// first. Seen without it: command gaps past the 100 ms TTL with biplane 1024² video running.
+/// Returns whether it worked.
+pub fn set_background_priority() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain syscalls on the calling thread (on Linux the nice value is per thread).
+        unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, 10) == 0
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        false
+    }
+}
+
 /// Ask for SCHED_FIFO at `priority` for the calling thread, so a loaded machine does not delay
 /// it behind normal threads (the site's loop uses 50, the harness relay 45, the remote's command
 /// loop 40; a 103 ms gap in the command stream was seen on this 2-core VM, cause not

@@ -252,6 +252,7 @@ impl FrameSink {
         std::thread::Builder::new()
             .name("fluoro-decode".into())
             .spawn(move || {
+                crate::remote::set_background_priority();
                 let mut filter = LatestWins::default();
                 while !shutdown.load(Ordering::Relaxed) {
                     {

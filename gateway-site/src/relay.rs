@@ -136,6 +136,7 @@ fn relay_loop(
     publishers: Vec<zenoh::pubsub::Publisher<'static>>,
 ) -> RelayStats {
     let mut stats = RelayStats::default();
+    gateway_remote::remote::set_background_priority();
     let site_now = |epoch: Instant| Time::from_nanos(epoch.elapsed().as_nanos() as u64);
     let lossless = config.codec == Codec::Png;
     let mut adapter = Adapter::new(

@@ -752,10 +752,12 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     assert!(counts["/site/session"] >= 2, "{counts:?}"); // session + authority request
     assert!(counts["/site/latency"] >= 10, "{counts:?}");
     assert!(counts["/site/frame"] >= 40, "{counts:?}");
-    // Both planes' images as foxglove.CompressedImage, and the roadmaps (sent at start).
-    assert_eq!(
-        counts["/site/fluoro/A"] + counts["/site/fluoro/B"],
-        counts["/site/frame"]
+    // Both planes' images as foxglove.CompressedImage, and the roadmaps. (The capture-log entry
+    // of the last pulse may miss the loop's last tick at shutdown.)
+    let images = counts["/site/fluoro/A"] + counts["/site/fluoro/B"];
+    assert!(
+        (0..=2).contains(&(images - counts["/site/frame"])),
+        "{counts:?}"
     );
     assert!(
         counts["/site/fluoro/A"] >= 40 && counts["/site/fluoro/B"] >= 40,
@@ -927,7 +929,8 @@ fn a_full_disk_stops_the_recording_not_control() {
     let port = free_port();
     let config = site_config(&dir.0, port, "");
     let report = dir.0.join("site.json");
-    // A file-size limit of 256 KiB for the site: the recording hits it after about a second.
+    // A file-size limit of 12 MiB for the site: with biplane images recorded the recording hits
+    // it after about two seconds, after some complete chunks.
     let mut cmd = Command::new(exe());
     cmd.args(["run", "--arm", "--quiet", "--config"])
         .arg(&config)
@@ -941,8 +944,8 @@ fn a_full_disk_stops_the_recording_not_control() {
     unsafe {
         cmd.pre_exec(|| {
             let lim = libc::rlimit {
-                rlim_cur: 256 * 1024,
-                rlim_max: 256 * 1024,
+                rlim_cur: 12 << 20,
+                rlim_max: 12 << 20,
             };
             if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
                 return Err(std::io::Error::last_os_error());
@@ -992,7 +995,7 @@ fn a_full_disk_stops_the_recording_not_control() {
     assert!(num(&site, &["period_us", "p99"]) < 10_000.0, "{site}");
     // What was written before the limit is readable and authentic up to its last checkpoint.
     let file = recording_in(&dir.0.join("recordings"));
-    assert!(std::fs::metadata(&file).unwrap().len() <= 256 * 1024);
+    assert!(std::fs::metadata(&file).unwrap().len() <= 12 << 20);
     let v = gateway_core::record::verify(&std::fs::read(&file).unwrap());
     assert_eq!(
         v.integrity,
