@@ -271,6 +271,10 @@ impl Recorder {
             std::thread::Builder::new()
                 .name("recorder".into())
                 .spawn(move || {
+                    // Serializing, hashing and compressing images is the heaviest work in a
+                    // gateway; it never holds up control (the queues), and below zenoh's
+                    // threads it cannot starve them either. The critical queue holds ~60 s.
+                    crate::remote::set_background_priority();
                     WriterLoop {
                         writer: Some(writer),
                         critical: crx,

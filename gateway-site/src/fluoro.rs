@@ -118,8 +118,18 @@ impl CArm {
     }
 }
 
-/// Multiply `img` by `t` inside radius `r_px` of segment a–b (pixel coordinates).
-fn stamp_segment(img: &mut [f32], n: usize, a: (f64, f64), b: (f64, f64), r_px: f64, t: f32) {
+/// Multiply `img` by `t` inside radius `r_px` of segment a–b (pixel coordinates), once per pixel
+/// of one object: `mask` marks the pixels the object already covers, so the round joints of a
+/// polyline's segments do not darken twice.
+fn stamp_segment(
+    img: &mut [f32],
+    mask: &mut [bool],
+    n: usize,
+    a: (f64, f64),
+    b: (f64, f64),
+    r_px: f64,
+    t: f32,
+) {
     let r = r_px.max(0.5);
     let (x0, x1) = (a.0.min(b.0) - r, a.0.max(b.0) + r);
     let (y0, y1) = (a.1.min(b.1) - r, a.1.max(b.1) + r);
@@ -138,8 +148,10 @@ fn stamp_segment(img: &mut [f32], n: usize, a: (f64, f64), b: (f64, f64), r_px: 
                 0.0
             };
             let (qx, qy) = (a.0 + s * dx - px, a.1 + s * dy - py);
-            if qx * qx + qy * qy <= r * r {
-                img[y * n + x] *= t;
+            let i = y * n + x;
+            if qx * qx + qy * qy <= r * r && !mask[i] {
+                mask[i] = true;
+                img[i] *= t;
             }
         }
     }
@@ -210,16 +222,20 @@ impl Renderer {
     }
 
     fn polyline(&self, img: &mut [f32], pts: &[Point3<f64>], r: f64, t: f32) {
+        let n = self.carm.pixels;
+        let mut mask = vec![false; n * n];
         for w in pts.windows(2) {
             if let (Some(a), Some(b)) = (self.px(&w[0]), self.px(&w[1])) {
-                stamp_segment(img, self.carm.pixels, a, b, self.radius_px(&w[0], r), t);
+                stamp_segment(img, &mut mask, n, a, b, self.radius_px(&w[0], r), t);
             }
         }
     }
 
     fn spot(&self, img: &mut [f32], c: &Point3<f64>, r: f64, t: f64) {
+        let n = self.carm.pixels;
+        let mut mask = vec![false; n * n];
         if let Some(p) = self.px(c) {
-            stamp_segment(img, self.carm.pixels, p, p, self.radius_px(c, r), t as f32);
+            stamp_segment(img, &mut mask, n, p, p, self.radius_px(c, r), t as f32);
         }
     }
 
