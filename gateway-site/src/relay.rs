@@ -19,7 +19,7 @@ use serde::Serialize;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
-use gateway_core::fluoro::{codec, frame_id, Adapter, Codec, FrameHeader, Kind};
+use gateway_core::fluoro::{self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind};
 use gateway_core::protocol::keys;
 use gateway_core::record::{foxglove_time, topics};
 use gateway_core::time::Time;
@@ -39,6 +39,10 @@ pub struct RelayIo {
     /// Distinct pulses the operator's accepted commands reported shown, so far (the control loop
     /// counts them: [`gateway_core::fluoro::pulse_of`]).
     pub shown_pulses: Arc<AtomicU64>,
+    /// Commands accepted from the operator so far (the control loop counts them).
+    pub commands_accepted: Arc<AtomicU64>,
+    /// The site's RTT estimate, ns (0: none), written by the control loop every tick.
+    pub rtt_ns: Arc<AtomicU64>,
     /// Set by the control loop when a remote session opens: the roadmaps go out again a second
     /// later (once the new console's subscription has reached the site).
     pub roadmap_request: Arc<AtomicBool>,
@@ -75,8 +79,8 @@ pub struct RelayStats {
     pub capture_to_encoded_ms: [f64; 3],
     /// Bytes per frame: mean.
     pub mean_frame_bytes: f64,
-    /// Adaptation changes, in order: (site time s, quality, rate Hz).
-    pub adaptations: Vec<(f64, u8, f64)>,
+    /// Adaptation changes, in order: (site time s, quality, image side divisor, rate Hz).
+    pub adaptations: Vec<(f64, u8, u16, f64)>,
 }
 
 /// `foxglove.CompressedImage`, the image bytes base64-encoded when the recorder serializes it
@@ -215,17 +219,24 @@ fn relay_loop(
             next = Instant::now() + period;
         }
         adapter.on_shown_total(io.shown_pulses.load(Ordering::Relaxed));
+        adapter.on_commands_total(io.commands_accepted.load(Ordering::Relaxed));
+        match io.rtt_ns.load(Ordering::Relaxed) {
+            0 => {}
+            ns => adapter.on_rtt(Duration::from_nanos(ns)),
+        }
         let at = site_now(io.epoch);
         if let Some(a) = adapter.tick(at) {
             stats
                 .adaptations
-                .push((at.as_secs_f64(), a.quality, a.rate_hz));
+                .push((at.as_secs_f64(), a.quality, 1 << a.downscale, a.rate_hz));
         }
         if !io.xray_on.load(Ordering::Relaxed) {
             stats.paused_pulses += 1;
             continue;
         }
-        let quality = adapter.current().quality;
+        let Adaptation {
+            quality, downscale, ..
+        } = adapter.current();
         if io.roadmap_request.swap(false, Ordering::Relaxed) {
             next_roadmap = next_roadmap.min(Instant::now() + Duration::from_secs(1));
         }
@@ -261,7 +272,11 @@ fn relay_loop(
         }
         pulse += 1;
         adapter.on_sent(site_now(io.epoch));
-        for f in frames {
+        for mut f in frames {
+            if downscale > 0 {
+                let (w, h, px) = fluoro::downscale(f.width, f.height, &f.pixels, downscale);
+                (f.width, f.height, f.pixels) = (w, h, px);
+            }
             let id = frame_id(pulse, f.plane);
             (io.on_capture)(f.plane, id, captured);
             if let Some((payload, ms)) = send(&f, Kind::Live, id, captured, quality, &mut stats) {

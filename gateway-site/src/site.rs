@@ -585,6 +585,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let shown_pulses = Arc::new(AtomicU64::new(0));
     let mut newest_shown_pulse = 0u64;
     let roadmap_request = Arc::new(AtomicBool::new(false));
+    let rtt_ns = Arc::new(AtomicU64::new(0));
+    let commands_accepted = Arc::new(AtomicU64::new(0));
     let relay = match drivers.fluoro.take() {
         Some(source) => {
             let frames_tx = tx.clone();
@@ -598,6 +600,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                     xray_on: io.xray_on.clone(),
                     shown_pulses: shown_pulses.clone(),
                     roadmap_request: roadmap_request.clone(),
+                    rtt_ns: rtt_ns.clone(),
+                    commands_accepted: commands_accepted.clone(),
                     on_capture: Box::new(move |plane, id, at| {
                         if frames_tx
                             .try_send(Inbound::Frame { plane, id, at })
@@ -677,6 +681,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                                 if let Output::Decision(Decision::Accepted { .. }) = out {
                                     last_accept = Some(at);
                                     last_accepted_seq = seq;
+                                    commands_accepted.fetch_add(1, Ordering::Relaxed);
                                     let pulse = shown_id.map(gateway_core::fluoro::pulse_of);
                                     if let Some(p) = pulse.filter(|p| *p > newest_shown_pulse) {
                                         newest_shown_pulse = p;
@@ -822,6 +827,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         }
         report.ticks += 1;
 
+        rtt_ns.store(
+            out.status.rtt.map_or(0, |d| d.as_nanos().max(1) as u64),
+            Ordering::Relaxed,
+        );
         let state = out.status.state;
         if state != prev_state {
             if report.states.last() != Some(&state.name()) {

@@ -321,18 +321,29 @@ impl LatestWins {
     }
 }
 
-/// The site's frame rate and quality adaptation (additive increase, multiplicative decrease),
-/// driven by how many of the pulses it sent the remote reports having shown.
+/// The site's frame quality, size and rate adaptation (additive increase, multiplicative
+/// decrease), driven by two signals: how many of the pulses it sent the remote reports having
+/// shown, and whether the round trip the site measures has a standing queue in it.
 ///
 /// Frame ids are [`frame_id`]`(pulse, plane)`, so the pulse a reported frame belongs to is
 /// [`pulse_of`] its id; the control loop counts the distinct pulses the accepted commands
 /// report (at the command rate, many times per pulse, so none is missed) and hands the running
-/// total to [`Adapter::on_shown_total`]. Every `window` the adapter compares pulses sent with
-/// pulses shown. Shown ≥ 90 %: quality rises by 5 up to the configured one, then
-/// the rate back up to the configured one. Shown < 70 %: quality falls by a third down to
-/// `min_quality`, and once there the rate halves down to `min_rate`. In between nothing changes.
-/// Without a remote showing frames at all (no session, or one that shows none) nothing changes,
-/// so a console that is not looking does not degrade the stream for the next one.
+/// total to [`Adapter::on_shown_total`]; it hands the site's RTT to [`Adapter::on_rtt`].
+///
+/// Every `window` (1 s):
+/// - **congested** when fewer than 70 % of the pulses sent were shown, or when even the smallest
+///   RTT of the window is above the floor (the smallest per-window RTT of the last 30 windows) by
+///   more than max(20 ms, half the floor): a queue that does not drain — the frames are filling a
+///   bottleneck that the control stream shares (zenoh's priorities order only the sender's own
+///   queue). One step down: quality ×⅔ to `min_quality`; then the frame side halved (down to a
+///   quarter); then the rate halved to `min_rate`. Size before rate, because the stale-view
+///   policy needs frequent frames more than sharp ones.
+/// - **healthy** when ≥ 90 % were shown and the RTT has no standing queue: one step up, in the
+///   reverse order (rate ×1.25, then the side doubled, then quality +5).
+/// - a console that sends commands ([`Adapter::on_commands_total`]) but reports no pulse shown
+///   at all is congested twice over: two steps down.
+/// - otherwise, or without a console at all (no commands in the window), nothing changes, so a
+///   console that is not connected does not degrade the stream for the next one.
 #[derive(Debug, Clone)]
 pub struct Adapter {
     max_quality: u8,
@@ -342,10 +353,15 @@ pub struct Adapter {
     window: Duration,
     quality: u8,
     rate: f64,
+    shift: u8,
     window_start: Option<Time>,
     sent: u32,
     shown: u32,
     shown_total: u64,
+    commands: u32,
+    commands_total: u64,
+    window_rtt: Option<Duration>,
+    rtt_history: VecDeque<Duration>,
 }
 
 /// The adapter's current choice.
@@ -355,10 +371,16 @@ pub struct Adaptation {
     pub quality: u8,
     /// Frames per second per plane.
     pub rate_hz: f64,
+    /// The image side is divided by 2^`downscale` (0, 1 or 2) before encoding.
+    pub downscale: u8,
 }
 
 impl Adapter {
-    /// Start at the configured `quality` and `rate_hz`.
+    /// Largest [`Adaptation::downscale`].
+    pub const MAX_DOWNSCALE: u8 = 2;
+    const RTT_WINDOWS: usize = 30;
+
+    /// Start at the configured `quality` and `rate_hz`, full size.
     pub fn new(quality: u8, min_quality: u8, rate_hz: f64, min_rate_hz: f64) -> Self {
         let max_quality = quality.clamp(1, 100);
         Self {
@@ -369,10 +391,15 @@ impl Adapter {
             window: Duration::from_secs(1),
             quality: max_quality,
             rate: rate_hz,
+            shift: 0,
             window_start: None,
             sent: 0,
             shown: 0,
             shown_total: 0,
+            commands: 0,
+            commands_total: 0,
+            window_rtt: None,
+            rtt_history: VecDeque::with_capacity(Self::RTT_WINDOWS),
         }
     }
 
@@ -381,6 +408,7 @@ impl Adapter {
         Adaptation {
             quality: self.quality,
             rate_hz: self.rate,
+            downscale: self.shift,
         }
     }
 
@@ -398,6 +426,52 @@ impl Adapter {
         }
     }
 
+    /// The running count of commands accepted from the operator's console.
+    pub fn on_commands_total(&mut self, total: u64) {
+        if total > self.commands_total {
+            self.commands += (total - self.commands_total).min(u64::from(u32::MAX)) as u32;
+            self.commands_total = total;
+        }
+    }
+
+    /// The site's current RTT estimate.
+    pub fn on_rtt(&mut self, rtt: Duration) {
+        self.window_rtt = Some(self.window_rtt.map_or(rtt, |r| r.min(rtt)));
+    }
+
+    fn queue_standing(&mut self) -> bool {
+        let Some(r) = self.window_rtt.take() else {
+            return false;
+        };
+        let floor = self.rtt_history.iter().copied().min().unwrap_or(r).min(r);
+        if self.rtt_history.len() == Self::RTT_WINDOWS {
+            self.rtt_history.pop_front();
+        }
+        self.rtt_history.push_back(r);
+        let margin = (floor / 2).max(Duration::from_millis(20));
+        r > floor + margin
+    }
+
+    fn step_down(&mut self) {
+        if self.quality > self.min_quality {
+            self.quality = (u32::from(self.quality) * 2 / 3).max(u32::from(self.min_quality)) as u8;
+        } else if self.shift < Self::MAX_DOWNSCALE {
+            self.shift += 1;
+        } else {
+            self.rate = (self.rate / 2.0).max(self.min_rate);
+        }
+    }
+
+    fn step_up(&mut self) {
+        if self.rate < self.max_rate {
+            self.rate = (self.rate * 1.25).min(self.max_rate);
+        } else if self.shift > 0 {
+            self.shift -= 1;
+        } else {
+            self.quality = (self.quality + 5).min(self.max_quality);
+        }
+    }
+
     /// Re-evaluate at `now`; returns the new choice when it changed.
     pub fn tick(&mut self, now: Time) -> Option<Adaptation> {
         let start = self.window_start?;
@@ -405,29 +479,52 @@ impl Adapter {
             return None;
         }
         let before = self.current();
-        if self.sent > 0 && self.shown > 0 {
+        let queue = self.queue_standing();
+        if self.sent > 0 && self.shown == 0 && self.commands > 0 {
+            self.step_down();
+            self.step_down();
+        } else if self.sent > 0 && self.shown > 0 {
             let ratio = f64::from(self.shown) / f64::from(self.sent);
-            if ratio >= 0.9 {
-                if self.quality < self.max_quality {
-                    self.quality = (self.quality + 5).min(self.max_quality);
-                } else {
-                    self.rate = (self.rate * 1.25).min(self.max_rate);
-                }
-            } else if ratio < 0.7 {
-                if self.quality > self.min_quality {
-                    self.quality =
-                        (u32::from(self.quality) * 2 / 3).max(u32::from(self.min_quality)) as u8;
-                } else {
-                    self.rate = (self.rate / 2.0).max(self.min_rate);
-                }
+            if ratio < 0.7 || queue {
+                self.step_down();
+            } else if ratio >= 0.9 {
+                self.step_up();
             }
         }
         self.window_start = Some(now);
         self.sent = 0;
         self.shown = 0;
+        self.commands = 0;
         let after = self.current();
         (after != before).then_some(after)
     }
+}
+
+/// Halve the image side `shift` times by averaging 2×2 blocks (a remainder row or column is
+/// dropped). Returns the new (width, height, pixels).
+pub fn downscale(width: u16, height: u16, pixels: &[u16], shift: u8) -> (u16, u16, Vec<u16>) {
+    let (mut w, mut h) = (usize::from(width), usize::from(height));
+    let mut cur = pixels.to_vec();
+    for _ in 0..shift {
+        if w < 2 || h < 2 || cur.len() < w * h {
+            break;
+        }
+        let (nw, nh) = (w / 2, h / 2);
+        let mut next = Vec::with_capacity(nw * nh);
+        for y in 0..nh {
+            for x in 0..nw {
+                let i = 2 * y * w + 2 * x;
+                let sum = u32::from(cur[i])
+                    + u32::from(cur[i + 1])
+                    + u32::from(cur[i + w])
+                    + u32::from(cur[i + w + 1]);
+                next.push(((sum + 2) / 4) as u16);
+            }
+        }
+        cur = next;
+        (w, h) = (nw, nh);
+    }
+    (w as u16, h as u16, cur)
 }
 
 /// The id of `plane`'s frame of pulse `pulse` (ids grow with the pulse, and both planes of a pulse
@@ -626,27 +723,44 @@ mod tests {
             }
             a.tick(t(s + 1.0))
         };
-        // Everything shown: stays at the configured quality and rate.
+        // Everything shown: stays at the configured quality, size and rate.
         assert_eq!(second(&mut a, 0.0, 1), None);
-        // Half shown: quality 80 → 53 → 35 → 30, then the rate halves down to 2.
-        let q: Vec<_> = (1..=6)
+        // Half shown: quality 80 → 53 → 35 → 30, then the side halves twice, then the rate halves
+        // down to 2.
+        let q: Vec<_> = (1..=8)
             .map(|s| second(&mut a, f64::from(s), 2).unwrap())
             .collect();
+        let steps: Vec<_> = q
+            .iter()
+            .map(|x| (x.quality, x.downscale, x.rate_hz))
+            .collect();
         assert_eq!(
-            q.iter().map(|x| x.quality).collect::<Vec<_>>(),
-            [53, 35, 30, 30, 30, 30]
+            steps,
+            [
+                (53, 0, 15.0),
+                (35, 0, 15.0),
+                (30, 0, 15.0),
+                (30, 1, 15.0),
+                (30, 2, 15.0),
+                (30, 2, 7.5),
+                (30, 2, 3.75),
+                (30, 2, 2.0)
+            ]
         );
-        assert_eq!(
-            q.iter().map(|x| x.rate_hz).collect::<Vec<_>>(),
-            [15.0, 15.0, 15.0, 7.5, 3.75, 2.0]
-        );
-        // At both floors nothing changes any more.
-        assert_eq!(second(&mut a, 7.0, 2), None);
-        // Healthy again: quality climbs back by 5 first, then the rate.
+        // At every floor nothing changes any more.
+        assert_eq!(second(&mut a, 9.0, 2), None);
+        // Healthy again: the rate first, then the size, then the quality, back to the start.
         let mut last = a.current();
-        for s in 8..30 {
+        for s in 10..40 {
             if let Some(x) = second(&mut a, f64::from(s), 1) {
-                assert!(x.quality >= last.quality && x.rate_hz >= last.rate_hz);
+                assert!(
+                    x.rate_hz >= last.rate_hz
+                        && x.downscale <= last.downscale
+                        && x.quality >= last.quality
+                );
+                if x.downscale < last.downscale || x.quality > last.quality {
+                    assert_eq!(x.rate_hz, 15.0, "the rate comes back first");
+                }
                 last = x;
             }
         }
@@ -654,15 +768,71 @@ mod tests {
             a.current(),
             Adaptation {
                 quality: 80,
-                rate_hz: 15.0
+                rate_hz: 15.0,
+                downscale: 0
             }
         );
-        // Nobody showing anything: no change.
+        // No console at all: no change.
         let before = a.current();
-        for s in 30..35 {
+        for s in 40..45 {
             assert_eq!(second(&mut a, f64::from(s), u64::MAX), None);
         }
         assert_eq!(a.current(), before);
+        // A console that commands but gets no frame through: two steps down per window.
+        a.on_commands_total(200);
+        let x = second(&mut a, 45.0, u64::MAX).unwrap();
+        assert_eq!((x.quality, x.downscale), (35, 0));
+        a.on_commands_total(400);
+        let x = second(&mut a, 46.0, u64::MAX).unwrap();
+        assert_eq!((x.quality, x.downscale), (30, 1));
+    }
+
+    #[test]
+    fn a_standing_queue_in_the_rtt_backs_off_even_when_every_frame_arrives() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0);
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        let mut shown = 0;
+        let mut window = |a: &mut Adapter, s: f64, rtt_ms: &[u64]| {
+            for k in 0..15u32 {
+                a.on_sent(t(s + f64::from(k) / 15.0));
+                shown += 1;
+                a.on_shown_total(shown);
+                a.on_rtt(Duration::from_millis(rtt_ms[k as usize % rtt_ms.len()]));
+            }
+            a.tick(t(s + 1.0))
+        };
+        // 40 ms path, jitter up to 70 ms but the minimum stays at the floor: no change.
+        for s in 0..5 {
+            assert_eq!(window(&mut a, f64::from(s), &[40, 70, 55]), None);
+        }
+        // A standing queue: even the smallest RTT of the window is 100 ms above the floor.
+        let x = window(&mut a, 5.0, &[140, 200]).unwrap();
+        assert_eq!(x.quality, 53);
+        let x = window(&mut a, 6.0, &[150]).unwrap();
+        assert_eq!(x.quality, 35);
+        // Drained: back up (quality, the first thing that went).
+        let x = window(&mut a, 7.0, &[42]).unwrap();
+        assert_eq!(x.quality, 40);
+        // Within the margin (floor 40 ms, margin 20 ms): not a queue.
+        let x = window(&mut a, 8.0, &[59]).unwrap();
+        assert_eq!(x.quality, 45);
+    }
+
+    #[test]
+    fn downscaling_averages_blocks() {
+        let px: Vec<u16> = (0..16).collect(); // 4×4: rows 0..3, 4..7, …
+        let (w, h, out) = downscale(4, 4, &px, 1);
+        assert_eq!((w, h), (2, 2));
+        assert_eq!(out, vec![3, 5, 11, 13]); // (0+1+4+5)/4 = 2.5 → 3, …
+        let (w, h, out) = downscale(4, 4, &px, 2);
+        assert_eq!((w, h, out.len()), (1, 1, 1));
+        assert_eq!(out[0], 8); // (3+5+11+13)/4 = 8
+        let (w, h, out) = downscale(5, 3, &[7; 15], 1);
+        assert_eq!((w, h), (2, 1));
+        assert_eq!(out, vec![7, 7]);
+        assert_eq!(downscale(4, 4, &px, 0).2, px);
+        // Too small to halve again: stops.
+        assert_eq!(downscale(1, 1, &[9], 2), (1, 1, vec![9]));
     }
 
     #[test]
