@@ -340,8 +340,10 @@ impl LatestWins {
 ///   policy needs frequent frames more than sharp ones.
 /// - **healthy** when ≥ 90 % were shown and the RTT has no standing queue: one step up, in the
 ///   reverse order (rate ×1.25, then the side doubled, then quality +5).
-/// - a console that sends commands ([`Adapter::on_commands_total`]) but reports no pulse shown
-///   at all is congested twice over: two steps down.
+/// - a console that sends commands ([`Adapter::on_commands_total`]) and has been shown frames
+///   before, but reports no pulse shown in the window, is congested twice over: two steps down.
+///   (One that has never been shown a frame is still starting: its subscription may not have
+///   reached the site yet.)
 /// - otherwise, or without a console at all (no commands in the window), nothing changes, so a
 ///   console that is not connected does not degrade the stream for the next one.
 #[derive(Debug, Clone)]
@@ -480,7 +482,7 @@ impl Adapter {
         }
         let before = self.current();
         let queue = self.queue_standing();
-        if self.sent > 0 && self.shown == 0 && self.commands > 0 {
+        if self.sent > 0 && self.shown == 0 && self.commands > 0 && self.shown_total > 0 {
             self.step_down();
             self.step_down();
         } else if self.sent > 0 && self.shown > 0 {
@@ -785,6 +787,16 @@ mod tests {
         a.on_commands_total(400);
         let x = second(&mut a, 46.0, u64::MAX).unwrap();
         assert_eq!((x.quality, x.downscale), (30, 1));
+    }
+
+    #[test]
+    fn a_console_that_has_not_seen_a_frame_yet_changes_nothing() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0);
+        for k in 0..15 {
+            a.on_sent(Time::from_nanos(k * 66_000_000));
+        }
+        a.on_commands_total(200);
+        assert_eq!(a.tick(Time::from_nanos(1_000_000_000)), None);
     }
 
     #[test]
