@@ -65,7 +65,8 @@ struct State {
     slots: [Option<(Vec<u8>, Instant)>; 4],
     live: [Option<Shown>; 2],
     roadmap: [Option<Shown>; 2],
-    newest: Option<(Time, ShownFrame)>,
+    /// The newest live frame shown: (stream, capture time, frame).
+    newest: Option<(u64, Time, ShownFrame)>,
     stats: ViewStats,
     ages: Vec<f64>,
     decodes: Vec<f64>,
@@ -80,7 +81,8 @@ pub struct FrameSink {
 
 const KEEP_SAMPLES: usize = 200_000;
 
-fn percentiles(v: &[f64]) -> [f64; 3] {
+/// p50, p99 and max of `v` (NaN when empty).
+pub fn percentiles(v: &[f64]) -> [f64; 3] {
     if v.is_empty() {
         return [f64::NAN; 3];
     }
@@ -123,7 +125,7 @@ impl FrameSink {
 
     /// The newest live frame shown (what commands report).
     pub fn newest_shown(&self) -> Option<ShownFrame> {
-        self.state.0.lock().ok().and_then(|s| s.newest.map(|n| n.1))
+        self.state.0.lock().ok().and_then(|s| s.newest.map(|n| n.2))
     }
 
     /// The newest live frame of a plane.
@@ -218,9 +220,14 @@ impl FrameSink {
                                 s.ages.push(a);
                             }
                         }
-                        // The newest capture across planes is what commands report.
-                        if s.newest.is_none_or(|(t, _)| h.captured >= t) {
+                        // The newest capture across planes is what commands report. A new
+                        // stream (the site restarted: its clock and ids start again) replaces
+                        // the old one's frame, which the new site has never captured.
+                        if s.newest
+                            .is_none_or(|(stream, t, _)| stream != h.stream || h.captured >= t)
+                        {
                             s.newest = Some((
+                                h.stream,
                                 h.captured,
                                 ShownFrame {
                                     plane: h.plane,
@@ -271,12 +278,19 @@ impl FrameSink {
     }
 }
 
-/// Serve the viewer on `addr` (loopback) until `shutdown`; returns the bound address.
+/// Serve the viewer on `addr` until `shutdown`; returns the bound address. Only loopback
+/// addresses are accepted: the page is not authenticated.
 pub fn serve(
     addr: SocketAddr,
     sink: FrameSink,
     shutdown: Arc<AtomicBool>,
 ) -> std::io::Result<SocketAddr> {
+    if !addr.ip().is_loopback() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::PermissionDenied,
+            format!("the viewer serves loopback addresses only, not {addr}"),
+        ));
+    }
     let listener = TcpListener::bind(addr)?;
     let bound = listener.local_addr()?;
     listener.set_nonblocking(true)?;
@@ -320,6 +334,8 @@ fn frame_body(f: &Shown) -> Vec<u8> {
 fn handle(mut stream: TcpStream, sink: &FrameSink) -> std::io::Result<()> {
     stream.set_nonblocking(false)?;
     stream.set_read_timeout(Some(Duration::from_millis(500)))?;
+    // A client that stops reading must not hold the (single) viewer thread for ever.
+    stream.set_write_timeout(Some(Duration::from_secs(1)))?;
     let mut buf = [0u8; 2048];
     let mut n = 0;
     // Read the request head (only GET is served; the body, if any, is ignored).
@@ -506,6 +522,22 @@ mod tests {
     }
 
     #[test]
+    fn after_a_site_restart_the_new_stream_is_reported_not_the_old_frame() {
+        let sink = FrameSink::new();
+        let mut filter = LatestWins::default();
+        let local = |_: Instant| 0u64;
+        sink.ingest(frame(0, 900, Codec::Png, 16), Instant::now());
+        sink.decode_pending(&mut filter, &local);
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 900 }));
+        // The restarted site: another stream, its clock and ids from the start again.
+        let mut restarted = frame(0, 2, Codec::Png, 16);
+        restarted[24..32].copy_from_slice(&77u64.to_le_bytes());
+        sink.ingest(restarted, Instant::now());
+        assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 2 }));
+    }
+
+    #[test]
     fn the_viewer_serves_the_page_the_frames_and_the_counters() {
         let sink = FrameSink::new();
         let mut filter = LatestWins::default();
@@ -513,6 +545,8 @@ mod tests {
         sink.ingest(frame(1, 3, Codec::Png, 16), Instant::now());
         sink.decode_pending(&mut filter, &|_| 10_000_000);
         let stop = Arc::new(AtomicBool::new(false));
+        let refused = serve("0.0.0.0:0".parse().unwrap(), sink.clone(), stop.clone());
+        assert!(refused.is_err());
         let addr = serve("127.0.0.1:0".parse().unwrap(), sink, stop.clone()).unwrap();
         let get = |path: &str| {
             let mut s = TcpStream::connect(addr).unwrap();

@@ -6,9 +6,10 @@
 //! Latest frame wins on this side too: the thread never catches up on missed pulses (a late
 //! pulse is skipped and counted), and nothing is queued between capture and send. Each capture
 //! is reported to the control loop (the supervisor's frame log, for the stale-view policy) before
-//! the frame is published. The rate and JPEG quality follow [`Adapter`], fed with the newest
-//! frame id the operator's accepted commands report shown. Every frame sent is recorded as a
-//! `foxglove.CompressedImage` (bulk: dropped first if the disk is slow).
+//! the frame is published. Quality, image size and rate follow [`Adapter`] (the decisions are
+//! the core's), fed with the pulses the operator's accepted commands report shown, the commands
+//! accepted and the site's RTT, all counted by the control loop. Every frame sent is recorded as
+//! a `foxglove.CompressedImage` (bulk: dropped first if the disk is slow).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -298,10 +299,8 @@ fn relay_loop(
     if sent > 0 {
         stats.mean_frame_bytes = frame_bytes as f64 / sent as f64;
     }
-    encode_ms.sort_by(f64::total_cmp);
-    if let Some(max) = encode_ms.last() {
-        let pick = |p: f64| encode_ms[((encode_ms.len() - 1) as f64 * p).round() as usize];
-        stats.capture_to_encoded_ms = [pick(0.5), pick(0.99), *max];
+    if !encode_ms.is_empty() {
+        stats.capture_to_encoded_ms = gateway_remote::viewer::percentiles(&encode_ms);
     }
     stats
 }

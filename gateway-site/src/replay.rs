@@ -15,7 +15,8 @@ use crate::drivers::{DriverError, FluoroSource, SourceFrame, TwinInput};
 /// A folder of PNG frames.
 pub struct PngFolder {
     planes: Vec<Vec<PathBuf>>,
-    windows: Vec<Option<(u16, u16)>>,
+    /// Each plane's display window, from its first frame.
+    windows: Vec<(u16, u16)>,
     next: usize,
     looping: bool,
     /// Frames that did not read (skipped).
@@ -89,7 +90,7 @@ impl PngFolder {
                 .ok_or_else(|| err(format!("plane {}: no .png frames", ["A", "B"][i])))?;
             let (_, _, bits, v) =
                 read_png(first).map_err(|e| err(format!("{}: {e}", first.display())))?;
-            windows.push(Some(window_for(bits, &v)));
+            windows.push(window_for(bits, &v));
         }
         Ok(Self {
             planes,
@@ -134,18 +135,16 @@ impl FluoroSource for PngFolder {
             };
             match read_png(path) {
                 Ok((width, height, bits, pixels)) => {
-                    let window = self.windows[plane].unwrap_or_else(|| window_for(bits, &pixels));
-                    let window = (window.0, window.1.min(((1u32 << bits) - 1) as u16));
+                    // A later frame of another depth than the first: its full range.
+                    let max = ((1u32 << bits) - 1) as u16;
+                    let (lo, hi) = self.windows[plane];
+                    let window = if hi <= max { (lo, hi) } else { (0, max) };
                     out.push(SourceFrame {
                         plane: plane as u8,
                         width,
                         height,
                         bits,
-                        window: if window.0 < window.1 {
-                            window
-                        } else {
-                            (0, ((1u32 << bits) - 1) as u16)
-                        },
+                        window,
                         pixels,
                     });
                 }
