@@ -95,6 +95,9 @@ pub struct Cli {
     /// No viewer.
     #[arg(long)]
     pub no_viewer: bool,
+    /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
+    #[arg(long)]
+    pub video_connect: Option<std::net::SocketAddr>,
 }
 
 /// Run the remote from parsed arguments.
@@ -160,6 +163,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
             }
         },
         viewer: (!cli.no_viewer).then_some(cli.viewer),
+        video_connect: cli.video_connect,
     };
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,

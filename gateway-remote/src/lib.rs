@@ -10,6 +10,7 @@
 //! | [`input`] | input sources: scripted trajectory, keyboard |
 //! | `gamepad` | gamepad/joystick input through gilrs, with a configurable mapping (feature `gamepad`) |
 //! | [`remote`] | the connection, the session handshake and the command loop |
+//! | [`video`] | the fluoroscopy link: a QUIC connection of its own (quinn, mutual TLS), latest frame wins |
 //! | [`viewer`] | fluoroscopy: receive, check, latest-frame-wins, decode, age when shown; the local viewer page |
 //! | [`recorder`] | the black box both gateways use: bounded queues, a writer thread, a signed MCAP file |
 //!
@@ -21,4 +22,5 @@ pub mod gamepad;
 pub mod input;
 pub mod recorder;
 pub mod remote;
+pub mod video;
 pub mod viewer;

@@ -74,6 +74,9 @@ pub struct RemoteConfig {
     pub clock_step: Option<(Duration, i64)>,
     /// Serve the fluoroscopy viewer page here (None: no viewer). Loopback only.
     pub viewer: Option<std::net::SocketAddr>,
+    /// The site's video link (None: the first `connect` endpoint's host, port + 1, as the site
+    /// derives its own; [`crate::video::default_addr`]).
+    pub video_connect: Option<std::net::SocketAddr>,
 }
 
 impl Default for RemoteConfig {
@@ -93,6 +96,7 @@ impl Default for RemoteConfig {
             record_dir: Some(PathBuf::from("recordings")),
             clock_step: None,
             viewer: None,
+            video_connect: None,
         }
     }
 }
@@ -115,6 +119,10 @@ pub struct RemoteReport {
     pub fluoro: crate::viewer::ViewStats,
     /// Where the viewer was served.
     pub viewer: Option<String>,
+    /// The video link's counters.
+    pub video_link: crate::video::ClientStats,
+    /// zenoh runtime threads running at real-time priority at the end ([`ZenohPriority`]).
+    pub zenoh_threads_realtime: usize,
     /// Sessions opened (1 + re-handshakes after the site closed the session on a lost link).
     pub sessions_established: u64,
     /// Whether this session ever held authority.
@@ -342,15 +350,23 @@ pub fn run(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
-    let _frames = {
-        let sink = sink.clone();
-        z.declare_subscriber(format!("{}/*", keys::FLUORO_PREFIX))
-            .callback(move |sample| {
-                sink.ingest(sample.payload().to_bytes().into_owned(), Instant::now())
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
-    };
+    let video_addr = config
+        .video_connect
+        .or_else(|| {
+            config
+                .connect
+                .first()
+                .and_then(|e| crate::video::default_addr(e))
+        })
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "no video link address: {:?} is not an IP address and port to derive one from \
+                 (give --video-connect)",
+                config.connect.first()
+            )
+        })?;
+    let video = crate::video::VideoClient::start(video_addr, &files, sink.clone())
+        .with_context(|| format!("the video link to {video_addr}"))?;
     let decoder_stop = Arc::new(AtomicBool::new(false));
     let decoder = {
         let rec = rec.clone();
@@ -409,11 +425,15 @@ pub fn run(
         std::sync::mpsc::Receiver<anyhow::Result<certs::session::Established>>,
     > = None;
     let realtime = set_realtime_priority(40);
+    let mut zenoh_priority = ZenohPriority::new(ZENOH_PRIORITY, realtime);
+    // Back to normal when this function returns, however it returns.
+    let _normal_again = RealtimeGuard(realtime);
     if !realtime && config.status_every.is_some() {
         eprintln!("remote: no real-time priority for the command loop; running at normal priority");
     }
     report.sessions_established = 1;
     while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
+        zenoh_priority.poll(Instant::now());
         let now = Instant::now();
         if now < next {
             std::thread::sleep(next - now);
@@ -565,6 +585,8 @@ pub fn run(
     let _ = up.put(send(RemoteBody::Goodbye)?).wait();
     drop(token);
     log_event(2, "goodbye sent; session ends".into());
+    report.video_link = video.finish();
+    report.zenoh_threads_realtime = zenoh_priority.raised;
     decoder_stop.store(true, Ordering::Relaxed);
     let _ = decoder.join();
     report.recording = recorder.map(Recorder::finish);
@@ -638,18 +660,135 @@ fn alive_token(
         .map_err(|e| anyhow::anyhow!("liveliness: {e}"))
 }
 
-/// Lower the calling thread to nice 10: the fluoroscopy threads (render, encode, decode) use
-/// what CPU is left, and on a loaded 2-core machine zenoh's network threads (nice 0) come
-/// first. Seen without it: command gaps past the 100 ms TTL with biplane 1024² video running.
-/// Returns whether it worked.
+/// Lower the calling thread to the normal policy at nice 10: the fluoroscopy threads (render,
+/// encode, decode, the video link) and the recorders use what CPU is left, and on a loaded
+/// 2-core machine zenoh's network threads (nice 0) come first. Seen without it: command gaps
+/// past the 100 ms TTL with biplane 1024² video running. The policy is set explicitly because a
+/// nice value means nothing to a thread that inherited SCHED_FIFO (that happened: a relay
+/// thread spawned by a real-time thread rendered at FIFO 40 and took the control path's p99 from
+/// 4 to 20 ms). Returns whether it worked.
 pub fn set_background_priority() -> bool {
     #[cfg(target_os = "linux")]
     {
-        // SAFETY: plain syscalls on the calling thread (on Linux the nice value is per thread).
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: plain syscalls on the calling thread with a valid parameter struct (on Linux
+        // the nice value is per thread).
         unsafe {
             let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            libc::setpriority(libc::PRIO_PROCESS, tid, 10) == 0
+            libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) == 0
+                && libc::setpriority(libc::PRIO_PROCESS, tid, 10) == 0
         }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        false
+    }
+}
+
+/// Give zenoh's runtime threads (`rx-*`, `tx-*`, `net-*`, `acc-*`, `app-*`: they carry control,
+/// state and probes, and nothing else since frames have a link of their own) SCHED_FIFO at
+/// `priority`, so that on a loaded machine the fluoroscopy and recording threads never delay a
+/// command on its way in or out. Zenoh starts workers lazily: call it again after the session
+/// is up. Returns how many threads were raised. Needs CAP_SYS_NICE.
+pub fn raise_zenoh_threads(priority: i32) -> usize {
+    #[cfg(target_os = "linux")]
+    {
+        let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+            return 0;
+        };
+        let mut raised = 0;
+        for task in tasks.flatten() {
+            let Ok(name) = std::fs::read_to_string(task.path().join("comm")) else {
+                continue;
+            };
+            let is_zenoh = name.trim().split_once('-').is_some_and(|(pool, n)| {
+                matches!(pool, "rx" | "tx" | "net" | "acc" | "app")
+                    && !n.is_empty()
+                    && n.bytes().all(|b| b.is_ascii_digit())
+            });
+            let Some(tid) = task
+                .file_name()
+                .to_str()
+                .and_then(|t| t.parse::<i32>().ok())
+            else {
+                continue;
+            };
+            if !is_zenoh {
+                continue;
+            }
+            let param = libc::sched_param {
+                sched_priority: priority,
+            };
+            // SAFETY: plain syscall on a thread of this process, with a valid parameter struct.
+            let ok = unsafe {
+                libc::sched_setscheduler(tid, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param)
+                    == 0
+            };
+            raised += usize::from(ok);
+        }
+        raised
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = priority;
+        0
+    }
+}
+
+/// SCHED_FIFO priority for zenoh's runtime threads: below the site's loop (50), the harness
+/// relay (45) and the remote's command loop (40), above every normal thread.
+pub const ZENOH_PRIORITY: i32 = 30;
+
+/// Keeps zenoh's runtime threads real-time ([`raise_zenoh_threads`]), looking again every
+/// second for workers zenoh started since.
+pub struct ZenohPriority {
+    priority: i32,
+    enabled: bool,
+    next: Instant,
+    /// zenoh threads at real-time priority at the last look.
+    pub raised: usize,
+}
+
+impl ZenohPriority {
+    /// `enabled`: only when the calling loop got real-time priority itself (the same
+    /// capability).
+    pub fn new(priority: i32, enabled: bool) -> Self {
+        Self {
+            priority,
+            enabled,
+            next: Instant::now(),
+            raised: 0,
+        }
+    }
+
+    /// Look again if a second has passed.
+    pub fn poll(&mut self, now: Instant) {
+        if self.enabled && now >= self.next {
+            self.raised = raise_zenoh_threads(self.priority);
+            self.next = now + Duration::from_secs(1);
+        }
+    }
+}
+
+/// Restores the normal policy on drop if real-time was obtained.
+struct RealtimeGuard(bool);
+
+impl Drop for RealtimeGuard {
+    fn drop(&mut self) {
+        if self.0 {
+            set_normal_priority();
+        }
+    }
+}
+
+/// Put the calling thread back to the normal policy (after [`set_realtime_priority`]), so a
+/// caller that ran a gateway on its own thread is not left real-time.
+pub fn set_normal_priority() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: plain syscall on the current thread with a valid parameter struct.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) == 0 }
     }
     #[cfg(not(target_os = "linux"))]
     {
@@ -660,7 +799,9 @@ pub fn set_background_priority() -> bool {
 /// Ask for SCHED_FIFO at `priority` for the calling thread, so a loaded machine does not delay
 /// it behind normal threads (the site's loop uses 50, the harness relay 45, the remote's command
 /// loop 40; a 103 ms gap in the command stream was seen on this 2-core VM, cause not
-/// established). Needs CAP_SYS_NICE; returns whether it worked.
+/// established). With `SCHED_RESET_ON_FORK`: a thread this one creates afterwards (zenoh starts
+/// runtime workers lazily, from whichever thread first needs one) starts at the normal policy
+/// instead of inheriting real-time. Needs CAP_SYS_NICE; returns whether it worked.
 pub fn set_realtime_priority(priority: i32) -> bool {
     #[cfg(target_os = "linux")]
     {
@@ -668,7 +809,9 @@ pub fn set_realtime_priority(priority: i32) -> bool {
             sched_priority: priority,
         };
         // SAFETY: plain syscall on the current thread with a valid parameter struct.
-        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+        unsafe {
+            libc::sched_setscheduler(0, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param) == 0
+        }
     }
     #[cfg(not(target_os = "linux"))]
     {

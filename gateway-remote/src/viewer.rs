@@ -1,12 +1,13 @@
 //! The remote's fluoroscopy side: receive, check, decode, show — and a local web page to look at
 //! it.
 //!
-//! Zenoh's callback only checks the frame header ([`FrameHeader::decode`]) and puts the message
-//! into its plane's single slot: a newer frame overwrites one not yet decoded (latest frame wins,
+//! The video link ([`crate::video`]) hands every frame message to [`FrameSink::ingest`], which
+//! only checks the frame header ([`FrameHeader::decode`]) and puts the message into its plane's
+//! single slot: a newer frame overwrites one not yet decoded (latest frame wins,
 //! counted as `overwritten`), so no queue of old frames can build up. A decoder thread takes the
 //! slots, refuses anything older than what is already shown ([`LatestWins`]), decodes
-//! ([`codec::decode`]), windows to 8-bit and shows it. The newest live frame shown is what every
-//! command reports ([`FrameSink::newest_shown`]); its age when shown is capture (site time,
+//! ([`codec::decode`]), windows to 8-bit and shows it. Every command reports the stalest of the
+//! planes' newest live frames shown ([`FrameSink::newest_shown`]); a frame's age when shown is capture (site time,
 //! mapped to local time by [`SiteClock`]) to shown. Bad frames are dropped with a counted reason.
 //!
 //! The viewer ([`serve`]) is a small HTTP server on a loopback address: `/` is a page with both
@@ -65,8 +66,10 @@ struct State {
     slots: [Option<(Vec<u8>, Instant)>; 4],
     live: [Option<Shown>; 2],
     roadmap: [Option<Shown>; 2],
-    /// The newest live frame shown: (stream, capture time, frame).
-    newest: Option<(u64, Time, ShownFrame)>,
+    /// Per plane, the newest live frame shown: (stream, capture time, frame).
+    newest: [Option<(u64, Time, ShownFrame)>; 2],
+    /// Planes the current stream carries.
+    planes: u8,
     stats: ViewStats,
     ages: Vec<f64>,
     decodes: Vec<f64>,
@@ -116,6 +119,14 @@ impl FrameSink {
         }
     }
 
+    /// The header of the live frame of `plane` waiting for the decoder, if any.
+    #[cfg(test)]
+    pub(crate) fn waiting(&self, plane: usize) -> Option<FrameHeader> {
+        let s = self.state.0.lock().ok()?;
+        let (msg, _) = s.slots.get(plane * 2)?.as_ref()?;
+        FrameHeader::decode(msg).ok().map(|(h, _)| h)
+    }
+
     /// A site state arrived (for the site-clock estimate).
     pub fn on_state(&self, site_ns: u64, local_ns: u64, rtt_ns: Option<u64>) {
         if let Ok(mut c) = self.clock.lock() {
@@ -123,9 +134,19 @@ impl FrameSink {
         }
     }
 
-    /// The newest live frame shown (what commands report).
+    /// What commands report: the stalest of the planes' newest live frames shown, so that one
+    /// plane frozen while the other runs still ages the view (docs/hazards.md H-03b); nothing
+    /// until every plane of the stream has been shown.
     pub fn newest_shown(&self) -> Option<ShownFrame> {
-        self.state.0.lock().ok().and_then(|s| s.newest.map(|n| n.2))
+        let s = self.state.0.lock().ok()?;
+        let mut stalest: Option<(Time, ShownFrame)> = None;
+        for p in 0..usize::from(s.planes.clamp(1, 2)) {
+            let (_, captured, frame) = s.newest[p]?;
+            if stalest.is_none_or(|(t, _)| captured < t) {
+                stalest = Some((captured, frame));
+            }
+        }
+        stalest.map(|(_, f)| f)
     }
 
     /// The newest live frame of a plane.
@@ -220,13 +241,15 @@ impl FrameSink {
                                 s.ages.push(a);
                             }
                         }
-                        // The newest capture across planes is what commands report. A new
+                        // Each plane's newest capture; commands report the stalest. A new
                         // stream (the site restarted: its clock and ids start again) replaces
-                        // the old one's frame, which the new site has never captured.
-                        if s.newest
-                            .is_none_or(|(stream, t, _)| stream != h.stream || h.captured >= t)
-                        {
-                            s.newest = Some((
+                        // the old one's frames, which the new site has never captured.
+                        if s.newest.iter().flatten().any(|(st, ..)| *st != h.stream) {
+                            s.newest = [None, None];
+                        }
+                        s.planes = h.planes;
+                        if s.newest[plane].is_none_or(|(_, t, _)| h.captured >= t) {
+                            s.newest[plane] = Some((
                                 h.stream,
                                 h.captured,
                                 ShownFrame {
@@ -461,10 +484,20 @@ mod tests {
     use gateway_core::fluoro::{Codec, FrameHeader};
 
     fn frame(plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
+        frame_in(2, plane, id, codec, w)
+    }
+
+    /// A frame of a single-plane stream.
+    fn mono(id: u64, codec: Codec, w: u16) -> Vec<u8> {
+        frame_in(1, 0, id, codec, w)
+    }
+
+    fn frame_in(planes: u8, plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
         let pixels: Vec<u16> = (0..usize::from(w) * 8).map(|i| (i % 4000) as u16).collect();
         let payload = codec::encode(codec, &pixels, w, 8, (0, 3600), 70).unwrap();
         FrameHeader {
             plane,
+            planes,
             kind: Kind::Live,
             codec,
             bits: 12,
@@ -505,8 +538,8 @@ mod tests {
         sink.ingest(frame(0, 4, Codec::Jpeg, 16), now);
         assert!(sink.decode_pending(&mut filter, &local).is_empty());
         // Two arrive before the decoder runs: only the newer is decoded.
-        sink.ingest(frame(0, 7, Codec::Png, 16), now);
-        sink.ingest(frame(0, 8, Codec::Png, 16), now);
+        sink.ingest(mono(7, Codec::Png, 16), now);
+        sink.ingest(mono(8, Codec::Png, 16), now);
         let shown = sink.decode_pending(&mut filter, &local);
         assert_eq!(shown.len(), 1);
         assert_eq!(shown[0].header.id, 8);
@@ -526,14 +559,44 @@ mod tests {
         let sink = FrameSink::new();
         let mut filter = LatestWins::default();
         let local = |_: Instant| 0u64;
-        sink.ingest(frame(0, 900, Codec::Png, 16), Instant::now());
+        sink.ingest(mono(900, Codec::Png, 16), Instant::now());
         sink.decode_pending(&mut filter, &local);
         assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 900 }));
         // The restarted site: another stream, its clock and ids from the start again.
-        let mut restarted = frame(0, 2, Codec::Png, 16);
+        let mut restarted = mono(2, Codec::Png, 16);
         restarted[24..32].copy_from_slice(&77u64.to_le_bytes());
         sink.ingest(restarted, Instant::now());
         assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 2 }));
+    }
+
+    #[test]
+    fn with_two_planes_commands_report_the_stalest_and_nothing_until_both_are_shown() {
+        let sink = FrameSink::new();
+        let mut filter = LatestWins::default();
+        let local = |_: Instant| 0u64;
+        let mut show = |m: Vec<u8>| {
+            sink.ingest(m, Instant::now());
+            sink.decode_pending(&mut filter, &local);
+        };
+        // Plane A only: half the view is missing, so no frame is reported (the site then
+        // treats the view as stale and allows no motion).
+        show(frame(0, 10, Codec::Png, 16));
+        assert_eq!(sink.newest_shown(), None);
+        show(frame(1, 11, Codec::Png, 16));
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 10 }));
+        // Plane B freezes while A goes on: B's last frame is what commands report, so its age
+        // keeps growing at the site even though A is fresh.
+        for id in [12, 14, 16, 18] {
+            show(frame(0, id, Codec::Png, 16));
+        }
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 1, id: 11 }));
+        show(frame(1, 19, Codec::Png, 16));
+        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 18 }));
+        // A single-plane stream after a restart: plane A alone is the whole view.
+        let mut restarted = mono(2, Codec::Png, 16);
+        restarted[24..32].copy_from_slice(&78u64.to_le_bytes());
+        show(restarted);
         assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 2 }));
     }
 

@@ -13,6 +13,7 @@ use std::hint::black_box;
 fn header(codec: Codec, side: u16) -> FrameHeader {
     FrameHeader {
         plane: 0,
+        planes: 1,
         kind: Kind::Live,
         codec,
         bits: 12,

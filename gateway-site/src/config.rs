@@ -137,6 +137,29 @@ pub struct FluoroConfig {
     pub png_loop: bool,
     /// Seed of the simulated quantum noise. Default 1.
     pub seed: u64,
+    /// UDP address of the video link (a QUIC connection of its own beside zenoh, mutual TLS
+    /// with the site's certificate; issue #7). Default: the first `network.listen` endpoint's
+    /// host with its port + 1 (7448 beside zenoh's 7447). A port of 0 takes a free one.
+    pub video_listen: Option<std::net::SocketAddr>,
+}
+
+impl FluoroConfig {
+    /// The video link's address: `video_listen`, or the zenoh endpoint's port + 1.
+    pub fn video_addr(&self, listen: &[String]) -> Result<std::net::SocketAddr, ConfigError> {
+        match self.video_listen {
+            Some(a) => Ok(a),
+            None => listen
+                .first()
+                .and_then(|e| gateway_remote::video::default_addr(e))
+                .ok_or_else(|| {
+                    ConfigError(format!(
+                        "fluoro.video_listen: none given, and {:?} is not an IP address and port \
+                         to derive one from (set it, e.g. \"127.0.0.1:7448\")",
+                        listen.first().map_or("", |s| s.as_str())
+                    ))
+                }),
+        }
+    }
 }
 
 impl Default for FluoroConfig {
@@ -165,6 +188,7 @@ impl Default for FluoroConfig {
             png_dir: None,
             png_loop: false,
             seed: 1,
+            video_listen: None,
         }
     }
 }
@@ -291,6 +315,9 @@ fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigErro
     }
     if !(100..=600_000).contains(&f.roadmap_every_ms) {
         return e("roadmap_every_ms: must be within 100..=600000");
+    }
+    if f.enabled {
+        f.video_addr(&file.network.listen)?;
     }
     match (f.source, &mut f.png_dir) {
         (FluoroSourceKind::Png, None) => return e("png_dir: needed with source = \"png\""),
@@ -502,6 +529,11 @@ mod tests {
                 "[drivers]\nestop_heartbeat_ms = 5\n",
                 "drivers.estop_heartbeat_ms",
             ),
+            (
+                "[network]\nlisten = [\"quic/localhost:7447\"]\n",
+                "fluoro.video_listen",
+            ),
+            ("[fluoro]\nvideo_listen = \"nowhere\"\n", "video_listen"),
         ] {
             let e = SiteConfig::from_toml(text, Path::new("/tmp"))
                 .unwrap_err()

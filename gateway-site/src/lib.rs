@@ -10,7 +10,10 @@
 //! |---|---|
 //! | [`cli`] | `gateway-site run`'s arguments and entry point (the harness spawns it too) |
 //! | [`config`] | the TOML configuration, unknown fields refused, checked once |
-//! | [`fluoro`] | synthetic fluoroscopy: C-arm projection of the vessel phantom, guidewire, marker and magnet into 12-bit frames (issue #7, not yet relayed) |
+//! | [`fluoro`] | synthetic fluoroscopy: C-arm projection of the vessel phantom, guidewire, marker and magnet into 12-bit frames |
+//! | [`twin`] | the simulated biplane source (the digital twin) |
+//! | [`replay`] | recorded runs as sources: PNG folders |
+//! | [`relay`] | the relay thread: pulse, encode, hand to the video link, adapt |
 //! | [`drivers`] | hardware traits and the simulator behind them |
 //! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
 //! | [`panel`] | the on-site override panel in the terminal |

@@ -47,7 +47,7 @@ enum Command {
         viewer_port: u16,
     },
     /// Run the expert-side gateway (the same as the `gateway-remote` binary).
-    Remote(gateway_remote::cli::Cli),
+    Remote(Box<gateway_remote::cli::Cli>),
     /// Pre-procedural planning from the arm, magnet and guidewire models (JSON on stdout).
     Plan {
         #[command(subcommand)]
@@ -84,7 +84,7 @@ fn main() -> ExitCode {
             port,
             viewer_port,
         } => demo(duration_s, pki_dir, port, viewer_port),
-        Command::Remote(cli) => gateway_remote::cli::run_cli(cli),
+        Command::Remote(cli) => gateway_remote::cli::run_cli(*cli),
     }
 }
 

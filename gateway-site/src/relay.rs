@@ -1,7 +1,8 @@
 //! The fluoroscopy relay's site side: a thread of its own that pulses the source, encodes each
-//! plane's frame and publishes it on `tsg/down/fluoro/A` or `/B` at zenoh priority `DataLow`
-//! with congestion control `Drop`, so frames never wait in front of (or block) control and
-//! state, and a frame that cannot go out is dropped rather than queued.
+//! plane's frame and hands it to the video link ([`gateway_remote::video::VideoServer`]: a QUIC
+//! connection of its own per console, beside zenoh, so frames never wait in front of control
+//! and state or share their congestion window), where a frame not yet started is replaced by a
+//! newer one rather than queued.
 //!
 //! Latest frame wins on this side too: the thread never catches up on missed pulses (a late
 //! pulse is skipped and counted), and nothing is queued between capture and send. Each capture
@@ -17,14 +18,12 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use zenoh::qos::{CongestionControl, Priority};
-use zenoh::Wait;
 
 use gateway_core::fluoro::{self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind};
-use gateway_core::protocol::keys;
 use gateway_core::record::{foxglove_time, topics};
 use gateway_core::time::Time;
 use gateway_remote::recorder::RecordHandle;
+use gateway_remote::video::{ServerStats, VideoServer};
 
 use crate::config::FluoroConfig;
 use crate::drivers::{FluoroSource, SourceFrame, TwinInput};
@@ -44,9 +43,6 @@ pub struct RelayIo {
     pub commands_accepted: Arc<AtomicU64>,
     /// The site's RTT estimate, ns (0: none), written by the control loop every tick.
     pub rtt_ns: Arc<AtomicU64>,
-    /// Set by the control loop when a remote session opens: the roadmaps go out again a second
-    /// later (once the new console's subscription has reached the site).
-    pub roadmap_request: Arc<AtomicBool>,
     /// Called at each capture with (plane, id, capture instant), before the frame is sent.
     pub on_capture: Box<dyn Fn(u8, u64, Instant) + Send>,
     /// Stop.
@@ -82,6 +78,8 @@ pub struct RelayStats {
     pub mean_frame_bytes: f64,
     /// Adaptation changes, in order: (site time s, quality, image side divisor, rate Hz).
     pub adaptations: Vec<(f64, u8, u16, f64)>,
+    /// The video link.
+    pub link: ServerStats,
 }
 
 /// `foxglove.CompressedImage`, the image bytes base64-encoded when the recorder serializes it
@@ -100,8 +98,6 @@ fn base64_bytes<S: serde::Serializer>(b: &[u8], s: S) -> Result<S::Ok, S::Error>
     s.serialize_str(&base64::engine::general_purpose::STANDARD.encode(b))
 }
 
-const PLANE_NAMES: [&str; 2] = ["A", "B"];
-
 fn random_stream() -> u64 {
     use ring::rand::SecureRandom;
     let mut b = [0u8; 8];
@@ -109,37 +105,24 @@ fn random_stream() -> u64 {
     u64::from_le_bytes(b)
 }
 
-/// Start the relay thread.
+/// Start the relay thread, sending through `link`.
 pub fn spawn(
-    z: &zenoh::Session,
+    link: VideoServer,
     config: &FluoroConfig,
     io: RelayIo,
 ) -> anyhow::Result<JoinHandle<RelayStats>> {
-    let publishers = (0..io.source.planes().min(2))
-        .map(|p| {
-            z.declare_publisher(format!(
-                "{}/{}",
-                keys::FLUORO_PREFIX,
-                PLANE_NAMES[usize::from(p)]
-            ))
-            .priority(Priority::DataLow)
-            .congestion_control(CongestionControl::Drop)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("fluoroscopy publisher: {e}"))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
     let config = config.clone();
     let thread = std::thread::Builder::new()
         .name("fluoro-relay".into())
-        .spawn(move || relay_loop(config, io, publishers))?;
+        .spawn(move || {
+            let mut stats = relay_loop(config, io, &link);
+            stats.link = link.finish();
+            stats
+        })?;
     Ok(thread)
 }
 
-fn relay_loop(
-    config: FluoroConfig,
-    mut io: RelayIo,
-    publishers: Vec<zenoh::pubsub::Publisher<'static>>,
-) -> RelayStats {
+fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> RelayStats {
     let mut stats = RelayStats::default();
     gateway_remote::remote::set_background_priority();
     let site_now = |epoch: Instant| Time::from_nanos(epoch.elapsed().as_nanos() as u64);
@@ -155,6 +138,7 @@ fn relay_loop(
         config.min_rate_hz,
     );
     let stream = random_stream();
+    let planes = io.source.planes().clamp(1, 2);
     let mut pulse = 0u64;
     let mut encode_ms: Vec<f64> = Vec::new();
     let mut frame_bytes = 0u64;
@@ -187,6 +171,7 @@ fn relay_loop(
             |i: Instant| Time::from_nanos(i.saturating_duration_since(io.epoch).as_nanos() as u64);
         let header = FrameHeader {
             plane: frame.plane,
+            planes,
             kind,
             codec: config.codec,
             bits: frame.bits,
@@ -202,8 +187,8 @@ fn relay_loop(
         };
         let msg = header.encode(&payload);
         stats.bytes_sent += msg.len() as u64;
-        if let Some(p) = publishers.get(usize::from(frame.plane)) {
-            let _ = p.put(msg).wait();
+        if frame.plane < planes {
+            link.send(&header, msg);
         }
         Some((payload, (encoded - captured).as_secs_f64() * 1e3))
     };
@@ -238,9 +223,6 @@ fn relay_loop(
         let Adaptation {
             quality, downscale, ..
         } = adapter.current();
-        if io.roadmap_request.swap(false, Ordering::Relaxed) {
-            next_roadmap = next_roadmap.min(Instant::now() + Duration::from_secs(1));
-        }
         if Instant::now() >= next_roadmap {
             next_roadmap = Instant::now() + roadmap_every;
             for rm in io.source.roadmaps() {

@@ -98,6 +98,9 @@ pub struct SiteReport {
     pub outbound_dropped: u64,
     /// Whether the control loop ran with real-time priority.
     pub realtime: bool,
+    /// zenoh runtime threads at real-time priority at the end (they carry control and state;
+    /// `gateway_remote::remote::ZenohPriority`).
+    pub zenoh_threads_realtime: usize,
     /// Stops (entries into Stopping or Hold from Teleop).
     pub stops: Vec<StopRecord>,
     /// States visited, in order (consecutive duplicates collapsed).
@@ -584,22 +587,27 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     }));
     let shown_pulses = Arc::new(AtomicU64::new(0));
     let mut newest_shown_pulse = 0u64;
-    let roadmap_request = Arc::new(AtomicBool::new(false));
     let rtt_ns = Arc::new(AtomicU64::new(0));
     let commands_accepted = Arc::new(AtomicU64::new(0));
     let relay = match drivers.fluoro.take() {
         Some(source) => {
             let frames_tx = tx.clone();
             let frames_dropped = dropped.clone();
+            let listen = config.file.fluoro.video_addr(&config.file.network.listen)?;
+            let link = gateway_remote::video::VideoServer::start(
+                listen,
+                &TlsFiles::in_dir(pki, "site"),
+                io.tls_refused.clone(),
+            )
+            .with_context(|| format!("the fluoroscopy link on UDP {listen}"))?;
             Some(crate::relay::spawn(
-                &z,
+                link,
                 &config.file.fluoro,
                 crate::relay::RelayIo {
                     source,
                     twin: twin.clone(),
                     xray_on: io.xray_on.clone(),
                     shown_pulses: shown_pulses.clone(),
-                    roadmap_request: roadmap_request.clone(),
                     rtt_ns: rtt_ns.clone(),
                     commands_accepted: commands_accepted.clone(),
                     on_capture: Box::new(move |plane, id, at| {
@@ -627,6 +635,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     // TTL stop up to 30 ms late.
     let realtime = gateway_remote::remote::set_realtime_priority(50);
     report.realtime = realtime;
+    let mut zenoh_priority = gateway_remote::remote::ZenohPriority::new(
+        gateway_remote::remote::ZENOH_PRIORITY,
+        realtime,
+    );
     if !realtime {
         eprintln!("site: could not get real-time priority (SCHED_FIFO) for the control loop; running at normal priority");
     }
@@ -741,7 +753,6 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                         },
                     );
                     keys_by_session.insert(session, (key, role));
-                    roadmap_request.store(true, Ordering::Relaxed);
                     *report.sessions.entry(role.common_name()).or_default() += 1;
                     if role == Role::Operator {
                         probe_target = Some(session);
@@ -940,6 +951,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             }));
             publish(Outbound::State, wire::encode_site_to_remote(&msg));
         }
+        // After the tick's work: zenoh workers started since the last look become real-time.
+        zenoh_priority.poll(Instant::now());
         if let Some(every) = io.status_every {
             if Instant::now() >= next_status {
                 next_status += every;
@@ -971,6 +984,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     }
     report.handshakes_refused = handshakes_refused.load(Ordering::Relaxed);
     report.tls_refused = io.tls_refused.load(Ordering::Relaxed);
+    report.zenoh_threads_realtime = zenoh_priority.raised;
     report.inbound_dropped = dropped.load(Ordering::Relaxed);
     periods.sort_by(f64::total_cmp);
     if !periods.is_empty() {

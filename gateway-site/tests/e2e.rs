@@ -38,13 +38,16 @@ impl Drop for TempDir {
     }
 }
 
-/// A free UDP port on loopback (bound and released; QUIC listens on UDP).
+/// A free UDP port on loopback whose next port is free too: zenoh listens on the first, the
+/// video link on the second (bound and released; QUIC listens on UDP).
 fn free_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    loop {
+        let a = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = a.local_addr().unwrap().port();
+        if port < u16::MAX && std::net::UdpSocket::bind(("127.0.0.1", port + 1)).is_ok() {
+            return port;
+        }
+    }
 }
 
 fn site_config(dir: &Path, port: u16, extra: &str) -> PathBuf {

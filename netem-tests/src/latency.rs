@@ -108,9 +108,10 @@ fn teleop_session(
     video: bool,
 ) -> anyhow::Result<(Stats, SiteReport, gateway_remote::remote::RemoteReport)> {
     let port = free_port()?;
+    let video_port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\n[record]\nenabled = {record}\ndir = \"{}\"\n",
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\nvideo_listen = \"127.0.0.1:{video_port}\"\n[record]\nenabled = {record}\ndir = \"{}\"\n",
         pki.display(),
         dir.join("recordings").display()
     );
@@ -141,6 +142,7 @@ fn teleop_session(
         duration: Some(Duration::from_secs_f64(seconds)),
         epoch: Some(epoch),
         record_dir: record.then(|| dir.join("recordings")),
+        video_connect: Some(format!("127.0.0.1:{video_port}").parse()?),
         ..Default::default()
     };
     let input =

@@ -69,7 +69,7 @@ enum Command {
     Site(gateway_site::cli::RunArgs),
     /// The remote gateway (as `gateway-remote`), for the harness to spawn.
     #[command(hide = true)]
-    Remote(gateway_remote::cli::Cli),
+    Remote(Box<gateway_remote::cli::Cli>),
 }
 
 fn exe() -> PathBuf {
@@ -103,7 +103,7 @@ fn print_summary(r: &netem_tests::report::Report) {
 fn main() -> ExitCode {
     match Cli::parse().command {
         Command::Site(args) => gateway_site::cli::run_site(args),
-        Command::Remote(cli) => gateway_remote::cli::run_cli(cli),
+        Command::Remote(cli) => gateway_remote::cli::run_cli(*cli),
         Command::Run {
             scenario,
             report_json,

@@ -1,7 +1,9 @@
 //! The userspace impairment backend: a UDP relay between the remote and the site.
 //!
-//! The remote connects to the relay's port; the relay forwards each datagram to the site and the
-//! site's answers back, each direction through a [`SimLink`] — the same seeded impairment model
+//! The remote connects to the relay's two ports (zenoh's, and the video link's: two flows, as
+//! on a real path); the relay forwards each datagram to the site's matching port and the site's
+//! answers back, each direction through one [`SimLink`] for both flows (so they share its
+//! delay, loss and rate limit) — the same seeded impairment model
 //! the core's deterministic tests use (delay with a distribution and correlation, random and
 //! Gilbert–Elliott loss, duplication, reordering, a rate limit, blackouts). QUIC runs over UDP,
 //! so this impairs exactly what zenoh sends, in both directions, without kernel support (this
@@ -68,8 +70,10 @@ pub struct RelayStats {
 
 /// A running relay.
 pub struct Relay {
-    /// The address the remote should connect to.
+    /// The address the remote should connect zenoh to.
     pub addr: SocketAddr,
+    /// The address the remote should connect the video link to.
+    pub video_addr: SocketAddr,
     stop: Arc<AtomicBool>,
     stats: Arc<Mutex<RelayStats>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -83,20 +87,31 @@ fn wall_ns() -> u64 {
 }
 
 impl Relay {
-    /// Listen on a free loopback port and forward to `target` through the impairments.
+    /// Listen on two free loopback ports and forward to `target` (zenoh) and `video` through
+    /// the impairments.
     pub fn start(
         target: SocketAddr,
+        video: SocketAddr,
         up: LinkProfile,
         down: LinkProfile,
         seed: u64,
         mut schedule: Vec<Change>,
     ) -> std::io::Result<Relay> {
-        let front = UdpSocket::bind("127.0.0.1:0")?;
-        let back = UdpSocket::bind("127.0.0.1:0")?;
-        back.connect(target)?;
-        front.set_nonblocking(true)?;
-        back.set_nonblocking(true)?;
-        let addr = front.local_addr()?;
+        let flow = |to: SocketAddr| -> std::io::Result<Flow> {
+            let front = UdpSocket::bind("127.0.0.1:0")?;
+            let back = UdpSocket::bind("127.0.0.1:0")?;
+            back.connect(to)?;
+            front.set_nonblocking(true)?;
+            back.set_nonblocking(true)?;
+            Ok(Flow {
+                front,
+                back,
+                client: None,
+            })
+        };
+        let flows = [flow(target)?, flow(video)?];
+        let addr = flows[0].front.local_addr()?;
+        let video_addr = flows[1].front.local_addr()?;
         let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(Mutex::new(RelayStats::default()));
         schedule.sort_by_key(|c| c.at);
@@ -110,9 +125,7 @@ impl Relay {
                     // not the machine's scheduling, decides when a packet goes; best effort.
                     gateway_remote::remote::set_realtime_priority(45);
                     let mut r = Forwarder {
-                        front,
-                        back,
-                        client: None,
+                        flows,
                         up: SimLink::new(up, seed),
                         down: SimLink::new(down, seed ^ 0xD0D0_D0D0),
                         start: Instant::now(),
@@ -129,6 +142,7 @@ impl Relay {
         };
         Ok(Relay {
             addr,
+            video_addr,
             stop,
             stats,
             thread: Some(thread),
@@ -154,12 +168,18 @@ impl Drop for Relay {
     }
 }
 
-struct Forwarder {
+/// One forwarded flow: the socket the remote reaches, the one facing the site, and the remote's
+/// address once it has sent.
+struct Flow {
     front: UdpSocket,
     back: UdpSocket,
     client: Option<SocketAddr>,
-    up: SimLink<Vec<u8>>,
-    down: SimLink<Vec<u8>>,
+}
+
+struct Forwarder {
+    flows: [Flow; 2],
+    up: SimLink<(usize, Vec<u8>)>,
+    down: SimLink<(usize, Vec<u8>)>,
     start: Instant,
     schedule: std::collections::VecDeque<Change>,
     stats: RelayStats,
@@ -204,26 +224,29 @@ impl Forwarder {
             if let Some(c) = self.schedule.front() {
                 wait = wait.min(c.at.saturating_sub(self.start.elapsed()));
             }
-            poll2(&self.front, &self.back, wait);
+            poll_all(&self.flows, wait);
             let now = self.now();
-            while let Ok((n, from)) = self.front.recv_from(&mut buf) {
-                self.client = Some(from);
-                self.stats.up_in += 1;
-                self.up.send_sized(now, buf[..n].to_vec(), n);
-            }
-            while let Ok(n) = self.back.recv(&mut buf) {
-                self.stats.down_in += 1;
-                self.down.send_sized(now, buf[..n].to_vec(), n);
+            for (i, f) in self.flows.iter_mut().enumerate() {
+                while let Ok((n, from)) = f.front.recv_from(&mut buf) {
+                    f.client = Some(from);
+                    self.stats.up_in += 1;
+                    self.up.send_sized(now, (i, buf[..n].to_vec()), n);
+                }
+                while let Ok(n) = f.back.recv(&mut buf) {
+                    self.stats.down_in += 1;
+                    self.down.send_sized(now, (i, buf[..n].to_vec()), n);
+                }
             }
             let now = self.now();
-            while let Some(p) = self.up.deliver(now) {
-                if self.back.send(&p).is_ok() {
+            while let Some((i, p)) = self.up.deliver(now) {
+                if self.flows[i].back.send(&p).is_ok() {
                     self.stats.up_out += 1;
                 }
             }
-            while let Some(p) = self.down.deliver(now) {
-                if let Some(c) = self.client {
-                    if self.front.send_to(&p, c).is_ok() {
+            while let Some((i, p)) = self.down.deliver(now) {
+                let f = &self.flows[i];
+                if let Some(c) = f.client {
+                    if f.front.send_to(&p, c).is_ok() {
                         self.stats.down_out += 1;
                     }
                 }
@@ -232,27 +255,31 @@ impl Forwarder {
     }
 }
 
-/// Wait until either socket is readable or `timeout` passes (µs resolution via ppoll).
-fn poll2(a: &UdpSocket, b: &UdpSocket, timeout: Duration) {
+/// Wait until any socket is readable or `timeout` passes (µs resolution via ppoll).
+fn poll_all(flows: &[Flow; 2], timeout: Duration) {
+    let fd = |s: &UdpSocket| libc::pollfd {
+        fd: s.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
     let mut fds = [
-        libc::pollfd {
-            fd: a.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        },
-        libc::pollfd {
-            fd: b.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        },
+        fd(&flows[0].front),
+        fd(&flows[0].back),
+        fd(&flows[1].front),
+        fd(&flows[1].back),
     ];
     let ts = libc::timespec {
         tv_sec: timeout.as_secs() as libc::time_t,
         tv_nsec: timeout.subsec_nanos() as libc::c_long,
     };
-    // SAFETY: two valid pollfd structs owned by this frame; a valid timespec; no signal mask.
+    // SAFETY: four valid pollfd structs owned by this frame; a valid timespec; no signal mask.
     unsafe {
-        libc::ppoll(fds.as_mut_ptr(), 2, &ts, std::ptr::null());
+        libc::ppoll(
+            fds.as_mut_ptr(),
+            fds.len() as libc::nfds_t,
+            &ts,
+            std::ptr::null(),
+        );
     }
 }
 

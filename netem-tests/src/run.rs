@@ -82,11 +82,12 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
     let site_port = free_port()?;
+    let video_port = free_port()?;
     let config = dir.join("site.toml");
     std::fs::write(
         &config,
         format!(
-            "[network]\nlisten = [\"quic/127.0.0.1:{site_port}\"]\npki_dir = \"pki\"\n[record]\ndir = \"site-rec\"\nfsync = false\n{}\n",
+            "[network]\nlisten = [\"quic/127.0.0.1:{site_port}\"]\npki_dir = \"pki\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",
             scenario.site_config
         ),
     )?;
@@ -120,6 +121,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     std::thread::sleep(Duration::from_millis(700));
     let relay = Relay::start(
         format!("127.0.0.1:{site_port}").parse()?,
+        format!("127.0.0.1:{video_port}").parse()?,
         plan.up,
         plan.down,
         scenario.seed,
@@ -131,6 +133,8 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     remote_cmd
         .args(["remote", "--quiet", "--no-viewer", "--connect"])
         .arg(format!("quic/{}", relay.addr))
+        .arg("--video-connect")
+        .arg(relay.video_addr.to_string())
         .arg("--pki-dir")
         .arg(&pki)
         .arg("--script")

@@ -12,8 +12,10 @@ fn through(profile: LinkProfile, seed: u64, n: u32, schedule: Vec<Change>) -> (V
     let sink = UdpSocket::bind("127.0.0.1:0").unwrap();
     sink.set_read_timeout(Some(Duration::from_millis(400)))
         .unwrap();
+    let unused = UdpSocket::bind("127.0.0.1:0").unwrap();
     let relay = Relay::start(
         sink.local_addr().unwrap(),
+        unused.local_addr().unwrap(),
         profile,
         LinkProfile::default(),
         seed,
@@ -102,4 +104,49 @@ fn a_scheduled_change_takes_effect() {
         got.windows(2).all(|w| w[1] == w[0] + 1),
         "no loss before the cut"
     );
+}
+
+#[test]
+fn the_video_flow_reaches_its_own_port_through_the_same_impairment() {
+    let zenoh = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let video = UdpSocket::bind("127.0.0.1:0").unwrap();
+    for s in [&zenoh, &video] {
+        s.set_read_timeout(Some(Duration::from_millis(300)))
+            .unwrap();
+    }
+    let delay = Duration::from_millis(30);
+    let relay = Relay::start(
+        zenoh.local_addr().unwrap(),
+        video.local_addr().unwrap(),
+        LinkProfile {
+            delay,
+            ..Default::default()
+        },
+        LinkProfile {
+            delay,
+            ..Default::default()
+        },
+        7,
+        Vec::new(),
+    )
+    .unwrap();
+    let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+    client
+        .set_read_timeout(Some(Duration::from_millis(300)))
+        .unwrap();
+    let t = Instant::now();
+    client.send_to(b"video", relay.video_addr).unwrap();
+    let mut buf = [0u8; 16];
+    let (n, from) = video.recv_from(&mut buf).unwrap();
+    assert_eq!(&buf[..n], b"video");
+    assert!(t.elapsed() >= delay, "the video flow is delayed too");
+    assert!(zenoh.recv(&mut buf).is_err(), "nothing on the zenoh port");
+    // The answer goes back to the client from the video port, delayed again.
+    video.send_to(b"back", from).unwrap();
+    let (n, back_from) = client.recv_from(&mut buf).unwrap();
+    assert_eq!(&buf[..n], b"back");
+    assert_eq!(back_from, relay.video_addr);
+    assert!(t.elapsed() >= 2 * delay);
+    let stats = relay.finish();
+    assert_eq!((stats.up_out, stats.down_out), (1, 1));
 }

@@ -167,6 +167,7 @@ mod tests {
     fn header(codec: Codec, w: u16, h: u16) -> FrameHeader {
         FrameHeader {
             plane: 0,
+            planes: 1,
             kind: Kind::Live,
             codec,
             bits: 12,

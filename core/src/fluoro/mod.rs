@@ -19,7 +19,8 @@
 //! | 12–13 | height | pixels, 1–4096 |
 //! | 14–15 | window_lo | source value shown black |
 //! | 16–17 | window_hi | source value shown white (> window_lo) |
-//! | 18–23 | reserved | zero |
+//! | 18 | planes | planes in the stream: 1 or 2 (the remote reports the stalest of them) |
+//! | 19–23 | reserved | zero |
 //! | 24–31 | stream | random per source run: a new stream resets the remote's ordering |
 //! | 32–39 | id | frame id: 2 × pulse number + plane ([`frame_id`]), increasing within a stream |
 //! | 40–47 | captured_ns | site time of the pulse |
@@ -90,6 +91,8 @@ pub enum Kind {
 pub struct FrameHeader {
     /// 0 = plane A, 1 = plane B.
     pub plane: u8,
+    /// Planes the stream carries (1 or 2): a console shows them all, and reports the stalest.
+    pub planes: u8,
     /// Live or roadmap.
     pub kind: Kind,
     /// How the payload is encoded.
@@ -128,7 +131,7 @@ pub enum FrameError {
     /// A version this build does not read.
     #[error("unknown frame version {0}")]
     Version(u8),
-    /// Plane other than A or B.
+    /// Plane other than A or B, or beyond the stream's plane count, or a count other than 1–2.
     #[error("unknown plane {0}")]
     Plane(u8),
     /// Unknown kind byte.
@@ -202,7 +205,8 @@ impl FrameHeader {
         for v in [self.width, self.height, self.window_lo, self.window_hi] {
             b.extend_from_slice(&v.to_le_bytes());
         }
-        b.extend_from_slice(&[0; 6]);
+        b.push(self.planes);
+        b.extend_from_slice(&[0; 5]);
         b.extend_from_slice(&self.stream.to_le_bytes());
         b.extend_from_slice(&self.id.to_le_bytes());
         b.extend_from_slice(&self.captured.as_nanos().to_le_bytes());
@@ -231,8 +235,8 @@ impl FrameHeader {
             a.copy_from_slice(&msg[i..i + 8]);
             u64::from_le_bytes(a)
         };
-        let plane = msg[5];
-        if plane > 1 {
+        let (plane, planes) = (msg[5], msg[18]);
+        if !(1..=2).contains(&planes) || plane >= planes {
             return Err(FrameError::Plane(plane));
         }
         let kind = match msg[6] {
@@ -265,6 +269,7 @@ impl FrameHeader {
         Ok((
             FrameHeader {
                 plane,
+                planes,
                 kind,
                 codec,
                 bits,
@@ -589,6 +594,7 @@ mod tests {
     fn header() -> FrameHeader {
         FrameHeader {
             plane: 1,
+            planes: 2,
             kind: Kind::Live,
             codec: Codec::Jpeg,
             bits: 12,
@@ -624,6 +630,10 @@ mod tests {
         assert_eq!(with(0, b'X'), Some(FrameError::BadMagic));
         assert_eq!(with(4, 9), Some(FrameError::Version(9)));
         assert_eq!(with(5, 2), Some(FrameError::Plane(2)));
+        // Plane B in a stream of one plane, and plane counts of 0 and 3.
+        assert_eq!(with(18, 1), Some(FrameError::Plane(1)));
+        assert_eq!(with(18, 0), Some(FrameError::Plane(1)));
+        assert_eq!(with(18, 3), Some(FrameError::Plane(1)));
         assert_eq!(with(6, 7), Some(FrameError::Kind(7)));
         assert_eq!(with(7, 0), Some(FrameError::Codec(0)));
         assert_eq!(with(8, 17), Some(FrameError::Bits(17)));
