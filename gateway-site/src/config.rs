@@ -88,6 +88,8 @@ pub enum FluoroSourceKind {
     /// A folder of 8/16-bit grayscale PNG frames (`png_dir`; subfolders `A` and `B` for two
     /// planes), a recorded run relayed as if live.
     Png,
+    /// One multi-frame X-ray DICOM file per plane (`dicom_files`), read with dicom-rs.
+    Dicom,
 }
 
 /// One C-arm plane's angulation.
@@ -132,9 +134,12 @@ pub struct FluoroConfig {
     pub roadmap_every_ms: u64,
     /// Frames for `source = "png"`, relative to the configuration file's folder.
     pub png_dir: Option<PathBuf>,
-    /// Start over at the end of the PNG folder. Default false: the source stops, and the view
-    /// goes stale on the remote.
+    /// Start over at the end of a replay (the PNG folder or the DICOM files). Default false:
+    /// the source stops, and the view goes stale on the remote.
     pub png_loop: bool,
+    /// For `source = "dicom"`: one multi-frame XA/XRF file per plane (A, then B), relative to
+    /// the configuration file's folder (`gateway-site/src/dicom.rs` says what is read).
+    pub dicom_files: Vec<PathBuf>,
     /// Seed of the simulated quantum noise. Default 1.
     pub seed: u64,
     /// UDP address of the video link (a QUIC connection of its own beside zenoh, mutual TLS
@@ -187,6 +192,7 @@ impl Default for FluoroConfig {
             roadmap_every_ms: 5000,
             png_dir: None,
             png_loop: false,
+            dicom_files: Vec::new(),
             seed: 1,
             video_listen: None,
         }
@@ -318,6 +324,14 @@ fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigErro
     }
     if f.enabled {
         f.video_addr(&file.network.listen)?;
+    }
+    if f.source == FluoroSourceKind::Dicom && !(1..=2).contains(&f.dicom_files.len()) {
+        return e("dicom_files: one or two files (planes A, B) with source = \"dicom\"");
+    }
+    for d in &mut f.dicom_files {
+        if !d.is_absolute() {
+            *d = base.join(&*d);
+        }
     }
     match (f.source, &mut f.png_dir) {
         (FluoroSourceKind::Png, None) => return e("png_dir: needed with source = \"png\""),
@@ -528,6 +542,11 @@ mod tests {
             (
                 "[drivers]\nestop_heartbeat_ms = 5\n",
                 "drivers.estop_heartbeat_ms",
+            ),
+            ("[fluoro]\nsource = \"dicom\"\n", "fluoro.dicom_files"),
+            (
+                "[fluoro]\nsource = \"dicom\"\ndicom_files = [\"a\", \"b\", \"c\"]\n",
+                "fluoro.dicom_files",
             ),
             (
                 "[network]\nlisten = [\"quic/localhost:7447\"]\n",

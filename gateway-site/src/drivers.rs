@@ -48,7 +48,7 @@ pub struct SourceFrame {
 
 /// What a simulated source needs to draw a pulse: the arm's measured joints and the drives'
 /// measured positions (the control loop publishes them every tick).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TwinInput {
     /// Measured joints, rad.
     pub q: JointVector,
@@ -194,6 +194,9 @@ impl Drivers {
             d.fluoro = Some(match (f.source, &f.png_dir) {
                 (crate::config::FluoroSourceKind::Png, Some(dir)) => {
                     Box::new(crate::replay::PngFolder::open(dir, f.png_loop)?)
+                }
+                (crate::config::FluoroSourceKind::Dicom, _) => {
+                    Box::new(crate::dicom::DicomReplay::open(&f.dicom_files, f.png_loop)?)
                 }
                 _ => Box::new(crate::twin::SimFluoro::new(config)),
             });

@@ -12,7 +12,7 @@
 //! | [`config`] | the TOML configuration, unknown fields refused, checked once |
 //! | [`fluoro`] | synthetic fluoroscopy: C-arm projection of the vessel phantom, guidewire, marker and magnet into 12-bit frames |
 //! | [`twin`] | the simulated biplane source (the digital twin) |
-//! | [`replay`] | recorded runs as sources: PNG folders |
+//! | [`replay`], [`dicom`] | recorded runs as sources: PNG folders, multi-frame X-ray DICOM files |
 //! | [`relay`] | the relay thread: pulse, encode, hand to the video link, adapt |
 //! | [`drivers`] | hardware traits and the simulator behind them |
 //! | [`site`] | the shell: zenoh/QUIC/mTLS, handshake, the fixed-rate control loop |
@@ -24,6 +24,7 @@
 
 pub mod cli;
 pub mod config;
+pub mod dicom;
 pub mod drivers;
 pub mod fluoro;
 pub mod panel;

@@ -169,11 +169,7 @@ mod tests {
     }
 
     fn input() -> TwinInput {
-        TwinInput {
-            q: Default::default(),
-            guidewire_m: 0.0,
-            catheter_m: 0.0,
-        }
+        TwinInput::default()
     }
 
     #[test]

@@ -1,0 +1,117 @@
+//! DICOM replay against files written by an independent writer (pydicom, installed into this
+//! build's target folder as `.ci/run` does): a multi-frame XA run reads frame by frame with the
+//! exact values written, and everything that is not a multi-frame X-ray run gets a clear error.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use gateway_site::dicom::{DicomReplay, XaRun};
+use gateway_site::drivers::{FluoroSource, TwinInput};
+
+/// `python3` with pydicom importable, installed once into the target folder if need be.
+fn python_pydicom() -> Command {
+    let deps = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pydeps");
+    let probe = || {
+        Command::new("python3")
+            .env("PYTHONPATH", &deps)
+            .args(["-c", "import pydicom"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !probe() {
+        let status = Command::new("python3")
+            .args(["-m", "pip", "install", "--quiet", "--target"])
+            .arg(&deps)
+            .arg("pydicom==3.0.1")
+            .status()
+            .expect("python3 is needed to write the DICOM fixtures with pydicom");
+        assert!(status.success(), "pip install pydicom failed");
+        assert!(probe(), "pydicom not importable after installing it");
+    }
+    let mut c = Command::new("python3");
+    c.env("PYTHONPATH", &deps);
+    c
+}
+
+fn fixtures() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tsg-dicom-{}", std::process::id()));
+    let out = python_pydicom()
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/write_dicom.py"))
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "write_dicom.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
+}
+
+fn input() -> TwinInput {
+    TwinInput::default()
+}
+
+#[test]
+fn a_multi_frame_xa_run_replays_exactly_and_anything_else_is_a_clear_error() {
+    let dir = fixtures();
+    let (rows, cols) = (4usize, 8usize);
+
+    // 16-bit, 12 stored, MONOCHROME2, explicit VR, window centre 2000 / width 3000.
+    let run = XaRun::open(&dir.join("xa16.dcm")).unwrap();
+    assert_eq!((run.frames, run.width, run.height, run.bits), (3, 8, 4, 12));
+    assert_eq!(run.window, (500, 3500));
+    for k in 0..3 {
+        let expect: Vec<u16> = (0..rows * cols).map(|i| (100 * k + i) as u16).collect();
+        assert_eq!(run.frame(k), expect, "frame {k}");
+    }
+
+    // 8-bit MONOCHROME1, implicit VR: inverted so that dense is dark; window from frame 0.
+    let mono1 = XaRun::open(&dir.join("xa8_mono1.dcm")).unwrap();
+    assert_eq!((mono1.frames, mono1.bits), (2, 8));
+    let expect: Vec<u16> = (0..rows * cols)
+        .map(|i| 255 - ((10 + i) % 256) as u16)
+        .collect();
+    assert_eq!(mono1.frame(1), expect);
+    assert_eq!(mono1.window, (255 - 31, 255));
+
+    // Biplane replay: both planes per pulse until the longer run ends, then nothing (the view
+    // goes stale on the remote).
+    let mut replay =
+        DicomReplay::open(&[dir.join("xa16.dcm"), dir.join("xa8_mono1.dcm")], false).unwrap();
+    assert_eq!(replay.planes(), 2);
+    let counts: Vec<usize> = (0..4).map(|_| replay.pulse(&input()).len()).collect();
+    assert_eq!(counts, [2, 2, 1, 0]);
+    let mut looping = DicomReplay::open(&[dir.join("xa16.dcm")], true).unwrap();
+    let ids: Vec<u16> = (0..5)
+        .map(|_| looping.pulse(&input())[0].pixels[0])
+        .collect();
+    assert_eq!(ids, [0, 100, 200, 0, 100], "starts over with png_loop");
+
+    // What is refused, and that the error says why.
+    let why = |name: &str| XaRun::open(&dir.join(name)).unwrap_err();
+    let ct = why("ct.dcm");
+    assert!(
+        ct.contains("CT Image Storage") && ct.contains("not an X-ray"),
+        "{ct}"
+    );
+    let single = why("xa_single.dcm");
+    assert!(single.contains("multi-frame"), "{single}");
+    let jpeg = why("xa_jpeg.dcm");
+    assert!(
+        jpeg.contains("1.2.840.10008.1.2.4.70") && jpeg.contains("native"),
+        "{jpeg}"
+    );
+    let junk = why("not-dicom.dcm");
+    assert!(junk.contains("not a DICOM file"), "{junk}");
+    let missing = why("no-such-file.dcm");
+    assert!(missing.contains("not a DICOM file"), "{missing}");
+    // Start-up names the configuration field and the file.
+    let err = DicomReplay::open(&[dir.join("xa16.dcm"), dir.join("ct.dcm")], false)
+        .err()
+        .unwrap();
+    assert!(err.what.contains("fluoro.dicom_files") && err.what.contains("ct.dcm"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
