@@ -5,8 +5,8 @@
 //! each (biplane). 8-bit frames are windowed 0–255; 16-bit frames with the minimum and maximum of
 //! each plane's first frame (a 12-bit detector's values in a 16-bit file keep their contrast).
 //! A frame that does not read is skipped and counted; at the end the source stops (or starts
-//! over with `png_loop`), and the view goes stale on the remote. DICOM multi-frame files are not
-//! read yet (issue #7 keeps that open).
+//! over with `png_loop`), and the view goes stale on the remote. DICOM multi-frame runs are
+//! [`crate::dicom`]'s.
 
 use std::path::{Path, PathBuf};
 
