@@ -17,9 +17,14 @@
 //! - **one unidirectional stream per frame**: the 64-byte [`FrameHeader`] and the payload; the
 //!   receiver reads it whole (at most [`MAX_FRAME_BYTES`]) and hands it to the [`FrameSink`],
 //!   which checks it.
-//! - **latest frame wins** per plane and kind: the relay replaces a frame not yet started (it is
-//!   counted superseded); a frame still going out after [`STALL`] is reset and the newest goes
-//!   instead. Nothing old is ever queued.
+//! - **latest frame wins** per plane and kind, one frame in flight: a frame is done when the
+//!   console has acknowledged all of it (quinn's `stopped`), not when quinn has buffered it, so
+//!   nothing stale waits in the send buffer; the cost is at most one frame per slot per round
+//!   trip (about 5 per second per plane at a 160 ms RTT). The relay replaces a frame not yet
+//!   started (it is
+//!   counted superseded); a frame still going out after [`STALL`] is reset as soon as a newer
+//!   one is waiting, and the newer goes instead. Nothing old is ever queued, and the newest
+//!   frame always arrives.
 //! - **socket buffers** of [`SOCKET_BUFFER_BYTES`] on both ends (the kernel's default 208 KiB
 //!   drops bursts of a frame's packets on loopback).
 //!
@@ -61,7 +66,7 @@ pub const MAX_FRAME_BYTES: usize = 16 << 20;
 /// (`SO_RCVBUFFORCE`); otherwise the kernel caps it, and the size obtained is reported.
 pub const SOCKET_BUFFER_BYTES: usize = 4 << 20;
 
-/// A frame still going out this long after it started is reset and the newest goes instead:
+/// A frame still going out this long after it started is reset when a newer one is waiting:
 /// over three times the 300 ms stale-view limit (MISSION.md, rule 5), it could no longer let
 /// the operator move.
 pub const STALL: Duration = Duration::from_secs(1);
@@ -299,7 +304,7 @@ struct ServerCounters {
 }
 
 /// A frame message and its place in its slot's sequence.
-type Offer = Option<(u64, Arc<[u8]>)>;
+type Offer = Option<(u64, Arc<Vec<u8>>)>;
 
 /// The site's end: listens, and sends every console the newest frame of each plane.
 pub struct VideoServer {
@@ -370,7 +375,7 @@ impl VideoServer {
         let slot = slot_of(header.plane, header.kind);
         let seq = self.seq[slot].fetch_add(1, Ordering::Relaxed) + 1;
         self.counters.offered.fetch_add(1, Ordering::Relaxed);
-        self.slots[slot].send_replace(Some((seq, msg.into())));
+        self.slots[slot].send_replace(Some((seq, Arc::new(msg))));
     }
 
     /// Consoles connected now.
@@ -474,14 +479,48 @@ async fn feed(
         let Ok(mut stream) = conn.open_uni().await else {
             return;
         };
-        match tokio::time::timeout(STALL, stream.write_all(&msg)).await {
-            Ok(Ok(())) => {
-                let _ = stream.finish();
+        // Past STALL the frame is dropped for a newer one, but only once there is one: the
+        // newest frame always arrives, however slowly (a roadmap, a replay's last frame).
+        // Done when the console has acknowledged all of it (`stopped`), not when quinn has
+        // buffered it: only then is at most one frame per slot in flight, none queued in the
+        // send buffer behind it.
+        let send = async {
+            stream.write_all(&msg).await.map_err(|_| ())?;
+            stream.finish().map_err(|_| ())?;
+            match stream.stopped().await {
+                Ok(None) => Ok(()),
+                _ => Err(()),
+            }
+        };
+        let written = {
+            let mut write = std::pin::pin!(send);
+            match tokio::time::timeout(STALL, &mut write).await {
+                Ok(r) => Some(r),
+                Err(_) => tokio::select! {
+                    r = &mut write => Some(r),
+                    newer = rx.changed() => {
+                        if newer.is_err() {
+                            return;
+                        }
+                        // Seen here; the loop's next `changed` must still see it.
+                        rx.mark_changed();
+                        None
+                    }
+                },
+            }
+        };
+        match written {
+            Some(Ok(())) => {
                 c.sent.fetch_add(1, Ordering::Relaxed);
                 c.bytes.fetch_add(msg.len() as u64, Ordering::Relaxed);
             }
-            Ok(Err(_)) => return,
-            Err(_) => {
+            // The console stopped the stream (too large for it) or the link went: go on unless
+            // the connection is gone.
+            Some(Err(())) if conn.close_reason().is_none() => {
+                c.reset.fetch_add(1, Ordering::Relaxed);
+            }
+            Some(Err(())) => return,
+            None => {
                 let _ = stream.reset(quinn::VarInt::from_u32(0));
                 c.reset.fetch_add(1, Ordering::Relaxed);
             }
@@ -845,23 +884,29 @@ mod tests {
         )
         .unwrap();
         assert!(wait_until(|| server.consoles() == 1));
-        // 200 frames of 1 MB offered back to back: far more than loopback QUIC carries in the
+        // 200 frames of 512 KiB offered back to back: far more than loopback QUIC carries in the
         // time it takes to offer them.
-        let payload = vec![1u8; 1 << 20];
-        for id in 1..=200 {
-            server.send(&header(0, id), header(0, id).encode(&payload));
+        // Built first, so that offering them takes microseconds.
+        let payload = vec![1u8; 1 << 19];
+        let frames: Vec<_> = (1..=200)
+            .map(|id| (header(0, id), header(0, id).encode(&payload)))
+            .collect();
+        for (h, msg) in frames {
+            server.send(&h, msg);
         }
-        let offered_at = Instant::now();
-        // The newest arrives, and it arrives soon: nothing queued in front of it.
-        assert!(wait_until(|| sink.waiting(0).is_some_and(|h| h.id == 200)));
-        let waited = offered_at.elapsed();
+        // The newest arrives, with at most the one in flight before it: nothing queued.
+        let arrived = wait_until(|| sink.waiting(0).is_some_and(|h| h.id == 200));
+        let last = sink.waiting(0).map(|h| h.id);
         let c = client.finish();
         let s = server.finish();
+        assert!(arrived, "newest not delivered: last {last:?}, {s:?}, {c:?}");
         assert_eq!(s.offered, 200);
-        assert!(s.sent < 50, "sent {} of 200", s.sent);
+        // The first and the newest, at most a few between. (This does not isolate the wait
+        // for acknowledgement: with quinn's send buffer as the limit it passes too when the
+        // offers are instant; the queue showed only with offers spread out under load.)
+        assert!(s.sent <= 5, "sent {} of 200", s.sent);
         assert_eq!(s.sent + s.superseded + s.reset, 200, "{s:?}");
         assert_eq!(c.received, s.sent);
-        assert!(waited < Duration::from_secs(2), "{waited:?}");
     }
 
     #[test]

@@ -111,10 +111,22 @@ impl FrameSink {
                 let plane = usize::from(h.plane);
                 s.stats.received[plane] += 1;
                 let slot = plane * 2 + h.kind as usize;
-                if s.slots[slot].replace((msg, at)).is_some() {
-                    s.stats.overwritten += 1;
+                // A frame that arrives after a newer one of its stream (their streams raced)
+                // does not displace it.
+                let older = s.slots[slot].as_ref().is_some_and(|(m, _)| {
+                    FrameHeader::decode(m).is_ok_and(|(w, _)| w.stream == h.stream && w.id > h.id)
+                });
+                if older {
+                    *s.stats
+                        .dropped
+                        .entry(FrameError::Superseded.name())
+                        .or_default() += 1;
+                } else {
+                    if s.slots[slot].replace((msg, at)).is_some() {
+                        s.stats.overwritten += 1;
+                    }
+                    cv.notify_one();
                 }
-                cv.notify_one();
             }
         }
     }
@@ -537,9 +549,11 @@ mod tests {
         assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
         sink.ingest(frame(0, 4, Codec::Jpeg, 16), now);
         assert!(sink.decode_pending(&mut filter, &local).is_empty());
-        // Two arrive before the decoder runs: only the newer is decoded.
+        // Two arrive before the decoder runs: only the newer is decoded; an older one arriving
+        // after them does not displace it.
         sink.ingest(mono(7, Codec::Png, 16), now);
         sink.ingest(mono(8, Codec::Png, 16), now);
+        sink.ingest(mono(6, Codec::Png, 16), now);
         let shown = sink.decode_pending(&mut filter, &local);
         assert_eq!(shown.len(), 1);
         assert_eq!(shown[0].header.id, 8);
@@ -548,7 +562,7 @@ mod tests {
         assert_eq!(s.dropped.get("length"), Some(&1));
         assert_eq!(s.dropped.get("codec"), Some(&1));
         assert_eq!(s.dropped.get("wrong_size"), Some(&1));
-        assert_eq!(s.dropped.get("superseded"), Some(&1));
+        assert_eq!(s.dropped.get("superseded"), Some(&2));
         assert_eq!(s.overwritten, 1);
         assert_eq!(s.shown, [2, 0]);
         assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 8 }));
