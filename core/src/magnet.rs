@@ -205,6 +205,29 @@ impl CylinderMagnet {
         Ok(0.5 * (near + far))
     }
 
+    /// Where to put the magnet so that its field at `at` (world frame) is `b_t` along
+    /// `direction`: centred on the line through `at` along `direction`, at the on-axis working
+    /// distance ([`Self::working_distance_m`]), magnetized along `direction` (on its axis the
+    /// field is parallel to the magnetization on both sides), on the side of `at` that `toward`
+    /// points to (e.g. above the patient's head). This is how the operator plans a pose that
+    /// steers the tip into a branch (`tests/steering.rs`).
+    pub fn pose_for_field(
+        &self,
+        at: &Point3<f64>,
+        direction: &Vector3<f64>,
+        b_t: f64,
+        toward: &Vector3<f64>,
+    ) -> Result<Isometry3<f64>, MagnetError> {
+        let n = direction.norm();
+        if !(n.is_finite() && n > 0.0 && toward.iter().all(|c| c.is_finite())) {
+            return Err(MagnetError::NonFinite);
+        }
+        let axis = direction / n;
+        let d = self.working_distance_m(b_t)?;
+        let side = if axis.dot(toward) >= 0.0 { 1.0 } else { -1.0 };
+        pose_from_axis(at + axis * (side * d), &axis).ok_or(MagnetError::NonFinite)
+    }
+
     /// True when the point (magnet frame) is strictly outside the closed cylinder.
     pub fn is_outside(&self, p: &Point3<f64>) -> bool {
         p.x.hypot(p.y) > self.radius_m || p.z.abs() > self.half_height_m
