@@ -52,6 +52,12 @@ impl Role {
         }
     }
 
+    /// Whether the role may watch the site: its state and the fluoroscopy (docs/security.md:
+    /// operator, observer and staff; the site itself never connects as a console).
+    pub fn may_watch(self) -> bool {
+        matches!(self, Role::Operator | Role::Observer | Role::Staff)
+    }
+
     /// The role for a common name.
     pub fn from_common_name(cn: &str) -> Option<Role> {
         Role::ALL.into_iter().find(|r| r.common_name() == cn)
@@ -91,4 +97,15 @@ pub enum CertError {
     /// A handshake signature or message did not verify.
     #[error("handshake: {0}")]
     Handshake(&'static str),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Role;
+
+    #[test]
+    fn every_console_role_may_watch_and_the_site_does_not() {
+        let watching: Vec<Role> = Role::ALL.into_iter().filter(|r| r.may_watch()).collect();
+        assert_eq!(watching, [Role::Operator, Role::Staff, Role::Observer]);
+    }
 }

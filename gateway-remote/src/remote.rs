@@ -661,8 +661,8 @@ fn alive_token(
 }
 
 /// Lower the calling thread to the normal policy at nice 10: the fluoroscopy threads (render,
-/// encode, decode, the video link) and the recorders use what CPU is left, and on a loaded
-/// 2-core machine zenoh's network threads (nice 0) come first. Seen without it: command gaps
+/// encode, decode) and the recorders use what CPU is left, and on a loaded 2-core machine
+/// normal threads come first (zenoh's runtime threads are above them all: [`ZenohPriority`]). Seen without it: command gaps
 /// past the 100 ms TTL with biplane 1024² video running. The policy is set explicitly because a
 /// nice value means nothing to a thread that inherited SCHED_FIFO (that happened: a relay
 /// thread spawned by a real-time thread rendered at FIFO 40 and took the control path's p99 from

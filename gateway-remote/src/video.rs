@@ -21,8 +21,7 @@
 //!   console has acknowledged all of it (quinn's `stopped`), not when quinn has buffered it, so
 //!   nothing stale waits in the send buffer; the cost is at most one frame per slot per round
 //!   trip (about 5 per second per plane at a 160 ms RTT). The relay replaces a frame not yet
-//!   started (it is
-//!   counted superseded); a frame still going out after [`STALL`] is reset as soon as a newer
+//!   started (it is counted superseded); a frame still going out after [`STALL`] is reset as soon as a newer
 //!   one is waiting, and the newer goes instead. Nothing old is ever queued, and the newest
 //!   frame always arrives.
 //! - **socket buffers** of [`SOCKET_BUFFER_BYTES`] on both ends (the kernel's default 208 KiB
@@ -224,22 +223,21 @@ impl LinkThread {
     {
         let (stop, stop_rx) = watch::channel(false);
         let rt = runtime()?;
+        // Made here, so that a failure is start-up's error and not a thread's silent end.
+        let endpoint = {
+            let _in_runtime = rt.enter();
+            quinn::Endpoint::new(
+                quinn::EndpointConfig::default(),
+                server,
+                socket,
+                Arc::new(quinn::TokioRuntime),
+            )
+            .context("the video link's QUIC endpoint")?
+        };
         let thread = std::thread::Builder::new()
             .name("fluoro-link".into())
             .spawn(move || {
                 rt.block_on(async move {
-                    let endpoint = match quinn::Endpoint::new(
-                        quinn::EndpointConfig::default(),
-                        server,
-                        socket,
-                        Arc::new(quinn::TokioRuntime),
-                    ) {
-                        Ok(e) => e,
-                        Err(e) => {
-                            eprintln!("video link: {e}");
-                            return;
-                        }
-                    };
                     run(endpoint.clone(), stop_rx).await;
                     endpoint.close(quinn::VarInt::from_u32(0), b"stopping");
                     let _ = tokio::time::timeout(Duration::from_millis(300), endpoint.wait_idle())
@@ -286,7 +284,7 @@ pub struct ServerStats {
     pub sent: u64,
     /// Frames replaced by a newer one before they started (summed over consoles).
     pub superseded: u64,
-    /// Frames reset after [`STALL`].
+    /// Frames abandoned: reset after [`STALL`] for a newer one, or stopped by the console.
     pub reset: u64,
     /// Bytes sent whole.
     pub bytes: u64,
@@ -429,7 +427,7 @@ async fn accept_loop(
                 Err(_) => return refuse(),
             };
             match peer_role(&conn, &ca, Usage::Client) {
-                Ok(Role::Operator | Role::Observer | Role::Staff) => {}
+                Ok(role) if role.may_watch() => {}
                 _ => {
                     refuse();
                     conn.close(quinn::VarInt::from_u32(1), b"role may not watch");
