@@ -52,12 +52,13 @@ fn one_second() -> Second {
             })
             .collect()
     };
+    let mut gate = gateway_core::gate::Gate::new();
     for tick in 0..500u64 {
         let at = Time::from_millis(2 * tick + 1);
         if tick % 5 < 2 {
             let c = TeleopCommand::idle(SessionId(1), tick, RemoteTime(at.as_nanos() as i64), true);
             let input = Input::Command { at, command: c };
-            let output = apply(&mut sup, &input);
+            let output = apply(&mut gate, &mut sup, &input);
             messages.push((
                 topics::SITE_COMMAND,
                 at.as_nanos(),
@@ -74,7 +75,7 @@ fn one_second() -> Second {
                 driver_fault: false,
             },
         };
-        let output = apply(&mut sup, &input);
+        let output = apply(&mut gate, &mut sup, &input);
         messages.push((
             topics::SITE_TICK,
             at.as_nanos(),

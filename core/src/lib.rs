@@ -24,9 +24,10 @@
 //! | [`magnet`] | exact field and gradient of the axially magnetized cylinder magnet (thesis 4.3.2, eq. 4.3–4.4) |
 //! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
 //! | [`vessel`] | the vessel phantom (centerline tree, left ICA → MCA) and the guidewire's route through it, steered by the tip model at bifurcations |
-//! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, rate/quality adaptation, the remote's site-clock estimate for frame age |
+//! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, the link's send policy ([`fluoro::feed`]), the stalest-plane rule, rate/quality adaptation, the remote's site-clock estimate for frame age |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
+//! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, probe routing, the security-record budget |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
 //! | [`protocol`] | the messages between the gateways, by direction |
@@ -37,6 +38,7 @@
 pub mod elliptic;
 pub mod estop;
 pub mod fluoro;
+pub mod gate;
 pub mod guidewire;
 pub mod kinematics;
 pub mod latency;

@@ -6,21 +6,13 @@
 //! [`crate::latency::ClockSync`], never directly.
 
 use std::ops::{Add, Sub};
+
+use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
 /// A point on the site's monotonic clock, nanoseconds since the site's epoch.
 #[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
 )]
 pub struct Time(u64);
 
@@ -86,17 +78,7 @@ impl Sub<Duration> for Time {
 
 /// A reading of the remote gateway's clock (nanoseconds on its own, unsynchronized timeline).
 #[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
 )]
 pub struct RemoteTime(pub i64);
 

@@ -1,16 +1,16 @@
 //! The recording format: round trip, crash truncation, recovery, tamper evidence, and replay.
 
+mod replay_common;
+use replay_common::{replay, supervisor};
+
 use std::io::Cursor;
 
-use gateway_core::kinematics::{ArmModel, JointVector};
 use gateway_core::latency::ProbeReply;
 use gateway_core::protocol::remote_to_site::TeleopCommand;
 use gateway_core::protocol::SessionId;
-use gateway_core::record::journal::{apply, Entry, Input, Output, Replay};
+use gateway_core::record::journal::{apply, Entry, Input, Output};
 use gateway_core::record::{self, schema, topics, Header, Integrity, RecordWriter};
-use gateway_core::supervisor::{
-    Measured, Role, Settings, StaffAction, Supervisor, SupervisorConfig,
-};
+use gateway_core::supervisor::{Measured, Role, StaffAction, Supervisor};
 use gateway_core::time::{RemoteTime, Time};
 use ring::rand::SystemRandom;
 use ring::signature::{EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1_SIGNING};
@@ -267,24 +267,15 @@ fn a_forged_edit_with_valid_crcs_breaks_the_chain() {
     assert_eq!(record::verify(&spliced).integrity, Integrity::Altered);
 }
 
-fn supervisor() -> Supervisor {
-    let arm = ArmModel::default();
-    let mut config = SupervisorConfig::default();
-    config.view.require_fresh_view = false;
-    let settings = Settings::new(&config, &arm, Default::default()).unwrap();
-    let q0 =
-        JointVector::from_fn(|i, _| f64::to_radians([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0][i]));
-    Supervisor::new(settings, arm, q0, (0.1, 0.05))
-}
-
 /// A scripted session through `apply`, as the site runs it, returning the journal as JSON.
 fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
     let mut sup = supervisor();
     let session = SessionId(0xABCD);
     let mut journal = Vec::new();
     let mut events = Vec::new();
+    let mut gate = gateway_core::gate::Gate::new();
     let mut run = |sup: &mut Supervisor, input: Input| -> Output {
-        let output = apply(sup, &input);
+        let output = apply(&mut gate, sup, &input);
         journal.push(
             serde_json::to_string(&Entry {
                 input,
@@ -364,7 +355,7 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
                 measured,
             },
         );
-        if let Output::Tick { output, probe } = out {
+        if let Output::Tick { output, probe, .. } = out {
             q = Some(output.setpoint.q);
             if let Some(p) = probe {
                 let t2 = RemoteTime(p.t1.as_nanos() as i64 + offset + 10_000_000);
@@ -394,21 +385,6 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
         }
     }
     (journal, events)
-}
-
-fn replay(
-    journal: &[String],
-    events: &[serde_json::Value],
-) -> gateway_core::record::journal::ReplayReport {
-    let mut r = Replay::new(supervisor());
-    for line in journal {
-        let entry: Entry = serde_json::from_str(line).unwrap();
-        r.entry(&entry);
-    }
-    for e in events {
-        r.event(e);
-    }
-    r.finish()
 }
 
 #[test]

@@ -33,10 +33,15 @@
 //! and the age the supervisor uses is computed at the site from its own capture log, by the id
 //! the remote reports (docs/security.md).
 
+mod adapt;
+mod clock;
 pub mod codec;
+pub mod feed;
+mod shown;
 
-use std::collections::VecDeque;
-use std::time::Duration;
+pub use adapt::{Adaptation, Adapter};
+pub use clock::SiteClock;
+pub use shown::ShownPlanes;
 
 use serde::Serialize;
 
@@ -326,187 +331,6 @@ impl LatestWins {
     }
 }
 
-/// The site's frame quality, size and rate adaptation (additive increase, multiplicative
-/// decrease), driven by two signals: how many of the pulses it sent the remote reports having
-/// shown, and whether the round trip the site measures has a standing queue in it.
-///
-/// Frame ids are [`frame_id`]`(pulse, plane)`, so the pulse a reported frame belongs to is
-/// [`pulse_of`] its id; the control loop counts the distinct pulses the accepted commands
-/// report (at the command rate, many times per pulse, so none is missed) and hands the running
-/// total to [`Adapter::on_shown_total`]; it hands the site's RTT to [`Adapter::on_rtt`].
-///
-/// Every `window` (1 s):
-/// - **congested** when fewer than 70 % of the pulses sent were shown, or when even the smallest
-///   RTT of the window is above the floor (the smallest per-window RTT of the last 30 windows) by
-///   more than max(20 ms, half the floor): a queue that does not drain — the frames are filling a
-///   bottleneck that the control stream shares (zenoh's priorities order only the sender's own
-///   queue). One step down: quality ×⅔ to `min_quality`; then the frame side halved (down to a
-///   quarter); then the rate halved to `min_rate`. Size before rate, because the stale-view
-///   policy needs frequent frames more than sharp ones.
-/// - **healthy** when ≥ 90 % were shown and the RTT has no standing queue: one step up, in the
-///   reverse order (rate ×1.25, then the side doubled, then quality +5).
-/// - a console that sends commands ([`Adapter::on_commands_total`]) and has been shown frames
-///   before, but reports no pulse shown in the window, is congested twice over: two steps down.
-///   (One that has never been shown a frame is still starting: its subscription may not have
-///   reached the site yet.)
-/// - otherwise, or without a console at all (no commands in the window), nothing changes, so a
-///   console that is not connected does not degrade the stream for the next one.
-#[derive(Debug, Clone)]
-pub struct Adapter {
-    max_quality: u8,
-    min_quality: u8,
-    max_rate: f64,
-    min_rate: f64,
-    window: Duration,
-    quality: u8,
-    rate: f64,
-    shift: u8,
-    window_start: Option<Time>,
-    sent: u32,
-    shown: u32,
-    shown_total: u64,
-    commands: u32,
-    commands_total: u64,
-    window_rtt: Option<Duration>,
-    rtt_history: VecDeque<Duration>,
-}
-
-/// The adapter's current choice.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Adaptation {
-    /// Lossy quality to encode with.
-    pub quality: u8,
-    /// Frames per second per plane.
-    pub rate_hz: f64,
-    /// The image side is divided by 2^`downscale` (0, 1 or 2) before encoding.
-    pub downscale: u8,
-}
-
-impl Adapter {
-    /// Largest [`Adaptation::downscale`].
-    pub const MAX_DOWNSCALE: u8 = 2;
-    const RTT_WINDOWS: usize = 30;
-
-    /// Start at the configured `quality` and `rate_hz`, full size.
-    pub fn new(quality: u8, min_quality: u8, rate_hz: f64, min_rate_hz: f64) -> Self {
-        let max_quality = quality.clamp(1, 100);
-        Self {
-            max_quality,
-            min_quality: min_quality.clamp(1, max_quality),
-            max_rate: rate_hz,
-            min_rate: min_rate_hz.min(rate_hz),
-            window: Duration::from_secs(1),
-            quality: max_quality,
-            rate: rate_hz,
-            shift: 0,
-            window_start: None,
-            sent: 0,
-            shown: 0,
-            shown_total: 0,
-            commands: 0,
-            commands_total: 0,
-            window_rtt: None,
-            rtt_history: VecDeque::with_capacity(Self::RTT_WINDOWS),
-        }
-    }
-
-    /// The current choice.
-    pub fn current(&self) -> Adaptation {
-        Adaptation {
-            quality: self.quality,
-            rate_hz: self.rate,
-            downscale: self.shift,
-        }
-    }
-
-    /// A pulse (its frames on every plane) was sent at `now`.
-    pub fn on_sent(&mut self, now: Time) {
-        self.window_start.get_or_insert(now);
-        self.sent += 1;
-    }
-
-    /// The running count of distinct pulses the remote has reported shown.
-    pub fn on_shown_total(&mut self, total: u64) {
-        if total > self.shown_total {
-            self.shown += (total - self.shown_total).min(u64::from(u32::MAX)) as u32;
-            self.shown_total = total;
-        }
-    }
-
-    /// The running count of commands accepted from the operator's console.
-    pub fn on_commands_total(&mut self, total: u64) {
-        if total > self.commands_total {
-            self.commands += (total - self.commands_total).min(u64::from(u32::MAX)) as u32;
-            self.commands_total = total;
-        }
-    }
-
-    /// The site's current RTT estimate.
-    pub fn on_rtt(&mut self, rtt: Duration) {
-        self.window_rtt = Some(self.window_rtt.map_or(rtt, |r| r.min(rtt)));
-    }
-
-    fn queue_standing(&mut self) -> bool {
-        let Some(r) = self.window_rtt.take() else {
-            return false;
-        };
-        let floor = self.rtt_history.iter().copied().min().unwrap_or(r).min(r);
-        if self.rtt_history.len() == Self::RTT_WINDOWS {
-            self.rtt_history.pop_front();
-        }
-        self.rtt_history.push_back(r);
-        let margin = (floor / 2).max(Duration::from_millis(20));
-        r > floor + margin
-    }
-
-    fn step_down(&mut self) {
-        if self.quality > self.min_quality {
-            self.quality = (u32::from(self.quality) * 2 / 3).max(u32::from(self.min_quality)) as u8;
-        } else if self.shift < Self::MAX_DOWNSCALE {
-            self.shift += 1;
-        } else {
-            self.rate = (self.rate / 2.0).max(self.min_rate);
-        }
-    }
-
-    fn step_up(&mut self) {
-        if self.rate < self.max_rate {
-            self.rate = (self.rate * 1.25).min(self.max_rate);
-        } else if self.shift > 0 {
-            self.shift -= 1;
-        } else {
-            self.quality = (self.quality + 5).min(self.max_quality);
-        }
-    }
-
-    /// Re-evaluate at `now`; returns the new choice when it changed.
-    pub fn tick(&mut self, now: Time) -> Option<Adaptation> {
-        let start = self.window_start?;
-        if now.saturating_since(start) < self.window {
-            return None;
-        }
-        let before = self.current();
-        let queue = self.queue_standing();
-        if self.sent > 0 && self.shown == 0 && self.commands > 0 && self.shown_total > 0 {
-            self.step_down();
-            self.step_down();
-        } else if self.sent > 0 && self.shown > 0 {
-            let ratio = f64::from(self.shown) / f64::from(self.sent);
-            if ratio < 0.7 || queue {
-                self.step_down();
-            } else if ratio >= 0.9 {
-                self.step_up();
-            }
-        }
-        self.window_start = Some(now);
-        self.sent = 0;
-        self.shown = 0;
-        self.commands = 0;
-        let after = self.current();
-        (after != before).then_some(after)
-    }
-}
-
 /// Halve the image side `shift` times by averaging 2×2 blocks (a remainder row or column is
 /// dropped). Returns the new (width, height, pixels).
 pub fn downscale(width: u16, height: u16, pixels: &[u16], shift: u8) -> (u16, u16, Vec<u16>) {
@@ -545,46 +369,6 @@ pub fn frame_id(pulse: u64, plane: u8) -> u64 {
 /// The pulse a frame id belongs to.
 pub fn pulse_of(id: u64) -> u64 {
     id / 2
-}
-
-/// The remote's estimate of site time, from the state messages: each gives
-/// `local_receive − site_time = offset + one-way delay`; the smallest of the recent ones, less
-/// half the site-measured RTT, estimates the offset (symmetric paths assumed). Used only to show
-/// a frame's age on the console; the supervisor computes its own from the site clock.
-#[derive(Debug, Clone, Default)]
-pub struct SiteClock {
-    samples: VecDeque<i128>,
-    half_rtt_ns: i128,
-}
-
-impl SiteClock {
-    /// Samples kept (about 0.6 s of state at 100 Hz, so a clock step is followed quickly).
-    const KEEP: usize = 64;
-
-    /// A state stamped `site_ns` arrived at local time `local_ns`; the site measured `rtt_ns`.
-    pub fn on_state(&mut self, site_ns: u64, local_ns: u64, rtt_ns: Option<u64>) {
-        if self.samples.len() == Self::KEEP {
-            self.samples.pop_front();
-        }
-        self.samples
-            .push_back(i128::from(local_ns) - i128::from(site_ns));
-        if let Some(r) = rtt_ns {
-            self.half_rtt_ns = i128::from(r / 2);
-        }
-    }
-
-    /// Local time of a site instant, ns (None before any state).
-    pub fn to_local(&self, site: Time) -> Option<i128> {
-        let min = self.samples.iter().min()?;
-        Some(i128::from(site.as_nanos()) + min - self.half_rtt_ns)
-    }
-
-    /// Age at local time `local_ns` of something the site stamped `site` (clamped at zero).
-    pub fn age(&self, site: Time, local_ns: u64) -> Option<Duration> {
-        let at = self.to_local(site)?;
-        let age = (i128::from(local_ns) - at).max(0);
-        Some(Duration::from_nanos(age.min(i128::from(u64::MAX)) as u64))
-    }
 }
 
 #[cfg(test)]
@@ -719,128 +503,6 @@ mod tests {
     }
 
     #[test]
-    fn the_adapter_backs_off_under_loss_and_recovers() {
-        let mut a = Adapter::new(80, 30, 15.0, 2.0);
-        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
-        let mut pulse = 0;
-        let mut shown = 0;
-        let mut second = |a: &mut Adapter, s: f64, shown_every: u64| {
-            for k in 0..15 {
-                pulse += 1;
-                a.on_sent(t(s + f64::from(k) / 15.0));
-                if pulse % shown_every == 0 {
-                    shown += 1;
-                    a.on_shown_total(shown);
-                }
-            }
-            a.tick(t(s + 1.0))
-        };
-        // Everything shown: stays at the configured quality, size and rate.
-        assert_eq!(second(&mut a, 0.0, 1), None);
-        // Half shown: quality 80 → 53 → 35 → 30, then the side halves twice, then the rate halves
-        // down to 2.
-        let q: Vec<_> = (1..=8)
-            .map(|s| second(&mut a, f64::from(s), 2).unwrap())
-            .collect();
-        let steps: Vec<_> = q
-            .iter()
-            .map(|x| (x.quality, x.downscale, x.rate_hz))
-            .collect();
-        assert_eq!(
-            steps,
-            [
-                (53, 0, 15.0),
-                (35, 0, 15.0),
-                (30, 0, 15.0),
-                (30, 1, 15.0),
-                (30, 2, 15.0),
-                (30, 2, 7.5),
-                (30, 2, 3.75),
-                (30, 2, 2.0)
-            ]
-        );
-        // At every floor nothing changes any more.
-        assert_eq!(second(&mut a, 9.0, 2), None);
-        // Healthy again: the rate first, then the size, then the quality, back to the start.
-        let mut last = a.current();
-        for s in 10..40 {
-            if let Some(x) = second(&mut a, f64::from(s), 1) {
-                assert!(
-                    x.rate_hz >= last.rate_hz
-                        && x.downscale <= last.downscale
-                        && x.quality >= last.quality
-                );
-                if x.downscale < last.downscale || x.quality > last.quality {
-                    assert_eq!(x.rate_hz, 15.0, "the rate comes back first");
-                }
-                last = x;
-            }
-        }
-        assert_eq!(
-            a.current(),
-            Adaptation {
-                quality: 80,
-                rate_hz: 15.0,
-                downscale: 0
-            }
-        );
-        // No console at all: no change.
-        let before = a.current();
-        for s in 40..45 {
-            assert_eq!(second(&mut a, f64::from(s), u64::MAX), None);
-        }
-        assert_eq!(a.current(), before);
-        // A console that commands but gets no frame through: two steps down per window.
-        a.on_commands_total(200);
-        let x = second(&mut a, 45.0, u64::MAX).unwrap();
-        assert_eq!((x.quality, x.downscale), (35, 0));
-        a.on_commands_total(400);
-        let x = second(&mut a, 46.0, u64::MAX).unwrap();
-        assert_eq!((x.quality, x.downscale), (30, 1));
-    }
-
-    #[test]
-    fn a_console_that_has_not_seen_a_frame_yet_changes_nothing() {
-        let mut a = Adapter::new(80, 30, 15.0, 2.0);
-        for k in 0..15 {
-            a.on_sent(Time::from_nanos(k * 66_000_000));
-        }
-        a.on_commands_total(200);
-        assert_eq!(a.tick(Time::from_nanos(1_000_000_000)), None);
-    }
-
-    #[test]
-    fn a_standing_queue_in_the_rtt_backs_off_even_when_every_frame_arrives() {
-        let mut a = Adapter::new(80, 30, 15.0, 2.0);
-        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
-        let mut shown = 0;
-        let mut window = |a: &mut Adapter, s: f64, rtt_ms: &[u64]| {
-            for k in 0..15u32 {
-                a.on_sent(t(s + f64::from(k) / 15.0));
-                shown += 1;
-                a.on_shown_total(shown);
-                a.on_rtt(Duration::from_millis(rtt_ms[k as usize % rtt_ms.len()]));
-            }
-            a.tick(t(s + 1.0))
-        };
-        // 40 ms path, jitter up to 70 ms but the minimum stays at the floor: no change.
-        for s in 0..5 {
-            assert_eq!(window(&mut a, f64::from(s), &[40, 70, 55]), None);
-        }
-        // A standing queue: even the smallest RTT of the window is 100 ms above the floor.
-        let x = window(&mut a, 5.0, &[140, 200]).unwrap();
-        assert_eq!(x.quality, 53);
-        let x = window(&mut a, 6.0, &[150]).unwrap();
-        assert_eq!(x.quality, 35);
-        // Drained: back up (quality, the first thing that went).
-        let x = window(&mut a, 7.0, &[42]).unwrap();
-        assert_eq!(x.quality, 40);
-        // Within the margin (floor 40 ms, margin 20 ms): not a queue.
-        let x = window(&mut a, 8.0, &[59]).unwrap();
-        assert_eq!(x.quality, 45);
-    }
-
-    #[test]
     fn downscaling_averages_blocks() {
         let px: Vec<u16> = (0..16).collect(); // 4×4: rows 0..3, 4..7, …
         let (w, h, out) = downscale(4, 4, &px, 1);
@@ -864,27 +526,5 @@ mod tests {
         assert_eq!(pulse_of(frame_id(7, 0)), pulse_of(frame_id(7, 1)));
         assert!(frame_id(8, 0) > frame_id(7, 1));
         assert_eq!(frame_id(u64::MAX, 1), u64::MAX);
-    }
-
-    #[test]
-    fn the_site_clock_estimate_recovers_the_offset() {
-        let mut c = SiteClock::default();
-        assert_eq!(c.age(Time::from_nanos(5), 10), None);
-        // Local clock = site + 7 s; one-way delay 20 ms ± 0..5 ms; RTT 40 ms.
-        let offset = 7_000_000_000u64;
-        let mut rng = crate::sim::SimRng::new(3);
-        for k in 0..200u64 {
-            let site = k * 10_000_000;
-            let delay = 20_000_000 + (rng.uniform() * 5e6) as u64;
-            c.on_state(site, site + offset + delay, Some(40_000_000));
-        }
-        let local = c.to_local(Time::from_nanos(1_000_000_000)).unwrap();
-        let err = local - i128::from(1_000_000_000 + offset);
-        assert!(err.abs() < 1_000_000, "{err} ns");
-        // A frame captured at site 1.0 s, shown at local 1.0 s + offset + 65 ms: 65 ms old.
-        let age = c
-            .age(Time::from_nanos(1_000_000_000), 1_065_000_000 + offset)
-            .unwrap();
-        assert!((age.as_secs_f64() - 0.065).abs() < 0.001, "{age:?}");
     }
 }

@@ -6,6 +6,7 @@
 
 pub mod keys;
 pub mod remote_to_site;
+pub mod site_to_remote;
 pub mod wire;
 
 /// Identifies one authenticated remote session (a fresh random nonce per connection, bound to the

@@ -69,3 +69,54 @@ impl TeleopCommand {
         }
     }
 }
+
+/// Client side of the session handshake (see `certs::session`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Hello {
+    /// Fresh random nonce.
+    pub client_nonce: [u8; 32],
+    /// Ephemeral X25519 public key.
+    pub ephemeral_public: [u8; 32],
+    /// The sender's certificate (DER).
+    pub certificate: Vec<u8>,
+    /// ECDSA P-256 signature over the handshake transcript.
+    pub signature: Vec<u8>,
+}
+
+/// The body of an authenticated remote → site message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RemoteBody {
+    /// A teleoperation command (its `session` equals the envelope's).
+    Command(TeleopCommand),
+    /// Reply to a site probe.
+    ProbeReply {
+        /// Probe id.
+        id: u64,
+        /// Remote receive time.
+        t2: RemoteTime,
+        /// Remote send time.
+        t3: RemoteTime,
+    },
+    /// Ask for authority.
+    RequestAuthority,
+    /// The remote is leaving.
+    Goodbye,
+}
+
+/// An authenticated envelope as decoded, before its tag is checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Authenticated {
+    /// The session whose key must verify the tag.
+    pub session: SessionId,
+    /// The body.
+    pub body: RemoteBody,
+}
+
+/// Remote → site messages.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RemoteToSite {
+    /// Handshake request.
+    Hello(Hello),
+    /// Anything after the handshake.
+    Authenticated(Authenticated),
+}

@@ -14,7 +14,9 @@
 //!
 //! The decoders never panic, whatever the input (tested with random and mutated bytes).
 
+pub use super::remote_to_site::{Authenticated, Hello, RemoteBody, RemoteToSite};
 use super::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
+pub use super::site_to_remote::{Accept, ProbeMsg, SiteState, SiteToRemote};
 use super::SessionId;
 use crate::time::RemoteTime;
 
@@ -60,147 +62,6 @@ pub enum WireError {
     /// An authenticated message was to be encoded without a session key.
     #[error("no session key to authenticate the message")]
     MissingKey,
-}
-
-/// Client side of the session handshake (see `certs::session`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Hello {
-    /// Fresh random nonce.
-    pub client_nonce: [u8; 32],
-    /// Ephemeral X25519 public key.
-    pub ephemeral_public: [u8; 32],
-    /// The sender's certificate (DER).
-    pub certificate: Vec<u8>,
-    /// ECDSA P-256 signature over the handshake transcript.
-    pub signature: Vec<u8>,
-}
-
-/// Server side of the session handshake.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Accept {
-    /// The session id the site assigned.
-    pub session: SessionId,
-    /// The client's nonce, echoed.
-    pub client_nonce: [u8; 32],
-    /// Fresh random nonce.
-    pub server_nonce: [u8; 32],
-    /// Ephemeral X25519 public key.
-    pub ephemeral_public: [u8; 32],
-    /// The site's certificate (DER).
-    pub certificate: Vec<u8>,
-    /// ECDSA P-256 signature over the handshake transcript.
-    pub signature: Vec<u8>,
-}
-
-/// The body of an authenticated remote → site message.
-#[derive(Debug, Clone, PartialEq)]
-pub enum RemoteBody {
-    /// A teleoperation command (its `session` equals the envelope's).
-    Command(TeleopCommand),
-    /// Reply to a site probe.
-    ProbeReply {
-        /// Probe id.
-        id: u64,
-        /// Remote receive time.
-        t2: RemoteTime,
-        /// Remote send time.
-        t3: RemoteTime,
-    },
-    /// Ask for authority.
-    RequestAuthority,
-    /// The remote is leaving.
-    Goodbye,
-}
-
-/// An authenticated envelope as decoded, before its tag is checked.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Authenticated {
-    /// The session whose key must verify the tag.
-    pub session: SessionId,
-    /// The body.
-    pub body: RemoteBody,
-}
-
-/// Remote → site messages.
-#[derive(Debug, Clone, PartialEq)]
-pub enum RemoteToSite {
-    /// Handshake request.
-    Hello(Hello),
-    /// Anything after the handshake.
-    Authenticated(Authenticated),
-}
-
-/// A probe the site sends for the four-timestamp exchange.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ProbeMsg {
-    /// Session the probe is for.
-    pub session: SessionId,
-    /// Probe id.
-    pub id: u64,
-    /// Site send time, ns.
-    pub t1_ns: u64,
-}
-
-/// The site's state as published for the console (a summary of the supervisor's `Status`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct SiteState {
-    /// Publication counter.
-    pub seq: u64,
-    /// Site time, ns.
-    pub site_time_ns: u64,
-    /// Supervisor state, as `State as u8` in declaration order.
-    pub state: u8,
-    /// Authority holder: `None` for staff.
-    pub authority: Option<SessionId>,
-    /// Reason bits.
-    pub reasons: u32,
-    /// Limit bits.
-    pub limits: u32,
-    /// Speed scale applied.
-    pub speed_scale: f64,
-    /// Latency scale.
-    pub latency_scale: f64,
-    /// View scale.
-    pub view_scale: f64,
-    /// Site-measured RTT, ns.
-    pub rtt_ns: Option<u64>,
-    /// View age at the newest command, ns.
-    pub view_age_ns: Option<u64>,
-    /// Joint setpoints, rad.
-    pub q: [f64; 7],
-    /// Magnet centre, m.
-    pub magnet_position: [f64; 3],
-    /// Magnet moment axis (unit).
-    pub magnet_axis: [f64; 3],
-    /// Guidewire position and velocity (m, m/s).
-    pub guidewire: [f64; 2],
-    /// Catheter position and velocity.
-    pub catheter: [f64; 2],
-    /// |B| at the target, T.
-    pub target_field_t: f64,
-    /// Clearance, m.
-    pub clearance_m: f64,
-    /// Condition number.
-    pub condition_number: f64,
-    /// Highest sequence number the site accepted from the receiving operator.
-    pub last_accepted_seq: u64,
-    /// Commands accepted.
-    pub accepted: u64,
-    /// Commands refused by reason (supervisor `Rejection` order).
-    pub rejected: [u64; 8],
-}
-
-/// Site → remote messages.
-#[derive(Debug, Clone, PartialEq)]
-pub enum SiteToRemote {
-    /// Handshake answer.
-    Accept(Accept),
-    /// Handshake refused, with a reason for the operator.
-    Reject(String),
-    /// Clock-sync probe.
-    Probe(ProbeMsg),
-    /// State for the console.
-    State(Box<SiteState>),
 }
 
 // Message type bytes.

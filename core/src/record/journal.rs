@@ -1,7 +1,10 @@
-//! The supervisor's journal: every call into the supervisor as a value, with what it returned.
+//! The site's journal: every call into the session gate and the supervisor as a value, with what
+//! it returned.
 //!
-//! The site never calls the supervisor directly; it builds an [`Input`] and calls [`apply`], then
-//! records the input with the [`Output`]. A recording therefore holds everything the supervisor
+//! The site never calls the gate or the supervisor directly; it builds an [`Input`] and calls
+//! [`apply`], then records the input with the [`Output`]. Envelopes are journaled as the raw bytes
+//! that arrived ([`Input::Envelope`]) and admissions with the session key
+//! ([`Input::Admit`]), so a replay re-checks every tag and re-derives every refusal too. A recording therefore holds everything the supervisor
 //! saw, in the order it saw it, so [`replay`](crate::record::journal::Replay) can feed the same
 //! inputs to a fresh supervisor and compare every output bit for bit: the supervisor is
 //! deterministic (no clock, no randomness), so any difference is a divergence worth reporting
@@ -9,8 +12,10 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::gate::{Bytes, CertRole, Gate, Refusal, SessionKey};
 use crate::latency::{LinkSample, Probe, ProbeReply, ReplyError};
 use crate::protocol::remote_to_site::TeleopCommand;
+use crate::protocol::wire::RemoteBody;
 use crate::protocol::SessionId;
 use crate::supervisor::TickOutput;
 use crate::supervisor::{ActionError, Decision, Event, Measured, Role, StaffAction, Supervisor};
@@ -20,6 +25,26 @@ use crate::time::Time;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Input {
+    /// A handshake verified a certificate and derived a session key: the gate admits or refuses
+    /// the session (`Gate::admit`, then `register_session`).
+    Admit {
+        /// When.
+        at: Time,
+        /// The session id the site assigned.
+        session: SessionId,
+        /// The role the verified certificate carries.
+        role: CertRole,
+        /// The session's HMAC key.
+        key: SessionKey,
+    },
+    /// An envelope arrived on the command key, as raw bytes (`Gate::open`, then the call its
+    /// body asks for).
+    Envelope {
+        /// Arrival time.
+        at: Time,
+        /// The bytes as they arrived.
+        bytes: Bytes,
+    },
     /// A remote session was established (`register_session`).
     Session {
         /// When.
@@ -91,6 +116,11 @@ pub enum Input {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Output {
+    /// The gate's answer to a handshake: the session's role, or why it was refused.
+    Admission(Result<Role, Refusal>),
+    /// What became of an envelope: refused by the gate, or delivered and what the supervisor
+    /// returned.
+    Envelope(Result<Delivered, Refusal>),
     /// Nothing to return (`register_session`, `close_session`, `on_frame_captured`).
     Done,
     /// The decision on a command.
@@ -105,6 +135,41 @@ pub enum Output {
         output: TickOutput,
         /// A probe to send now.
         probe: Option<Probe>,
+        /// The session the probe goes to (the gate's routing).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        probe_to: Option<SessionId>,
+    },
+}
+
+/// An envelope the gate delivered, with the supervisor's answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Delivered {
+    /// A teleoperation command and the decision on it.
+    Command {
+        /// The command as decoded.
+        command: TeleopCommand,
+        /// The decision.
+        decision: Decision,
+    },
+    /// A probe reply and the link sample it gave.
+    ProbeReply {
+        /// The reply.
+        reply: ProbeReply,
+        /// The outcome.
+        sample: Result<LinkSample, ReplyError>,
+    },
+    /// A request for authority.
+    RequestAuthority {
+        /// The session.
+        session: SessionId,
+        /// The outcome.
+        result: Result<(), ActionError>,
+    },
+    /// The remote said goodbye; its session is closed.
+    Goodbye {
+        /// The session.
+        session: SessionId,
     },
 }
 
@@ -112,7 +177,9 @@ impl Input {
     /// The input's time.
     pub fn at(&self) -> Time {
         match self {
-            Input::Session { at, .. }
+            Input::Admit { at, .. }
+            | Input::Envelope { at, .. }
+            | Input::Session { at, .. }
             | Input::Close { at, .. }
             | Input::RequestAuthority { at, .. }
             | Input::Command { at, .. }
@@ -123,13 +190,16 @@ impl Input {
         }
     }
 
-    /// The recording channel this input goes to (see `docs/recording.md`).
+    /// The recording channel this input goes to (see `docs/recording.md`); an envelope's
+    /// depends on what became of it ([`Entry::topic`]).
     pub fn topic(&self) -> &'static str {
         use super::topics;
         match self {
-            Input::Session { .. } | Input::Close { .. } | Input::RequestAuthority { .. } => {
-                topics::SITE_SESSION
-            }
+            Input::Envelope { .. } => topics::SITE_GATE,
+            Input::Admit { .. }
+            | Input::Session { .. }
+            | Input::Close { .. }
+            | Input::RequestAuthority { .. } => topics::SITE_SESSION,
             Input::Command { .. } => topics::SITE_COMMAND,
             Input::ProbeReply { .. } => topics::SITE_LATENCY,
             Input::Staff { .. } => topics::SITE_STAFF,
@@ -148,14 +218,50 @@ pub struct Entry {
     pub output: Output,
 }
 
-/// Make the call `input` describes.
-pub fn apply(sup: &mut Supervisor, input: &Input) -> Output {
+impl Entry {
+    /// The recording channel of this entry: commands on `/site/command`, probe replies on
+    /// `/site/latency`, authority and goodbye on `/site/session`, refused envelopes on
+    /// `/site/gate`; other inputs by their kind.
+    pub fn topic(&self) -> &'static str {
+        use super::topics;
+        match (&self.input, &self.output) {
+            (Input::Envelope { .. }, Output::Envelope(Ok(d))) => match d {
+                Delivered::Command { .. } => topics::SITE_COMMAND,
+                Delivered::ProbeReply { .. } => topics::SITE_LATENCY,
+                Delivered::RequestAuthority { .. } | Delivered::Goodbye { .. } => {
+                    topics::SITE_SESSION
+                }
+            },
+            (input, _) => input.topic(),
+        }
+    }
+}
+
+/// Make the call `input` describes, through the gate and the supervisor.
+pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
     match input {
+        Input::Admit {
+            at,
+            session,
+            role,
+            key,
+        } => {
+            let admitted = gate.admit(*session, *role, key);
+            if let Ok(role) = admitted {
+                sup.register_session(*at, *session, role);
+            }
+            Output::Admission(admitted)
+        }
+        Input::Envelope { at, bytes } => Output::Envelope(
+            gate.open(&bytes.0)
+                .map(|a| deliver(sup, *at, a.session, a.body)),
+        ),
         Input::Session { at, session, role } => {
             sup.register_session(*at, *session, *role);
             Output::Done
         }
         Input::Close { at, session } => {
+            gate.close(*session);
             sup.close_session(*at, *session);
             Output::Done
         }
@@ -175,7 +281,37 @@ pub fn apply(sup: &mut Supervisor, input: &Input) -> Output {
             measured,
         } => {
             let (output, probe) = tick(sup, *at, *estop_pressed, measured);
-            Output::Tick { output, probe }
+            let probe_to = probe.and(gate.probe_target());
+            Output::Tick {
+                output,
+                probe,
+                probe_to,
+            }
+        }
+    }
+}
+
+/// The supervisor call a delivered envelope's body asks for.
+fn deliver(sup: &mut Supervisor, at: Time, session: SessionId, body: RemoteBody) -> Delivered {
+    match body {
+        RemoteBody::Command(command) => Delivered::Command {
+            decision: sup.on_command(at, &command),
+            command,
+        },
+        RemoteBody::ProbeReply { id, t2, t3 } => {
+            let reply = ProbeReply { id, t2, t3 };
+            Delivered::ProbeReply {
+                sample: sup.on_probe_reply(at, &reply),
+                reply,
+            }
+        }
+        RemoteBody::RequestAuthority => Delivered::RequestAuthority {
+            session,
+            result: sup.request_authority(at, session),
+        },
+        RemoteBody::Goodbye => {
+            sup.close_session(at, session);
+            Delivered::Goodbye { session }
         }
     }
 }
@@ -215,6 +351,7 @@ pub struct Divergence {
 /// comparison is exact for every finite float and treats a non-finite status value (written as
 /// `null`) consistently.
 pub struct Replay {
+    gate: Gate,
     sup: Supervisor,
     entries: u64,
     events: u64,
@@ -229,6 +366,7 @@ impl Replay {
     /// Start from a supervisor built exactly as the recorded one was.
     pub fn new(sup: Supervisor) -> Self {
         Self {
+            gate: Gate::new(),
             sup,
             entries: 0,
             events: 0,
@@ -250,7 +388,7 @@ impl Replay {
     pub fn entry(&mut self, entry: &Entry) {
         let index = self.entries;
         self.entries += 1;
-        let replayed = apply(&mut self.sup, &entry.input);
+        let replayed = apply(&mut self.gate, &mut self.sup, &entry.input);
         while let Some(ev) = self.sup.poll_event() {
             self.pending_events.push_back(to_value(&ev));
         }
@@ -259,7 +397,7 @@ impl Replay {
             self.diverge(Divergence {
                 index,
                 at_ns: entry.input.at().as_nanos(),
-                what: format!("output of {}", entry.input.topic()),
+                what: format!("output of {}", entry.topic()),
                 recorded: a,
                 replayed: b,
             });

@@ -58,6 +58,16 @@ pub const SITE_COMMAND: ChannelSpec = ChannelSpec {
     ),
 };
 
+/// Site [`topics::SITE_GATE`].
+pub const SITE_GATE: ChannelSpec = ChannelSpec {
+    topic: topics::SITE_GATE,
+    schema_name: "tsg.GateEntry",
+    schema: entry_schema!(
+        "tsg.GateEntry",
+        "an envelope the session gate refused: its bytes and the refusal"
+    ),
+};
+
 /// Site [`topics::SITE_TICK`].
 pub const SITE_TICK: ChannelSpec = ChannelSpec {
     topic: topics::SITE_TICK,
@@ -200,8 +210,9 @@ pub const SITE_ROADMAP: ChannelSpec = ChannelSpec {
 };
 
 /// Everything the site records.
-pub const SITE_CHANNELS: [ChannelSpec; 12] = [
+pub const SITE_CHANNELS: [ChannelSpec; 13] = [
     SITE_COMMAND,
+    SITE_GATE,
     SITE_TICK,
     SITE_EVENT,
     SITE_SESSION,

@@ -172,6 +172,28 @@ pub enum State {
 }
 
 impl State {
+    /// Every state, in the order of its wire code (`SiteState::state`, `State as u8`).
+    pub const ALL: [State; 8] = [
+        State::Disarmed,
+        State::Ready,
+        State::Teleop,
+        State::LocalControl,
+        State::Stopping,
+        State::Hold,
+        State::EStop,
+        State::Fault,
+    ];
+
+    /// The state's wire code.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
+    /// The state for a wire code (None: a code this build does not know).
+    pub fn from_code(code: u8) -> Option<State> {
+        State::ALL.get(usize::from(code)).copied()
+    }
+
     /// A short name for displays and records.
     pub fn name(self) -> &'static str {
         match self {
@@ -317,4 +339,18 @@ pub struct Status {
     pub accepted: u64,
     /// Commands refused, by reason.
     pub rejected: RejectCounters,
+}
+
+#[cfg(test)]
+mod state_code_tests {
+    use super::State;
+
+    #[test]
+    fn every_state_round_trips_through_its_code() {
+        for (i, s) in State::ALL.into_iter().enumerate() {
+            assert_eq!(s.code() as usize, i);
+            assert_eq!(State::from_code(s.code()), Some(s));
+        }
+        assert_eq!(State::from_code(8), None);
+    }
 }

@@ -1,0 +1,291 @@
+//! The session gate: who may open a session, the session-key table, the check of every
+//! authenticated envelope, and which session the clock probes go to.
+//!
+//! These used to be made in the site's shell, outside the journal (issue #12): a bad tag, an
+//! unknown session or a malformed envelope never reached the recording, and `record replay`
+//! could not re-derive them. Now the shell only moves bytes and time: a verified handshake comes
+//! in as [`Gate::admit`] with the role the certificate carries, every envelope as
+//! [`Gate::open`] with its raw bytes, and both go through the journal
+//! ([`crate::record::journal::Input::Admit`], [`crate::record::journal::Input::Envelope`]), so
+//! a replay re-derives every accept and every refusal from the recorded bytes.
+//!
+//! ## Invariants
+//!
+//! - Only `operator` and `observer` certificates open a session; any other role is refused,
+//!   never mapped to a default (the shell had an `else Observer`).
+//! - An envelope is delivered only if its session is in the table and its HMAC-SHA256 tag
+//!   verifies under that session's key (constant-time, by ring); only then is its body decoded.
+//! - The table is bounded ([`Gate::MAX_SESSIONS`]): a flood of handshakes cannot grow it.
+//! - Probe routing: the clock probes go to the last operator session admitted or the last
+//!   session that asked for authority (the behaviour of the first stage; issue #13 ties them to
+//!   the authority session).
+
+pub mod budget;
+pub mod role;
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+pub use role::CertRole;
+
+use crate::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite, WireError};
+use crate::protocol::SessionId;
+use crate::supervisor::Role;
+
+/// A session's 32-byte HMAC-SHA256 key, as the handshake derived it.
+///
+/// Recorded in the site's journal with the admission so that a replay can re-check every
+/// envelope (the key is per session and dies with it; the recording stays at the site,
+/// `docs/recording.md`). Its `Debug` form never shows the bytes.
+#[derive(Clone, PartialEq, Eq)]
+pub struct SessionKey(pub [u8; 32]);
+
+impl SessionKey {
+    /// The key for ring's HMAC.
+    pub fn hmac(&self) -> ring::hmac::Key {
+        ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &self.0)
+    }
+}
+
+impl std::fmt::Debug for SessionKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SessionKey(..)")
+    }
+}
+
+impl Serialize for SessionKey {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&crate::record::hex(&self.0))
+    }
+}
+
+impl<'de> Deserialize<'de> for SessionKey {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let v = Bytes::deserialize(d)?;
+        let key: [u8; 32] =
+            v.0.try_into()
+                .map_err(|_| serde::de::Error::custom("a session key has 32 bytes"))?;
+        Ok(SessionKey(key))
+    }
+}
+
+/// Raw bytes as they arrived, recorded as hex.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Bytes(pub Vec<u8>);
+
+impl Serialize for Bytes {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&crate::record::hex(&self.0))
+    }
+}
+
+impl<'de> Deserialize<'de> for Bytes {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        if text.len() % 2 != 0 {
+            return Err(serde::de::Error::custom("odd number of hex digits"));
+        }
+        let digit = |c: u8| -> Result<u8, D::Error> {
+            (c as char)
+                .to_digit(16)
+                .map(|v| v as u8)
+                .ok_or_else(|| serde::de::Error::custom("not a hex digit"))
+        };
+        text.as_bytes()
+            .chunks(2)
+            .map(|p| Ok(digit(p[0])? << 4 | digit(p[1])?))
+            .collect::<Result<Vec<u8>, D::Error>>()
+            .map(Bytes)
+    }
+}
+
+/// Why the gate refused a handshake or an envelope.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, thiserror::Error)]
+#[serde(rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum Refusal {
+    /// The certificate's role may not open a remote session (site, staff).
+    #[error("role {} may not open a remote session", .0.common_name())]
+    RoleMayNotOpen(CertRole),
+    /// The session table is full.
+    #[error("too many sessions open")]
+    TableFull,
+    /// The session id is already in use.
+    #[error("session id already in use")]
+    DuplicateSession,
+    /// The bytes are not an authenticated envelope.
+    #[error("malformed envelope")]
+    Malformed,
+    /// No open session has this id.
+    #[error("unknown session")]
+    UnknownSession,
+    /// The tag does not verify under the session's key (altered or forged).
+    #[error("bad authentication tag")]
+    BadTag,
+    /// The tag verifies but the body does not decode.
+    #[error("authenticated but undecodable")]
+    Undecodable,
+}
+
+impl Refusal {
+    /// A stable name (counters, reports, recordings).
+    pub fn name(self) -> &'static str {
+        match self {
+            Refusal::RoleMayNotOpen(_) => "role_may_not_open",
+            Refusal::TableFull => "table_full",
+            Refusal::DuplicateSession => "duplicate_session",
+            Refusal::Malformed => "malformed",
+            Refusal::UnknownSession => "unknown_session",
+            Refusal::BadTag => "bad_tag",
+            Refusal::Undecodable => "undecodable",
+        }
+    }
+}
+
+/// What the gate counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct GateCounts {
+    /// Envelopes whose tag failed.
+    pub bad_tags: u64,
+    /// Envelopes for sessions the gate does not know.
+    pub unknown_sessions: u64,
+    /// Envelopes that did not decode (before or after the tag check).
+    pub malformed: u64,
+    /// Handshakes refused by role or because the table was full.
+    pub admissions_refused: u64,
+}
+
+struct Entry {
+    key: ring::hmac::Key,
+    role: CertRole,
+}
+
+/// The session table and the envelope check.
+#[derive(Default)]
+pub struct Gate {
+    sessions: BTreeMap<SessionId, Entry>,
+    probe_target: Option<SessionId>,
+    counts: GateCounts,
+}
+
+impl Gate {
+    /// Sessions open at once, at most (one operator, a backup console and proctors: 64 is far
+    /// above any procedure's participants, and bounds what a handshake flood can hold).
+    pub const MAX_SESSIONS: usize = 64;
+
+    /// An empty gate.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A handshake verified a certificate of `role` and derived `key` for `session`: open it,
+    /// or say why not. Returns the role the supervisor knows the session by.
+    pub fn admit(
+        &mut self,
+        session: SessionId,
+        role: CertRole,
+        key: &SessionKey,
+    ) -> Result<Role, Refusal> {
+        let result = self.try_admit(session, role, key);
+        if result.is_err() {
+            self.counts.admissions_refused += 1;
+        }
+        result
+    }
+
+    fn try_admit(
+        &mut self,
+        session: SessionId,
+        role: CertRole,
+        key: &SessionKey,
+    ) -> Result<Role, Refusal> {
+        let sup_role = match role {
+            CertRole::Operator => Role::Operator,
+            CertRole::Observer => Role::Observer,
+            CertRole::Site | CertRole::Staff => return Err(Refusal::RoleMayNotOpen(role)),
+        };
+        if self.sessions.contains_key(&session) {
+            return Err(Refusal::DuplicateSession);
+        }
+        if self.sessions.len() >= Self::MAX_SESSIONS {
+            return Err(Refusal::TableFull);
+        }
+        self.sessions.insert(
+            session,
+            Entry {
+                key: key.hmac(),
+                role,
+            },
+        );
+        if role == CertRole::Operator {
+            self.probe_target = Some(session);
+        }
+        Ok(sup_role)
+    }
+
+    /// Check one envelope as it arrived: known session, valid tag, decodable body. A Goodbye
+    /// closes the session in the table; a request for authority routes the probes to it.
+    pub fn open(&mut self, bytes: &[u8]) -> Result<Authenticated, Refusal> {
+        let result = self.check(bytes);
+        match &result {
+            Ok(a) => match a.body {
+                RemoteBody::Goodbye => {
+                    self.close(a.session);
+                }
+                RemoteBody::RequestAuthority => self.probe_target = Some(a.session),
+                _ => {}
+            },
+            Err(Refusal::BadTag) => self.counts.bad_tags += 1,
+            Err(Refusal::UnknownSession) => self.counts.unknown_sessions += 1,
+            Err(_) => self.counts.malformed += 1,
+        }
+        result
+    }
+
+    fn check(&self, bytes: &[u8]) -> Result<Authenticated, Refusal> {
+        let session = wire::envelope_session(bytes).map_err(|_| Refusal::Malformed)?;
+        let entry = self.sessions.get(&session).ok_or(Refusal::UnknownSession)?;
+        wire::verify_tag(&entry.key, bytes).map_err(|e| match e {
+            WireError::BadTag => Refusal::BadTag,
+            _ => Refusal::Malformed,
+        })?;
+        match wire::decode_remote_to_site(bytes) {
+            Ok(RemoteToSite::Authenticated(a)) if a.session == session => Ok(a),
+            _ => Err(Refusal::Undecodable),
+        }
+    }
+
+    /// A session ended (goodbye or lost presence). Returns whether it was open.
+    pub fn close(&mut self, session: SessionId) -> bool {
+        self.sessions.remove(&session).is_some()
+    }
+
+    /// The session the next clock probe goes to.
+    pub fn probe_target(&self) -> Option<SessionId> {
+        self.probe_target
+    }
+
+    /// The role of an open session.
+    pub fn role(&self, session: SessionId) -> Option<CertRole> {
+        self.sessions.get(&session).map(|e| e.role)
+    }
+
+    /// Sessions open now.
+    pub fn len(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// Whether no session is open.
+    pub fn is_empty(&self) -> bool {
+        self.sessions.is_empty()
+    }
+
+    /// What the gate counted.
+    pub fn counts(&self) -> GateCounts {
+        self.counts
+    }
+}
+
+#[cfg(test)]
+mod tests;

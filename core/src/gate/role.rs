@@ -1,0 +1,76 @@
+//! Who a certificate's holder is: the role its subject common name carries.
+//!
+//! Defined here, in the sans-IO core, because admission is core's decision (the gate reads the
+//! role the handshake verified); `certs` re-exports it as `certs::Role` and is what reads it
+//! from an X.509 certificate.
+
+use serde::{Deserialize, Serialize};
+
+/// What a certificate's holder may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CertRole {
+    /// The hospital-site gateway.
+    Site,
+    /// The off-site expert: may request authority and command motion.
+    Operator,
+    /// On-site staff (the override panel).
+    Staff,
+    /// A proctor or observer: watches, never commands.
+    Observer,
+}
+
+impl CertRole {
+    /// All roles.
+    pub const ALL: [CertRole; 4] = [
+        CertRole::Site,
+        CertRole::Operator,
+        CertRole::Staff,
+        CertRole::Observer,
+    ];
+
+    /// The common name that carries the role.
+    pub fn common_name(self) -> &'static str {
+        match self {
+            CertRole::Site => "site",
+            CertRole::Operator => "operator",
+            CertRole::Staff => "staff",
+            CertRole::Observer => "observer",
+        }
+    }
+
+    /// Whether the role may watch the site: its state and the fluoroscopy (docs/security.md:
+    /// operator, observer and staff; the site itself never connects as a console).
+    pub fn may_watch(self) -> bool {
+        matches!(
+            self,
+            CertRole::Operator | CertRole::Observer | CertRole::Staff
+        )
+    }
+
+    /// The role for a common name.
+    pub fn from_common_name(cn: &str) -> Option<CertRole> {
+        CertRole::ALL.into_iter().find(|r| r.common_name() == cn)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::CertRole;
+
+    #[test]
+    fn every_console_role_may_watch_and_the_site_does_not() {
+        let watching: Vec<CertRole> = CertRole::ALL
+            .into_iter()
+            .filter(|r| r.may_watch())
+            .collect();
+        assert_eq!(
+            watching,
+            [CertRole::Operator, CertRole::Staff, CertRole::Observer]
+        );
+        for r in CertRole::ALL {
+            assert_eq!(CertRole::from_common_name(r.common_name()), Some(r));
+        }
+        assert_eq!(CertRole::from_common_name("admin"), None);
+    }
+}

@@ -1,0 +1,214 @@
+//! Sessions, authority and the staff's actions.
+
+use super::*;
+
+impl Supervisor {
+    // ----- sessions and authority -------------------------------------------------------------
+
+    /// Register an authenticated remote session with its role (from its certificate).
+    pub fn register_session(&mut self, at: Time, session: SessionId, role: Role) {
+        self.sessions.insert(
+            session,
+            SessionInfo {
+                role,
+                last_seq: None,
+            },
+        );
+        self.emit(
+            at,
+            EventKind::Session {
+                session,
+                open: true,
+            },
+        );
+    }
+
+    /// A remote session ended (transport closed or liveliness lost).
+    pub fn close_session(&mut self, at: Time, session: SessionId) {
+        if self.sessions.remove(&session).is_none() {
+            return;
+        }
+        self.emit(
+            at,
+            EventKind::Session {
+                session,
+                open: false,
+            },
+        );
+        if self.pending == Some(session) {
+            self.pending = None;
+        }
+        if self.authority == Authority::Remote(session) {
+            self.set_authority(at, Authority::Staff);
+            self.stop(at, Reason::AUTHORITY_LOST);
+        }
+    }
+
+    /// The remote asks for authority; the answer follows the site's policy.
+    pub fn request_authority(&mut self, at: Time, session: SessionId) -> Result<(), ActionError> {
+        let info = self
+            .sessions
+            .get(&session)
+            .ok_or(ActionError::UnknownSession)?;
+        if info.role != Role::Operator {
+            return Err(ActionError::Observer);
+        }
+        match self.authority {
+            Authority::Remote(s) if s == session => return Ok(()),
+            Authority::Remote(_) => return Err(ActionError::HeldByOther),
+            Authority::Staff => {}
+        }
+        let staff_busy = matches!(
+            self.state,
+            State::LocalControl | State::EStop | State::Fault
+        );
+        if staff_busy || self.settings.authority_policy == config::AuthorityPolicy::StaffGrant {
+            self.pending = Some(session);
+            return Err(ActionError::Pending);
+        }
+        self.set_authority(at, Authority::Remote(session));
+        Ok(())
+    }
+
+    // ----- staff ------------------------------------------------------------------------------
+
+    /// The physical e-stop input (pressed or released).
+    pub fn on_estop_input(&mut self, at: Time, pressed: bool) {
+        if pressed != self.estop_input {
+            self.estop_input = pressed;
+            self.emit(at, EventKind::EStopInput(pressed));
+        }
+        if pressed {
+            self.enter_estop(at);
+        }
+    }
+
+    fn enter_estop(&mut self, at: Time) {
+        self.release_seen = false;
+        self.stop_cause = Reason::ESTOP;
+        self.v = JointVector::zeros();
+        self.guidewire.velocity = 0.0;
+        self.catheter.velocity = 0.0;
+        self.set_state(at, State::EStop, Reason::ESTOP);
+    }
+
+    /// A staff action from the on-site panel.
+    pub fn on_staff(&mut self, at: Time, action: StaffAction) -> Result<(), ActionError> {
+        let result = self.apply_staff(at, action);
+        if !matches!(action, StaffAction::Local(_)) {
+            self.emit(at, EventKind::Staff { action, result });
+        }
+        result
+    }
+
+    fn apply_staff(&mut self, at: Time, action: StaffAction) -> Result<(), ActionError> {
+        use State::*;
+        match action {
+            StaffAction::EStop => {
+                self.enter_estop(at);
+                Ok(())
+            }
+            StaffAction::ResetEStop => match self.state {
+                EStop if self.estop_input => Err(ActionError::EStopInputActive),
+                EStop => {
+                    self.stop_cause = Reason::AWAITING_ARM;
+                    self.set_state(at, Disarmed, Reason::AWAITING_ARM);
+                    Ok(())
+                }
+                s => Err(ActionError::WrongState(s)),
+            },
+            StaffAction::Arm => match self.state {
+                Disarmed if self.estop_input => Err(ActionError::EStopInputActive),
+                Disarmed => {
+                    self.release_seen = false;
+                    self.stop_cause = Reason::empty();
+                    self.set_state(at, Ready, Reason::empty());
+                    Ok(())
+                }
+                s => Err(ActionError::WrongState(s)),
+            },
+            StaffAction::Hold => match self.state {
+                Teleop | LocalControl | Ready => {
+                    self.stop(at, Reason::STAFF_HOLD);
+                    Ok(())
+                }
+                Stopping | Hold => {
+                    self.stop_cause |= Reason::STAFF_HOLD;
+                    Ok(())
+                }
+                s => Err(ActionError::WrongState(s)),
+            },
+            StaffAction::TakeLocal => match self.state {
+                Ready | Teleop | Stopping | Hold => {
+                    self.set_authority(at, Authority::Staff);
+                    self.local = None;
+                    self.release_seen = false;
+                    self.set_state(at, LocalControl, Reason::LOCAL_CONTROL);
+                    Ok(())
+                }
+                s => Err(ActionError::WrongState(s)),
+            },
+            StaffAction::GrantRemote => {
+                let operators: Vec<SessionId> = self
+                    .sessions
+                    .iter()
+                    .filter(|(_, i)| i.role == Role::Operator)
+                    .map(|(s, _)| *s)
+                    .collect();
+                let target = match self.pending {
+                    Some(p) if self.sessions.contains_key(&p) => p,
+                    _ if operators.len() == 1 => operators[0],
+                    _ => return Err(ActionError::NoOperator),
+                };
+                if matches!(self.state, EStop | Fault) {
+                    return Err(ActionError::WrongState(self.state));
+                }
+                self.pending = None;
+                self.set_authority(at, Authority::Remote(target));
+                if self.state == LocalControl {
+                    // Hand back: stop local motion; the remote re-arms from Hold.
+                    self.stop(at, Reason::AWAITING_REARM);
+                }
+                Ok(())
+            }
+            StaffAction::RevokeRemote => {
+                if let Authority::Remote(_) = self.authority {
+                    self.set_authority(at, Authority::Staff);
+                    self.stop(at, Reason::AUTHORITY_LOST);
+                }
+                self.pending = None;
+                Ok(())
+            }
+            StaffAction::ClearFault => match self.state {
+                Fault if self.fault_present => Err(ActionError::FaultPresent),
+                Fault => {
+                    self.stop_cause = Reason::AWAITING_ARM;
+                    self.set_state(at, Disarmed, Reason::AWAITING_ARM);
+                    Ok(())
+                }
+                s => Err(ActionError::WrongState(s)),
+            },
+            StaffAction::Local(command) => {
+                let finite = command
+                    .twist
+                    .iter()
+                    .all(|v| v.is_finite() && v.abs() <= 1.0)
+                    && command.guidewire.is_finite()
+                    && command.guidewire.abs() <= 1.0
+                    && command.catheter.is_finite()
+                    && command.catheter.abs() <= 1.0;
+                if !finite {
+                    return Err(ActionError::InvalidValue);
+                }
+                if self.state != LocalControl {
+                    return Err(ActionError::WrongState(self.state));
+                }
+                self.local = Some(LocalInput {
+                    command,
+                    received_at: at,
+                });
+                Ok(())
+            }
+        }
+    }
+}

@@ -1,0 +1,233 @@
+//! The session gate's decisions are journaled and replay exactly (issue #12): a session whose
+//! envelopes include good commands, altered ones (bad tag), forged ones for an unknown session,
+//! replayed ones, garbage, an admission refused by role and a goodbye, run through
+//! `journal::apply` as the site runs it, then replayed from the JSON journal with zero
+//! divergences — and an altered refusal in the journal is reported.
+
+mod replay_common;
+use replay_common::{replay, supervisor};
+
+use gateway_core::gate::{Bytes, CertRole, Refusal, SessionKey};
+use gateway_core::protocol::remote_to_site::TeleopCommand;
+use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite};
+use gateway_core::protocol::SessionId;
+use gateway_core::record::journal::{apply, Delivered, Entry, Input, Output};
+use gateway_core::record::topics;
+use gateway_core::supervisor::{Decision, Measured, StaffAction, Supervisor};
+use gateway_core::time::{RemoteTime, Time};
+
+fn envelope(session: SessionId, body: RemoteBody, key: &SessionKey) -> Vec<u8> {
+    wire::encode_remote_to_site(
+        &RemoteToSite::Authenticated(Authenticated { session, body }),
+        Some(&key.hmac()),
+    )
+    .unwrap()
+}
+
+struct Run {
+    gate: gateway_core::gate::Gate,
+    sup: Supervisor,
+    journal: Vec<String>,
+    events: Vec<serde_json::Value>,
+}
+
+impl Run {
+    fn call(&mut self, input: Input) -> Output {
+        let output = apply(&mut self.gate, &mut self.sup, &input);
+        let entry = Entry {
+            input,
+            output: output.clone(),
+        };
+        self.journal.push(serde_json::to_string(&entry).unwrap());
+        while let Some(e) = self.sup.poll_event() {
+            self.events
+                .push(gateway_core::record::journal::event_value(&e));
+        }
+        output
+    }
+
+    fn envelope(&mut self, at: Time, bytes: Vec<u8>) -> Output {
+        self.call(Input::Envelope {
+            at,
+            bytes: Bytes(bytes),
+        })
+    }
+}
+
+/// The scripted session; returns the run and how many envelopes of each kind it refused.
+fn session() -> (Run, [u64; 4]) {
+    let mut run = Run {
+        gate: gateway_core::gate::Gate::new(),
+        sup: supervisor(),
+        journal: Vec::new(),
+        events: Vec::new(),
+    };
+    let ms = Time::from_millis;
+    let (operator, key) = (SessionId(0xABCD), SessionKey([7; 32]));
+    let admitted = run.call(Input::Admit {
+        at: ms(1),
+        session: operator,
+        role: CertRole::Operator,
+        key: key.clone(),
+    });
+    assert!(matches!(admitted, Output::Admission(Ok(_))));
+    let staff = run.call(Input::Admit {
+        at: ms(1),
+        session: SessionId(0x5157),
+        role: CertRole::Staff,
+        key: SessionKey([9; 32]),
+    });
+    assert_eq!(
+        staff,
+        Output::Admission(Err(Refusal::RoleMayNotOpen(CertRole::Staff)))
+    );
+    run.envelope(
+        ms(1),
+        envelope(operator, RemoteBody::RequestAuthority, &key),
+    );
+    run.call(Input::Staff {
+        at: ms(1),
+        action: StaffAction::Arm,
+    });
+    let offset = 5_000_000_000i64;
+    let (mut seq, mut q) = (0, None);
+    let mut refused = [0u64; 4]; // bad tag, unknown session, malformed, replay refused
+    for tick in 1..=1000u64 {
+        let now = ms(2 * tick);
+        if tick % 2 == 0 && tick < 900 {
+            seq += 1;
+            let mut c = TeleopCommand::idle(
+                operator,
+                seq,
+                RemoteTime(now.as_nanos() as i64 + offset - 20_000_000),
+                tick > 50,
+            );
+            c.twist = [0.3, 0.0, -0.2, 0.0, 0.1, 0.0];
+            let bytes = envelope(operator, RemoteBody::Command(c), &key);
+            run.envelope(now, bytes.clone());
+            if tick % 20 == 0 {
+                // Altered in flight: one bit of the twist flipped.
+                let mut altered = bytes.clone();
+                altered[30] ^= 0x04;
+                if run.envelope(now, altered) == Output::Envelope(Err(Refusal::BadTag)) {
+                    refused[0] += 1;
+                }
+                // A party with its own key forging for a session it does not have.
+                let stranger = SessionId(0x0BAD);
+                let forged = envelope(stranger, RemoteBody::Command(c), &SessionKey([1; 32]));
+                if run.envelope(now, forged) == Output::Envelope(Err(Refusal::UnknownSession)) {
+                    refused[1] += 1;
+                }
+                if run.envelope(now, b"TS\x01garbage".to_vec())
+                    == Output::Envelope(Err(Refusal::Malformed))
+                {
+                    refused[2] += 1;
+                }
+                // The captured command replayed: the gate passes it (its tag is genuine), the
+                // supervisor refuses it as a duplicate.
+                if let Output::Envelope(Ok(Delivered::Command { decision, .. })) =
+                    run.envelope(now, bytes)
+                {
+                    if matches!(decision, Decision::Rejected(_)) {
+                        refused[3] += 1;
+                    }
+                }
+            }
+        }
+        let out = run.call(Input::Tick {
+            at: now,
+            estop_pressed: false,
+            measured: Measured {
+                q,
+                guidewire_current_a: 0.1,
+                catheter_current_a: 0.1,
+                driver_fault: false,
+            },
+        });
+        let Output::Tick {
+            output,
+            probe,
+            probe_to,
+        } = out
+        else {
+            panic!("a tick answers with Output::Tick")
+        };
+        q = Some(output.setpoint.q);
+        if let Some(p) = probe {
+            assert_eq!(probe_to, Some(operator), "probes go to the operator");
+            let t2 = RemoteTime(p.t1.as_nanos() as i64 + offset + 10_000_000);
+            let body = RemoteBody::ProbeReply {
+                id: p.id,
+                t2,
+                t3: RemoteTime(t2.0 + 100_000),
+            };
+            let reply = envelope(operator, body, &key);
+            run.envelope(now + std::time::Duration::from_millis(20), reply);
+        }
+    }
+    run.envelope(ms(2100), envelope(operator, RemoteBody::Goodbye, &key));
+    (run, refused)
+}
+
+#[test]
+fn every_accept_and_every_refusal_of_the_gate_replays_without_divergence() {
+    let (run, refused) = session();
+    // The session exercised every path.
+    assert_eq!(
+        refused,
+        [44, 44, 44, 44],
+        "bad tag, unknown, malformed, replayed"
+    );
+    let accepted = run
+        .journal
+        .iter()
+        .filter(|l| l.contains("\"Accepted\""))
+        .count();
+    assert!(accepted > 300, "accepted {accepted}");
+    assert!(run.journal.iter().any(|l| l.contains("\"goodbye\"")));
+    assert_eq!(run.gate.counts().bad_tags, 44);
+    assert!(run.gate.is_empty(), "goodbye closed the session");
+    // Commands go to /site/command, refusals to /site/gate, admissions to /site/session.
+    let entries: Vec<Entry> = run
+        .journal
+        .iter()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let on = |topic: &str| entries.iter().filter(|e| e.topic() == topic).count();
+    assert_eq!(on(topics::SITE_GATE), 3 * 44);
+    assert!(on(topics::SITE_COMMAND) > 400);
+    assert!(on(topics::SITE_LATENCY) > 10);
+
+    let report = replay(&run.journal, &run.events);
+    assert_eq!(report.diverged, 0, "{:#?}", report.divergences);
+    assert_eq!(report.entries as usize, run.journal.len());
+}
+
+#[test]
+fn an_altered_refusal_or_a_forged_accept_in_the_journal_is_a_divergence() {
+    let (run, _) = session();
+    let mut journal = run.journal.clone();
+    // A refused envelope recorded as if it had been delivered.
+    let i = journal
+        .iter()
+        .position(|l| l.contains("\"bad_tag\""))
+        .unwrap();
+    let mut entry: Entry = serde_json::from_str(&journal[i]).unwrap();
+    entry.output = Output::Envelope(Err(Refusal::UnknownSession));
+    journal[i] = serde_json::to_string(&entry).unwrap();
+    // And an admission refused by role recorded as admitted.
+    let j = journal
+        .iter()
+        .position(|l| l.contains("role_may_not_open"))
+        .unwrap();
+    let mut entry: Entry = serde_json::from_str(&journal[j]).unwrap();
+    entry.output = Output::Admission(Ok(gateway_core::supervisor::Role::Observer));
+    journal[j] = serde_json::to_string(&entry).unwrap();
+    let report = replay(&journal, &run.events);
+    assert!(report.diverged >= 2, "{report:#?}");
+    let at: Vec<u64> = report.divergences.iter().map(|d| d.index).collect();
+    assert!(
+        at.contains(&(i as u64)) && at.contains(&(j as u64)),
+        "{at:?}"
+    );
+}
