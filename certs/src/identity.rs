@@ -62,6 +62,19 @@ pub fn verify_peer(
         Usage::Server if !eku.value.server_auth => return Err(CertError::Usage("ServerAuth")),
         _ => {}
     }
+    let role = role_of(peer_der)?;
+    Ok(PeerIdentity {
+        role,
+        public_key: cert.public_key().subject_public_key.data.to_vec(),
+    })
+}
+
+/// The role a certificate's common name carries, read without judging the certificate (no
+/// issuer, validity or usage check): for a console to know what it is. Whether the certificate
+/// is any good is the site's decision ([`verify_peer`]), which it makes on every handshake.
+pub fn role_of(cert_der: &[u8]) -> Result<Role, CertError> {
+    let (_, cert) = parse_x509_certificate(cert_der)
+        .map_err(|e| CertError::Parse(format!("certificate: {e}")))?;
     let cn = cert
         .subject()
         .iter_common_name()
@@ -69,11 +82,7 @@ pub fn verify_peer(
         .and_then(|cn| cn.as_str().ok())
         .unwrap_or("")
         .to_string();
-    let role = Role::from_common_name(&cn).ok_or(CertError::NoRole(cn))?;
-    Ok(PeerIdentity {
-        role,
-        public_key: cert.public_key().subject_public_key.data.to_vec(),
-    })
+    Role::from_common_name(&cn).ok_or(CertError::NoRole(cn))
 }
 
 /// Seconds since the UNIX epoch, for certificate validity (wall time is right here: validity is

@@ -305,3 +305,26 @@ mod tests {
         assert!(pem_to_der("nothing here", "CERTIFICATE").is_err());
     }
 }
+
+/// Paths of the PEM files a gateway presents and trusts.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    /// The trusted CA.
+    pub ca: String,
+    /// This gateway's certificate.
+    pub cert: String,
+    /// This gateway's private key.
+    pub key: String,
+}
+
+impl TlsFiles {
+    /// `DIR/ca.pem`, `DIR/<name>.pem`, `DIR/<name>.key`.
+    pub fn in_dir(dir: &Path, name: &str) -> Self {
+        let p = |f: String| dir.join(f).display().to_string();
+        TlsFiles {
+            ca: p("ca.pem".into()),
+            cert: p(format!("{name}.pem")),
+            key: p(format!("{name}.key")),
+        }
+    }
+}

@@ -15,12 +15,13 @@
 //! session key, so its commands fail authentication. Ephemeral keys give forward secrecy.
 
 use ring::agreement::{self, EphemeralPrivateKey, UnparsedPublicKey, X25519};
+use ring::hkdf;
 use ring::rand::{SecureRandom, SystemRandom};
 use ring::signature::{
     self, EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1, ECDSA_P256_SHA256_ASN1_SIGNING,
 };
-use ring::{hkdf, hmac};
 
+use gateway_core::gate::SessionKey;
 use gateway_core::protocol::wire::{Accept, Hello};
 use gateway_core::protocol::SessionId;
 
@@ -118,7 +119,7 @@ fn derive(
     client_nonce: &[u8; 32],
     server_nonce: &[u8; 32],
     session: SessionId,
-) -> Result<hmac::Key, CertError> {
+) -> Result<SessionKey, CertError> {
     let salt = hkdf::Salt::new(
         hkdf::HKDF_SHA256,
         &[client_nonce.as_slice(), server_nonce.as_slice()].concat(),
@@ -136,7 +137,7 @@ fn derive(
             let mut key = [0u8; 32];
             okm.fill(&mut key)
                 .map_err(|_| CertError::Handshake("key derivation"))?;
-            Ok(hmac::Key::new(hmac::HMAC_SHA256, &key))
+            Ok(SessionKey(key))
         },
     )
     .map_err(|_| CertError::Handshake("key agreement"))?
@@ -153,8 +154,8 @@ pub struct ClientHandshake {
 pub struct Established {
     /// The session id.
     pub session: SessionId,
-    /// The HMAC key for remote → site messages.
-    pub key: hmac::Key,
+    /// The HMAC key for remote → site messages (`key.hmac()` for ring).
+    pub key: SessionKey,
     /// The verified peer.
     pub peer: PeerIdentity,
 }
@@ -277,6 +278,7 @@ mod tests {
     use super::*;
     use crate::identity::unix_now;
     use crate::pki::Pki;
+    use ring::hmac;
 
     #[test]
     fn both_ends_derive_the_same_key_and_forgeries_fail() {
@@ -289,8 +291,8 @@ mod tests {
         assert_eq!(at_site.peer.role, Role::Operator);
         let at_remote = client.finish(&acc, &ca, unix_now()).unwrap();
         assert_eq!(at_remote.session, SessionId(77));
-        let tag = hmac::sign(&at_remote.key, b"command");
-        hmac::verify(&at_site.key, b"command", tag.as_ref()).unwrap();
+        let tag = hmac::sign(&at_remote.key.hmac(), b"command");
+        hmac::verify(&at_site.key.hmac(), b"command", tag.as_ref()).unwrap();
 
         // A Hello whose signature does not match its certificate is refused.
         let mut forged = hello.clone();
@@ -298,7 +300,7 @@ mod tests {
         assert!(accept(&site, &forged, &ca, unix_now(), SessionId(1)).is_err());
         // A replayed Hello gets a new session whose key the replayer cannot know.
         let (_, replayed) = accept(&site, &hello, &ca, unix_now(), SessionId(78)).unwrap();
-        assert!(hmac::verify(&replayed.key, b"command", tag.as_ref()).is_err());
+        assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
         // An operator cannot pose as the site.
         let (client2, hello2) = ClientHandshake::start(&op).unwrap();
         let (fake, _) = accept(&op, &hello2, &ca, unix_now(), SessionId(2)).unwrap();

@@ -1,14 +1,14 @@
-//! The expert-side gateway's command line (used by the `gateway-remote` binary and by
-//! `gateway-site remote`, which the end-to-end tests spawn).
+//! The expert-side gateway's command line (used by the `gateway-remote` binary and by the
+//! harness's `netem-tests remote`, which the end-to-end tests spawn).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::input::{InputSource, KeyboardInput, ScriptInput, DEMO_SCRIPT};
-use crate::remote::{self, Inject, RemoteConfig};
+use crate::remote::{self, RemoteConfig, RemoteSettings};
 use clap::ValueEnum;
 
 /// Where operator input comes from.
@@ -22,7 +22,8 @@ pub enum InputKind {
     Gamepad,
 }
 
-/// Fault injection for the end-to-end tests.
+/// Fault injection for the end-to-end tests (feature `fault-injection`).
+#[cfg(feature = "fault-injection")]
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum InjectKind {
     /// None.
@@ -74,6 +75,7 @@ pub struct Cli {
     #[arg(long)]
     pub quiet: bool,
     /// Fault injection for tests (replay captured commands, or alter them in flight).
+    #[cfg(feature = "fault-injection")]
     #[arg(long, value_enum, default_value_t = InjectKind::None)]
     pub inject: InjectKind,
     /// Folder for this gateway's recording (one signed MCAP file per run).
@@ -84,9 +86,11 @@ pub struct Cli {
     pub no_record: bool,
     /// Fault injection: after this many seconds, step the remote's message clock by
     /// `--clock-step-s`.
+    #[cfg(feature = "fault-injection")]
     #[arg(long, requires = "clock_step_s")]
     pub clock_step_at_s: Option<f64>,
     /// The clock step, s (±).
+    #[cfg(feature = "fault-injection")]
     #[arg(long, allow_hyphen_values = true)]
     pub clock_step_s: Option<f64>,
     /// Serve the fluoroscopy viewer (a web page with both planes) on this loopback address.
@@ -102,8 +106,8 @@ pub struct Cli {
 
 /// Run the remote from parsed arguments.
 pub fn run_cli(cli: Cli) -> ExitCode {
-    if !(cli.rate_hz.is_finite() && (10.0..=1000.0).contains(&cli.rate_hz)) {
-        eprintln!("error: --rate-hz must be within 10..=1000");
+    if let Some(d) = cli.duration_s.filter(|d| !(d.is_finite() && *d >= 0.0)) {
+        eprintln!("error: --duration-s must be a number of seconds ≥ 0, got {d}");
         return ExitCode::from(2);
     }
     let input: Box<dyn InputSource> = match cli.input {
@@ -129,13 +133,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
             }
         }
     };
-    if !cli.no_viewer && !cli.viewer.ip().is_loopback() {
-        eprintln!("error: --viewer must be a loopback address (the page is not authenticated)");
-        return ExitCode::from(2);
-    }
-    let shutdown = Arc::new(AtomicBool::new(false));
-    stop_on_ctrl_c(shutdown.clone());
-    let config = RemoteConfig {
+    let settings = RemoteSettings {
         connect: cli.connect,
         pki_dir: cli.pki_dir,
         identity: cli.identity,
@@ -143,28 +141,30 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         lease_ms: cli.lease_ms,
         connect_timeout_ms: cli.connect_timeout_ms,
         status_every: (!cli.quiet).then_some(Duration::from_millis(250)),
-        inject: match cli.inject {
-            InjectKind::None => Inject::None,
-            InjectKind::Replay => Inject::Replay,
-            InjectKind::Tamper => Inject::Tamper,
-        },
         duration: cli.duration_s.map(Duration::from_secs_f64),
         report: cli.report,
         epoch: None,
         record_dir: (!cli.no_record).then_some(cli.record_dir),
-        clock_step: match (cli.clock_step_at_s, cli.clock_step_s) {
-            (Some(at), Some(step)) if at.is_finite() && at >= 0.0 && step.is_finite() => {
-                Some((Duration::from_secs_f64(at), (step * 1e9) as i64))
-            }
-            (None, None) => None,
-            _ => {
-                eprintln!("error: --clock-step-at-s needs --clock-step-s, both finite, at ≥ 0");
+        viewer: (!cli.no_viewer).then_some(cli.viewer),
+        video_connect: cli.video_connect,
+        #[cfg(feature = "fault-injection")]
+        faults: match faults(cli.inject, cli.clock_step_at_s, cli.clock_step_s) {
+            Ok(f) => f,
+            Err(e) => {
+                eprintln!("error: {e}");
                 return ExitCode::from(2);
             }
         },
-        viewer: (!cli.no_viewer).then_some(cli.viewer),
-        video_connect: cli.video_connect,
     };
+    let config = match RemoteConfig::try_from(settings) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let shutdown = Arc::new(AtomicBool::new(false));
+    gateway_link::shutdown::stop_on_ctrl_c(shutdown.clone());
     match remote::run(config, input, shutdown) {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
@@ -172,6 +172,29 @@ pub fn run_cli(cli: Cli) -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+#[cfg(feature = "fault-injection")]
+fn faults(
+    inject: InjectKind,
+    at_s: Option<f64>,
+    step_s: Option<f64>,
+) -> Result<remote::Faults, String> {
+    use remote::Inject;
+    Ok(remote::Faults {
+        inject: match inject {
+            InjectKind::None => Inject::None,
+            InjectKind::Replay => Inject::Replay,
+            InjectKind::Tamper => Inject::Tamper,
+        },
+        clock_step: match (at_s, step_s) {
+            (Some(at), Some(step)) if at.is_finite() && at >= 0.0 && step.is_finite() => {
+                Some((Duration::from_secs_f64(at), (step * 1e9) as i64))
+            }
+            (None, None) => None,
+            _ => return Err("--clock-step-at-s needs --clock-step-s, both finite, at ≥ 0".into()),
+        },
+    })
 }
 
 #[cfg(feature = "gamepad")]
@@ -190,19 +213,4 @@ fn gamepad(mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
 #[cfg(not(feature = "gamepad"))]
 fn gamepad(_mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
     Err("this build has no gamepad support: rebuild gateway-remote with `--features gamepad` (needs libudev-dev on Linux)".into())
-}
-
-/// Set `shutdown` when Ctrl-C arrives (both gateways' binaries use this).
-pub fn stop_on_ctrl_c(shutdown: Arc<AtomicBool>) {
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                let _ = tokio::signal::ctrl_c().await;
-            });
-            shutdown.store(true, Ordering::Relaxed);
-        }
-    });
 }

@@ -10,9 +10,10 @@
 //! | [`input`] | input sources: scripted trajectory, keyboard |
 //! | `gamepad` | gamepad/joystick input through gilrs, with a configurable mapping (feature `gamepad`) |
 //! | [`remote`] | the connection, the session handshake and the command loop |
-//! | [`video`] | the fluoroscopy link: a QUIC connection of its own (quinn, mutual TLS), latest frame wins |
 //! | [`viewer`] | fluoroscopy: receive, check, latest-frame-wins, decode, age when shown; the local viewer page |
-//! | [`recorder`] | the black box both gateways use: bounded queues, a writer thread, a signed MCAP file |
+//!
+//! The fluoroscopy link's console end, the recorder and the thread priorities are
+//! `gateway-link`'s, shared with the site; this crate never depends on `gateway-site`.
 //!
 //! The remote decides nothing about safety: the site enforces every limit whatever arrives.
 
@@ -20,7 +21,5 @@ pub mod cli;
 #[cfg(feature = "gamepad")]
 pub mod gamepad;
 pub mod input;
-pub mod recorder;
 pub mod remote;
-pub mod video;
 pub mod viewer;

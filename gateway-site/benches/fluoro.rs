@@ -6,8 +6,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use gateway_core::fluoro::{codec, Codec, FrameHeader, Kind};
 use gateway_core::time::Time;
 use gateway_site::config::SiteConfig;
-use gateway_site::drivers::{FluoroSource, TwinInput};
-use gateway_site::twin::{SimFluoro, SIM_WINDOW};
+use gateway_site::imaging::twin::{SimFluoro, SIM_WINDOW};
+use gateway_site::imaging::{FluoroSource, TwinInput};
 use std::hint::black_box;
 
 fn header(codec: Codec, side: u16) -> FrameHeader {

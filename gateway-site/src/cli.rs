@@ -57,7 +57,7 @@ pub fn run_site(args: RunArgs) -> ExitCode {
     let tls_refused = Arc::new(AtomicU64::new(0));
     init_logging(tls_refused.clone());
     let shutdown = Arc::new(AtomicBool::new(false));
-    gateway_remote::cli::stop_on_ctrl_c(shutdown.clone());
+    gateway_link::shutdown::stop_on_ctrl_c(shutdown.clone());
     timer(shutdown.clone(), duration_s);
     let (tx, rx) = sync_channel(64);
     if arm {

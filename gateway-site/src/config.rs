@@ -155,7 +155,7 @@ impl FluoroConfig {
             Some(a) => Ok(a),
             None => listen
                 .first()
-                .and_then(|e| gateway_remote::video::default_addr(e))
+                .and_then(|e| gateway_link::video::default_addr(e))
                 .ok_or_else(|| {
                     ConfigError(format!(
                         "fluoro.video_listen: none given, and {:?} is not an IP address and port \

@@ -6,6 +6,7 @@
 //! simulator's biplane C-arm in `twin`, or a replayed run in `replay`), read by the relay
 //! thread, never by the control loop.
 
+use crate::imaging::FluoroSource;
 use gateway_core::kinematics::JointVector;
 use gateway_core::supervisor::{ArmMode, Setpoint};
 
@@ -27,50 +28,6 @@ pub trait LinearDrive: Send {
     fn position(&self) -> f64;
     /// Motor current, A.
     fn current(&self) -> f64;
-}
-
-/// One image of one plane from a fluoroscopy source.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SourceFrame {
-    /// 0 = plane A, 1 = plane B.
-    pub plane: u8,
-    /// Width, pixels.
-    pub width: u16,
-    /// Height, pixels.
-    pub height: u16,
-    /// Significant bits of the values (8–16).
-    pub bits: u8,
-    /// Display window (source value shown black, shown white).
-    pub window: (u16, u16),
-    /// Row-major values, `width × height`.
-    pub pixels: Vec<u16>,
-}
-
-/// What a simulated source needs to draw a pulse: the arm's measured joints and the drives'
-/// measured positions (the control loop publishes them every tick).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TwinInput {
-    /// Measured joints, rad.
-    pub q: JointVector,
-    /// Guidewire drive position, m.
-    pub guidewire_m: f64,
-    /// Microcatheter drive position, m.
-    pub catheter_m: f64,
-}
-
-/// A fluoroscopy source: the simulator's C-arm ([`crate::twin::SimFluoro`]), a replayed run
-/// ([`crate::replay::PngFolder`]), or a frame grabber on a real C-arm. The relay thread calls
-/// [`pulse`](FluoroSource::pulse) at the pulse rate and stamps the capture time itself.
-pub trait FluoroSource: Send {
-    /// Planes this source delivers (1 or 2).
-    fn planes(&self) -> u8;
-    /// One pulse: a frame per plane; empty when the source has nothing more (a replay that
-    /// ended, a grabber that lost its signal), which makes the view go stale on the remote.
-    fn pulse(&mut self, input: &TwinInput) -> Vec<SourceFrame>;
-    /// The DSA roadmap of each plane, if the source has one.
-    fn roadmaps(&mut self) -> Vec<SourceFrame> {
-        Vec::new()
-    }
 }
 
 /// A physical e-stop input.
@@ -191,15 +148,7 @@ impl Drivers {
         }
         let f = &config.file.fluoro;
         if f.enabled {
-            d.fluoro = Some(match (f.source, &f.png_dir) {
-                (crate::config::FluoroSourceKind::Png, Some(dir)) => {
-                    Box::new(crate::replay::PngFolder::open(dir, f.png_loop)?)
-                }
-                (crate::config::FluoroSourceKind::Dicom, _) => {
-                    Box::new(crate::dicom::DicomReplay::open(&f.dicom_files, f.png_loop)?)
-                }
-                _ => Box::new(crate::twin::SimFluoro::new(config)),
-            });
+            d.fluoro = Some(crate::imaging::open(config)?);
         }
         if let Some(path) = &config.file.drivers.estop_serial {
             let timeout = std::time::Duration::from_millis(config.file.drivers.estop_heartbeat_ms);
@@ -216,6 +165,15 @@ impl Drivers {
             catheter: Box::new(SimDrive::new(SIM_CATHETER_START_M)),
             estop: Box::new(NoEStop),
             fluoro: None,
+        }
+    }
+}
+
+impl From<crate::imaging::SourceError> for DriverError {
+    fn from(e: crate::imaging::SourceError) -> Self {
+        DriverError {
+            what: e.what,
+            why: e.why,
         }
     }
 }
@@ -238,13 +196,13 @@ pub struct DriverError {
 /// atomics and asks the core's rule.
 pub struct SerialEStop {
     shared: std::sync::Arc<SerialShared>,
-    epoch: std::time::Instant,
+    clock: gateway_link::EpochClock,
     heartbeat_timeout: std::time::Duration,
 }
 
 #[derive(Default)]
 struct SerialShared {
-    /// ns since `epoch` of the last valid line, plus one (0: none yet).
+    /// Site-clock ns (the driver's own clock) of the last valid line, plus one (0: none yet).
     last_line: std::sync::atomic::AtomicU64,
     /// The last valid line said pressed.
     pressed: std::sync::atomic::AtomicBool,
@@ -270,7 +228,7 @@ impl SerialEStop {
             .map_err(|e| err(e.to_string()))?;
         set_raw_115200(&file).map_err(err)?;
         let shared = std::sync::Arc::new(SerialShared::default());
-        let epoch = std::time::Instant::now();
+        let clock = gateway_link::EpochClock::starting_now();
         let reader_shared = shared.clone();
         std::thread::Builder::new()
             .name("estop-serial".into())
@@ -288,7 +246,7 @@ impl SerialEStop {
                     match gateway_core::estop::parse_line(&String::from_utf8_lossy(&line)) {
                         Some(pressed) => {
                             reader_shared.pressed.store(pressed, Ordering::Relaxed);
-                            let ns = epoch.elapsed().as_nanos() as u64 + 1;
+                            let ns = clock.now().as_nanos() + 1;
                             reader_shared.last_line.store(ns, Ordering::Relaxed);
                         }
                         None => {
@@ -300,7 +258,7 @@ impl SerialEStop {
             .map_err(|e| err(e.to_string()))?;
         Ok(Self {
             shared,
-            epoch,
+            clock,
             heartbeat_timeout,
         })
     }
@@ -319,7 +277,7 @@ impl EStopInput for SerialEStop {
         use std::sync::atomic::Ordering;
         let last = self.shared.last_line.load(Ordering::Relaxed);
         let last_valid = (last > 0).then(|| Time::from_nanos(last - 1));
-        let now = Time::from_nanos(self.epoch.elapsed().as_nanos() as u64);
+        let now = self.clock.now();
         gateway_core::estop::reads_pressed(
             last_valid,
             self.shared.pressed.load(Ordering::Relaxed),

@@ -252,6 +252,7 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
         topics::SITE_STAFF,
         topics::SITE_LATENCY,
         topics::SITE_FRAME,
+        topics::SITE_GATE,
     ];
     let mut events = Vec::new();
     for m in &scan.messages {

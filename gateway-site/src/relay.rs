@@ -1,5 +1,5 @@
 //! The fluoroscopy relay's site side: a thread of its own that pulses the source, encodes each
-//! plane's frame and hands it to the video link ([`gateway_remote::video::VideoServer`]: a QUIC
+//! plane's frame and hands it to the video link ([`gateway_link::video::VideoServer`]: a QUIC
 //! connection of its own per console, beside zenoh, so frames never wait in front of control
 //! and state or share their congestion window), where a frame not yet started is replaced by a
 //! newer one rather than queued.
@@ -22,11 +22,13 @@ use serde::Serialize;
 use gateway_core::fluoro::{self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind};
 use gateway_core::record::{foxglove_time, topics};
 use gateway_core::time::Time;
-use gateway_remote::recorder::RecordHandle;
-use gateway_remote::video::{ServerStats, VideoServer};
+use gateway_link::recorder::RecordHandle;
+use gateway_link::stats::Distribution;
+use gateway_link::video::{ServerStats, VideoServer};
+use gateway_link::EpochClock;
 
 use crate::config::FluoroConfig;
-use crate::drivers::{FluoroSource, SourceFrame, TwinInput};
+use crate::imaging::{FluoroSource, SourceFrame, TwinInput};
 
 /// What the relay thread shares with the control loop.
 pub struct RelayIo {
@@ -124,8 +126,8 @@ pub fn spawn(
 
 fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> RelayStats {
     let mut stats = RelayStats::default();
-    gateway_remote::remote::set_background_priority();
-    let site_now = |epoch: Instant| Time::from_nanos(epoch.elapsed().as_nanos() as u64);
+    gateway_link::rt::set_background_priority();
+    let clock = EpochClock::new(io.epoch);
     let lossless = config.codec == Codec::Png;
     let mut adapter = Adapter::new(
         config.quality,
@@ -140,7 +142,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
     let stream = random_stream();
     let planes = io.source.planes().clamp(1, 2);
     let mut pulse = 0u64;
-    let mut encode_ms: Vec<f64> = Vec::new();
+    let mut encode_ms = Distribution::millis();
     let mut frame_bytes = 0u64;
     let mut next = Instant::now();
     let mut next_roadmap = Instant::now();
@@ -167,8 +169,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             }
         };
         let encoded = Instant::now();
-        let t =
-            |i: Instant| Time::from_nanos(i.saturating_duration_since(io.epoch).as_nanos() as u64);
+        let t = |i: Instant| clock.at(i);
         let header = FrameHeader {
             plane: frame.plane,
             planes,
@@ -210,7 +211,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             0 => {}
             ns => adapter.on_rtt(Duration::from_nanos(ns)),
         }
-        let at = site_now(io.epoch);
+        let at = clock.now();
         if let Some(a) = adapter.tick(at) {
             stats
                 .adaptations
@@ -235,7 +236,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
                         record_image(
                             rec,
                             topics::SITE_ROADMAP,
-                            site_now(io.epoch),
+                            clock.now(),
                             rm.plane,
                             payload,
                             config.codec,
@@ -254,7 +255,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             continue;
         }
         pulse += 1;
-        adapter.on_sent(site_now(io.epoch));
+        adapter.on_sent(clock.now());
         for mut f in frames {
             if downscale > 0 {
                 let (w, h, px) = fluoro::downscale(f.width, f.height, &f.pixels, downscale);
@@ -265,13 +266,11 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             if let Some((payload, ms)) = send(&f, Kind::Live, id, captured, quality, &mut stats) {
                 stats.frames_sent[usize::from(f.plane.min(1))] += 1;
                 frame_bytes += payload.len() as u64;
-                encode_ms.push(ms);
+                encode_ms.record_ms(ms);
                 if let Some(rec) = &io.recorder {
                     let topic =
                         [topics::SITE_FLUORO_A, topics::SITE_FLUORO_B][usize::from(f.plane.min(1))];
-                    let at = Time::from_nanos(
-                        captured.saturating_duration_since(io.epoch).as_nanos() as u64,
-                    );
+                    let at = clock.at(captured);
                     record_image(rec, topic, at, f.plane, payload, config.codec);
                 }
             }
@@ -282,7 +281,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
         stats.mean_frame_bytes = frame_bytes as f64 / sent as f64;
     }
     if !encode_ms.is_empty() {
-        stats.capture_to_encoded_ms = gateway_remote::viewer::percentiles(&encode_ms);
+        stats.capture_to_encoded_ms = encode_ms.p50_p99_max();
     }
     stats
 }

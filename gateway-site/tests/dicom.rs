@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use gateway_site::dicom::{DicomReplay, XaRun};
-use gateway_site::drivers::{FluoroSource, TwinInput};
+use gateway_site::imaging::dicom::{DicomReplay, XaRun};
+use gateway_site::imaging::{FluoroSource, TwinInput};
 
 /// `python3` with pydicom importable, installed once into the target folder if need be.
 fn python_pydicom() -> Command {

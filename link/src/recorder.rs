@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::Serialize;
@@ -30,6 +30,8 @@ use serde::Serialize;
 use certs::session::Signer;
 use gateway_core::record::{self, topics, ChannelSpec, Header, RecordWriter};
 use gateway_core::time::Time;
+
+use crate::clock::EpochClock;
 
 /// Recorder settings.
 #[derive(Debug, Clone)]
@@ -191,10 +193,7 @@ pub struct Recorder {
 /// A file name for a new recording in `dir`: `<gateway>-<UTC date-time>-<random>.mcap`.
 pub fn new_path(dir: &Path, gateway: &str) -> PathBuf {
     let tag = random_id().unwrap_or_default();
-    let secs = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
+    let secs = crate::clock::unix_nanos() / 1_000_000_000;
     let (d, s) = ((secs / 86_400) as i64, secs % 86_400);
     // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
     let z = d + 719_468;
@@ -237,11 +236,8 @@ impl Recorder {
             inner: BufWriter::with_capacity(1 << 20, file),
             fsync: options.fsync,
         };
-        let wall_now = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0);
-        let epoch_unix_ns = wall_now.saturating_sub(epoch.elapsed().as_nanos() as u64);
+        let clock = EpochClock::new(epoch);
+        let epoch_unix_ns = crate::clock::unix_nanos().saturating_sub(clock.now().as_nanos());
         let header = Header {
             format: record::FORMAT.into(),
             file_id: record::hex(&file_id),
@@ -251,7 +247,7 @@ impl Recorder {
             certificate: record::hex(signer.cert_der()),
             extra,
         };
-        let now = Time::from_nanos(epoch.elapsed().as_nanos() as u64);
+        let now = clock.now();
         let writer = RecordWriter::create(
             sink,
             file_id,
@@ -274,14 +270,14 @@ impl Recorder {
                     // Serializing, hashing and compressing images is the heaviest work in a
                     // gateway; it never holds up control (the queues), and below zenoh's
                     // threads it cannot starve them either. The critical queue holds ~60 s.
-                    crate::remote::set_background_priority();
+                    crate::rt::set_background_priority();
                     WriterLoop {
                         writer: Some(writer),
                         critical: crx,
                         bulk: brx,
                         health,
                         signer,
-                        epoch,
+                        clock,
                         epoch_unix_ns,
                         options,
                         reported_bulk: 0,
@@ -338,7 +334,7 @@ struct WriterLoop {
     bulk: Receiver<Item>,
     health: Arc<Health>,
     signer: Arc<Signer>,
-    epoch: Instant,
+    clock: EpochClock,
     epoch_unix_ns: u64,
     options: RecorderOptions,
     reported_bulk: u64,
@@ -351,7 +347,7 @@ impl WriterLoop {
     }
 
     fn now(&self) -> Time {
-        Time::from_nanos(self.epoch.elapsed().as_nanos() as u64)
+        self.clock.now()
     }
 
     fn fail(&mut self, e: record::RecordError) {

@@ -8,34 +8,10 @@
 //! must be set or `zenoh::open()` can hang after a refused handshake; a put denied by access
 //! control fails silently, so the tests check that denied traffic does not arrive.
 
-use std::path::Path;
-
 use serde_json::{json, Value};
 
+pub use certs::pki::TlsFiles;
 use gateway_core::protocol::keys;
-
-/// Paths of the PEM files a gateway presents and trusts.
-#[derive(Debug, Clone)]
-pub struct TlsFiles {
-    /// The trusted CA.
-    pub ca: String,
-    /// This gateway's certificate.
-    pub cert: String,
-    /// This gateway's private key.
-    pub key: String,
-}
-
-impl TlsFiles {
-    /// `DIR/ca.pem`, `DIR/<name>.pem`, `DIR/<name>.key`.
-    pub fn in_dir(dir: &Path, name: &str) -> Self {
-        let p = |f: String| dir.join(f).display().to_string();
-        TlsFiles {
-            ca: p("ca.pem".into()),
-            cert: p(format!("{name}.pem")),
-            key: p(format!("{name}.key")),
-        }
-    }
-}
 
 fn tls(files: &TlsFiles) -> Value {
     json!({

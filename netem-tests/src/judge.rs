@@ -115,7 +115,7 @@ fn pct(v: &[f64], p: f64) -> f64 {
 }
 
 fn state_index(s: State) -> u8 {
-    s as u8
+    s.code()
 }
 
 /// Judge a run.

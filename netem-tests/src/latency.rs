@@ -11,7 +11,7 @@ use serde::Serialize;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
-use certs::zenoh_config::TlsFiles;
+use certs::TlsFiles;
 use gateway_site::config::SiteConfig;
 use gateway_site::drivers::Drivers;
 use gateway_site::site::{SiteIo, SiteReport};
@@ -29,22 +29,17 @@ pub struct Stats {
     pub max: f64,
 }
 
-fn stats(mut v: Vec<f64>) -> Stats {
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        return Stats {
-            n: 0,
-            p50: f64::NAN,
-            p99: f64::NAN,
-            max: f64::NAN,
-        };
+fn stats(v: Vec<f64>) -> Stats {
+    let mut d = gateway_link::stats::Distribution::millis();
+    for ms in &v {
+        d.record_ms(*ms);
     }
-    let pick = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    let [p50, p99, max] = d.p50_p99_max();
     Stats {
         n: v.len(),
-        p50: pick(0.5),
-        p99: pick(0.99),
-        max: v[v.len() - 1],
+        p50,
+        p99,
+        max,
     }
 }
 
@@ -135,7 +130,7 @@ fn teleop_session(
     let site = std::thread::spawn(move || gateway_site::site::run(config, io));
     std::thread::sleep(Duration::from_millis(500));
     let script = "repeat_s = 4.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 1.0\ndeadman = true\ntwist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n";
-    let remote_config = gateway_remote::remote::RemoteConfig {
+    let remote_config = gateway_remote::remote::RemoteSettings {
         connect: vec![endpoint],
         pki_dir: pki.to_path_buf(),
         status_every: None,
@@ -145,6 +140,7 @@ fn teleop_session(
         video_connect: Some(format!("127.0.0.1:{video_port}").parse()?),
         ..Default::default()
     };
+    let remote_config = gateway_remote::remote::RemoteConfig::try_from(remote_config)?;
     let input =
         gateway_remote::input::ScriptInput::from_toml(script).map_err(|e| anyhow::anyhow!(e.0))?;
     let remote = gateway_remote::remote::run(remote_config, Box::new(input), shutdown.clone())
@@ -174,10 +170,15 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     // Baseline: 64-byte ping-pong between two fresh sessions with the same TLS settings.
     let port = free_port()?;
     let endpoint = vec![format!("quic/127.0.0.1:{port}")];
-    let mut listen = certs::zenoh_config::site(&TlsFiles::in_dir(&pki, "site"), &endpoint, 1000);
+    let mut listen =
+        gateway_link::zenoh_config::site(&TlsFiles::in_dir(&pki, "site"), &endpoint, 1000);
     listen.as_object_mut().map(|o| o.remove("access_control"));
-    let connect =
-        certs::zenoh_config::remote(&TlsFiles::in_dir(&pki, "operator"), &endpoint, 5000, 1000);
+    let connect = gateway_link::zenoh_config::remote(
+        &TlsFiles::in_dir(&pki, "operator"),
+        &endpoint,
+        5000,
+        1000,
+    );
     let a = zenoh::open(
         zenoh::Config::from_json5(&listen.to_string()).map_err(|e| anyhow::anyhow!("{e}"))?,
     )

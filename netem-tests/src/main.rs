@@ -70,6 +70,12 @@ enum Command {
     /// The remote gateway (as `gateway-remote`), for the harness to spawn.
     #[command(hide = true)]
     Remote(Box<gateway_remote::cli::Cli>),
+    /// The recording tools (as `gateway-site record`), for the end-to-end tests.
+    #[command(hide = true)]
+    Record {
+        #[command(subcommand)]
+        command: gateway_site::record_cli::RecordCommand,
+    },
 }
 
 fn exe() -> PathBuf {
@@ -104,6 +110,7 @@ fn main() -> ExitCode {
     match Cli::parse().command {
         Command::Site(args) => gateway_site::cli::run_site(args),
         Command::Remote(cli) => gateway_remote::cli::run_cli(*cli),
+        Command::Record { command } => gateway_site::record_cli::run(&command),
         Command::Run {
             scenario,
             report_json,

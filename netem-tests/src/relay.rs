@@ -18,7 +18,7 @@ use std::net::{SocketAddr, UdpSocket};
 use std::os::fd::AsRawFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use gateway_core::sim::{LinkProfile, SimLink};
 use gateway_core::time::Time;
@@ -123,12 +123,12 @@ impl Relay {
                 .spawn(move || {
                     // Between the remote's loop (40) and the site's (50), so that the impairment,
                     // not the machine's scheduling, decides when a packet goes; best effort.
-                    gateway_remote::remote::set_realtime_priority(45);
+                    gateway_link::rt::set_realtime_priority(45);
                     let mut r = Forwarder {
                         flows,
                         up: SimLink::new(up, seed),
                         down: SimLink::new(down, seed ^ 0xD0D0_D0D0),
-                        start: Instant::now(),
+                        clock: gateway_link::EpochClock::starting_now(),
                         schedule: schedule.into(),
                         stats: RelayStats::default(),
                     };
@@ -180,14 +180,14 @@ struct Forwarder {
     flows: [Flow; 2],
     up: SimLink<(usize, Vec<u8>)>,
     down: SimLink<(usize, Vec<u8>)>,
-    start: Instant,
+    clock: gateway_link::EpochClock,
     schedule: std::collections::VecDeque<Change>,
     stats: RelayStats,
 }
 
 impl Forwarder {
     fn now(&self) -> Time {
-        Time::from_nanos(self.start.elapsed().as_nanos() as u64)
+        self.clock.now()
     }
 
     fn run(&mut self, stop: &AtomicBool) {
@@ -197,7 +197,7 @@ impl Forwarder {
             while self
                 .schedule
                 .front()
-                .is_some_and(|c| self.start.elapsed() >= c.at)
+                .is_some_and(|c| self.clock.epoch().elapsed() >= c.at)
             {
                 let Some(c) = self.schedule.pop_front() else {
                     break;
@@ -222,7 +222,7 @@ impl Forwarder {
                 wait = wait.min(n.saturating_since(now));
             }
             if let Some(c) = self.schedule.front() {
-                wait = wait.min(c.at.saturating_sub(self.start.elapsed()));
+                wait = wait.min(c.at.saturating_sub(self.clock.epoch().elapsed()));
             }
             poll_all(&self.flows, wait);
             let now = self.now();

@@ -4,6 +4,8 @@
 use plotters::prelude::*;
 use serde::Serialize;
 
+use gateway_core::supervisor::State;
+
 use crate::judge::{Check, Metrics, Series, Verdict};
 use crate::relay::RelayStats;
 use crate::run::Backend;
@@ -60,17 +62,6 @@ impl Report {
     }
 }
 
-const STATES: [&str; 8] = [
-    "Disarmed",
-    "Ready",
-    "Teleop",
-    "LocalControl",
-    "Stopping",
-    "Hold",
-    "EStop",
-    "Fault",
-];
-
 fn svg(draw: impl FnOnce(&mut String) -> Result<(), String>) -> String {
     let mut out = String::new();
     match draw(&mut out) {
@@ -123,7 +114,12 @@ fn timeline(s: &Series, duration: f64) -> String {
             .configure_mesh()
             .x_desc("s")
             .y_labels(8)
-            .y_label_formatter(&|y| STATES.get(*y as usize).unwrap_or(&"").to_string())
+            .y_label_formatter(&|y| {
+                u8::try_from(*y as i64)
+                    .ok()
+                    .and_then(State::from_code)
+                    .map_or(String::new(), |s| s.name().to_string())
+            })
             .draw()
             .map_err(|e| e.to_string())?;
         chart

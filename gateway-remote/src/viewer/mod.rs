@@ -25,9 +25,11 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use gateway_core::fluoro::{codec, FrameError, FrameHeader, Kind, LatestWins, SiteClock};
+use gateway_core::fluoro::{
+    codec, FrameError, FrameHeader, Kind, LatestWins, ShownPlanes, SiteClock,
+};
 use gateway_core::protocol::remote_to_site::ShownFrame;
-use gateway_core::time::Time;
+use gateway_link::stats::Distribution;
 
 /// A frame on screen.
 #[derive(Debug, Clone)]
@@ -61,18 +63,29 @@ pub struct ViewStats {
     pub decode_ms: [f64; 3],
 }
 
-#[derive(Default)]
 struct State {
     slots: [Option<(Vec<u8>, Instant)>; 4],
     live: [Option<Shown>; 2],
     roadmap: [Option<Shown>; 2],
-    /// Per plane, the newest live frame shown: (stream, capture time, frame).
-    newest: [Option<(u64, Time, ShownFrame)>; 2],
-    /// Planes the current stream carries.
-    planes: u8,
+    /// What commands report (core's stalest-plane rule).
+    shown: ShownPlanes,
     stats: ViewStats,
-    ages: Vec<f64>,
-    decodes: Vec<f64>,
+    ages: Distribution,
+    decodes: Distribution,
+}
+
+impl Default for State {
+    fn default() -> Self {
+        Self {
+            slots: Default::default(),
+            live: Default::default(),
+            roadmap: Default::default(),
+            shown: ShownPlanes::default(),
+            stats: ViewStats::default(),
+            ages: Distribution::millis(),
+            decodes: Distribution::millis(),
+        }
+    }
 }
 
 /// Receives frames and keeps what is shown.
@@ -82,17 +95,10 @@ pub struct FrameSink {
     clock: Arc<Mutex<SiteClock>>,
 }
 
-const KEEP_SAMPLES: usize = 200_000;
-
-/// p50, p99 and max of `v` (NaN when empty).
-pub fn percentiles(v: &[f64]) -> [f64; 3] {
-    if v.is_empty() {
-        return [f64::NAN; 3];
+impl gateway_link::video::FrameIngest for FrameSink {
+    fn ingest(&self, msg: Vec<u8>, at: Instant) {
+        FrameSink::ingest(self, msg, at);
     }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let pick = |p: f64| s[((s.len() - 1) as f64 * p).round() as usize];
-    [pick(0.5), pick(0.99), s[s.len() - 1]]
 }
 
 impl FrameSink {
@@ -146,19 +152,10 @@ impl FrameSink {
         }
     }
 
-    /// What commands report: the stalest of the planes' newest live frames shown, so that one
-    /// plane frozen while the other runs still ages the view (docs/hazards.md H-03b); nothing
-    /// until every plane of the stream has been shown.
+    /// What commands report: the stalest of the planes' newest live frames shown, nothing
+    /// until every plane of the stream has been shown ([`ShownPlanes`], docs/hazards.md H-03b).
     pub fn newest_shown(&self) -> Option<ShownFrame> {
-        let s = self.state.0.lock().ok()?;
-        let mut stalest: Option<(Time, ShownFrame)> = None;
-        for p in 0..usize::from(s.planes.clamp(1, 2)) {
-            let (_, captured, frame) = s.newest[p]?;
-            if stalest.is_none_or(|(t, _)| captured < t) {
-                stalest = Some((captured, frame));
-            }
-        }
-        stalest.map(|(_, f)| f)
+        self.state.0.lock().ok()?.shown.report()
     }
 
     /// The newest live frame of a plane.
@@ -184,8 +181,8 @@ impl FrameSink {
         match self.state.0.lock() {
             Ok(s) => {
                 let mut st = s.stats.clone();
-                st.age_ms = percentiles(&s.ages);
-                st.decode_ms = percentiles(&s.decodes);
+                st.age_ms = s.ages.p50_p99_max();
+                st.decode_ms = s.decodes.p50_p99_max();
                 st
             }
             Err(_) => ViewStats::default(),
@@ -242,34 +239,14 @@ impl FrameSink {
             };
             if let Ok(mut s) = self.state.0.lock() {
                 let plane = usize::from(h.plane);
-                if s.decodes.len() < KEEP_SAMPLES {
-                    s.decodes.push(decode_ms);
-                }
+                s.decodes.record_ms(decode_ms);
                 match h.kind {
                     Kind::Live => {
                         s.stats.shown[plane] += 1;
                         if let Some(a) = age_ms {
-                            if s.ages.len() < KEEP_SAMPLES {
-                                s.ages.push(a);
-                            }
+                            s.ages.record_ms(a);
                         }
-                        // Each plane's newest capture; commands report the stalest. A new
-                        // stream (the site restarted: its clock and ids start again) replaces
-                        // the old one's frames, which the new site has never captured.
-                        if s.newest.iter().flatten().any(|(st, ..)| *st != h.stream) {
-                            s.newest = [None, None];
-                        }
-                        s.planes = h.planes;
-                        if s.newest[plane].is_none_or(|(_, t, _)| h.captured >= t) {
-                            s.newest[plane] = Some((
-                                h.stream,
-                                h.captured,
-                                ShownFrame {
-                                    plane: h.plane,
-                                    id: h.id,
-                                },
-                            ));
-                        }
+                        s.shown.on_shown(&h);
                         s.live[plane] = Some(frame.clone());
                     }
                     Kind::Roadmap => {
@@ -294,7 +271,7 @@ impl FrameSink {
         std::thread::Builder::new()
             .name("fluoro-decode".into())
             .spawn(move || {
-                crate::remote::set_background_priority();
+                gateway_link::rt::set_background_priority();
                 let mut filter = LatestWins::default();
                 while !shutdown.load(Ordering::Relaxed) {
                     {
@@ -491,168 +468,4 @@ poll('A');poll('B');roadmaps();stats();
 "#;
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use gateway_core::fluoro::{Codec, FrameHeader};
-
-    fn frame(plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
-        frame_in(2, plane, id, codec, w)
-    }
-
-    /// A frame of a single-plane stream.
-    fn mono(id: u64, codec: Codec, w: u16) -> Vec<u8> {
-        frame_in(1, 0, id, codec, w)
-    }
-
-    fn frame_in(planes: u8, plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
-        let pixels: Vec<u16> = (0..usize::from(w) * 8).map(|i| (i % 4000) as u16).collect();
-        let payload = codec::encode(codec, &pixels, w, 8, (0, 3600), 70).unwrap();
-        FrameHeader {
-            plane,
-            planes,
-            kind: Kind::Live,
-            codec,
-            bits: 12,
-            quality: 70,
-            width: w,
-            height: 8,
-            window_lo: 0,
-            window_hi: 3600,
-            stream: 9,
-            id,
-            captured: Time::from_nanos(id * 1_000_000),
-            encoded: Time::from_nanos(id * 1_000_000),
-        }
-        .encode(&payload)
-    }
-
-    #[test]
-    fn bad_frames_are_dropped_with_a_counted_reason_and_good_ones_shown() {
-        let sink = FrameSink::new();
-        let mut filter = LatestWins::default();
-        let local = |_: Instant| 0u64;
-        let now = Instant::now();
-        // Garbage, a truncated frame, an unknown codec.
-        sink.ingest(b"hello".to_vec(), now);
-        let good = frame(0, 5, Codec::Jpeg, 16);
-        sink.ingest(good[..good.len() - 3].to_vec(), now);
-        let mut bad_codec = good.clone();
-        bad_codec[7] = 9;
-        sink.ingest(bad_codec, now);
-        // A header that says 32 pixels wide on a 16-pixel image: decodes to the wrong size.
-        let mut wrong = frame(1, 6, Codec::Png, 16);
-        wrong[10..12].copy_from_slice(&32u16.to_le_bytes());
-        sink.ingest(wrong, now);
-        assert!(sink.decode_pending(&mut filter, &local).is_empty());
-        // A good frame is shown; an older one after it is superseded.
-        sink.ingest(good.clone(), now);
-        assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
-        sink.ingest(frame(0, 4, Codec::Jpeg, 16), now);
-        assert!(sink.decode_pending(&mut filter, &local).is_empty());
-        // Two arrive before the decoder runs: only the newer is decoded; an older one arriving
-        // after them does not displace it.
-        sink.ingest(mono(7, Codec::Png, 16), now);
-        sink.ingest(mono(8, Codec::Png, 16), now);
-        sink.ingest(mono(6, Codec::Png, 16), now);
-        let shown = sink.decode_pending(&mut filter, &local);
-        assert_eq!(shown.len(), 1);
-        assert_eq!(shown[0].header.id, 8);
-        let s = sink.stats();
-        assert_eq!(s.dropped.get("too_short"), Some(&1));
-        assert_eq!(s.dropped.get("length"), Some(&1));
-        assert_eq!(s.dropped.get("codec"), Some(&1));
-        assert_eq!(s.dropped.get("wrong_size"), Some(&1));
-        assert_eq!(s.dropped.get("superseded"), Some(&2));
-        assert_eq!(s.overwritten, 1);
-        assert_eq!(s.shown, [2, 0]);
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 8 }));
-    }
-
-    #[test]
-    fn after_a_site_restart_the_new_stream_is_reported_not_the_old_frame() {
-        let sink = FrameSink::new();
-        let mut filter = LatestWins::default();
-        let local = |_: Instant| 0u64;
-        sink.ingest(mono(900, Codec::Png, 16), Instant::now());
-        sink.decode_pending(&mut filter, &local);
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 900 }));
-        // The restarted site: another stream, its clock and ids from the start again.
-        let mut restarted = mono(2, Codec::Png, 16);
-        restarted[24..32].copy_from_slice(&77u64.to_le_bytes());
-        sink.ingest(restarted, Instant::now());
-        assert_eq!(sink.decode_pending(&mut filter, &local).len(), 1);
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 2 }));
-    }
-
-    #[test]
-    fn with_two_planes_commands_report_the_stalest_and_nothing_until_both_are_shown() {
-        let sink = FrameSink::new();
-        let mut filter = LatestWins::default();
-        let local = |_: Instant| 0u64;
-        let mut show = |m: Vec<u8>| {
-            sink.ingest(m, Instant::now());
-            sink.decode_pending(&mut filter, &local);
-        };
-        // Plane A only: half the view is missing, so no frame is reported (the site then
-        // treats the view as stale and allows no motion).
-        show(frame(0, 10, Codec::Png, 16));
-        assert_eq!(sink.newest_shown(), None);
-        show(frame(1, 11, Codec::Png, 16));
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 10 }));
-        // Plane B freezes while A goes on: B's last frame is what commands report, so its age
-        // keeps growing at the site even though A is fresh.
-        for id in [12, 14, 16, 18] {
-            show(frame(0, id, Codec::Png, 16));
-        }
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 1, id: 11 }));
-        show(frame(1, 19, Codec::Png, 16));
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 18 }));
-        // A single-plane stream after a restart: plane A alone is the whole view.
-        let mut restarted = mono(2, Codec::Png, 16);
-        restarted[24..32].copy_from_slice(&78u64.to_le_bytes());
-        show(restarted);
-        assert_eq!(sink.newest_shown(), Some(ShownFrame { plane: 0, id: 2 }));
-    }
-
-    #[test]
-    fn the_viewer_serves_the_page_the_frames_and_the_counters() {
-        let sink = FrameSink::new();
-        let mut filter = LatestWins::default();
-        sink.on_state(0, 0, Some(0));
-        sink.ingest(frame(1, 3, Codec::Png, 16), Instant::now());
-        sink.decode_pending(&mut filter, &|_| 10_000_000);
-        let stop = Arc::new(AtomicBool::new(false));
-        let refused = serve("0.0.0.0:0".parse().unwrap(), sink.clone(), stop.clone());
-        assert!(refused.is_err());
-        let addr = serve("127.0.0.1:0".parse().unwrap(), sink, stop.clone()).unwrap();
-        let get = |path: &str| {
-            let mut s = TcpStream::connect(addr).unwrap();
-            write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-            let mut out = Vec::new();
-            s.read_to_end(&mut out).unwrap();
-            let split = out.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
-            (
-                String::from_utf8_lossy(&out[..split]).to_string(),
-                out[split + 4..].to_vec(),
-            )
-        };
-        let (head, body) = get("/");
-        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-        assert!(String::from_utf8_lossy(&body).contains("canvas"));
-        let (head, body) = get("/frame/B");
-        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-        assert_eq!(body.len(), 16 + 16 * 8);
-        assert_eq!(u16::from_le_bytes([body[0], body[1]]), 16);
-        assert_eq!(u64::from_le_bytes(body[4..12].try_into().unwrap()), 3);
-        // Captured at 3 ms site time, shown at 10 ms local, offset 0: 7 ms old.
-        let age = f32::from_le_bytes(body[12..16].try_into().unwrap());
-        assert!((age - 7.0).abs() < 0.01, "{age}");
-        assert!(get("/frame/B?have=3").0.starts_with("HTTP/1.1 204"));
-        assert!(get("/frame/A").0.starts_with("HTTP/1.1 404"));
-        assert!(get("/frame/C").0.starts_with("HTTP/1.1 404"));
-        let (_, body) = get("/stats");
-        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
-        assert_eq!(v["shown"][1], 1);
-        stop.store(true, Ordering::Relaxed);
-    }
-}
+mod tests;

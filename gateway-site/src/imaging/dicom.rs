@@ -24,7 +24,7 @@ use std::path::Path;
 use dicom_dictionary_std::tags;
 use dicom_object::{DefaultDicomObject, Tag};
 
-use crate::drivers::{DriverError, FluoroSource, SourceFrame, TwinInput};
+use super::{FluoroSource, SourceError, SourceFrame, TwinInput};
 
 /// SOP classes accepted, with their names (PS3.4 B.5).
 pub const XRAY_SOP_CLASSES: [(&str, &str); 4] = [
@@ -274,11 +274,11 @@ pub struct DicomReplay {
 impl DicomReplay {
     /// Open every file (one per plane, A first); any that fails stops start-up with the file
     /// and the reason.
-    pub fn open(files: &[std::path::PathBuf], looping: bool) -> Result<Self, DriverError> {
+    pub fn open(files: &[std::path::PathBuf], looping: bool) -> Result<Self, SourceError> {
         let planes = files
             .iter()
             .map(|f| {
-                XaRun::open(f).map_err(|why| DriverError {
+                XaRun::open(f).map_err(|why| SourceError {
                     what: format!("fluoro.dicom_files: {}", f.display()),
                     why,
                 })

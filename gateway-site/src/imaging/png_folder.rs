@@ -6,11 +6,11 @@
 //! each plane's first frame (a 12-bit detector's values in a 16-bit file keep their contrast).
 //! A frame that does not read is skipped and counted; at the end the source stops (or starts
 //! over with `png_loop`), and the view goes stale on the remote. DICOM multi-frame runs are
-//! [`crate::dicom`]'s.
+//! [`super::dicom`]'s.
 
 use std::path::{Path, PathBuf};
 
-use crate::drivers::{DriverError, FluoroSource, SourceFrame, TwinInput};
+use super::{FluoroSource, SourceError, SourceFrame, TwinInput};
 
 /// A folder of PNG frames.
 pub struct PngFolder {
@@ -68,8 +68,8 @@ pub fn read_png(path: &Path) -> Result<(u16, u16, u8, Vec<u16>), String> {
 
 impl PngFolder {
     /// Open `dir`; the first frame of each plane must read.
-    pub fn open(dir: &Path, looping: bool) -> Result<Self, DriverError> {
-        let err = |why: String| DriverError {
+    pub fn open(dir: &Path, looping: bool) -> Result<Self, SourceError> {
+        let err = |why: String| SourceError {
             what: format!("fluoro.png_dir = {}", dir.display()),
             why,
         };

@@ -16,9 +16,9 @@ use gateway_core::kinematics::ArmModel;
 use gateway_core::magnet::CylinderMagnet;
 use gateway_core::vessel::{VesselTree, Wire, WireShape};
 
+use super::xray::{vessel_lines, CArm, Exposure, Renderer, Scene};
+use super::{FluoroSource, SourceFrame, TwinInput};
 use crate::config::SiteConfig;
-use crate::drivers::{FluoroSource, SourceFrame, TwinInput};
-use crate::fluoro::{vessel_lines, CArm, Exposure, Renderer, Scene};
 
 /// The display window of the simulated 12-bit frames: 0 black, just above the background white.
 pub const SIM_WINDOW: (u16, u16) = (0, 3600);

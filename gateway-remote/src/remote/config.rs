@@ -1,0 +1,243 @@
+//! The remote's settings, checked once ([`RemoteConfig::try_from`]).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Fault injection for the harness and the end-to-end tests: what a man in the middle would
+/// do. Only in builds with the `fault-injection` feature (the harness enables it), never in the
+/// operator's production binary.
+#[cfg(feature = "fault-injection")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Inject {
+    /// Nothing.
+    #[default]
+    None,
+    /// Re-send each command again 300 ms later (a captured command replayed).
+    Replay,
+    /// Flip one bit in every tenth command after it is authenticated (altered in flight).
+    Tamper,
+}
+
+/// Test-only faults (feature `fault-injection`).
+#[cfg(feature = "fault-injection")]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Faults {
+    /// Alter or replay commands.
+    pub inject: Inject,
+    /// Step the clock the remote stamps its messages with by this many ns once this long has
+    /// passed (the harness's "remote clock stepped" scenario).
+    pub clock_step: Option<(Duration, i64)>,
+}
+
+/// The remote's settings as given (command line, a test, the demo): checked once by
+/// [`RemoteConfig::try_from`] into values that cannot be wrong.
+#[derive(Debug, Clone)]
+pub struct RemoteSettings {
+    /// Site endpoints, e.g. `quic/127.0.0.1:7447`.
+    pub connect: Vec<String>,
+    /// Folder with `ca.pem`, `<identity>.pem`, `<identity>.key`.
+    pub pki_dir: PathBuf,
+    /// Certificate name in the folder. Its role (operator or observer) is read from the
+    /// certificate, not from this name.
+    pub identity: String,
+    /// Command rate, Hz. Default 200 (MISSION.md: 100–250 Hz); 10–1000 accepted.
+    pub rate_hz: f64,
+    /// Lease announced to the site, ms (how soon the site's transport notices this remote is
+    /// gone; the safety stop is the site's command TTL, independent of it). Default 500.
+    pub lease_ms: u64,
+    /// How long to try to connect, ms. Default 5000.
+    pub connect_timeout_ms: u64,
+    /// Status line period (None: quiet).
+    pub status_every: Option<Duration>,
+    /// Stop after this long (None: until shutdown).
+    pub duration: Option<Duration>,
+    /// Where to write the report.
+    pub report: Option<PathBuf>,
+    /// The instant the remote clock counts from (default: start-up). A benchmark running site
+    /// and remote in one process passes the site's epoch so one-way delays can be measured.
+    pub epoch: Option<Instant>,
+    /// Folder for this gateway's recording (None: do not record). Default `recordings`
+    /// (issue #5: both gateways record by default).
+    pub record_dir: Option<PathBuf>,
+    /// Serve the fluoroscopy viewer page here (None: no viewer). Loopback only.
+    pub viewer: Option<std::net::SocketAddr>,
+    /// The site's video link (None: the first `connect` endpoint's host, port + 1, as the site
+    /// derives its own; [`gateway_link::video::default_addr`]).
+    pub video_connect: Option<std::net::SocketAddr>,
+    /// Test-only faults.
+    #[cfg(feature = "fault-injection")]
+    pub faults: Faults,
+}
+
+impl Default for RemoteSettings {
+    fn default() -> Self {
+        Self {
+            connect: vec!["quic/127.0.0.1:7447".into()],
+            pki_dir: PathBuf::from("dev-certs"),
+            identity: "operator".into(),
+            rate_hz: 200.0,
+            lease_ms: 500,
+            connect_timeout_ms: 5000,
+            status_every: Some(Duration::from_millis(250)),
+            duration: None,
+            report: None,
+            epoch: None,
+            record_dir: Some(PathBuf::from("recordings")),
+            viewer: None,
+            video_connect: None,
+            #[cfg(feature = "fault-injection")]
+            faults: Faults::default(),
+        }
+    }
+}
+
+/// Why settings were refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The command rate is not a finite number within bounds.
+    #[error("the command rate must be within {min}..={max} Hz, got {got}")]
+    Rate {
+        /// Lowest accepted.
+        min: f64,
+        /// Highest accepted.
+        max: f64,
+        /// Given.
+        got: f64,
+    },
+    /// No site endpoint.
+    #[error("no site endpoint to connect to")]
+    NoEndpoint,
+    /// A zero lease or connect timeout.
+    #[error("{0} must be more than 0 ms")]
+    Zero(&'static str),
+    /// The viewer would be reachable from the network.
+    #[error("the viewer must be on a loopback address (the page is not authenticated), got {0}")]
+    ViewerNotLoopback(std::net::SocketAddr),
+    /// The video link's address cannot be derived.
+    #[error("no video link address: {0:?} is not an IP address and port to derive one from (give --video-connect)")]
+    NoVideoAddress(Option<String>),
+}
+
+/// Settings checked once: a period rather than a rate that may be 0, a video address that
+/// exists, a loopback viewer. Built only by [`RemoteConfig::try_from`].
+#[derive(Debug, Clone)]
+pub struct RemoteConfig {
+    pub(super) settings: RemoteSettings,
+    pub(super) period: Duration,
+    pub(super) video_addr: std::net::SocketAddr,
+}
+
+impl RemoteConfig {
+    /// Lowest command rate accepted, Hz (10: a period of 100 ms, the command TTL; MISSION.md).
+    pub const MIN_RATE_HZ: f64 = 10.0;
+    /// Highest command rate accepted, Hz (1000: the site's loop at its fastest, MISSION.md).
+    pub const MAX_RATE_HZ: f64 = 1000.0;
+
+    /// The checked settings.
+    pub fn settings(&self) -> &RemoteSettings {
+        &self.settings
+    }
+
+    /// The command period.
+    pub fn period(&self) -> Duration {
+        self.period
+    }
+}
+
+impl TryFrom<RemoteSettings> for RemoteConfig {
+    type Error = ConfigError;
+
+    fn try_from(s: RemoteSettings) -> Result<Self, ConfigError> {
+        let (min, max) = (Self::MIN_RATE_HZ, Self::MAX_RATE_HZ);
+        if !(s.rate_hz.is_finite() && (min..=max).contains(&s.rate_hz)) {
+            return Err(ConfigError::Rate {
+                min,
+                max,
+                got: s.rate_hz,
+            });
+        }
+        if s.connect.is_empty() {
+            return Err(ConfigError::NoEndpoint);
+        }
+        if s.lease_ms == 0 {
+            return Err(ConfigError::Zero("the lease"));
+        }
+        if s.connect_timeout_ms == 0 {
+            return Err(ConfigError::Zero("the connect timeout"));
+        }
+        if let Some(v) = s.viewer.filter(|v| !v.ip().is_loopback()) {
+            return Err(ConfigError::ViewerNotLoopback(v));
+        }
+        let video_addr = s
+            .video_connect
+            .or_else(|| {
+                s.connect
+                    .first()
+                    .and_then(|e| gateway_link::video::default_addr(e))
+            })
+            .ok_or_else(|| ConfigError::NoVideoAddress(s.connect.first().cloned()))?;
+        Ok(RemoteConfig {
+            period: Duration::from_secs_f64(1.0 / s.rate_hz),
+            video_addr,
+            settings: s,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_rate_of_zero_or_nonsense_is_refused_not_a_panic() {
+        for rate_hz in [0.0, -200.0, f64::NAN, f64::INFINITY, 5.0, 5000.0] {
+            let s = RemoteSettings {
+                rate_hz,
+                ..Default::default()
+            };
+            assert!(
+                matches!(RemoteConfig::try_from(s), Err(ConfigError::Rate { .. })),
+                "{rate_hz}"
+            );
+        }
+        let ok = RemoteConfig::try_from(RemoteSettings::default()).unwrap();
+        assert_eq!(ok.period(), Duration::from_millis(5));
+        assert_eq!(ok.video_addr, "127.0.0.1:7448".parse().unwrap());
+    }
+
+    #[test]
+    fn other_bad_settings_are_refused_with_what_is_wrong() {
+        let bad = [
+            RemoteSettings {
+                connect: vec![],
+                ..Default::default()
+            },
+            RemoteSettings {
+                lease_ms: 0,
+                ..Default::default()
+            },
+            RemoteSettings {
+                connect_timeout_ms: 0,
+                ..Default::default()
+            },
+            RemoteSettings {
+                viewer: Some("0.0.0.0:8090".parse().unwrap()),
+                ..Default::default()
+            },
+            RemoteSettings {
+                connect: vec!["quic/site.example:7447".into()],
+                ..Default::default()
+            },
+        ];
+        let errors: Vec<String> = bad
+            .into_iter()
+            .map(|s| RemoteConfig::try_from(s).unwrap_err().to_string())
+            .collect();
+        assert!(errors[0].contains("no site endpoint"), "{errors:?}");
+        assert!(errors[1].contains("lease"), "{errors:?}");
+        assert!(errors[2].contains("connect timeout"), "{errors:?}");
+        assert!(errors[3].contains("loopback"), "{errors:?}");
+        assert!(errors[4].contains("--video-connect"), "{errors:?}");
+    }
+}

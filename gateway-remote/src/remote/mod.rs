@@ -1,0 +1,61 @@
+//! The remote gateway's shell: operator input → authenticated commands at a fixed rate over
+//! zenoh/QUIC with mutual TLS; probe replies; the status line.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`config`] | the settings, checked once into a [`RemoteConfig`] |
+//! | [`session`] | the session handshake with the site and the presence token |
+//! | [`run`](mod@run) | the connection and the fixed-rate command loop |
+
+pub mod config;
+pub mod run;
+pub mod session;
+
+use serde::Serialize;
+
+use gateway_link::recorder::RecorderStats;
+
+pub use config::{ConfigError, RemoteConfig, RemoteSettings};
+#[cfg(feature = "fault-injection")]
+pub use config::{Faults, Inject};
+pub use run::run;
+
+/// What the remote saw, written as JSON at exit.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RemoteReport {
+    /// The session id the site assigned.
+    pub session: String,
+    /// Commands sent.
+    pub commands_sent: u64,
+    /// State messages received.
+    pub states_received: u64,
+    /// Probes answered.
+    pub probes_answered: u64,
+    /// Distinct newest frames the command loop reported (a frame is reported until a newer one
+    /// is shown).
+    pub frames_seen: u64,
+    /// The fluoroscopy viewer's counters: received, shown, dropped by reason, age when shown.
+    pub fluoro: crate::viewer::ViewStats,
+    /// Where the viewer was served.
+    pub viewer: Option<String>,
+    /// The video link's counters.
+    pub video_link: gateway_link::video::ClientStats,
+    /// zenoh runtime threads running at real-time priority at the end ([`gateway_link::rt::ZenohPriority`]).
+    pub zenoh_threads_realtime: usize,
+    /// Sessions opened (1 + re-handshakes after the site closed the session on a lost link).
+    pub sessions_established: u64,
+    /// Whether this session ever held authority.
+    pub had_authority: bool,
+    /// Site states seen, in order.
+    pub states: Vec<&'static str>,
+    /// Control-path round trip (command sent → site state acknowledging it), ms: p50, p99, max.
+    pub control_rtt_ms: [f64; 3],
+    /// The recording (None: not recording).
+    pub recording: Option<RecorderStats>,
+    /// The site's last measured RTT, ms.
+    pub site_rtt_ms: Option<f64>,
+    /// Commands the site reported accepted (all sessions).
+    pub site_accepted: u64,
+    /// Commands the site reported refused by reason (all sessions).
+    pub site_rejected: [u64; 8],
+}

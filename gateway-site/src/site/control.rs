@@ -1,0 +1,592 @@
+//! The control loop: one fixed-rate tick after another, each in named steps.
+//!
+//! ```text
+//! wait_for_tick → drain_inbound → staff_input → tick → apply → observe → publish → record
+//! ```
+//!
+//! Every decision is core's, through the journal ([`records::call`]): the gate admits sessions
+//! and checks envelopes, the supervisor decides on commands, staff actions and the tick. The
+//! loop moves bytes in (from the bounded inbound queue), setpoints out (to the drivers) and
+//! state out (to the publisher), and never waits on zenoh.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use nalgebra::Vector3;
+
+use certs::TlsFiles;
+use gateway_core::gate::{Bytes, Gate};
+use gateway_core::kinematics::ArmModel;
+use gateway_core::protocol::wire::{self, ProbeMsg, SiteState, SiteToRemote};
+use gateway_core::record::journal::{self, Delivered, Entry, Input, Output};
+use gateway_core::record::topics;
+use gateway_core::supervisor::{
+    Decision, EventKind, Measured, Rejection, StaffAction, State, Supervisor, TickOutput,
+};
+use gateway_core::time::Time;
+use gateway_link::recorder::RecordHandle;
+use gateway_link::rt::{set_realtime_priority, ZenohPriority, ZENOH_PRIORITY};
+use gateway_link::stats::Distribution;
+use gateway_link::EpochClock;
+
+use super::publish::{Outbound, Publisher};
+use super::records::{self, SecurityLog};
+use super::{Inbound, PeriodStats, SiteIo, SiteReport, StopRecord};
+use crate::config::SiteConfig;
+use crate::drivers::Drivers;
+use crate::imaging::TwinInput;
+use crate::relay::RelayStats;
+
+/// SCHED_FIFO priority of the loop: on a loaded 2-core machine a normal-priority loop was seen
+/// to start the TTL stop up to 30 ms late (above the harness relay's 45 and the remote's 40).
+const LOOP_PRIORITY: i32 = 50;
+
+/// The shell's plumbing the loop is handed.
+pub struct Wiring {
+    /// Envelopes, Hellos, presence and frame captures.
+    pub inbound: Receiver<Inbound>,
+    /// The same queue's sending end, for the relay's capture callback.
+    pub frames: SyncSender<Inbound>,
+    /// Inbound messages dropped because the queue was full.
+    pub inbound_dropped: Arc<AtomicU64>,
+    /// To the publishing thread.
+    pub publisher: Publisher,
+    /// The recording.
+    pub recorder: Option<RecordHandle>,
+    /// Site time.
+    pub clock: EpochClock,
+}
+
+/// What the loop shares with the fluoroscopy relay's thread.
+struct RelayLink {
+    thread: Option<JoinHandle<RelayStats>>,
+    twin: Arc<Mutex<TwinInput>>,
+    shown_pulses: Arc<AtomicU64>,
+    newest_shown_pulse: u64,
+    rtt_ns: Arc<AtomicU64>,
+    commands_accepted: Arc<AtomicU64>,
+}
+
+/// The site's fixed-rate loop and everything it owns.
+pub struct ControlLoop {
+    gate: Gate,
+    sup: Supervisor,
+    arm: ArmModel,
+    drivers: Drivers,
+    staff: Receiver<StaffAction>,
+    shutdown: Arc<AtomicBool>,
+    tls_refused: Arc<AtomicU64>,
+    status_every: Option<Duration>,
+    apply_latency_ms: Option<Arc<Mutex<Vec<f64>>>>,
+    wiring: Wiring,
+    relay: RelayLink,
+    // Timing.
+    period: Duration,
+    next_tick: Instant,
+    last_tick: Option<Instant>,
+    last_tick_time: Time,
+    periods: Distribution,
+    // Publishing and recording cadence.
+    state_every: u64,
+    state_seq: u64,
+    next_status: Instant,
+    pose_every: Duration,
+    next_pose: Instant,
+    // Bookkeeping.
+    security: SecurityLog,
+    tls_seen: u64,
+    recorder_failed: bool,
+    start_magnet: Vector3<f64>,
+    last_accept: Option<Time>,
+    last_accepted_seq: u64,
+    prev_state: State,
+    pending_sent: Vec<i64>,
+    zenoh_priority: ZenohPriority,
+    report: SiteReport,
+}
+
+impl ControlLoop {
+    /// Build the loop: the supervisor from the configuration, the relay (if the drivers have a
+    /// fluoroscopy source) on its own thread with the video link's site end.
+    pub fn new(config: &SiteConfig, io: SiteIo, wiring: Wiring) -> anyhow::Result<ControlLoop> {
+        let SiteIo {
+            mut drivers,
+            staff,
+            shutdown,
+            xray_on,
+            tls_refused,
+            status_every,
+            apply_latency_ms,
+            ..
+        } = io;
+        let q0 = drivers.arm.joints();
+        let drives0 = (drivers.guidewire.position(), drivers.catheter.position());
+        let settings = config.settings.clone();
+        let period = settings.period;
+        let sup = Supervisor::new(settings, config.arm.clone(), q0, drives0);
+        let twin = Arc::new(Mutex::new(TwinInput {
+            q: q0,
+            guidewire_m: drives0.0,
+            catheter_m: drives0.1,
+        }));
+        let mut relay = RelayLink {
+            thread: None,
+            twin,
+            shown_pulses: Arc::new(AtomicU64::new(0)),
+            newest_shown_pulse: 0,
+            rtt_ns: Arc::new(AtomicU64::new(0)),
+            commands_accepted: Arc::new(AtomicU64::new(0)),
+        };
+        if let Some(source) = drivers.fluoro.take() {
+            // The relay runs on its own thread; the loop only learns of captures (for the
+            // supervisor's frame log) and hands it the twin's input and the operator's view.
+            let pki = &config.file.network.pki_dir;
+            let listen = config.file.fluoro.video_addr(&config.file.network.listen)?;
+            let link = gateway_link::video::VideoServer::start(
+                listen,
+                &TlsFiles::in_dir(pki, "site"),
+                tls_refused.clone(),
+            )
+            .with_context(|| format!("the fluoroscopy link on UDP {listen}"))?;
+            let (frames_tx, frames_dropped) =
+                (wiring.frames.clone(), wiring.inbound_dropped.clone());
+            relay.thread = Some(crate::relay::spawn(
+                link,
+                &config.file.fluoro,
+                crate::relay::RelayIo {
+                    source,
+                    twin: relay.twin.clone(),
+                    xray_on,
+                    shown_pulses: relay.shown_pulses.clone(),
+                    rtt_ns: relay.rtt_ns.clone(),
+                    commands_accepted: relay.commands_accepted.clone(),
+                    on_capture: Box::new(move |plane, id, at| {
+                        if frames_tx
+                            .try_send(Inbound::Frame { plane, id, at })
+                            .is_err()
+                        {
+                            frames_dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }),
+                    shutdown: shutdown.clone(),
+                    recorder: wiring.recorder.clone(),
+                    epoch: wiring.clock.epoch(),
+                },
+            )?);
+        }
+        let dt = period.as_secs_f64();
+        let prev_state = sup.state();
+        Ok(ControlLoop {
+            gate: Gate::new(),
+            sup,
+            arm: config.arm.clone(),
+            drivers,
+            staff,
+            shutdown,
+            tls_refused,
+            status_every,
+            apply_latency_ms,
+            wiring,
+            relay,
+            period,
+            next_tick: Instant::now(),
+            last_tick: None,
+            last_tick_time: Time::ZERO,
+            periods: Distribution::micros(),
+            state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
+            state_seq: 0,
+            next_status: Instant::now(),
+            pose_every: Duration::from_secs_f64(1.0 / config.file.record.pose_rate_hz),
+            next_pose: Instant::now(),
+            security: SecurityLog::default(),
+            tls_seen: 0,
+            recorder_failed: false,
+            start_magnet: config.arm.forward(&config.start).magnet.translation.vector,
+            last_accept: None,
+            last_accepted_seq: 0,
+            prev_state,
+            pending_sent: Vec::new(),
+            zenoh_priority: ZenohPriority::new(ZENOH_PRIORITY, false),
+            report: SiteReport {
+                period_us: PeriodStats {
+                    nominal: dt * 1e6,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        })
+    }
+
+    /// Run until shutdown, at real-time priority where the process may have it.
+    pub fn run(&mut self) {
+        let realtime = set_realtime_priority(LOOP_PRIORITY);
+        self.report.realtime = realtime;
+        self.zenoh_priority = ZenohPriority::new(ZENOH_PRIORITY, realtime);
+        if !realtime {
+            eprintln!("site: could not get real-time priority (SCHED_FIFO) for the control loop; running at normal priority");
+        }
+        self.next_tick = Instant::now();
+        while !self.shutdown.load(Ordering::Relaxed) {
+            self.wait_for_tick();
+            self.drain_inbound();
+            let now = self.wiring.clock.now();
+            self.staff_input(now);
+            let out = self.tick(now);
+            self.apply(&out);
+            self.observe(now, &out);
+            let fk = self.arm.forward(&out.setpoint.q);
+            let travel = (fk.magnet.translation.vector - self.start_magnet).norm();
+            self.report.max_magnet_travel_m = self.report.max_magnet_travel_m.max(travel);
+            self.record_extras(now, &fk);
+            self.publish(now, &out, &fk);
+            // After the tick's work: zenoh workers started since the last look become real-time.
+            self.zenoh_priority.poll(Instant::now());
+        }
+    }
+
+    /// Sleep to the next period boundary; measure the period.
+    fn wait_for_tick(&mut self) {
+        let now = Instant::now();
+        if now < self.next_tick {
+            std::thread::sleep(self.next_tick - now);
+        }
+        self.next_tick += self.period;
+        let tick_start = Instant::now();
+        if let Some(prev) = self.last_tick {
+            let us = (tick_start - prev).as_secs_f64() * 1e6;
+            if us > 5_000.0 && std::env::var_os("SITE_DEBUG_PERIODS").is_some() {
+                let ticks = self.report.ticks;
+                self.wiring
+                    .publisher
+                    .log(format!("site: long period {us:.0} µs at tick {ticks}"));
+            }
+            self.periods.record_us(us);
+        }
+        self.last_tick = Some(tick_start);
+        if tick_start > self.next_tick + self.period * 10 {
+            self.next_tick = tick_start + self.period; // far behind (e.g. SIGSTOP): do not burst
+        }
+    }
+
+    /// Everything that arrived since the last tick, in arrival order, through the journal.
+    fn drain_inbound(&mut self) {
+        loop {
+            let item = match self.wiring.inbound.try_recv() {
+                Ok(item) => item,
+                Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => return,
+            };
+            match item {
+                Inbound::Up(bytes, at) => {
+                    let at = self.wiring.clock.at(at);
+                    self.envelope(at, bytes);
+                }
+                Inbound::Hello {
+                    session,
+                    role,
+                    key,
+                    reply,
+                } => {
+                    let at = self.wiring.clock.now();
+                    let input = Input::Admit {
+                        at,
+                        session,
+                        role,
+                        key,
+                    };
+                    let out = self.call(input);
+                    let answer = match out {
+                        Output::Admission(Ok(_)) => {
+                            *self.report.sessions.entry(role.common_name()).or_default() += 1;
+                            Ok(())
+                        }
+                        Output::Admission(Err(refusal)) => {
+                            let rec = self.wiring.recorder.as_ref();
+                            let detail = format!("{refusal} (session {:016x})", session.0);
+                            self.security.record(rec, at, refusal.name(), detail);
+                            Err(refusal)
+                        }
+                        _ => Err(gateway_core::gate::Refusal::Malformed),
+                    };
+                    let _ = reply.try_send(answer);
+                }
+                Inbound::Alive(session, false) => {
+                    let at = self.wiring.clock.now();
+                    self.call(Input::Close { at, session });
+                }
+                Inbound::Alive(_, true) => {}
+                Inbound::Frame { plane, id, at } => {
+                    let at = self.wiring.clock.at(at);
+                    self.call(Input::Frame { at, plane, id });
+                }
+            }
+        }
+    }
+
+    /// One envelope through the gate and, if delivered, the supervisor.
+    fn envelope(&mut self, at: Time, bytes: Vec<u8>) {
+        let len = bytes.len();
+        let out = self.call(Input::Envelope {
+            at,
+            bytes: Bytes(bytes),
+        });
+        match out {
+            Output::Envelope(Ok(Delivered::Command {
+                command,
+                decision: Decision::Accepted { .. },
+            })) => {
+                self.last_accept = Some(at);
+                self.last_accepted_seq = command.seq;
+                self.relay.commands_accepted.fetch_add(1, Ordering::Relaxed);
+                let pulse = command
+                    .shown_frame
+                    .map(|f| gateway_core::fluoro::pulse_of(f.id));
+                if let Some(p) = pulse.filter(|p| *p > self.relay.newest_shown_pulse) {
+                    self.relay.newest_shown_pulse = p;
+                    self.relay.shown_pulses.fetch_add(1, Ordering::Relaxed);
+                }
+                if self.apply_latency_ms.is_some() {
+                    self.pending_sent.push(command.sent_at.0);
+                }
+            }
+            Output::Envelope(Err(refusal)) => {
+                let rec = self.wiring.recorder.as_ref();
+                let detail = format!("{len} bytes");
+                self.security.record(rec, at, refusal.name(), detail);
+            }
+            _ => {}
+        }
+    }
+
+    /// Staff actions from the panel; refused ones are told on stderr. TLS refusals the
+    /// transport counted since the last tick become a security record.
+    fn staff_input(&mut self, now: Time) {
+        while let Ok(action) = self.staff.try_recv() {
+            if let Output::Action(Err(e)) = self.call(Input::Staff { at: now, action }) {
+                self.wiring
+                    .publisher
+                    .log(format!("site: staff action {action:?} refused: {e}"));
+            }
+        }
+        let tls = self.tls_refused.load(Ordering::Relaxed);
+        if tls != self.tls_seen {
+            let detail = format!(
+                "{} TLS handshake(s) refused by the transport",
+                tls - self.tls_seen
+            );
+            let rec = self.wiring.recorder.as_ref();
+            self.security.record(rec, now, "tls_refused", detail);
+            self.tls_seen = tls;
+        }
+    }
+
+    /// The supervisor's tick with what the drivers measure, through the journal; the probe it
+    /// asks for goes to the session the gate routes probes to.
+    fn tick(&mut self, now: Time) -> TickOutput {
+        let measured = Measured {
+            q: Some(self.drivers.arm.joints()),
+            guidewire_current_a: self.drivers.guidewire.current(),
+            catheter_current_a: self.drivers.catheter.current(),
+            driver_fault: self.drivers.arm.fault(),
+        };
+        let estop_pressed = self.drivers.estop.pressed();
+        // The typed parts of `journal::apply` for a tick, recorded as the same entry.
+        let (output, probe) = journal::tick(&mut self.sup, now, estop_pressed, &measured);
+        let probe_to = probe.and(self.gate.probe_target());
+        if let Some(rec) = &self.wiring.recorder {
+            let entry = Entry {
+                input: Input::Tick {
+                    at: now,
+                    estop_pressed,
+                    measured,
+                },
+                output: Output::Tick {
+                    output: output.clone(),
+                    probe,
+                    probe_to,
+                },
+            };
+            rec.record(topics::SITE_TICK, now, entry);
+        }
+        if let (Some(session), Some(p)) = (probe_to, probe) {
+            let msg = SiteToRemote::Probe(ProbeMsg {
+                session,
+                id: p.id,
+                t1_ns: p.t1.as_nanos(),
+            });
+            self.wiring
+                .publisher
+                .send(Outbound::Probe, wire::encode_site_to_remote(&msg));
+        }
+        self.report.ticks += 1;
+        output
+    }
+
+    /// The setpoint to the drivers; the twin's input to the relay.
+    fn apply(&mut self, out: &TickOutput) {
+        let dt = self.period.as_secs_f64();
+        self.drivers.arm.command(&out.setpoint, dt);
+        if let Some(log) = &self.apply_latency_ms {
+            let applied = self.wiring.clock.signed_nanos(Instant::now());
+            if let Ok(mut log) = log.lock() {
+                log.extend(
+                    self.pending_sent
+                        .drain(..)
+                        .map(|sent| (applied - sent) as f64 * 1e-6),
+                );
+            }
+        }
+        let d = &mut self.drivers;
+        d.guidewire
+            .command_velocity(out.setpoint.guidewire_velocity, dt);
+        d.catheter
+            .command_velocity(out.setpoint.catheter_velocity, dt);
+        if let Ok(mut t) = self.relay.twin.try_lock() {
+            *t = TwinInput {
+                q: d.arm.joints(),
+                guidewire_m: d.guidewire.position(),
+                catheter_m: d.catheter.position(),
+            };
+        }
+        self.relay.rtt_ns.store(
+            out.status.rtt.map_or(0, |d| d.as_nanos().max(1) as u64),
+            Ordering::Relaxed,
+        );
+    }
+
+    /// State changes, stops and the supervisor's events: into the report, the log and the
+    /// recording.
+    fn observe(&mut self, now: Time, out: &TickOutput) {
+        let prev_tick_time = std::mem::replace(&mut self.last_tick_time, now);
+        let state = out.status.state;
+        if state != self.prev_state {
+            if self.report.states.last() != Some(&state.name()) {
+                self.report.states.push(state.name());
+            }
+            if self.prev_state == State::Teleop && matches!(state, State::Stopping | State::Hold) {
+                let since = self
+                    .last_accept
+                    .map_or(f64::NAN, |t| now.saturating_since(t).as_secs_f64() * 1e3);
+                let tick_ms = now.saturating_since(prev_tick_time).as_secs_f64() * 1e3;
+                self.wiring.publisher.log(format!(
+                    "site: stop after last command {since:.2} ms (this tick came {tick_ms:.2} ms after the previous)"
+                ));
+                self.report.stops.push(StopRecord {
+                    at_s: now.as_secs_f64(),
+                    cause: out.status.reasons.names(),
+                    since_last_command_ms: since,
+                });
+            }
+            self.prev_state = state;
+        }
+        while let Some(ev) = self.sup.poll_event() {
+            if let Some(rec) = &self.wiring.recorder {
+                records::event(rec, &ev);
+            }
+            if let EventKind::StateChanged { from, to, reason } = ev.kind {
+                self.wiring.publisher.log(format!(
+                    "site: {} → {} ({})",
+                    from.name(),
+                    to.name(),
+                    reason.names().join(",")
+                ));
+            }
+        }
+    }
+
+    /// Poses at their rate; the recorder's health (a stopped recording is told at once).
+    fn record_extras(&mut self, now: Time, fk: &gateway_core::kinematics::ForwardKinematics) {
+        let Some(rec) = &self.wiring.recorder else {
+            return;
+        };
+        if Instant::now() >= self.next_pose {
+            self.next_pose += self.pose_every;
+            rec.record_bulk(topics::TF, now, records::poses(rec.log_time(now), fk));
+        }
+        if !self.recorder_failed && rec.health().failed.load(Ordering::Relaxed) {
+            self.recorder_failed = true;
+            let why = rec
+                .health()
+                .error
+                .lock()
+                .ok()
+                .and_then(|e| e.clone())
+                .unwrap_or_default();
+            self.wiring.publisher.log(format!(
+                "site: RECORDING STOPPED ({why}); control continues, tell staff"
+            ));
+        }
+    }
+
+    /// The state for the consoles at its rate; the status line at its.
+    fn publish(
+        &mut self,
+        now: Time,
+        out: &TickOutput,
+        fk: &gateway_core::kinematics::ForwardKinematics,
+    ) {
+        if self.report.ticks.is_multiple_of(self.state_every) {
+            self.state_seq += 1;
+            let state = SiteState::from_status(
+                self.state_seq,
+                now.as_nanos(),
+                &out.status,
+                fk,
+                self.last_accepted_seq,
+            );
+            let msg = SiteToRemote::State(Box::new(state));
+            self.wiring
+                .publisher
+                .send(Outbound::State, wire::encode_site_to_remote(&msg));
+        }
+        let Some(every) = self.status_every else {
+            return;
+        };
+        if Instant::now() < self.next_status {
+            return;
+        }
+        self.next_status += every;
+        self.wiring
+            .publisher
+            .log(super::report::status_line(&out.status));
+    }
+
+    /// One call through the journal.
+    fn call(&mut self, input: Input) -> Output {
+        records::call(
+            &mut self.gate,
+            &mut self.sup,
+            self.wiring.recorder.as_ref(),
+            input,
+        )
+    }
+
+    /// Stop the relay and fill in the report.
+    pub fn finish(mut self) -> SiteReport {
+        let mut report = std::mem::take(&mut self.report);
+        report.fluoro = self.relay.thread.take().and_then(|r| r.join().ok());
+        report.outbound_dropped = self.wiring.publisher.dropped;
+        report.accepted = self.sup.accepted();
+        for r in Rejection::ALL {
+            report.rejected.insert(r.name(), self.sup.rejected().get(r));
+        }
+        let gate = self.gate.counts();
+        report.bad_tags = gate.bad_tags;
+        report.unknown_sessions = gate.unknown_sessions;
+        report.malformed = gate.malformed;
+        report.handshakes_refused = gate.admissions_refused;
+        report.tls_refused = self.tls_refused.load(Ordering::Relaxed);
+        report.zenoh_threads_realtime = self.zenoh_priority.raised;
+        report.inbound_dropped = self.wiring.inbound_dropped.load(Ordering::Relaxed);
+        if !self.periods.is_empty() {
+            let [p50, p99, max] = self.periods.p50_p99_max();
+            report.period_us.p50 = p50;
+            report.period_us.p99 = p99;
+            report.period_us.max = max;
+        }
+        report
+    }
+}

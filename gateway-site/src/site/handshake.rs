@@ -1,0 +1,128 @@
+//! The handshake thread: takes Hellos from the site's queryable, verifies them (certificate
+//! chain, validity, signature: `certs::session`), and asks the control loop — where core's
+//! session gate decides and journals — whether the session may open; then answers the query.
+//!
+//! The thread decides nothing about admission: it hands the verified role and key over as
+//! [`Inbound::Hello`] and waits for the gate's answer.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use zenoh::Wait;
+
+use certs::session::{self, Signer};
+use gateway_core::gate::Refusal;
+use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
+use gateway_core::record::{foxglove_log, topics};
+use gateway_link::recorder::RecordHandle;
+use gateway_link::EpochClock;
+
+use super::Inbound;
+
+/// How long the handshake thread waits for the control loop's admission (a few hundred ticks;
+/// the loop drains its queue every tick).
+const ADMISSION_WAIT: Duration = Duration::from_secs(1);
+
+/// What the handshake thread needs.
+pub struct Handshakes {
+    /// The site's signing identity.
+    pub signer: Arc<Signer>,
+    /// The CA (DER) every peer must chain to.
+    pub ca_der: Vec<u8>,
+    /// To the control loop.
+    pub tx: SyncSender<Inbound>,
+    /// Hellos refused here (bad certificate or signature, not a Hello).
+    pub refused: Arc<AtomicU64>,
+    /// The recording, for security records.
+    pub recorder: Option<RecordHandle>,
+    /// Site time.
+    pub clock: EpochClock,
+    /// Set to stop.
+    pub shutdown: Arc<AtomicBool>,
+}
+
+impl Handshakes {
+    fn refuse(&self, detail: String) -> SiteToRemote {
+        self.refused.fetch_add(1, Ordering::Relaxed);
+        eprintln!("site: refused a session handshake: {detail}");
+        if let Some(rec) = &self.recorder {
+            let at = self.clock.now();
+            let value = foxglove_log(
+                rec.log_time(at),
+                3,
+                "security",
+                &format!("handshake refused: {detail}"),
+                Some(serde_json::json!({ "kind": "handshake_refused" })),
+            );
+            rec.record(topics::SITE_SECURITY, at, value);
+        }
+        SiteToRemote::Reject(format!("handshake refused: {detail}"))
+    }
+
+    /// The answer to one query's payload.
+    fn answer(&self, payload: &[u8]) -> SiteToRemote {
+        let hello = match wire::decode_remote_to_site(payload) {
+            Ok(RemoteToSite::Hello(hello)) => hello,
+            _ => return self.refuse("expected a Hello".into()),
+        };
+        let accepted = session::new_session_id().and_then(|id| {
+            session::accept(
+                &self.signer,
+                &hello,
+                &self.ca_der,
+                certs::identity::unix_now(),
+                id,
+            )
+        });
+        let (accept, est) = match accepted {
+            Ok(a) => a,
+            Err(e) => return self.refuse(e.to_string()),
+        };
+        let (reply_tx, reply_rx) = sync_channel::<Result<(), Refusal>>(1);
+        let asked = self.tx.try_send(Inbound::Hello {
+            session: est.session,
+            role: est.peer.role,
+            key: est.key,
+            reply: reply_tx,
+        });
+        if asked.is_err() {
+            return self.refuse("the site is busy".into());
+        }
+        match reply_rx.recv_timeout(ADMISSION_WAIT) {
+            Ok(Ok(())) => SiteToRemote::Accept(accept),
+            // Refused by the gate: journaled and counted by the control loop.
+            Ok(Err(refusal)) => SiteToRemote::Reject(refusal.to_string()),
+            Err(_) => self.refuse("the control loop did not answer".into()),
+        }
+    }
+}
+
+/// Start the thread answering Hellos on `queryable`.
+pub fn spawn(
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    hs: Handshakes,
+) -> std::io::Result<JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("handshake".into())
+        .spawn(move || {
+            while !hs.shutdown.load(Ordering::Relaxed) {
+                let Ok(Some(query)) = queryable.recv_timeout(Duration::from_millis(100)) else {
+                    continue;
+                };
+                let payload = query
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                let answer = hs.answer(&payload);
+                let _ = query
+                    .reply(
+                        gateway_core::protocol::keys::HANDSHAKE,
+                        wire::encode_site_to_remote(&answer),
+                    )
+                    .wait();
+            }
+        })
+}

@@ -1,0 +1,248 @@
+//! The site gateway's shell: zenoh on QUIC with mutual TLS around the sans-IO core.
+//!
+//! Threads: the **control loop** ([`control::ControlLoop`], fixed rate, owns the session gate,
+//! the supervisor and the drivers), the **handshake** thread ([`handshake`]: verifies Hellos and
+//! asks the loop to admit them), the **publisher** ([`publish`]) and zenoh's own. Zenoh callbacks
+//! only stamp the arrival time and hand bytes to a bounded channel; every decision — admission,
+//! the envelope check, the command, the probe's target — is made by core in the control loop
+//! and journaled.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`control`] | the control loop, step by step: drain inbound, staff input, tick, apply, publish, record |
+//! | [`handshake`] | the Hello queryable's thread |
+//! | [`publish`] | the bounded queue to the publishing thread |
+//! | [`records`] | events, security records and poses for the recording |
+//! | [`report`] | the JSON report, and the layer counting refused TLS handshakes |
+
+pub mod control;
+pub mod handshake;
+pub mod publish;
+pub mod records;
+pub mod report;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use zenoh::Wait;
+
+use certs::session::Signer;
+use certs::{Role, TlsFiles};
+use gateway_core::gate::{Refusal, SessionKey};
+use gateway_core::protocol::keys;
+use gateway_core::protocol::SessionId;
+use gateway_core::record::schema;
+use gateway_core::supervisor::StaffAction;
+use gateway_link::recorder::{self, Recorder, RecorderOptions};
+use gateway_link::EpochClock;
+
+pub use report::{PeriodStats, SiteReport, StopRecord, TlsFailureLayer};
+
+use crate::config::SiteConfig;
+use crate::drivers::Drivers;
+
+/// What the zenoh side, the handshake thread and the relay hand to the control loop.
+pub enum Inbound {
+    /// An envelope on the command key and its arrival time.
+    Up(Vec<u8>, Instant),
+    /// A verified Hello: the gate admits or refuses it and answers on `reply`.
+    Hello {
+        /// The session id the handshake assigned.
+        session: SessionId,
+        /// The role the verified certificate carries.
+        role: Role,
+        /// The derived session key.
+        key: SessionKey,
+        /// Where the gate's answer goes.
+        reply: SyncSender<Result<(), Refusal>>,
+    },
+    /// A remote's liveliness token appeared (true) or vanished (false).
+    Alive(SessionId, bool),
+    /// The fluoroscopy relay captured a frame.
+    Frame {
+        /// Plane.
+        plane: u8,
+        /// Frame id.
+        id: u64,
+        /// Capture instant.
+        at: Instant,
+    },
+}
+
+/// Everything `run` needs besides the configuration.
+pub struct SiteIo {
+    /// The drivers.
+    pub drivers: Drivers,
+    /// Staff actions from the on-site panel.
+    pub staff: Receiver<StaffAction>,
+    /// Set to stop the loop.
+    pub shutdown: Arc<AtomicBool>,
+    /// X-ray on; staff pause and resume fluoroscopy through it (the panel's `x`).
+    pub xray_on: Arc<AtomicBool>,
+    /// Counter of TLS handshakes zenoh refused (fed by [`TlsFailureLayer`]).
+    pub tls_refused: Arc<AtomicU64>,
+    /// Print a status line to stderr every this often (None: quiet).
+    pub status_every: Option<Duration>,
+    /// Where to write the report at exit.
+    pub report: Option<PathBuf>,
+    /// The instant site time counts from (default: start-up).
+    pub epoch: Option<Instant>,
+    /// If set, for every accepted command the time from its `sent_at` to the end of the tick
+    /// that first applied it, in ms — meaningful only when the remote's clock shares `epoch`
+    /// (an in-process benchmark).
+    pub apply_latency_ms: Option<Arc<std::sync::Mutex<Vec<f64>>>>,
+}
+
+/// Run the site until `shutdown` is set. Returns the report.
+pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
+    config.check_pki().map_err(|e| anyhow::anyhow!(e.0))?;
+    let pki = &config.file.network.pki_dir;
+    let files = TlsFiles::in_dir(pki, "site");
+    let identity =
+        certs::pki::load_identity(pki, "site").context("loading the site certificate")?;
+    let signer = Arc::new(Signer::new(&identity).context("loading the site key")?);
+    let ca_der = certs::pki::pem_to_der(
+        &std::fs::read_to_string(&files.ca).with_context(|| files.ca.clone())?,
+        "CERTIFICATE",
+    )?;
+    let zconfig = gateway_link::zenoh_config::site(
+        &files,
+        &config.file.network.listen,
+        config.file.network.lease_ms,
+    );
+    let zconfig = zenoh::Config::from_json5(&zconfig.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    let z = zenoh::open(zconfig)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh open: {e}"))?;
+
+    let clock = EpochClock::new(io.epoch.unwrap_or_else(Instant::now));
+    let recorder = start_recorder(&config, &io.drivers, signer.clone(), clock)?;
+    let rec = recorder.as_ref().map(Recorder::handle);
+
+    let (tx, rx) = sync_channel::<Inbound>(8192);
+    let dropped = Arc::new(AtomicU64::new(0));
+    let up_tx = tx.clone();
+    let up_dropped = dropped.clone();
+    let _up = z
+        .declare_subscriber(keys::UP)
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes().into_owned();
+            if up_tx.try_send(Inbound::Up(bytes, Instant::now())).is_err() {
+                up_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
+    let alive_tx = tx.clone();
+    let _alive = z
+        .liveliness()
+        .declare_subscriber(format!("{}/*", keys::ALIVE_REMOTE_PREFIX))
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            let Some(id) = key
+                .rsplit('/')
+                .next()
+                .and_then(|hex| u64::from_str_radix(hex, 16).ok())
+            else {
+                return;
+            };
+            let present = sample.kind() == zenoh::sample::SampleKind::Put;
+            let _ = alive_tx.try_send(Inbound::Alive(SessionId(id), present));
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+
+    let handshakes_refused = Arc::new(AtomicU64::new(0));
+    let queryable = z
+        .declare_queryable(keys::HANDSHAKE)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("queryable: {e}"))?;
+    let handshake_thread = handshake::spawn(
+        queryable,
+        handshake::Handshakes {
+            signer,
+            ca_der,
+            tx: tx.clone(),
+            refused: handshakes_refused.clone(),
+            recorder: rec.clone(),
+            clock,
+            shutdown: io.shutdown.clone(),
+        },
+    )?;
+    let (publisher, publisher_thread) = publish::spawn(&z, io.shutdown.clone())?;
+    let _token = z
+        .liveliness()
+        .declare_token(keys::ALIVE_SITE)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+
+    let report_to = io.report.clone();
+    let mut control = control::ControlLoop::new(
+        &config,
+        io,
+        control::Wiring {
+            inbound: rx,
+            frames: tx,
+            inbound_dropped: dropped,
+            publisher,
+            recorder: rec,
+            clock,
+        },
+    )?;
+    control.run();
+    let _ = handshake_thread.join();
+    let _ = publisher_thread.join();
+    let mut report = control.finish();
+    report.recording = recorder.map(Recorder::finish);
+    report.handshakes_refused += handshakes_refused.load(Ordering::Relaxed);
+    if let Some(path) = &report_to {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| path.display().to_string())?;
+    }
+    let _ = z.close().wait();
+    Ok(report)
+}
+
+/// Start the site's recording (if enabled), with what a replay needs in its header.
+fn start_recorder(
+    config: &SiteConfig,
+    drivers: &Drivers,
+    signer: Arc<Signer>,
+    clock: EpochClock,
+) -> anyhow::Result<Option<Recorder>> {
+    let rc = &config.file.record;
+    if !rc.enabled {
+        return Ok(None);
+    }
+    let q0 = drivers.arm.joints();
+    let path = recorder::new_path(&rc.dir, "site");
+    let extra = serde_json::json!({
+        "config_toml": config.source_toml,
+        "arm_toml": config.arm_toml,
+        "q0": q0.as_slice(),
+        "drives0": [drivers.guidewire.position(), drivers.catheter.position()],
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    let options = RecorderOptions {
+        chunk_period: Duration::from_millis(rc.chunk_ms),
+        fsync: rc.fsync,
+        ..Default::default()
+    };
+    let r = Recorder::start(
+        &path,
+        "site",
+        &schema::SITE_CHANNELS,
+        extra,
+        signer,
+        clock.epoch(),
+        options,
+    )
+    .with_context(|| format!("starting the recording in {}", rc.dir.display()))?;
+    eprintln!("site: recording to {}", r.path().display());
+    Ok(Some(r))
+}

@@ -1,0 +1,86 @@
+//! Publications leave the control thread through a bounded queue to a thread of their own: a
+//! zenoh put can wait on locks shared with zenoh's own threads, and the real-time loop must
+//! never wait on them. Log lines go the same way (printing can block on the stderr lock).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use gateway_core::protocol::keys;
+
+/// What the control loop publishes.
+#[derive(Debug, Clone, Copy)]
+pub enum Outbound {
+    /// A clock probe (RealTime, express, dropped under congestion).
+    Probe,
+    /// The state for the consoles (InteractiveHigh, dropped under congestion).
+    State,
+    /// A log line for stderr.
+    Log,
+}
+
+/// The control loop's end of the queue: never blocks, counts what it had to drop.
+pub struct Publisher {
+    tx: SyncSender<(Outbound, Vec<u8>)>,
+    /// Messages dropped because the queue was full.
+    pub dropped: u64,
+}
+
+impl Publisher {
+    /// Queue `bytes` for publication as `kind`.
+    pub fn send(&mut self, kind: Outbound, bytes: Vec<u8>) {
+        if self.tx.try_send((kind, bytes)).is_err() {
+            self.dropped += 1;
+        }
+    }
+
+    /// Queue a log line.
+    pub fn log(&mut self, line: String) {
+        self.send(Outbound::Log, line.into_bytes());
+    }
+}
+
+/// Start the publishing thread on `z`; it runs until `shutdown`.
+pub fn spawn(
+    z: &zenoh::Session,
+    shutdown: Arc<AtomicBool>,
+) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
+    let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
+    let probe_pub = z
+        .declare_publisher(keys::PROBE)
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let state_pub = z
+        .declare_publisher(keys::STATE)
+        .priority(Priority::InteractiveHigh)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let thread = std::thread::Builder::new()
+        .name("publish".into())
+        .spawn(move || {
+            while !shutdown.load(Ordering::Relaxed) {
+                let Ok((kind, bytes)) = rx.recv_timeout(Duration::from_millis(100)) else {
+                    continue;
+                };
+                let publisher = match kind {
+                    Outbound::Probe => &probe_pub,
+                    Outbound::State => &state_pub,
+                    Outbound::Log => {
+                        eprintln!("{}", String::from_utf8_lossy(&bytes));
+                        continue;
+                    }
+                };
+                let _ = publisher.put(bytes).wait();
+            }
+        })?;
+    Ok((Publisher { tx, dropped: 0 }, thread))
+}

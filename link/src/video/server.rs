@@ -1,0 +1,324 @@
+//! The site's end of the fluoroscopy link: listens, keeps the consoles whose role may watch, and
+//! sends each of them the newest frame of every slot, as core's [`Feed`] decides.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use quinn::crypto::rustls::QuicServerConfig;
+use serde::Serialize;
+use tokio::sync::watch;
+
+use certs::identity::Usage;
+use certs::TlsFiles;
+use gateway_core::fluoro::feed::{Feed, FeedAction, FeedCounts};
+use gateway_core::fluoro::FrameHeader;
+
+use super::{
+    material, peer_role, provider, slot_of, transport, udp_socket, Buffers, LinkThread, ALPN,
+    SLOTS, STALL,
+};
+use crate::clock::EpochClock;
+
+/// What the site's end did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ServerStats {
+    /// Where it listened.
+    pub listen: String,
+    /// Socket buffers obtained.
+    pub buffers: Buffers,
+    /// Consoles connected (operator, observer or staff), in all.
+    pub connections: u64,
+    /// Connections refused: failed TLS, or a certificate of the wrong role.
+    pub refused: u64,
+    /// Frames handed to the link (every plane and kind).
+    pub offered: u64,
+    /// Frames sent whole to a console (summed over consoles).
+    pub sent: u64,
+    /// Frames replaced by a newer one before they started (summed over consoles).
+    pub superseded: u64,
+    /// Frames abandoned: reset after [`STALL`] for a newer one, or stopped by the console.
+    pub reset: u64,
+    /// Bytes sent whole.
+    pub bytes: u64,
+}
+
+#[derive(Default)]
+pub(crate) struct ServerCounters {
+    connections: AtomicU64,
+    refused: AtomicU64,
+    offered: AtomicU64,
+    sent: AtomicU64,
+    superseded: AtomicU64,
+    reset: AtomicU64,
+    bytes: AtomicU64,
+}
+
+impl ServerCounters {
+    /// Add what a feed counted since `seen` (which is then brought up to date).
+    fn add(&self, seen: &mut FeedCounts, now: FeedCounts) {
+        let d = |a: u64, b: u64| a.saturating_sub(b);
+        self.sent
+            .fetch_add(d(now.sent, seen.sent), Ordering::Relaxed);
+        self.superseded
+            .fetch_add(d(now.superseded, seen.superseded), Ordering::Relaxed);
+        self.reset
+            .fetch_add(d(now.reset, seen.reset), Ordering::Relaxed);
+        *seen = now;
+    }
+}
+
+/// A frame message and its place in its slot's sequence.
+type Offer = Option<(u64, Arc<Vec<u8>>)>;
+
+/// The site's end: listens, and sends every console the newest frame of each plane.
+pub struct VideoServer {
+    slots: Arc<[watch::Sender<Offer>; SLOTS]>,
+    seq: [AtomicU64; SLOTS],
+    counters: Arc<ServerCounters>,
+    link: LinkThread,
+    listen: SocketAddr,
+    buffers: Buffers,
+}
+
+impl VideoServer {
+    /// Listen on `listen` with the site's certificate; `refused` is the site's TLS-refusal
+    /// counter (raised to staff and recorded).
+    pub fn start(
+        listen: SocketAddr,
+        files: &TlsFiles,
+        refused: Arc<AtomicU64>,
+    ) -> anyhow::Result<VideoServer> {
+        let m = material(files)?;
+        let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
+            Arc::new(m.roots.clone()),
+            provider(),
+        )
+        .build()
+        .context("client certificate verifier")?;
+        let mut tls = rustls::ServerConfig::builder_with_provider(provider())
+            .with_protocol_versions(&[&rustls::version::TLS13])
+            .context("TLS 1.3")?
+            .with_client_cert_verifier(verifier)
+            .with_single_cert(vec![m.cert.clone()], m.key.clone_key())
+            .with_context(|| format!("{}: certificate and key", files.cert))?;
+        tls.alpn_protocols = vec![ALPN.to_vec()];
+        let mut server = quinn::ServerConfig::with_crypto(Arc::new(
+            QuicServerConfig::try_from(tls).context("QUIC server TLS")?,
+        ));
+        server.transport_config(transport());
+        let (socket, buffers) = udp_socket(listen)?;
+        let listen = socket.local_addr()?;
+        let counters = Arc::new(ServerCounters::default());
+        let slots: Arc<[watch::Sender<Offer>; SLOTS]> =
+            Arc::new(std::array::from_fn(|_| watch::Sender::new(None)));
+        let link = {
+            let (slots, counters) = (slots.clone(), counters.clone());
+            let ca = m.ca;
+            LinkThread::spawn(socket, Some(server), move |endpoint, stop| async move {
+                accept_loop(&endpoint, slots, counters, refused, ca, stop).await;
+            })?
+        };
+        Ok(VideoServer {
+            slots,
+            seq: Default::default(),
+            counters,
+            link,
+            listen,
+            buffers,
+        })
+    }
+
+    /// The address it listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listen
+    }
+
+    /// Offer a frame message (header and payload) to every console: it replaces the plane's
+    /// frame of the same kind that has not started yet. Never blocks.
+    pub fn send(&self, header: &FrameHeader, msg: Vec<u8>) {
+        let slot = slot_of(header.plane, header.kind);
+        let seq = self.seq[slot].fetch_add(1, Ordering::Relaxed) + 1;
+        self.counters.offered.fetch_add(1, Ordering::Relaxed);
+        self.slots[slot].send_replace(Some((seq, Arc::new(msg))));
+    }
+
+    /// Consoles connected now.
+    pub fn consoles(&self) -> usize {
+        self.slots[0].receiver_count()
+    }
+
+    /// Stop and return the figures.
+    pub fn finish(mut self) -> ServerStats {
+        self.link.stop();
+        let c = &self.counters;
+        let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        ServerStats {
+            listen: self.listen.to_string(),
+            buffers: self.buffers,
+            connections: n(&c.connections),
+            refused: n(&c.refused),
+            offered: n(&c.offered),
+            sent: n(&c.sent),
+            superseded: n(&c.superseded),
+            reset: n(&c.reset),
+            bytes: n(&c.bytes),
+        }
+    }
+}
+
+async fn accept_loop(
+    endpoint: &quinn::Endpoint,
+    slots: Arc<[watch::Sender<Offer>; SLOTS]>,
+    counters: Arc<ServerCounters>,
+    refused: Arc<AtomicU64>,
+    ca: Vec<u8>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let ca: Arc<[u8]> = ca.into();
+    loop {
+        let incoming = tokio::select! {
+            i = endpoint.accept() => match i { Some(i) => i, None => return },
+            _ = stop.changed() => return,
+        };
+        let (slots, counters, refused, ca) =
+            (slots.clone(), counters.clone(), refused.clone(), ca.clone());
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let refuse = || {
+                counters.refused.fetch_add(1, Ordering::Relaxed);
+                refused.fetch_add(1, Ordering::Relaxed);
+            };
+            let conn = match incoming.await {
+                Ok(c) => c,
+                Err(_) => return refuse(),
+            };
+            match peer_role(&conn, &ca, Usage::Client) {
+                Ok(role) if role.may_watch() => {}
+                _ => {
+                    refuse();
+                    conn.close(quinn::VarInt::from_u32(1), b"role may not watch");
+                    return;
+                }
+            }
+            counters.connections.fetch_add(1, Ordering::Relaxed);
+            let feeds: Vec<_> = slots
+                .iter()
+                .map(|s| {
+                    let mut rx = s.subscribe();
+                    // A console that joins gets the current frame of every slot at once.
+                    rx.mark_changed();
+                    let current = rx.borrow().as_ref().map(|(seq, _)| *seq);
+                    tokio::spawn(feed(conn.clone(), rx, current, counters.clone()))
+                })
+                .collect();
+            let mut stop = stop;
+            tokio::select! {
+                _ = conn.closed() => {}
+                _ = stop.changed() => conn.close(quinn::VarInt::from_u32(0), b"site stopping"),
+            }
+            for f in feeds {
+                f.abort();
+            }
+        });
+    }
+}
+
+/// Send one slot's frames to one console, as [`Feed`] decides; `current` is the slot's newest
+/// offer when the console joined (it gets that one at once).
+async fn feed(
+    conn: quinn::Connection,
+    mut rx: watch::Receiver<Offer>,
+    current: Option<u64>,
+    c: Arc<ServerCounters>,
+) {
+    let clock = EpochClock::starting_now();
+    let mut policy = Feed::new(current, STALL);
+    let mut counted = Default::default();
+    loop {
+        let Some(FeedAction::Start(seq)) = policy.poll(clock.now()) else {
+            // Nothing in flight and nothing newer: wait for the relay's next offer.
+            if rx.changed().await.is_err() {
+                return;
+            }
+            if let Some((seq, _)) = rx.borrow_and_update().as_ref() {
+                policy.offer(*seq);
+            }
+            continue;
+        };
+        // `Start` is always the newest offer, which is what the watch holds.
+        let Some(msg) = rx
+            .borrow_and_update()
+            .as_ref()
+            .filter(|(s, _)| *s == seq)
+            .map(|(_, m)| m.clone())
+        else {
+            policy.finished(seq, false);
+            continue;
+        };
+        c.add(&mut counted, policy.counts());
+        let Ok(mut stream) = conn.open_uni().await else {
+            return;
+        };
+        // Done when the console has acknowledged all of it (`stopped`), not when quinn has
+        // buffered it: only then is at most one frame per slot in flight, none queued in the
+        // send buffer behind it.
+        let outcome = {
+            let mut send = Box::pin(async {
+                stream.write_all(&msg).await.map_err(|_| ())?;
+                stream.finish().map_err(|_| ())?;
+                match stream.stopped().await {
+                    Ok(None) => Ok(()),
+                    _ => Err(()),
+                }
+            });
+            loop {
+                let stall = policy.deadline().map(|t| clock.instant(t));
+                tokio::select! {
+                    r = &mut send => break Some(r),
+                    newer = rx.changed() => {
+                        if newer.is_err() {
+                            return;
+                        }
+                        if let Some((s, _)) = rx.borrow_and_update().as_ref() {
+                            policy.offer(*s);
+                        }
+                    }
+                    _ = sleep_until(stall) => {}
+                }
+                if let Some(FeedAction::Reset(_)) = policy.poll(clock.now()) {
+                    break None;
+                }
+            }
+        };
+        match outcome {
+            Some(Ok(())) => {
+                policy.finished(seq, true);
+                c.bytes.fetch_add(msg.len() as u64, Ordering::Relaxed);
+            }
+            // The console stopped the stream (too large for it) or the link went: go on unless
+            // the connection is gone.
+            Some(Err(())) => {
+                policy.finished(seq, false);
+                if conn.close_reason().is_some() {
+                    c.add(&mut counted, policy.counts());
+                    return;
+                }
+            }
+            None => {
+                let _ = stream.reset(quinn::VarInt::from_u32(0));
+            }
+        }
+        c.add(&mut counted, policy.counts());
+    }
+}
+
+/// Sleep until `at`, or forever without a deadline.
+async fn sleep_until(at: Option<Instant>) {
+    match at {
+        Some(at) => tokio::time::sleep_until(at.into()).await,
+        None => std::future::pending().await,
+    }
+}

@@ -1,0 +1,238 @@
+//! The link over real sockets on loopback (the send policy itself is tested in core, in
+//! simulated time: `gateway_core::fluoro::feed`).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::*;
+use gateway_core::fluoro::{Codec, FrameHeader};
+use gateway_core::time::Time;
+
+/// A console's sink for the tests: counts whole messages per plane, keeps the newest header.
+#[derive(Default)]
+struct Sink {
+    received: Mutex<[u64; 2]>,
+    newest: Mutex<[Option<FrameHeader>; 2]>,
+}
+
+impl FrameIngest for Sink {
+    fn ingest(&self, msg: Vec<u8>, _at: Instant) {
+        if let Ok((h, _)) = FrameHeader::decode(&msg) {
+            let p = usize::from(h.plane.min(1));
+            self.received.lock().unwrap()[p] += 1;
+            self.newest.lock().unwrap()[p] = Some(h);
+        }
+    }
+}
+
+impl Sink {
+    fn new() -> Arc<Sink> {
+        Arc::new(Sink::default())
+    }
+    fn received(&self) -> [u64; 2] {
+        *self.received.lock().unwrap()
+    }
+    fn newest(&self, plane: usize) -> Option<FrameHeader> {
+        self.newest.lock().unwrap()[plane]
+    }
+}
+
+fn pki(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tsg-video-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    certs::Pki::create_dir(&dir, 2).unwrap();
+    dir
+}
+
+fn header(plane: u8, id: u64) -> FrameHeader {
+    FrameHeader {
+        plane,
+        planes: 2,
+        kind: Kind::Live,
+        codec: Codec::Jpeg,
+        bits: 12,
+        quality: 80,
+        width: 16,
+        height: 16,
+        window_lo: 0,
+        window_hi: 3600,
+        stream: 5,
+        id,
+        captured: Time::from_nanos(id),
+        encoded: Time::from_nanos(id),
+    }
+}
+
+fn wait_until(what: impl Fn() -> bool) -> bool {
+    let end = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < end {
+        if what() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}
+
+#[test]
+fn an_operator_receives_the_frames_and_a_site_certificate_or_another_ca_is_refused() {
+    let dir = pki("roles");
+    let refused = Arc::new(AtomicU64::new(0));
+    let server = VideoServer::start(
+        "127.0.0.1:0".parse().unwrap(),
+        &TlsFiles::in_dir(&dir, "site"),
+        refused.clone(),
+    )
+    .unwrap();
+    let addr = server.local_addr();
+    let sink = Sink::new();
+    let operator = VideoClient::start(
+        addr,
+        &TlsFiles::in_dir(&dir, "operator"),
+        sink.clone() as Arc<dyn FrameIngest>,
+    )
+    .unwrap();
+    assert!(
+        wait_until(|| server.consoles() == 1),
+        "the operator connects"
+    );
+    // A 300 kB frame (bigger than a socket buffer's default and a stream window's share).
+    let big = vec![7u8; 300_000];
+    server.send(&header(0, 2), header(0, 2).encode(&big));
+    server.send(&header(1, 3), header(1, 3).encode(b"b"));
+    assert!(wait_until(|| sink.received() == [1, 1]));
+
+    // A client presenting the site's own certificate is of no watching role; a
+    // certificate from another CA fails the handshake.
+    let wrong_sink = Sink::new();
+    let wrong_role = VideoClient::start(
+        addr,
+        &TlsFiles::in_dir(&dir, "site"),
+        wrong_sink.clone() as Arc<dyn FrameIngest>,
+    )
+    .unwrap();
+    let other = pki("other-ca");
+    let mut foreign = TlsFiles::in_dir(&other, "operator");
+    foreign.ca = TlsFiles::in_dir(&dir, "operator").ca;
+    let foreign_sink = Sink::new();
+    let intruder =
+        VideoClient::start(addr, &foreign, foreign_sink.clone() as Arc<dyn FrameIngest>).unwrap();
+    assert!(wait_until(|| refused.load(Ordering::Relaxed) >= 2));
+    server.send(&header(0, 4), header(0, 4).encode(b"a"));
+    assert!(wait_until(|| sink.received() == [2, 1]));
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(wrong_sink.received(), [0, 0]);
+    assert_eq!(foreign_sink.received(), [0, 0]);
+    assert_eq!(intruder.finish().received, 0);
+    drop(wrong_role);
+    let op = operator.finish();
+    assert_eq!((op.connections, op.received, op.too_large), (1, 3, 0));
+    assert!(op.bytes > 300_000);
+    assert!(op.buffers.rcvbuf > 0);
+    let s = server.finish();
+    assert_eq!(s.connections, 1, "only the operator was kept");
+    // Observers (proctors) and staff may watch.
+    for role in ["observer", "staff"] {
+        let server = VideoServer::start(
+            "127.0.0.1:0".parse().unwrap(),
+            &TlsFiles::in_dir(&dir, "site"),
+            Arc::new(AtomicU64::new(0)),
+        )
+        .unwrap();
+        let c = VideoClient::start(
+            server.local_addr(),
+            &TlsFiles::in_dir(&dir, role),
+            Sink::new(),
+        )
+        .unwrap();
+        assert!(wait_until(|| server.consoles() == 1), "{role} watches");
+        drop(c);
+    }
+    assert!(s.refused >= 2);
+    assert_eq!(s.offered, 3);
+}
+
+#[test]
+fn the_remote_refuses_a_server_that_is_not_the_site() {
+    let dir = pki("not-site");
+    let impostor = VideoServer::start(
+        "127.0.0.1:0".parse().unwrap(),
+        &TlsFiles::in_dir(&dir, "observer"),
+        Arc::new(AtomicU64::new(0)),
+    )
+    .unwrap();
+    let sink = Sink::new();
+    let client = VideoClient::start(
+        impostor.local_addr(),
+        &TlsFiles::in_dir(&dir, "operator"),
+        sink.clone(),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(800));
+    impostor.send(&header(0, 2), header(0, 2).encode(b"x"));
+    std::thread::sleep(Duration::from_millis(300));
+    let c = client.finish();
+    assert_eq!(c.connections, 0);
+    assert!(c.failed_attempts >= 1);
+    let why = c.last_error.unwrap_or_default();
+    assert!(why.contains("not the site"), "{why}");
+    assert_eq!(sink.received(), [0, 0]);
+}
+
+#[test]
+fn frames_offered_faster_than_they_go_are_superseded_not_queued() {
+    let dir = pki("latest");
+    let server = VideoServer::start(
+        "127.0.0.1:0".parse().unwrap(),
+        &TlsFiles::in_dir(&dir, "site"),
+        Arc::new(AtomicU64::new(0)),
+    )
+    .unwrap();
+    let sink = Sink::new();
+    let client = VideoClient::start(
+        server.local_addr(),
+        &TlsFiles::in_dir(&dir, "operator"),
+        sink.clone(),
+    )
+    .unwrap();
+    assert!(wait_until(|| server.consoles() == 1));
+    // 200 frames of 512 KiB offered back to back: far more than loopback QUIC carries in the
+    // time it takes to offer them.
+    // Built first, so that offering them takes microseconds.
+    let payload = vec![1u8; 1 << 19];
+    let frames: Vec<_> = (1..=200)
+        .map(|id| (header(0, id), header(0, id).encode(&payload)))
+        .collect();
+    for (h, msg) in frames {
+        server.send(&h, msg);
+    }
+    // The newest arrives, with at most the one in flight before it: nothing queued.
+    let arrived = wait_until(|| sink.newest(0).is_some_and(|h| h.id == 200));
+    let last = sink.newest(0).map(|h| h.id);
+    let c = client.finish();
+    let s = server.finish();
+    assert!(arrived, "newest not delivered: last {last:?}, {s:?}, {c:?}");
+    assert_eq!(s.offered, 200);
+    // The first and the newest, at most a few between. (This does not isolate the wait
+    // for acknowledgement: with quinn's send buffer as the limit it passes too when the
+    // offers are instant; the queue showed only with offers spread out under load.)
+    assert!(s.sent <= 5, "sent {} of 200", s.sent);
+    assert_eq!(s.sent + s.superseded + s.reset, 200, "{s:?}");
+    assert_eq!(c.received, s.sent);
+}
+
+#[test]
+fn the_default_address_is_the_zenoh_port_plus_one() {
+    assert_eq!(
+        default_addr("quic/127.0.0.1:7447"),
+        Some("127.0.0.1:7448".parse().unwrap())
+    );
+    assert_eq!(
+        default_addr("quic/[::1]:9000?rel=1"),
+        Some("[::1]:9001".parse().unwrap())
+    );
+    assert_eq!(default_addr("quic/localhost:7447"), None);
+    assert_eq!(default_addr("quic/127.0.0.1:65535"), None);
+}

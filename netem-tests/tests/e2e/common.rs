@@ -1,0 +1,383 @@
+//! Helpers of the end-to-end tests: processes, certificates, configuration, recordings.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The tests run real gateways with a 500 Hz real-time loop: one at a time, so that they do not
+/// compete for the 2 cores and measure each other.
+pub static SERIAL: Mutex<()> = Mutex::new(());
+
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+pub fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_netem-tests")
+}
+
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(name: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("e2e-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        TempDir(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A free UDP port on loopback whose next port is free too: zenoh listens on the first, the
+/// video link on the second (bound and released; QUIC listens on UDP).
+pub fn free_port() -> u16 {
+    loop {
+        let a = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = a.local_addr().unwrap().port();
+        if port < u16::MAX && std::net::UdpSocket::bind(("127.0.0.1", port + 1)).is_ok() {
+            return port;
+        }
+    }
+}
+
+pub fn site_config(dir: &Path, port: u16, extra: &str) -> PathBuf {
+    let path = dir.join("site.toml");
+    std::fs::write(
+        &path,
+        format!("[network]\nlisten = [\"quic/127.0.0.1:{port}\"]\npki_dir = \"pki\"\n{extra}"),
+    )
+    .unwrap();
+    path
+}
+
+pub fn pki(dir: &Path) -> PathBuf {
+    let p = dir.join("pki");
+    certs::Pki::create_dir(&p, 5).unwrap();
+    p
+}
+
+/// A script: released for `release_s`, then the deadman held and +x motion.
+pub fn script(dir: &Path, release_s: f64) -> PathBuf {
+    let path = dir.join("script.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = {release_s}\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = 0.5\n"
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A running site whose stderr lines are collected with their arrival times.
+pub struct Site {
+    pub child: Child,
+    pub lines: Arc<Mutex<Vec<(Instant, String)>>>,
+}
+
+impl Site {
+    pub fn start(config: &Path, report: &Path, duration_s: f64) -> Site {
+        let mut child = Command::new(exe())
+            .args(["site", "--arm", "--quiet", "--config"])
+            .arg(config)
+            .arg("--report")
+            .arg(report)
+            .args(["--duration-s", &duration_s.to_string()])
+            .stdin(Stdio::piped())
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let sink = lines.clone();
+        let stderr = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                sink.lock().unwrap().push((Instant::now(), line));
+            }
+        });
+        std::thread::sleep(Duration::from_millis(700));
+        Site { child, lines }
+    }
+
+    pub fn finish(mut self, report: &Path) -> Value {
+        let status = self.child.wait().unwrap();
+        assert!(
+            status.success(),
+            "site exited with {status}: {:#?}",
+            self.lines.lock().unwrap()
+        );
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap()
+    }
+}
+
+pub fn remote(
+    port: u16,
+    pki: &Path,
+    identity: &str,
+    script: &Path,
+    duration_s: f64,
+    report: &Path,
+    extra: &[&str],
+) -> Child {
+    Command::new(exe())
+        .args([
+            "remote",
+            "--quiet",
+            "--connect",
+            &format!("quic/127.0.0.1:{port}"),
+            "--identity",
+            identity,
+        ])
+        .arg("--pki-dir")
+        .arg(pki)
+        .arg("--script")
+        .arg(script)
+        .args([
+            "--duration-s",
+            &duration_s.to_string(),
+            "--connect-timeout-ms",
+            "3000",
+        ])
+        .arg("--report")
+        .arg(report)
+        .arg("--record-dir")
+        .arg(pki.parent().unwrap_or(pki).join("remote-recordings"))
+        .args(if extra.contains(&"--viewer") {
+            &[][..]
+        } else {
+            &["--no-viewer"][..]
+        })
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+pub fn read(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+pub fn num(v: &Value, path: &[&str]) -> f64 {
+    let mut v = v;
+    for p in path {
+        v = &v[*p];
+    }
+    v.as_f64().unwrap_or_else(|| panic!("{path:?} in {v}"))
+}
+
+pub fn pty() -> (std::fs::File, PathBuf) {
+    use std::os::fd::FromRawFd;
+    let (mut master, mut slave) = (0, 0);
+    // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
+    let rc = unsafe {
+        libc::openpty(
+            &mut master,
+            &mut slave,
+            std::ptr::null_mut(),
+            std::ptr::null(),
+            std::ptr::null(),
+        )
+    };
+    assert_eq!(rc, 0);
+    let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).unwrap();
+    // SAFETY: fresh fds owned here; the slave stays open (leaked) so the pty lives.
+    let master = unsafe { std::fs::File::from_raw_fd(master) };
+    std::mem::forget(unsafe { std::fs::File::from_raw_fd(slave) });
+    (master, path)
+}
+
+pub fn recording_in(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files[0].clone()
+}
+
+pub fn topic_counts(buf: &[u8]) -> std::collections::BTreeMap<String, u64> {
+    let mut counts = std::collections::BTreeMap::new();
+    for m in gateway_core::record::scan(buf).messages {
+        *counts.entry(m.topic).or_insert(0) += 1;
+    }
+    counts
+}
+
+/// `python3` with the PyPI `mcap` reader importable: the installed one, or one installed once
+/// into this build's target folder (no system-wide install; `.ci/run` does the same).
+pub fn python_mcap() -> Command {
+    let deps = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pydeps");
+    let probe = |with_path: bool| {
+        let mut c = Command::new("python3");
+        if with_path {
+            c.env("PYTHONPATH", &deps);
+        }
+        c.args(["-c", "import mcap.reader, zstandard"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !probe(true) {
+        let status = Command::new("python3")
+            .args(["-m", "pip", "install", "--quiet", "--target"])
+            .arg(&deps)
+            .args(["mcap==1.6.0", "zstandard", "lz4"])
+            .status()
+            .expect("python3 is needed to check recordings with the independent mcap reader");
+        assert!(status.success(), "pip install mcap failed");
+        assert!(probe(true), "mcap not importable after installing it");
+    }
+    let mut c = Command::new("python3");
+    c.env("PYTHONPATH", &deps);
+    c
+}
+
+pub fn python_read(path: &Path) -> Value {
+    let out = python_mcap()
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/e2e/read_mcap.py"
+        ))
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "python mcap could not read {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+pub fn record_tool(args: &[&str], file: &Path) -> (i32, Value) {
+    let out = Command::new(exe())
+        .arg("record")
+        .arg(args[0])
+        .arg(file)
+        .args(&args[1..])
+        .output()
+        .unwrap();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (out.status.code().unwrap_or(-1), v)
+}
+
+pub fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+pub fn http_get(port: u16, path: &str) -> (String, Vec<u8>) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n").unwrap();
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).unwrap();
+    let split = out
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("an HTTP response");
+    (
+        String::from_utf8_lossy(&out[..split]).to_string(),
+        out[split + 4..].to_vec(),
+    )
+}
+
+pub fn abs_sum(v: &Value) -> f64 {
+    fn walk(v: &Value, acc: &mut (f64, usize)) {
+        match v {
+            Value::Number(n) => {
+                acc.0 += n.as_f64().unwrap_or(f64::NAN).abs();
+                acc.1 += 1;
+            }
+            Value::Array(a) => a.iter().for_each(|x| walk(x, acc)),
+            _ => {}
+        }
+    }
+    let mut acc = (0.0, 0);
+    walk(v, &mut acc);
+    if acc.1 == 0 {
+        f64::NAN
+    } else {
+        acc.0
+    }
+}
+
+pub fn find_key<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
+    match v {
+        Value::Object(m) => m
+            .get(key)
+            .or_else(|| m.values().find_map(|x| find_key(x, key))),
+        Value::Array(a) => a.iter().find_map(|x| find_key(x, key)),
+        _ => None,
+    }
+}
+
+/// One test's world: the serial lock, a fresh folder with its PKI, a free port pair.
+pub fn setup(name: &str) -> (std::sync::MutexGuard<'static, ()>, TempDir, PathBuf, u16) {
+    let serial = serial();
+    let dir = TempDir::new(name);
+    let pki = pki(&dir.0);
+    (serial, dir, pki, free_port())
+}
+
+/// Wait for a gateway process and require that it exited 0 (its stderr in the failure).
+pub fn wait_ok(child: Child) -> std::process::Output {
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+impl Site {
+    /// A site on `port` with `extra` configuration in `dir`, reporting to `dir/site.json`.
+    pub fn in_dir(dir: &TempDir, port: u16, extra: &str, duration_s: f64) -> Site {
+        Site::start(
+            &site_config(&dir.0, port, extra),
+            &dir.0.join("site.json"),
+            duration_s,
+        )
+    }
+}
+
+/// A remote as `identity` with the script that releases for `release_s` then drives, reporting
+/// to `dir/report`.
+pub fn remote_in(
+    dir: &TempDir,
+    pki: &Path,
+    port: u16,
+    identity: &str,
+    release_s: f64,
+    duration_s: f64,
+    report: &str,
+) -> Child {
+    let script = script(&dir.0, release_s);
+    remote(
+        port,
+        pki,
+        identity,
+        &script,
+        duration_s,
+        &dir.0.join(report),
+        &[],
+    )
+}

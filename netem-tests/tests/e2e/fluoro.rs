@@ -1,0 +1,135 @@
+//! Fluoroscopy over real processes: biplane frames at the viewer, x-ray pause.
+
+use std::time::Duration;
+
+use serde_json::Value;
+
+use crate::common::*;
+
+#[test]
+fn biplane_fluoroscopy_reaches_the_viewer_with_its_age() {
+    let (_serial, dir, pki, port) = setup("fluoro");
+    let site = Site::in_dir(&dir, port, "", 7.0);
+    let viewer = free_tcp_port();
+    let viewer_arg = format!("127.0.0.1:{viewer}");
+    let r = remote(
+        port,
+        &pki,
+        "operator",
+        &script(&dir.0, 1.0),
+        5.0,
+        &dir.0.join("remote.json"),
+        &["--viewer", &viewer_arg],
+    );
+    std::thread::sleep(Duration::from_millis(3000));
+    // The page, both planes at 1024², and the roadmap.
+    let (head, page) = http_get(viewer, "/");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(String::from_utf8_lossy(&page).contains("plane B"));
+    for plane in ["A", "B"] {
+        let (head, body) = http_get(viewer, &format!("/frame/{plane}"));
+        assert!(head.starts_with("HTTP/1.1 200"), "{plane}: {head}");
+        assert_eq!(body.len(), 16 + 1024 * 1024, "{plane}");
+        let age = f32::from_le_bytes(body[12..16].try_into().unwrap());
+        assert!(
+            age.is_finite() && age > 0.0 && age < 500.0,
+            "{plane}: age {age} ms"
+        );
+        // Not a blank image: the frame has the dark wire and the bright background.
+        let px = &body[16..];
+        assert!(
+            px.iter().any(|v| *v < 120) && px.iter().any(|v| *v > 180),
+            "{plane}"
+        );
+        let (head, _) = http_get(viewer, &format!("/roadmap/{plane}"));
+        assert!(head.starts_with("HTTP/1.1 200"), "{plane} roadmap: {head}");
+    }
+    wait_ok(r);
+    let s = site.finish(&dir.0.join("site.json"));
+    let rm = read(&dir.0.join("remote.json"));
+    let f = &rm["fluoro"];
+    println!("site relay: {}", s["fluoro"]);
+    println!("remote viewer: {f}");
+    // 15 pulses/s per plane for ~5 s: at least 3 s worth shown on each plane, none dropped as bad.
+    assert!(f["shown"][0].as_f64().unwrap() >= 45.0, "{f}");
+    assert!(f["shown"][1].as_f64().unwrap() >= 45.0, "{f}");
+    for reason in [
+        "too_short",
+        "bad_magic",
+        "length",
+        "decode",
+        "wrong_size",
+        "codec",
+    ] {
+        assert!(f["dropped"].get(reason).is_none(), "{reason}: {f}");
+    }
+    // Age when shown on loopback: capture → render → encode → send → decode.
+    let age_p50 = f["age_ms"][0].as_f64().unwrap();
+    assert!(age_p50 > 1.0 && age_p50 < 150.0, "{f}");
+    // Every command carried a shown frame, so the supervisor judged the view fresh and moved.
+    assert!(num(&s, &["max_magnet_travel_m"]) > 0.01, "{s}");
+    let sent = &s["fluoro"]["frames_sent"];
+    assert!(
+        sent[0].as_f64().unwrap() >= 60.0 && sent[1].as_f64().unwrap() >= 60.0,
+        "{s}"
+    );
+}
+
+/// Sum of |x| over every number in a JSON value (NaN if there is none).
+#[test]
+fn pausing_x_ray_makes_the_view_stale_and_stops_motion_until_it_resumes() {
+    let (_serial, dir, pki, port) = setup("xray");
+    let mut site = Site::in_dir(&dir, port, "", 7.5);
+    let r = remote_in(&dir, &pki, port, "operator", 1.0, 6.0, "remote.json");
+    // Teleop from ~1 s; x-ray paused at ~2.5 s for 1.5 s.
+    std::thread::sleep(Duration::from_millis(2500));
+    let stdin = site.child.stdin.as_mut().unwrap();
+    use std::io::Write;
+    writeln!(stdin, "x").unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    writeln!(stdin, "x").unwrap();
+    let out = r.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let s = site.finish(&dir.0.join("site.json"));
+    assert!(num(&s, &["fluoro", "paused_pulses"]) >= 15.0, "{s}");
+    // The ticks: view scale 1 in teleop before the pause, 0 (stale) during it with no joint
+    // motion, 1 again after it.
+    let buf = std::fs::read(recording_in(&dir.0.join("recordings"))).unwrap();
+    let mut phases: Vec<(bool, f64, f64)> = Vec::new(); // (stale, view_scale, |qdot|)
+    for m in gateway_core::record::scan(&buf).messages {
+        if m.topic != "/site/tick" {
+            continue;
+        }
+        let v: Value = serde_json::from_slice(&m.data).unwrap();
+        let status = find_key(&v, "status").unwrap();
+        if status["state"] != "Teleop" {
+            continue;
+        }
+        let view = status["view_scale"].as_f64().unwrap();
+        let qdot = abs_sum(&status["qdot"]);
+        assert!(qdot.is_finite(), "{}", status["qdot"]);
+        phases.push((view == 0.0, view, qdot));
+    }
+    let first_stale = phases
+        .iter()
+        .position(|p| p.0)
+        .expect("the view went stale");
+    let last_stale = phases.iter().rposition(|p| p.0).unwrap();
+    assert!(
+        phases[..first_stale].iter().any(|p| p.1 == 1.0),
+        "fresh before the pause"
+    );
+    assert!(
+        phases[last_stale + 1..].iter().any(|p| p.1 == 1.0),
+        "fresh again after the resume"
+    );
+    // Stale for about the pause less the 300 ms stale age (500 Hz ticks): 1.0–1.5 s.
+    let stale_ticks = phases.iter().filter(|p| p.0).count();
+    assert!(
+        (400..=800).contains(&stale_ticks),
+        "{stale_ticks} stale ticks"
+    );
+    // No joint motion commanded while stale (after the stop ramp of a few ticks).
+    let still = phases.iter().filter(|p| p.0).skip(100).all(|p| p.2 < 1e-9);
+    assert!(still, "moved while the view was stale");
+}
