@@ -44,7 +44,7 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
         "{counts:?}"
     );
     assert!(
-        counts["/site/fluoro/A"] >= 40 && counts["/site/fluoro/B"] >= 40,
+        counts["/site/fluoro/A"] >= 20 && counts["/site/fluoro/B"] >= 20,
         "{counts:?}"
     );
     assert!(counts["/site/fluoro/roadmap"] >= 2, "{counts:?}");
