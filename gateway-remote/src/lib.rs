@@ -6,7 +6,7 @@
 //!
 //! | module | what |
 //! |---|---|
-//! | [`cli`] | the command line (shared with `gateway-site remote`) |
+//! | [`cli`] | the command line (also the harness's `netem-tests remote`, which the end-to-end tests spawn) |
 //! | [`input`] | input sources: scripted trajectory, keyboard |
 //! | `gamepad` | gamepad/joystick input through gilrs, with a configurable mapping (feature `gamepad`) |
 //! | [`remote`] | the connection, the session handshake and the command loop |
