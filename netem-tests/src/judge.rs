@@ -10,9 +10,11 @@ use std::collections::HashMap;
 
 use serde::Serialize;
 
-use gateway_core::record::journal::{Entry, Input, Output};
+use gateway_core::protocol::remote_to_site::TeleopCommand;
+use gateway_core::record::journal::{Delivered, Entry, Input, Output};
 use gateway_core::record::{self, topics};
 use gateway_core::supervisor::{Decision, Event, EventKind, Reason, State};
+use gateway_core::time::Time;
 
 use crate::run::RunOutput;
 use crate::scenario::{Fault, Scenario};
@@ -116,6 +118,21 @@ fn pct(v: &[f64], p: f64) -> f64 {
 
 fn state_index(s: State) -> u8 {
     s.code()
+}
+
+/// A recorded command and the decision on it: the envelope form the site records (issue #12:
+/// the raw bytes through the session gate) or the decoded form of earlier recordings.
+fn command_entry(e: Entry) -> Option<(Time, TeleopCommand, Decision)> {
+    match (e.input, e.output) {
+        (
+            Input::Envelope { at, .. },
+            Output::Envelope(Ok(Delivered::Command { command, decision })),
+        ) => Some((at, command, decision)),
+        (Input::Command { at, command }, Output::Decision(decision)) => {
+            Some((at, command, decision))
+        }
+        _ => None,
+    }
 }
 
 /// Judge a run.
@@ -243,15 +260,16 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     for msg in &site.messages {
         match msg.topic.as_str() {
             topics::SITE_COMMAND => {
-                let Ok(Entry {
-                    input: Input::Command { at, command },
-                    output,
-                }) = serde_json::from_slice::<Entry>(&msg.data)
+                let Some((at, command, decision)) = serde_json::from_slice::<Entry>(&msg.data)
+                    .ok()
+                    .and_then(command_entry)
                 else {
-                    continue;
-                };
-                let Output::Decision(decision) = output else {
-                    continue;
+                    // Never skipped silently: a command channel the judge cannot read would
+                    // make every command check below vacuous.
+                    anyhow::bail!(
+                        "a /site/command record at {} ns is not a command entry this judge reads",
+                        msg.log_time
+                    );
                 };
                 match decision {
                     Decision::Accepted { .. } => {
