@@ -248,14 +248,18 @@ async fn feed(
             }
             continue;
         };
-        // `Start` is always the newest offer, which is what the watch holds.
-        let Some(msg) = rx
-            .borrow_and_update()
-            .as_ref()
-            .filter(|(s, _)| *s == seq)
-            .map(|(_, m)| m.clone())
-        else {
+        // `Start` is the newest offer the policy knows; the watch may already hold a newer one
+        // (offered since the poll): then that one is offered to the policy, the started one
+        // is abandoned unsent, and the loop starts the newer one at once.
+        let (current, msg) = match rx.borrow_and_update().as_ref() {
+            Some((s, m)) => (Some(*s), (*s == seq).then(|| m.clone())),
+            None => (None, None),
+        };
+        let Some(msg) = msg else {
             policy.finished(seq, false);
+            if let Some(newer) = current {
+                policy.offer(newer);
+            }
             continue;
         };
         c.add(&mut counted, policy.counts());
