@@ -72,7 +72,7 @@ impl Rig {
                 t2,
                 t3: RemoteTime(t2.0 + 100_000),
             };
-            let _ = self.sup.on_probe_reply(self.now, &reply);
+            let _ = self.sup.on_probe_reply(self.now, self.session, &reply);
         }
         self.pending = self.sup.poll_probe(self.now);
         self.seq += 1;

@@ -22,6 +22,16 @@
 //! The site uses its own record of `t1` (the reply's echo is not trusted) and rejects replies
 //! whose remote processing time `t3 − t2` is negative or longer than `max_remote_hold`.
 //!
+//! ## Whose clock ([`ClockSync::set_peer`])
+//!
+//! The offset is a property of one remote's clock and the RTT of one remote's path, so a
+//! synchronizer measures exactly one peer session: the supervisor sets it to the session that
+//! holds authority, and to none while the staff hold it. Probes go only to the peer, a reply
+//! counts only if it came (authenticated) from the peer, and a change of peer forgets every
+//! sample and outstanding probe. Issue #13 measured what happens otherwise: a second operator
+//! console that merely started took the probes, the active operator's RTT stopped updating and
+//! its commands were judged against the other console's clock (2019 of 5200 accepted).
+//!
 //! ## Per-channel statistics ([`ChannelStats`])
 //!
 //! Sequence-numbered streams (commands, state, frames) are counted for loss (gaps), reordering
@@ -31,6 +41,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use crate::protocol::SessionId;
 use crate::time::{duration_nanos, RemoteTime, Time};
 
 /// A probe the site sends.
@@ -79,6 +90,10 @@ pub enum ReplyError {
     /// The computed round trip is negative (inconsistent timestamps).
     #[error("negative round-trip time")]
     NegativeRtt,
+    /// The reply came from a session other than the one being measured (another console, or
+    /// none is being measured).
+    #[error("reply from a session that is not the measured peer")]
+    WrongPeer,
 }
 
 /// Settings of [`ClockSync`].
@@ -120,6 +135,7 @@ impl Default for ClockSyncSettings {
 #[derive(Debug, Clone)]
 pub struct ClockSync {
     settings: ClockSyncSettings,
+    peer: Option<SessionId>,
     next_id: u64,
     next_probe_at: Time,
     outstanding: VecDeque<Probe>,
@@ -133,6 +149,8 @@ pub struct ClockSync {
     pub replies_rejected: u64,
     /// Clock steps detected and re-seeded.
     pub steps_detected: u64,
+    /// Replies refused because they came from another session than the peer.
+    pub replies_wrong_peer: u64,
 }
 
 impl ClockSync {
@@ -140,6 +158,7 @@ impl ClockSync {
     pub fn new(settings: ClockSyncSettings) -> Self {
         Self {
             settings,
+            peer: None,
             next_id: 1,
             next_probe_at: Time::ZERO,
             outstanding: VecDeque::new(),
@@ -150,17 +169,41 @@ impl ClockSync {
             probes_lost: 0,
             replies_rejected: 0,
             steps_detected: 0,
+            replies_wrong_peer: 0,
         }
     }
 
-    /// When the next probe is due.
-    pub fn next_probe_at(&self) -> Time {
-        self.next_probe_at
+    /// The session being measured, if any.
+    pub fn peer(&self) -> Option<SessionId> {
+        self.peer
     }
 
-    /// A probe to send, if one is due at `now`.
+    /// Measure `peer` from now on (none: stop probing). A change forgets every sample, the
+    /// estimate and the outstanding probes (their ids are not reused, so a late reply to one is
+    /// refused as unknown), and makes the first probe due at once. Returns whether it changed.
+    pub fn set_peer(&mut self, peer: Option<SessionId>) -> bool {
+        if self.peer == peer {
+            return false;
+        }
+        self.peer = peer;
+        self.probes_lost += self.outstanding.len() as u64;
+        self.outstanding.clear();
+        self.filter.clear();
+        self.estimate = None;
+        self.suspects.clear();
+        self.recent.clear();
+        self.next_probe_at = Time::ZERO;
+        true
+    }
+
+    /// When the next probe is due, if there is a peer to probe.
+    pub fn next_probe_at(&self) -> Option<Time> {
+        self.peer.map(|_| self.next_probe_at)
+    }
+
+    /// A probe to send to [`ClockSync::peer`], if there is one and a probe is due at `now`.
     pub fn poll_probe(&mut self, now: Time) -> Option<Probe> {
-        if now < self.next_probe_at {
+        if self.peer.is_none() || now < self.next_probe_at {
             return None;
         }
         self.next_probe_at = now + self.settings.probe_interval;
@@ -177,8 +220,17 @@ impl ClockSync {
         Some(probe)
     }
 
-    /// Take a reply received at `t4`.
-    pub fn on_reply(&mut self, t4: Time, reply: &ProbeReply) -> Result<LinkSample, ReplyError> {
+    /// Take a reply received at `t4` from session `from` (as its authenticated envelope said).
+    pub fn on_reply(
+        &mut self,
+        t4: Time,
+        from: SessionId,
+        reply: &ProbeReply,
+    ) -> Result<LinkSample, ReplyError> {
+        if self.peer != Some(from) {
+            self.replies_wrong_peer += 1;
+            return Err(ReplyError::WrongPeer);
+        }
         let result = self.sample_from(t4, reply);
         match result {
             Ok(sample) => self.accept(sample),
@@ -370,6 +422,15 @@ fn is_step(sample: &LinkSample, est: &LinkSample, threshold: i64) -> bool {
 mod tests {
     use super::*;
 
+    /// The measured session.
+    const PEER: SessionId = SessionId(7);
+
+    fn measuring(peer: SessionId) -> ClockSync {
+        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        sync.set_peer(Some(peer));
+        sync
+    }
+
     /// A remote whose clock reads `site + skew_ns`, over paths of the given one-way delays.
     fn exchange(
         sync: &mut ClockSync,
@@ -385,6 +446,7 @@ mod tests {
         let s = sync
             .on_reply(
                 t4,
+                PEER,
                 &ProbeReply {
                     id: probe.id,
                     t2,
@@ -398,7 +460,7 @@ mod tests {
 
     #[test]
     fn symmetric_paths_give_the_exact_offset_and_rtt() {
-        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut sync = measuring(PEER);
         let mut now = Time::from_millis(1000);
         let s = exchange(&mut sync, &mut now, 7_000_000_000, 20, 20);
         assert_eq!(s.rtt, Duration::from_millis(40));
@@ -408,7 +470,7 @@ mod tests {
 
     #[test]
     fn min_filter_picks_the_least_queued_sample() {
-        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut sync = measuring(PEER);
         let mut now = Time::from_millis(1000);
         // Asymmetric queueing on most samples; one clean sample.
         exchange(&mut sync, &mut now, 0, 60, 10);
@@ -422,7 +484,7 @@ mod tests {
 
     #[test]
     fn a_clock_step_needs_confirmation_then_reseeds() {
-        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut sync = measuring(PEER);
         let mut now = Time::from_millis(1000);
         for _ in 0..5 {
             exchange(&mut sync, &mut now, 0, 10, 10);
@@ -444,7 +506,7 @@ mod tests {
         // leg took 125 ms and whose remote → site leg took 245 ms (a step mid-flight). Their
         // offsets agree with each other, 60 ms off (past the 50 ms threshold), but a path explains
         // them: no clock step.
-        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut sync = measuring(PEER);
         let mut now = Time::from_millis(1000);
         for _ in 0..5 {
             exchange(&mut sync, &mut now, 0, 25, 25);
@@ -464,7 +526,7 @@ mod tests {
 
     #[test]
     fn forged_and_inconsistent_replies_are_refused() {
-        let mut sync = ClockSync::new(ClockSyncSettings::default());
+        let mut sync = measuring(PEER);
         let probe = sync.poll_probe(Time::from_millis(10)).unwrap();
         let bad_id = ProbeReply {
             id: 999,
@@ -472,7 +534,7 @@ mod tests {
             t3: RemoteTime(0),
         };
         assert_eq!(
-            sync.on_reply(Time::from_millis(20), &bad_id),
+            sync.on_reply(Time::from_millis(20), PEER, &bad_id),
             Err(ReplyError::UnknownProbe)
         );
         let bad_hold = ProbeReply {
@@ -481,7 +543,7 @@ mod tests {
             t3: RemoteTime(5),
         };
         assert_eq!(
-            sync.on_reply(Time::from_millis(20), &bad_hold),
+            sync.on_reply(Time::from_millis(20), PEER, &bad_hold),
             Err(ReplyError::BadHoldTime)
         );
         // The probe was consumed by the refused reply: a replay is unknown.
@@ -491,7 +553,7 @@ mod tests {
             t3: RemoteTime(6),
         };
         assert_eq!(
-            sync.on_reply(Time::from_millis(20), &ok),
+            sync.on_reply(Time::from_millis(20), PEER, &ok),
             Err(ReplyError::UnknownProbe)
         );
         assert_eq!(sync.replies_rejected, 3);
@@ -499,8 +561,70 @@ mod tests {
     }
 
     #[test]
-    fn policy_rtt_forgets_old_samples() {
+    fn only_the_peer_is_probed_and_only_its_replies_count() {
         let mut sync = ClockSync::new(ClockSyncSettings::default());
+        assert_eq!(
+            sync.poll_probe(Time::from_millis(10)),
+            None,
+            "no peer, no probe"
+        );
+        assert_eq!(sync.next_probe_at(), None);
+        sync.set_peer(Some(PEER));
+        let mut now = Time::from_millis(1000);
+        for _ in 0..5 {
+            exchange(&mut sync, &mut now, 3_000_000, 10, 10);
+        }
+        let before = (sync.offset(), sync.policy_rtt(now), sync.replies_rejected);
+        // Another console answers the outstanding probe, with timestamps that would re-seed
+        // the offset by 5 s and halve the RTT: refused, and nothing changes.
+        let other = SessionId(8);
+        let probe = sync.poll_probe(now).unwrap();
+        for _ in 0..3 {
+            let forged = ProbeReply {
+                id: probe.id,
+                t2: RemoteTime(probe.t1.as_nanos() as i64 + 5_000_000_000),
+                t3: RemoteTime(probe.t1.as_nanos() as i64 + 5_000_000_000),
+            };
+            assert_eq!(
+                sync.on_reply(probe.t1 + Duration::from_millis(1), other, &forged),
+                Err(ReplyError::WrongPeer)
+            );
+        }
+        assert_eq!(sync.replies_wrong_peer, 3);
+        assert_eq!(
+            (sync.offset(), sync.policy_rtt(now), sync.replies_rejected),
+            before
+        );
+        // The peer's own reply to the same probe still counts.
+        let ok = ProbeReply {
+            id: probe.id,
+            t2: RemoteTime(probe.t1.as_nanos() as i64 + 10_000_000 + 3_000_000),
+            t3: RemoteTime(probe.t1.as_nanos() as i64 + 11_000_000 + 3_000_000),
+        };
+        let sample = sync
+            .on_reply(probe.t1 + Duration::from_millis(21), PEER, &ok)
+            .unwrap();
+        assert_eq!(sample.rtt, Duration::from_millis(20));
+        // A new peer starts from nothing: no offset, no RTT, the old probe unknown, a probe due.
+        assert!(sync.set_peer(Some(other)));
+        assert!(
+            !sync.set_peer(Some(other)),
+            "the same peer again changes nothing"
+        );
+        assert_eq!(sync.offset(), None);
+        assert_eq!(sync.policy_rtt(now), None);
+        assert_eq!(
+            sync.on_reply(now, other, &ok),
+            Err(ReplyError::UnknownProbe)
+        );
+        assert!(sync.poll_probe(now).is_some());
+        sync.set_peer(None);
+        assert_eq!(sync.poll_probe(now + Duration::from_secs(1)), None);
+    }
+
+    #[test]
+    fn policy_rtt_forgets_old_samples() {
+        let mut sync = measuring(PEER);
         let mut now = Time::from_millis(1000);
         exchange(&mut sync, &mut now, 0, 100, 100);
         assert_eq!(sync.policy_rtt(now), Some(Duration::from_millis(200)));

@@ -27,7 +27,7 @@
 //! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, the link's send policy ([`fluoro::feed`]), the stalest-plane rule, rate/quality adaptation, the remote's site-clock estimate for frame age |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
-//! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, probe routing, the security-record budget |
+//! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
 //! | [`protocol`] | the messages between the gateways, by direction |

@@ -141,7 +141,7 @@ fn synced(config: SupervisorConfig) -> (Supervisor, SessionId) {
             t2,
             t3: RemoteTime(t2.0 + 1_000_000),
         };
-        sup.on_probe_reply(t1 + ms(21), &reply).unwrap();
+        sup.on_probe_reply(t1 + ms(21), s, &reply).unwrap();
     }
     (sup, s)
 }
@@ -780,4 +780,126 @@ fn a_tracking_error_or_driver_fault_is_a_fault_cleared_only_when_gone() {
         sup.on_staff(t + ms(6), StaffAction::ClearFault),
         Err(ActionError::FaultPresent)
     );
+}
+
+/// The reply a remote whose clock reads `site + skew_ns` sends 10 ms after the probe left,
+/// holding it 1 ms.
+fn reply_to(p: gateway_core::latency::Probe, skew_ns: i64) -> ProbeReply {
+    let t2 = RemoteTime(p.t1.as_nanos() as i64 + skew_ns + 10_000_000);
+    ProbeReply {
+        id: p.id,
+        t2,
+        t3: RemoteTime(t2.0 + 1_000_000),
+    }
+}
+
+#[test]
+fn a_second_operator_console_changes_neither_the_probes_nor_the_clock() {
+    // Issue #13, defect 1: console B (an operator certificate, never granted) starts while A
+    // drives. Its request is refused and changes nothing; its replies to A's probes, with a
+    // clock 5 s off and a shorter round trip, are refused as from the wrong peer.
+    let (mut sup, a) = synced(no_view_config());
+    let b = SessionId(43);
+    let t = Time::from_millis(1000);
+    let offset = sup.clock().offset();
+    sup.register_session(t, b, Role::Operator);
+    assert_eq!(sup.request_authority(t, b), Err(ActionError::HeldByOther));
+    assert_eq!(sup.probe_peer(), Some(a));
+    let mut accepted = 0;
+    for k in 0..100u64 {
+        let now = t + ms(10 * k);
+        if let Some(p) = sup.poll_probe(now) {
+            for _ in 0..3 {
+                assert_eq!(
+                    sup.on_probe_reply(now + ms(1), b, &reply_to(p, 0)),
+                    Err(gateway_core::latency::ReplyError::WrongPeer)
+                );
+            }
+            sup.on_probe_reply(now + ms(21), a, &reply_to(p, 5_000_000_000))
+                .unwrap();
+        }
+        let _ = sup.request_authority(now, b);
+        assert_eq!(
+            sup.on_command(now, &command(b, k + 1, now)),
+            Decision::Rejected(Rejection::NoAuthority)
+        );
+        if matches!(
+            sup.on_command(now + ms(1), &command(a, k + 1, now - ms(5))),
+            Decision::Accepted { .. }
+        ) {
+            accepted += 1;
+        }
+    }
+    assert_eq!(
+        accepted, 100,
+        "every one of A's commands is judged by A's clock"
+    );
+    assert_eq!(sup.clock().offset(), offset);
+    assert_eq!(sup.clock().replies_wrong_peer, 60);
+    assert_eq!(sup.authority(), Authority::Remote(a));
+    assert_eq!(sup.probe_peer(), Some(a));
+}
+
+#[test]
+fn a_revoke_sticks_for_10_s_of_re_requests_until_the_staff_grant_again() {
+    // Issue #13, defect 2: under the `auto` policy the remote re-requested and got authority
+    // straight back 3 ms after a revoke.
+    let (mut sup, a) = synced(no_view_config());
+    let t = Time::from_millis(1000);
+    sup.on_staff(t, StaffAction::RevokeRemote).unwrap();
+    assert_eq!(
+        sup.probe_peer(),
+        None,
+        "nobody is probed while the staff hold it"
+    );
+    for k in 0..1000u64 {
+        let now = t + ms(10 * k);
+        assert_eq!(sup.request_authority(now, a), Err(ActionError::Pending));
+        assert_eq!(sup.authority(), Authority::Staff);
+        assert_eq!(sup.poll_probe(now), None);
+    }
+    // The grant gives it back, and the clock measures the holder from nothing.
+    let now = t + Duration::from_secs(10);
+    sup.on_staff(now, StaffAction::GrantRemote).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(a));
+    assert_eq!(sup.clock().offset(), None);
+    assert_eq!(
+        sup.on_command(now, &command(a, 1, now)),
+        Decision::Rejected(Rejection::NoClockSync)
+    );
+    let p = sup.poll_probe(now).expect("a probe is due at once");
+    sup.on_probe_reply(now + ms(21), a, &reply_to(p, 5_000_000_000))
+        .unwrap();
+    assert!(matches!(
+        sup.on_command(now + ms(22), &command(a, 2, now + ms(20))),
+        Decision::Accepted { .. }
+    ));
+    // Taking local control reserves it the same way.
+    sup.on_staff(now, StaffAction::TakeLocal).unwrap();
+    sup.on_staff(now, StaffAction::Hold).unwrap();
+    assert_eq!(sup.request_authority(now, a), Err(ActionError::Pending));
+    assert_eq!(sup.authority(), Authority::Staff);
+}
+
+#[test]
+fn a_new_authority_holder_is_measured_by_its_own_clock() {
+    let (mut sup, a) = synced(no_view_config());
+    let b = SessionId(43);
+    let t = Time::from_millis(1000);
+    sup.register_session(t, b, Role::Operator);
+    sup.on_staff(t, StaffAction::RevokeRemote).unwrap();
+    assert_eq!(sup.request_authority(t, b), Err(ActionError::Pending));
+    sup.on_staff(t, StaffAction::GrantRemote).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(b));
+    assert_eq!(sup.probe_peer(), Some(b));
+    // B's clock is 2 s behind the site, not A's 5 s ahead: measured afresh, A's replies
+    // refused.
+    let p = sup.poll_probe(t).unwrap();
+    assert_eq!(
+        sup.on_probe_reply(t + ms(21), a, &reply_to(p, 5_000_000_000)),
+        Err(gateway_core::latency::ReplyError::WrongPeer)
+    );
+    sup.on_probe_reply(t + ms(21), b, &reply_to(p, -2_000_000_000))
+        .unwrap();
+    assert_eq!(sup.clock().offset().unwrap().0, 2_000_000_000);
 }

@@ -1,5 +1,5 @@
 //! The session gate: who may open a session, the session-key table, the check of every
-//! authenticated envelope, and which session the clock probes go to.
+//! authenticated envelope.
 //!
 //! These used to be made in the site's shell, outside the journal (issue #12): a bad tag, an
 //! unknown session or a malformed envelope never reached the recording, and `record replay`
@@ -16,9 +16,11 @@
 //! - An envelope is delivered only if its session is in the table and its HMAC-SHA256 tag
 //!   verifies under that session's key (constant-time, by ring); only then is its body decoded.
 //! - The table is bounded ([`Gate::MAX_SESSIONS`]): a flood of handshakes cannot grow it.
-//! - Probe routing: the clock probes go to the last operator session admitted or the last
-//!   session that asked for authority (the behaviour of the first stage; issue #13 ties them to
-//!   the authority session).
+//!
+//! Which session the clock probes go to is not the gate's: it is the authority holder's, and
+//! the supervisor's clock follows authority ([`crate::latency::ClockSync::set_peer`]). (Until
+//! issue #13 the gate routed them to the last operator admitted or the last to ask, so a second
+//! console that merely started took them.)
 
 pub mod budget;
 pub mod role;
@@ -165,7 +167,6 @@ struct Entry {
 #[derive(Default)]
 pub struct Gate {
     sessions: BTreeMap<SessionId, Entry>,
-    probe_target: Option<SessionId>,
     counts: GateCounts,
 }
 
@@ -218,24 +219,19 @@ impl Gate {
                 role,
             },
         );
-        if role == CertRole::Operator {
-            self.probe_target = Some(session);
-        }
         Ok(sup_role)
     }
 
     /// Check one envelope as it arrived: known session, valid tag, decodable body. A Goodbye
-    /// closes the session in the table; a request for authority routes the probes to it.
+    /// closes the session in the table.
     pub fn open(&mut self, bytes: &[u8]) -> Result<Authenticated, Refusal> {
         let result = self.check(bytes);
         match &result {
-            Ok(a) => match a.body {
-                RemoteBody::Goodbye => {
+            Ok(a) => {
+                if matches!(a.body, RemoteBody::Goodbye) {
                     self.close(a.session);
                 }
-                RemoteBody::RequestAuthority => self.probe_target = Some(a.session),
-                _ => {}
-            },
+            }
             Err(Refusal::BadTag) => self.counts.bad_tags += 1,
             Err(Refusal::UnknownSession) => self.counts.unknown_sessions += 1,
             Err(_) => self.counts.malformed += 1,
@@ -259,11 +255,6 @@ impl Gate {
     /// A session ended (goodbye or lost presence). Returns whether it was open.
     pub fn close(&mut self, session: SessionId) -> bool {
         self.sessions.remove(&session).is_some()
-    }
-
-    /// The session the next clock probe goes to.
-    pub fn probe_target(&self) -> Option<SessionId> {
-        self.probe_target
     }
 
     /// The role of an open session.

@@ -109,22 +109,14 @@ fn envelopes_are_delivered_only_with_a_known_session_and_a_valid_tag() {
 }
 
 #[test]
-fn goodbye_closes_and_authority_requests_route_the_probes() {
+fn goodbye_closes_the_session() {
     let mut g = Gate::new();
     let (a, b) = (SessionId(1), SessionId(2));
     g.admit(a, CertRole::Operator, &key(1)).unwrap();
-    assert_eq!(g.probe_target(), Some(a));
     g.admit(b, CertRole::Observer, &key(2)).unwrap();
-    assert_eq!(
-        g.probe_target(),
-        Some(a),
-        "an observer does not take the probes"
-    );
-    g.open(&envelope(b, RemoteBody::RequestAuthority, &key(2)))
-        .unwrap();
-    assert_eq!(g.probe_target(), Some(b));
     g.open(&envelope(a, RemoteBody::Goodbye, &key(1))).unwrap();
     assert_eq!(g.role(a), None);
+    assert_eq!(g.role(b), Some(CertRole::Observer));
     assert_eq!(
         g.open(&envelope(a, command(a, 5), &key(1))),
         Err(Refusal::UnknownSession),

@@ -75,7 +75,8 @@ pub enum Input {
         /// The command as decoded.
         command: TeleopCommand,
     },
-    /// A probe reply arrived (`on_probe_reply`).
+    /// A probe reply arrived (`on_probe_reply`), in the first stage's form, which did not say
+    /// from whom (the shell had checked it): replayed as from the probed session.
     ProbeReply {
         /// Arrival time.
         at: Time,
@@ -269,7 +270,10 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             Output::Action(sup.request_authority(*at, *session))
         }
         Input::Command { at, command } => Output::Decision(sup.on_command(*at, command)),
-        Input::ProbeReply { at, reply } => Output::Sample(sup.on_probe_reply(*at, reply)),
+        Input::ProbeReply { at, reply } => {
+            let from = sup.probe_peer().unwrap_or(SessionId(0));
+            Output::Sample(sup.on_probe_reply(*at, from, reply))
+        }
         Input::Staff { at, action } => Output::Action(sup.on_staff(*at, *action)),
         Input::Frame { at, plane, id } => {
             sup.on_frame_captured(*plane, *id, *at);
@@ -281,7 +285,7 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             measured,
         } => {
             let (output, probe) = tick(sup, *at, *estop_pressed, measured);
-            let probe_to = probe.and(gate.probe_target());
+            let probe_to = probe.and(sup.probe_peer());
             Output::Tick {
                 output,
                 probe,
@@ -301,7 +305,7 @@ fn deliver(sup: &mut Supervisor, at: Time, session: SessionId, body: RemoteBody)
         RemoteBody::ProbeReply { id, t2, t3 } => {
             let reply = ProbeReply { id, t2, t3 };
             Delivered::ProbeReply {
-                sample: sup.on_probe_reply(at, &reply),
+                sample: sup.on_probe_reply(at, session, &reply),
                 reply,
             }
         }

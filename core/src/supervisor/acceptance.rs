@@ -5,19 +5,28 @@ use super::*;
 impl Supervisor {
     // ----- clock and frames -------------------------------------------------------------------
 
-    /// A probe to send to the remote, when one is due.
+    /// A probe to send to [`Supervisor::probe_peer`], when one is due. Only the session that
+    /// holds authority is probed (its clock is the one its commands are judged by); while the
+    /// staff hold authority nobody is.
     pub fn poll_probe(&mut self, now: Time) -> Option<Probe> {
         self.clock.poll_probe(now)
     }
 
-    /// The remote's reply to a probe.
+    /// The session the clock probes go to: the authority holder, or none.
+    pub fn probe_peer(&self) -> Option<SessionId> {
+        self.clock.peer()
+    }
+
+    /// Session `from`'s (authenticated) reply to a probe. Only the probed session's replies
+    /// count ([`ReplyError::WrongPeer`] otherwise, which changes nothing).
     pub fn on_probe_reply(
         &mut self,
         now: Time,
+        from: SessionId,
         reply: &ProbeReply,
     ) -> Result<LinkSample, ReplyError> {
         let steps = self.clock.steps_detected;
-        let result = self.clock.on_reply(now, reply);
+        let result = self.clock.on_reply(now, from, reply);
         if self.clock.steps_detected != steps {
             self.emit(now, EventKind::ClockStep);
         }
@@ -61,6 +70,15 @@ impl Supervisor {
             Some(last) if c.seq < last => return self.reject(Rejection::OutOfOrder),
             _ => {}
         }
+        if self.authority != Authority::Remote(c.session) {
+            // Refused for authority before any clock check: the clock is the holder's, and a
+            // command from anyone else is not judged by it. The sequence number is consumed, so
+            // the command cannot be replayed after a grant.
+            if let Some(s) = self.sessions.get_mut(&c.session) {
+                s.last_seq = Some(c.seq);
+            }
+            return self.reject(Rejection::NoAuthority);
+        }
         let Some((_, error_bound)) = self.clock.offset() else {
             return self.reject(Rejection::NoClockSync);
         };
@@ -75,13 +93,9 @@ impl Supervisor {
         if age_ns < -tolerance {
             return self.reject(Rejection::FromFuture);
         }
-        // From here the sequence number is consumed, so the command cannot be replayed later,
-        // even if it is refused for authority.
+        // From here the sequence number is consumed.
         if let Some(s) = self.sessions.get_mut(&c.session) {
             s.last_seq = Some(c.seq);
-        }
-        if self.authority != Authority::Remote(c.session) {
-            return self.reject(Rejection::NoAuthority);
         }
         let age = Duration::from_nanos(age_ns.max(0) as u64);
         let view_age = c.shown_frame.and_then(|f| {

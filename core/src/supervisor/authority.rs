@@ -58,10 +58,11 @@ impl Supervisor {
             Authority::Remote(_) => return Err(ActionError::HeldByOther),
             Authority::Staff => {}
         }
-        let staff_busy = matches!(
-            self.state,
-            State::LocalControl | State::EStop | State::Fault
-        );
+        let staff_busy = self.staff_reserved
+            || matches!(
+                self.state,
+                State::LocalControl | State::EStop | State::Fault
+            );
         if staff_busy || self.settings.authority_policy == config::AuthorityPolicy::StaffGrant {
             self.pending = Some(session);
             return Err(ActionError::Pending);
@@ -141,6 +142,7 @@ impl Supervisor {
             StaffAction::TakeLocal => match self.state {
                 Ready | Teleop | Stopping | Hold => {
                     self.set_authority(at, Authority::Staff);
+                    self.staff_reserved = true;
                     self.local = None;
                     self.release_seen = false;
                     self.set_state(at, LocalControl, Reason::LOCAL_CONTROL);
@@ -164,6 +166,7 @@ impl Supervisor {
                     return Err(ActionError::WrongState(self.state));
                 }
                 self.pending = None;
+                self.staff_reserved = false;
                 self.set_authority(at, Authority::Remote(target));
                 if self.state == LocalControl {
                     // Hand back: stop local motion; the remote re-arms from Hold.
@@ -177,6 +180,7 @@ impl Supervisor {
                     self.stop(at, Reason::AUTHORITY_LOST);
                 }
                 self.pending = None;
+                self.staff_reserved = true;
                 Ok(())
             }
             StaffAction::ClearFault => match self.state {

@@ -55,12 +55,16 @@ pub enum StaffAction {
     ResetEStop,
     /// Controlled stop and hold.
     Hold,
-    /// Take local control from the remote.
+    /// Take local control from the remote. Authority stays with the staff until they grant it
+    /// again ([`StaffAction::GrantRemote`]), whatever the authority policy.
     TakeLocal,
     /// Grant authority to the remote (the pending requester, or the only operator session);
     /// from local control this also hands control back.
     GrantRemote,
-    /// Revoke the remote's authority.
+    /// Revoke the remote's authority. It sticks: until the staff grant again, every request
+    /// waits for that grant, even under the `auto` policy (MISSION.md rule 6, "on-site staff
+    /// always win"; issue #13 found the remote re-requesting and `auto` handing authority back
+    /// 3 ms after a revoke).
     RevokeRemote,
     /// Clear a fault whose cause is gone.
     ClearFault,
@@ -266,6 +270,8 @@ pub struct Supervisor {
     authority: Authority,
     sessions: HashMap<SessionId, SessionInfo>,
     pending: Option<SessionId>,
+    /// The staff revoked or took over: requests wait for a grant until they give it.
+    staff_reserved: bool,
     clock: ClockSync,
     latest: Option<Accepted>,
     local: Option<LocalInput>,
@@ -319,6 +325,7 @@ impl Supervisor {
             authority: Authority::Staff,
             sessions: HashMap::new(),
             pending: None,
+            staff_reserved: false,
             clock: ClockSync::new(clock),
             latest: None,
             local: None,
@@ -388,11 +395,15 @@ impl Supervisor {
 
     /// When something changes without new input: the command time-to-live or the next probe.
     /// (Ticks are periodic and not included.)
-    pub fn next_timeout(&self) -> Time {
+    pub fn next_timeout(&self) -> Option<Time> {
         let probe = self.clock.next_probe_at();
-        match (self.state, self.latest) {
-            (State::Teleop, Some(c)) => probe.min(c.received_at + self.settings.command_ttl),
-            _ => probe,
+        let ttl = match (self.state, self.latest) {
+            (State::Teleop, Some(c)) => Some(c.received_at + self.settings.command_ttl),
+            _ => None,
+        };
+        match (probe, ttl) {
+            (Some(p), Some(t)) => Some(p.min(t)),
+            (p, t) => p.or(t),
         }
     }
 
@@ -412,12 +423,18 @@ impl Supervisor {
         }
     }
 
+    /// Authority moves; the clock probes follow it (a new holder is measured from nothing: its
+    /// commands are judged by its own clock, never by the previous holder's).
     fn set_authority(&mut self, at: Time, to: Authority) {
         if self.authority != to {
             let from = self.authority;
             self.authority = to;
             self.emit(at, EventKind::AuthorityChanged { from, to });
         }
+        self.clock.set_peer(match to {
+            Authority::Remote(session) => Some(session),
+            Authority::Staff => None,
+        });
     }
 
     /// Begin a category-2 controlled stop (or, from a non-moving state, go straight to Hold).

@@ -143,10 +143,10 @@ impl World {
     /// Run until `end`, calling `on_tick` after every control tick.
     pub fn run_until(&mut self, end: Time, mut on_tick: impl FnMut(&mut World, &TickOutput)) {
         loop {
-            let mut t = self
-                .next_tick
-                .min(self.next_frame)
-                .min(self.sup.clock().next_probe_at());
+            let mut t = self.next_tick.min(self.next_frame);
+            if let Some(probe) = self.sup.clock().next_probe_at() {
+                t = t.min(probe);
+            }
             if self.remote_alive {
                 t = t.min(self.next_command);
             }
@@ -186,7 +186,7 @@ impl World {
                         });
                     }
                     Up::Reply(r) => {
-                        let _ = self.sup.on_probe_reply(now, &r);
+                        let _ = self.sup.on_probe_reply(now, self.session, &r);
                     }
                 }
             }

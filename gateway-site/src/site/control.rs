@@ -352,6 +352,9 @@ impl ControlLoop {
                     self.pending_sent.push(command.sent_at.0);
                 }
             }
+            Output::Envelope(Ok(Delivered::ProbeReply { sample: Ok(_), .. })) => {
+                self.report.probe_replies.used += 1;
+            }
             Output::Envelope(Err(refusal)) => {
                 let rec = self.wiring.recorder.as_ref();
                 let detail = format!("{len} bytes");
@@ -384,7 +387,7 @@ impl ControlLoop {
     }
 
     /// The supervisor's tick with what the drivers measure, through the journal; the probe it
-    /// asks for goes to the session the gate routes probes to.
+    /// asks for goes to the session that holds authority.
     fn tick(&mut self, now: Time) -> TickOutput {
         let measured = Measured {
             q: Some(self.drivers.arm.joints()),
@@ -395,7 +398,7 @@ impl ControlLoop {
         let estop_pressed = self.drivers.estop.pressed();
         // The typed parts of `journal::apply` for a tick, recorded as the same entry.
         let (output, probe) = journal::tick(&mut self.sup, now, estop_pressed, &measured);
-        let probe_to = probe.and(self.gate.probe_target());
+        let probe_to = probe.and(self.sup.probe_peer());
         if let Some(rec) = &self.wiring.recorder {
             let entry = Entry {
                 input: Input::Tick {
@@ -573,6 +576,9 @@ impl ControlLoop {
         for r in Rejection::ALL {
             report.rejected.insert(r.name(), self.sup.rejected().get(r));
         }
+        let clock = self.sup.clock();
+        report.probe_replies.rejected = clock.replies_rejected;
+        report.probe_replies.wrong_peer = clock.replies_wrong_peer;
         let gate = self.gate.counts();
         report.bad_tags = gate.bad_tags;
         report.unknown_sessions = gate.unknown_sessions;

@@ -29,6 +29,9 @@ pub struct SiteReport {
     pub accepted: u64,
     /// Commands refused, by reason.
     pub rejected: HashMap<&'static str, u64>,
+    /// Clock probes: replies used, refused (unknown probe, bad timestamps), and refused because
+    /// they came from a session other than the authority holder being measured.
+    pub probe_replies: ProbeReplies,
     /// Envelopes whose HMAC tag failed (altered or forged).
     pub bad_tags: u64,
     /// Envelopes for sessions the site does not know.
@@ -62,6 +65,17 @@ pub struct SiteReport {
     pub recording: Option<RecorderStats>,
     /// The fluoroscopy relay (None: no imaging).
     pub fluoro: Option<crate::relay::RelayStats>,
+}
+
+/// What became of the probe replies ([`gateway_core::latency::ClockSync`]).
+#[derive(Debug, Default, Clone, Copy, Serialize)]
+pub struct ProbeReplies {
+    /// Replies that gave a sample.
+    pub used: u64,
+    /// Refused: unknown or late probe, bad hold time, negative RTT.
+    pub rejected: u64,
+    /// Refused: not from the measured (authority) session.
+    pub wrong_peer: u64,
 }
 
 /// Period statistics of the control loop.

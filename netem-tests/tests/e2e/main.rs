@@ -3,6 +3,7 @@
 //! mutual TLS, certificates made per test. In the harness crate because it is the one that
 //! builds both gateways (issue #12: neither gateway depends on the other).
 
+mod authority;
 mod common;
 mod control;
 mod fluoro;
