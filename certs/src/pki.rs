@@ -23,13 +23,23 @@ use rcgen::{
 
 use crate::{CertError, Role};
 
-/// A certificate and its private key, PEM.
-#[derive(Debug, Clone)]
+/// A certificate and its private key, PEM. Its `Debug` form shows the certificate, never the
+/// key (issue #13: it derived `Debug` over the key, so any `{:?}` of a config leaked it).
+#[derive(Clone)]
 pub struct Identity {
     /// Certificate, PEM.
     pub cert_pem: String,
     /// PKCS#8 private key, PEM.
     pub key_pem: String,
+}
+
+impl std::fmt::Debug for Identity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Identity")
+            .field("cert_pem", &self.cert_pem)
+            .field("key_pem", &"(private key not shown)")
+            .finish()
+    }
 }
 
 impl Identity {
@@ -224,7 +234,9 @@ fn read(path: &Path) -> Result<String, CertError> {
     fs::read_to_string(path).map_err(|e| io_err(path, e))
 }
 
-/// Write `<name>.pem` and `<name>.key` (mode 0600) into `dir`.
+/// Write `<name>.pem` and `<name>.key` (mode 0600) into `dir`. Refuses to replace either file
+/// (issue #13: `certs issue --name ca` overwrote the CA's key, and every certificate with it):
+/// to re-issue, remove the old pair first.
 pub fn write_identity(
     dir: &Path,
     name: &str,
@@ -232,27 +244,34 @@ pub fn write_identity(
 ) -> Result<(PathBuf, PathBuf), CertError> {
     let cert = dir.join(format!("{name}.pem"));
     let key = dir.join(format!("{name}.key"));
-    fs::write(&cert, &id.cert_pem).map_err(|e| io_err(&cert, e))?;
-    write_private(&key, id.key_pem.as_bytes())?;
+    for path in [&cert, &key] {
+        if path.exists() {
+            return Err(io_err(
+                path,
+                std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "already exists; not replaced (remove it first to re-issue)",
+                ),
+            ));
+        }
+    }
+    write_new(&cert, id.cert_pem.as_bytes(), 0o644)?;
+    write_new(&key, id.key_pem.as_bytes(), 0o600)?;
     Ok((cert, key))
 }
 
-fn write_private(path: &Path, bytes: &[u8]) -> Result<(), CertError> {
+/// Create `path` (failing if it exists) with `mode`, and write `bytes`.
+fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), CertError> {
     let mut options = fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
+    options.write(true).create_new(true);
     #[cfg(unix)]
     {
         use std::os::unix::fs::OpenOptionsExt;
-        options.mode(0o600);
+        options.mode(mode);
     }
+    #[cfg(not(unix))]
+    let _ = mode;
     let mut f = options.open(path).map_err(|e| io_err(path, e))?;
-    // The mode applies only on creation: tighten an existing file too.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        fs::set_permissions(path, fs::Permissions::from_mode(0o600))
-            .map_err(|e| io_err(path, e))?;
-    }
     f.write_all(bytes).map_err(|e| io_err(path, e))
 }
 
@@ -300,6 +319,18 @@ mod tests {
         }
         let again = Pki::load(&dir).unwrap();
         assert_eq!(again.ca().cert_pem, pki.ca().cert_pem);
+        // Issuing under the CA's name (or any existing one) is refused and changes nothing.
+        let ca_key = fs::read(dir.join("ca.key")).unwrap();
+        let id = pki.issue(Role::Operator, 1, &[]).unwrap();
+        let e = write_identity(&dir, "ca", &id).unwrap_err().to_string();
+        assert!(e.contains("ca.pem") && e.contains("already exists"), "{e}");
+        assert!(write_identity(&dir, "operator", &id).is_err());
+        assert_eq!(fs::read(dir.join("ca.key")).unwrap(), ca_key);
+        assert_eq!(Pki::load(&dir).unwrap().ca().cert_pem, pki.ca().cert_pem);
+        // A key never prints.
+        let shown = format!("{id:?}");
+        assert!(shown.contains("BEGIN CERTIFICATE"), "{shown}");
+        assert!(!shown.contains("PRIVATE KEY"), "{shown}");
         assert!(!ensure_dev_pki(&dir).unwrap(), "existing folder is reused");
         fs::remove_dir_all(&dir).unwrap();
         assert!(pem_to_der("nothing here", "CERTIFICATE").is_err());

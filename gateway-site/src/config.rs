@@ -387,11 +387,8 @@ impl SiteConfig {
             ));
         }
         for e in &file.network.listen {
-            if !e.starts_with("quic/") {
-                return Err(ConfigError(format!(
-                    "network.listen: {e:?}: only quic/ endpoints are supported (mutual TLS on QUIC)"
-                )));
-            }
+            gateway_link::zenoh_config::check_endpoint(e)
+                .map_err(|why| ConfigError(format!("network.listen: {why}")))?;
         }
         if !(100..=60_000).contains(&file.network.lease_ms) {
             return Err(ConfigError(
@@ -525,6 +522,10 @@ mod tests {
             (
                 "[network]\nlisten = [\"tcp/127.0.0.1:7447\"]\n",
                 "only quic",
+            ),
+            (
+                "[network]\nlisten = [\"quic/127.0.0.1:7447#enable_mtls=false\"]\n",
+                "network.listen",
             ),
             ("[network]\nlease = 5\n", "unknown field"),
             (

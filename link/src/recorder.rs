@@ -231,7 +231,7 @@ impl Recorder {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| dir.display().to_string())?;
         }
-        let file = File::create(path).with_context(|| path.display().to_string())?;
+        let file = create_private(path).with_context(|| path.display().to_string())?;
         let sink = DurableFile {
             inner: BufWriter::with_capacity(1 << 20, file),
             fsync: options.fsync,
@@ -501,6 +501,20 @@ fn random_id() -> anyhow::Result<[u8; 16]> {
         .fill(&mut id)
         .map_err(|_| anyhow::anyhow!("no random source for the recording id"))?;
     Ok(id)
+}
+
+/// Create a new recording readable and writable by its owner only (0600): it holds patient
+/// images and the session keys (`docs/recording.md`). It used to be created with the process
+/// umask, world-readable (issue #13, defect 6). A file already there is not replaced.
+fn create_private(path: &Path) -> std::io::Result<File> {
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.mode(0o600);
+    }
+    options.open(path)
 }
 
 /// A file-size limit (`ulimit -f`) must make writes fail with EFBIG, which the recorder handles,

@@ -13,6 +13,29 @@ use serde_json::{json, Value};
 pub use certs::pki::TlsFiles;
 use gateway_core::protocol::keys;
 
+/// Check an endpoint given by configuration: QUIC only, and nothing that zenoh would read as
+/// link configuration of its own. Zenoh takes `?key=value` metadata and `#key=value` config
+/// after the address (zenoh 1.x `EndPoint`), and the `#` part overrides the TLS section, so
+/// `quic/host:7447#enable_mtls=false` would connect without the client certificate check
+/// (issue #13, defect 6). Such endpoints are refused, never cleaned up.
+pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
+    let Some(address) = endpoint.strip_prefix("quic/") else {
+        return Err(format!(
+            "{endpoint:?}: only quic/ endpoints are supported (mutual TLS on QUIC)"
+        ));
+    };
+    if let Some(c) = address.chars().find(|c| matches!(c, '#' | '?')) {
+        return Err(format!(
+            "{endpoint:?}: {c:?} would pass link settings to zenoh over this gateway's TLS \
+             configuration; give only quic/<host>:<port>"
+        ));
+    }
+    if address.is_empty() || address.chars().any(|c| c.is_whitespace() || c.is_control()) {
+        return Err(format!("{endpoint:?}: expected quic/<host>:<port>"));
+    }
+    Ok(())
+}
+
 fn tls(files: &TlsFiles) -> Value {
     json!({
         "root_ca_certificate": files.ca,
@@ -88,4 +111,32 @@ pub fn remote(files: &TlsFiles, endpoints: &[String], timeout_ms: u64, lease_ms:
     c["listen"] = json!({ "endpoints": [] });
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
+}
+
+#[cfg(test)]
+mod endpoint_tests {
+    use super::check_endpoint;
+
+    #[test]
+    fn only_plain_quic_endpoints_pass() {
+        for ok in [
+            "quic/127.0.0.1:7447",
+            "quic/[::1]:7447",
+            "quic/site.example:7447",
+        ] {
+            assert_eq!(check_endpoint(ok), Ok(()), "{ok}");
+        }
+        for bad in [
+            "tcp/127.0.0.1:7447",
+            "quic/127.0.0.1:7447#enable_mtls=false",
+            "quic/127.0.0.1:7447#root_ca_certificate=/tmp/evil.pem",
+            "quic/127.0.0.1:7447?iface=lo",
+            "quic/",
+            "quic/127.0.0.1 :7447",
+            "127.0.0.1:7447",
+        ] {
+            let e = check_endpoint(bad).expect_err(bad);
+            assert!(e.contains(bad), "the error names the endpoint: {e}");
+        }
+    }
 }

@@ -159,6 +159,8 @@ fn teleop_session(
 /// recording but without fluoroscopy, then `pings` raw round trips.
 pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
+    // Fresh certificates each run (a PKI folder's files are never replaced).
+    let _ = std::fs::remove_dir_all(&dir);
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
     let (unrecorded, unrecorded_report, _) = teleop_session(&dir, &pki, seconds, false, true)?;

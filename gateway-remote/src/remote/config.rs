@@ -108,6 +108,9 @@ pub enum ConfigError {
     /// No site endpoint.
     #[error("no site endpoint to connect to")]
     NoEndpoint,
+    /// An endpoint that is not plain QUIC ([`gateway_link::zenoh_config::check_endpoint`]).
+    #[error("site endpoint {0}")]
+    Endpoint(String),
     /// A zero lease or connect timeout.
     #[error("{0} must be more than 0 ms")]
     Zero(&'static str),
@@ -159,6 +162,9 @@ impl TryFrom<RemoteSettings> for RemoteConfig {
         }
         if s.connect.is_empty() {
             return Err(ConfigError::NoEndpoint);
+        }
+        for e in &s.connect {
+            gateway_link::zenoh_config::check_endpoint(e).map_err(ConfigError::Endpoint)?;
         }
         if s.lease_ms == 0 {
             return Err(ConfigError::Zero("the lease"));
@@ -229,6 +235,10 @@ mod tests {
                 connect: vec!["quic/site.example:7447".into()],
                 ..Default::default()
             },
+            RemoteSettings {
+                connect: vec!["quic/127.0.0.1:7447#enable_mtls=false".into()],
+                ..Default::default()
+            },
         ];
         let errors: Vec<String> = bad
             .into_iter()
@@ -239,5 +249,6 @@ mod tests {
         assert!(errors[2].contains("connect timeout"), "{errors:?}");
         assert!(errors[3].contains("loopback"), "{errors:?}");
         assert!(errors[4].contains("--video-connect"), "{errors:?}");
+        assert!(errors[5].contains("enable_mtls=false"), "{errors:?}");
     }
 }

@@ -22,6 +22,14 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     let site_file = recording_in(&dir.0.join("recordings"));
     let buf = std::fs::read(&site_file).unwrap();
     let counts = topic_counts(&buf);
+    // Patient images and session keys: the owner's only (issue #13; it was world-readable).
+    {
+        use std::os::unix::fs::PermissionsExt;
+        for f in [&site_file, &recording_in(&dir.0.join("remote-recordings"))] {
+            let mode = std::fs::metadata(f).unwrap().permissions().mode();
+            assert_eq!(mode & 0o777, 0o600, "{}: {mode:o}", f.display());
+        }
+    }
     let rejected: f64 = site_report["rejected"]
         .as_object()
         .unwrap()

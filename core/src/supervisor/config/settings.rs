@@ -184,6 +184,15 @@ impl Settings {
         if t.command_max_age_ms == 0 || t.command_max_age_ms > 2000 {
             return Err(err("timing.command_max_age_ms", "must be within 1..=2000"));
         }
+        // Unbounded, a large tolerance let any command stamped in the future through (issue
+        // #13, defect 6); more than the largest accepted age would trust a clock error larger
+        // than the staleness the site refuses.
+        if t.future_tolerance_ms > t.command_max_age_ms {
+            return Err(err(
+                "timing.future_tolerance_ms",
+                "must not exceed timing.command_max_age_ms",
+            ));
+        }
         let l = &c.latency;
         let full = positive("latency.full_speed_rtt_ms", l.full_speed_rtt_ms)?;
         let floor = positive("latency.floor_rtt_ms", l.floor_rtt_ms)?;
@@ -414,6 +423,7 @@ mod tests {
         for (text, field) in [
             ("[timing]\ncommand_ttl_ms = 0\n", "timing.command_ttl_ms"),
             ("[timing]\ncontrol_period_us = 100\n", "timing.control_period_us"),
+            ("[timing]\nfuture_tolerance_ms = 100000\n", "timing.future_tolerance_ms"),
             ("[latency]\nfloor_rtt_ms = 50.0\n", "latency"),
             ("[latency]\nfloor_scale = 1.5\n", "latency.floor_scale"),
             ("[view]\nstale_age_ms = 100.0\n", "view"),
