@@ -14,7 +14,8 @@ use clap::ValueEnum;
 /// Where operator input comes from.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum InputKind {
-    /// A scripted trajectory (`--script`, or the built-in demo script).
+    /// A scripted trajectory from `--script FILE` (`--script demo`: the built-in demo). A
+    /// script holds the deadman by itself, so it is never the default.
     Script,
     /// Line-buffered keys on stdin (w/s a/d r/f q/e move, i/k o/l drives, empty line releases).
     Keyboard,
@@ -49,14 +50,16 @@ pub struct Cli {
     /// Command rate, Hz (100–250 typical).
     #[arg(long, default_value_t = 200.0)]
     pub rate_hz: f64,
-    /// Input source.
-    #[arg(long, value_enum, default_value_t = InputKind::Script)]
-    pub input: InputKind,
+    /// Input source; required. There is no default: a bare `gateway-remote` used to drive the
+    /// demo script with the deadman held (issue #13). `--script FILE` alone means `--input
+    /// script`.
+    #[arg(long, value_enum)]
+    pub input: Option<InputKind>,
     /// Gamepad mapping (TOML) for `--input gamepad`; default: sticks → twist, left shoulder →
     /// deadman, D-pad → drives, North → null-space toggle.
     #[arg(long)]
     pub gamepad_mapping: Option<PathBuf>,
-    /// Script file (TOML) for `--input script`; default the built-in demo.
+    /// Script file (TOML) for `--input script`; `demo` for the built-in demo script.
     #[arg(long)]
     pub script: Option<PathBuf>,
     /// Stop after this many seconds.
@@ -110,7 +113,19 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         eprintln!("error: --duration-s must be a number of seconds ≥ 0, got {d}");
         return ExitCode::from(2);
     }
-    let input: Box<dyn InputSource> = match cli.input {
+    let kind = match (cli.input, &cli.script) {
+        (Some(kind), _) => kind,
+        (None, Some(_)) => InputKind::Script,
+        (None, None) => {
+            eprintln!(
+                "error: choose the operator's input: --input keyboard, --input gamepad, or \
+                 --script FILE (--script demo for the built-in demo; a script holds the deadman \
+                 by itself)"
+            );
+            return ExitCode::from(2);
+        }
+    };
+    let input: Box<dyn InputSource> = match kind {
         InputKind::Keyboard => Box::new(KeyboardInput::spawn()),
         InputKind::Gamepad => match gamepad(&cli.gamepad_mapping) {
             Ok(g) => g,
@@ -121,8 +136,12 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         },
         InputKind::Script => {
             let script = match &cli.script {
+                Some(p) if p.as_os_str() == "demo" => ScriptInput::from_toml(DEMO_SCRIPT),
                 Some(p) => ScriptInput::load(p),
-                None => ScriptInput::from_toml(DEMO_SCRIPT),
+                None => {
+                    eprintln!("error: --input script needs --script FILE (or --script demo)");
+                    return ExitCode::from(2);
+                }
             };
             match script {
                 Ok(s) => Box::new(s),

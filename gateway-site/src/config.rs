@@ -461,8 +461,9 @@ impl SiteConfig {
         let start = JointVector::from_fn(|i, _| file.sim.start_joints_deg[i].to_radians());
         for i in 0..7 {
             let margin = settings.joint_margin;
-            if start[i] < arm.lower_limits()[i] + margin
-                || start[i] > arm.upper_limits()[i] - margin
+            // Written so that NaN fails too (it compares false both ways; issue #13).
+            if !(start[i] >= arm.lower_limits()[i] + margin
+                && start[i] <= arm.upper_limits()[i] - margin)
             {
                 return Err(ConfigError(format!(
                     "sim.start_joints_deg[{i}]: {}° is outside the joint range minus its margin",
@@ -554,6 +555,61 @@ mod tests {
                 "fluoro.video_listen",
             ),
             ("[fluoro]\nvideo_listen = \"nowhere\"\n", "video_listen"),
+        ] {
+            let e = SiteConfig::from_toml(text, Path::new("/tmp"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(needle), "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn nan_is_refused_in_the_site_file_and_its_supervisor_sections() {
+        // TOML has `nan`; a bound written as `x < lo || x > hi` lets it through (issue #13:
+        // `sim.start_joints_deg` did).
+        for (text, needle) in [
+            (
+                "[sim]\nstart_joints_deg = [nan, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0]\n",
+                "start_joints_deg[0]",
+            ),
+            ("[sim]\nservo_lag_ms = nan\n", "sim.servo_lag_ms"),
+            ("[sim]\nentry_offset_mm = nan\n", "sim.entry_offset_mm"),
+            ("[sim]\nclot_at_mm = nan\n", "sim.clot_at_mm"),
+            ("[sim]\nclot_current_a = nan\n", "sim.clot_current_a"),
+            ("[fluoro]\nrate_hz = nan\n", "fluoro.rate_hz"),
+            ("[fluoro]\nmin_rate_hz = nan\n", "fluoro.min_rate_hz"),
+            (
+                "[fluoro]\nisocentre_mm = [0.0, nan, 0.0]\n",
+                "fluoro.isocentre_mm",
+            ),
+            (
+                "[[fluoro.planes]]\nlao_deg = nan\ncranial_deg = 0.0\n",
+                "fluoro.planes[0]",
+            ),
+            (
+                "[[fluoro.planes]]\nlao_deg = 0.0\ncranial_deg = nan\n",
+                "fluoro.planes[0]",
+            ),
+            ("[state]\nrate_hz = nan\n", "state.rate_hz"),
+            ("[record]\npose_rate_hz = nan\n", "record.pose_rate_hz"),
+            ("[magnet]\nremanence_t = nan\n", "magnet"),
+            (
+                "[supervisor.motion]\nmax_linear_mm_s = nan\n",
+                "motion.max_linear_mm_s",
+            ),
+            ("[supervisor.latency]\nfloor_scale = nan\n", "floor_scale"),
+            (
+                "[supervisor.view]\nstale_age_ms = nan\n",
+                "view.stale_age_ms",
+            ),
+            (
+                "[supervisor.field]\nmax_field_mt = nan\n",
+                "field.max_field_mt",
+            ),
+            (
+                "[supervisor.keep_out]\nclearance_mm = nan\n",
+                "keep_out.clearance_mm",
+            ),
         ] {
             let e = SiteConfig::from_toml(text, Path::new("/tmp"))
                 .unwrap_err()

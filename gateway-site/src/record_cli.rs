@@ -160,7 +160,21 @@ fn check_signer(v: &record::Verification, ca: &Path) -> Result<String, String> {
     if peer.public_key != v.public_key {
         return Err("the signing key is not the certificate's key".into());
     }
-    Ok(peer.role.common_name().to_string())
+    // The signer's role must be the gateway's the recording says it is: any certificate of the
+    // CA could otherwise sign a "site" recording (issue #13, defect 6).
+    let role = peer.role.common_name();
+    let fits = match v.gateway.as_str() {
+        "site" => peer.role == certs::Role::Site,
+        "remote" => matches!(peer.role, certs::Role::Operator | certs::Role::Observer),
+        _ => false,
+    };
+    if !fits {
+        return Err(format!(
+            "a {:?} recording signed by a certificate of role {role}",
+            v.gateway
+        ));
+    }
+    Ok(role.to_string())
 }
 
 fn recover(buf: &[u8], out: &Path) -> ExitCode {
@@ -210,6 +224,12 @@ fn export(buf: &[u8], only: &[String]) -> ExitCode {
 
 /// Replay a site recording (also used by the tests and the harness).
 pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
+    // Only what the signatures cover is replayed: an altered file is refused, not re-derived
+    // (issue #13: replay did not verify first). A truncated one replays up to its end.
+    let v = record::verify(buf);
+    if v.integrity == Integrity::Altered {
+        return Err("the recording is altered (`record verify` says where); not replayed".into());
+    }
     let scan = record::scan(buf);
     let header: record::Header = scan
         .messages
@@ -270,4 +290,57 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
         r.event(e);
     }
     Ok(r.finish())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    /// A closed recording that says it is `gateway`'s, signed with `identity` from `pki`.
+    fn recording(dir: &Path, pki: &Path, gateway: &str, identity: &str) -> Vec<u8> {
+        let id = certs::pki::load_identity(pki, identity).unwrap();
+        let signer = Arc::new(certs::session::Signer::new(&id).unwrap());
+        let path = dir.join(format!("{gateway}-{identity}.mcap"));
+        let rec = gateway_link::recorder::Recorder::start(
+            &path,
+            gateway,
+            &[],
+            serde_json::json!({}),
+            signer,
+            std::time::Instant::now(),
+            gateway_link::recorder::RecorderOptions::default(),
+        )
+        .unwrap();
+        rec.finish();
+        std::fs::read(&path).unwrap()
+    }
+
+    #[test]
+    fn the_signer_must_have_the_role_of_the_gateway_the_recording_names() {
+        let dir = std::env::temp_dir().join(format!("tsg-verify-role-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let pki = dir.join("pki");
+        certs::Pki::create_dir(&pki, 2).unwrap();
+        let ca = pki.join("ca.pem");
+        let check = |gateway: &str, identity: &str| {
+            let buf = recording(&dir, &pki, gateway, identity);
+            let v = record::verify(&buf);
+            assert_eq!(v.integrity, Integrity::Intact, "{gateway} by {identity}");
+            check_signer(&v, &ca)
+        };
+        assert_eq!(check("site", "site").unwrap(), "site");
+        assert_eq!(check("remote", "operator").unwrap(), "operator");
+        let e = check("site", "operator").unwrap_err();
+        assert!(e.contains("role operator"), "{e}");
+        assert!(check("remote", "site").is_err());
+        assert!(check("remote", "staff").is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn an_altered_recording_is_not_replayed() {
+        let e = replay(b"not a recording at all").unwrap_err();
+        assert!(e.contains("altered"), "{e}");
+    }
 }

@@ -54,7 +54,8 @@ pub enum Input {
         /// Its role.
         role: Role,
     },
-    /// A session ended: goodbye or lost liveliness (`close_session`).
+    /// A session's presence vanished (`presence_lost`: closed at once, or deferred while it
+    /// holds authority and its commands keep coming).
     Close {
         /// When.
         at: Time,
@@ -122,8 +123,11 @@ pub enum Output {
     /// What became of an envelope: refused by the gate, or delivered and what the supervisor
     /// returned.
     Envelope(Result<Delivered, Refusal>),
-    /// Nothing to return (`register_session`, `close_session`, `on_frame_captured`).
+    /// Nothing to return (`register_session`, a session closed, `on_frame_captured`).
     Done,
+    /// A presence loss was not acted on: the session holds authority and its commands are
+    /// still arriving (`Supervisor::presence_lost`).
+    PresenceDeferred,
     /// The decision on a command.
     Decision(Decision),
     /// The outcome of a staff action or authority request.
@@ -262,9 +266,12 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             Output::Done
         }
         Input::Close { at, session } => {
-            gate.close(*session);
-            sup.close_session(*at, *session);
-            Output::Done
+            if sup.presence_lost(*at, *session) {
+                gate.close(*session);
+                Output::Done
+            } else {
+                Output::PresenceDeferred
+            }
         }
         Input::RequestAuthority { at, session } => {
             Output::Action(sup.request_authority(*at, *session))
@@ -284,7 +291,7 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             estop_pressed,
             measured,
         } => {
-            let (output, probe) = tick(sup, *at, *estop_pressed, measured);
+            let (output, probe) = tick(gate, sup, *at, *estop_pressed, measured);
             let probe_to = probe.and(sup.probe_peer());
             Output::Tick {
                 output,
@@ -323,6 +330,7 @@ fn deliver(sup: &mut Supervisor, at: Time, session: SessionId, body: RemoteBody)
 /// The calls of one [`Input::Tick`], returning its parts (for the control loop, which needs them
 /// typed).
 pub fn tick(
+    gate: &mut Gate,
     sup: &mut Supervisor,
     at: Time,
     estop_pressed: bool,
@@ -330,6 +338,9 @@ pub fn tick(
 ) -> (TickOutput, Option<Probe>) {
     sup.on_estop_input(at, estop_pressed);
     let output = sup.tick(at, measured);
+    for session in sup.take_closed() {
+        gate.close(session);
+    }
     let probe = sup.poll_probe(at);
     (output, probe)
 }

@@ -315,7 +315,14 @@ impl ControlLoop {
                 }
                 Inbound::Alive(session, false) => {
                     let at = self.wiring.clock.now();
-                    self.call(Input::Close { at, session });
+                    if let Output::PresenceDeferred = self.call(Input::Close { at, session }) {
+                        // Presence is not authenticated: a holder whose commands keep coming
+                        // is alive whatever its token says (closed when they stop).
+                        let rec = self.wiring.recorder.as_ref();
+                        let detail = format!("session {:016x} still commanding", session.0);
+                        self.security
+                            .record(rec, at, "presence_lost_while_commanding", detail);
+                    }
                 }
                 Inbound::Alive(_, true) => {}
                 Inbound::Frame { plane, id, at } => {
@@ -397,7 +404,8 @@ impl ControlLoop {
         };
         let estop_pressed = self.drivers.estop.pressed();
         // The typed parts of `journal::apply` for a tick, recorded as the same entry.
-        let (output, probe) = journal::tick(&mut self.sup, now, estop_pressed, &measured);
+        let (output, probe) =
+            journal::tick(&mut self.gate, &mut self.sup, now, estop_pressed, &measured);
         let probe_to = probe.and(self.sup.probe_peer());
         if let Some(rec) = &self.wiring.recorder {
             let entry = Entry {

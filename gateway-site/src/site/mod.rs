@@ -139,6 +139,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .wait()
         .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
     let alive_tx = tx.clone();
+    let alive_dropped = dropped.clone();
     let _alive = z
         .liveliness()
         .declare_subscriber(format!("{}/*", keys::ALIVE_REMOTE_PREFIX))
@@ -152,7 +153,13 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 return;
             };
             let present = sample.kind() == zenoh::sample::SampleKind::Put;
-            let _ = alive_tx.try_send(Inbound::Alive(SessionId(id), present));
+            // Counted with the other inbound drops, never lost silently (issue #13).
+            if alive_tx
+                .try_send(Inbound::Alive(SessionId(id), present))
+                .is_err()
+            {
+                alive_dropped.fetch_add(1, Ordering::Relaxed);
+            }
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;

@@ -355,6 +355,33 @@ fn bad_configuration_fails_at_start_with_a_clear_message() {
         err.contains("drivers.estop_serial = /dev/tsg-no-such-estop"),
         "{err}"
     );
+    // A remote without a chosen input does not start (it used to drive the demo script with
+    // the deadman held); nor does one whose endpoint would pass settings to zenoh's TLS.
+    for (args, needle) in [
+        (vec![], "choose the operator's input"),
+        (vec!["--input", "script"], "needs --script FILE"),
+        (
+            vec![
+                "--input",
+                "keyboard",
+                "--connect",
+                "quic/127.0.0.1:7447#enable_mtls=false",
+            ],
+            "enable_mtls=false",
+        ),
+    ] {
+        let out = Command::new(exe())
+            .arg("remote")
+            .args(&args)
+            .arg("--pki-dir")
+            .arg(dir.0.join("pki"))
+            .args(["--duration-s", "1"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_ne!(out.status.code(), Some(0), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
 }
 
 /// A pseudo-terminal standing in for the e-stop box: (its end, the device path).
