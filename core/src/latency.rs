@@ -30,7 +30,8 @@
 //! counts only if it came (authenticated) from the peer, and a change of peer forgets every
 //! sample and outstanding probe. Issue #13 measured what happens otherwise: a second operator
 //! console that merely started took the probes, the active operator's RTT stopped updating and
-//! its commands were judged against the other console's clock (2019 of 5200 accepted).
+//! its commands were judged against the other console's clock (the end-to-end test
+//! `a_second_operator_console_…` measured 806 of 1998 accepted before this, 1974 after).
 //!
 //! ## Per-channel statistics ([`ChannelStats`])
 //!

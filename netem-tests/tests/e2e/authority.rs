@@ -85,8 +85,9 @@ fn a_second_operator_console_leaves_the_first_ones_clock_rtt_and_acceptance_unch
     // B's commands reached the site and were refused for authority, nothing else.
     assert!(num(&s, &["rejected", "NoAuthority"]) > 500.0, "{s}");
     // A's commands are judged by A's clock throughout: none too old or from the future (the
-    // first stage refused 3174 of 5200 as FromFuture here), nearly all accepted (alone it
-    // accepted 5196 of 5201; a few go before the first probe reply as NoClockSync).
+    // code before issue #13, run as this test on 2026-12-16, accepted 806 of A's 1998 and
+    // refused 1177 as FromFuture), nearly all accepted (a few go before the first probe reply
+    // as NoClockSync).
     assert_eq!(num(&s, &["rejected", "FromFuture"]), 0.0, "{s}");
     assert!(num(&s, &["rejected", "TooOld"]) <= 5.0, "{s}");
     let sent = num(&ra, &["commands_sent"]);
