@@ -575,6 +575,11 @@ impl ControlLoop {
         )
     }
 
+    /// Whether staff were told, during the run, that the recording stopped.
+    pub fn recorder_failure_told(&self) -> bool {
+        self.recorder_failed
+    }
+
     /// Stop the relay and fill in the report.
     pub fn finish(mut self) -> SiteReport {
         let mut report = std::mem::take(&mut self.report);

@@ -204,8 +204,16 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     control.run();
     let _ = handshake_thread.join();
     let _ = publisher_thread.join();
+    let told = control.recorder_failure_told();
     let mut report = control.finish();
     report.recording = recorder.map(Recorder::finish);
+    // Writing can also fail in the last flush, after the loop: staff are told then too (the
+    // consoles' publisher has stopped, so on the site's own terminal).
+    if let Some(why) = report.recording.as_ref().and_then(|r| r.error.as_ref()) {
+        if !told {
+            eprintln!("site: RECORDING STOPPED ({why}) while closing the file; tell staff");
+        }
+    }
     report.handshakes_refused += handshakes_refused.load(Ordering::Relaxed);
     if let Some(path) = &report_to {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)

@@ -209,17 +209,21 @@ fn kill_9_leaves_a_recording_whose_completed_chunks_read_back_and_recover() {
 #[test]
 fn a_full_disk_stops_the_recording_not_control() {
     use std::os::unix::process::CommandExt;
+    const LIMIT: u64 = 5 << 20;
     let (_serial, dir, pki, port) = setup("record-full");
     let config = site_config(&dir.0, port, "");
     let report = dir.0.join("site.json");
-    // A file-size limit of 12 MiB for the site: with biplane images recorded the recording hits
-    // it after about two seconds, after some complete chunks.
+    // A file-size limit of 5 MiB for the site. With biplane images recorded it is hit after
+    // about a second here, after some complete chunks; on a loaded VM, where the simulated C-arms
+    // render under half their frames, after up to ~5 s (CI once wrote 12 MiB only in the last
+    // flush). So the operator starts when the site says the recording stopped, and everything it
+    // commands happens after that.
     let mut cmd = Command::new(exe());
     cmd.args(["site", "--arm", "--quiet", "--config"])
         .arg(&config)
         .arg("--report")
         .arg(&report)
-        .args(["--duration-s", "5"])
+        .args(["--duration-s", "14"])
         .stdin(Stdio::piped())
         .stderr(Stdio::piped())
         .stdout(Stdio::null());
@@ -227,8 +231,8 @@ fn a_full_disk_stops_the_recording_not_control() {
     unsafe {
         cmd.pre_exec(|| {
             let lim = libc::rlimit {
-                rlim_cur: 12 << 20,
-                rlim_max: 12 << 20,
+                rlim_cur: LIMIT,
+                rlim_max: LIMIT,
             };
             if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
                 return Err(std::io::Error::last_os_error());
@@ -238,13 +242,30 @@ fn a_full_disk_stops_the_recording_not_control() {
     }
     let mut child = cmd.spawn().unwrap();
     let stderr = child.stderr.take().unwrap();
+    let (told_tx, told) = std::sync::mpsc::channel();
     let lines = std::thread::spawn(move || {
-        BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<_>>()
+        let mut all = Vec::new();
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if line.contains("RECORDING STOPPED") {
+                let _ = told_tx.send(line.clone());
+            }
+            all.push(line);
+        }
+        all
     });
-    std::thread::sleep(Duration::from_millis(700));
+    // Staff are told during the run, with control going on (not only in the last flush).
+    let started = std::time::Instant::now();
+    let stopped = told.recv_timeout(Duration::from_secs(9));
+    let Ok(stopped) = stopped else {
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!(
+            "no RECORDING STOPPED within 9 s: {:#?}",
+            lines.join().unwrap()
+        );
+    };
+    assert!(stopped.contains("control continues"), "{stopped}");
+    println!("recording stopped {:?} after the site started", started.elapsed());
     let rr = dir.0.join("remote.json");
     let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 3.5, &rr, &[]);
     assert!(r.wait().unwrap().success());
@@ -261,13 +282,10 @@ fn a_full_disk_stops_the_recording_not_control() {
         "{rec}"
     );
     assert_eq!(rec["closed"], false);
-    assert!(
-        lines.iter().any(|l| l.contains("RECORDING STOPPED")),
-        "{lines:#?}"
-    );
-    // Control went on: the loop kept its rate, commands were applied, the magnet moved.
+    // Control went on after it: the loop kept its rate, every command came after the failure and
+    // was applied, the magnet moved.
     let ticks = num(&site, &["ticks"]);
-    assert!(ticks > 0.9 * 5.0 * 500.0 - 400.0, "ticks {ticks}");
+    assert!(ticks > 0.9 * 14.0 * 500.0 - 400.0, "ticks {ticks}");
     let sent = num(&remote, &["commands_sent"]);
     let accepted = num(&site, &["accepted"]);
     assert!(
@@ -278,7 +296,7 @@ fn a_full_disk_stops_the_recording_not_control() {
     assert!(num(&site, &["period_us", "p99"]) < 10_000.0, "{site}");
     // What was written before the limit is readable and authentic up to its last checkpoint.
     let file = recording_in(&dir.0.join("recordings"));
-    assert!(std::fs::metadata(&file).unwrap().len() <= 12 << 20);
+    assert!(std::fs::metadata(&file).unwrap().len() <= LIMIT);
     let v = gateway_core::record::verify(&std::fs::read(&file).unwrap());
     assert_eq!(
         v.integrity,
