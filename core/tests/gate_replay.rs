@@ -5,16 +5,15 @@
 //! divergences — and an altered refusal in the journal is reported.
 
 mod replay_common;
-use replay_common::{replay, supervisor};
+use replay_common::{command, replay, reply_times, supervisor};
 
 use gateway_core::gate::{Bytes, CertRole, Refusal, SessionKey};
-use gateway_core::protocol::remote_to_site::TeleopCommand;
 use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite};
 use gateway_core::protocol::SessionId;
 use gateway_core::record::journal::{apply, Delivered, Entry, Input, Output};
 use gateway_core::record::topics;
 use gateway_core::supervisor::{Decision, Measured, StaffAction, Supervisor};
-use gateway_core::time::{RemoteTime, Time};
+use gateway_core::time::Time;
 
 fn envelope(session: SessionId, body: RemoteBody, key: &SessionKey) -> Vec<u8> {
     wire::encode_remote_to_site(
@@ -89,20 +88,13 @@ fn session() -> (Run, [u64; 4]) {
         at: ms(1),
         action: StaffAction::Arm,
     });
-    let offset = 5_000_000_000i64;
     let (mut seq, mut q) = (0, None);
     let mut refused = [0u64; 4]; // bad tag, unknown session, malformed, replay refused
     for tick in 1..=1000u64 {
         let now = ms(2 * tick);
         if tick % 2 == 0 && tick < 900 {
             seq += 1;
-            let mut c = TeleopCommand::idle(
-                operator,
-                seq,
-                RemoteTime(now.as_nanos() as i64 + offset - 20_000_000),
-                tick > 50,
-            );
-            c.twist = [0.3, 0.0, -0.2, 0.0, 0.1, 0.0];
+            let c = command(operator, seq, now, tick > 50);
             let bytes = envelope(operator, RemoteBody::Command(c), &key);
             run.envelope(now, bytes.clone());
             if tick % 20 == 0 {
@@ -155,12 +147,8 @@ fn session() -> (Run, [u64; 4]) {
         q = Some(output.setpoint.q);
         if let Some(p) = probe {
             assert_eq!(probe_to, Some(operator), "probes go to the operator");
-            let t2 = RemoteTime(p.t1.as_nanos() as i64 + offset + 10_000_000);
-            let body = RemoteBody::ProbeReply {
-                id: p.id,
-                t2,
-                t3: RemoteTime(t2.0 + 100_000),
-            };
+            let (t2, t3) = reply_times(p.t1);
+            let body = RemoteBody::ProbeReply { id: p.id, t2, t3 };
             let reply = envelope(operator, body, &key);
             run.envelope(now + std::time::Duration::from_millis(20), reply);
         }

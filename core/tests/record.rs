@@ -1,17 +1,16 @@
 //! The recording format: round trip, crash truncation, recovery, tamper evidence, and replay.
 
 mod replay_common;
-use replay_common::{replay, supervisor};
+use replay_common::{command, replay, reply_times, supervisor};
 
 use std::io::Cursor;
 
 use gateway_core::latency::ProbeReply;
-use gateway_core::protocol::remote_to_site::TeleopCommand;
 use gateway_core::protocol::SessionId;
 use gateway_core::record::journal::{apply, Entry, Input, Output};
 use gateway_core::record::{self, schema, topics, Header, Integrity, RecordWriter};
 use gateway_core::supervisor::{Measured, Role, StaffAction, Supervisor};
-use gateway_core::time::{RemoteTime, Time};
+use gateway_core::time::Time;
 use ring::rand::SystemRandom;
 use ring::signature::{EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1_SIGNING};
 
@@ -289,7 +288,6 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
         output
     };
     let ms = |t: u64| Time::from_millis(t);
-    let offset = 5_000_000_000i64;
     run(
         &mut sup,
         Input::Session {
@@ -312,13 +310,7 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
         let now = ms(2 * tick);
         if tick % 2 == 0 && tick < 1200 {
             seq += 1;
-            let mut c = TeleopCommand::idle(
-                session,
-                seq,
-                RemoteTime((now.as_nanos() as i64) + offset - 20_000_000),
-                tick > 50,
-            );
-            c.twist = [0.3, 0.0, -0.2, 0.0, 0.1, 0.0];
+            let mut c = command(session, seq, now, tick > 50);
             c.guidewire = 0.5;
             if tick == 600 {
                 c.twist[0] = f64::NAN; // a hostile value: refused, and recorded exactly
@@ -358,12 +350,8 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
         if let Output::Tick { output, probe, .. } = out {
             q = Some(output.setpoint.q);
             if let Some(p) = probe {
-                let t2 = RemoteTime(p.t1.as_nanos() as i64 + offset + 10_000_000);
-                let reply = ProbeReply {
-                    id: p.id,
-                    t2,
-                    t3: RemoteTime(t2.0 + 100_000),
-                };
+                let (t2, t3) = reply_times(p.t1);
+                let reply = ProbeReply { id: p.id, t2, t3 };
                 run(
                     &mut sup,
                     Input::ProbeReply {

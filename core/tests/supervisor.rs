@@ -110,11 +110,10 @@ fn after_a_blackout_motion_needs_a_rearm() {
     assert!(status.reasons.contains(Reason::AWAITING_REARM));
     // Release and press again: motion resumes.
     let t_release = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t_release + ms(100),
-        twist: [0.3, 0.0, 0.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(
+        t_release + ms(100),
+        [0.3, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ));
     let mut teleop = false;
     w.run_for(ms(500), |_, out| {
         teleop |= out.status.state == State::Teleop && out.setpoint.qdot.norm() > 0.0
@@ -333,11 +332,7 @@ fn latency_scales_speed_then_holds_with_hysteresis() {
     w.up.profile_mut().delay = ms(185);
     w.down.profile_mut().delay = ms(185);
     let t0 = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t0 + ms(1200),
-        twist: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(t0 + ms(1200), [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
     w.run_for(ms(2500), |_, out| last = Some(out.status.clone()));
     assert_eq!(last.take().unwrap().state, State::Hold);
 
@@ -345,11 +340,7 @@ fn latency_scales_speed_then_holds_with_hysteresis() {
     w.up.profile_mut().delay = ms(150);
     w.down.profile_mut().delay = ms(150);
     let t0 = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t0 + ms(1500),
-        twist: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(t0 + ms(1500), [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
     w.run_for(ms(2500), |_, out| last = Some(out.status.clone()));
     assert_eq!(last.take().unwrap().state, State::Teleop);
 }
@@ -457,11 +448,7 @@ fn staff_take_local_control_and_hand_back() {
     w.run_for(ms(300), |_, _| {});
     assert_eq!(w.sup.state(), State::Hold);
     let t0 = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t0 + ms(100),
-        twist: [0.5, 0.0, 0.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(t0 + ms(100), [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]));
     w.run_for(ms(400), |_, _| {});
     assert_eq!(w.sup.state(), State::Teleop);
     // Revoking stops and holds.
@@ -492,11 +479,7 @@ fn a_remote_clock_step_fails_safe_then_recovers_after_rearm() {
         assert!(w.sup.clock().steps_detected >= 1);
         assert_eq!(w.sup.state(), State::Hold, "no resume without re-arm");
         let t0 = w.now;
-        w.input = Box::new(move |t| Input {
-            deadman: t >= t0 + ms(100),
-            twist: [0.5, 0.0, 0.0, 0.0, 0.0, 0.0],
-            ..Default::default()
-        });
+        w.input = Box::new(hold_from(t0 + ms(100), [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]));
         w.run_for(ms(400), |_, _| {});
         assert_eq!(
             w.sup.state(),
@@ -527,11 +510,7 @@ fn the_magnet_stops_short_of_the_head_and_may_back_away() {
     assert!(out.status.reasons.contains(Reason::KEEP_OUT));
     assert_eq!(out.status.state, State::Teleop);
     let t0 = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t0,
-        twist: [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(t0, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]));
     w.run_for(ms(500), |_, out| last = Some(out.clone()));
     assert!(
         last.unwrap().status.clearance_m > min_clearance + 0.005,
@@ -592,11 +571,7 @@ fn joint_margins_block_motion_deeper_and_allow_it_back_out() {
         .reasons
         .contains(Reason::JOINT_BOUND));
     let t0 = w.now;
-    w.input = Box::new(move |t| Input {
-        deadman: t >= t0,
-        twist: [-u[0], -u[1], 0.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    });
+    w.input = Box::new(hold_from(t0, [-u[0], -u[1], 0.0, 0.0, 0.0, 0.0]));
     w.run_for(ms(500), |_, out| last = Some(out.clone()));
     assert!(last.unwrap().setpoint.q[0] < max_q1 - 0.01);
 }

@@ -6,7 +6,6 @@
 //! advance/retract the guidewire, D-pad right/left the microcatheter, North toggles null-space
 //! mode. Axes inside the dead zone read zero.
 
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gilrs::{Axis, Button, Gilrs};
@@ -14,7 +13,7 @@ use serde::Deserialize;
 
 use gateway_core::protocol::remote_to_site::ModeRequest;
 
-use crate::input::{InputSource, OperatorInput};
+use crate::input::{LatestInput, OperatorInput};
 
 /// One axis of the twist: which stick axis drives it, and its sign.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -155,16 +154,13 @@ impl GamepadMapping {
 }
 
 /// Gamepad input, polled on its own thread.
-pub struct GamepadInput {
-    state: Arc<Mutex<OperatorInput>>,
-}
+pub struct GamepadInput;
 
 impl GamepadInput {
     /// Open the first gamepad; fails if gilrs cannot start or no pad is connected.
-    pub fn spawn(mapping: &GamepadMapping) -> Result<Self, String> {
+    pub fn spawn(mapping: &GamepadMapping) -> Result<LatestInput, String> {
         let m = mapping.resolve()?;
-        let state = Arc::new(Mutex::new(OperatorInput::default()));
-        let shared = state.clone();
+        let (source, shared) = LatestInput::new("gamepad");
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             let mut gilrs = match Gilrs::new() {
@@ -232,17 +228,7 @@ impl GamepadInput {
         ready_rx
             .recv_timeout(Duration::from_secs(2))
             .map_err(|_| "gamepad: no answer from gilrs".to_string())??;
-        Ok(Self { state })
-    }
-}
-
-impl InputSource for GamepadInput {
-    fn sample(&mut self, _since_start: Duration) -> OperatorInput {
-        self.state.lock().map(|s| *s).unwrap_or_default()
-    }
-
-    fn name(&self) -> &'static str {
-        "gamepad"
+        Ok(source)
     }
 }
 

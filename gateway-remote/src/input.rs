@@ -185,15 +185,12 @@ impl InputSource for ScriptInput {
 /// empty line releases, `n` toggles null-space mode). The deadman is held while a motion key is
 /// active; an empty line releases it. Terminal raw mode is not used, so it works over SSH and in
 /// tests with a pipe.
-pub struct KeyboardInput {
-    state: Arc<Mutex<OperatorInput>>,
-}
+pub struct KeyboardInput;
 
 impl KeyboardInput {
     /// Start reading stdin on a thread.
-    pub fn spawn() -> Self {
-        let state = Arc::new(Mutex::new(OperatorInput::default()));
-        let shared = state.clone();
+    pub fn spawn() -> LatestInput {
+        let (input, shared) = LatestInput::new("keyboard");
         std::thread::spawn(move || {
             let mut line = String::new();
             let mut null_space = false;
@@ -238,17 +235,33 @@ impl KeyboardInput {
                 }
             }
         });
-        Self { state }
+        input
     }
 }
 
-impl InputSource for KeyboardInput {
+/// The controls as a device's reader thread last set them (keyboard, gamepad).
+pub struct LatestInput {
+    name: &'static str,
+    state: Arc<Mutex<OperatorInput>>,
+}
+
+impl LatestInput {
+    /// A source named `name`, released, and the handle its reader thread sets.
+    pub(crate) fn new(name: &'static str) -> (Self, Arc<Mutex<OperatorInput>>) {
+        let state = Arc::new(Mutex::new(OperatorInput::default()));
+        let shared = state.clone();
+        (Self { name, state }, shared)
+    }
+}
+
+impl InputSource for LatestInput {
     fn sample(&mut self, _since_start: Duration) -> OperatorInput {
+        // A reader thread that panicked holding the lock leaves the controls released.
         self.state.lock().map(|s| *s).unwrap_or_default()
     }
 
     fn name(&self) -> &'static str {
-        "keyboard"
+        self.name
     }
 }
 

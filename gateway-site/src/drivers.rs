@@ -310,33 +310,44 @@ fn set_raw_115200(file: &std::fs::File) -> Result<(), String> {
     Ok(())
 }
 
+/// A pseudo-terminal standing in for the e-stop box's serial line: the box's end to write
+/// heartbeats to, and the device path to give [`SerialEStop::open`]. For bench tests of the
+/// e-stop wiring without the box (the end-to-end tests use it too). The device end stays open
+/// for the life of the process, so the line never hangs up under the driver.
+pub fn pseudo_terminal() -> std::io::Result<(std::fs::File, std::path::PathBuf)> {
+    use std::os::fd::FromRawFd;
+    let (mut master, mut slave) = (0, 0);
+    // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
+    let rc = unsafe {
+        libc::openpty(
+            &mut master,
+            &mut slave,
+            std::ptr::null_mut(),
+            std::ptr::null(),
+            std::ptr::null(),
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    let path = std::fs::read_link(format!("/proc/self/fd/{slave}"));
+    // SAFETY: both fds are fresh and owned here.
+    let (master, slave) = unsafe {
+        (
+            std::fs::File::from_raw_fd(master),
+            std::fs::File::from_raw_fd(slave),
+        )
+    };
+    let path = path?;
+    std::mem::forget(slave);
+    Ok((master, path))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::io::Write;
-    use std::os::fd::FromRawFd;
     use std::time::{Duration, Instant};
-
-    /// A pseudo-terminal: (the controller's end to write to, the device path for the driver).
-    fn pty() -> (std::fs::File, std::path::PathBuf) {
-        let (mut master, mut slave) = (0, 0);
-        // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
-        let rc = unsafe {
-            libc::openpty(
-                &mut master,
-                &mut slave,
-                std::ptr::null_mut(),
-                std::ptr::null(),
-                std::ptr::null(),
-            )
-        };
-        assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
-        let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).unwrap();
-        // SAFETY: both fds are fresh and owned here; the slave stays open so the pty lives.
-        let master = unsafe { std::fs::File::from_raw_fd(master) };
-        std::mem::forget(unsafe { std::fs::File::from_raw_fd(slave) });
-        (master, path)
-    }
 
     fn wait_for(e: &mut SerialEStop, want: bool, within: Duration) -> Duration {
         let t = Instant::now();
@@ -349,7 +360,7 @@ mod tests {
 
     #[test]
     fn the_serial_estop_follows_the_line_and_fails_safe() {
-        let (mut box_end, path) = pty();
+        let (mut box_end, path) = pseudo_terminal().unwrap();
         let mut e = SerialEStop::open(&path, Duration::from_millis(200)).unwrap();
         // Nothing received yet: pressed (fail-safe).
         assert!(e.pressed());

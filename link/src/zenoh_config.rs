@@ -13,6 +13,24 @@ use serde_json::{json, Value};
 pub use certs::pki::TlsFiles;
 use gateway_core::protocol::keys;
 
+/// A publisher for the control plane (commands, probes and their replies): real-time priority,
+/// express (sent at once, not batched) and dropped rather than queued when the link is congested,
+/// because a command that waits is a stale command the site refuses anyway (its age check,
+/// MISSION.md). The one place the control plane's QoS is chosen; zenoh 1.10's `qos` options.
+pub fn control_publisher(
+    z: &zenoh::Session,
+    key: &'static str,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    use zenoh::qos::{CongestionControl, Priority};
+    use zenoh::Wait;
+    z.declare_publisher(key)
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher on {key}: {e}"))
+}
+
 /// Check an endpoint given by configuration: QUIC only, and nothing that zenoh would read as
 /// link configuration of its own. Zenoh takes `?key=value` metadata and `#key=value` config
 /// after the address (zenoh 1.x `EndPoint`), and the `#` part overrides the TLS section, so

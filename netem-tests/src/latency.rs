@@ -8,7 +8,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::Serialize;
-use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
 use certs::TlsFiles;
@@ -191,13 +190,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     )
     .wait()
     .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let pong = a
-        .declare_publisher("bench/pong")
-        .priority(Priority::RealTime)
-        .express(true)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pong = gateway_link::zenoh_config::control_publisher(&a, "bench/pong")?;
     let _echo = a
         .declare_subscriber("bench/ping")
         .callback(move |s| {
@@ -213,13 +206,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let ping = b
-        .declare_publisher("bench/ping")
-        .priority(Priority::RealTime)
-        .express(true)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ping = gateway_link::zenoh_config::control_publisher(&b, "bench/ping")?;
     std::thread::sleep(Duration::from_millis(500));
     let mut raw = Vec::with_capacity(pings);
     for _ in 0..pings {

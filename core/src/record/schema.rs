@@ -15,16 +15,39 @@ macro_rules! time {
     };
 }
 
-macro_rules! entry_schema {
-    ($title:literal, $desc:literal) => {
-        concat!(
-            r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":""#,
-            $title,
-            r#"","description":""#,
-            $desc,
-            r#"","type":"object","required":["input","output"],"properties":{"input":{"type":"object","description":"the supervisor call (gateway_core::record::journal::Input)"},"output":{"description":"what it returned (gateway_core::record::journal::Output)"}}}"#
-        )
+/// A journal channel: `{input, output}` of one supervisor or gate call.
+macro_rules! entry {
+    ($topic:expr, $title:literal, $desc:literal) => {
+        ChannelSpec {
+            topic: $topic,
+            schema_name: $title,
+            schema: concat!(
+                r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":""#,
+                $title,
+                r#"","description":""#,
+                $desc,
+                r#"","type":"object","required":["input","output"],"properties":{"input":{"type":"object","description":"the supervisor call (gateway_core::record::journal::Input)"},"output":{"description":"what it returned (gateway_core::record::journal::Output)"}}}"#
+            ),
+        }
     };
+}
+
+/// A `foxglove.Log` channel (events and security records).
+const fn log(topic: &'static str) -> ChannelSpec {
+    ChannelSpec {
+        topic,
+        schema_name: "foxglove.Log",
+        schema: LOG_SCHEMA,
+    }
+}
+
+/// A `foxglove.CompressedImage` channel (fluoroscopy images).
+const fn image(topic: &'static str) -> ChannelSpec {
+    ChannelSpec {
+        topic,
+        schema_name: "foxglove.CompressedImage",
+        schema: COMPRESSED_IMAGE,
+    }
 }
 
 /// [`topics::SESSION`].
@@ -49,71 +72,53 @@ pub const GAP: ChannelSpec = ChannelSpec {
 };
 
 /// Site [`topics::SITE_COMMAND`].
-pub const SITE_COMMAND: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_COMMAND,
-    schema_name: "tsg.CommandEntry",
-    schema: entry_schema!(
-        "tsg.CommandEntry",
-        "a command received and the supervisor's decision"
-    ),
-};
+pub const SITE_COMMAND: ChannelSpec = entry!(
+    topics::SITE_COMMAND,
+    "tsg.CommandEntry",
+    "a command received and the supervisor's decision"
+);
 
 /// Site [`topics::SITE_GATE`].
-pub const SITE_GATE: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_GATE,
-    schema_name: "tsg.GateEntry",
-    schema: entry_schema!(
-        "tsg.GateEntry",
-        "an envelope the session gate refused: its bytes and the refusal"
-    ),
-};
+pub const SITE_GATE: ChannelSpec = entry!(
+    topics::SITE_GATE,
+    "tsg.GateEntry",
+    "an envelope the session gate refused: its bytes and the refusal"
+);
 
 /// Site [`topics::SITE_TICK`].
-pub const SITE_TICK: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_TICK,
-    schema_name: "tsg.TickEntry",
-    schema: entry_schema!(
-        "tsg.TickEntry",
-        "one control tick: measured input, setpoint, status, probe"
-    ),
-};
+pub const SITE_TICK: ChannelSpec = entry!(
+    topics::SITE_TICK,
+    "tsg.TickEntry",
+    "one control tick: measured input, setpoint, status, probe"
+);
 
 /// Site [`topics::SITE_SESSION`].
-pub const SITE_SESSION: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_SESSION,
-    schema_name: "tsg.SessionEntry",
-    schema: entry_schema!(
-        "tsg.SessionEntry",
-        "session registration, close, authority request"
-    ),
-};
+pub const SITE_SESSION: ChannelSpec = entry!(
+    topics::SITE_SESSION,
+    "tsg.SessionEntry",
+    "session registration, close, authority request"
+);
 
 /// Site [`topics::SITE_STAFF`].
-pub const SITE_STAFF: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_STAFF,
-    schema_name: "tsg.StaffEntry",
-    schema: entry_schema!("tsg.StaffEntry", "a staff action and its outcome"),
-};
+pub const SITE_STAFF: ChannelSpec = entry!(
+    topics::SITE_STAFF,
+    "tsg.StaffEntry",
+    "a staff action and its outcome"
+);
 
 /// Site [`topics::SITE_LATENCY`].
-pub const SITE_LATENCY: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_LATENCY,
-    schema_name: "tsg.LatencyEntry",
-    schema: entry_schema!(
-        "tsg.LatencyEntry",
-        "a probe reply and the RTT and clock offset computed from it"
-    ),
-};
+pub const SITE_LATENCY: ChannelSpec = entry!(
+    topics::SITE_LATENCY,
+    "tsg.LatencyEntry",
+    "a probe reply and the RTT and clock offset computed from it"
+);
 
 /// Site [`topics::SITE_FRAME`].
-pub const SITE_FRAME: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_FRAME,
-    schema_name: "tsg.FrameEntry",
-    schema: entry_schema!(
-        "tsg.FrameEntry",
-        "a fluoroscopy frame captured (plane, id, capture time)"
-    ),
-};
+pub const SITE_FRAME: ChannelSpec = entry!(
+    topics::SITE_FRAME,
+    "tsg.FrameEntry",
+    "a fluoroscopy frame captured (plane, id, capture time)"
+);
 
 const LOG_SCHEMA: &str = concat!(
     r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.Log","type":"object","properties":{"timestamp":"#,
@@ -122,18 +127,10 @@ const LOG_SCHEMA: &str = concat!(
 );
 
 /// Site [`topics::SITE_EVENT`] (`foxglove.Log` with the structured event under `event`).
-pub const SITE_EVENT: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_EVENT,
-    schema_name: "foxglove.Log",
-    schema: LOG_SCHEMA,
-};
+pub const SITE_EVENT: ChannelSpec = log(topics::SITE_EVENT);
 
 /// Site [`topics::SITE_SECURITY`] (`foxglove.Log`).
-pub const SITE_SECURITY: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_SECURITY,
-    schema_name: "foxglove.Log",
-    schema: LOG_SCHEMA,
-};
+pub const SITE_SECURITY: ChannelSpec = log(topics::SITE_SECURITY);
 
 /// [`topics::TF`]: `foxglove.FrameTransforms`.
 pub const TF: ChannelSpec = ChannelSpec {
@@ -175,11 +172,7 @@ pub const REMOTE_LATENCY: ChannelSpec = ChannelSpec {
 };
 
 /// Remote [`topics::REMOTE_EVENT`].
-pub const REMOTE_EVENT: ChannelSpec = ChannelSpec {
-    topic: topics::REMOTE_EVENT,
-    schema_name: "foxglove.Log",
-    schema: LOG_SCHEMA,
-};
+pub const REMOTE_EVENT: ChannelSpec = log(topics::REMOTE_EVENT);
 
 /// Remote [`topics::REMOTE_FRAME`].
 pub const REMOTE_FRAME: ChannelSpec = ChannelSpec {
@@ -189,25 +182,13 @@ pub const REMOTE_FRAME: ChannelSpec = ChannelSpec {
 };
 
 /// Site [`topics::SITE_FLUORO_A`].
-pub const SITE_FLUORO_A: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_FLUORO_A,
-    schema_name: "foxglove.CompressedImage",
-    schema: COMPRESSED_IMAGE,
-};
+pub const SITE_FLUORO_A: ChannelSpec = image(topics::SITE_FLUORO_A);
 
 /// Site [`topics::SITE_FLUORO_B`].
-pub const SITE_FLUORO_B: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_FLUORO_B,
-    schema_name: "foxglove.CompressedImage",
-    schema: COMPRESSED_IMAGE,
-};
+pub const SITE_FLUORO_B: ChannelSpec = image(topics::SITE_FLUORO_B);
 
 /// Site [`topics::SITE_ROADMAP`].
-pub const SITE_ROADMAP: ChannelSpec = ChannelSpec {
-    topic: topics::SITE_ROADMAP,
-    schema_name: "foxglove.CompressedImage",
-    schema: COMPRESSED_IMAGE,
-};
+pub const SITE_ROADMAP: ChannelSpec = image(topics::SITE_ROADMAP);
 
 /// Everything the site records.
 pub const SITE_CHANNELS: [ChannelSpec; 13] = [

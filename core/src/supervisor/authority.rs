@@ -148,6 +148,12 @@ impl Supervisor {
         result
     }
 
+    /// A latched stop cleared by staff: disarmed, waiting for their arm.
+    fn await_arm(&mut self, at: Time) {
+        self.stop_cause = Reason::AWAITING_ARM;
+        self.set_state(at, State::Disarmed, Reason::AWAITING_ARM);
+    }
+
     fn apply_staff(&mut self, at: Time, action: StaffAction) -> Result<(), ActionError> {
         use State::*;
         match action {
@@ -158,8 +164,7 @@ impl Supervisor {
             StaffAction::ResetEStop => match self.state {
                 EStop if self.estop_input => Err(ActionError::EStopInputActive),
                 EStop => {
-                    self.stop_cause = Reason::AWAITING_ARM;
-                    self.set_state(at, Disarmed, Reason::AWAITING_ARM);
+                    self.await_arm(at);
                     Ok(())
                 }
                 s => Err(ActionError::WrongState(s)),
@@ -232,8 +237,7 @@ impl Supervisor {
             StaffAction::ClearFault => match self.state {
                 Fault if self.fault_present => Err(ActionError::FaultPresent),
                 Fault => {
-                    self.stop_cause = Reason::AWAITING_ARM;
-                    self.set_state(at, Disarmed, Reason::AWAITING_ARM);
+                    self.await_arm(at);
                     Ok(())
                 }
                 s => Err(ActionError::WrongState(s)),

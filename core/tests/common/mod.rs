@@ -256,6 +256,15 @@ pub fn press_after(release: Duration, twist: [f64; 6]) -> impl FnMut(Time) -> In
     }
 }
 
+/// The deadman held from `start` on, with `twist` throughout.
+pub fn hold_from(start: Time, twist: [f64; 6]) -> impl FnMut(Time) -> Input {
+    move |t| Input {
+        deadman: t >= start,
+        twist,
+        ..Default::default()
+    }
+}
+
 /// A bench-test config: no imaging needed.
 pub fn no_view_config() -> SupervisorConfig {
     let mut c = SupervisorConfig::default();

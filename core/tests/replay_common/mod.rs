@@ -3,8 +3,11 @@
 #![allow(dead_code)]
 
 use gateway_core::kinematics::{ArmModel, JointVector};
+use gateway_core::protocol::remote_to_site::TeleopCommand;
+use gateway_core::protocol::SessionId;
 use gateway_core::record::journal::{Entry, Replay, ReplayReport};
 use gateway_core::supervisor::{Settings, Supervisor, SupervisorConfig};
+use gateway_core::time::{RemoteTime, Time};
 
 /// The supervisor the test journals run on (fresh view not required: no frames in them).
 pub fn supervisor() -> Supervisor {
@@ -27,4 +30,23 @@ pub fn replay(journal: &[String], events: &[serde_json::Value]) -> ReplayReport 
         r.event(e);
     }
     r.finish()
+}
+
+/// The remote's clock in the test journals: 5 s ahead of the site's.
+pub const REMOTE_OFFSET_NS: i64 = 5_000_000_000;
+
+/// The operator's command `seq` at site time `now`, stamped 20 ms earlier on the remote's clock:
+/// a steady diagonal twist, the deadman as given.
+pub fn command(session: SessionId, seq: u64, now: Time, deadman: bool) -> TeleopCommand {
+    let sent = RemoteTime(now.as_nanos() as i64 + REMOTE_OFFSET_NS - 20_000_000);
+    let mut c = TeleopCommand::idle(session, seq, sent, deadman);
+    c.twist = [0.3, 0.0, -0.2, 0.0, 0.1, 0.0];
+    c
+}
+
+/// When the remote receives and answers the probe sent at site time `t1`, on its clock: 10 ms
+/// later, turned round in 0.1 ms.
+pub fn reply_times(t1: Time) -> (RemoteTime, RemoteTime) {
+    let t2 = RemoteTime(t1.as_nanos() as i64 + REMOTE_OFFSET_NS + 10_000_000);
+    (t2, RemoteTime(t2.0 + 100_000))
 }

@@ -8,7 +8,6 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
 use certs::session::Signer;
@@ -104,14 +103,7 @@ pub fn run(
             .wait()
             .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?
     };
-    let up = Arc::new(
-        z.declare_publisher(keys::UP)
-            .priority(Priority::RealTime)
-            .express(true)
-            .congestion_control(CongestionControl::Drop)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("publisher: {e}"))?,
-    );
+    let up = Arc::new(gateway_link::zenoh_config::control_publisher(&z, keys::UP)?);
     let start = Instant::now();
     let epoch = config.epoch.unwrap_or(start);
     let mut report = RemoteReport {

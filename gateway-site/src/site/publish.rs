@@ -51,13 +51,7 @@ pub fn spawn(
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
     let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
-    let probe_pub = z
-        .declare_publisher(keys::PROBE)
-        .priority(Priority::RealTime)
-        .express(true)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let probe_pub = gateway_link::zenoh_config::control_publisher(z, keys::PROBE)?;
     let state_pub = z
         .declare_publisher(keys::STATE)
         .priority(Priority::InteractiveHigh)

@@ -65,6 +65,24 @@ fn header(plane: u8, id: u64) -> FrameHeader {
     }
 }
 
+/// A video server on a free loopback port with `role`'s certificate from `dir`.
+fn serve(dir: &std::path::Path, role: &str) -> VideoServer {
+    let refused = Arc::new(AtomicU64::new(0));
+    VideoServer::start(
+        "127.0.0.1:0".parse().unwrap(),
+        &TlsFiles::in_dir(dir, role),
+        refused,
+    )
+    .unwrap()
+}
+
+/// A console watching `addr` with `role`'s certificate from `dir`, and what it receives.
+fn watch(addr: SocketAddr, dir: &std::path::Path, role: &str) -> (VideoClient, Arc<Sink>) {
+    let sink = Sink::new();
+    let client = VideoClient::start(addr, &TlsFiles::in_dir(dir, role), sink.clone()).unwrap();
+    (client, sink)
+}
+
 fn wait_until(what: impl Fn() -> bool) -> bool {
     let end = Instant::now() + Duration::from_secs(10);
     while Instant::now() < end {
@@ -135,18 +153,8 @@ fn an_operator_receives_the_frames_and_a_site_certificate_or_another_ca_is_refus
     assert_eq!(s.connections, 1, "only the operator was kept");
     // Observers (proctors) and staff may watch.
     for role in ["observer", "staff"] {
-        let server = VideoServer::start(
-            "127.0.0.1:0".parse().unwrap(),
-            &TlsFiles::in_dir(&dir, "site"),
-            Arc::new(AtomicU64::new(0)),
-        )
-        .unwrap();
-        let c = VideoClient::start(
-            server.local_addr(),
-            &TlsFiles::in_dir(&dir, role),
-            Sink::new(),
-        )
-        .unwrap();
+        let server = serve(&dir, "site");
+        let (c, _) = watch(server.local_addr(), &dir, role);
         assert!(wait_until(|| server.consoles() == 1), "{role} watches");
         drop(c);
     }
@@ -157,19 +165,8 @@ fn an_operator_receives_the_frames_and_a_site_certificate_or_another_ca_is_refus
 #[test]
 fn the_remote_refuses_a_server_that_is_not_the_site() {
     let dir = pki("not-site");
-    let impostor = VideoServer::start(
-        "127.0.0.1:0".parse().unwrap(),
-        &TlsFiles::in_dir(&dir, "observer"),
-        Arc::new(AtomicU64::new(0)),
-    )
-    .unwrap();
-    let sink = Sink::new();
-    let client = VideoClient::start(
-        impostor.local_addr(),
-        &TlsFiles::in_dir(&dir, "operator"),
-        sink.clone(),
-    )
-    .unwrap();
+    let impostor = serve(&dir, "observer");
+    let (client, sink) = watch(impostor.local_addr(), &dir, "operator");
     std::thread::sleep(Duration::from_millis(800));
     impostor.send(&header(0, 2), header(0, 2).encode(b"x"));
     std::thread::sleep(Duration::from_millis(300));
@@ -184,19 +181,8 @@ fn the_remote_refuses_a_server_that_is_not_the_site() {
 #[test]
 fn frames_offered_faster_than_they_go_are_superseded_not_queued() {
     let dir = pki("latest");
-    let server = VideoServer::start(
-        "127.0.0.1:0".parse().unwrap(),
-        &TlsFiles::in_dir(&dir, "site"),
-        Arc::new(AtomicU64::new(0)),
-    )
-    .unwrap();
-    let sink = Sink::new();
-    let client = VideoClient::start(
-        server.local_addr(),
-        &TlsFiles::in_dir(&dir, "operator"),
-        sink.clone(),
-    )
-    .unwrap();
+    let server = serve(&dir, "site");
+    let (client, sink) = watch(server.local_addr(), &dir, "operator");
     assert!(wait_until(|| server.consoles() == 1));
     // 200 frames of 512 KiB offered back to back: far more than loopback QUIC carries in the
     // time it takes to offer them.

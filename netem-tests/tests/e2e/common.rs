@@ -177,24 +177,7 @@ pub fn num(v: &Value, path: &[&str]) -> f64 {
 }
 
 pub fn pty() -> (std::fs::File, PathBuf) {
-    use std::os::fd::FromRawFd;
-    let (mut master, mut slave) = (0, 0);
-    // SAFETY: openpty fills two fds; the name, termios and winsize arguments may be null.
-    let rc = unsafe {
-        libc::openpty(
-            &mut master,
-            &mut slave,
-            std::ptr::null_mut(),
-            std::ptr::null(),
-            std::ptr::null(),
-        )
-    };
-    assert_eq!(rc, 0);
-    let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).unwrap();
-    // SAFETY: fresh fds owned here; the slave stays open (leaked) so the pty lives.
-    let master = unsafe { std::fs::File::from_raw_fd(master) };
-    std::mem::forget(unsafe { std::fs::File::from_raw_fd(slave) });
-    (master, path)
+    gateway_site::drivers::pseudo_terminal().expect("openpty")
 }
 
 pub fn recording_in(dir: &Path) -> PathBuf {
