@@ -94,6 +94,22 @@ pub fn unix_now() -> i64 {
         .unwrap_or(0)
 }
 
+/// A certificate's SHA-256 fingerprint (of its DER), as the site's revoked list names it.
+pub fn fingerprint(cert_der: &[u8]) -> gateway_core::gate::Digest {
+    let mut out = [0u8; 32];
+    out.copy_from_slice(ring::digest::digest(&ring::digest::SHA256, cert_der).as_ref());
+    gateway_core::gate::Digest(out)
+}
+
+/// Milliseconds since the UNIX epoch: a Hello's time (the site refuses one outside its
+/// freshness window, `gateway_core::gate::freshness`).
+pub fn unix_now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

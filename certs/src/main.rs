@@ -74,7 +74,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let pki = certs::Pki::load(&ca_dir)?;
             let id = pki.issue(role, days, &san)?;
             let (cert, key) = certs::pki::write_identity(&ca_dir, &name, &id)?;
-            println!("wrote {} and {}", cert.display(), key.display());
+            println!(
+                "wrote {} and {}; fingerprint (for network.revoked_certificates) {}",
+                cert.display(),
+                key.display(),
+                certs::identity::fingerprint(&id.cert_der()?)
+            );
         }
         Command::Verify { ca, cert } => {
             let read = |p: &PathBuf| {
@@ -88,7 +93,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 certs::identity::unix_now(),
                 certs::identity::Usage::Client,
             )?;
-            println!("valid; role {}", peer.role.common_name());
+            println!(
+                "valid; role {}; fingerprint {}",
+                peer.role.common_name(),
+                certs::identity::fingerprint(&der)
+            );
         }
     }
     Ok(())

@@ -2,26 +2,41 @@
 //! certificate and not only per transport hop (a zenoh router may sit between the gateways).
 //!
 //! ```text
-//! remote → site  Hello  { n_c, E_c, cert_c, sig_c = ECDSA_c("TSG-HELLO-1" | n_c | E_c) }
-//! site → remote  Accept { id, n_c, n_s, E_s, cert_s,
-//!                         sig_s = ECDSA_s("TSG-ACCEPT-1" | id | n_c | n_s | E_c | E_s) }
-//! key = HKDF-SHA256(salt = n_c | n_s, IKM = X25519(E_c, E_s), info = "TSG-SESSION-1" | id)
+//! remote → site  Hello  { t_c, n_c, E_c, cert_c, sig_c = ECDSA_c(h_c) }
+//!                h_c = SHA-256("TSG-HELLO-2" | t_c | n_c | E_c | SHA-256(cert_c))
+//! site → remote  Accept { id, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
+//!                h_s = SHA-256("TSG-ACCEPT-2" | h_c | id | n_s | E_s | SHA-256(cert_s))
+//! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-2" | id)
+//! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-2" | id)
 //! ```
 //!
+//! Each signature covers a hash of the transcript so far, the way TLS 1.3's CertificateVerify
+//! does (RFC 8446 §4.4.3), with its own label (so neither can stand for the other or for a
+//! recording's checkpoint). The remote signs its time `t_c` (Unix ms), its nonce, its ephemeral
+//! key and its certificate; the site signs all of that (as `h_c`) with its own nonce, ephemeral
+//! key and certificate and the session id. So:
+//! - an Accept answers exactly one Hello from exactly one certificate: another certificate
+//!   holder who re-signs an operator's nonce and key gets an Accept the operator refuses (the
+//!   unknown-key-share of version 1, where the Accept did not cover the client's certificate);
+//! - a replayed Hello is refused by the site's gate, by its time and its digest `h_c`
+//!   (`gateway_core::gate::freshness`); even if it were not, the replayer lacks E_c's private
+//!   key and cannot derive the session's keys;
+//! - the two directions have their own keys. `k_up` authenticates every remote → site message
+//!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` is derived for site → remote
+//!   messages, which are not yet authenticated end to end (issue #13, open).
+//!
 //! Each side checks the other's certificate against the CA and its role ([`verify_peer`]) and
-//! the signature with the certificate's key. The 32-byte key authenticates every later
-//! remote → site message with HMAC-SHA256 (`gateway_core::protocol::wire`). A replayed Hello
-//! gets a fresh `n_s` and `E_s`; without the ephemeral private key the replayer cannot derive the
-//! session key, so its commands fail authentication. Ephemeral keys give forward secrecy.
+//! the signature with the certificate's key. Ephemeral keys give forward secrecy.
 
 use ring::agreement::{self, EphemeralPrivateKey, UnparsedPublicKey, X25519};
+use ring::digest::{digest, SHA256};
 use ring::hkdf;
 use ring::rand::{SecureRandom, SystemRandom};
 use ring::signature::{
     self, EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1, ECDSA_P256_SHA256_ASN1_SIGNING,
 };
 
-use gateway_core::gate::SessionKey;
+use gateway_core::gate::{Digest, SessionKey};
 use gateway_core::protocol::wire::{Accept, Hello};
 use gateway_core::protocol::SessionId;
 
@@ -29,9 +44,10 @@ use crate::identity::{verify_peer, PeerIdentity, Usage};
 use crate::pki::Identity;
 use crate::{CertError, Role};
 
-const HELLO_LABEL: &[u8] = b"TSG-HELLO-1";
-const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-1";
-const KEY_LABEL: &[u8] = b"TSG-SESSION-1";
+const HELLO_LABEL: &[u8] = b"TSG-HELLO-2";
+const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-2";
+const UP_LABEL: &[u8] = b"TSG-UP-2";
+const DOWN_LABEL: &[u8] = b"TSG-DOWN-2";
 
 /// A loaded signing identity: certificate DER and ECDSA key.
 pub struct Signer {
@@ -113,31 +129,71 @@ impl hkdf::KeyType for Len32 {
     }
 }
 
+fn sha256(parts: &[&[u8]]) -> [u8; 32] {
+    let mut out = [0u8; 32];
+    out.copy_from_slice(digest(&SHA256, &parts.concat()).as_ref());
+    out
+}
+
+/// `h_c`: what the remote signs, and the digest the site's gate remembers.
+fn hello_hash(
+    sent_unix_ms: i64,
+    nonce: &[u8; 32],
+    ephemeral: &[u8; 32],
+    cert_der: &[u8],
+) -> [u8; 32] {
+    sha256(&[
+        HELLO_LABEL,
+        &sent_unix_ms.to_le_bytes(),
+        nonce,
+        ephemeral,
+        &sha256(&[cert_der]),
+    ])
+}
+
+/// `h_s`: what the site signs, the whole transcript.
+fn accept_hash(
+    hello: &[u8; 32],
+    session: SessionId,
+    nonce: &[u8; 32],
+    ephemeral: &[u8; 32],
+    cert_der: &[u8],
+) -> [u8; 32] {
+    sha256(&[
+        ACCEPT_LABEL,
+        hello,
+        &session.0.to_le_bytes(),
+        nonce,
+        ephemeral,
+        &sha256(&[cert_der]),
+    ])
+}
+
+/// The session's two keys: remote → site, site → remote.
 fn derive(
     private: EphemeralPrivateKey,
     peer_public: &[u8; 32],
-    client_nonce: &[u8; 32],
-    server_nonce: &[u8; 32],
+    transcript: &[u8; 32],
     session: SessionId,
-) -> Result<SessionKey, CertError> {
-    let salt = hkdf::Salt::new(
-        hkdf::HKDF_SHA256,
-        &[client_nonce.as_slice(), server_nonce.as_slice()].concat(),
-    );
-    let info = [KEY_LABEL, &session.0.to_le_bytes()].concat();
+) -> Result<(SessionKey, SessionKey), CertError> {
+    let salt = hkdf::Salt::new(hkdf::HKDF_SHA256, transcript);
+    let id = session.0.to_le_bytes();
     agreement::agree_ephemeral(
         private,
         &UnparsedPublicKey::new(&X25519, peer_public),
         |shared| {
             let prk = salt.extract(shared);
-            let info_parts = [info.as_slice()];
-            let okm = prk
-                .expand(&info_parts, Len32)
-                .map_err(|_| CertError::Handshake("key derivation"))?;
-            let mut key = [0u8; 32];
-            okm.fill(&mut key)
-                .map_err(|_| CertError::Handshake("key derivation"))?;
-            Ok(SessionKey(key))
+            let key = |label: &[u8]| {
+                let info = [label, id.as_slice()];
+                let okm = prk
+                    .expand(&info, Len32)
+                    .map_err(|_| CertError::Handshake("key derivation"))?;
+                let mut key = [0u8; 32];
+                okm.fill(&mut key)
+                    .map_err(|_| CertError::Handshake("key derivation"))?;
+                Ok::<_, CertError>(SessionKey(key))
+            };
+            Ok((key(UP_LABEL)?, key(DOWN_LABEL)?))
         },
     )
     .map_err(|_| CertError::Handshake("key agreement"))?
@@ -147,7 +203,7 @@ fn derive(
 pub struct ClientHandshake {
     private: EphemeralPrivateKey,
     client_nonce: [u8; 32],
-    ephemeral_public: [u8; 32],
+    hello_hash: [u8; 32],
 }
 
 /// A session both ends agree on.
@@ -156,23 +212,35 @@ pub struct Established {
     pub session: SessionId,
     /// The HMAC key for remote → site messages (`key.hmac()` for ring).
     pub key: SessionKey,
+    /// The key for site → remote messages (derived; not yet used, see the module notes).
+    pub down_key: SessionKey,
     /// The verified peer.
     pub peer: PeerIdentity,
+    /// The Hello's digest (`h_c`), for the site's freshness and replay check.
+    pub hello: Digest,
 }
 
 impl ClientHandshake {
-    /// Start: a Hello signed with the remote's identity.
-    pub fn start(signer: &Signer) -> Result<(Self, Hello), CertError> {
+    /// Start: a Hello signed with the remote's identity, stamped with its wall clock
+    /// `now_unix_ms`.
+    pub fn start(signer: &Signer, now_unix_ms: i64) -> Result<(Self, Hello), CertError> {
         let client_nonce = random::<32>(&signer.rng)?;
         let (private, ephemeral_public) = ephemeral(&signer.rng)?;
-        let signature = signer.sign(&[HELLO_LABEL, &client_nonce, &ephemeral_public])?;
+        let hello_hash = hello_hash(
+            now_unix_ms,
+            &client_nonce,
+            &ephemeral_public,
+            &signer.cert_der,
+        );
+        let signature = signer.sign(&[&hello_hash])?;
         Ok((
             Self {
                 private,
                 client_nonce,
-                ephemeral_public,
+                hello_hash,
             },
             Hello {
+                sent_unix_ms: now_unix_ms,
                 client_nonce,
                 ephemeral_public,
                 certificate: signer.cert_der.clone(),
@@ -181,7 +249,8 @@ impl ClientHandshake {
         ))
     }
 
-    /// Finish with the site's Accept: its certificate must be the CA's and have the site role.
+    /// Finish with the site's Accept: its certificate must be the CA's and have the site role,
+    /// and its signature must cover this Hello as sent.
     pub fn finish(
         self,
         accept: &Accept,
@@ -195,34 +264,33 @@ impl ClientHandshake {
         if peer.role != Role::Site {
             return Err(CertError::Handshake("the peer is not a site"));
         }
-        verify_signature(
-            &peer.public_key,
-            &[
-                ACCEPT_LABEL,
-                &accept.session.0.to_le_bytes(),
-                &accept.client_nonce,
-                &accept.server_nonce,
-                &self.ephemeral_public,
-                &accept.ephemeral_public,
-            ],
-            &accept.signature,
-        )?;
-        let key = derive(
+        let transcript = accept_hash(
+            &self.hello_hash,
+            accept.session,
+            &accept.server_nonce,
+            &accept.ephemeral_public,
+            &accept.certificate,
+        );
+        verify_signature(&peer.public_key, &[&transcript], &accept.signature)?;
+        let (key, down_key) = derive(
             self.private,
             &accept.ephemeral_public,
-            &self.client_nonce,
-            &accept.server_nonce,
+            &transcript,
             accept.session,
         )?;
         Ok(Established {
             session: accept.session,
             key,
+            down_key,
             peer,
+            hello: Digest(self.hello_hash),
         })
     }
 }
 
-/// The site's side: verify a Hello and answer it with a fresh session.
+/// The site's side: verify a Hello and answer it with a fresh session. Whether the Hello is
+/// fresh and new is the gate's decision (`gateway_core::gate::Gate::admit`), from
+/// [`Established::hello`] and the Hello's time.
 pub fn accept(
     signer: &Signer,
     hello: &Hello,
@@ -231,28 +299,24 @@ pub fn accept(
     session: SessionId,
 ) -> Result<(Accept, Established), CertError> {
     let peer = verify_peer(&hello.certificate, ca_der, now_secs, Usage::Client)?;
-    verify_signature(
-        &peer.public_key,
-        &[HELLO_LABEL, &hello.client_nonce, &hello.ephemeral_public],
-        &hello.signature,
-    )?;
+    let hello_hash = hello_hash(
+        hello.sent_unix_ms,
+        &hello.client_nonce,
+        &hello.ephemeral_public,
+        &hello.certificate,
+    );
+    verify_signature(&peer.public_key, &[&hello_hash], &hello.signature)?;
     let server_nonce = random::<32>(&signer.rng)?;
     let (private, ephemeral_public) = ephemeral(&signer.rng)?;
-    let signature = signer.sign(&[
-        ACCEPT_LABEL,
-        &session.0.to_le_bytes(),
-        &hello.client_nonce,
-        &server_nonce,
-        &hello.ephemeral_public,
-        &ephemeral_public,
-    ])?;
-    let key = derive(
-        private,
-        &hello.ephemeral_public,
-        &hello.client_nonce,
-        &server_nonce,
+    let transcript = accept_hash(
+        &hello_hash,
         session,
-    )?;
+        &server_nonce,
+        &ephemeral_public,
+        &signer.cert_der,
+    );
+    let signature = signer.sign(&[&transcript])?;
+    let (key, down_key) = derive(private, &hello.ephemeral_public, &transcript, session)?;
     Ok((
         Accept {
             session,
@@ -262,7 +326,13 @@ pub fn accept(
             certificate: signer.cert_der.clone(),
             signature,
         },
-        Established { session, key, peer },
+        Established {
+            session,
+            key,
+            down_key,
+            peer,
+            hello: Digest(hello_hash),
+        },
     ))
 }
 
@@ -280,30 +350,77 @@ mod tests {
     use crate::pki::Pki;
     use ring::hmac;
 
+    const NOW_MS: i64 = 1_800_000_000_000;
+
     #[test]
-    fn both_ends_derive_the_same_key_and_forgeries_fail() {
+    fn both_ends_derive_the_same_keys_and_forgeries_fail() {
         let pki = Pki::create("CA", 5).unwrap();
         let ca = pki.ca().cert_der().unwrap();
         let site = Signer::new(&pki.issue(Role::Site, 5, &[]).unwrap()).unwrap();
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
-        let (client, hello) = ClientHandshake::start(&op).unwrap();
+        let (client, hello) = ClientHandshake::start(&op, NOW_MS).unwrap();
+        assert_eq!(hello.sent_unix_ms, NOW_MS);
         let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), SessionId(77)).unwrap();
         assert_eq!(at_site.peer.role, Role::Operator);
         let at_remote = client.finish(&acc, &ca, unix_now()).unwrap();
         assert_eq!(at_remote.session, SessionId(77));
+        assert_eq!(
+            at_remote.hello, at_site.hello,
+            "both ends hash the same Hello"
+        );
         let tag = hmac::sign(&at_remote.key.hmac(), b"command");
         hmac::verify(&at_site.key.hmac(), b"command", tag.as_ref()).unwrap();
+        // One key per direction.
+        assert_eq!(at_remote.down_key, at_site.down_key);
+        assert_ne!(at_site.key, at_site.down_key);
 
-        // A Hello whose signature does not match its certificate is refused.
+        // A Hello whose signed content was changed is refused: its key, its time.
         let mut forged = hello.clone();
         forged.ephemeral_public[0] ^= 1;
         assert!(accept(&site, &forged, &ca, unix_now(), SessionId(1)).is_err());
-        // A replayed Hello gets a new session whose key the replayer cannot know.
+        let mut retimed = hello.clone();
+        retimed.sent_unix_ms += 60_000;
+        assert!(accept(&site, &retimed, &ca, unix_now(), SessionId(1)).is_err());
+        // A replayed Hello hashes the same (the gate refuses it by that digest) and, were it
+        // let through, its session's key is one the replayer cannot know.
         let (_, replayed) = accept(&site, &hello, &ca, unix_now(), SessionId(78)).unwrap();
+        assert_eq!(replayed.hello, at_site.hello);
         assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
         // An operator cannot pose as the site.
-        let (client2, hello2) = ClientHandshake::start(&op).unwrap();
+        let (client2, hello2) = ClientHandshake::start(&op, NOW_MS).unwrap();
         let (fake, _) = accept(&op, &hello2, &ca, unix_now(), SessionId(2)).unwrap();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
+    }
+
+    #[test]
+    fn an_accept_for_a_hello_re_signed_by_another_certificate_is_refused() {
+        // Version 1's unknown key share: an observer (any certificate of the CA) takes the
+        // operator's nonce and ephemeral key, signs them with its own certificate and sends
+        // that Hello. The site's Accept now covers the observer's certificate, so the operator,
+        // handed that Accept, refuses it.
+        let pki = Pki::create("CA", 5).unwrap();
+        let ca = pki.ca().cert_der().unwrap();
+        let site = Signer::new(&pki.issue(Role::Site, 5, &[]).unwrap()).unwrap();
+        let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
+        let observer = Signer::new(&pki.issue(Role::Observer, 5, &[]).unwrap()).unwrap();
+        let (client, hello) = ClientHandshake::start(&op, NOW_MS).unwrap();
+        let h = hello_hash(
+            hello.sent_unix_ms,
+            &hello.client_nonce,
+            &hello.ephemeral_public,
+            &observer.cert_der,
+        );
+        let resigned = Hello {
+            certificate: observer.cert_der.clone(),
+            signature: observer.sign(&[&h]).unwrap(),
+            ..hello.clone()
+        };
+        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), SessionId(5)).unwrap();
+        assert_eq!(at_site.peer.role, Role::Observer);
+        let refused = client.finish(&acc, &ca, unix_now());
+        assert!(matches!(
+            refused,
+            Err(CertError::Handshake("bad signature"))
+        ));
     }
 }

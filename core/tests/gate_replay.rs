@@ -5,9 +5,9 @@
 //! divergences — and an altered refusal in the journal is reported.
 
 mod replay_common;
-use replay_common::{command, replay, reply_times, supervisor};
+use replay_common::{command, replay_with, reply_times, supervisor};
 
-use gateway_core::gate::{Bytes, CertRole, Refusal, SessionKey};
+use gateway_core::gate::{Bytes, CertRole, Digest, Gate, HelloStamp, Refusal, SessionKey};
 use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite};
 use gateway_core::protocol::SessionId;
 use gateway_core::record::journal::{apply, Delivered, Entry, Input, Output};
@@ -24,7 +24,7 @@ fn envelope(session: SessionId, body: RemoteBody, key: &SessionKey) -> Vec<u8> {
 }
 
 struct Run {
-    gate: gateway_core::gate::Gate,
+    gate: Gate,
     sup: Supervisor,
     journal: Vec<String>,
     events: Vec<serde_json::Value>,
@@ -53,33 +53,75 @@ impl Run {
     }
 }
 
+/// The certificate on the site's revoked list in this session.
+const REVOKED: Digest = Digest([0xBB; 32]);
+
 /// The scripted session; returns the run and how many envelopes of each kind it refused.
 fn session() -> (Run, [u64; 4]) {
     let mut run = Run {
-        gate: gateway_core::gate::Gate::new(),
+        gate: Gate::with_revoked([REVOKED]),
         sup: supervisor(),
         journal: Vec::new(),
         events: Vec::new(),
     };
     let ms = Time::from_millis;
     let (operator, key) = (SessionId(0xABCD), SessionKey([7; 32]));
-    let admitted = run.call(Input::Admit {
-        at: ms(1),
-        session: operator,
-        role: CertRole::Operator,
-        key: key.clone(),
-    });
-    assert!(matches!(admitted, Output::Admission(Ok(_))));
-    let staff = run.call(Input::Admit {
-        at: ms(1),
-        session: SessionId(0x5157),
-        role: CertRole::Staff,
-        key: SessionKey([9; 32]),
-    });
-    assert_eq!(
-        staff,
-        Output::Admission(Err(Refusal::RoleMayNotOpen(CertRole::Staff)))
-    );
+    let wall = 1_800_000_000_000i64;
+    let stamp = |d: u8, sent: i64| HelloStamp {
+        digest: Digest([d; 32]),
+        sent_unix_ms: sent,
+        received_unix_ms: wall,
+        certificate: Digest([0xC0 + d; 32]),
+    };
+    // Each admission at 1 ms: (session, role, key byte, Hello), and what the gate answers.
+    let mut revoked = stamp(4, wall - 30);
+    revoked.certificate = REVOKED;
+    let admissions = [
+        (operator, CertRole::Operator, 7, stamp(1, wall - 30), None),
+        (
+            SessionId(0x5157),
+            CertRole::Staff,
+            9,
+            stamp(2, wall - 30),
+            Some(Refusal::RoleMayNotOpen(CertRole::Staff)),
+        ),
+        // The operator's Hello captured and replayed (the site answers it with a new session
+        // id and key), one sent a minute ago, and one from a revoked certificate.
+        (
+            SessionId(0x0EE1),
+            CertRole::Operator,
+            11,
+            stamp(1, wall - 30),
+            Some(Refusal::ReplayedHello),
+        ),
+        (
+            SessionId(0x0EE2),
+            CertRole::Operator,
+            12,
+            stamp(3, wall - 60_000),
+            Some(Refusal::StaleHello),
+        ),
+        (
+            SessionId(0x0EE3),
+            CertRole::Operator,
+            13,
+            revoked,
+            Some(Refusal::Revoked),
+        ),
+    ];
+    for (session, role, k, hello, refusal) in admissions {
+        let out = run.call(Input::Admit {
+            at: ms(1),
+            session,
+            role,
+            key: SessionKey([k; 32]),
+            hello,
+        });
+        match refusal {
+            None => assert!(matches!(out, Output::Admission(Ok(_))), "{out:?}"),
+            Some(r) => assert_eq!(out, Output::Admission(Err(r))),
+        }
+    }
     run.envelope(
         ms(1),
         envelope(operator, RemoteBody::RequestAuthority, &key),
@@ -110,7 +152,7 @@ fn session() -> (Run, [u64; 4]) {
                 if run.envelope(now, forged) == Output::Envelope(Err(Refusal::UnknownSession)) {
                     refused[1] += 1;
                 }
-                if run.envelope(now, b"TS\x01garbage".to_vec())
+                if run.envelope(now, b"TS\x02garbage".to_vec())
                     == Output::Envelope(Err(Refusal::Malformed))
                 {
                     refused[2] += 1;
@@ -186,7 +228,7 @@ fn every_accept_and_every_refusal_of_the_gate_replays_without_divergence() {
     assert!(on(topics::SITE_COMMAND) > 400);
     assert!(on(topics::SITE_LATENCY) > 10);
 
-    let report = replay(&run.journal, &run.events);
+    let report = replay_with(Gate::with_revoked([REVOKED]), &run.journal, &run.events);
     assert_eq!(report.diverged, 0, "{:#?}", report.divergences);
     assert_eq!(report.entries as usize, run.journal.len());
 }
@@ -211,7 +253,7 @@ fn an_altered_refusal_or_a_forged_accept_in_the_journal_is_a_divergence() {
     let mut entry: Entry = serde_json::from_str(&journal[j]).unwrap();
     entry.output = Output::Admission(Ok(gateway_core::supervisor::Role::Observer));
     journal[j] = serde_json::to_string(&entry).unwrap();
-    let report = replay(&journal, &run.events);
+    let report = replay_with(Gate::with_revoked([REVOKED]), &journal, &run.events);
     assert!(report.diverged >= 2, "{report:#?}");
     let at: Vec<u64> = report.divergences.iter().map(|d| d.index).collect();
     assert!(

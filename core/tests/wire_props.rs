@@ -71,19 +71,23 @@ fn remote_message() -> impl Strategy<Value = RemoteToSite> {
             body: RemoteBody::RequestAuthority
         })),
         (
+            any::<i64>(),
             any::<[u8; 32]>(),
             any::<[u8; 32]>(),
             proptest::collection::vec(any::<u8>(), 0..2000),
             proptest::collection::vec(any::<u8>(), 0..100)
         )
-            .prop_map(|(client_nonce, ephemeral_public, certificate, signature)| {
-                RemoteToSite::Hello(Hello {
-                    client_nonce,
-                    ephemeral_public,
-                    certificate,
-                    signature,
-                })
-            }),
+            .prop_map(
+                |(sent_unix_ms, client_nonce, ephemeral_public, certificate, signature)| {
+                    RemoteToSite::Hello(Hello {
+                        sent_unix_ms,
+                        client_nonce,
+                        ephemeral_public,
+                        certificate,
+                        signature,
+                    })
+                }
+            ),
     ]
 }
 

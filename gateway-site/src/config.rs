@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use gateway_core::gate::Digest;
 use gateway_core::kinematics::{ArmConfig, ArmModel, JointVector, DEFAULT_ARM_TOML};
 use gateway_core::magnet::{CylinderMagnet, CylinderMagnetConfig};
 use gateway_core::supervisor::{Settings, SupervisorConfig};
@@ -33,6 +34,13 @@ pub struct NetworkConfig {
     /// Zenoh lease the site announces, ms. Default 1000 ms: the transport notices a dead site
     /// within about a second (the safety stop does not depend on it: the command TTL does).
     pub lease_ms: u64,
+    /// Certificates that may no longer open a session, by SHA-256 fingerprint of the DER
+    /// certificate (64 hex digits, as `certs verify` and `certs issue` print it). Default none.
+    /// One certificate per person or console (`certs issue --name`), so one can be locked out
+    /// without re-issuing everybody's (issue #13). Checked at every session handshake and by
+    /// the video link; a revoked holder's TLS connection to zenoh itself is not refused (zenoh
+    /// 1.10 has no revocation check), but it opens no session and gets no frames.
+    pub revoked_certificates: Vec<String>,
 }
 
 impl Default for NetworkConfig {
@@ -41,6 +49,7 @@ impl Default for NetworkConfig {
             listen: vec!["quic/127.0.0.1:7447".into()],
             pki_dir: PathBuf::from("dev-certs"),
             lease_ms: 1000,
+            revoked_certificates: Vec::new(),
         }
     }
 }
@@ -344,7 +353,7 @@ fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigErro
 /// A checked configuration.
 #[derive(Debug, Clone)]
 pub struct SiteConfig {
-    /// The file as parsed.
+    /// The file as parsed (`network.revoked_certificates` checked: see [`SiteConfig::revoked`]).
     pub file: SiteConfigFile,
     /// The arm.
     pub arm: ArmModel,
@@ -364,6 +373,16 @@ pub struct SiteConfig {
 pub struct ConfigError(pub String);
 
 impl SiteConfig {
+    /// The revoked certificates' fingerprints (validated when the file was read).
+    pub fn revoked(&self) -> Vec<Digest> {
+        self.file
+            .network
+            .revoked_certificates
+            .iter()
+            .filter_map(|f| Digest::from_hex(f))
+            .collect()
+    }
+
     /// Parse and check a TOML text; relative paths are resolved against `base`.
     pub fn from_toml(text: &str, base: &Path) -> Result<Self, ConfigError> {
         Self::from_toml_with_arm(text, base, None)
@@ -394,6 +413,13 @@ impl SiteConfig {
             return Err(ConfigError(
                 "network.lease_ms: must be within 100..=60000".into(),
             ));
+        }
+        for (i, f) in file.network.revoked_certificates.iter().enumerate() {
+            if Digest::from_hex(f).is_none() {
+                return Err(ConfigError(format!(
+                    "network.revoked_certificates[{i}]: {f:?} is not a SHA-256 fingerprint (64 hex digits)"
+                )));
+            }
         }
         if !file.record.dir.is_absolute() {
             file.record.dir = base.join(&file.record.dir);
@@ -529,6 +555,10 @@ mod tests {
                 "network.listen",
             ),
             ("[network]\nlease = 5\n", "unknown field"),
+            (
+                "[network]\nrevoked_certificates = [\"abc\"]\n",
+                "network.revoked_certificates[0]",
+            ),
             (
                 "[sim]\nstart_joints_deg = [0.0, 119.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n",
                 "start_joints_deg[1]",

@@ -16,6 +16,11 @@
 //! - An envelope is delivered only if its session is in the table and its HMAC-SHA256 tag
 //!   verifies under that session's key (constant-time, by ring); only then is its body decoded.
 //! - The table is bounded ([`Gate::MAX_SESSIONS`]): a flood of handshakes cannot grow it.
+//! - A certificate on the site's revoked list opens nothing ([`Gate::with_revoked`]): one person's
+//!   certificate is locked out without re-issuing everybody's.
+//! - A Hello opens at most one session, and only while its signed time is fresh
+//!   ([`freshness`]): a captured Hello replayed is refused before its role or the table is
+//!   looked at, so replays cannot fill the table either.
 //!
 //! Which session the clock probes go to is not the gate's: it is the authority holder's, and
 //! the supervisor's clock follows authority ([`crate::latency::ClockSync::set_peer`]). (Until
@@ -23,17 +28,20 @@
 //! console that merely started took them.)
 
 pub mod budget;
+pub mod freshness;
 pub mod role;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
+pub use freshness::{Digest, Freshness, HelloStamp};
 pub use role::CertRole;
 
 use crate::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite, WireError};
 use crate::protocol::SessionId;
 use crate::supervisor::Role;
+use crate::time::Time;
 
 /// A session's 32-byte HMAC-SHA256 key, as the handshake derived it.
 ///
@@ -56,21 +64,29 @@ impl std::fmt::Debug for SessionKey {
     }
 }
 
-impl Serialize for SessionKey {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&crate::record::hex(&self.0))
-    }
-}
+/// Serde for a newtype over 32 bytes: 64 hex digits in recordings.
+macro_rules! hex32_serde {
+    ($ty:ident, $what:literal) => {
+        impl serde::Serialize for $ty {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.serialize_str(&crate::record::hex(&self.0))
+            }
+        }
 
-impl<'de> Deserialize<'de> for SessionKey {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let v = Bytes::deserialize(d)?;
-        let key: [u8; 32] =
-            v.0.try_into()
-                .map_err(|_| serde::de::Error::custom("a session key has 32 bytes"))?;
-        Ok(SessionKey(key))
-    }
+        impl<'de> serde::Deserialize<'de> for $ty {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let v = $crate::gate::Bytes::deserialize(d)?;
+                let bytes: [u8; 32] =
+                    v.0.try_into()
+                        .map_err(|_| serde::de::Error::custom(concat!($what, " has 32 bytes")))?;
+                Ok($ty(bytes))
+            }
+        }
+    };
 }
+pub(crate) use hex32_serde;
+
+hex32_serde!(SessionKey, "a session key");
 
 /// Raw bytes as they arrived, recorded as hex.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -116,6 +132,18 @@ pub enum Refusal {
     /// The session id is already in use.
     #[error("session id already in use")]
     DuplicateSession,
+    /// The certificate is on the site's revoked list.
+    #[error("revoked certificate")]
+    Revoked,
+    /// The Hello's signed time is too far from the site's clock.
+    #[error("stale hello (its time is more than 30 s from the site's)")]
+    StaleHello,
+    /// This Hello was already taken.
+    #[error("replayed hello")]
+    ReplayedHello,
+    /// Too many Hellos within the freshness window.
+    #[error("too many handshakes; try again shortly")]
+    HandshakeFlood,
     /// The bytes are not an authenticated envelope.
     #[error("malformed envelope")]
     Malformed,
@@ -137,6 +165,10 @@ impl Refusal {
             Refusal::RoleMayNotOpen(_) => "role_may_not_open",
             Refusal::TableFull => "table_full",
             Refusal::DuplicateSession => "duplicate_session",
+            Refusal::Revoked => "revoked",
+            Refusal::StaleHello => "stale_hello",
+            Refusal::ReplayedHello => "replayed_hello",
+            Refusal::HandshakeFlood => "handshake_flood",
             Refusal::Malformed => "malformed",
             Refusal::UnknownSession => "unknown_session",
             Refusal::BadTag => "bad_tag",
@@ -154,8 +186,10 @@ pub struct GateCounts {
     pub unknown_sessions: u64,
     /// Envelopes that did not decode (before or after the tag check).
     pub malformed: u64,
-    /// Handshakes refused by role or because the table was full.
+    /// Handshakes refused by role, freshness or because the table was full.
     pub admissions_refused: u64,
+    /// Of those, replayed Hellos.
+    pub replayed_hellos: u64,
 }
 
 struct Entry {
@@ -167,6 +201,8 @@ struct Entry {
 #[derive(Default)]
 pub struct Gate {
     sessions: BTreeMap<SessionId, Entry>,
+    hellos: Freshness,
+    revoked: BTreeSet<Digest>,
     counts: GateCounts,
 }
 
@@ -180,17 +216,44 @@ impl Gate {
         Self::default()
     }
 
-    /// A handshake verified a certificate of `role` and derived `key` for `session`: open it,
-    /// or say why not. Returns the role the supervisor knows the session by.
+    /// An empty gate that refuses the certificates whose SHA-256 fingerprints are `revoked`
+    /// (the site's `network.revoked_certificates`).
+    pub fn with_revoked(revoked: impl IntoIterator<Item = Digest>) -> Self {
+        Self {
+            revoked: revoked.into_iter().collect(),
+            ..Self::default()
+        }
+    }
+
+    /// A handshake verified a certificate of `role` in the Hello `hello`, at site time `at`,
+    /// and derived `key` for `session`: open it, or say why not. Returns the role the
+    /// supervisor knows the session by.
     pub fn admit(
         &mut self,
+        at: Time,
         session: SessionId,
         role: CertRole,
         key: &SessionKey,
+        hello: &HelloStamp,
     ) -> Result<Role, Refusal> {
-        let result = self.try_admit(session, role, key);
-        if result.is_err() {
-            self.counts.admissions_refused += 1;
+        let result = self
+            .hellos
+            .check(at, hello)
+            .and_then(|()| {
+                if self.revoked.contains(&hello.certificate) {
+                    Err(Refusal::Revoked)
+                } else {
+                    Ok(())
+                }
+            })
+            .and_then(|()| self.try_admit(session, role, key));
+        match result {
+            Err(Refusal::ReplayedHello) => {
+                self.counts.admissions_refused += 1;
+                self.counts.replayed_hellos += 1;
+            }
+            Err(_) => self.counts.admissions_refused += 1,
+            Ok(_) => {}
         }
         result
     }

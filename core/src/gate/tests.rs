@@ -6,6 +6,32 @@ fn key(b: u8) -> SessionKey {
     SessionKey([b; 32])
 }
 
+/// Admit through a Hello of its own (fresh, never seen): each call's digest is the session id
+/// and the key, so only a repeated (session, key) pair looks like a replay.
+fn admit(
+    g: &mut Gate,
+    session: SessionId,
+    role: CertRole,
+    k: &SessionKey,
+) -> Result<Role, Refusal> {
+    let mut digest = [0u8; 32];
+    digest[..8].copy_from_slice(&session.0.to_le_bytes());
+    digest[8] = k.0[0];
+    digest[9] = role as u8;
+    g.admit(Time::from_millis(1), session, role, k, &stamp(digest))
+}
+
+const NOW_MS: i64 = 1_800_000_000_000;
+
+fn stamp(digest: [u8; 32]) -> HelloStamp {
+    HelloStamp {
+        digest: Digest(digest),
+        sent_unix_ms: NOW_MS - 40,
+        received_unix_ms: NOW_MS,
+        certificate: Digest([0xC0; 32]),
+    }
+}
+
 fn envelope(session: SessionId, body: RemoteBody, k: &SessionKey) -> Vec<u8> {
     wire::encode_remote_to_site(
         &RemoteToSite::Authenticated(Authenticated { session, body }),
@@ -32,22 +58,22 @@ fn command(session: SessionId, seq: u64) -> RemoteBody {
 fn only_operator_and_observer_certificates_open_a_session() {
     let mut g = Gate::new();
     assert_eq!(
-        g.admit(SessionId(1), CertRole::Operator, &key(1)),
+        admit(&mut g, SessionId(1), CertRole::Operator, &key(1)),
         Ok(Role::Operator)
     );
     assert_eq!(
-        g.admit(SessionId(2), CertRole::Observer, &key(2)),
+        admit(&mut g, SessionId(2), CertRole::Observer, &key(2)),
         Ok(Role::Observer)
     );
     for (id, role) in [(3, CertRole::Staff), (4, CertRole::Site)] {
         assert_eq!(
-            g.admit(SessionId(id), role, &key(3)),
+            admit(&mut g, SessionId(id), role, &key(3)),
             Err(Refusal::RoleMayNotOpen(role)),
             "{role:?} is refused, not mapped to observer"
         );
     }
     assert_eq!(
-        g.admit(SessionId(1), CertRole::Operator, &key(9)),
+        admit(&mut g, SessionId(1), CertRole::Operator, &key(9)),
         Err(Refusal::DuplicateSession),
         "a session id in use is not re-keyed"
     );
@@ -60,23 +86,26 @@ fn only_operator_and_observer_certificates_open_a_session() {
 fn the_table_is_bounded() {
     let mut g = Gate::new();
     for i in 0..Gate::MAX_SESSIONS as u64 {
-        assert!(g.admit(SessionId(i), CertRole::Observer, &key(1)).is_ok());
+        assert!(admit(&mut g, SessionId(i), CertRole::Observer, &key(1)).is_ok());
     }
     assert_eq!(
-        g.admit(SessionId(10_000), CertRole::Operator, &key(1)),
+        admit(&mut g, SessionId(10_000), CertRole::Operator, &key(1)),
         Err(Refusal::TableFull)
     );
     assert!(g.close(SessionId(0)));
-    assert!(g
-        .admit(SessionId(10_000), CertRole::Operator, &key(1))
-        .is_ok());
+    // Room again, for a new Hello (the refused one is not taken twice).
+    assert_eq!(
+        admit(&mut g, SessionId(10_000), CertRole::Operator, &key(1)),
+        Err(Refusal::ReplayedHello)
+    );
+    assert!(admit(&mut g, SessionId(10_000), CertRole::Operator, &key(2)).is_ok());
 }
 
 #[test]
 fn envelopes_are_delivered_only_with_a_known_session_and_a_valid_tag() {
     let mut g = Gate::new();
     let (s, k) = (SessionId(7), key(7));
-    g.admit(s, CertRole::Operator, &k).unwrap();
+    admit(&mut g, s, CertRole::Operator, &k).unwrap();
     let good = envelope(s, command(s, 1), &k);
     assert!(matches!(g.open(&good), Ok(a) if a.session == s));
 
@@ -112,8 +141,8 @@ fn envelopes_are_delivered_only_with_a_known_session_and_a_valid_tag() {
 fn goodbye_closes_the_session() {
     let mut g = Gate::new();
     let (a, b) = (SessionId(1), SessionId(2));
-    g.admit(a, CertRole::Operator, &key(1)).unwrap();
-    g.admit(b, CertRole::Observer, &key(2)).unwrap();
+    admit(&mut g, a, CertRole::Operator, &key(1)).unwrap();
+    admit(&mut g, b, CertRole::Observer, &key(2)).unwrap();
     g.open(&envelope(a, RemoteBody::Goodbye, &key(1))).unwrap();
     assert_eq!(g.role(a), None);
     assert_eq!(g.role(b), Some(CertRole::Observer));
@@ -137,4 +166,82 @@ fn keys_and_bytes_round_trip_through_the_journal_form_and_never_print() {
     assert!(serde_json::from_str::<Bytes>("\"abc\"").is_err());
     assert!(serde_json::from_str::<Bytes>("\"zz\"").is_err());
     assert!(serde_json::from_str::<SessionKey>("\"00\"").is_err());
+}
+
+#[test]
+fn a_replayed_hello_opens_nothing_and_cannot_fill_the_table() {
+    let mut g = Gate::new();
+    let hello = stamp([0x42; 32]);
+    let at = Time::from_millis(5);
+    assert_eq!(
+        g.admit(at, SessionId(1), CertRole::Operator, &key(1), &hello),
+        Ok(Role::Operator)
+    );
+    // The same Hello, replayed 10 000 times: each gets a fresh session id and key at the site
+    // (the handshake answers it anew), and each is refused before the table is looked at.
+    for i in 0..10_000u64 {
+        assert_eq!(
+            g.admit(at, SessionId(100 + i), CertRole::Operator, &key(2), &hello),
+            Err(Refusal::ReplayedHello)
+        );
+    }
+    assert_eq!(g.len(), 1);
+    assert_eq!(g.counts().replayed_hellos, 10_000);
+    // A stale Hello is refused too, and a fresh one still opens.
+    let mut stale = stamp([0x43; 32]);
+    stale.sent_unix_ms = NOW_MS - 45_000;
+    assert_eq!(
+        g.admit(at, SessionId(2), CertRole::Operator, &key(3), &stale),
+        Err(Refusal::StaleHello)
+    );
+    assert_eq!(
+        g.admit(
+            at,
+            SessionId(3),
+            CertRole::Observer,
+            &key(4),
+            &stamp([0x44; 32])
+        ),
+        Ok(Role::Observer)
+    );
+}
+
+#[test]
+fn a_revoked_certificate_opens_nothing_and_others_still_do() {
+    let bob = Digest([0xB0; 32]);
+    let mut g = Gate::with_revoked([bob]);
+    let mut hello = stamp([1; 32]);
+    hello.certificate = bob;
+    assert_eq!(
+        g.admit(
+            Time::from_millis(1),
+            SessionId(1),
+            CertRole::Operator,
+            &key(1),
+            &hello
+        ),
+        Err(Refusal::Revoked)
+    );
+    // Alice, same role, another certificate.
+    let mut hello = stamp([2; 32]);
+    hello.certificate = Digest([0xA1; 32]);
+    assert_eq!(
+        g.admit(
+            Time::from_millis(1),
+            SessionId(2),
+            CertRole::Operator,
+            &key(2),
+            &hello
+        ),
+        Ok(Role::Operator)
+    );
+    assert_eq!(g.len(), 1);
+    assert_eq!(
+        Digest::from_hex(&"b0".repeat(32)),
+        Some(bob),
+        "the fingerprint as `certs verify` prints it"
+    );
+    assert_eq!(Digest::from_hex(&"B0".repeat(32)), Some(bob));
+    assert_eq!(Digest::from_hex("b0b0"), None);
+    assert_eq!(Digest::from_hex(&"zz".repeat(32)), None);
 }

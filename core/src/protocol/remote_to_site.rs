@@ -73,6 +73,9 @@ impl TeleopCommand {
 /// Client side of the session handshake (see `certs::session`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Hello {
+    /// The remote's wall clock when it sent this, Unix ms (signed; the site refuses a Hello
+    /// outside its freshness window, `gate::freshness`).
+    pub sent_unix_ms: i64,
     /// Fresh random nonce.
     pub client_nonce: [u8; 32],
     /// Ephemeral X25519 public key.

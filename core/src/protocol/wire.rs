@@ -20,8 +20,8 @@ pub use super::site_to_remote::{Accept, ProbeMsg, SiteState, SiteToRemote};
 use super::SessionId;
 use crate::time::RemoteTime;
 
-/// The protocol version this build speaks.
-pub const VERSION: u8 = 1;
+/// The protocol version this build speaks (2: the Hello carries its signed time, issue #13).
+pub const VERSION: u8 = 2;
 /// Magic bytes at the start of every message.
 pub const MAGIC: [u8; 2] = *b"TS";
 /// Length of the HMAC-SHA256 tag.
@@ -286,6 +286,7 @@ pub fn encode_remote_to_site(
     Ok(match msg {
         RemoteToSite::Hello(h) => {
             let mut w = Writer::new(T_HELLO);
+            w.i64(h.sent_unix_ms);
             w.bytes(&h.client_nonce);
             w.bytes(&h.ephemeral_public);
             w.blob(&h.certificate);
@@ -323,6 +324,7 @@ pub fn decode_remote_to_site(bytes: &[u8]) -> Result<RemoteToSite, WireError> {
     let (kind, mut r) = header(bytes)?;
     let msg = match kind {
         T_HELLO => RemoteToSite::Hello(Hello {
+            sent_unix_ms: r.i64()?,
             client_nonce: r.array()?,
             ephemeral_public: r.array()?,
             certificate: r.blob("certificate", MAX_CERT_LEN)?,
@@ -547,10 +549,10 @@ mod tests {
         )
         .unwrap();
         let mut v2 = bytes.clone();
-        v2[2] = 2;
+        v2[2] = VERSION + 1;
         assert_eq!(
             decode_remote_to_site(&v2),
-            Err(WireError::UnknownVersion(2))
+            Err(WireError::UnknownVersion(VERSION + 1))
         );
         let mut t = bytes.clone();
         t[3] = 99;

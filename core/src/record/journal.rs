@@ -12,7 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::gate::{Bytes, CertRole, Gate, Refusal, SessionKey};
+use crate::gate::{Bytes, CertRole, Gate, HelloStamp, Refusal, SessionKey};
 use crate::latency::{LinkSample, Probe, ProbeReply, ReplyError};
 use crate::protocol::remote_to_site::TeleopCommand;
 use crate::protocol::wire::RemoteBody;
@@ -36,6 +36,8 @@ pub enum Input {
         role: CertRole,
         /// The session's HMAC key.
         key: SessionKey,
+        /// The Hello's digest and times (freshness and replay, `gate::freshness`).
+        hello: HelloStamp,
     },
     /// An envelope arrived on the command key, as raw bytes (`Gate::open`, then the call its
     /// body asks for).
@@ -250,8 +252,9 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             session,
             role,
             key,
+            hello,
         } => {
-            let admitted = gate.admit(*session, *role, key);
+            let admitted = gate.admit(*at, *session, *role, key, hello);
             if let Ok(role) = admitted {
                 sup.register_session(*at, *session, role);
             }
@@ -378,10 +381,16 @@ pub struct Replay {
 }
 
 impl Replay {
-    /// Start from a supervisor built exactly as the recorded one was.
+    /// Start from a supervisor built exactly as the recorded one was, and an empty gate.
     pub fn new(sup: Supervisor) -> Self {
+        Self::with_gate(Gate::new(), sup)
+    }
+
+    /// Start from a gate and a supervisor built exactly as the recorded ones were (the gate's
+    /// revoked list comes from the recorded configuration).
+    pub fn with_gate(gate: Gate, sup: Supervisor) -> Self {
         Self {
-            gate: Gate::new(),
+            gate,
             sup,
             entries: 0,
             events: 0,

@@ -22,7 +22,16 @@ pub fn supervisor() -> Supervisor {
 
 /// Replay a JSON journal and its events through a fresh gate and supervisor.
 pub fn replay(journal: &[String], events: &[serde_json::Value]) -> ReplayReport {
-    let mut r = Replay::new(supervisor());
+    replay_with(gateway_core::gate::Gate::new(), journal, events)
+}
+
+/// As [`replay`], through `gate` (built as the recorded one was).
+pub fn replay_with(
+    gate: gateway_core::gate::Gate,
+    journal: &[String],
+    events: &[serde_json::Value],
+) -> ReplayReport {
+    let mut r = Replay::with_gate(gate, supervisor());
     for line in journal {
         r.entry(&serde_json::from_str::<Entry>(line).unwrap());
     }

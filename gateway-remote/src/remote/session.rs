@@ -24,30 +24,32 @@ pub(crate) fn handshake(
     ca_der: &[u8],
     timeout: Duration,
 ) -> anyhow::Result<certs::session::Established> {
-    let (client, hello) = ClientHandshake::start(signer)?;
-    let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
     let deadline = Instant::now() + timeout;
     let mut answer = None;
     while answer.is_none() && Instant::now() < deadline {
+        // A fresh Hello for every query: the site takes each Hello once (its gate refuses a
+        // repeat as a replay), so one whose answer was lost is not sent again.
+        let (client, hello) = ClientHandshake::start(signer, certs::identity::unix_now_ms())?;
+        let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
         let wait = deadline
             .saturating_duration_since(Instant::now())
             .clamp(Duration::from_millis(200), Duration::from_secs(2));
         let replies = z
             .get(keys::HANDSHAKE)
-            .payload(hello_bytes.clone())
+            .payload(hello_bytes)
             .timeout(wait)
             .wait()
             .map_err(|e| anyhow::anyhow!("handshake query: {e}"))?;
         if let Ok(Some(reply)) = replies.recv_timeout(wait) {
             if let Ok(sample) = reply.result() {
-                answer = Some(sample.payload().to_bytes().into_owned());
+                answer = Some((client, sample.payload().to_bytes().into_owned()));
             }
         }
         if answer.is_none() {
             std::thread::sleep(Duration::from_millis(200));
         }
     }
-    let bytes = answer.context("the site did not answer the session handshake")?;
+    let (client, bytes) = answer.context("the site did not answer the session handshake")?;
     match wire::decode_site_to_remote(&bytes)? {
         SiteToRemote::Accept(a) => Ok(client.finish(&a, ca_der, certs::identity::unix_now())?),
         SiteToRemote::Reject(reason) => bail!("the site refused the session: {reason}"),

@@ -150,6 +150,7 @@ impl ControlLoop {
                 listen,
                 &TlsFiles::in_dir(pki, "site"),
                 tls_refused.clone(),
+                config.revoked(),
             )
             .with_context(|| format!("the fluoroscopy link on UDP {listen}"))?;
             let (frames_tx, frames_dropped) =
@@ -181,7 +182,7 @@ impl ControlLoop {
         let dt = period.as_secs_f64();
         let prev_state = sup.state();
         Ok(ControlLoop {
-            gate: Gate::new(),
+            gate: Gate::with_revoked(config.revoked()),
             sup,
             arm: config.arm.clone(),
             drivers,
@@ -288,6 +289,7 @@ impl ControlLoop {
                     session,
                     role,
                     key,
+                    hello,
                     reply,
                 } => {
                     let at = self.wiring.clock.now();
@@ -296,6 +298,7 @@ impl ControlLoop {
                         session,
                         role,
                         key,
+                        hello,
                     };
                     let out = self.call(input);
                     let answer = match out {
@@ -597,6 +600,8 @@ impl ControlLoop {
         report.unknown_sessions = gate.unknown_sessions;
         report.malformed = gate.malformed;
         report.handshakes_refused = gate.admissions_refused;
+        report.replayed_hellos = gate.replayed_hellos;
+        report.sessions_open_at_end = self.gate.len();
         report.tls_refused = self.tls_refused.load(Ordering::Relaxed);
         report.zenoh_threads_realtime = self.zenoh_priority.raised;
         report.inbound_dropped = self.wiring.inbound_dropped.load(Ordering::Relaxed);

@@ -14,7 +14,7 @@ use std::time::Duration;
 use zenoh::Wait;
 
 use certs::session::{self, Signer};
-use gateway_core::gate::Refusal;
+use gateway_core::gate::{HelloStamp, Refusal};
 use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
 use gateway_core::record::{foxglove_log, topics};
 use gateway_link::recorder::RecordHandle;
@@ -68,6 +68,7 @@ impl Handshakes {
             Ok(RemoteToSite::Hello(hello)) => hello,
             _ => return self.refuse("expected a Hello".into()),
         };
+        let received_unix_ms = certs::identity::unix_now_ms();
         let accepted = session::new_session_id().and_then(|id| {
             session::accept(
                 &self.signer,
@@ -86,6 +87,12 @@ impl Handshakes {
             session: est.session,
             role: est.peer.role,
             key: est.key,
+            hello: HelloStamp {
+                digest: est.hello,
+                sent_unix_ms: hello.sent_unix_ms,
+                received_unix_ms,
+                certificate: certs::identity::fingerprint(&hello.certificate),
+            },
             reply: reply_tx,
         });
         if asked.is_err() {

@@ -32,7 +32,7 @@ use zenoh::Wait;
 
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
-use gateway_core::gate::{Refusal, SessionKey};
+use gateway_core::gate::{HelloStamp, Refusal, SessionKey};
 use gateway_core::protocol::keys;
 use gateway_core::protocol::SessionId;
 use gateway_core::record::schema;
@@ -57,6 +57,8 @@ pub enum Inbound {
         role: Role,
         /// The derived session key.
         key: SessionKey,
+        /// The Hello's digest and times, for the gate's freshness and replay check.
+        hello: HelloStamp,
         /// Where the gate's answer goes.
         reply: SyncSender<Result<(), Refusal>>,
     },

@@ -38,8 +38,12 @@ pub struct SiteReport {
     pub unknown_sessions: u64,
     /// Envelopes that did not decode.
     pub malformed: u64,
-    /// Hellos refused (bad certificate, role or signature).
+    /// Hellos refused (bad certificate, role or signature; stale, replayed, table full).
     pub handshakes_refused: u64,
+    /// Of those, replayed Hellos (`gateway_core::gate::freshness`).
+    pub replayed_hellos: u64,
+    /// Sessions open in the gate when the site stopped.
+    pub sessions_open_at_end: usize,
     /// TLS handshakes zenoh refused, observed from its WARN log lines.
     pub tls_refused: u64,
     /// Sessions established, by role.

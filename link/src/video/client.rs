@@ -153,8 +153,8 @@ async fn dial_loop(
                 .await
                 .map_err(|e| e.to_string())?;
             match peer_role(&conn, ca, Usage::Server) {
-                Ok(Role::Site) => Ok(conn),
-                Ok(r) => {
+                Ok((Role::Site, _)) => Ok(conn),
+                Ok((r, _)) => {
                     conn.close(quinn::VarInt::from_u32(1), b"not the site");
                     Err(format!(
                         "the video server's certificate is {r:?}, not the site"

@@ -48,6 +48,7 @@ use tokio::sync::watch;
 use certs::identity::{unix_now, Usage};
 use certs::{Role, TlsFiles};
 use gateway_core::fluoro::Kind;
+use gateway_core::gate::Digest;
 
 mod client;
 mod server;
@@ -197,14 +198,18 @@ pub(crate) fn udp_socket(bind: SocketAddr) -> anyhow::Result<(std::net::UdpSocke
     Ok((socket, buffers))
 }
 
-pub(crate) fn peer_role(conn: &quinn::Connection, ca: &[u8], usage: Usage) -> Result<Role, String> {
+pub(crate) fn peer_role(
+    conn: &quinn::Connection,
+    ca: &[u8],
+    usage: Usage,
+) -> Result<(Role, Digest), String> {
     let chain = conn
         .peer_identity()
         .and_then(|i| i.downcast::<Vec<CertificateDer<'static>>>().ok())
         .ok_or("no peer certificate")?;
     let leaf = chain.first().ok_or("empty certificate chain")?;
     certs::verify_peer(leaf, ca, unix_now(), usage)
-        .map(|p| p.role)
+        .map(|p| (p.role, certs::identity::fingerprint(leaf)))
         .map_err(|e| e.to_string())
 }
 

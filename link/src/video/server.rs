@@ -1,6 +1,7 @@
 //! The site's end of the fluoroscopy link: listens, keeps the consoles whose role may watch, and
 //! sends each of them the newest frame of every slot, as core's [`Feed`] decides.
 
+use std::collections::BTreeSet;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -15,6 +16,7 @@ use certs::identity::Usage;
 use certs::TlsFiles;
 use gateway_core::fluoro::feed::{Feed, FeedAction, FeedCounts};
 use gateway_core::fluoro::FrameHeader;
+use gateway_core::gate::Digest;
 
 use super::{
     material, peer_role, provider, slot_of, transport, udp_socket, Buffers, LinkThread, ALPN,
@@ -85,11 +87,13 @@ pub struct VideoServer {
 
 impl VideoServer {
     /// Listen on `listen` with the site's certificate; `refused` is the site's TLS-refusal
-    /// counter (raised to staff and recorded).
+    /// counter (raised to staff and recorded). Consoles whose certificate's fingerprint is in
+    /// `revoked` are refused like a wrong role (the site's `network.revoked_certificates`).
     pub fn start(
         listen: SocketAddr,
         files: &TlsFiles,
         refused: Arc<AtomicU64>,
+        revoked: Vec<Digest>,
     ) -> anyhow::Result<VideoServer> {
         let m = material(files)?;
         let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
@@ -117,8 +121,9 @@ impl VideoServer {
         let link = {
             let (slots, counters) = (slots.clone(), counters.clone());
             let ca = m.ca;
+            let revoked: Arc<BTreeSet<Digest>> = Arc::new(revoked.into_iter().collect());
             LinkThread::spawn(socket, Some(server), move |endpoint, stop| async move {
-                accept_loop(&endpoint, slots, counters, refused, ca, stop).await;
+                accept_loop(&endpoint, slots, counters, refused, ca, revoked, stop).await;
             })?
         };
         Ok(VideoServer {
@@ -175,6 +180,7 @@ async fn accept_loop(
     counters: Arc<ServerCounters>,
     refused: Arc<AtomicU64>,
     ca: Vec<u8>,
+    revoked: Arc<BTreeSet<Digest>>,
     mut stop: watch::Receiver<bool>,
 ) {
     let ca: Arc<[u8]> = ca.into();
@@ -183,8 +189,13 @@ async fn accept_loop(
             i = endpoint.accept() => match i { Some(i) => i, None => return },
             _ = stop.changed() => return,
         };
-        let (slots, counters, refused, ca) =
-            (slots.clone(), counters.clone(), refused.clone(), ca.clone());
+        let (slots, counters, refused, ca, revoked) = (
+            slots.clone(),
+            counters.clone(),
+            refused.clone(),
+            ca.clone(),
+            revoked.clone(),
+        );
         let stop = stop.clone();
         tokio::spawn(async move {
             let refuse = || {
@@ -196,10 +207,10 @@ async fn accept_loop(
                 Err(_) => return refuse(),
             };
             match peer_role(&conn, &ca, Usage::Client) {
-                Ok(role) if role.may_watch() => {}
+                Ok((role, print)) if role.may_watch() && !revoked.contains(&print) => {}
                 _ => {
                     refuse();
-                    conn.close(quinn::VarInt::from_u32(1), b"role may not watch");
+                    conn.close(quinn::VarInt::from_u32(1), b"may not watch");
                     return;
                 }
             }

@@ -72,6 +72,7 @@ fn serve(dir: &std::path::Path, role: &str) -> VideoServer {
         "127.0.0.1:0".parse().unwrap(),
         &TlsFiles::in_dir(dir, role),
         refused,
+        Vec::new(),
     )
     .unwrap()
 }
@@ -102,6 +103,7 @@ fn an_operator_receives_the_frames_and_a_site_certificate_or_another_ca_is_refus
         "127.0.0.1:0".parse().unwrap(),
         &TlsFiles::in_dir(&dir, "site"),
         refused.clone(),
+        Vec::new(),
     )
     .unwrap();
     let addr = server.local_addr();
@@ -221,4 +223,35 @@ fn the_default_address_is_the_zenoh_port_plus_one() {
     );
     assert_eq!(default_addr("quic/localhost:7447"), None);
     assert_eq!(default_addr("quic/127.0.0.1:65535"), None);
+}
+
+#[test]
+fn a_revoked_console_certificate_gets_no_frames() {
+    let dir = pki("revoked");
+    let operator_cert = certs::pki::load_identity(&dir, "operator")
+        .unwrap()
+        .cert_der()
+        .unwrap();
+    let refused = Arc::new(AtomicU64::new(0));
+    let server = VideoServer::start(
+        "127.0.0.1:0".parse().unwrap(),
+        &TlsFiles::in_dir(&dir, "site"),
+        refused.clone(),
+        vec![certs::identity::fingerprint(&operator_cert)],
+    )
+    .unwrap();
+    let (revoked, revoked_sink) = watch(server.local_addr(), &dir, "operator");
+    let (observer, observer_sink) = watch(server.local_addr(), &dir, "observer");
+    assert!(
+        wait_until(|| server.consoles() == 1),
+        "the observer watches"
+    );
+    assert!(wait_until(|| refused.load(Ordering::Relaxed) >= 1));
+    server.send(&header(0, 2), header(0, 2).encode(b"frame"));
+    assert!(wait_until(|| observer_sink.received() == [1, 0]));
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(revoked_sink.received(), [0, 0]);
+    assert_eq!(revoked.finish().received, 0);
+    drop(observer);
+    assert_eq!(server.finish().connections, 1);
 }

@@ -320,6 +320,20 @@ pub fn setup(name: &str) -> (std::sync::MutexGuard<'static, ()>, TempDir, PathBu
     (serial, dir, pki, free_port())
 }
 
+/// Ask a gateway process to stop as Ctrl-C does (it writes its report and closes its
+/// recording).
+pub fn interrupt(child: &Child) {
+    // SAFETY: sending a signal to our own child's pid.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+}
+
+/// Wait for a gateway process, whatever its exit.
+pub fn wait_any(child: Child) -> std::process::Output {
+    child.wait_with_output().unwrap()
+}
+
 /// Wait for a gateway process and require that it exited 0 (its stderr in the failure).
 pub fn wait_ok(child: Child) -> std::process::Output {
     let out = child.wait_with_output().unwrap();

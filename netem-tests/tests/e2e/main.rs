@@ -7,4 +7,5 @@ mod authority;
 mod common;
 mod control;
 mod fluoro;
+mod handshake;
 mod recording;

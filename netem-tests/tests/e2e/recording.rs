@@ -265,7 +265,10 @@ fn a_full_disk_stops_the_recording_not_control() {
         );
     };
     assert!(stopped.contains("control continues"), "{stopped}");
-    println!("recording stopped {:?} after the site started", started.elapsed());
+    println!(
+        "recording stopped {:?} after the site started",
+        started.elapsed()
+    );
     let rr = dir.0.join("remote.json");
     let mut r = remote(port, &pki, "operator", &script(&dir.0, 0.5), 3.5, &rr, &[]);
     assert!(r.wait().unwrap().success());

@@ -1,0 +1,167 @@
+//! The session handshake against a real site (issue #13, defects 4 and 5): a captured Hello
+//! replayed 10 000 times while an operator drives opens nothing, leaves the site's memory flat
+//! and teleop running, and a console that starts afterwards still gets its session.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use zenoh::Wait;
+
+use certs::pki::TlsFiles;
+use certs::session::{ClientHandshake, Signer};
+use gateway_core::protocol::keys;
+use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
+
+use crate::common::*;
+
+/// Resident memory of a process, KiB (`/proc/PID/status`).
+fn rss_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or_else(|| panic!("no VmRSS in {status}"))
+}
+
+/// What the site answered, by kind: "accept", the reject's text, or "no answer".
+fn answer_kind(answer: Option<SiteToRemote>) -> String {
+    match answer {
+        Some(SiteToRemote::Accept(_)) => "accept".into(),
+        Some(SiteToRemote::Reject(why)) => why,
+        Some(_) => "other".into(),
+        None => "no answer".into(),
+    }
+}
+
+const REPLAYS: usize = 10_000;
+
+#[test]
+fn ten_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_running() {
+    let (_serial, dir, pki, port) = setup("hello-replay");
+    // Both run until interrupted (the flood takes ~25 s here; the durations are only a bound).
+    let site = Site::in_dir(&dir, port, "", 180.0);
+    let pid = site.child.id();
+    // The operator drives throughout (released for 0.5 s, then +x).
+    let operator = remote_in(&dir, &pki, port, "operator", 0.5, 170.0, "operator.json");
+
+    // Somebody on the network with a certificate of the CA (an observer's here: it may use the
+    // handshake key) has captured one of the operator's Hellos.
+    let signer = Signer::new(&certs::pki::load_identity(&pki, "operator").unwrap()).unwrap();
+    let (_never_finished, hello) =
+        ClientHandshake::start(&signer, certs::identity::unix_now_ms()).unwrap();
+    let captured = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap();
+    let zc = gateway_link::zenoh_config::remote(
+        &TlsFiles::in_dir(&pki, "observer"),
+        &[format!("quic/127.0.0.1:{port}")],
+        3000,
+        500,
+    );
+    let z = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap();
+    // Queries in flight at once, up to `batch`; answers in the order asked.
+    let ask = |times: usize, batch: usize| -> Vec<String> {
+        let mut kinds = Vec::with_capacity(times);
+        for start in (0..times).step_by(batch) {
+            let pending: Vec<_> = (start..times.min(start + batch))
+                .map(|_| {
+                    z.get(keys::HANDSHAKE)
+                        .payload(captured.clone())
+                        .timeout(Duration::from_secs(5))
+                        .wait()
+                        .unwrap()
+                })
+                .collect();
+            for replies in pending {
+                let answer = replies
+                    .recv_timeout(Duration::from_secs(6))
+                    .ok()
+                    .flatten()
+                    .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
+                    .and_then(|b| wire::decode_site_to_remote(&b).ok());
+                kinds.push(answer_kind(answer));
+            }
+        }
+        kinds
+    };
+    // The Hello as first sent opens a session (the operator's console would finish it).
+    assert_eq!(ask(1, 1), ["accept"]);
+    std::thread::sleep(Duration::from_secs(2));
+    // Memory after the first half and after the second: a Hello's worth kept per replay would
+    // grow the second half like the first; allocator and queue warm-up happen in the first.
+    let rss_start = rss_kib(pid);
+    let t = Instant::now();
+    let mut answers = ask(REPLAYS / 2, 50);
+    let rss_half = rss_kib(pid);
+    answers.extend(ask(REPLAYS / 2, 50));
+    let took = t.elapsed();
+    let rss_end = rss_kib(pid);
+    let mut by_kind = BTreeMap::<String, usize>::new();
+    for a in answers {
+        *by_kind.entry(a).or_default() += 1;
+    }
+    println!(
+        "{REPLAYS} replayed Hellos in {:.1} s; site RSS {rss_start} → {rss_half} → {rss_end} KiB; answers {by_kind:?}",
+        took.as_secs_f64()
+    );
+    // Every replay was answered, and refused as a replay.
+    assert_eq!(by_kind.get("replayed hello"), Some(&REPLAYS), "{by_kind:?}");
+    // Memory stays flat: under 1 MiB over the second 5000 (200 bytes a Hello would be more).
+    assert!(
+        rss_end < rss_half + 1024,
+        "site RSS grew {rss_start} → {rss_half} → {rss_end} KiB"
+    );
+    // A console that starts after the flood still gets its session (the table is not full).
+    let observer = remote_in(&dir, &pki, port, "observer", 0.5, 2.0, "observer.json");
+    wait_ok(observer);
+    interrupt(&operator);
+    wait_ok(operator);
+    drop(z);
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    let op = read(&dir.0.join("operator.json"));
+    let obs = read(&dir.0.join("observer.json"));
+    assert!(num(&obs, &["states_received"]) > 20.0, "{obs}");
+    assert_eq!(num(&s, &["sessions", "observer"]), 1.0, "{s}");
+    assert_eq!(num(&s, &["replayed_hellos"]), REPLAYS as f64, "{s}");
+    // Teleop ran on through it: the operator's commands were taken, the magnet moved, and the
+    // loop kept its period.
+    let sent = num(&op, &["commands_sent"]);
+    let accepted = num(&s, &["accepted"]);
+    assert!(accepted > 0.95 * sent, "accepted {accepted} of {sent}: {s}");
+    assert!(num(&s, &["max_magnet_travel_m"]) > 0.01, "{s}");
+    assert!(num(&s, &["period_us", "p99"]) < 10_000.0, "{s}");
+    assert_eq!(op["had_authority"], true, "{op}");
+}
+
+#[test]
+fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_drives() {
+    let (_serial, dir, pki, port) = setup("revoked");
+    // One certificate per person: two operators, Bob's revoked in the site's configuration.
+    let ca = certs::Pki::load(&pki).unwrap();
+    let issue = |name: &str| {
+        let id = ca.issue(certs::Role::Operator, 5, &[]).unwrap();
+        certs::pki::write_identity(&pki, name, &id).unwrap();
+        certs::identity::fingerprint(&id.cert_der().unwrap())
+    };
+    let _alice = issue("alice");
+    let bob = issue("bob");
+    let site = Site::in_dir(
+        &dir,
+        port,
+        &format!("revoked_certificates = [\"{bob}\"]\n"),
+        7.0,
+    );
+    let bob_run = wait_any(remote_in(&dir, &pki, port, "bob", 0.5, 2.0, "bob.json"));
+    let alice = remote_in(&dir, &pki, port, "alice", 0.5, 4.0, "alice.json");
+    wait_ok(alice);
+    let s = site.finish(&dir.0.join("site.json"));
+    let bob_err = String::from_utf8_lossy(&bob_run.stderr);
+    assert!(!bob_run.status.success(), "bob's console ran: {bob_err}");
+    assert!(bob_err.contains("revoked certificate"), "{bob_err}");
+    assert!(num(&s, &["handshakes_refused"]) >= 1.0, "{s}");
+    assert_eq!(num(&s, &["sessions", "operator"]), 1.0, "only Alice's: {s}");
+    assert!(num(&s, &["accepted"]) > 400.0, "Alice drives: {s}");
+    assert!(num(&s, &["max_magnet_travel_m"]) > 0.005, "{s}");
+}
