@@ -16,8 +16,8 @@ use certs::identity::Usage;
 use certs::{Role, TlsFiles};
 
 use super::{
-    material, peer_role, provider, transport, udp_socket, Buffers, FrameIngest, LinkThread, ALPN,
-    MAX_FRAME_BYTES,
+    material, peer_role, provider, transport, udp_socket, Buffers, End, FrameIngest, LinkThread,
+    ALPN, MAX_FRAME_BYTES,
 };
 
 /// What the remote's end did.
@@ -83,7 +83,7 @@ impl VideoClient {
         let mut client = quinn::ClientConfig::new(Arc::new(
             QuicClientConfig::try_from(tls).context("QUIC client TLS")?,
         ));
-        client.transport_config(transport());
+        client.transport_config(transport(End::Console));
         let bind = match (connect.ip().is_loopback(), connect.ip()) {
             (true, IpAddr::V4(_)) => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
             (true, IpAddr::V6(_)) => SocketAddr::from((Ipv6Addr::LOCALHOST, 0)),

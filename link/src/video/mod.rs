@@ -56,7 +56,7 @@ mod server;
 mod tests;
 
 pub use client::{ClientStats, VideoClient};
-pub use server::{ServerStats, VideoServer};
+pub use server::{ServerStats, VideoServer, MAX_CONSOLES};
 
 /// Where the console's end hands every frame message it received whole (the remote's viewer
 /// checks and shows it). Called from the link's thread: it must not block for long.
@@ -135,13 +135,31 @@ pub(crate) fn provider() -> Arc<rustls::crypto::CryptoProvider> {
     Arc::new(rustls::crypto::ring::default_provider())
 }
 
-pub(crate) fn transport() -> Arc<quinn::TransportConfig> {
+/// Which end a transport configuration is for: only the console receives streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum End {
+    Site,
+    Console,
+}
+
+pub(crate) fn transport(end: End) -> Arc<quinn::TransportConfig> {
     let mut t = quinn::TransportConfig::default();
-    // Room for a whole 1.8 MB PNG frame per stream and a few frames in flight.
-    t.stream_receive_window(quinn::VarInt::from_u32(4 << 20));
-    t.receive_window(quinn::VarInt::from_u32(16 << 20));
+    match end {
+        End::Console => {
+            // Room for a whole 1.8 MB PNG frame per stream and a few frames in flight.
+            t.stream_receive_window(quinn::VarInt::from_u32(4 << 20));
+            t.receive_window(quinn::VarInt::from_u32(16 << 20));
+            t.max_concurrent_uni_streams(quinn::VarInt::from_u32(64));
+        }
+        End::Site => {
+            // The site only sends: a console may open no stream and has no window to fill
+            // (issue #13, defect 5: it could open 64 streams of 4 MiB the site never read).
+            t.stream_receive_window(quinn::VarInt::from_u32(0));
+            t.receive_window(quinn::VarInt::from_u32(64 << 10));
+            t.max_concurrent_uni_streams(quinn::VarInt::from_u32(0));
+        }
+    }
     t.send_window(16 << 20);
-    t.max_concurrent_uni_streams(quinn::VarInt::from_u32(64));
     t.max_concurrent_bidi_streams(quinn::VarInt::from_u32(0));
     // Keep-alive well under the idle timeout; a dead link is noticed in 3 s and re-dialled.
     t.keep_alive_interval(Some(Duration::from_millis(500)));

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -19,7 +19,7 @@ use gateway_core::fluoro::FrameHeader;
 use gateway_core::gate::Digest;
 
 use super::{
-    material, peer_role, provider, slot_of, transport, udp_socket, Buffers, LinkThread, ALPN,
+    material, peer_role, provider, slot_of, transport, udp_socket, Buffers, End, LinkThread, ALPN,
     SLOTS, STALL,
 };
 use crate::clock::EpochClock;
@@ -33,8 +33,10 @@ pub struct ServerStats {
     pub buffers: Buffers,
     /// Consoles connected (operator, observer or staff), in all.
     pub connections: u64,
-    /// Connections refused: failed TLS, or a certificate of the wrong role.
+    /// Connections refused: failed TLS, or a certificate of the wrong role or revoked.
     pub refused: u64,
+    /// Connection attempts turned away because [`MAX_CONSOLES`] were connected or connecting.
+    pub over_capacity: u64,
     /// Frames handed to the link (every plane and kind).
     pub offered: u64,
     /// Frames sent whole to a console (summed over consoles).
@@ -51,6 +53,9 @@ pub struct ServerStats {
 pub(crate) struct ServerCounters {
     connections: AtomicU64,
     refused: AtomicU64,
+    over_capacity: AtomicU64,
+    /// Connections being handshaken or served now.
+    active: AtomicUsize,
     offered: AtomicU64,
     sent: AtomicU64,
     superseded: AtomicU64,
@@ -112,7 +117,13 @@ impl VideoServer {
         let mut server = quinn::ServerConfig::with_crypto(Arc::new(
             QuicServerConfig::try_from(tls).context("QUIC server TLS")?,
         ));
-        server.transport_config(transport());
+        server.transport_config(transport(End::Site));
+        // Connection attempts waiting for the accept loop, and what they may buffer: a flood
+        // of attempts costs a bounded amount (quinn's defaults are 65 536 and 100 MiB).
+        server
+            .max_incoming(MAX_CONSOLES * 2)
+            .incoming_buffer_size(64 << 10)
+            .incoming_buffer_size_total(4 << 20);
         let (socket, buffers) = udp_socket(listen)?;
         let listen = socket.local_addr()?;
         let counters = Arc::new(ServerCounters::default());
@@ -158,6 +169,11 @@ impl VideoServer {
     /// Stop and return the figures.
     pub fn finish(mut self) -> ServerStats {
         self.link.stop();
+        self.stats()
+    }
+
+    /// The figures so far.
+    pub fn stats(&self) -> ServerStats {
         let c = &self.counters;
         let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
         ServerStats {
@@ -165,12 +181,28 @@ impl VideoServer {
             buffers: self.buffers,
             connections: n(&c.connections),
             refused: n(&c.refused),
+            over_capacity: n(&c.over_capacity),
             offered: n(&c.offered),
             sent: n(&c.sent),
             superseded: n(&c.superseded),
             reset: n(&c.reset),
             bytes: n(&c.bytes),
         }
+    }
+}
+
+/// Consoles connected or connecting at once, at most: 16. Each gets every frame of both planes
+/// (about 60 Mbit/s at 15 pulses/s in JPEG, docs/fluoroscopy.md), so 16 is about a gigabit
+/// of the site's uplink: the operator, backup consoles, staff and a few proctors. More proctors
+/// ("any number", MISSION.md) are for a fan-out relay between, not the site's own link.
+pub const MAX_CONSOLES: usize = 16;
+
+/// One connection counted in [`ServerCounters::active`] while it lives.
+struct Active(Arc<ServerCounters>);
+
+impl Drop for Active {
+    fn drop(&mut self) {
+        self.0.active.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -189,6 +221,12 @@ async fn accept_loop(
             i = endpoint.accept() => match i { Some(i) => i, None => return },
             _ = stop.changed() => return,
         };
+        if counters.active.load(Ordering::Relaxed) >= MAX_CONSOLES {
+            counters.over_capacity.fetch_add(1, Ordering::Relaxed);
+            incoming.refuse();
+            continue;
+        }
+        counters.active.fetch_add(1, Ordering::Relaxed);
         let (slots, counters, refused, ca, revoked) = (
             slots.clone(),
             counters.clone(),
@@ -198,6 +236,7 @@ async fn accept_loop(
         );
         let stop = stop.clone();
         tokio::spawn(async move {
+            let _active = Active(counters.clone());
             let refuse = || {
                 counters.refused.fetch_add(1, Ordering::Relaxed);
                 refused.fetch_add(1, Ordering::Relaxed);

@@ -255,3 +255,39 @@ fn a_revoked_console_certificate_gets_no_frames() {
     drop(observer);
     assert_eq!(server.finish().connections, 1);
 }
+
+#[test]
+fn consoles_beyond_the_cap_are_turned_away_and_one_gets_in_when_another_leaves() {
+    let dir = pki("cap");
+    let server = serve(&dir, "site");
+    let addr = server.local_addr();
+    let mut consoles: Vec<_> = (0..MAX_CONSOLES + 3)
+        .map(|_| watch(addr, &dir, "observer"))
+        .collect();
+    assert!(wait_until(|| server.consoles() == MAX_CONSOLES));
+    assert!(wait_until(|| server.stats().over_capacity >= 3));
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(server.consoles(), MAX_CONSOLES, "never more than the cap");
+    // Those inside get frames.
+    server.send(&header(0, 2), header(0, 2).encode(b"frame"));
+    assert!(wait_until(|| consoles
+        .iter()
+        .filter(|(_, sink)| sink.received() == [1, 0])
+        .count()
+        == MAX_CONSOLES));
+    // One leaves: a waiting console (they re-dial) takes its place.
+    let inside = consoles
+        .iter()
+        .position(|(_, sink)| sink.received() == [1, 0])
+        .unwrap();
+    let (leaving, _) = consoles.swap_remove(inside);
+    let connections = server.stats().connections;
+    drop(leaving.finish());
+    assert!(wait_until(|| server.stats().connections > connections));
+    assert!(wait_until(|| server.consoles() == MAX_CONSOLES));
+    for (c, _) in consoles {
+        drop(c.finish());
+    }
+    let s = server.finish();
+    assert!(s.over_capacity >= 3, "{}", s.over_capacity);
+}
