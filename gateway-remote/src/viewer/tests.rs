@@ -1,3 +1,7 @@
+use std::io::{Read, Write};
+use std::net::TcpStream;
+
+use super::http::HEADER_TIMEOUT;
 use super::*;
 use gateway_core::fluoro::{Codec, FrameHeader};
 use gateway_core::time::Time;
@@ -134,7 +138,12 @@ fn the_viewer_serves_the_page_the_frames_and_the_counters() {
     let addr = serve("127.0.0.1:0".parse().unwrap(), sink, stop.clone()).unwrap();
     let get = |path: &str| {
         let mut s = TcpStream::connect(addr).unwrap();
-        write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        write!(
+            s,
+            "GET {path} HTTP/1.1\r\nHost: localhost:{}\r\nConnection: close\r\n\r\n",
+            addr.port()
+        )
+        .unwrap();
         let mut out = Vec::new();
         s.read_to_end(&mut out).unwrap();
         let split = out.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
@@ -177,4 +186,104 @@ fn a_frame_waiting_for_the_decoder_is_replaced_by_a_newer_one_never_by_an_older(
     assert_eq!(st.overwritten, 1, "{st:?}");
     assert_eq!(st.dropped.get("superseded"), Some(&1), "{st:?}");
     assert_eq!(st.received, [3, 0]);
+}
+
+/// `GET /` with `host`, on a fresh connection; the status line.
+fn status_for_host(addr: std::net::SocketAddr, host: &str) -> String {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(
+        s,
+        "GET / HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).unwrap();
+    String::from_utf8_lossy(&out)
+        .lines()
+        .next()
+        .unwrap_or("")
+        .to_string()
+}
+
+#[test]
+fn only_requests_for_localhost_are_answered() {
+    let stop = Arc::new(AtomicBool::new(false));
+    let addr = serve(
+        "127.0.0.1:0".parse().unwrap(),
+        FrameSink::new(),
+        stop.clone(),
+    )
+    .unwrap();
+    let port = addr.port();
+    for host in [
+        format!("localhost:{port}"),
+        format!("127.0.0.1:{port}"),
+        "localhost".to_string(),
+    ] {
+        assert!(
+            status_for_host(addr, &host).starts_with("HTTP/1.1 200"),
+            "{host}"
+        );
+    }
+    // DNS rebinding: a page from another origin whose name resolves to 127.0.0.1.
+    for host in [
+        format!("evil.example:{port}"),
+        format!("localhost:{}", port.wrapping_add(1)),
+        "127.0.0.1.evil.example".to_string(),
+        String::new(),
+    ] {
+        assert!(
+            status_for_host(addr, &host).starts_with("HTTP/1.1 421"),
+            "{host:?}"
+        );
+    }
+    stop.store(true, Ordering::Relaxed);
+}
+
+#[test]
+fn a_slowloris_neither_holds_the_page_nor_keeps_its_connections() {
+    let stop = Arc::new(AtomicBool::new(false));
+    let addr = serve(
+        "127.0.0.1:0".parse().unwrap(),
+        FrameSink::new(),
+        stop.clone(),
+    )
+    .unwrap();
+    let host = format!("localhost:{}", addr.port());
+    // 100 clients that send their request head a byte at a time, slowly.
+    let mut slow: Vec<TcpStream> = (0..100)
+        .map(|_| {
+            let mut s = TcpStream::connect(addr).unwrap();
+            s.write_all(b"GET / HTTP/1.1\r\nHo").unwrap();
+            s
+        })
+        .collect();
+    let started = Instant::now();
+    // A real client meanwhile: answered now, not after the slow ones (the old server served one
+    // connection at a time and waited 0.5 s per byte).
+    for _ in 0..5 {
+        assert!(status_for_host(addr, &host).starts_with("HTTP/1.1 200"));
+        for s in &mut slow {
+            let _ = s.write_all(b"s");
+        }
+    }
+    assert!(
+        started.elapsed() < HEADER_TIMEOUT,
+        "five page loads took {:?} beside the slowloris",
+        started.elapsed()
+    );
+    // The slow clients are cut off once the head has taken longer than HEADER_TIMEOUT.
+    let mut closed = 0;
+    for s in &mut slow {
+        s.set_read_timeout(Some(HEADER_TIMEOUT * 3)).unwrap();
+        let mut buf = [0u8; 256];
+        // hyper answers 408 or just closes; either way the read ends.
+        match s.read(&mut buf) {
+            Ok(_) => closed += 1,
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => closed += 1,
+            Err(_) => {}
+        }
+    }
+    assert_eq!(closed, slow.len(), "slow connections still open");
+    stop.store(true, Ordering::Relaxed);
 }

@@ -1,0 +1,270 @@
+//! The viewer's HTTP server: hyper's HTTP/1.1 on a loopback address (issue #13, defect 5).
+//!
+//! The hand-written server it replaces ran one request at a time on one thread with per-read
+//! timeouts, so a client sending a byte every half second held it for minutes, and it read any
+//! `Host`, so a web page in the operator's own browser could read patient frames by DNS
+//! rebinding. Now:
+//! - every connection is its own task, at most [`MAX_CONNECTIONS`] at once (more are closed at
+//!   once), each for at most [`CONNECTION_LIFETIME`];
+//! - a request's head must arrive within [`HEADER_TIMEOUT`] (hyper's `header_read_timeout`,
+//!   which needs a timer set or is silently off) and be at most 16 KiB;
+//! - the `Host` must name loopback (`localhost`, `127.0.0.1`, `[::1]`, with this port or none);
+//!   anything else is `421 Misdirected Request`;
+//! - only `GET`; responses are `no-store`, `nosniff`, same-origin only
+//!   (`Cross-Origin-Resource-Policy`), with a content security policy of this page's own.
+
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use http_body_util::Full;
+use hyper::body::Bytes;
+use hyper::header::{HeaderValue, CACHE_CONTROL, CONTENT_TYPE, HOST};
+use hyper::{Method, Request, Response, StatusCode};
+use hyper_util::rt::{TokioIo, TokioTimer};
+
+use gateway_core::fluoro::Kind;
+
+use super::{FrameSink, Shown};
+
+/// Connections served at once, at most: 256. The page needs a handful (a browser keeps about
+/// six per origin); the rest is room for a local slowloris to be timed out without turning the
+/// page away, within the process's default 1024 file descriptors (zenoh and the video link
+/// use some).
+pub const MAX_CONNECTIONS: usize = 256;
+
+/// A request's head must be in within this: 2 s, far above a loopback request's microseconds,
+/// short enough that a slowloris client holds a connection slot for no longer.
+pub const HEADER_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// A connection is closed after this, kept alive or not (a browser opens a new one): 60 s, so a
+/// client that stops reading a response holds its slot for at most that.
+pub const CONNECTION_LIFETIME: Duration = Duration::from_secs(60);
+
+/// Serve the viewer on `addr` until `shutdown`; returns the bound address. Only loopback
+/// addresses are accepted: the page is not authenticated.
+pub fn serve(
+    addr: SocketAddr,
+    sink: FrameSink,
+    shutdown: Arc<AtomicBool>,
+) -> std::io::Result<SocketAddr> {
+    if !addr.ip().is_loopback() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::PermissionDenied,
+            format!("the viewer serves loopback addresses only, not {addr}"),
+        ));
+    }
+    let listener = std::net::TcpListener::bind(addr)?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::Builder::new()
+        .name("viewer".into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
+                    return;
+                };
+                accept_loop(listener, sink, bound.port(), shutdown).await;
+            })
+        })?;
+    Ok(bound)
+}
+
+async fn accept_loop(
+    listener: tokio::net::TcpListener,
+    sink: FrameSink,
+    port: u16,
+    shutdown: Arc<AtomicBool>,
+) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+    while !shutdown.load(Ordering::Relaxed) {
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            _ = tokio::time::sleep(Duration::from_millis(100)) => continue,
+        };
+        let Ok((stream, _)) = accepted else {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            continue;
+        };
+        // Over the limit: closed at once, so the clients being served are not slowed.
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            continue;
+        };
+        let sink = sink.clone();
+        tokio::spawn(async move {
+            let _slot = slot;
+            let service = hyper::service::service_fn(move |req| {
+                let response = respond(&sink, port, &req);
+                async move { Ok::<_, Infallible>(response) }
+            });
+            let connection = hyper::server::conn::http1::Builder::new()
+                .timer(TokioTimer::new())
+                .header_read_timeout(HEADER_TIMEOUT)
+                .max_buf_size(16 << 10)
+                .serve_connection(TokioIo::new(stream), service);
+            let _ = tokio::time::timeout(CONNECTION_LIFETIME, connection).await;
+        });
+    }
+}
+
+/// Whether a `Host` header names this loopback server (and not a name that merely resolves
+/// to it, as in DNS rebinding).
+fn host_is_loopback(host: &str, port: u16) -> bool {
+    let (name, host_port) = match host.rsplit_once(':') {
+        // `[::1]:port`, `localhost:port`, `127.0.0.1:port`; a bare `[::1]` has no port part.
+        Some((n, p)) if !host.ends_with(']') => (n, Some(p)),
+        _ => (host, None),
+    };
+    let name_ok = matches!(name, "localhost" | "127.0.0.1" | "[::1]");
+    name_ok && host_port.is_none_or(|p| p == port.to_string())
+}
+
+fn reply(status: StatusCode, kind: &'static str, body: Vec<u8>) -> Response<Full<Bytes>> {
+    let mut r = Response::new(Full::new(Bytes::from(body)));
+    *r.status_mut() = status;
+    let h = r.headers_mut();
+    h.insert(CONTENT_TYPE, HeaderValue::from_static(kind));
+    h.insert(CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    h.insert(
+        "x-content-type-options",
+        HeaderValue::from_static("nosniff"),
+    );
+    h.insert(
+        "cross-origin-resource-policy",
+        HeaderValue::from_static("same-origin"),
+    );
+    h.insert(
+        "content-security-policy",
+        HeaderValue::from_static(
+            "default-src 'self'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; frame-ancestors 'none'",
+        ),
+    );
+    r
+}
+
+fn text(status: StatusCode, body: &str) -> Response<Full<Bytes>> {
+    reply(
+        status,
+        "text/plain; charset=utf-8",
+        body.as_bytes().to_vec(),
+    )
+}
+
+fn respond<B>(sink: &FrameSink, port: u16, req: &Request<B>) -> Response<Full<Bytes>> {
+    let host = req
+        .headers()
+        .get(HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
+    if !host_is_loopback(host, port) {
+        return text(
+            StatusCode::MISDIRECTED_REQUEST,
+            "this viewer answers requests for localhost only",
+        );
+    }
+    if req.method() != Method::GET {
+        return text(StatusCode::METHOD_NOT_ALLOWED, "GET only");
+    }
+    let have: Option<u64> = req
+        .uri()
+        .query()
+        .unwrap_or("")
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("have="))
+        .and_then(|v| v.parse().ok());
+    let plane = |name: &str| match name {
+        "A" => Some(0),
+        "B" => Some(1),
+        _ => None,
+    };
+    match req.uri().path() {
+        "/" => reply(
+            StatusCode::OK,
+            "text/html; charset=utf-8",
+            PAGE.as_bytes().to_vec(),
+        ),
+        "/stats" => reply(
+            StatusCode::OK,
+            "application/json",
+            serde_json::to_vec(&sink.stats()).unwrap_or_default(),
+        ),
+        p => {
+            let (kind, name) = match (p.strip_prefix("/frame/"), p.strip_prefix("/roadmap/")) {
+                (Some(n), _) => (Kind::Live, n),
+                (_, Some(n)) => (Kind::Roadmap, n),
+                _ => return text(StatusCode::NOT_FOUND, "not found"),
+            };
+            let Some(i) = plane(name) else {
+                return text(StatusCode::NOT_FOUND, "planes are A and B");
+            };
+            let f = match kind {
+                Kind::Live => sink.live(i),
+                Kind::Roadmap => sink.roadmap(i),
+            };
+            match f {
+                Some(f) if Some(f.header.id) != have => {
+                    reply(StatusCode::OK, "application/octet-stream", frame_body(&f))
+                }
+                Some(_) => text(StatusCode::NO_CONTENT, ""),
+                None => text(StatusCode::NOT_FOUND, "no frame yet"),
+            }
+        }
+    }
+}
+
+fn frame_body(f: &Shown) -> Vec<u8> {
+    let mut b = Vec::with_capacity(16 + f.pixels.len());
+    b.extend_from_slice(&f.header.width.to_le_bytes());
+    b.extend_from_slice(&f.header.height.to_le_bytes());
+    b.extend_from_slice(&f.header.id.to_le_bytes());
+    b.extend_from_slice(&(f.age_ms.unwrap_or(f64::NAN) as f32).to_le_bytes());
+    b.extend_from_slice(&f.pixels);
+    b
+}
+
+const PAGE: &str = r#"<!doctype html>
+<html><head><meta charset="utf-8"><title>Fluoroscopy — remote viewer</title>
+<style>
+body{background:#111;color:#ddd;font:14px system-ui,sans-serif;margin:12px}
+.planes{display:flex;gap:12px;flex-wrap:wrap}
+figure{margin:0}canvas{width:min(46vw,640px);aspect-ratio:1;background:#000;display:block}
+figcaption{margin-top:4px}.stale{color:#f55;font-weight:bold}pre{font-size:12px;color:#aaa}
+</style></head><body>
+<h3>Live fluoroscopy (latest frame wins) <label><input type="checkbox" id="overlay"> DSA roadmap overlay</label></h3>
+<div class="planes">
+<figure><canvas id="cA"></canvas><figcaption id="iA">plane A: waiting</figcaption></figure>
+<figure><canvas id="cB"></canvas><figcaption id="iB">plane B: waiting</figcaption></figure>
+</div>
+<pre id="stats"></pre>
+<script>
+const planes = {A:{id:null, road:null, shownAt:0, age:NaN}, B:{id:null, road:null, shownAt:0, age:NaN}};
+function parse(buf){const d=new DataView(buf);return {w:d.getUint16(0,true),h:d.getUint16(2,true),
+  id:Number(d.getBigUint64(4,true)),age:d.getFloat32(12,true),px:new Uint8Array(buf,16)};}
+function draw(name,f){const c=document.getElementById('c'+name);if(c.width!==f.w){c.width=f.w;c.height=f.h;}
+  const ctx=c.getContext('2d');const img=ctx.createImageData(f.w,f.h);const road=planes[name].road;
+  const ov=document.getElementById('overlay').checked&&road&&road.px.length===f.px.length;
+  for(let i=0;i<f.px.length;i++){let v=f.px[i];if(ov){v=v*(0.55+0.45*road.px[i]/255);}
+    img.data[4*i]=v;img.data[4*i+1]=v;img.data[4*i+2]=ov&&road.px[i]<200?Math.min(255,v+40):v;img.data[4*i+3]=255;}
+  ctx.putImageData(img,0,0);}
+async function poll(name){
+  try{const p=planes[name];const r=await fetch('/frame/'+name+(p.id!==null?'?have='+p.id:''));
+    if(r.status===200){const f=parse(await r.arrayBuffer());p.id=f.id;p.age=f.age;p.shownAt=performance.now();draw(name,f);}
+  }catch(e){}
+  const p=planes[name];const since=p.shownAt?performance.now()-p.shownAt:NaN;
+  const el=document.getElementById('i'+name);
+  el.textContent='plane '+name+': frame '+(p.id??'-')+', age when shown '+(isNaN(p.age)?'-':p.age.toFixed(0)+' ms')+
+    ', last update '+(isNaN(since)?'-':since.toFixed(0)+' ms ago');
+  el.className=since>300||isNaN(since)?'stale':'';
+  setTimeout(()=>poll(name),15);}
+async function roadmaps(){for(const n of ['A','B']){try{const r=await fetch('/roadmap/'+n);
+  if(r.status===200){planes[n].road=parse(await r.arrayBuffer());}}catch(e){}}setTimeout(roadmaps,5000);}
+async function stats(){try{const s=await (await fetch('/stats')).json();
+  document.getElementById('stats').textContent=JSON.stringify(s,null,1);}catch(e){}setTimeout(stats,1000);}
+poll('A');poll('B');roadmaps();stats();
+</script></body></html>
+"#;
