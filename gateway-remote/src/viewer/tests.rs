@@ -205,8 +205,8 @@ fn status_for_host(addr: std::net::SocketAddr, host: &str) -> String {
         .to_string()
 }
 
-#[test]
-fn only_requests_for_localhost_are_answered() {
+/// A viewer with nothing to show on a free loopback port, and its stop flag.
+fn serve_empty() -> (std::net::SocketAddr, Arc<AtomicBool>) {
     let stop = Arc::new(AtomicBool::new(false));
     let addr = serve(
         "127.0.0.1:0".parse().unwrap(),
@@ -214,6 +214,12 @@ fn only_requests_for_localhost_are_answered() {
         stop.clone(),
     )
     .unwrap();
+    (addr, stop)
+}
+
+#[test]
+fn only_requests_for_localhost_are_answered() {
+    let (addr, stop) = serve_empty();
     let port = addr.port();
     for host in [
         format!("localhost:{port}"),
@@ -242,13 +248,7 @@ fn only_requests_for_localhost_are_answered() {
 
 #[test]
 fn a_slowloris_neither_holds_the_page_nor_keeps_its_connections() {
-    let stop = Arc::new(AtomicBool::new(false));
-    let addr = serve(
-        "127.0.0.1:0".parse().unwrap(),
-        FrameSink::new(),
-        stop.clone(),
-    )
-    .unwrap();
+    let (addr, stop) = serve_empty();
     let host = format!("localhost:{}", addr.port());
     // 100 clients that send their request head a byte at a time, slowly.
     let mut slow: Vec<TcpStream> = (0..100)
