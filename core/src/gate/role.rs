@@ -48,6 +48,22 @@ impl CertRole {
         )
     }
 
+    /// Observers (proctors) watching the site's video link at once, at most: 16. Each gets every
+    /// frame of both planes (about 60 Mbit/s at 15 pulses/s in JPEG, docs/fluoroscopy.md), so 16
+    /// is about a gigabit of the site's uplink; more proctors ("any number", MISSION.md) are for
+    /// a fan-out relay between. The operator and staff are never turned away by it: a flood of
+    /// observer consoles must not take the operator's view (and so the motion) away.
+    pub const MAX_WATCHING_OBSERVERS: usize = 16;
+
+    /// Whether a console of this role, whose certificate is verified, may start watching with
+    /// `observers` observers already watching.
+    pub fn may_join_watch(self, observers: usize) -> bool {
+        match self {
+            CertRole::Observer => observers < Self::MAX_WATCHING_OBSERVERS,
+            r => r.may_watch(),
+        }
+    }
+
     /// The role for a common name.
     pub fn from_common_name(cn: &str) -> Option<CertRole> {
         CertRole::ALL.into_iter().find(|r| r.common_name() == cn)
@@ -72,5 +88,15 @@ mod tests {
             assert_eq!(CertRole::from_common_name(r.common_name()), Some(r));
         }
         assert_eq!(CertRole::from_common_name("admin"), None);
+    }
+
+    #[test]
+    fn only_observers_are_capped_and_the_site_never_watches() {
+        let full = CertRole::MAX_WATCHING_OBSERVERS;
+        assert!(CertRole::Observer.may_join_watch(full - 1));
+        assert!(!CertRole::Observer.may_join_watch(full));
+        assert!(CertRole::Operator.may_join_watch(full));
+        assert!(CertRole::Staff.may_join_watch(full * 10));
+        assert!(!CertRole::Site.may_join_watch(0));
     }
 }

@@ -56,7 +56,7 @@ mod server;
 mod tests;
 
 pub use client::{ClientStats, VideoClient};
-pub use server::{ServerStats, VideoServer, MAX_CONSOLES};
+pub use server::{ServerStats, VideoServer};
 
 /// Where the console's end hands every frame message it received whole (the remote's viewer
 /// checks and shows it). Called from the link's thread: it must not block for long.

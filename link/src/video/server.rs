@@ -13,7 +13,7 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use certs::identity::Usage;
-use certs::TlsFiles;
+use certs::{Role, TlsFiles};
 use gateway_core::fluoro::feed::{Feed, FeedAction, FeedCounts};
 use gateway_core::fluoro::FrameHeader;
 use gateway_core::gate::Digest;
@@ -35,7 +35,7 @@ pub struct ServerStats {
     pub connections: u64,
     /// Connections refused: failed TLS, or a certificate of the wrong role or revoked.
     pub refused: u64,
-    /// Connection attempts turned away because [`MAX_CONSOLES`] were connected or connecting.
+    /// Observer consoles turned away because `CertRole::MAX_WATCHING_OBSERVERS` were watching.
     pub over_capacity: u64,
     /// Frames handed to the link (every plane and kind).
     pub offered: u64,
@@ -54,8 +54,8 @@ pub(crate) struct ServerCounters {
     connections: AtomicU64,
     refused: AtomicU64,
     over_capacity: AtomicU64,
-    /// Connections being handshaken or served now.
-    active: AtomicUsize,
+    /// Observers watching now (the operator and staff are not capped).
+    observers: AtomicUsize,
     offered: AtomicU64,
     sent: AtomicU64,
     superseded: AtomicU64,
@@ -121,7 +121,7 @@ impl VideoServer {
         // Connection attempts waiting for the accept loop, and what they may buffer: a flood
         // of attempts costs a bounded amount (quinn's defaults are 65 536 and 100 MiB).
         server
-            .max_incoming(MAX_CONSOLES * 2)
+            .max_incoming(64)
             .incoming_buffer_size(64 << 10)
             .incoming_buffer_size_total(4 << 20);
         let (socket, buffers) = udp_socket(listen)?;
@@ -191,18 +191,12 @@ impl VideoServer {
     }
 }
 
-/// Consoles connected or connecting at once, at most: 16. Each gets every frame of both planes
-/// (about 60 Mbit/s at 15 pulses/s in JPEG, docs/fluoroscopy.md), so 16 is about a gigabit
-/// of the site's uplink: the operator, backup consoles, staff and a few proctors. More proctors
-/// ("any number", MISSION.md) are for a fan-out relay between, not the site's own link.
-pub const MAX_CONSOLES: usize = 16;
-
-/// One connection counted in [`ServerCounters::active`] while it lives.
+/// One watching observer counted in [`ServerCounters::observers`] while it lives.
 struct Active(Arc<ServerCounters>);
 
 impl Drop for Active {
     fn drop(&mut self) {
-        self.0.active.fetch_sub(1, Ordering::Relaxed);
+        self.0.observers.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -221,12 +215,6 @@ async fn accept_loop(
             i = endpoint.accept() => match i { Some(i) => i, None => return },
             _ = stop.changed() => return,
         };
-        if counters.active.load(Ordering::Relaxed) >= MAX_CONSOLES {
-            counters.over_capacity.fetch_add(1, Ordering::Relaxed);
-            incoming.refuse();
-            continue;
-        }
-        counters.active.fetch_add(1, Ordering::Relaxed);
         let (slots, counters, refused, ca, revoked) = (
             slots.clone(),
             counters.clone(),
@@ -236,7 +224,6 @@ async fn accept_loop(
         );
         let stop = stop.clone();
         tokio::spawn(async move {
-            let _active = Active(counters.clone());
             let refuse = || {
                 counters.refused.fetch_add(1, Ordering::Relaxed);
                 refused.fetch_add(1, Ordering::Relaxed);
@@ -245,14 +232,26 @@ async fn accept_loop(
                 Ok(c) => c,
                 Err(_) => return refuse(),
             };
-            match peer_role(&conn, &ca, Usage::Client) {
-                Ok((role, print)) if role.may_watch() && !revoked.contains(&print) => {}
+            let role = match peer_role(&conn, &ca, Usage::Client) {
+                Ok((role, print)) if role.may_watch() && !revoked.contains(&print) => role,
                 _ => {
                     refuse();
                     conn.close(quinn::VarInt::from_u32(1), b"may not watch");
                     return;
                 }
+            };
+            // The cap is core's (observers only) and counted on verified consoles, so that
+            // connections nobody has authenticated cannot take the operator's slot.
+            let watching = counters.observers.load(Ordering::Relaxed);
+            if !role.may_join_watch(watching) {
+                counters.over_capacity.fetch_add(1, Ordering::Relaxed);
+                conn.close(quinn::VarInt::from_u32(3), b"too many observers");
+                return;
             }
+            let _watching = (role == Role::Observer).then(|| {
+                counters.observers.fetch_add(1, Ordering::Relaxed);
+                Active(counters.clone())
+            });
             counters.connections.fetch_add(1, Ordering::Relaxed);
             let feeds: Vec<_> = slots
                 .iter()

@@ -257,25 +257,30 @@ fn a_revoked_console_certificate_gets_no_frames() {
 }
 
 #[test]
-fn consoles_beyond_the_cap_are_turned_away_and_one_gets_in_when_another_leaves() {
+fn observers_beyond_the_cap_are_turned_away_the_operator_never_is() {
+    const CAP: usize = certs::Role::MAX_WATCHING_OBSERVERS;
     let dir = pki("cap");
     let server = serve(&dir, "site");
     let addr = server.local_addr();
-    let mut consoles: Vec<_> = (0..MAX_CONSOLES + 3)
+    let mut consoles: Vec<_> = (0..CAP + 3)
         .map(|_| watch(addr, &dir, "observer"))
         .collect();
-    assert!(wait_until(|| server.consoles() == MAX_CONSOLES));
+    assert!(wait_until(|| server.consoles() == CAP));
     assert!(wait_until(|| server.stats().over_capacity >= 3));
     std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(server.consoles(), MAX_CONSOLES, "never more than the cap");
+    assert_eq!(server.consoles(), CAP, "never more observers than the cap");
+    // The operator joins a full house: it is not turned away.
+    let (operator, operator_sink) = watch(addr, &dir, "operator");
+    assert!(wait_until(|| server.consoles() == CAP + 1));
     // Those inside get frames.
     server.send(&header(0, 2), header(0, 2).encode(b"frame"));
+    assert!(wait_until(|| operator_sink.received() == [1, 0]));
     assert!(wait_until(|| consoles
         .iter()
         .filter(|(_, sink)| sink.received() == [1, 0])
         .count()
-        == MAX_CONSOLES));
-    // One leaves: a waiting console (they re-dial) takes its place.
+        == CAP));
+    // An observer leaves: a waiting one (they re-dial) takes its place.
     let inside = consoles
         .iter()
         .position(|(_, sink)| sink.received() == [1, 0])
@@ -284,10 +289,11 @@ fn consoles_beyond_the_cap_are_turned_away_and_one_gets_in_when_another_leaves()
     let connections = server.stats().connections;
     drop(leaving.finish());
     assert!(wait_until(|| server.stats().connections > connections));
-    assert!(wait_until(|| server.consoles() == MAX_CONSOLES));
+    assert!(wait_until(|| server.consoles() == CAP + 1));
     for (c, _) in consoles {
         drop(c.finish());
     }
+    drop(operator.finish());
     let s = server.finish();
     assert!(s.over_capacity >= 3, "{}", s.over_capacity);
 }
