@@ -22,8 +22,9 @@
 //!   (`gateway_core::gate::freshness`); even if it were not, the replayer lacks E_c's private
 //!   key and cannot derive the session's keys;
 //! - the two directions have their own keys. `k_up` authenticates every remote → site message
-//!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` is derived for site → remote
-//!   messages, which are not yet authenticated end to end (issue #13, open).
+//!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` seals every site → remote
+//!   message after the handshake (state, probes: `wire::seal`), so a console believes only
+//!   what the site sent for its session.
 //!
 //! Each side checks the other's certificate against the CA and its role ([`verify_peer`]) and
 //! the signature with the certificate's key. Ephemeral keys give forward secrecy.
@@ -212,7 +213,7 @@ pub struct Established {
     pub session: SessionId,
     /// The HMAC key for remote → site messages (`key.hmac()` for ring).
     pub key: SessionKey,
-    /// The key for site → remote messages (derived; not yet used, see the module notes).
+    /// The key for site → remote messages: the site seals state and probes with it.
     pub down_key: SessionKey,
     /// The verified peer.
     pub peer: PeerIdentity,
@@ -249,14 +250,15 @@ impl ClientHandshake {
         ))
     }
 
-    /// Finish with the site's Accept: its certificate must be the CA's and have the site role,
-    /// and its signature must cover this Hello as sent.
-    pub fn finish(
-        self,
+    /// Check an Accept without finishing: it is for this Hello, from a certificate of the CA
+    /// with the site role, signed over this Hello as sent. A console that reads every answer
+    /// to its query keeps its handshake for the one that passes.
+    pub fn verify(
+        &self,
         accept: &Accept,
         ca_der: &[u8],
         now_secs: i64,
-    ) -> Result<Established, CertError> {
+    ) -> Result<(PeerIdentity, [u8; 32]), CertError> {
         if accept.client_nonce != self.client_nonce {
             return Err(CertError::Handshake("accept is for another hello"));
         }
@@ -272,6 +274,17 @@ impl ClientHandshake {
             &accept.certificate,
         );
         verify_signature(&peer.public_key, &[&transcript], &accept.signature)?;
+        Ok((peer, transcript))
+    }
+
+    /// Finish with the site's Accept ([`ClientHandshake::verify`]), deriving both keys.
+    pub fn finish(
+        self,
+        accept: &Accept,
+        ca_der: &[u8],
+        now_secs: i64,
+    ) -> Result<Established, CertError> {
+        let (peer, transcript) = self.verify(accept, ca_der, now_secs)?;
         let (key, down_key) = derive(
             self.private,
             &accept.ephemeral_public,

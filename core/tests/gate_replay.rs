@@ -115,6 +115,7 @@ fn session() -> (Run, [u64; 4]) {
             session,
             role,
             key: SessionKey([k; 32]),
+            down_key: SessionKey([!k; 32]),
             hello,
         });
         match refusal {

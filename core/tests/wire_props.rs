@@ -163,6 +163,14 @@ proptest! {
         ] {
             let bytes = encode_site_to_remote(&msg);
             prop_assert!(same(&decode_site_to_remote(&bytes).unwrap(), &msg));
+            if matches!(msg, SiteToRemote::State(_) | SiteToRemote::Probe(_)) {
+                let sealed = seal(&msg, [(SessionId(session), &key())]);
+                prop_assert!(same(&unseal(&sealed, SessionId(session), &key()).unwrap(), &msg));
+                let mut flipped = sealed.clone();
+                let at = (id as usize) % flipped.len();
+                flipped[at] ^= 1 << (session % 8);
+                prop_assert!(unseal(&flipped, SessionId(session), &key()).is_err());
+            }
         }
     }
 
@@ -172,6 +180,7 @@ proptest! {
         let _ = decode_site_to_remote(&bytes);
         let _ = envelope_session(&bytes);
         let _ = verify_tag(&key(), &bytes);
+        let _ = unseal(&bytes, SessionId(1), &key());
     }
 
     #[test]

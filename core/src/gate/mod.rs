@@ -38,7 +38,9 @@ use serde::{Deserialize, Serialize};
 pub use freshness::{Digest, Freshness, HelloStamp};
 pub use role::CertRole;
 
-use crate::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite, WireError};
+use crate::protocol::wire::{
+    self, Authenticated, RemoteBody, RemoteToSite, SiteToRemote, WireError,
+};
 use crate::protocol::SessionId;
 use crate::supervisor::Role;
 use crate::time::Time;
@@ -55,6 +57,12 @@ impl SessionKey {
     /// The key for ring's HMAC.
     pub fn hmac(&self) -> ring::hmac::Key {
         ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &self.0)
+    }
+
+    /// The all-zero key a replay uses for a key the recording does not hold (only the
+    /// site → remote key can be absent: a replay checks envelopes, it never seals).
+    pub fn unrecorded() -> SessionKey {
+        SessionKey([0; 32])
     }
 }
 
@@ -194,6 +202,8 @@ pub struct GateCounts {
 
 struct Entry {
     key: ring::hmac::Key,
+    /// The site → remote key: what the site sends this session is sealed with it.
+    down: ring::hmac::Key,
     role: CertRole,
 }
 
@@ -226,14 +236,14 @@ impl Gate {
     }
 
     /// A handshake verified a certificate of `role` in the Hello `hello`, at site time `at`,
-    /// and derived `key` for `session`: open it, or say why not. Returns the role the
-    /// supervisor knows the session by.
+    /// and derived `key` (remote → site) and `down_key` (site → remote) for `session`: open
+    /// it, or say why not. Returns the role the supervisor knows the session by.
     pub fn admit(
         &mut self,
         at: Time,
         session: SessionId,
         role: CertRole,
-        key: &SessionKey,
+        (key, down_key): (&SessionKey, &SessionKey),
         hello: &HelloStamp,
     ) -> Result<Role, Refusal> {
         let result = self
@@ -246,7 +256,7 @@ impl Gate {
                     Ok(())
                 }
             })
-            .and_then(|()| self.try_admit(session, role, key));
+            .and_then(|()| self.try_admit(session, role, key, down_key));
         match result {
             Err(Refusal::ReplayedHello) => {
                 self.counts.admissions_refused += 1;
@@ -263,6 +273,7 @@ impl Gate {
         session: SessionId,
         role: CertRole,
         key: &SessionKey,
+        down_key: &SessionKey,
     ) -> Result<Role, Refusal> {
         let sup_role = match role {
             CertRole::Operator => Role::Operator,
@@ -279,6 +290,7 @@ impl Gate {
             session,
             Entry {
                 key: key.hmac(),
+                down: down_key.hmac(),
                 role,
             },
         );
@@ -313,6 +325,18 @@ impl Gate {
             Ok(RemoteToSite::Authenticated(a)) if a.session == session => Ok(a),
             _ => Err(Refusal::Undecodable),
         }
+    }
+
+    /// `msg` sealed for every open session (the state for the consoles): each can check that
+    /// the site sent it, none can forge it for another ([`wire::seal`]).
+    pub fn seal_for_all(&self, msg: &SiteToRemote) -> Vec<u8> {
+        wire::seal(msg, self.sessions.iter().map(|(s, e)| (*s, &e.down)))
+    }
+
+    /// `msg` sealed for `session` alone (its clock probe), if that session is open.
+    pub fn seal_for(&self, session: SessionId, msg: &SiteToRemote) -> Option<Vec<u8>> {
+        let entry = self.sessions.get(&session)?;
+        Some(wire::seal(msg, [(session, &entry.down)]))
     }
 
     /// A session ended (goodbye or lost presence). Returns whether it was open.

@@ -6,6 +6,11 @@ fn key(b: u8) -> SessionKey {
     SessionKey([b; 32])
 }
 
+/// A site → remote key other than `k`.
+fn down(k: &SessionKey) -> SessionKey {
+    SessionKey([!k.0[0]; 32])
+}
+
 /// Admit through a Hello of its own (fresh, never seen): each call's digest is the session id
 /// and the key, so only a repeated (session, key) pair looks like a replay.
 fn admit(
@@ -18,7 +23,13 @@ fn admit(
     digest[..8].copy_from_slice(&session.0.to_le_bytes());
     digest[8] = k.0[0];
     digest[9] = role as u8;
-    g.admit(Time::from_millis(1), session, role, k, &stamp(digest))
+    g.admit(
+        Time::from_millis(1),
+        session,
+        role,
+        (k, &down(k)),
+        &stamp(digest),
+    )
 }
 
 const NOW_MS: i64 = 1_800_000_000_000;
@@ -174,14 +185,26 @@ fn a_replayed_hello_opens_nothing_and_cannot_fill_the_table() {
     let hello = stamp([0x42; 32]);
     let at = Time::from_millis(5);
     assert_eq!(
-        g.admit(at, SessionId(1), CertRole::Operator, &key(1), &hello),
+        g.admit(
+            at,
+            SessionId(1),
+            CertRole::Operator,
+            (&key(1), &down(&key(1))),
+            &hello
+        ),
         Ok(Role::Operator)
     );
     // The same Hello, replayed 10 000 times: each gets a fresh session id and key at the site
     // (the handshake answers it anew), and each is refused before the table is looked at.
     for i in 0..10_000u64 {
         assert_eq!(
-            g.admit(at, SessionId(100 + i), CertRole::Operator, &key(2), &hello),
+            g.admit(
+                at,
+                SessionId(100 + i),
+                CertRole::Operator,
+                (&key(2), &down(&key(2))),
+                &hello
+            ),
             Err(Refusal::ReplayedHello)
         );
     }
@@ -191,7 +214,13 @@ fn a_replayed_hello_opens_nothing_and_cannot_fill_the_table() {
     let mut stale = stamp([0x43; 32]);
     stale.sent_unix_ms = NOW_MS - 45_000;
     assert_eq!(
-        g.admit(at, SessionId(2), CertRole::Operator, &key(3), &stale),
+        g.admit(
+            at,
+            SessionId(2),
+            CertRole::Operator,
+            (&key(3), &down(&key(3))),
+            &stale
+        ),
         Err(Refusal::StaleHello)
     );
     assert_eq!(
@@ -199,7 +228,7 @@ fn a_replayed_hello_opens_nothing_and_cannot_fill_the_table() {
             at,
             SessionId(3),
             CertRole::Observer,
-            &key(4),
+            (&key(4), &down(&key(4))),
             &stamp([0x44; 32])
         ),
         Ok(Role::Observer)
@@ -217,7 +246,7 @@ fn a_revoked_certificate_opens_nothing_and_others_still_do() {
             Time::from_millis(1),
             SessionId(1),
             CertRole::Operator,
-            &key(1),
+            (&key(1), &down(&key(1))),
             &hello
         ),
         Err(Refusal::Revoked)
@@ -230,7 +259,7 @@ fn a_revoked_certificate_opens_nothing_and_others_still_do() {
             Time::from_millis(1),
             SessionId(2),
             CertRole::Operator,
-            &key(2),
+            (&key(2), &down(&key(2))),
             &hello
         ),
         Ok(Role::Operator)
@@ -244,4 +273,38 @@ fn a_revoked_certificate_opens_nothing_and_others_still_do() {
     assert_eq!(Digest::from_hex(&"B0".repeat(32)), Some(bob));
     assert_eq!(Digest::from_hex("b0b0"), None);
     assert_eq!(Digest::from_hex(&"zz".repeat(32)), None);
+}
+
+#[test]
+fn the_site_seals_for_open_sessions_only_each_under_its_own_key() {
+    let mut g = Gate::new();
+    let (a, b) = (SessionId(1), SessionId(2));
+    admit(&mut g, a, CertRole::Operator, &key(1)).unwrap();
+    admit(&mut g, b, CertRole::Observer, &key(2)).unwrap();
+    let state = SiteToRemote::Probe(wire::ProbeMsg {
+        session: a,
+        id: 3,
+        t1_ns: 4,
+    });
+    let sealed = g.seal_for_all(&state);
+    let (down_a, down_b) = (down(&key(1)).hmac(), down(&key(2)).hmac());
+    assert_eq!(wire::unseal(&sealed, a, &down_a), Ok(state.clone()));
+    assert_eq!(wire::unseal(&sealed, b, &down_b), Ok(state.clone()));
+    // Sealed with the site → remote key, not the remote → site one.
+    assert_eq!(
+        wire::unseal(&sealed, a, &key(1).hmac()),
+        Err(WireError::BadTag)
+    );
+    // A probe goes to its session alone; a closed session gets nothing.
+    let probe = g.seal_for(a, &state).unwrap();
+    assert_eq!(
+        wire::unseal(&probe, b, &down_b),
+        Err(WireError::NotForSession)
+    );
+    g.close(b);
+    assert_eq!(g.seal_for(b, &state), None);
+    assert_eq!(
+        wire::unseal(&g.seal_for_all(&state), b, &down_b),
+        Err(WireError::NotForSession)
+    );
 }

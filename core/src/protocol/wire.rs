@@ -12,6 +12,13 @@
 //! between the gateways cannot forge or alter commands, and the sequence numbers plus the
 //! per-session key defeat replay across and within sessions.
 //!
+//! Every site → remote message after the handshake (state, probes) travels [`seal`]ed: the
+//! message, then one HMAC-SHA256 tag per session it is for, each under that session's
+//! site → remote key (the second key the handshake derives). A console believes a message only
+//! after [`unseal`] found and checked its own tag, so neither a router nor any other holder of
+//! a CA certificate can make a console show a forged state (e-stop cleared, authority granted)
+//! or answer a forged probe (issue #13, defect 4).
+//!
 //! The decoders never panic, whatever the input (tested with random and mutated bytes).
 
 pub use super::remote_to_site::{Authenticated, Hello, RemoteBody, RemoteToSite};
@@ -30,6 +37,10 @@ pub const TAG_LEN: usize = 32;
 pub const MAX_CERT_LEN: usize = 8192;
 /// Largest signature accepted in a handshake message.
 pub const MAX_SIGNATURE_LEN: usize = 256;
+/// Most sessions one sealed message carries tags for (the gate's session table holds 64).
+pub const MAX_SEALED_FOR: usize = 64;
+/// Largest message inside a seal (a state is 300 bytes).
+const MAX_SEALED_LEN: usize = 4096;
 
 /// Why bytes could not be decoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -62,6 +73,12 @@ pub enum WireError {
     /// An authenticated message was to be encoded without a session key.
     #[error("no session key to authenticate the message")]
     MissingKey,
+    /// A site → remote message that should have been sealed was not.
+    #[error("not sealed: the site seals every state and probe")]
+    NotSealed,
+    /// A sealed message carries no tag for this session (the site does not count it open).
+    #[error("sealed for other sessions, not this one")]
+    NotForSession,
 }
 
 // Message type bytes.
@@ -71,6 +88,7 @@ const T_ACCEPT: u8 = 16;
 const T_REJECT: u8 = 17;
 const T_PROBE: u8 = 18;
 const T_STATE: u8 = 19;
+const T_SEALED: u8 = 20;
 // Authenticated body kinds.
 const B_COMMAND: u8 = 1;
 const B_PROBE_REPLY: u8 = 2;
@@ -435,6 +453,77 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
     }
 }
 
+/// The tag of a sealed message for one session: HMAC-SHA256 under that session's
+/// site → remote key, over the inner message and the session id.
+fn seal_tag(key: &ring::hmac::Key, inner: &[u8], session: SessionId) -> ring::hmac::Tag {
+    let mut ctx = ring::hmac::Context::with_key(key);
+    ctx.update(inner);
+    ctx.update(&session.0.to_le_bytes());
+    ctx.sign()
+}
+
+/// Seal a site → remote message for the sessions in `keys` (their site → remote keys): the
+/// encoded message, then a tag per session. At most [`MAX_SEALED_FOR`] sessions are taken.
+pub fn seal<'k>(
+    msg: &SiteToRemote,
+    keys: impl IntoIterator<Item = (SessionId, &'k ring::hmac::Key)>,
+) -> Vec<u8> {
+    let inner = encode_site_to_remote(msg);
+    let tags: Vec<(SessionId, ring::hmac::Tag)> = keys
+        .into_iter()
+        .take(MAX_SEALED_FOR)
+        .map(|(session, key)| (session, seal_tag(key, &inner, session)))
+        .collect();
+    let mut w = Writer::new(T_SEALED);
+    w.blob(&inner);
+    w.u8(tags.len() as u8);
+    for (session, tag) in &tags {
+        w.u64(session.0);
+        w.bytes(tag.as_ref());
+    }
+    w.0
+}
+
+/// Open a sealed message as `session`, whose site → remote key is `key`: the message only if
+/// its tag for this session verifies (constant-time, by ring). Anything unsealed is refused
+/// ([`WireError::NotSealed`]); a seal without this session's tag is
+/// [`WireError::NotForSession`].
+pub fn unseal(
+    bytes: &[u8],
+    session: SessionId,
+    key: &ring::hmac::Key,
+) -> Result<SiteToRemote, WireError> {
+    let (kind, mut r) = header(bytes)?;
+    if kind != T_SEALED {
+        return match kind {
+            T_ACCEPT | T_REJECT | T_PROBE | T_STATE => Err(WireError::NotSealed),
+            other => Err(WireError::UnknownType(other)),
+        };
+    }
+    let inner = r.blob("sealed message", MAX_SEALED_LEN)?;
+    let n = r.u8()? as usize;
+    if n > MAX_SEALED_FOR {
+        return Err(WireError::TooLong("seal tags"));
+    }
+    let mut mine = None;
+    for _ in 0..n {
+        let s = SessionId(r.u64()?);
+        let tag = r.take(TAG_LEN)?;
+        if s == session && mine.is_none() {
+            mine = Some(tag);
+        }
+    }
+    r.finish()?;
+    let tag = mine.ok_or(WireError::NotForSession)?;
+    let mut signed = inner.clone();
+    signed.extend_from_slice(&session.0.to_le_bytes());
+    ring::hmac::verify(key, &signed, tag).map_err(|_| WireError::BadTag)?;
+    match decode_site_to_remote(&inner)? {
+        msg @ (SiteToRemote::State(_) | SiteToRemote::Probe(_)) => Ok(msg),
+        _ => Err(WireError::InvalidField("sealed message")),
+    }
+}
+
 /// Decode a site → remote message.
 pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
     let (kind, mut r) = header(bytes)?;
@@ -577,5 +666,52 @@ mod tests {
             Err(WireError::BadMagic)
         );
         assert_eq!(decode_site_to_remote(b""), Err(WireError::Truncated));
+    }
+
+    #[test]
+    fn a_sealed_message_opens_only_for_its_sessions_and_only_unaltered() {
+        let probe = SiteToRemote::Probe(ProbeMsg {
+            session: SessionId(5),
+            id: 7,
+            t1_ns: 11,
+        });
+        let k5 = key();
+        let k6 = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[6u8; 32]);
+        let bytes = seal(&probe, [(SessionId(5), &k5), (SessionId(6), &k6)]);
+        assert_eq!(unseal(&bytes, SessionId(5), &k5), Ok(probe.clone()));
+        assert_eq!(unseal(&bytes, SessionId(6), &k6), Ok(probe.clone()));
+        // Another session's key under this session's tag, and a session it was not sealed for.
+        assert_eq!(unseal(&bytes, SessionId(5), &k6), Err(WireError::BadTag));
+        assert_eq!(
+            unseal(&bytes, SessionId(7), &k5),
+            Err(WireError::NotForSession)
+        );
+        // Any single altered byte is refused by a session it touches (another session's tag
+        // is not this one's concern), and nothing opens as something other than what was sealed.
+        for i in 0..bytes.len() {
+            let mut b = bytes.clone();
+            b[i] ^= 0x01;
+            let opened = [unseal(&b, SessionId(5), &k5), unseal(&b, SessionId(6), &k6)];
+            assert!(opened.iter().any(Result::is_err), "byte {i}");
+            for o in opened.into_iter().flatten() {
+                assert_eq!(o, probe, "byte {i}");
+            }
+        }
+        // The message without its seal, as a forger without the key would send it.
+        assert_eq!(
+            unseal(&encode_site_to_remote(&probe), SessionId(5), &k5),
+            Err(WireError::NotSealed)
+        );
+        // A tag moved to another session does not verify there.
+        let mut moved = bytes.clone();
+        let at = moved.len() - 2 * (8 + TAG_LEN);
+        moved[at..at + 8].copy_from_slice(&7u64.to_le_bytes());
+        assert_eq!(unseal(&moved, SessionId(7), &k6), Err(WireError::BadTag));
+        // Handshake answers are never sealed contents.
+        let reject = seal(&SiteToRemote::Reject("no".into()), [(SessionId(5), &k5)]);
+        assert_eq!(
+            unseal(&reject, SessionId(5), &k5),
+            Err(WireError::InvalidField("sealed message"))
+        );
     }
 }

@@ -34,8 +34,12 @@ pub enum Input {
         session: SessionId,
         /// The role the verified certificate carries.
         role: CertRole,
-        /// The session's HMAC key.
+        /// The session's HMAC key (remote → site).
         key: SessionKey,
+        /// The site → remote key the site seals state and probes with (absent from recordings
+        /// made before it existed; a replay never seals).
+        #[serde(default = "SessionKey::unrecorded")]
+        down_key: SessionKey,
         /// The Hello's digest and times (freshness and replay, `gate::freshness`).
         hello: HelloStamp,
     },
@@ -252,9 +256,10 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             session,
             role,
             key,
+            down_key,
             hello,
         } => {
-            let admitted = gate.admit(*at, *session, *role, key, hello);
+            let admitted = gate.admit(*at, *session, *role, (key, down_key), hello);
             if let Ok(role) = admitted {
                 sup.register_session(*at, *session, role);
             }

@@ -5,9 +5,11 @@
 //! |---|---|
 //! | [`config`] | the settings, checked once into a [`RemoteConfig`] |
 //! | [`session`] | the session handshake with the site and the presence token |
+//! | [`downlink`] | the site's state and probes, believed only when sealed for this session |
 //! | [`run`](mod@run) | the connection and the fixed-rate command loop |
 
 pub mod config;
+pub mod downlink;
 pub mod run;
 pub mod session;
 
@@ -58,4 +60,6 @@ pub struct RemoteReport {
     pub site_accepted: u64,
     /// Commands the site reported refused by reason (all sessions).
     pub site_rejected: [u64; 8],
+    /// The site's messages this console refused (forged, altered, or not for this session).
+    pub downlink_refused: downlink::DownlinkCounts,
 }

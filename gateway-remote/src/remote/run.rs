@@ -12,11 +12,11 @@ use zenoh::Wait;
 
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
+use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, SiteState, SiteToRemote,
 };
-use gateway_core::protocol::{keys, SessionId};
 use gateway_core::record::{self, schema, topics};
 use gateway_core::supervisor::{Reason, State};
 use gateway_core::time::RemoteTime;
@@ -24,12 +24,24 @@ use gateway_link::recorder::{self, Recorder, RecorderOptions};
 use gateway_link::rt::{set_realtime_priority, RealtimeGuard, ZenohPriority, ZENOH_PRIORITY};
 use gateway_link::EpochClock;
 
+use super::downlink::Downlink;
 use super::session::{alive_token, handshake, Current};
 use super::{RemoteConfig, RemoteReport};
 use crate::input::InputSource;
 
 fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
+}
+
+/// The link as the status line shows it: up only while authenticated state keeps coming;
+/// forged messages arriving are a fault of their own, never a healthy link.
+fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
+    match (since_authentic < Duration::from_millis(500), forged_now) {
+        (true, false) => "up",
+        (true, true) => "up+FORGED",
+        (false, true) => "UNAUTHENTICATED",
+        (false, false) => "STALE",
+    }
 }
 
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
@@ -83,10 +95,8 @@ pub fn run(
         Duration::from_millis(config.connect_timeout_ms),
     )?;
     let mut session = first.session;
-    let current = Arc::new(RwLock::new(Current {
-        session: first.session,
-        key: Arc::new(first.key.hmac()),
-    }));
+    let current = Arc::new(RwLock::new(Current::of(&first)));
+    let downlink = Downlink::new(current.clone());
     let mut token = Some(alive_token(&z, session)?);
     // The site's liveliness: when its token goes away the transport was lost for longer than the
     // lease, and the site has closed this session; a fresh handshake is needed to go on.
@@ -169,17 +179,15 @@ pub fn run(
 
     // Probes: answered at once from a dedicated thread (the callback only hands them over).
     let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);
-    let probe_current = current.clone();
+    let probe_downlink = downlink.clone();
     let _probes = z
         .declare_subscriber(keys::PROBE)
         .callback(move |sample| {
             let t2 = remote_now();
-            if let Ok(SiteToRemote::Probe(p)) =
-                wire::decode_site_to_remote(&sample.payload().to_bytes())
+            // Only a probe the site sealed for this session is answered (`Downlink::open`).
+            if let Some(SiteToRemote::Probe(p)) = probe_downlink.open(&sample.payload().to_bytes())
             {
-                if p.session == probe_current.read().map_or(SessionId(0), |c| c.session) {
-                    let _ = probe_tx.try_send((p.id, t2));
-                }
+                let _ = probe_tx.try_send((p.id, t2));
             }
         })
         .wait()
@@ -220,11 +228,10 @@ pub fn run(
         let count = states_received.clone();
         let rec = rec.clone();
         let sink = sink.clone();
+        let downlink = downlink.clone();
         z.declare_subscriber(keys::STATE)
             .callback(move |sample| {
-                if let Ok(SiteToRemote::State(s)) =
-                    wire::decode_site_to_remote(&sample.payload().to_bytes())
-                {
+                if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
                     count.fetch_add(1, Ordering::Relaxed);
                     sink.on_state(s.site_time_ns, local_ns(Instant::now()), s.rtt_ns);
                     if let Some(rec) = &rec {
@@ -291,6 +298,8 @@ pub fn run(
     let mut frames_seen = 0u64;
     let mut last_frame: Option<ShownFrame> = None;
     let mut next_status = Instant::now();
+    let mut unauthenticated_seen = 0u64;
+    let mut next_forgery_note = Instant::now();
     let mut next_authority_request = Instant::now() + Duration::from_secs(1);
     let is_operator = role == Role::Operator;
     let mut next_reconnect = Instant::now();
@@ -340,10 +349,7 @@ pub fn run(
                     }
                     session = est.session;
                     if let Ok(mut c) = current.write() {
-                        *c = Current {
-                            session,
-                            key: Arc::new(est.key.hmac()),
-                        };
+                        *c = Current::of(&est);
                     }
                     last_acked = 0;
                     report.sessions_established += 1;
@@ -440,6 +446,21 @@ pub fn run(
             report.site_accepted = s.accepted;
             report.site_rejected = s.rejected;
         }
+        // Forged or altered site messages are a fault the operator must see, and recorded.
+        let refused = downlink.counts().unauthenticated;
+        let forged_now = refused > unauthenticated_seen;
+        if forged_now && Instant::now() >= next_forgery_note {
+            next_forgery_note = Instant::now() + Duration::from_secs(1);
+            let text = format!(
+                "UNAUTHENTICATED site messages refused: {} so far (not sealed for this session by the site: forged or altered on the way; not shown)",
+                refused
+            );
+            log_event(4, text.clone());
+            if config.status_every.is_some() {
+                eprintln!("remote: {text}");
+            }
+            unauthenticated_seen = refused;
+        }
         if let Some(every) = config.status_every {
             if Instant::now() >= next_status {
                 next_status += every;
@@ -452,9 +473,13 @@ pub fn run(
                         s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 1e-6)),
                         s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 0.5e-6)),
                         s.view_age_ns.map_or("-".into(), |n| format!("{:.0}ms", n as f64 * 1e-6)),
-                        if received.elapsed() < Duration::from_millis(500) { "up" } else { "STALE" },
+                        link_word(received.elapsed(), forged_now),
                         if sample.deadman { "held" } else { "released" },
                         Reason::from_bits_truncate(s.reasons).names().join(",")
+                    ),
+                    None if forged_now => eprintln!(
+                        "remote[{}]: NO AUTHENTICATED SITE STATE (unauthenticated messages refused)",
+                        input.name()
                     ),
                     None => eprintln!("remote[{}]: waiting for site state", input.name()),
                 }
@@ -473,6 +498,7 @@ pub fn run(
     report.probes_answered = probes_answered.load(Ordering::Relaxed);
     report.frames_seen = frames_seen;
     report.fluoro = sink.stats();
+    report.downlink_refused = downlink.counts();
     if !rtts.is_empty() {
         report.control_rtt_ms = rtts.p50_p99_max();
     }

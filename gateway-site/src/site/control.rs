@@ -21,7 +21,7 @@ use nalgebra::Vector3;
 use certs::TlsFiles;
 use gateway_core::gate::{Bytes, Gate};
 use gateway_core::kinematics::ArmModel;
-use gateway_core::protocol::wire::{self, ProbeMsg, SiteState, SiteToRemote};
+use gateway_core::protocol::wire::{ProbeMsg, SiteState, SiteToRemote};
 use gateway_core::record::journal::{self, Delivered, Entry, Input, Output};
 use gateway_core::record::topics;
 use gateway_core::supervisor::{
@@ -289,6 +289,7 @@ impl ControlLoop {
                     session,
                     role,
                     key,
+                    down_key,
                     hello,
                     reply,
                 } => {
@@ -298,6 +299,7 @@ impl ControlLoop {
                         session,
                         role,
                         key,
+                        down_key,
                         hello,
                     };
                     let out = self.call(input);
@@ -431,9 +433,10 @@ impl ControlLoop {
                 id: p.id,
                 t1_ns: p.t1.as_nanos(),
             });
-            self.wiring
-                .publisher
-                .send(Outbound::Probe, wire::encode_site_to_remote(&msg));
+            // Sealed for the authority holder alone: no other console can answer it.
+            if let Some(sealed) = self.gate.seal_for(session, &msg) {
+                self.wiring.publisher.send(Outbound::Probe, sealed);
+            }
         }
         self.report.ticks += 1;
         output
@@ -552,9 +555,9 @@ impl ControlLoop {
                 self.last_accepted_seq,
             );
             let msg = SiteToRemote::State(Box::new(state));
-            self.wiring
-                .publisher
-                .send(Outbound::State, wire::encode_site_to_remote(&msg));
+            // Sealed for every open session: each console checks it came from this site.
+            let sealed = self.gate.seal_for_all(&msg);
+            self.wiring.publisher.send(Outbound::State, sealed);
         }
         let Some(every) = self.status_every else {
             return;

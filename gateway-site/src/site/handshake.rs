@@ -87,6 +87,7 @@ impl Handshakes {
             session: est.session,
             role: est.peer.role,
             key: est.key,
+            down_key: est.down_key,
             hello: HelloStamp {
                 digest: est.hello,
                 sent_unix_ms: hello.sent_unix_ms,

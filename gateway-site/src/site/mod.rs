@@ -55,8 +55,10 @@ pub enum Inbound {
         session: SessionId,
         /// The role the verified certificate carries.
         role: Role,
-        /// The derived session key.
+        /// The derived session key (remote → site).
         key: SessionKey,
+        /// The site → remote key (state and probes are sealed with it).
+        down_key: SessionKey,
         /// The Hello's digest and times, for the gate's freshness and replay check.
         hello: HelloStamp,
         /// Where the gate's answer goes.

@@ -6,6 +6,7 @@
 mod authority;
 mod common;
 mod control;
+mod downlink;
 mod fluoro;
 mod handshake;
 mod recording;

@@ -1,0 +1,228 @@
+//! Site → remote authenticated end to end (issue #13, defect 4): a peer with a certificate of
+//! the CA that the console also reaches (as a router in between would be) publishes forged
+//! states and probes on the site's keys while the operator drives. The console believes only
+//! what the site sealed for its session: the forgeries are refused and counted, no forged state
+//! reaches its view or its recording, no forged probe is answered, and teleop runs on. The same
+//! peer answers the handshake with a forged Reject and a forged Accept; the console still opens
+//! its session with the site.
+
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use zenoh::Wait;
+
+use certs::pki::TlsFiles;
+use gateway_core::protocol::wire::{self, ProbeMsg, SiteState, SiteToRemote};
+use gateway_core::protocol::{keys, SessionId};
+
+use crate::common::*;
+
+/// A state that says all is well and nobody holds authority, except that it says `Fault`: a
+/// state this run never reaches, so its name in the console's report would be the forgery.
+fn forged_state(seq: u64) -> SiteToRemote {
+    SiteToRemote::State(Box::new(SiteState {
+        seq,
+        site_time_ns: seq * 20_000_000,
+        state: gateway_core::supervisor::State::Fault.code(),
+        authority: None,
+        reasons: 0,
+        limits: 0,
+        speed_scale: 1.0,
+        latency_scale: 1.0,
+        view_scale: 1.0,
+        rtt_ns: Some(1_000_000),
+        view_age_ns: Some(1_000_000),
+        q: [0.0; 7],
+        magnet_position: [0.0; 3],
+        magnet_axis: [0.0, 0.0, 1.0],
+        guidewire: [0.0; 2],
+        catheter: [0.0; 2],
+        target_field_t: 0.0,
+        clearance_m: 1.0,
+        condition_number: 1.0,
+        last_accepted_seq: u64::MAX,
+        accepted: 0,
+        rejected: [0; 8],
+    }))
+}
+
+#[test]
+fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
+    let (_serial, dir, pki, port) = setup("downlink");
+    // The forger listens with an observer's certificate (it carries the loopback names, like
+    // every leaf of this CA) and learns the operator's session id from its commands on tsg/up.
+    let rogue_port = free_port();
+    let mut zc =
+        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "observer"), &[], 3000, 500);
+    zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
+    zc["connect"] = serde_json::json!({ "endpoints": [] });
+    let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap();
+    let seen_session = Arc::new(Mutex::new(None::<SessionId>));
+    let _up = {
+        let seen = seen_session.clone();
+        rogue
+            .declare_subscriber(keys::UP)
+            .callback(move |s| {
+                if let Ok(id) = wire::envelope_session(&s.payload().to_bytes()) {
+                    *seen.lock().unwrap() = Some(id);
+                }
+            })
+            .wait()
+            .unwrap()
+    };
+    // It also answers every handshake, first and faster than the site: a Reject, and an Accept
+    // signed by nobody. The console must still take the site's Accept.
+    let squatted = Arc::new(AtomicU64::new(0));
+    let squatted_in = squatted.clone();
+    let _squat = rogue
+        .declare_queryable(keys::HANDSHAKE)
+        .callback(move |q| {
+            squatted_in.fetch_add(1, Ordering::Relaxed);
+            let answers = [
+                SiteToRemote::Reject("handshake refused: forged by the squatter".into()),
+                SiteToRemote::Accept(wire::Accept {
+                    session: SessionId(0xBAD),
+                    client_nonce: [0; 32],
+                    server_nonce: [1; 32],
+                    ephemeral_public: [2; 32],
+                    certificate: vec![3; 300],
+                    signature: vec![4; 70],
+                }),
+            ];
+            for a in answers {
+                let _ = q
+                    .reply(keys::HANDSHAKE, wire::encode_site_to_remote(&a))
+                    .wait();
+            }
+        })
+        .wait()
+        .unwrap();
+    let site = Site::in_dir(&dir, port, "", 12.0);
+    let script = script(&dir.0, 0.5);
+    let operator = Command::new(exe())
+        .args(["remote", "--quiet", "--identity", "operator"])
+        .args(["--connect", &format!("quic/127.0.0.1:{port}")])
+        .args(["--connect", &format!("quic/127.0.0.1:{rogue_port}")])
+        .arg("--pki-dir")
+        .arg(&pki)
+        .arg("--script")
+        .arg(&script)
+        .args([
+            "--duration-s",
+            "9",
+            "--connect-timeout-ms",
+            "3000",
+            "--no-viewer",
+        ])
+        .arg("--report")
+        .arg(dir.0.join("operator.json"))
+        .arg("--record-dir")
+        .arg(dir.0.join("remote-recordings"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Forge for 4 s at 100 Hz each: states unsealed, states sealed under a key the forger made
+    // up, and probes for the operator's session (a console that answered them would hand the
+    // forger's timestamps to the site's clock sync).
+    std::thread::sleep(Duration::from_millis(1500));
+    let session = seen_session
+        .lock()
+        .unwrap()
+        .expect("the forger saw the operator's commands");
+    let made_up = gateway_core::gate::SessionKey([0x66; 32]).hmac();
+    let forged = AtomicU64::new(0);
+    for i in 0..400u64 {
+        let state = forged_state(1_000_000 + i);
+        let probe = SiteToRemote::Probe(ProbeMsg {
+            session,
+            id: 1_000_000 + i,
+            t1_ns: 0,
+        });
+        for bytes in [
+            wire::encode_site_to_remote(&state),
+            wire::seal(&state, [(session, &made_up)]),
+        ] {
+            rogue.put(keys::STATE, bytes).wait().unwrap();
+        }
+        for bytes in [
+            wire::encode_site_to_remote(&probe),
+            wire::seal(&probe, [(session, &made_up)]),
+        ] {
+            rogue.put(keys::PROBE, bytes).wait().unwrap();
+        }
+        forged.fetch_add(4, Ordering::Relaxed);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let out = wait_ok(operator);
+    let s = site.finish(&dir.0.join("site.json"));
+    drop(rogue);
+    let op = read(&dir.0.join("operator.json"));
+    let forged = forged.load(Ordering::Relaxed) as f64;
+    let refused = num(&op, &["downlink_refused", "unauthenticated"]);
+    println!("forged {forged}, refused {refused}; operator {op}");
+    assert!(
+        squatted.load(Ordering::Relaxed) >= 1,
+        "the squatter saw no handshake"
+    );
+    // The forgeries reached the console (it is connected to the forger) and were all refused.
+    assert!(
+        refused >= 0.9 * forged,
+        "refused {refused} of {forged}: {op}"
+    );
+    assert!(refused <= forged, "genuine messages refused too: {op}");
+    let states: Vec<&str> = op["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_str())
+        .collect();
+    assert!(
+        !states.contains(&"Fault"),
+        "a forged state was believed: {states:?}"
+    );
+    assert!(states.contains(&"Teleop"), "{states:?}");
+    // No forged probe was answered: every reply the site got was for a probe it sent.
+    assert_eq!(num(&s, &["probe_replies", "rejected"]), 0.0, "{s}");
+    assert!(num(&s, &["probe_replies", "used"]) > 20.0, "{s}");
+    assert!(op["site_rtt_ms"].as_f64().is_some(), "{op}");
+    // Teleop ran on: the operator held authority and its commands were taken.
+    assert_eq!(op["had_authority"], true, "{op}");
+    let sent = num(&op, &["commands_sent"]);
+    assert!(num(&s, &["accepted"]) > 0.9 * sent, "{s}");
+    assert!(num(&op, &["states_received"]) > 100.0, "{op}");
+    // The console's recording holds no forged state, and the fault as an error event.
+    let rec = std::fs::read(recording_in(&dir.0.join("remote-recordings"))).unwrap();
+    let messages = gateway_core::record::scan(&rec).messages;
+    let text = |topic: &str| -> Vec<String> {
+        messages
+            .iter()
+            .filter(|m| m.topic == topic)
+            .map(|m| String::from_utf8_lossy(&m.data).into_owned())
+            .collect()
+    };
+    let states = text(gateway_core::record::topics::REMOTE_SITE_STATE);
+    assert!(states.len() > 100, "{} states recorded", states.len());
+    assert!(
+        states[0].contains("\"last_accepted_seq\":"),
+        "{}",
+        states[0]
+    );
+    assert!(
+        states.iter().all(|s| !s.contains("18446744073709551615")),
+        "a forged state (last_accepted_seq u64::MAX) was recorded"
+    );
+    let events = text(gateway_core::record::topics::REMOTE_EVENT);
+    assert!(
+        events
+            .iter()
+            .any(|e| e.contains("UNAUTHENTICATED site messages refused")
+                && e.contains("\"level\":4")),
+        "{events:?}"
+    );
+    let _ = out;
+}
