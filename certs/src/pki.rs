@@ -24,7 +24,8 @@ use rcgen::{
 use crate::{CertError, Role};
 
 /// A certificate and its private key, PEM. Its `Debug` form shows the certificate, never the
-/// key (issue #13: it derived `Debug` over the key, so any `{:?}` of a config leaked it).
+/// key (issue #13: it derived `Debug` over the key, so any `{:?}` of a config leaked it), and
+/// the key's text is wiped when it is dropped.
 #[derive(Clone)]
 pub struct Identity {
     /// Certificate, PEM.
@@ -42,59 +43,42 @@ impl std::fmt::Debug for Identity {
     }
 }
 
+impl Drop for Identity {
+    fn drop(&mut self) {
+        zeroize::Zeroize::zeroize(&mut self.key_pem);
+    }
+}
+
+impl zeroize::ZeroizeOnDrop for Identity {}
+
 impl Identity {
     /// The certificate as DER.
     pub fn cert_der(&self) -> Result<Vec<u8>, CertError> {
         pem_to_der(&self.cert_pem, "CERTIFICATE")
     }
 
-    /// The private key as PKCS#8 DER.
-    pub fn key_der(&self) -> Result<Vec<u8>, CertError> {
-        pem_to_der(&self.key_pem, "PRIVATE KEY")
+    /// The private key as PKCS#8 DER, wiped when dropped.
+    pub fn key_der(&self) -> Result<zeroize::Zeroizing<Vec<u8>>, CertError> {
+        pem_to_der(&self.key_pem, "PRIVATE KEY").map(zeroize::Zeroizing::new)
     }
 }
 
-/// Decode the first PEM block with the given label.
+/// Decode the first PEM block with the given label (`CERTIFICATE`, `PRIVATE KEY`, …), with the
+/// PEM parser rustls loads the same files with (`rustls-pki-types`): a file the gateways accept
+/// here is one their TLS accepts, and malformed base64, a missing end line or an unknown label
+/// are errors, not guesses (issue #13: the hand-written parser before it skipped bad lines).
 pub fn pem_to_der(pem: &str, label: &str) -> Result<Vec<u8>, CertError> {
-    let begin = format!("-----BEGIN {label}-----");
-    let end = format!("-----END {label}-----");
-    let start = pem
-        .find(&begin)
-        .ok_or_else(|| CertError::Parse(format!("no {label} PEM block")))?;
-    let rest = &pem[start + begin.len()..];
-    let stop = rest
-        .find(&end)
-        .ok_or_else(|| CertError::Parse(format!("unterminated {label} PEM block")))?;
-    let b64: String = rest[..stop]
-        .chars()
-        .filter(|c| !c.is_whitespace())
-        .collect();
-    base64_decode(&b64).ok_or_else(|| CertError::Parse(format!("bad base64 in {label} PEM block")))
-}
-
-fn base64_decode(s: &str) -> Option<Vec<u8>> {
-    let mut out = Vec::with_capacity(s.len() * 3 / 4);
-    let mut acc = 0u32;
-    let mut bits = 0;
-    for c in s.bytes() {
-        let v = match c {
-            b'A'..=b'Z' => c - b'A',
-            b'a'..=b'z' => c - b'a' + 26,
-            b'0'..=b'9' => c - b'0' + 52,
-            b'+' => 62,
-            b'/' => 63,
-            b'=' => break,
-            _ => return None,
-        };
-        acc = (acc << 6) | u32::from(v);
-        bits += 6;
-        if bits >= 8 {
-            bits -= 8;
-            out.push((acc >> bits) as u8);
-            acc &= (1 << bits) - 1;
+    use rustls_pki_types::pem::{PemObject, SectionKind};
+    let wanted = SectionKind::try_from(label.as_bytes())
+        .map_err(|()| CertError::Parse(format!("{label}: not a PEM label this build reads")))?;
+    for section in <(SectionKind, Vec<u8>)>::pem_slice_iter(pem.as_bytes()) {
+        match section {
+            Ok((kind, der)) if kind == wanted => return Ok(der),
+            Ok(_) => continue,
+            Err(e) => return Err(CertError::Parse(format!("{label} PEM: {e}"))),
         }
     }
-    Some(out)
+    Err(CertError::Parse(format!("no {label} PEM block")))
 }
 
 /// A CA with which role certificates are issued.
@@ -334,6 +318,45 @@ mod tests {
         assert!(!ensure_dev_pki(&dir).unwrap(), "existing folder is reused");
         fs::remove_dir_all(&dir).unwrap();
         assert!(pem_to_der("nothing here", "CERTIFICATE").is_err());
+    }
+
+    #[test]
+    fn pem_is_read_strictly_and_keys_are_wiped_on_drop() {
+        let id = Pki::create("test-ca", 1)
+            .unwrap()
+            .issue(Role::Observer, 1, &[])
+            .unwrap();
+        let der = id.cert_der().unwrap();
+        // The first block of the label asked for, whatever comes before it.
+        let both = format!("{}{}", id.key_pem, id.cert_pem);
+        assert_eq!(pem_to_der(&both, "CERTIFICATE").unwrap(), der);
+        // The hand-written parser before took the first two of these, decoding whatever it
+        // made of them: it stopped at the first `=` and did not count characters.
+        let lines: Vec<&str> = id.cert_pem.lines().collect();
+        let with = |line: String| {
+            let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
+            l[1] = line;
+            l.join("\n")
+        };
+        let padded_early = with(format!("{}={}", &lines[1][..10], &lines[1][11..]));
+        let one_missing = with(format!("{}{}", &lines[1][..10], &lines[1][11..]));
+        let bad_char = with(format!("{}*{}", &lines[1][..10], &lines[1][11..]));
+        let cut = lines[..lines.len() - 1].join("\n");
+        for (what, text, label) in [
+            ("padding inside the body", padded_early, "CERTIFICATE"),
+            ("a character missing", one_missing, "CERTIFICATE"),
+            ("bad base64", bad_char, "CERTIFICATE"),
+            ("no end line", cut, "CERTIFICATE"),
+            ("unknown label", id.cert_pem.clone(), "CERTIFICAT"),
+            ("wrong label", id.cert_pem.clone(), "PRIVATE KEY"),
+        ] {
+            assert!(pem_to_der(&text, label).is_err(), "{what} accepted");
+        }
+        // Keys wipe themselves when dropped (checked by the type: `ZeroizeOnDrop`).
+        fn wiped_on_drop<T: zeroize::ZeroizeOnDrop>() {}
+        wiped_on_drop::<Identity>();
+        wiped_on_drop::<gateway_core::gate::SessionKey>();
+        wiped_on_drop::<zeroize::Zeroizing<Vec<u8>>>();
     }
 }
 

@@ -49,9 +49,18 @@ use crate::time::Time;
 ///
 /// Recorded in the site's journal with the admission so that a replay can re-check every
 /// envelope (the key is per session and dies with it; the recording stays at the site,
-/// `docs/recording.md`). Its `Debug` form never shows the bytes.
+/// `docs/recording.md`). Its `Debug` form never shows the bytes, and its bytes are wiped when
+/// it is dropped (`zeroize`).
 #[derive(Clone, PartialEq, Eq)]
 pub struct SessionKey(pub [u8; 32]);
+
+impl Drop for SessionKey {
+    fn drop(&mut self) {
+        zeroize::Zeroize::zeroize(&mut self.0);
+    }
+}
+
+impl zeroize::ZeroizeOnDrop for SessionKey {}
 
 impl SessionKey {
     /// The key for ring's HMAC.
