@@ -161,6 +161,9 @@ pub(crate) fn transport(end: End) -> Arc<quinn::TransportConfig> {
     }
     t.send_window(16 << 20);
     t.max_concurrent_bidi_streams(quinn::VarInt::from_u32(0));
+    // No datagrams either way: the link does not use them, and quinn's default would buffer
+    // 1.25 MB of them per connection that nobody reads (found by the hostile-console test).
+    t.datagram_receive_buffer_size(None);
     // Keep-alive well under the idle timeout; a dead link is noticed in 3 s and re-dialled.
     t.keep_alive_interval(Some(Duration::from_millis(500)));
     t.max_idle_timeout(Some(quinn::IdleTimeout::from(quinn::VarInt::from_u32(

@@ -297,3 +297,45 @@ fn observers_beyond_the_cap_are_turned_away_the_operator_never_is() {
     let s = server.finish();
     assert!(s.over_capacity >= 3, "{}", s.over_capacity);
 }
+
+#[test]
+fn a_hostile_console_can_open_no_stream_towards_the_site_and_others_still_get_frames() {
+    let dir = pki("hostile");
+    let server = serve(&dir, "site");
+    let addr = server.local_addr();
+    let (honest, honest_sink) = watch(addr, &dir, "observer");
+    // A console of its own making (a real operator certificate, but not our client): it tries
+    // to open streams towards the site, as the 64 × 4 MiB windows of defect 5 invited.
+    let m = material(&TlsFiles::in_dir(&dir, "operator")).unwrap();
+    let mut tls = rustls::ClientConfig::builder_with_provider(provider())
+        .with_protocol_versions(&[&rustls::version::TLS13])
+        .unwrap()
+        .with_root_certificates(m.roots.clone())
+        .with_client_auth_cert(vec![m.cert.clone()], m.key.clone_key())
+        .unwrap();
+    tls.alpn_protocols = vec![ALPN.to_vec()];
+    let client = quinn::ClientConfig::new(Arc::new(
+        quinn::crypto::rustls::QuicClientConfig::try_from(tls).unwrap(),
+    ));
+    let rt = runtime().unwrap();
+    let (uni, bi, datagrams) = rt.block_on(async {
+        let mut endpoint = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
+        endpoint.set_default_client_config(client);
+        let conn = endpoint.connect(addr, "127.0.0.1").unwrap().await.unwrap();
+        let wait = Duration::from_millis(800);
+        let uni = tokio::time::timeout(wait, conn.open_uni()).await.is_ok();
+        let bi = tokio::time::timeout(wait, conn.open_bi()).await.is_ok();
+        // Datagrams are off at the site: nothing to fill that way either.
+        let datagrams = conn.max_datagram_size();
+        (uni, bi, datagrams)
+    });
+    assert!(!uni, "the site granted a unidirectional stream");
+    assert!(!bi, "the site granted a bidirectional stream");
+    assert_eq!(datagrams, None, "the site accepts datagrams");
+    // The honest console still gets what the site sends.
+    assert!(wait_until(|| server.consoles() >= 1));
+    server.send(&header(0, 9), header(0, 9).encode(b"frame"));
+    assert!(wait_until(|| honest_sink.received() == [1, 0]));
+    drop(honest.finish());
+    drop(server.finish());
+}
