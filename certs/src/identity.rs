@@ -121,8 +121,12 @@ mod tests {
         let ca = pki.ca().cert_der().unwrap();
         for role in Role::ALL {
             let id = pki.issue(role, 10, &[]).unwrap();
-            let peer =
-                verify_peer(&id.cert_der().unwrap(), &ca, unix_now(), Usage::Client).unwrap();
+            let usage = if role == Role::Site {
+                Usage::Server
+            } else {
+                Usage::Client
+            };
+            let peer = verify_peer(&id.cert_der().unwrap(), &ca, unix_now(), usage).unwrap();
             assert_eq!(peer.role, role);
             assert_eq!(peer.public_key.len(), 65);
         }
@@ -147,5 +151,57 @@ mod tests {
         assert!(verify_peer(b"garbage", &ca, unix_now(), Usage::Client).is_err());
         // The CA itself is not a role certificate.
         assert!(verify_peer(&ca, &ca, unix_now(), Usage::Client).is_err());
+    }
+
+    /// Subject alternative names of a certificate, as text.
+    fn names(der: &[u8]) -> Vec<String> {
+        let (_, cert) = parse_x509_certificate(der).unwrap();
+        cert.subject_alternative_name()
+            .unwrap()
+            .map(|san| {
+                san.value
+                    .general_names
+                    .iter()
+                    .map(|n| n.to_string())
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    #[test]
+    fn only_the_site_certificate_is_a_server_with_network_names() {
+        let pki = Pki::create("test CA", 10).unwrap();
+        let ca = pki.ca().cert_der().unwrap();
+        let site = pki.issue(Role::Site, 10, &["site.example".into()]).unwrap();
+        let site_der = site.cert_der().unwrap();
+        let site_names = names(&site_der);
+        for n in [
+            "DNSName(localhost)",
+            "IPAddress(7f:00:00:01)",
+            "DNSName(site.example)",
+        ] {
+            assert!(site_names.iter().any(|s| s == n), "{site_names:?}");
+        }
+        assert!(verify_peer(&site_der, &ca, unix_now(), Usage::Server).is_ok());
+        assert!(matches!(
+            verify_peer(&site_der, &ca, unix_now(), Usage::Client),
+            Err(CertError::Usage("ClientAuth"))
+        ));
+        for role in [Role::Operator, Role::Observer, Role::Staff] {
+            let der = pki.issue(role, 10, &[]).unwrap().cert_der().unwrap();
+            // A client only: no names a console's TLS could match, no ServerAuth.
+            assert_eq!(names(&der), Vec::<String>::new(), "{role:?}");
+            assert!(
+                matches!(
+                    verify_peer(&der, &ca, unix_now(), Usage::Server),
+                    Err(CertError::Usage("ServerAuth"))
+                ),
+                "{role:?}"
+            );
+            assert!(matches!(
+                pki.issue(role, 10, &["evil.example".into()]),
+                Err(CertError::NamesForSiteOnly(_))
+            ));
+        }
     }
 }

@@ -60,4 +60,7 @@ pub enum CertError {
     /// A handshake signature or message did not verify.
     #[error("handshake: {0}")]
     Handshake(&'static str),
+    /// Network names were asked for on a certificate that is not a site's.
+    #[error("only a site certificate carries network names (subject alternative names); a {0} certificate is a client's")]
+    NamesForSiteOnly(&'static str),
 }

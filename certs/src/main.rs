@@ -38,7 +38,7 @@ enum Command {
         /// Validity in days.
         #[arg(long, default_value_t = 30)]
         days: i64,
-        /// Extra subject alternative names (DNS names or IP addresses).
+        /// Extra subject alternative names (DNS names or IP addresses); site certificates only.
         #[arg(long)]
         san: Vec<String>,
     },
@@ -87,12 +87,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let ca_der = certs::pki::pem_to_der(&read(&ca)?, "CERTIFICATE")?;
             let der = certs::pki::pem_to_der(&read(&cert)?, "CERTIFICATE")?;
-            let peer = certs::verify_peer(
-                &der,
-                &ca_der,
-                certs::identity::unix_now(),
-                certs::identity::Usage::Client,
-            )?;
+            // The site is the server; every other role a client (`Pki::issue`).
+            let usage = match certs::identity::role_of(&der) {
+                Ok(certs::Role::Site) => certs::identity::Usage::Server,
+                _ => certs::identity::Usage::Client,
+            };
+            let peer = certs::verify_peer(&der, &ca_der, certs::identity::unix_now(), usage)?;
             println!(
                 "valid; role {}; fingerprint {}",
                 peer.role.common_name(),

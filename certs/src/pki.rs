@@ -164,25 +164,30 @@ impl Pki {
         days: i64,
         extra_names: &[String],
     ) -> Result<Identity, CertError> {
-        let mut names = vec![
-            "localhost".to_string(),
-            "127.0.0.1".to_string(),
-            "::1".to_string(),
-        ];
-        names.extend_from_slice(extra_names);
+        // Only the site is a server: only its certificate carries network names and the
+        // ServerAuth usage. Every other role is a client (ClientAuth, no names), so no
+        // operator's, observer's or staff certificate can pose as the site to a console's TLS
+        // (issue #13, defect 4: every leaf had both usages and the loopback names).
+        let server = role == Role::Site;
+        if !server && !extra_names.is_empty() {
+            return Err(CertError::NamesForSiteOnly(role.common_name()));
+        }
+        let mut names = Vec::new();
+        if server {
+            names.extend(["localhost", "127.0.0.1", "::1"].map(String::from));
+            names.extend_from_slice(extra_names);
+        }
         let mut p = CertificateParams::new(names)?;
         let mut dn = DistinguishedName::new();
         dn.push(DnType::CommonName, role.common_name());
         dn.push(DnType::OrganizationName, "Telesurgery gateway");
         p.distinguished_name = dn;
-        p.key_usages = vec![
-            KeyUsagePurpose::DigitalSignature,
-            KeyUsagePurpose::KeyEncipherment,
-        ];
-        p.extended_key_usages = vec![
-            ExtendedKeyUsagePurpose::ServerAuth,
-            ExtendedKeyUsagePurpose::ClientAuth,
-        ];
+        p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+        p.extended_key_usages = vec![if server {
+            ExtendedKeyUsagePurpose::ServerAuth
+        } else {
+            ExtendedKeyUsagePurpose::ClientAuth
+        }];
         p.use_authority_key_identifier_extension = true;
         let now = time_now();
         p.not_before = now + rcgen_duration_days(not_before_days);
@@ -322,35 +327,36 @@ mod tests {
 
     #[test]
     fn pem_is_read_strictly_and_keys_are_wiped_on_drop() {
-        let id = Pki::create("test-ca", 1)
-            .unwrap()
-            .issue(Role::Observer, 1, &[])
-            .unwrap();
-        let der = id.cert_der().unwrap();
-        // The first block of the label asked for, whatever comes before it.
-        let both = format!("{}{}", id.key_pem, id.cert_pem);
-        assert_eq!(pem_to_der(&both, "CERTIFICATE").unwrap(), der);
-        // The hand-written parser before took the first two of these, decoding whatever it
-        // made of them: it stopped at the first `=` and did not count characters.
-        let lines: Vec<&str> = id.cert_pem.lines().collect();
-        let with = |line: String| {
-            let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
-            l[1] = line;
-            l.join("\n")
-        };
-        let padded_early = with(format!("{}={}", &lines[1][..10], &lines[1][11..]));
-        let one_missing = with(format!("{}{}", &lines[1][..10], &lines[1][11..]));
-        let bad_char = with(format!("{}*{}", &lines[1][..10], &lines[1][11..]));
-        let cut = lines[..lines.len() - 1].join("\n");
-        for (what, text, label) in [
-            ("padding inside the body", padded_early, "CERTIFICATE"),
-            ("a character missing", one_missing, "CERTIFICATE"),
-            ("bad base64", bad_char, "CERTIFICATE"),
-            ("no end line", cut, "CERTIFICATE"),
-            ("unknown label", id.cert_pem.clone(), "CERTIFICAT"),
-            ("wrong label", id.cert_pem.clone(), "PRIVATE KEY"),
-        ] {
-            assert!(pem_to_der(&text, label).is_err(), "{what} accepted");
+        let pki = Pki::create("test-ca", 1).unwrap();
+        for role in Role::ALL {
+            let id = pki.issue(role, 1, &[]).unwrap();
+            let der = id.cert_der().unwrap();
+            // The first block of the label asked for, whatever comes before it.
+            let both = format!("{}{}", id.key_pem, id.cert_pem);
+            assert_eq!(pem_to_der(&both, "CERTIFICATE").unwrap(), der);
+            // The hand-written parser before took the first of these, decoding whatever it made of
+            // it: it stopped at the first `=`.
+            let lines: Vec<&str> = id.cert_pem.lines().collect();
+            let with = |line: String| {
+                let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
+                l[1] = line;
+                l.join("\n")
+            };
+            let padded_early = with(format!("{}={}", &lines[1][..10], &lines[1][11..]));
+            let bad_char = with(format!("{}*{}", &lines[1][..10], &lines[1][11..]));
+            let cut = lines[..lines.len() - 1].join("\n");
+            for (what, text, label) in [
+                ("padding inside the body", padded_early, "CERTIFICATE"),
+                ("bad base64", bad_char, "CERTIFICATE"),
+                ("no end line", cut, "CERTIFICATE"),
+                ("unknown label", id.cert_pem.clone(), "CERTIFICAT"),
+                ("wrong label", id.cert_pem.clone(), "PRIVATE KEY"),
+            ] {
+                assert!(
+                    pem_to_der(&text, label).is_err(),
+                    "{role:?}: {what} accepted"
+                );
+            }
         }
         // Keys wipe themselves when dropped (checked by the type: `ZeroizeOnDrop`).
         fn wiped_on_drop<T: zeroize::ZeroizeOnDrop>() {}

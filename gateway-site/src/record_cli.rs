@@ -150,10 +150,11 @@ fn check_signer(v: &record::Verification, ca: &Path) -> Result<String, String> {
     let ca_der = certs::pki::pem_to_der(&pem, "CERTIFICATE").map_err(|e| e.to_string())?;
     // The certificate must have been valid when the recording was made.
     let at = (v.started_unix_ns / 1_000_000_000) as i64;
-    let usage = if v.gateway == "site" {
-        certs::identity::Usage::Server
-    } else {
-        certs::identity::Usage::Client
+    // Checked as what it is (the site's a server certificate, every other role's a client's),
+    // then against the gateway the recording names.
+    let usage = match certs::identity::role_of(&v.certificate) {
+        Ok(certs::Role::Site) => certs::identity::Usage::Server,
+        _ => certs::identity::Usage::Client,
     };
     let peer = certs::identity::verify_peer(&v.certificate, &ca_der, at, usage)
         .map_err(|e| e.to_string())?;

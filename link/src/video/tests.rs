@@ -175,8 +175,13 @@ fn the_remote_refuses_a_server_that_is_not_the_site() {
     let c = client.finish();
     assert_eq!(c.connections, 0);
     assert!(c.failed_attempts >= 1);
+    // Refused by TLS already: an observer's certificate is a client's, not a server's
+    // (`certs::Pki::issue`); the role check behind it ("not the site") stays for any other.
     let why = c.last_error.unwrap_or_default();
-    assert!(why.contains("not the site"), "{why}");
+    assert!(
+        why.contains("extended key usage for server authentication"),
+        "{why}"
+    );
     assert_eq!(sink.received(), [0, 0]);
 }
 

@@ -1,5 +1,5 @@
-//! Site → remote authenticated end to end (issue #13, defect 4): a peer with a certificate of
-//! the CA that the console also reaches (as a router in between would be) publishes forged
+//! Site → remote authenticated end to end (issue #13, defect 4): a peer with a server
+//! certificate of the CA that the console also reaches (as a router in between would be) publishes forged
 //! states and probes on the site's keys while the operator drives. The console believes only
 //! what the site sealed for its session: the forgeries are refused and counted, no forged state
 //! reaches its view or its recording, no forged probe is answered, and teleop runs on. The same
@@ -51,11 +51,15 @@ fn forged_state(seq: u64) -> SiteToRemote {
 #[test]
 fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
     let (_serial, dir, pki, port) = setup("downlink");
-    // The forger listens with an observer's certificate (it carries the loopback names, like
-    // every leaf of this CA) and learns the operator's session id from its commands on tsg/up.
+    // The forger holds a server certificate of the CA (a second site, or a router given one:
+    // only site certificates are servers with network names) and learns the operator's session
+    // id from its commands on tsg/up.
+    let ca = certs::Pki::load(&pki).unwrap();
+    let other_site = ca.issue(certs::Role::Site, 5, &[]).unwrap();
+    certs::pki::write_identity(&pki, "other-site", &other_site).unwrap();
     let rogue_port = free_port();
     let mut zc =
-        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "observer"), &[], 3000, 500);
+        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "other-site"), &[], 3000, 500);
     zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
     zc["connect"] = serde_json::json!({ "endpoints": [] });
     let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
