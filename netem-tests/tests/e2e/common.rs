@@ -33,7 +33,10 @@ impl TempDir {
 
 impl Drop for TempDir {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+        // Kept when `E2E_KEEP` is set, to look at a failed run's reports and recordings.
+        if std::env::var_os("E2E_KEEP").is_none() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
     }
 }
 
@@ -73,6 +76,21 @@ pub fn script(dir: &Path, release_s: f64) -> PathBuf {
         format!(
             "[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = {release_s}\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = 0.5\n"
         ),
+    )
+    .unwrap();
+    path
+}
+
+/// A script that drives +x with the deadman held and releases it for 0.3 s every 3 s, so that
+/// a Hold (a command that came too late once) ends at the next re-arm. For tests about
+/// something else than the stop itself: the site's loop on this 2-core VM now and then stalls
+/// for ~100 ms just after a console connects (seen in 3 of ~10 runs of the flood and full-disk
+/// tests; the commands then expire and the site holds, as it must).
+pub fn rearming_script(dir: &Path) -> PathBuf {
+    let path = dir.join("rearming.toml");
+    std::fs::write(
+        &path,
+        "repeat_s = 3.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 0.3\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\nguidewire = 0.5\n",
     )
     .unwrap();
     path

@@ -34,22 +34,35 @@ fn answer_kind(answer: Option<SiteToRemote>) -> String {
     }
 }
 
-const REPLAYS: usize = 10_000;
+/// Replays while the site warms up (allocator arenas, queues), then replays measured.
+const WARM_UP: usize = 5_000;
+const MEASURED: usize = 15_000;
+const REPLAYS: usize = WARM_UP + MEASURED;
 
 #[test]
-fn ten_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_running() {
+fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_running() {
     let (_serial, dir, pki, port) = setup("hello-replay");
-    // Both run until interrupted (the flood takes ~25 s here; the durations are only a bound).
+    // Both run until interrupted (the flood takes ~45 s here; the durations are only a bound).
     let site = Site::in_dir(&dir, port, "", 180.0);
     let pid = site.child.id();
-    // The operator drives throughout (released for 0.5 s, then +x).
-    let operator = remote_in(&dir, &pki, port, "operator", 0.5, 170.0, "operator.json");
+    // The operator drives throughout (+x, re-arming every 3 s).
+    let operator = remote(
+        port,
+        &pki,
+        "operator",
+        &rearming_script(&dir.0),
+        170.0,
+        &dir.0.join("operator.json"),
+        &[],
+    );
 
     // Somebody on the network with a certificate of the CA (an observer's here: it may use the
     // handshake key) has captured one of the operator's Hellos.
     let signer = Signer::new(&certs::pki::load_identity(&pki, "operator").unwrap()).unwrap();
+    // Stamped 25 s ahead, so that every replay falls inside the site's ±30 s window and is
+    // refused as a replay (by its digest), not as stale (by its time).
     let (_never_finished, hello) =
-        ClientHandshake::start(&signer, certs::identity::unix_now_ms()).unwrap();
+        ClientHandshake::start(&signer, certs::identity::unix_now_ms() + 25_000).unwrap();
     let captured = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap();
     let zc = gateway_link::zenoh_config::remote(
         &TlsFiles::in_dir(&pki, "observer"),
@@ -88,13 +101,15 @@ fn ten_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_runnin
     // The Hello as first sent opens a session (the operator's console would finish it).
     assert_eq!(ask(1, 1), ["accept"]);
     std::thread::sleep(Duration::from_secs(2));
-    // Memory after the first half and after the second: a Hello's worth kept per replay would
-    // grow the second half like the first; allocator and queue warm-up happen in the first.
+    // Memory after the warm-up and after the measured replays. The site's resident size moves
+    // by up to 3.5 MiB on its own here (measured idle, with the operator driving), so the
+    // measured part is long enough that keeping anything of a Hello (its certificate alone is
+    // ~500 bytes) would stand out: 15 000 × 420 bytes is 6 MiB.
     let rss_start = rss_kib(pid);
     let t = Instant::now();
-    let mut answers = ask(REPLAYS / 2, 50);
+    let mut answers = ask(WARM_UP, 50);
     let rss_half = rss_kib(pid);
-    answers.extend(ask(REPLAYS / 2, 50));
+    answers.extend(ask(MEASURED, 50));
     let took = t.elapsed();
     let rss_end = rss_kib(pid);
     let mut by_kind = BTreeMap::<String, usize>::new();
@@ -107,9 +122,9 @@ fn ten_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_runnin
     );
     // Every replay was answered, and refused as a replay.
     assert_eq!(by_kind.get("replayed hello"), Some(&REPLAYS), "{by_kind:?}");
-    // Memory stays flat: under 1 MiB over the second 5000 (200 bytes a Hello would be more).
+    // Memory stays flat: under 6 MiB over the measured 15 000 (420 bytes a Hello).
     assert!(
-        rss_end < rss_half + 1024,
+        rss_end < rss_half + 6 * 1024,
         "site RSS grew {rss_start} → {rss_half} → {rss_end} KiB"
     );
     // A console that starts after the flood still gets its session (the table is not full).
