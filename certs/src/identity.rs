@@ -19,6 +19,34 @@ pub struct PeerIdentity {
     pub public_key: Vec<u8>,
 }
 
+/// The network names a certificate carries (subject alternative names: DNS names as they are,
+/// IP addresses in their usual text form, `127.0.0.1`, `::1`).
+pub fn network_names(der: &[u8]) -> Result<Vec<String>, CertError> {
+    use x509_parser::extensions::GeneralName;
+    let (_, cert) =
+        parse_x509_certificate(der).map_err(|e| CertError::Parse(format!("certificate: {e}")))?;
+    let Some(san) = cert
+        .subject_alternative_name()
+        .map_err(|e| CertError::Parse(e.to_string()))?
+    else {
+        return Ok(Vec::new());
+    };
+    Ok(san
+        .value
+        .general_names
+        .iter()
+        .filter_map(|n| match n {
+            GeneralName::DNSName(d) => Some(d.to_string()),
+            GeneralName::IPAddress(b) => match b.len() {
+                4 => Some(std::net::Ipv4Addr::from(<[u8; 4]>::try_from(*b).ok()?).to_string()),
+                16 => Some(std::net::Ipv6Addr::from(<[u8; 16]>::try_from(*b).ok()?).to_string()),
+                _ => None,
+            },
+            _ => None,
+        })
+        .collect())
+}
+
 /// Which usage the peer must have.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Usage {

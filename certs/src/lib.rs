@@ -60,6 +60,11 @@ pub enum CertError {
     /// A handshake signature or message did not verify.
     #[error("handshake: {0}")]
     Handshake(&'static str),
+    /// A Hello names a site this one is not.
+    #[error(
+        "the Hello is for site {0:?}, which is not one of this site's names (its certificate's)"
+    )]
+    OtherSite(String),
     /// Network names were asked for on a certificate that is not a site's.
     #[error("only a site certificate carries network names (subject alternative names); a {0} certificate is a client's")]
     NamesForSiteOnly(&'static str),

@@ -3,11 +3,11 @@
 //!
 //! ```text
 //! remote → site  Hello  { t_c, n_c, E_c, cert_c, sig_c = ECDSA_c(h_c) }
-//!                h_c = SHA-256("TSG-HELLO-2" | t_c | n_c | E_c | SHA-256(cert_c))
+//!                h_c = SHA-256("TSG-HELLO-3" | t_c | n_c | E_c | SHA-256(cert_c) | len | site)
 //! site → remote  Accept { id, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
-//!                h_s = SHA-256("TSG-ACCEPT-2" | h_c | id | n_s | E_s | SHA-256(cert_s))
-//! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-2" | id)
-//! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-2" | id)
+//!                h_s = SHA-256("TSG-ACCEPT-3" | h_c | id | n_s | E_s | SHA-256(cert_s))
+//! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-3" | id)
+//! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-3" | id)
 //! ```
 //!
 //! Each signature covers a hash of the transcript so far, the way TLS 1.3's CertificateVerify
@@ -45,14 +45,17 @@ use crate::identity::{verify_peer, PeerIdentity, Usage};
 use crate::pki::Identity;
 use crate::{CertError, Role};
 
-const HELLO_LABEL: &[u8] = b"TSG-HELLO-2";
-const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-2";
-const UP_LABEL: &[u8] = b"TSG-UP-2";
-const DOWN_LABEL: &[u8] = b"TSG-DOWN-2";
+const HELLO_LABEL: &[u8] = b"TSG-HELLO-3";
+const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-3";
+const UP_LABEL: &[u8] = b"TSG-UP-3";
+const DOWN_LABEL: &[u8] = b"TSG-DOWN-3";
 
 /// A loaded signing identity: certificate DER and ECDSA key.
 pub struct Signer {
     cert_der: Vec<u8>,
+    /// The network names in the certificate (DNS names and IP addresses as text): the names a
+    /// Hello may give for this site.
+    names: Vec<String>,
     key: EcdsaKeyPair,
     rng: SystemRandom,
 }
@@ -67,11 +70,18 @@ impl Signer {
             &rng,
         )
         .map_err(|_| CertError::Parse("private key is not an ECDSA P-256 PKCS#8 key".into()))?;
+        let cert_der = identity.cert_der()?;
         Ok(Self {
-            cert_der: identity.cert_der()?,
+            names: crate::identity::network_names(&cert_der)?,
+            cert_der,
             key,
             rng,
         })
+    }
+
+    /// The network names in this identity's certificate.
+    pub fn names(&self) -> &[String] {
+        &self.names
     }
 
     fn sign(&self, parts: &[&[u8]]) -> Result<Vec<u8>, CertError> {
@@ -142,6 +152,7 @@ fn hello_hash(
     nonce: &[u8; 32],
     ephemeral: &[u8; 32],
     cert_der: &[u8],
+    site: &str,
 ) -> [u8; 32] {
     sha256(&[
         HELLO_LABEL,
@@ -149,6 +160,8 @@ fn hello_hash(
         nonce,
         ephemeral,
         &sha256(&[cert_der]),
+        &(site.len() as u16).to_le_bytes(),
+        site.as_bytes(),
     ])
 }
 
@@ -222,9 +235,16 @@ pub struct Established {
 }
 
 impl ClientHandshake {
-    /// Start: a Hello signed with the remote's identity, stamped with its wall clock
-    /// `now_unix_ms`.
-    pub fn start(signer: &Signer, now_unix_ms: i64) -> Result<(Self, Hello), CertError> {
+    /// Start: a Hello for the site named `site` (the host the console dials), signed with the
+    /// remote's identity, stamped with its wall clock `now_unix_ms`.
+    pub fn start(
+        signer: &Signer,
+        now_unix_ms: i64,
+        site: &str,
+    ) -> Result<(Self, Hello), CertError> {
+        if site.len() > gateway_core::protocol::wire::MAX_SITE_NAME_LEN {
+            return Err(CertError::Handshake("site name too long"));
+        }
         let client_nonce = random::<32>(&signer.rng)?;
         let (private, ephemeral_public) = ephemeral(&signer.rng)?;
         let hello_hash = hello_hash(
@@ -232,6 +252,7 @@ impl ClientHandshake {
             &client_nonce,
             &ephemeral_public,
             &signer.cert_der,
+            site,
         );
         let signature = signer.sign(&[&hello_hash])?;
         Ok((
@@ -244,6 +265,7 @@ impl ClientHandshake {
                 sent_unix_ms: now_unix_ms,
                 client_nonce,
                 ephemeral_public,
+                site: site.to_string(),
                 certificate: signer.cert_der.clone(),
                 signature,
             },
@@ -317,8 +339,14 @@ pub fn accept(
         &hello.client_nonce,
         &hello.ephemeral_public,
         &hello.certificate,
+        &hello.site,
     );
     verify_signature(&peer.public_key, &[&hello_hash], &hello.signature)?;
+    // A Hello is for one site: the name the console dialled must be one of this site's
+    // (a Hello captured at another site of the same CA opens nothing here).
+    if !signer.names.iter().any(|n| *n == hello.site) {
+        return Err(CertError::OtherSite(hello.site.clone()));
+    }
     let server_nonce = random::<32>(&signer.rng)?;
     let (private, ephemeral_public) = ephemeral(&signer.rng)?;
     let transcript = accept_hash(
@@ -371,7 +399,7 @@ mod tests {
         let ca = pki.ca().cert_der().unwrap();
         let site = Signer::new(&pki.issue(Role::Site, 5, &[]).unwrap()).unwrap();
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
-        let (client, hello) = ClientHandshake::start(&op, NOW_MS).unwrap();
+        let (client, hello) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert_eq!(hello.sent_unix_ms, NOW_MS);
         let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), SessionId(77)).unwrap();
         assert_eq!(at_site.peer.role, Role::Operator);
@@ -399,10 +427,51 @@ mod tests {
         let (_, replayed) = accept(&site, &hello, &ca, unix_now(), SessionId(78)).unwrap();
         assert_eq!(replayed.hello, at_site.hello);
         assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
-        // An operator cannot pose as the site.
-        let (client2, hello2) = ClientHandshake::start(&op, NOW_MS).unwrap();
-        let (fake, _) = accept(&op, &hello2, &ca, unix_now(), SessionId(2)).unwrap();
+        // An operator cannot pose as the site: its certificate names no site (it is a client's),
+        // and an Accept signed with it is refused by the remote (its role is not `site`).
+        let (client2, hello2) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
+        assert!(matches!(
+            accept(&op, &hello2, &ca, unix_now(), SessionId(2)),
+            Err(CertError::OtherSite(_))
+        ));
+        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), SessionId(2)).unwrap();
+        fake.certificate = op.cert_der().to_vec();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
+    }
+
+    #[test]
+    fn a_hello_opens_only_at_the_site_it_names() {
+        // Two sites of one CA. A Hello for site A, captured and replayed at site B, is refused
+        // there (before issue #13 it was good at every site of the CA).
+        let pki = Pki::create("CA", 5).unwrap();
+        let ca = pki.ca().cert_der().unwrap();
+        let a = Signer::new(&pki.issue(Role::Site, 5, &["a.example".into()]).unwrap()).unwrap();
+        let b = Signer::new(&pki.issue(Role::Site, 5, &["b.example".into()]).unwrap()).unwrap();
+        assert!(
+            a.names().contains(&"a.example".to_string()),
+            "{:?}",
+            a.names()
+        );
+        assert!(
+            a.names().contains(&"127.0.0.1".to_string()),
+            "{:?}",
+            a.names()
+        );
+        assert!(a.names().contains(&"::1".to_string()), "{:?}", a.names());
+        let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
+        let (_, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
+        assert!(accept(&a, &hello, &ca, unix_now(), SessionId(1)).is_ok());
+        match accept(&b, &hello, &ca, unix_now(), SessionId(2)) {
+            Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
+            other => panic!("{:?}", other.map(|_| ())),
+        }
+        // The name is signed: changed to B's, the signature no longer verifies.
+        let mut renamed = hello.clone();
+        renamed.site = "b.example".into();
+        assert!(matches!(
+            accept(&b, &renamed, &ca, unix_now(), SessionId(3)),
+            Err(CertError::Handshake("bad signature"))
+        ));
     }
 
     #[test]
@@ -416,12 +485,13 @@ mod tests {
         let site = Signer::new(&pki.issue(Role::Site, 5, &[]).unwrap()).unwrap();
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let observer = Signer::new(&pki.issue(Role::Observer, 5, &[]).unwrap()).unwrap();
-        let (client, hello) = ClientHandshake::start(&op, NOW_MS).unwrap();
+        let (client, hello) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         let h = hello_hash(
             hello.sent_unix_ms,
             &hello.client_nonce,
             &hello.ephemeral_public,
             &observer.cert_der,
+            &hello.site,
         );
         let resigned = Hello {
             certificate: observer.cert_der.clone(),

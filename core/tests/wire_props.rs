@@ -75,14 +75,16 @@ fn remote_message() -> impl Strategy<Value = RemoteToSite> {
             any::<[u8; 32]>(),
             any::<[u8; 32]>(),
             proptest::collection::vec(any::<u8>(), 0..2000),
-            proptest::collection::vec(any::<u8>(), 0..100)
+            proptest::collection::vec(any::<u8>(), 0..100),
+            "[a-z0-9.:\\-]{0,60}"
         )
             .prop_map(
-                |(sent_unix_ms, client_nonce, ephemeral_public, certificate, signature)| {
+                |(sent_unix_ms, client_nonce, ephemeral_public, certificate, signature, site)| {
                     RemoteToSite::Hello(Hello {
                         sent_unix_ms,
                         client_nonce,
                         ephemeral_public,
+                        site,
                         certificate,
                         signature,
                     })

@@ -54,6 +54,19 @@ pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// The host of a checked `quic/<host>:<port>` endpoint, as a certificate names it (`[::1]`
+/// gives `::1`): the site a console's Hello is for.
+pub fn endpoint_host(endpoint: &str) -> Option<&str> {
+    let address = endpoint.strip_prefix("quic/")?;
+    let (host, port) = address.rsplit_once(':')?;
+    port.parse::<u16>().ok()?;
+    let host = host
+        .strip_prefix('[')
+        .and_then(|h| h.strip_suffix(']'))
+        .unwrap_or(host);
+    (!host.is_empty()).then_some(host)
+}
+
 fn tls(files: &TlsFiles) -> Value {
     json!({
         "root_ca_certificate": files.ca,
@@ -133,7 +146,20 @@ pub fn remote(files: &TlsFiles, endpoints: &[String], timeout_ms: u64, lease_ms:
 
 #[cfg(test)]
 mod endpoint_tests {
-    use super::check_endpoint;
+    use super::{check_endpoint, endpoint_host};
+
+    #[test]
+    fn the_host_of_an_endpoint_is_the_name_a_hello_gives() {
+        assert_eq!(endpoint_host("quic/127.0.0.1:7447"), Some("127.0.0.1"));
+        assert_eq!(endpoint_host("quic/[::1]:7447"), Some("::1"));
+        assert_eq!(
+            endpoint_host("quic/site.example:7447"),
+            Some("site.example")
+        );
+        assert_eq!(endpoint_host("quic/:7447"), None);
+        assert_eq!(endpoint_host("quic/site.example"), None);
+        assert_eq!(endpoint_host("tcp/127.0.0.1:7447"), None);
+    }
 
     #[test]
     fn only_plain_quic_endpoints_pass() {

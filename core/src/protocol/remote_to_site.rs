@@ -80,6 +80,9 @@ pub struct Hello {
     pub client_nonce: [u8; 32],
     /// Ephemeral X25519 public key.
     pub ephemeral_public: [u8; 32],
+    /// The site this Hello is for: the host the console dialled, one of the names in the
+    /// site's certificate (signed; a site refuses a Hello for another, issue #13 defect 4).
+    pub site: String,
     /// The sender's certificate (DER).
     pub certificate: Vec<u8>,
     /// ECDSA P-256 signature over the handshake transcript.

@@ -27,8 +27,9 @@ pub use super::site_to_remote::{Accept, ProbeMsg, SiteState, SiteToRemote};
 use super::SessionId;
 use crate::time::RemoteTime;
 
-/// The protocol version this build speaks (2: the Hello carries its signed time, issue #13).
-pub const VERSION: u8 = 2;
+/// The protocol version this build speaks (2: the Hello carries its signed time; 3: and the
+/// name of the site it is for; issue #13).
+pub const VERSION: u8 = 3;
 /// Magic bytes at the start of every message.
 pub const MAGIC: [u8; 2] = *b"TS";
 /// Length of the HMAC-SHA256 tag.
@@ -37,6 +38,8 @@ pub const TAG_LEN: usize = 32;
 pub const MAX_CERT_LEN: usize = 8192;
 /// Largest signature accepted in a handshake message.
 pub const MAX_SIGNATURE_LEN: usize = 256;
+/// Longest site name in a Hello (a DNS name has at most 253 characters).
+pub const MAX_SITE_NAME_LEN: usize = 253;
 /// Most sessions one sealed message carries tags for (the gate's session table holds 64).
 pub const MAX_SEALED_FOR: usize = 64;
 /// Largest message inside a seal (a state is 300 bytes).
@@ -307,6 +310,7 @@ pub fn encode_remote_to_site(
             w.i64(h.sent_unix_ms);
             w.bytes(&h.client_nonce);
             w.bytes(&h.ephemeral_public);
+            w.blob(h.site.as_bytes());
             w.blob(&h.certificate);
             w.blob(&h.signature);
             w.0
@@ -345,6 +349,8 @@ pub fn decode_remote_to_site(bytes: &[u8]) -> Result<RemoteToSite, WireError> {
             sent_unix_ms: r.i64()?,
             client_nonce: r.array()?,
             ephemeral_public: r.array()?,
+            site: String::from_utf8(r.blob("site", MAX_SITE_NAME_LEN)?)
+                .map_err(|_| WireError::InvalidField("site"))?,
             certificate: r.blob("certificate", MAX_CERT_LEN)?,
             signature: r.blob("signature", MAX_SIGNATURE_LEN)?,
         }),

@@ -88,10 +88,19 @@ pub fn run(
         )
     })?;
 
+    // The Hello names the site this console dialled (the first endpoint's host, a name in the
+    // site's certificate, as its TLS checks): a Hello for one site opens nothing at another.
+    let site_name = config
+        .connect
+        .first()
+        .and_then(|e| gateway_link::zenoh_config::endpoint_host(e))
+        .map(str::to_string)
+        .context("no site endpoint to connect to")?;
     let first = handshake(
         &z,
         &signer,
         &ca_der,
+        &site_name,
         Duration::from_millis(config.connect_timeout_ms),
     )?;
     let mut session = first.session;
@@ -330,8 +339,15 @@ pub fn run(
         {
             let (tx, rx) = sync_channel(1);
             let (z2, signer2, ca2) = (z.clone(), signer.clone(), ca_der.clone());
+            let site2 = site_name.clone();
             std::thread::spawn(move || {
-                let _ = tx.send(handshake(&z2, &signer2, &ca2, Duration::from_millis(3000)));
+                let _ = tx.send(handshake(
+                    &z2,
+                    &signer2,
+                    &ca2,
+                    &site2,
+                    Duration::from_millis(3000),
+                ));
             });
             reconnect = Some(rx);
         }

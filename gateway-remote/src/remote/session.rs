@@ -30,7 +30,8 @@ impl Current {
     }
 }
 
-/// The session handshake: a Hello in a query, an Accept in the reply.
+/// The session handshake: a Hello for the site named `site` (the host the console dials) in a
+/// query, an Accept in the reply.
 ///
 /// Every reply to a query is read, not just the first: anybody the console reaches (a router,
 /// a peer with any certificate of the CA) could answer on the handshake key, so the first
@@ -41,6 +42,7 @@ pub(crate) fn handshake(
     z: &zenoh::Session,
     signer: &Signer,
     ca_der: &[u8],
+    site: &str,
     timeout: Duration,
 ) -> anyhow::Result<certs::session::Established> {
     let deadline = Instant::now() + timeout;
@@ -48,7 +50,7 @@ pub(crate) fn handshake(
     while Instant::now() < deadline {
         // A fresh Hello for every query: the site takes each Hello once (its gate refuses a
         // repeat as a replay), so one whose answer was lost is not sent again.
-        let (client, hello) = ClientHandshake::start(signer, certs::identity::unix_now_ms())?;
+        let (client, hello) = ClientHandshake::start(signer, certs::identity::unix_now_ms(), site)?;
         let hello_bytes = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None)?;
         let wait = deadline
             .saturating_duration_since(Instant::now())

@@ -61,8 +61,12 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
     let signer = Signer::new(&certs::pki::load_identity(&pki, "operator").unwrap()).unwrap();
     // Stamped 25 s ahead, so that every replay falls inside the site's ±30 s window and is
     // refused as a replay (by its digest), not as stale (by its time).
-    let (_never_finished, hello) =
-        ClientHandshake::start(&signer, certs::identity::unix_now_ms() + 25_000).unwrap();
+    let (_never_finished, hello) = ClientHandshake::start(
+        &signer,
+        certs::identity::unix_now_ms() + 25_000,
+        "127.0.0.1",
+    )
+    .unwrap();
     let captured = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap();
     let zc = gateway_link::zenoh_config::remote(
         &TlsFiles::in_dir(&pki, "observer"),
