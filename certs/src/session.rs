@@ -344,7 +344,7 @@ pub fn accept(
     verify_signature(&peer.public_key, &[&hello_hash], &hello.signature)?;
     // A Hello is for one site: the name the console dialled must be one of this site's
     // (a Hello captured at another site of the same CA opens nothing here).
-    if !signer.names.iter().any(|n| *n == hello.site) {
+    if !signer.names.contains(&hello.site) {
         return Err(CertError::OtherSite(hello.site.clone()));
     }
     let server_nonce = random::<32>(&signer.rng)?;

@@ -96,6 +96,18 @@ pub fn rearming_script(dir: &Path) -> PathBuf {
     path
 }
 
+/// An operator console on [`rearming_script`] for `duration_s`, reporting to `report`.
+pub fn rearming_operator(
+    dir: &Path,
+    pki: &Path,
+    port: u16,
+    duration_s: f64,
+    report: &Path,
+) -> Child {
+    let script = rearming_script(dir);
+    remote(port, pki, "operator", &script, duration_s, report, &[])
+}
+
 /// A running site whose stderr lines are collected with their arrival times.
 pub struct Site {
     pub child: Child,

@@ -46,15 +46,7 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
     let site = Site::in_dir(&dir, port, "", 180.0);
     let pid = site.child.id();
     // The operator drives throughout (+x, re-arming every 3 s).
-    let operator = remote(
-        port,
-        &pki,
-        "operator",
-        &rearming_script(&dir.0),
-        170.0,
-        &dir.0.join("operator.json"),
-        &[],
-    );
+    let operator = rearming_operator(&dir.0, &pki, port, 170.0, &dir.0.join("operator.json"));
 
     // Somebody on the network with a certificate of the CA (an observer's here: it may use the
     // handshake key) has captured one of the operator's Hellos.

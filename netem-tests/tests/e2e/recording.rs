@@ -12,15 +12,7 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     let (_serial, dir, pki, port) = setup("record");
     let site = Site::in_dir(&dir, port, "", 5.0);
     let rr = dir.0.join("remote.json");
-    let mut r = remote(
-        port,
-        &pki,
-        "operator",
-        &rearming_script(&dir.0),
-        3.5,
-        &rr,
-        &[],
-    );
+    let mut r = rearming_operator(&dir.0, &pki, port, 3.5, &rr);
     assert!(r.wait().unwrap().success());
     let site_report = site.finish(&dir.0.join("site.json"));
     let remote_report = read(&rr);
@@ -278,15 +270,7 @@ fn a_full_disk_stops_the_recording_not_control() {
         started.elapsed()
     );
     let rr = dir.0.join("remote.json");
-    let mut r = remote(
-        port,
-        &pki,
-        "operator",
-        &rearming_script(&dir.0),
-        3.5,
-        &rr,
-        &[],
-    );
+    let mut r = rearming_operator(&dir.0, &pki, port, 3.5, &rr);
     assert!(r.wait().unwrap().success());
     let status = child.wait().unwrap();
     let lines = lines.join().unwrap();
