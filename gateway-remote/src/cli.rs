@@ -41,6 +41,10 @@ pub struct Cli {
     /// Site endpoint(s).
     #[arg(long, default_value = "quic/127.0.0.1:7447")]
     pub connect: Vec<String>,
+    /// The site's name signed into the Hello (default: the first endpoint's host); needed when
+    /// a router is dialled instead of the site.
+    #[arg(long)]
+    pub site_name: Option<String>,
     /// PKI folder (ca.pem and the identity's .pem/.key).
     #[arg(long, default_value = "dev-certs")]
     pub pki_dir: PathBuf,
@@ -166,6 +170,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         record_dir: (!cli.no_record).then_some(cli.record_dir),
         viewer: (!cli.no_viewer).then_some(cli.viewer),
         video_connect: cli.video_connect,
+        site_name: cli.site_name,
         #[cfg(feature = "fault-injection")]
         faults: match faults(cli.inject, cli.clock_step_at_s, cli.clock_step_s) {
             Ok(f) => f,

@@ -61,6 +61,10 @@ pub struct RemoteSettings {
     pub record_dir: Option<PathBuf>,
     /// Serve the fluoroscopy viewer page here (None: no viewer). Loopback only.
     pub viewer: Option<std::net::SocketAddr>,
+    /// The name of the site this console is for, signed into its Hello; the site refuses a
+    /// Hello for a name its certificate does not carry. None: the first `connect` endpoint's
+    /// host (what TLS checks too). Needed when a router is dialled instead of the site.
+    pub site_name: Option<String>,
     /// The site's video link (None: the first `connect` endpoint's host, port + 1, as the site
     /// derives its own; [`gateway_link::video::default_addr`]).
     pub video_connect: Option<std::net::SocketAddr>,
@@ -85,6 +89,7 @@ impl Default for RemoteSettings {
             record_dir: Some(PathBuf::from("recordings")),
             viewer: None,
             video_connect: None,
+            site_name: None,
             #[cfg(feature = "fault-injection")]
             faults: Faults::default(),
         }
@@ -117,6 +122,9 @@ pub enum ConfigError {
     /// The viewer would be reachable from the network.
     #[error("the viewer must be on a loopback address (the page is not authenticated), got {0}")]
     ViewerNotLoopback(std::net::SocketAddr),
+    /// No usable site name.
+    #[error("site name {0:?}: give a DNS name or IP address of the site (one its certificate carries), at most 253 characters")]
+    SiteName(String),
     /// The video link's address cannot be derived.
     #[error("no video link address: {0:?} is not an IP address and port to derive one from (give --video-connect)")]
     NoVideoAddress(Option<String>),
@@ -129,6 +137,7 @@ pub struct RemoteConfig {
     pub(super) settings: RemoteSettings,
     pub(super) period: Duration,
     pub(super) video_addr: std::net::SocketAddr,
+    pub(super) site_name: String,
 }
 
 impl RemoteConfig {
@@ -145,6 +154,11 @@ impl RemoteConfig {
     /// The command period.
     pub fn period(&self) -> Duration {
         self.period
+    }
+
+    /// The site's name the Hello gives.
+    pub fn site_name(&self) -> &str {
+        &self.site_name
     }
 }
 
@@ -183,9 +197,27 @@ impl TryFrom<RemoteSettings> for RemoteConfig {
                     .and_then(|e| gateway_link::video::default_addr(e))
             })
             .ok_or_else(|| ConfigError::NoVideoAddress(s.connect.first().cloned()))?;
+        let site_name = match &s.site_name {
+            Some(name) => name.clone(),
+            None => s
+                .connect
+                .first()
+                .and_then(|e| gateway_link::zenoh_config::endpoint_host(e))
+                .unwrap_or_default()
+                .to_string(),
+        };
+        let usable = |n: &str| {
+            !n.is_empty()
+                && n.len() <= gateway_core::protocol::wire::MAX_SITE_NAME_LEN
+                && n.chars().all(|c| c.is_ascii_graphic())
+        };
+        if !usable(&site_name) {
+            return Err(ConfigError::SiteName(site_name));
+        }
         Ok(RemoteConfig {
             period: Duration::from_secs_f64(1.0 / s.rate_hz),
             video_addr,
+            site_name,
             settings: s,
         })
     }
@@ -194,6 +226,28 @@ impl TryFrom<RemoteSettings> for RemoteConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_site_name_is_the_dialled_host_unless_given_and_must_be_a_name() {
+        let s = |connect: &str, name: Option<&str>| RemoteSettings {
+            connect: vec![connect.into()],
+            site_name: name.map(String::from),
+            ..RemoteSettings::default()
+        };
+        let name = |c, n| RemoteConfig::try_from(s(c, n)).map(|c| c.site_name().to_string());
+        assert_eq!(name("quic/127.0.0.1:7447", None), Ok("127.0.0.1".into()));
+        assert_eq!(name("quic/[::1]:7447", None), Ok("::1".into()));
+        assert_eq!(
+            name("quic/127.0.0.2:7447", Some("site-a.example")),
+            Ok("site-a.example".into())
+        );
+        for bad in ["", "two words", &"x".repeat(254), "tab\there"] {
+            assert_eq!(
+                name("quic/127.0.0.1:7447", Some(bad)),
+                Err(ConfigError::SiteName(bad.into()))
+            );
+        }
+    }
 
     #[test]
     fn a_rate_of_zero_or_nonsense_is_refused_not_a_panic() {

@@ -52,6 +52,9 @@ pub fn run(
 ) -> anyhow::Result<RemoteReport> {
     let period = config.period();
     let video_addr = config.video_addr;
+    // The Hello names the site this console is for (by default the host it dials, a name in the
+    // site's certificate, as its TLS checks): a Hello for one site opens nothing at another.
+    let site_name = config.site_name.clone();
     let config = config.settings;
     let files = TlsFiles::in_dir(&config.pki_dir, &config.identity);
     for f in [&files.ca, &files.cert, &files.key] {
@@ -88,14 +91,6 @@ pub fn run(
         )
     })?;
 
-    // The Hello names the site this console dialled (the first endpoint's host, a name in the
-    // site's certificate, as its TLS checks): a Hello for one site opens nothing at another.
-    let site_name = config
-        .connect
-        .first()
-        .and_then(|e| gateway_link::zenoh_config::endpoint_host(e))
-        .map(str::to_string)
-        .context("no site endpoint to connect to")?;
     let first = handshake(
         &z,
         &signer,

@@ -176,3 +176,44 @@ fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_driv
     assert!(num(&s, &["accepted"]) > 400.0, "Alice drives: {s}");
     assert!(num(&s, &["max_magnet_travel_m"]) > 0.005, "{s}");
 }
+
+#[test]
+fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
+    let (_serial, dir, pki, port) = setup("other-site");
+    let site = Site::in_dir(&dir, port, "", 6.0);
+    let script = script(&dir.0, 0.5);
+    // The console believes it is talking to another hospital's site (the name is signed into
+    // its Hello); this site's certificate carries only the loopback names.
+    let wrong = wait_any(remote(
+        port,
+        &pki,
+        "operator",
+        &script,
+        2.0,
+        &dir.0.join("wrong.json"),
+        &["--site-name", "st-elsewhere.example"],
+    ));
+    let right = wait_any(remote(
+        port,
+        &pki,
+        "operator",
+        &script,
+        2.0,
+        &dir.0.join("right.json"),
+        &["--site-name", "localhost"],
+    ));
+    let s = site.finish(&dir.0.join("site.json"));
+    let why = String::from_utf8_lossy(&wrong.stderr);
+    assert!(!wrong.status.success(), "{why}");
+    assert!(
+        why.contains("the Hello is for site \"st-elsewhere.example\""),
+        "{why}"
+    );
+    assert!(
+        right.status.success(),
+        "{}",
+        String::from_utf8_lossy(&right.stderr)
+    );
+    assert!(num(&s, &["handshakes_refused"]) >= 1.0, "{s}");
+    assert_eq!(num(&s, &["sessions", "operator"]), 1.0, "{s}");
+}
