@@ -232,6 +232,8 @@ impl Gate {
 
     /// An empty gate.
     pub fn new() -> Self {
+        // Every open session gets its tag in one sealed message.
+        const { assert!(Self::MAX_SESSIONS <= wire::MAX_SEALED_FOR) };
         Self::default()
     }
 

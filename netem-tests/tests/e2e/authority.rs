@@ -60,9 +60,7 @@ fn authority_log(dir: &std::path::Path) -> AuthorityLog {
 fn a_second_operator_console_leaves_the_first_ones_clock_rtt_and_acceptance_unchanged() {
     let (_serial, dir, pki, port) = setup("second-console");
     // Console B: its own operator certificate from the same CA.
-    let ca = certs::Pki::load(&pki).unwrap();
-    let b_identity = ca.issue(certs::Role::Operator, 5, &[]).unwrap();
-    certs::pki::write_identity(&pki, "operator-b", &b_identity).unwrap();
+    issue_as(&pki, certs::Role::Operator, "operator-b");
     let site = Site::in_dir(&dir, port, "[fluoro]\npixels = 256\n", 13.0);
     let a = remote_in(&dir, &pki, port, "operator", 1.0, 10.0, "a.json");
     // B starts 3 s into A's teleop and runs 5 s: it asks for authority and sends commands.

@@ -347,6 +347,14 @@ pub fn find_key<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
 }
 
 /// One test's world: the serial lock, a fresh folder with its PKI, a free port pair.
+/// Issue one more certificate of `role` from the test's CA and write it as `name` in `pki`
+/// (one certificate per person or console).
+pub fn issue_as(pki: &Path, role: certs::Role, name: &str) -> certs::pki::Identity {
+    let id = certs::Pki::load(pki).unwrap().issue(role, 5, &[]).unwrap();
+    certs::pki::write_identity(pki, name, &id).unwrap();
+    id
+}
+
 pub fn setup(name: &str) -> (std::sync::MutexGuard<'static, ()>, TempDir, PathBuf, u16) {
     let serial = serial();
     let dir = TempDir::new(name);

@@ -54,9 +54,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     // The forger holds a server certificate of the CA (a second site, or a router given one:
     // only site certificates are servers with network names) and learns the operator's session
     // id from its commands on tsg/up.
-    let ca = certs::Pki::load(&pki).unwrap();
-    let other_site = ca.issue(certs::Role::Site, 5, &[]).unwrap();
-    certs::pki::write_identity(&pki, "other-site", &other_site).unwrap();
+    issue_as(&pki, certs::Role::Site, "other-site");
     let rogue_port = free_port();
     let mut zc =
         gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "other-site"), &[], 3000, 500);

@@ -150,10 +150,8 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
 fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_drives() {
     let (_serial, dir, pki, port) = setup("revoked");
     // One certificate per person: two operators, Bob's revoked in the site's configuration.
-    let ca = certs::Pki::load(&pki).unwrap();
     let issue = |name: &str| {
-        let id = ca.issue(certs::Role::Operator, 5, &[]).unwrap();
-        certs::pki::write_identity(&pki, name, &id).unwrap();
+        let id = issue_as(&pki, certs::Role::Operator, name);
         certs::identity::fingerprint(&id.cert_der().unwrap())
     };
     let _alice = issue("alice");
