@@ -25,6 +25,7 @@
 //! | [`guidewire`] | the hard-magnetic elastica tip model (thesis 2.4.3, eq. 2.70–2.82) and the full tip prediction |
 //! | [`vessel`] | the vessel phantom (centerline tree, left ICA → MCA) and the guidewire's route through it, steered by the tip model at bifurcations |
 //! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, the link's send policy ([`fluoro::feed`]), the stalest-plane rule, rate/quality adaptation, the remote's site-clock estimate for frame age |
+//! | [`console`] | the operator's console page: painted (not decoded) frames as the view, the page's liveness and deadman re-arm, one page at a time |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
 //! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
@@ -35,6 +36,7 @@
 //! | [`time`] | site time and remote time as values, never clock reads |
 //! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
+pub mod console;
 pub mod elliptic;
 pub mod estop;
 pub mod fluoro;

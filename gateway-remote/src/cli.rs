@@ -21,6 +21,9 @@ pub enum InputKind {
     Keyboard,
     /// A gamepad through gilrs (build with `--features gamepad`); `--gamepad-mapping` sets the map.
     Gamepad,
+    /// The console page in the browser (served at `--viewer`): held keys or the browser's
+    /// Gamepad API, and what the page painted is what commands report as seen (issue #14).
+    Console,
 }
 
 /// Fault injection for the end-to-end tests (feature `fault-injection`).
@@ -122,8 +125,8 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         (None, Some(_)) => InputKind::Script,
         (None, None) => {
             eprintln!(
-                "error: choose the operator's input: --input keyboard, --input gamepad, or \
-                 --script FILE (--script demo for the built-in demo; a script holds the deadman \
+                "error: choose the operator's input: --input console (the browser page), \
+                 --input keyboard, --input gamepad, or --script FILE (--script demo for the built-in demo; a script holds the deadman \
                  by itself)"
             );
             return ExitCode::from(2);
@@ -131,6 +134,11 @@ pub fn run_cli(cli: Cli) -> ExitCode {
     };
     let input: Box<dyn InputSource> = match kind {
         InputKind::Keyboard => Box::new(KeyboardInput::spawn()),
+        InputKind::Console if cli.no_viewer => {
+            eprintln!("error: --input console is the page the viewer serves; drop --no-viewer");
+            return ExitCode::from(2);
+        }
+        InputKind::Console => Box::new(crate::viewer::Console::new().input()),
         InputKind::Gamepad => match gamepad(&cli.gamepad_mapping) {
             Ok(g) => g,
             Err(e) => {

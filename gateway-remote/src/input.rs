@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
-use gateway_core::protocol::remote_to_site::ModeRequest;
+use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame};
+
+use crate::viewer::Console;
 
 /// One sample of the operator's controls.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -30,6 +32,15 @@ pub trait InputSource: Send {
     fn sample(&mut self, since_start: Duration) -> OperatorInput;
     /// A short name for the status line.
     fn name(&self) -> &'static str;
+    /// What the next command reports as shown, given the newest frames the remote decoded.
+    /// A source with a screen of its own (the console page) reports what it painted instead.
+    fn shown(&mut self, decoded: Option<ShownFrame>) -> Option<ShownFrame> {
+        decoded
+    }
+    /// The console page behind this source, if it is one (the viewer serves its socket).
+    fn console(&self) -> Option<Arc<Console>> {
+        None
+    }
 }
 
 /// One segment of a scripted trajectory: the controls from `t_s` until the next segment.

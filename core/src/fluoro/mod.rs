@@ -360,6 +360,27 @@ pub fn downscale(width: u16, height: u16, pixels: &[u16], shift: u8) -> (u16, u1
 
 /// The id of `plane`'s frame of pulse `pulse` (ids grow with the pulse, and both planes of a pulse
 /// share its number).
+/// A small live JPEG frame's header of pulse `pulse` at 15 pulses/s, for tests.
+#[cfg(test)]
+pub(crate) fn test_live_header(stream: u64, planes: u8, plane: u8, pulse: u64) -> FrameHeader {
+    FrameHeader {
+        plane,
+        planes,
+        kind: Kind::Live,
+        codec: Codec::Jpeg,
+        bits: 12,
+        quality: 80,
+        width: 4,
+        height: 4,
+        window_lo: 0,
+        window_hi: 4095,
+        stream,
+        id: frame_id(pulse, plane),
+        captured: Time::from_millis(pulse * 66),
+        encoded: Time::from_millis(pulse * 66 + 5),
+    }
+}
+
 pub fn frame_id(pulse: u64, plane: u8) -> u64 {
     pulse
         .saturating_mul(2)

@@ -42,6 +42,11 @@ impl ShownPlanes {
         }
     }
 
+    /// The id of the newest live frame shown on `plane`, if any.
+    pub fn newest(&self, plane: usize) -> Option<u64> {
+        self.newest.get(plane)?.map(|(_, _, f)| f.id)
+    }
+
     /// What a command reports: the stalest plane's newest frame; None until every plane of the
     /// stream has been shown.
     pub fn report(&self) -> Option<ShownFrame> {
@@ -59,26 +64,10 @@ impl ShownPlanes {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fluoro::{frame_id, Codec};
+    use crate::fluoro::frame_id;
 
     fn live(stream: u64, planes: u8, plane: u8, pulse: u64) -> FrameHeader {
-        FrameHeader {
-            plane,
-            planes,
-            kind: Kind::Live,
-            codec: Codec::Jpeg,
-            bits: 12,
-            quality: 80,
-            width: 4,
-            height: 4,
-            window_lo: 0,
-            window_hi: 4095,
-            stream,
-            id: frame_id(pulse, plane),
-            // 15 pulses/s.
-            captured: Time::from_millis(pulse * 66),
-            encoded: Time::from_millis(pulse * 66 + 5),
-        }
+        crate::fluoro::test_live_header(stream, planes, plane, pulse)
     }
 
     fn shown(pulse: u64, plane: u8) -> Option<ShownFrame> {

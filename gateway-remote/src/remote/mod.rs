@@ -62,4 +62,6 @@ pub struct RemoteReport {
     pub site_rejected: [u64; 8],
     /// The site's messages this console refused (forged, altered, or not for this session).
     pub downlink_refused: downlink::DownlinkCounts,
+    /// The console page's counters (`--input console`).
+    pub console: Option<gateway_core::console::PageCounts>,
 }

@@ -44,6 +44,44 @@ fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
     }
 }
 
+/// What the console page is told every [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY):
+/// the site's state and every reason in words, authority, the link, what this console sends.
+fn console_status(
+    role: Role,
+    session: gateway_core::protocol::SessionId,
+    latest: Option<&(SiteState, Instant)>,
+    sent: &crate::input::OperatorInput,
+    console: &crate::viewer::Console,
+    forged_now: bool,
+) -> String {
+    let site = latest.map(|(s, received)| {
+        serde_json::json!({
+            "state": state_name(s.state),
+            "authority": match s.authority {
+                Some(a) if a == session => "this console",
+                Some(_) => "another console",
+                None => "none",
+            },
+            "reasons": Reason::from_bits_truncate(s.reasons).names(),
+            "speed_scale": s.speed_scale,
+            "rtt_ms": s.rtt_ns.map(|n| n as f64 * 1e-6),
+            "view_age_ms": s.view_age_ns.map(|n| n as f64 * 1e-6),
+            "link": link_word(received.elapsed(), forged_now),
+            "since_state_ms": received.elapsed().as_secs_f64() * 1e3,
+        })
+    });
+    serde_json::json!({
+        "role": role.common_name(),
+        "controls": !console.read_only(),
+        "site": site,
+        "link": latest.map_or(if forged_now { "UNAUTHENTICATED" } else { "waiting" }, |(_, r)| link_word(r.elapsed(), forged_now)),
+        "sent": { "deadman": sent.deadman, "twist": sent.twist, "guidewire": sent.guidewire, "catheter": sent.catheter },
+        "page_fault": console.fault().map(|f| f.describe()),
+        "awaiting_release": console.awaiting_release(),
+    })
+    .to_string()
+}
+
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
 pub fn run(
     config: RemoteConfig,
@@ -225,7 +263,7 @@ pub fn run(
     }
     let latest_state: Arc<Mutex<Option<(SiteState, Instant)>>> = Arc::new(Mutex::new(None));
     let states_received = Arc::new(AtomicU64::new(0));
-    let sink = crate::viewer::FrameSink::new();
+    let sink = crate::viewer::FrameSink::with_local_clock(clock);
     let local_ns = move |i: Instant| clock.at(i).as_nanos();
     let _states = {
         let latest = latest_state.clone();
@@ -267,17 +305,29 @@ pub fn run(
             }
         })?
     };
+    let console = input.console();
+    if let Some(c) = &console {
+        // An observer's console page shows no controls, and nothing it sends moves anything.
+        c.set_read_only(role != Role::Operator);
+        if config.viewer.is_none() {
+            bail!("the console input needs the viewer (drop --no-viewer)");
+        }
+    }
     if let Some(addr) = config.viewer {
-        match crate::viewer::serve(addr, sink.clone(), decoder_stop.clone()) {
+        match crate::viewer::serve(addr, sink.clone(), console.clone(), decoder_stop.clone()) {
             Ok(bound) => {
                 report.viewer = Some(format!("http://{bound}/"));
                 if config.status_every.is_some() {
                     eprintln!("remote: fluoroscopy viewer at http://{bound}/");
                 }
             }
+            Err(e) if console.is_some() => {
+                bail!("the console page cannot be served on {addr}: {e}")
+            }
             Err(e) => eprintln!("remote: no viewer on {addr}: {e}"),
         }
     }
+    let mut next_console_status = Instant::now();
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
         let (session, key) = current
@@ -380,7 +430,7 @@ pub fn run(
             }
         }
         let sample = input.sample(start.elapsed());
-        let shown_frame = sink.newest_shown();
+        let shown_frame = input.shown(sink.newest_shown());
         if shown_frame != last_frame {
             frames_seen += 1;
             last_frame = shown_frame;
@@ -457,6 +507,19 @@ pub fn run(
             report.site_accepted = s.accepted;
             report.site_rejected = s.rejected;
         }
+        if let Some(c) = &console {
+            if Instant::now() >= next_console_status {
+                next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
+                c.set_status(console_status(
+                    role,
+                    session,
+                    latest.as_ref(),
+                    &sample,
+                    c,
+                    downlink.counts().unauthenticated > unauthenticated_seen,
+                ));
+            }
+        }
         // Forged or altered site messages are a fault the operator must see, and recorded.
         let refused = downlink.counts().unauthenticated;
         let forged_now = refused > unauthenticated_seen;
@@ -510,6 +573,7 @@ pub fn run(
     report.frames_seen = frames_seen;
     report.fluoro = sink.stats();
     report.downlink_refused = downlink.counts();
+    report.console = console.as_ref().map(|c| c.counts());
     if !rtts.is_empty() {
         report.control_rtt_ms = rtts.p50_p99_max();
     }

@@ -27,7 +27,14 @@ use hyper_util::rt::{TokioIo, TokioTimer};
 
 use gateway_core::fluoro::Kind;
 
-use super::{FrameSink, Shown};
+use tokio_tungstenite::tungstenite::handshake::derive_accept_key;
+
+use super::console::origin_is_this_server;
+use super::{Console, FrameSink, Shown};
+
+/// The operator's console page (`--input console`): both planes, their painted ages, the
+/// controls and the status (issue #14; docs/console.md).
+const CONSOLE_PAGE: &str = include_str!("console.html");
 
 /// Connections served at once, at most: 256. The page needs a handful (a browser keeps about
 /// six per origin); the rest is room for a local slowloris to be timed out without turning the
@@ -48,6 +55,7 @@ pub const CONNECTION_LIFETIME: Duration = Duration::from_secs(60);
 pub fn serve(
     addr: SocketAddr,
     sink: FrameSink,
+    console: Option<Arc<Console>>,
     shutdown: Arc<AtomicBool>,
 ) -> std::io::Result<SocketAddr> {
     if !addr.ip().is_loopback() {
@@ -69,7 +77,7 @@ pub fn serve(
                 let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
                     return;
                 };
-                accept_loop(listener, sink, bound.port(), shutdown).await;
+                accept_loop(listener, sink, console, bound.port(), shutdown).await;
             })
         })?;
     Ok(bound)
@@ -78,6 +86,7 @@ pub fn serve(
 async fn accept_loop(
     listener: tokio::net::TcpListener,
     sink: FrameSink,
+    console: Option<Arc<Console>>,
     port: u16,
     shutdown: Arc<AtomicBool>,
 ) {
@@ -96,17 +105,26 @@ async fn accept_loop(
             continue;
         };
         let sink = sink.clone();
+        let console = console.clone();
+        let shutdown = shutdown.clone();
         tokio::spawn(async move {
             let _slot = slot;
-            let service = hyper::service::service_fn(move |req| {
-                let response = respond(&sink, port, &req);
+            let service = hyper::service::service_fn(move |mut req| {
+                let response = if req.uri().path() == "/console" {
+                    upgrade_console(&mut req, &sink, console.as_ref(), port, &shutdown)
+                } else {
+                    respond(&sink, console.as_deref(), port, &req)
+                };
                 async move { Ok::<_, Infallible>(response) }
             });
+            // With upgrades: the console's WebSocket takes the connection over (and is no longer
+            // bound by the lifetime below, but by its own idle close).
             let connection = hyper::server::conn::http1::Builder::new()
                 .timer(TokioTimer::new())
                 .header_read_timeout(HEADER_TIMEOUT)
                 .max_buf_size(16 << 10)
-                .serve_connection(TokioIo::new(stream), service);
+                .serve_connection(TokioIo::new(stream), service)
+                .with_upgrades();
             let _ = tokio::time::timeout(CONNECTION_LIFETIME, connection).await;
         });
     }
@@ -155,12 +173,89 @@ fn text(status: StatusCode, body: &str) -> Response<Full<Bytes>> {
     )
 }
 
-fn respond<B>(sink: &FrameSink, port: u16, req: &Request<B>) -> Response<Full<Bytes>> {
-    let host = req
-        .headers()
+fn host_of<B>(req: &Request<B>) -> &str {
+    req.headers()
         .get(HOST)
         .and_then(|h| h.to_str().ok())
-        .unwrap_or("");
+        .unwrap_or("")
+}
+
+/// The console page's WebSocket: checked (loopback `Host`, this server's own `Origin`, a
+/// console to attach to, none attached yet), answered with `101 Switching Protocols`, and
+/// served on a task of its own once hyper hands the connection over.
+fn upgrade_console<B: Send + 'static>(
+    req: &mut Request<B>,
+    sink: &FrameSink,
+    console: Option<&Arc<Console>>,
+    port: u16,
+    shutdown: &Arc<AtomicBool>,
+) -> Response<Full<Bytes>> {
+    let host = host_of(req).to_string();
+    if !host_is_loopback(&host, port) {
+        return text(
+            StatusCode::MISDIRECTED_REQUEST,
+            "this viewer answers requests for localhost only",
+        );
+    }
+    let Some(console) = console else {
+        return text(
+            StatusCode::NOT_FOUND,
+            "this remote's input is not the console page (start it with --input console)",
+        );
+    };
+    let header = |name: &str| req.headers().get(name).and_then(|v| v.to_str().ok());
+    if !origin_is_this_server(header("origin"), &host) {
+        return text(
+            StatusCode::FORBIDDEN,
+            "the console socket is for this server's own page only",
+        );
+    }
+    let is_upgrade = req.method() == Method::GET
+        && header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"))
+        && header("connection").is_some_and(|c| {
+            c.split(',')
+                .any(|t| t.trim().eq_ignore_ascii_case("upgrade"))
+        })
+        && header("sec-websocket-version") == Some("13");
+    let Some(key) = header("sec-websocket-key").filter(|_| is_upgrade) else {
+        return text(
+            StatusCode::BAD_REQUEST,
+            "a WebSocket (version 13) upgrade only",
+        );
+    };
+    let accept = derive_accept_key(key.as_bytes());
+    if let Err(e) = console.attach() {
+        return text(StatusCode::CONFLICT, &e.to_string());
+    }
+    let upgrade = hyper::upgrade::on(req);
+    let (console, sink, shutdown) = (console.clone(), sink.clone(), shutdown.clone());
+    tokio::spawn(async move {
+        match upgrade.await {
+            Ok(upgraded) => {
+                console
+                    .serve_page(TokioIo::new(upgraded), sink, shutdown)
+                    .await
+            }
+            Err(_) => console.abandon(),
+        }
+    });
+    let mut r = text(StatusCode::SWITCHING_PROTOCOLS, "");
+    let h = r.headers_mut();
+    h.insert("upgrade", HeaderValue::from_static("websocket"));
+    h.insert("connection", HeaderValue::from_static("Upgrade"));
+    if let Ok(v) = HeaderValue::from_str(&accept) {
+        h.insert("sec-websocket-accept", v);
+    }
+    r
+}
+
+fn respond<B>(
+    sink: &FrameSink,
+    console: Option<&Console>,
+    port: u16,
+    req: &Request<B>,
+) -> Response<Full<Bytes>> {
+    let host = host_of(req);
     if !host_is_loopback(host, port) {
         return text(
             StatusCode::MISDIRECTED_REQUEST,
@@ -186,7 +281,10 @@ fn respond<B>(sink: &FrameSink, port: u16, req: &Request<B>) -> Response<Full<By
         "/" => reply(
             StatusCode::OK,
             "text/html; charset=utf-8",
-            PAGE.as_bytes().to_vec(),
+            match console {
+                Some(_) => CONSOLE_PAGE.as_bytes().to_vec(),
+                None => PAGE.as_bytes().to_vec(),
+            },
         ),
         "/stats" => reply(
             StatusCode::OK,
@@ -208,6 +306,10 @@ fn respond<B>(sink: &FrameSink, port: u16, req: &Request<B>) -> Response<Full<By
             };
             match f {
                 Some(f) if Some(f.header.id) != have => {
+                    // What the page may acknowledge as painted: only frames it was given.
+                    if let (Some(c), Kind::Live) = (console, kind) {
+                        c.on_served(&f.header);
+                    }
                     reply(StatusCode::OK, "application/octet-stream", frame_body(&f))
                 }
                 Some(_) => text(StatusCode::NO_CONTENT, ""),

@@ -28,6 +28,7 @@ use gateway_core::fluoro::{
 };
 use gateway_core::protocol::remote_to_site::ShownFrame;
 use gateway_link::stats::Distribution;
+use gateway_link::EpochClock;
 
 /// A frame on screen.
 #[derive(Debug, Clone)]
@@ -59,6 +60,11 @@ pub struct ViewStats {
     pub age_ms: [f64; 3],
     /// Decode time, ms: p50, p99, max.
     pub decode_ms: [f64; 3],
+    /// Live frames the console page acknowledged as painted (`--input console`).
+    pub painted: u64,
+    /// Capture to the page's acknowledgement of having painted it, ms: p50, p99, max (the
+    /// glass-to-glass age, against `age_ms`, capture to decoded).
+    pub painted_age_ms: [f64; 3],
 }
 
 struct State {
@@ -70,6 +76,7 @@ struct State {
     stats: ViewStats,
     ages: Distribution,
     decodes: Distribution,
+    painted_ages: Distribution,
 }
 
 impl Default for State {
@@ -82,6 +89,7 @@ impl Default for State {
             stats: ViewStats::default(),
             ages: Distribution::millis(),
             decodes: Distribution::millis(),
+            painted_ages: Distribution::millis(),
         }
     }
 }
@@ -91,6 +99,8 @@ impl Default for State {
 pub struct FrameSink {
     state: Arc<(Mutex<State>, Condvar)>,
     clock: Arc<Mutex<SiteClock>>,
+    /// The local clock site states are mapped with (for ages measured outside the decoder).
+    local: Option<EpochClock>,
 }
 
 impl gateway_link::video::FrameIngest for FrameSink {
@@ -103,6 +113,14 @@ impl FrameSink {
     /// An empty sink.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty sink whose [`on_state`](Self::on_state) is fed with `local`'s time.
+    pub fn with_local_clock(local: EpochClock) -> Self {
+        Self {
+            local: Some(local),
+            ..Self::default()
+        }
     }
 
     /// A message arrived on a fluoroscopy key (zenoh's callback: cheap, never blocks long).
@@ -181,9 +199,24 @@ impl FrameSink {
                 let mut st = s.stats.clone();
                 st.age_ms = s.ages.p50_p99_max();
                 st.decode_ms = s.decodes.p50_p99_max();
+                st.painted_age_ms = s.painted_ages.p50_p99_max();
                 st
             }
             Err(_) => ViewStats::default(),
+        }
+    }
+
+    /// The console page acknowledged having painted this live frame, at `at`.
+    pub fn on_painted(&self, h: &FrameHeader, at: Instant) {
+        let age = self
+            .local
+            .and_then(|l| self.clock.lock().ok()?.age(h.captured, l.at(at).as_nanos()))
+            .map(|d| d.as_secs_f64() * 1e3);
+        if let Ok(mut s) = self.state.0.lock() {
+            s.stats.painted += 1;
+            if let Some(a) = age {
+                s.painted_ages.record_ms(a);
+            }
         }
     }
 
@@ -288,8 +321,10 @@ impl FrameSink {
     }
 }
 
+pub use console::{Console, ConsoleInput};
 pub use http::serve;
 
+pub mod console;
 mod http;
 
 #[cfg(test)]

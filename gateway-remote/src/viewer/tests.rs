@@ -133,9 +133,14 @@ fn the_viewer_serves_the_page_the_frames_and_the_counters() {
     sink.ingest(frame(1, 3, Codec::Png, 16), Instant::now());
     sink.decode_pending(&mut filter, &|_| 10_000_000);
     let stop = Arc::new(AtomicBool::new(false));
-    let refused = serve("0.0.0.0:0".parse().unwrap(), sink.clone(), stop.clone());
+    let refused = serve(
+        "0.0.0.0:0".parse().unwrap(),
+        sink.clone(),
+        None,
+        stop.clone(),
+    );
     assert!(refused.is_err());
-    let addr = serve("127.0.0.1:0".parse().unwrap(), sink, stop.clone()).unwrap();
+    let addr = serve("127.0.0.1:0".parse().unwrap(), sink, None, stop.clone()).unwrap();
     let get = |path: &str| {
         let mut s = TcpStream::connect(addr).unwrap();
         write!(
@@ -211,6 +216,7 @@ fn serve_empty() -> (std::net::SocketAddr, Arc<AtomicBool>) {
     let addr = serve(
         "127.0.0.1:0".parse().unwrap(),
         FrameSink::new(),
+        None,
         stop.clone(),
     )
     .unwrap();

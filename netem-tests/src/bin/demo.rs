@@ -33,6 +33,10 @@ struct Args {
     /// The remote's fluoroscopy viewer page on 127.0.0.1 at this port.
     #[arg(long, default_value_t = 8090)]
     viewer_port: u16,
+    /// Drive from the console page in the browser instead of the demo script (hold Space for
+    /// the deadman, w/s a/d r/f to move; docs/console.md).
+    #[arg(long)]
+    console: bool,
 }
 
 fn main() -> ExitCode {
@@ -45,6 +49,7 @@ fn demo(args: Args) -> ExitCode {
         pki_dir,
         port,
         viewer_port,
+        console,
     } = args;
     match certs::pki::ensure_dev_pki(&pki_dir) {
         Ok(true) => eprintln!(
@@ -71,9 +76,21 @@ fn demo(args: Args) -> ExitCode {
     };
     eprintln!(
         "demo: site listening on {endpoint} (zenoh over QUIC, mutual TLS) and UDP 127.0.0.1:{} \
-         (fluoroscopy link, mutual TLS); remote's fluoroscopy viewer at http://127.0.0.1:{viewer_port}/",
+         (fluoroscopy link, mutual TLS)",
         port.saturating_add(1)
     );
+    if console {
+        eprintln!(
+            "demo: the operator's console: open http://127.0.0.1:{viewer_port}/ (hold Space for the \
+             deadman, w/s a/d r/f move the magnet, i/k the guidewire; nothing moves while the page \
+             is hidden or stops painting)"
+        );
+    } else {
+        eprintln!(
+            "demo: scripted operator; remote's fluoroscopy viewer at http://127.0.0.1:{viewer_port}/ \
+             (--console to drive from the browser instead)"
+        );
+    }
     let tls_refused = Arc::new(AtomicU64::new(0));
     gateway_site::cli::init_logging(tls_refused.clone());
     let shutdown = Arc::new(AtomicBool::new(false));
@@ -95,13 +112,16 @@ fn demo(args: Args) -> ExitCode {
             ..Default::default()
         };
         let config = gateway_remote::remote::RemoteConfig::try_from(settings);
-        let input =
-            gateway_remote::input::ScriptInput::from_toml(gateway_remote::input::DEMO_SCRIPT);
+        let input: Result<Box<dyn gateway_remote::input::InputSource>, _> = if console {
+            Ok(Box::new(gateway_remote::viewer::Console::new().input()))
+        } else {
+            gateway_remote::input::ScriptInput::from_toml(gateway_remote::input::DEMO_SCRIPT)
+                .map(|s| Box::new(s) as Box<dyn gateway_remote::input::InputSource>)
+        };
         match (config, input) {
             (Err(e), _) => eprintln!("demo: {e}"),
             (Ok(config), Ok(input)) => {
-                if let Err(e) =
-                    gateway_remote::remote::run(config, Box::new(input), remote_shutdown.clone())
+                if let Err(e) = gateway_remote::remote::run(config, input, remote_shutdown.clone())
                 {
                     eprintln!("demo: remote stopped: {e:#}");
                 }

@@ -150,6 +150,24 @@ impl Site {
     }
 }
 
+/// A quiet remote as `identity` dialling the site on `port` with the certificates in `pki`.
+pub fn remote_command(port: u16, pki: &Path, identity: &str) -> Command {
+    let mut c = Command::new(exe());
+    c.args([
+        "remote",
+        "--quiet",
+        "--connect",
+        &format!("quic/127.0.0.1:{port}"),
+        "--identity",
+        identity,
+        "--connect-timeout-ms",
+        "3000",
+    ])
+    .arg("--pki-dir")
+    .arg(pki);
+    c
+}
+
 pub fn remote(
     port: u16,
     pki: &Path,
@@ -159,25 +177,10 @@ pub fn remote(
     report: &Path,
     extra: &[&str],
 ) -> Child {
-    Command::new(exe())
-        .args([
-            "remote",
-            "--quiet",
-            "--connect",
-            &format!("quic/127.0.0.1:{port}"),
-            "--identity",
-            identity,
-        ])
-        .arg("--pki-dir")
-        .arg(pki)
+    remote_command(port, pki, identity)
         .arg("--script")
         .arg(script)
-        .args([
-            "--duration-s",
-            &duration_s.to_string(),
-            "--connect-timeout-ms",
-            "3000",
-        ])
+        .args(["--duration-s", &duration_s.to_string()])
         .arg("--report")
         .arg(report)
         .arg("--record-dir")

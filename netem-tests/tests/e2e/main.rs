@@ -4,7 +4,9 @@
 //! builds both gateways (issue #12: neither gateway depends on the other).
 
 mod authority;
+mod browser;
 mod common;
+mod console;
 mod control;
 mod downlink;
 mod fluoro;

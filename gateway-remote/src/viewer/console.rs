@@ -1,0 +1,257 @@
+//! The operator's console page as an input source (`--input console`, issue #14): the page's
+//! WebSocket on the viewer's server, and the command loop's view of it.
+//!
+//! Every decision is core's [`PageView`]: which frames count as shown (painted, and served to
+//! this page), whether the page is alive (a message within 50 ms, visible, connected), when a
+//! held deadman may pass again, and that one page holds the controls. This module carries bytes
+//! and time to it: the page's messages from the socket, the frames the server hands the page,
+//! the clock the command loop samples at.
+//!
+//! The socket is `/console` on the loopback viewer. A WebSocket is not held back by the
+//! browser's same-origin rule, so any web page the operator opens could otherwise connect to it
+//! and drive the arm: the upgrade is refused unless its `Origin` is this server itself
+//! ([`origin_is_this_server`]). A local process can still forge an `Origin`; it runs as someone
+//! on the operator's machine, who could read the operator's key file anyway
+//! (docs/threat-model.md).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use gateway_core::console::{PageFault, PageView, MAX_PAGE_MESSAGE};
+use gateway_core::fluoro::FrameHeader;
+use gateway_core::protocol::remote_to_site::ShownFrame;
+use gateway_link::EpochClock;
+use tokio_tungstenite::tungstenite::protocol::{Role, WebSocketConfig};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::WebSocketStream;
+
+use super::FrameSink;
+use crate::input::{InputSource, OperatorInput};
+
+/// How often the page is sent the console's status: 10 Hz, fast enough for a stop to show
+/// within a tenth of a second, a few kB/s.
+pub const STATUS_EVERY: Duration = Duration::from_millis(100);
+
+/// A page socket with nothing from the page for this long is closed: 5 s. The page's
+/// controls stopped counting 50 ms into the silence ([`gateway_core::console::PAGE_SILENCE_LIMIT`]);
+/// this only frees the socket of a page that froze for good.
+pub const IDLE_CLOSE: Duration = Duration::from_secs(5);
+
+/// The console shared by the page's socket, the frame server and the command loop.
+pub struct Console {
+    view: Mutex<PageView>,
+    clock: EpochClock,
+    status: Mutex<String>,
+    /// An observer's console: the page shows no controls and its intents move nothing.
+    read_only: AtomicBool,
+}
+
+impl Console {
+    /// A console with no page yet.
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self {
+            view: Mutex::new(PageView::new()),
+            clock: EpochClock::starting_now(),
+            status: Mutex::new("{}".into()),
+            read_only: AtomicBool::new(false),
+        })
+    }
+
+    /// The command loop's input from this console.
+    pub fn input(self: &Arc<Self>) -> ConsoleInput {
+        ConsoleInput {
+            console: self.clone(),
+        }
+    }
+
+    /// An observer's console: no motion.
+    pub fn set_read_only(&self, read_only: bool) {
+        self.read_only.store(read_only, Ordering::Relaxed);
+    }
+
+    /// Whether this console may not move anything.
+    pub fn read_only(&self) -> bool {
+        self.read_only.load(Ordering::Relaxed)
+    }
+
+    /// The status the page is sent next (JSON, set by the command loop).
+    pub fn set_status(&self, json: String) {
+        if let Ok(mut s) = self.status.lock() {
+            *s = json;
+        }
+    }
+
+    fn status(&self) -> String {
+        self.status.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// A live frame is being handed to the page.
+    pub fn on_served(&self, h: &FrameHeader) {
+        if let Ok(mut v) = self.view.lock() {
+            v.on_served(h);
+        }
+    }
+
+    /// Why the page may not move anything now, or none.
+    pub fn fault(&self) -> Option<PageFault> {
+        let now = self.clock.now();
+        self.view
+            .lock()
+            .map_or(Some(PageFault::Closed), |v| v.fault(now))
+    }
+
+    /// Whether a held deadman is withheld until the page releases it once.
+    pub fn awaiting_release(&self) -> bool {
+        self.view.lock().map_or(true, |v| v.awaiting_release())
+    }
+
+    /// The page view's counters.
+    pub fn counts(&self) -> gateway_core::console::PageCounts {
+        self.view.lock().map(|v| v.counts()).unwrap_or_default()
+    }
+
+    /// Try to attach a page (refused while one is attached).
+    pub(crate) fn attach(&self) -> Result<(), gateway_core::console::PageBusy> {
+        self.view
+            .lock()
+            .map_err(|_| gateway_core::console::PageBusy)?
+            .attach()
+    }
+
+    /// An attached page whose upgrade never completed.
+    pub(crate) fn abandon(&self) {
+        self.detach();
+    }
+
+    fn detach(&self) {
+        if let Ok(mut v) = self.view.lock() {
+            v.detach();
+        }
+    }
+
+    /// Serve an attached page's socket until it closes, is idle for [`IDLE_CLOSE`], or
+    /// `shutdown`. The page must already be [`attach`](Self::attach)ed; it is detached here
+    /// however this ends.
+    pub(crate) async fn serve_page<S>(
+        self: Arc<Self>,
+        io: S,
+        sink: FrameSink,
+        shutdown: Arc<AtomicBool>,
+    ) where
+        S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+    {
+        let config = WebSocketConfig::default()
+            .max_message_size(Some(MAX_PAGE_MESSAGE * 4))
+            .max_frame_size(Some(MAX_PAGE_MESSAGE * 4));
+        let mut ws = WebSocketStream::from_raw_socket(io, Role::Server, Some(config)).await;
+        let mut status = tokio::time::interval(STATUS_EVERY);
+        let mut last_heard = Instant::now();
+        while !shutdown.load(Ordering::Relaxed) && last_heard.elapsed() < IDLE_CLOSE {
+            tokio::select! {
+                m = ws.next() => {
+                    let bytes = match m {
+                        Some(Ok(Message::Text(t))) => t.as_bytes().to_vec(),
+                        Some(Ok(Message::Binary(b))) => b.to_vec(),
+                        Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => continue,
+                        // Closed, or a protocol error (oversized, malformed frame): done.
+                        Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
+                    };
+                    last_heard = Instant::now();
+                    let at = self.clock.now();
+                    let result = match self.view.lock() {
+                        Ok(mut v) => v.on_message(at, &bytes),
+                        Err(_) => break,
+                    };
+                    match result {
+                        Ok(newly) => {
+                            for h in newly {
+                                sink.on_painted(&h, Instant::now());
+                            }
+                        }
+                        Err(e) => {
+                            let text = serde_json::json!({ "refused": e.to_string() }).to_string();
+                            if ws.send(Message::text(text)).await.is_err() {
+                                break;
+                            }
+                        }
+                    }
+                }
+                _ = status.tick() => {
+                    if ws.send(Message::text(self.status())).await.is_err() {
+                        break;
+                    }
+                }
+            }
+        }
+        self.detach();
+        let _ = ws.close(None).await;
+    }
+}
+
+/// Whether a WebSocket upgrade's `Origin` is this very server (`http://` and the request's own
+/// `Host`, which the caller has checked names loopback): a page served from here, not a web
+/// page from elsewhere in the operator's browser.
+pub(crate) fn origin_is_this_server(origin: Option<&str>, host: &str) -> bool {
+    origin.is_some_and(|o| o.strip_prefix("http://") == Some(host))
+}
+
+/// The command loop's input from the console page.
+pub struct ConsoleInput {
+    console: Arc<Console>,
+}
+
+impl InputSource for ConsoleInput {
+    fn sample(&mut self, _since_start: Duration) -> OperatorInput {
+        let now = self.console.clock.now();
+        let Ok(mut v) = self.console.view.lock() else {
+            return OperatorInput::default();
+        };
+        let i = v.intent(now);
+        if self.console.read_only() {
+            return OperatorInput::default();
+        }
+        OperatorInput {
+            deadman: i.deadman,
+            twist: i.twist,
+            guidewire: i.guidewire,
+            catheter: i.catheter,
+            mode: i.mode,
+        }
+    }
+
+    fn shown(&mut self, _decoded: Option<ShownFrame>) -> Option<ShownFrame> {
+        let now = self.console.clock.now();
+        self.console.view.lock().ok()?.shown(now)
+    }
+
+    fn console(&self) -> Option<Arc<Console>> {
+        Some(self.console.clone())
+    }
+
+    fn name(&self) -> &'static str {
+        "console"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_this_servers_own_pages_may_open_the_console_socket() {
+        let host = "127.0.0.1:8090";
+        assert!(origin_is_this_server(Some("http://127.0.0.1:8090"), host));
+        for bad in [
+            None,
+            Some("null"),
+            Some("http://evil.example"),
+            Some("http://127.0.0.1:8091"),
+            Some("https://127.0.0.1:8090"),
+            Some("http://127.0.0.1:8090.evil.example"),
+        ] {
+            assert!(!origin_is_this_server(bad, host), "{bad:?}");
+        }
+    }
+}

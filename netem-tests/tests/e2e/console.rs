@@ -1,0 +1,427 @@
+//! The operator's console page in a real browser (issue #14): headless Chromium over the
+//! DevTools protocol against a real site (simulator) and a real remote with `--input console`.
+
+use std::path::Path;
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+
+use crate::browser::Browser;
+use crate::common::*;
+
+/// A free TCP port on loopback for the remote's viewer.
+fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A remote whose input is the console page, served on `viewer_port`.
+fn console_remote(
+    port: u16,
+    pki: &Path,
+    identity: &str,
+    viewer_port: u16,
+    duration_s: f64,
+    report: &Path,
+) -> Child {
+    remote_command(port, pki, identity)
+        .args([
+            "--input",
+            "console",
+            "--viewer",
+            &format!("127.0.0.1:{viewer_port}"),
+            "--duration-s",
+            &duration_s.to_string(),
+            "--no-record",
+        ])
+        .arg("--report")
+        .arg(report)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The site's state-change lines ("site: A → B (reasons)") after line `from`, with their
+/// arrival times.
+fn transitions(site: &Site, from: usize) -> Vec<(Instant, String)> {
+    site.lines.lock().unwrap()[from..]
+        .iter()
+        .filter(|(_, l)| l.contains(" → "))
+        .cloned()
+        .collect()
+}
+
+/// Wait for a state line after `from` that contains `what`; when it came.
+fn wait_line(site: &Site, from: usize, what: &str, timeout: Duration) -> Option<Instant> {
+    let t = Instant::now();
+    while t.elapsed() < timeout {
+        if let Some((at, _)) = transitions(site, from)
+            .into_iter()
+            .find(|(_, l)| l.contains(what))
+        {
+            return Some(at);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    None
+}
+
+/// The site's last state lines, for a failure's message.
+fn history(site: &Site) -> Vec<String> {
+    let t = transitions(site, 0);
+    t[t.len().saturating_sub(12)..]
+        .iter()
+        .map(|(_, l)| l.clone())
+        .collect()
+}
+
+fn mark(site: &Site) -> usize {
+    site.lines.lock().unwrap().len()
+}
+
+fn space(b: &mut Browser, down: bool) {
+    b.key(down, " ", "Space", 32);
+}
+
+fn forward(b: &mut Browser, down: bool) {
+    b.key(down, "w", "KeyW", 87);
+}
+
+/// Press the deadman (after a release) and drive +x until the site is in Teleop. A try can
+/// miss when this 2-core machine stalls a gateway while Chromium renders (the commands expire
+/// and the site holds, as it must): up to three tries.
+fn drive(b: &mut Browser, site: &Site, what: &str) {
+    for _ in 0..3 {
+        space(b, false);
+        forward(b, false);
+        std::thread::sleep(Duration::from_millis(200));
+        let m = mark(site);
+        space(b, true);
+        forward(b, true);
+        if wait_line(site, m, "→ Teleop", Duration::from_secs(2)).is_some() {
+            std::thread::sleep(Duration::from_millis(300));
+            if in_teleop(site) {
+                return;
+            }
+        }
+    }
+    panic!(
+        "{what}: holding the deadman key did not start teleoperation: {:?}; page {}",
+        history(site),
+        b.eval("JSON.stringify({status: consoleState.status, keys: [...consoleState.keys], beats: consoleState.beats, rafs: consoleState.rafs, longGaps: consoleState.longGaps, maxGap: consoleState.maxGap})")
+    );
+}
+
+fn in_teleop(site: &Site) -> bool {
+    transitions(site, 0)
+        .last()
+        .is_some_and(|(_, l)| l.ends_with("→ Teleop ()"))
+}
+
+/// How a stop went.
+enum Stop {
+    /// The deadman released by the page's action stopped teleoperation after this many ms.
+    Released(f64),
+    /// Something else stopped it first (a stall: commands expired), not a measurement.
+    Interfered(String),
+}
+
+/// Drive, then `act` on the page and time the site leaving Teleop; `undo` afterwards.
+fn stop_by(
+    b: &mut Browser,
+    site: &Site,
+    what: &str,
+    act: &mut dyn FnMut(&mut Browser),
+    undo: &mut dyn FnMut(&mut Browser),
+) -> Stop {
+    drive(b, site, what);
+    let m = mark(site);
+    let t0 = Instant::now();
+    act(b);
+    let at = wait_line(site, m, "Teleop →", Duration::from_secs(2));
+    undo(b);
+    let Some(at) = at else {
+        panic!("{what}: the site kept Teleop: {:?}", history(site));
+    };
+    let line = transitions(site, m)
+        .into_iter()
+        .find(|(_, l)| l.contains("Teleop →"))
+        .map(|(_, l)| l)
+        .unwrap_or_default();
+    if line.contains("DEADMAN_RELEASED") {
+        Stop::Released(at.saturating_duration_since(t0).as_secs_f64() * 1e3)
+    } else {
+        Stop::Interfered(line)
+    }
+}
+
+#[test]
+fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_ttl() {
+    let (_serial, dir, pki, port) = setup("console");
+    let site = Site::in_dir(&dir, port, "", 90.0);
+    let viewer = free_tcp_port();
+    let report = dir.0.join("remote.json");
+    let remote = console_remote(port, &pki, "operator", viewer, 70.0, &report);
+    let url = format!("http://127.0.0.1:{viewer}/");
+    let profile = TempDir::new("console-chromium");
+    let mut b = Browser::open(&profile.0, &url);
+
+    // The page loads, both planes paint, the socket is open and this console has authority.
+    assert!(
+        b.wait_for(
+            "consoleState.open && consoleState.painted[0] !== null && consoleState.painted[1] !== null \
+             && consoleState.status && consoleState.status.site && consoleState.status.site.authority === 'this console'",
+            Duration::from_secs(20)
+        ),
+        "the console never showed both planes with authority: {}",
+        b.eval("JSON.stringify({open: consoleState.open, painted: consoleState.painted, status: consoleState.status})")
+    );
+    // Both planes carry their id and age on the canvas.
+    let tags = b.eval(
+        "[document.getElementById('tA').textContent, document.getElementById('tB').textContent]",
+    );
+    for t in tags.as_array().unwrap() {
+        let t = t.as_str().unwrap();
+        assert!(t.contains("frame ") && t.contains(" ms"), "plane tag {t:?}");
+    }
+    // Pixels, not just "no error": the canvases hold an image with contrast.
+    let spread = b.eval(
+        "(() => { const c = document.getElementById('cA'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
+         let lo = 255, hi = 0; for (let i = 0; i < d.length; i += 4 * 97) { lo = Math.min(lo, d[i]); hi = Math.max(hi, d[i]); } return hi - lo; })()",
+    );
+    assert!(
+        spread.as_f64().unwrap() > 40.0,
+        "plane A is flat: spread {spread}"
+    );
+
+    // Holding the deadman key moves the arm; releasing it stops it. A frozen page (no script,
+    // no animation frames) and a hidden one (another page in front) stop it too, within the TTL
+    // + one tick, three times each. (A frozen page: its script paused by the debugger, as a
+    // hung page; a hidden one: see `Browser::hide`.)
+    let ttl_plus_tick_ms = 100.0 + 2.0;
+    let (mut released_ms, mut frozen_ms, mut hidden_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let mut interfered = Vec::new();
+    for attempt in 0..12 {
+        if frozen_ms.len() >= 3 && hidden_ms.len() >= 3 && !released_ms.is_empty() {
+            break;
+        }
+        let what = format!("attempt {attempt}");
+        let stop = if released_ms.is_empty() {
+            let r = stop_by(&mut b, &site, &what, &mut |b| space(b, false), &mut |_| {});
+            if let Stop::Released(v) = r {
+                released_ms.push(v);
+                continue;
+            }
+            r
+        } else if frozen_ms.len() <= hidden_ms.len() {
+            let r = stop_by(&mut b, &site, &what, &mut |b| b.freeze(true), &mut |b| {
+                b.freeze(false)
+            });
+            if let Stop::Released(v) = r {
+                frozen_ms.push(v);
+                // Thawed with the key still down: nothing moves until it is released and
+                // pressed again.
+                let m = mark(&site);
+                std::thread::sleep(Duration::from_millis(700));
+                assert!(
+                    transitions(&site, m)
+                        .iter()
+                        .all(|(_, l)| !l.contains("→ Teleop")),
+                    "{what}: motion resumed by itself after the thaw: {:?}",
+                    transitions(&site, m)
+                );
+                assert_eq!(
+                    b.eval("consoleState.status.awaiting_release"),
+                    json!(true),
+                    "the page shows the deadman withheld"
+                );
+                continue;
+            }
+            r
+        } else {
+            let r = stop_by(&mut b, &site, &what, &mut |b| b.hide(true), &mut |b| {
+                b.hide(false)
+            });
+            if let Stop::Released(v) = r {
+                hidden_ms.push(v);
+                continue;
+            }
+            r
+        };
+        if let Stop::Interfered(line) = stop {
+            interfered.push(line);
+        }
+    }
+    // A second console page (another tab on the same address) is refused the controls while
+    // this one holds them, and this one keeps them.
+    let second = b.cover(&url);
+    std::thread::sleep(Duration::from_secs(1));
+    b.uncover(&second);
+    assert!(
+        b.wait_for(
+            "consoleState.open && consoleState.status.page_fault === null",
+            Duration::from_secs(3)
+        ),
+        "the first page lost the controls to a second one: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    assert!(!released_ms.is_empty() && frozen_ms.len() >= 3 && hidden_ms.len() >= 3,
+        "released {released_ms:?}, frozen {frozen_ms:?}, hidden {hidden_ms:?}; stopped by something else: {interfered:?}");
+    println!(
+        "console page: deadman key released → site leaves Teleop after {released_ms:?} ms; frozen → {frozen_ms:?} ms; \
+         hidden → {hidden_ms:?} ms (TTL + one tick = {ttl_plus_tick_ms} ms; the page counts as gone after 50 ms of silence); \
+         stopped first by something else (a stalled machine) {} times: {interfered:?}",
+        interfered.len()
+    );
+    for v in released_ms.iter().chain(&frozen_ms).chain(&hidden_ms) {
+        assert!(
+            *v <= ttl_plus_tick_ms,
+            "a stop took {v:.1} ms: frozen {frozen_ms:?}, hidden {hidden_ms:?}"
+        );
+    }
+
+    // A frozen review frame never counts as a fresh view: with the deadman held and the view
+    // frozen, the site's stale-view policy takes the speed to zero.
+    drive(&mut b, &site, "before freeze-frame");
+    b.key(true, "p", "KeyP", 80);
+    b.key(false, "p", "KeyP", 80);
+    assert!(
+        b.wait_for(
+            "consoleState.status.site.reasons.includes('STALE_VIEW') && consoleState.status.site.speed_scale === 0",
+            Duration::from_secs(3)
+        ),
+        "a frozen frame counted as fresh: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    let view_age = b.eval("consoleState.status.site.view_age_ms");
+    b.screenshot(&dir.0.join("console-frozen.jpg"));
+    b.key(true, "p", "KeyP", 80);
+    b.key(false, "p", "KeyP", 80);
+    space(&mut b, false);
+    forward(&mut b, false);
+    b.screenshot(&dir.0.join("console.jpg"));
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        for f in ["console.jpg", "console-frozen.jpg"] {
+            let _ = std::fs::copy(dir.0.join(f), Path::new(&out).join(f));
+        }
+    }
+    let page = b.eval("JSON.stringify({rafs: consoleState.rafs, longGaps: consoleState.longGaps, maxGap: consoleState.maxGap})");
+    drop(b);
+
+    interrupt(&remote);
+    wait_ok(remote);
+
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    let r = read(&report);
+    let c = &r["console"];
+    assert!(num(c, &["busy"]) >= 1.0, "the second page was refused: {c}");
+    assert_eq!(num(c, &["refused"]), 0.0, "{c}");
+    assert!(num(c, &["faults"]) >= 6.0, "{c}");
+    // The drives are short (0.3 s each) and slowed by the view's age on this loaded machine;
+    // an arm never driven reports 0 (the observer's test).
+    let travel = num(&s, &["max_magnet_travel_m"]);
+    assert!(travel > 2e-4, "{s}");
+    let f = &r["fluoro"];
+    assert!(num(f, &["painted"]) > 100.0, "{f}");
+    println!(
+        "the page's animation frames (freezes and hides included): {page}; magnet travel {:.2} mm",
+        travel * 1e3
+    );
+    println!(
+        "view age at the site with the frame frozen: {view_age} ms; capture → painted (page's acknowledgement) ms p50/p99/max {} \
+         against capture → decoded {} in the same run",
+        f["painted_age_ms"], f["age_ms"]
+    );
+}
+
+#[test]
+fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
+    let (_serial, dir, pki, port) = setup("console-observer");
+    let site = Site::in_dir(&dir, port, "", 40.0);
+    let viewer = free_tcp_port();
+    let report = dir.0.join("observer.json");
+    let observer = console_remote(port, &pki, "observer", viewer, 25.0, &report);
+    let profile = TempDir::new("observer-chromium");
+    let mut b = Browser::open(&profile.0, &format!("http://127.0.0.1:{viewer}/"));
+    assert!(
+        b.wait_for(
+            "consoleState.open && consoleState.status && consoleState.status.site && consoleState.painted[0] !== null",
+            Duration::from_secs(20)
+        ),
+        "the observer's page never showed the view: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    assert_eq!(
+        b.eval("getComputedStyle(document.getElementById('controls')).display"),
+        json!("none")
+    );
+    let m = mark(&site);
+    for _ in 0..3 {
+        space(&mut b, false);
+        std::thread::sleep(Duration::from_millis(200));
+        space(&mut b, true);
+        forward(&mut b, true);
+        std::thread::sleep(Duration::from_millis(800));
+    }
+    assert_eq!(b.eval("consoleState.status.sent.deadman"), json!(false));
+    assert!(
+        transitions(&site, m)
+            .iter()
+            .all(|(_, l)| !l.contains("→ Teleop")),
+        "{:?}",
+        transitions(&site, m)
+    );
+    drop(b);
+    interrupt(&observer);
+    wait_ok(observer);
+
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    assert_eq!(num(&s, &["max_magnet_travel_m"]), 0.0, "{s}");
+}
+
+#[test]
+fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
+    let (_serial, dir, pki, port) = setup("console-origin");
+    let site = Site::in_dir(&dir, port, "", 30.0);
+    let viewer = free_tcp_port();
+    let report = dir.0.join("remote.json");
+    let remote = console_remote(port, &pki, "operator", viewer, 15.0, &report);
+    std::thread::sleep(Duration::from_secs(2));
+    let upgrade = |origin: Option<&str>| -> String {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", viewer)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(3))).unwrap();
+        let origin = origin.map_or(String::new(), |o| format!("Origin: {o}\r\n"));
+        write!(
+            s,
+            "GET /console HTTP/1.1\r\nHost: 127.0.0.1:{viewer}\r\n{origin}Upgrade: websocket\r\nConnection: Upgrade\r\n\
+             Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+        )
+        .unwrap();
+        let mut buf = [0u8; 512];
+        let n = s.read(&mut buf).unwrap_or(0);
+        String::from_utf8_lossy(&buf[..n])
+            .lines()
+            .next()
+            .unwrap_or("")
+            .to_string()
+    };
+    for origin in [None, Some("http://evil.example"), Some("null")] {
+        let status = upgrade(origin);
+        assert!(status.contains(" 403 "), "{origin:?}: {status}");
+    }
+    let own = format!("http://127.0.0.1:{viewer}");
+    assert!(upgrade(Some(&own)).contains(" 101 "), "its own page may");
+    interrupt(&remote);
+    wait_ok(remote);
+
+    interrupt(&site.child);
+    site.finish(&dir.0.join("site.json"));
+}
