@@ -2,10 +2,10 @@
 //! under 5 µs, field + gradient under 2 µs, one tip solve under 50 µs).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use gateway_core::guidewire::Guidewire;
+use gateway_core::guidewire::{predict_tip, Guidewire, TipPose};
 use gateway_core::kinematics::{ArmModel, DlsConfig, JacobianDecomposition, JointVector, Twist};
-use gateway_core::magnet::CylinderMagnet;
-use nalgebra::Point3;
+use gateway_core::magnet::{pose_from_axis, CylinderMagnet};
+use nalgebra::{Point3, Vector3};
 use std::hint::black_box;
 
 fn kinematics(c: &mut Criterion) {
@@ -49,6 +49,17 @@ fn guidewire(c: &mut Criterion) {
     let wire = Guidewire::default();
     c.bench_function("tip_solve", |b| {
         b.iter(|| black_box(wire.solve(black_box(0.08), black_box(1.9))))
+    });
+    // The tip in the magnet's field (torque and body force, a 64-link chain by Newton), against
+    // the closed form above in the same run: the magnet at d/R = 2.64, azimuth 90°.
+    let m = CylinderMagnet::default();
+    let pose = pose_from_axis(Point3::new(0.0, 0.132, 0.0), &Vector3::y()).unwrap();
+    let tip = TipPose {
+        base_m: Point3::origin(),
+        direction: Vector3::x_axis(),
+    };
+    c.bench_function("predict_tip_with_force", |b| {
+        b.iter(|| black_box(predict_tip(&m, black_box(&pose), &wire, &tip)))
     });
 }
 

@@ -32,8 +32,9 @@
 //! straight tip is the only solution; above it the bent branch is returned.
 //!
 //! Stiffness: E = 3G (incompressible neo-Hookean, thesis 2.5), I = πD⁴/64, A = πD²/4 (thesis 3.2).
-//! Field gradients are neglected (the uniform-field solution): at the working distance the
-//! magnetic body force contributes 10–20 % of the torque (thesis 4.3.2), which the docs state.
+//! This closed form neglects field gradients. [`predict_tip`] does not: at the working distance
+//! the magnetic body force contributes 10–20 % of the torque (thesis 4.3.2), and it solves the
+//! tip in the magnet's field to first order, torque and force ([`forced`]).
 
 use nalgebra::{Isometry3, Point3, Unit, Vector3};
 use serde::Deserialize;
@@ -267,17 +268,23 @@ pub struct TipPrediction {
     pub field_t: Vector3<f64>,
     /// Angle φ between the undeformed tip and the field, radians in [0, π].
     pub phi_rad: f64,
-    /// The elastica solution.
+    /// The elastica solution: torque and body force in the field to first order
+    /// ([`forced`]).
     pub solution: TipSolution,
+    /// θ_L of the uniform-field closed form (the field at the base alone, no body force), for
+    /// comparison.
+    pub uniform_theta_l_rad: f64,
+    /// The body force's moment about the base over the torque's.
+    pub force_to_torque: f64,
     /// Free-end position, world frame, metres.
     pub tip_m: Point3<f64>,
     /// Free-end tangent, world frame.
     pub tip_direction: Unit<Vector3<f64>>,
 }
 
-/// Magnet pose + tip pose → field at the tip → θ_L and the free end in the world. The field is
-/// taken at the segment's base and treated as uniform over it (the module's assumption); the
-/// bending plane is the one spanned by the tip direction and the field.
+/// Magnet pose + tip pose → field and gradient at the tip's base → θ_L and the free end in the
+/// world, with the magnetic torque and the body force ([`forced`]); the bending plane is the one
+/// spanned by the tip direction and the field.
 pub fn predict_tip(
     magnet: &CylinderMagnet,
     magnet_pose: &Isometry3<f64>,
@@ -288,17 +295,17 @@ pub fn predict_tip(
     if !t.iter().all(|c| c.is_finite()) {
         return Err(GuidewireError::BadDirection);
     }
-    let b = magnet.field(magnet_pose, &tip.base_m)?;
-    let b_norm = b.norm();
-    let along = b.dot(&t);
-    let across = b - along * t;
-    let phi = across.norm().atan2(along);
-    // Bending plane normal direction; any perpendicular will do when B ∥ t (no torque then, or
-    // the φ = 180° buckling case, where the deflection direction is not determined).
-    let n = Unit::try_new(across, 1e-12 * b_norm.max(1e-300))
-        .unwrap_or_else(|| Unit::new_normalize(any_perpendicular(&t)))
-        .into_inner();
-    let solution = wire.solve(b_norm, phi)?;
+    let sample = magnet.field_and_gradient(magnet_pose, &tip.base_m)?;
+    let b = sample.b_t;
+    let phi = (b - b.dot(&t) * t).norm().atan2(b.dot(&t));
+    let (forced, n) = wire.solve_in_field(&tip.direction, &sample)?;
+    let n = n.into_inner();
+    let solution = TipSolution {
+        theta_l_rad: forced.theta_l_rad,
+        tip_x_m: forced.tip_x_m,
+        tip_y_m: forced.tip_y_m,
+        normalized_field: wire.normalized_field(b.norm()),
+    };
     let tip_m = tip.base_m + solution.tip_x_m * t + solution.tip_y_m * n;
     let (s, c) = solution.theta_l_rad.sin_cos();
     let tip_direction = Unit::new_normalize(c * t + s * n);
@@ -306,6 +313,8 @@ pub fn predict_tip(
         field_t: b,
         phi_rad: phi,
         solution,
+        uniform_theta_l_rad: forced.uniform_theta_l_rad,
+        force_to_torque: forced.force_to_torque,
         tip_m,
         tip_direction,
     })
@@ -365,6 +374,9 @@ pub fn shooting_reference(n: f64, phi: f64, steps: usize) -> (f64, f64, f64) {
 pub fn linear_limit(n: f64, phi: f64) -> (f64, f64) {
     (0.5 * n * phi.sin(), n * phi.sin() / 3.0)
 }
+
+pub mod forced;
+pub use forced::{ForcedTip, LINKS};
 
 /// The buckling threshold at φ = 180°: `N = π²/4` (`K(0) = π/2` in eq. 2.77).
 pub const BUCKLING_NORMALIZED_FIELD: f64 = FRAC_PI_2 * FRAC_PI_2;
