@@ -34,6 +34,7 @@
 //! | [`protocol`] | the messages between the gateways, by direction |
 //! | [`record`] | the recording format: channels, hash chain and signatures, verify, recover, the supervisor journal and replay |
 //! | [`time`] | site time and remote time as values, never clock reads |
+//! | [`steer`] | planning the magnet for a chosen branch, closed loop through the tip model |
 //! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
 pub mod console;
@@ -48,6 +49,7 @@ pub mod magnet;
 pub mod protocol;
 pub mod record;
 pub mod sim;
+pub mod steer;
 pub mod supervisor;
 pub mod time;
 pub mod vessel;

@@ -5,9 +5,14 @@
 //! not.
 
 use gateway_core::guidewire::{predict_tip, Guidewire, TipPose};
+use gateway_core::kinematics::{
+    ArmModel, JointVector, REACH_AXIS_TOLERANCE_RAD, REACH_POSITION_TOLERANCE_M,
+};
 use gateway_core::magnet::CylinderMagnet;
+use gateway_core::steer::{plan_branch, plan_for_arm, SteerError};
+use gateway_core::supervisor::Settings;
 use gateway_core::vessel::{VesselTree, Wire};
-use nalgebra::{Isometry3, Unit, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 
 /// Field planned at the bifurcation, tesla: 30 mT, inside the thesis' working range (the tip
 /// deflects strongly well below it; section 2.4).
@@ -18,46 +23,19 @@ fn above() -> Vector3<f64> {
     Vector3::z()
 }
 
-/// Plan the pose for `child` of `parent` in closed loop through the tip model: the field in the
-/// plane of the tip's undeformed direction and the branch's first direction, turned from the tip
-/// towards the branch and beyond in 5° steps, until the predicted deflected tip points nearer to
-/// the branch than to any sibling (the elastica bends the tip only part of the way to the
-/// field, so a field along the branch is not always enough).
+/// The pose core plans for `child` of `parent` (`core::steer::plan_branch`).
 fn plan(magnet: &CylinderMagnet, tree: &VesselTree, parent: usize, child: usize) -> Isometry3<f64> {
-    let model = Guidewire::default();
-    let seg = &tree.segments()[parent];
-    let (base, t) = seg.at(seg.length_m() - model.length_m());
-    let (at, d) = tree.segments()[child].at(0.0);
-    let t = t.into_inner();
-    let across = (d.into_inner() - t * t.dot(&d)).normalize();
-    let nearest = |dir: &Vector3<f64>| {
-        seg.children
-            .iter()
-            .copied()
-            .max_by(|a, b| {
-                let da = tree.segments()[*a].at(0.0).1.dot(dir);
-                let db = tree.segments()[*b].at(0.0).1.dot(dir);
-                da.total_cmp(&db)
-            })
-            .unwrap()
-    };
-    for step in 0..=34 {
-        let alpha = (step as f64 * 5.0).to_radians();
-        let field = t * alpha.cos() + across * alpha.sin();
-        let pose = magnet.pose_for_field(&at, &field, B_T, &above()).unwrap();
-        let tip = TipPose {
-            base_m: base,
-            direction: Unit::new_normalize(t),
-        };
-        let p = predict_tip(magnet, &pose, &model, &tip).unwrap();
-        if nearest(&p.tip_direction) == child {
-            return pose;
-        }
-    }
-    panic!(
-        "no field in the plane steers into {}",
-        tree.segments()[child].name
-    );
+    plan_branch(
+        magnet,
+        &Guidewire::default(),
+        tree,
+        parent,
+        child,
+        B_T,
+        &above(),
+    )
+    .unwrap_or_else(|e| panic!("{e}"))
+    .magnet_pose
 }
 
 /// Advance `wire` to `inserted_m` with the magnet at `pose`; returns the route.
@@ -160,4 +138,79 @@ fn an_unreachable_field_is_an_error_not_a_pose() {
         .unwrap();
     let d = magnet.working_distance_m(B_T).unwrap();
     assert!((pose.translation.vector - Vector3::new(-d, 0.0, 0.0)).norm() < 1e-12);
+}
+
+#[test]
+fn the_arm_reaches_a_planned_pose_clear_of_the_keep_out_volumes_and_it_steers_the_wire() {
+    // The phantom at the default field target, the arm from the simulator's start pose
+    // (gateway-site's [sim] defaults), as `gateway-site plan steer` does.
+    let start =
+        JointVector::from_fn(|i, _| [0.0_f64, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0][i].to_radians());
+    let arm = ArmModel::default();
+    let settings = Settings::default_for(&arm);
+    let origin = settings.field_target.coords;
+    let tree = VesselTree::left_ica_mca();
+    let magnet = settings.magnet;
+    let model = Guidewire::default();
+    let ica = tree.segments()[0].length_m();
+    for child in [1, 2, 3] {
+        let name = &tree.segments()[child].name;
+        let p = plan_for_arm(
+            &arm,
+            &settings,
+            &start,
+            &model,
+            &tree,
+            0,
+            child,
+            B_T,
+            &above(),
+        )
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(p.reach.position_error_m < REACH_POSITION_TOLERANCE_M);
+        assert!(p.reach.axis_error_rad < REACH_AXIS_TOLERANCE_RAD);
+        assert!(
+            p.clearance_m >= settings.stop_distance,
+            "{name}: {}",
+            p.clearance_m
+        );
+        for i in 0..7 {
+            assert!(p.reach.q[i] >= arm.lower_limits()[i] && p.reach.q[i] <= arm.upper_limits()[i]);
+        }
+        // Where the arm actually puts the magnet (its roll free), back in the phantom frame:
+        // the same field at the branch, and the wire goes in.
+        let mut reached = arm.forward(&p.reach.q).magnet;
+        let centre = reached.translation.vector;
+        reached.translation.vector -= origin;
+        let (at, _) = tree.segments()[child].at(0.0);
+        let b = magnet.field(&reached, &at).unwrap();
+        assert!((b.norm() - B_T).abs() < 1e-2 * B_T, "|B| {}", b.norm());
+        let mut wire = Wire::new(model.length_m());
+        assert_eq!(
+            advance(&mut wire, &tree, &magnet, &reached, ica + 0.003),
+            vec![0, child],
+            "reached pose for {name}"
+        );
+        println!(
+            "{name}: field turned {:.0}°, magnet at ({:.1}, {:.1}, {:.1}) mm with {:.1} mm clearance, \
+             reached in {} iterations ({:.3} mm, {:.3}°); passed over {} too close, {} out of reach",
+            p.plan.field_turn_rad.to_degrees(),
+            centre.x * 1e3,
+            centre.y * 1e3,
+            centre.z * 1e3,
+            p.clearance_m * 1e3,
+            p.reach.iterations,
+            p.reach.position_error_m * 1e3,
+            p.reach.axis_error_rad.to_degrees(),
+            p.passed_over.0,
+            p.passed_over.1
+        );
+    }
+    // Not a branch, and out of reach: errors, not poses.
+    assert!(matches!(
+        plan_branch(&magnet, &model, &tree, 0, 4, B_T, &above()),
+        Err(SteerError::NotABranch { .. })
+    ));
+    let far = Point3::new(3.0, 0.0, 0.0);
+    assert!(arm.reach_magnet(&start, &far, &Vector3::z_axis()).is_err());
 }

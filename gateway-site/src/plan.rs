@@ -51,6 +51,31 @@ pub enum PlanCommand {
     WorkingDistance(WorkingDistanceArgs),
     /// The models' validation table: expected values (thesis, references) against computed.
     Validate,
+    /// Where to put the magnet so the guidewire enters a branch of the vessel phantom (closed
+    /// loop through the tip model, torque and body force), and the arm's joint angles to put it
+    /// there clear of the keep-out volumes (the site's configuration, or the defaults).
+    Steer(SteerArgs),
+}
+
+/// The branch to steer into.
+#[derive(Debug, Args)]
+pub struct SteerArgs {
+    /// Branch of the left ICA → MCA phantom: M1, ACA, aneurysm, M2-superior, M2-inferior (the
+    /// wire must be planned into M1 first for the M2 trunks).
+    #[arg(long)]
+    pub branch: String,
+    /// Field at the branch's entry, mT. Default 30 mT (the thesis' working range is 30–80 mT,
+    /// section 4.3; the tip deflects well at its low end).
+    #[arg(long = "field-mT", default_value_t = 30.0)]
+    pub field_mt: f64,
+    /// The site's configuration (arm, magnet, keep-out volumes, field target, start pose).
+    /// Default: the built-in defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Joint angles to start the search from, degrees (default: the configuration's
+    /// `[sim] start_joints_deg`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub from_joints_deg: Option<String>,
 }
 
 /// Joint angles and an optional arm description.
@@ -255,7 +280,81 @@ pub fn run(command: &PlanCommand) -> Result<Value, PlanError> {
             Ok(json!({ "d_mm": d * 1e3, "d_over_r": d / magnet.radius_m() }))
         }
         PlanCommand::Validate => Ok(validation_table()),
+        PlanCommand::Steer(args) => steer(args),
     }
+}
+
+fn steer(args: &SteerArgs) -> Result<Value, PlanError> {
+    use gateway_core::steer::plan_for_arm;
+    use gateway_core::vessel::VesselTree;
+    if !(args.field_mt.is_finite() && args.field_mt > 0.0) {
+        return Err(PlanError::OutOfRange(format!(
+            "--field-mT: must be a positive number, got {}",
+            args.field_mt
+        )));
+    }
+    let config = match &args.config {
+        Some(path) => crate::config::SiteConfig::load(path),
+        None => crate::config::SiteConfig::from_toml("", std::path::Path::new(".")),
+    }
+    .map_err(|e| PlanError::OutOfRange(e.to_string()))?;
+    let start = match &args.from_joints_deg {
+        Some(text) => parse_list::<7>("from-joints-deg", text)?,
+        None => config.file.sim.start_joints_deg,
+    };
+    let q0 = JointVector::from_fn(|i, _| start[i].to_radians());
+    let tree = VesselTree::left_ica_mca();
+    let segments = tree.segments();
+    let names: Vec<&str> = segments.iter().map(|s| s.name.as_str()).collect();
+    let child = names
+        .iter()
+        .position(|n| n.eq_ignore_ascii_case(&args.branch.replace(['-', '_'], " ")))
+        .filter(|&c| segments.iter().any(|s| s.children.contains(&c)))
+        .ok_or_else(|| {
+            PlanError::OutOfRange(format!(
+                "--branch: {:?} is not a branch of the phantom; one of {}",
+                args.branch,
+                names[1..].join(", ")
+            ))
+        })?;
+    let parent = segments
+        .iter()
+        .position(|s| s.children.contains(&child))
+        .unwrap_or(0);
+    let wire = Guidewire::default();
+    let plan = plan_for_arm(
+        &config.arm,
+        &config.settings,
+        &q0,
+        &wire,
+        &tree,
+        parent,
+        child,
+        args.field_mt * 1e-3,
+        &Vector3::z(),
+    )
+    .map_err(|e| PlanError::OutOfRange(e.to_string()))?;
+    let axis = plan.magnet_pose.rotation * Vector3::z();
+    let tip = &plan.plan.tip;
+    Ok(json!({
+        "branch": segments[child].name,
+        "from": segments[parent].name,
+        "field_mT": args.field_mt,
+        "field_turn_deg": plan.plan.field_turn_rad.to_degrees(),
+        "magnet_center_mm": (plan.magnet_pose.translation.vector * 1e3).as_slice(),
+        "magnet_axis": axis.as_slice(),
+        "clearance_mm": plan.clearance_m * 1e3,
+        "joints_deg": plan.reach.q.iter().map(|q| q.to_degrees()).collect::<Vec<_>>(),
+        "reach_error_mm": plan.reach.position_error_m * 1e3,
+        "reach_axis_error_deg": plan.reach.axis_error_rad.to_degrees(),
+        "tip": {
+            "theta_l_deg": tip.solution.theta_l_rad.to_degrees(),
+            "uniform_field_theta_l_deg": tip.uniform_theta_l_rad.to_degrees(),
+            "force_to_torque": tip.force_to_torque,
+            "field_at_tip_mT": tip.field_t.norm() * 1e3,
+        },
+        "passed_over": { "keep_out": plan.passed_over.0, "out_of_reach": plan.passed_over.1 },
+    }))
 }
 
 /// The validation table of `docs/models.md`: each row names what is checked, the expected value
@@ -337,5 +436,34 @@ mod tests {
         };
         let err = run(&PlanCommand::Fk(args)).unwrap_err().to_string();
         assert!(err.contains("A2") && err.contains("130"), "{err}");
+    }
+
+    #[test]
+    fn steer_plans_a_reachable_pose_for_a_branch_and_refuses_what_is_not_one() {
+        let args = |branch: &str, field_mt: f64| SteerArgs {
+            branch: branch.into(),
+            field_mt,
+            config: None,
+            from_joints_deg: None,
+        };
+        let v = run(&PlanCommand::Steer(args("ACA", 30.0))).unwrap();
+        assert_eq!(v["branch"], "ACA");
+        assert_eq!(v["joints_deg"].as_array().unwrap().len(), 7);
+        assert!(v["reach_error_mm"].as_f64().unwrap() < 0.1, "{v}");
+        // At least the supervisor's default stop distance (20 + 5 mm) from every keep-out.
+        assert!(v["clearance_mm"].as_f64().unwrap() >= 25.0, "{v}");
+        let m2 = run(&PlanCommand::Steer(args("m2-inferior", 30.0))).unwrap();
+        assert_eq!(m2["from"], "M1");
+        for (branch, field) in [
+            ("ICA", 30.0),
+            ("basilar", 30.0),
+            ("M1", -1.0),
+            ("M1", 5000.0),
+        ] {
+            assert!(
+                run(&PlanCommand::Steer(args(branch, field))).is_err(),
+                "{branch} {field}"
+            );
+        }
     }
 }

@@ -463,5 +463,114 @@ pub fn rotation_error(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> Vecto
     (b * a.inverse()).scaled_axis()
 }
 
+/// The magnet is reached when its centre is within this of the target: 0.1 mm (a tenth of the
+/// keep-out's 1 mm braking distance, docs/supervisor.md).
+pub const REACH_POSITION_TOLERANCE_M: f64 = 1e-4;
+
+/// … and its axis within this of the target axis: 1 mrad (0.06°; the field direction at the
+/// tip moves by about as much).
+pub const REACH_AXIS_TOLERANCE_RAD: f64 = 1e-3;
+
+/// A joint configuration that puts the magnet at a pose, its roll about its own axis left free
+/// (the field of an axially magnetized cylinder does not depend on it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reach {
+    /// Joint angles, radians, within the arm's limits.
+    pub q: JointVector,
+    /// Distance of the magnet's centre from the target, m.
+    pub position_error_m: f64,
+    /// Angle between the magnet's axis and the target axis, rad.
+    pub axis_error_rad: f64,
+    /// Iterations used.
+    pub iterations: usize,
+}
+
+/// The arm could not put the magnet at the pose within its joint limits.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("the arm cannot put the magnet there within its joint limits: {:.1} mm and {:.2}° off after {iterations} iterations", position_error_m * 1e3, axis_error_rad.to_degrees())]
+pub struct Unreachable {
+    /// Closest distance of the magnet's centre to the target, m.
+    pub position_error_m: f64,
+    /// Axis angle error there, rad.
+    pub axis_error_rad: f64,
+    /// Iterations used.
+    pub iterations: usize,
+}
+
+impl ArmModel {
+    /// Inverse kinematics of the magnet: from `q0`, joint angles that put the magnet's centre at
+    /// `centre` with its moment along `axis`, by damped least squares on the magnet Jacobian
+    /// (the teleoperation solver, [`JacobianDecomposition::dls`]) with each step at most 20 mm
+    /// and 0.2 rad, joints at a limit held there; at most 500 iterations.
+    pub fn reach_magnet(
+        &self,
+        q0: &JointVector,
+        centre: &Point3<f64>,
+        axis: &Unit<Vector3<f64>>,
+    ) -> Result<Reach, Unreachable> {
+        let clamp =
+            |q: JointVector| JointVector::from_fn(|i, _| q[i].clamp(self.lower[i], self.upper[i]));
+        let mut q = clamp(*q0);
+        let (mut best_p, mut best_a) = (f64::INFINITY, f64::INFINITY);
+        for iterations in 0..500 {
+            let fk = self.forward(&q);
+            let ep = centre.coords - fk.magnet.translation.vector;
+            let z = fk.magnet.rotation * Vector3::z();
+            let angle = z.angle(axis);
+            best_p = best_p.min(ep.norm());
+            best_a = best_a.min(angle);
+            if ep.norm() < REACH_POSITION_TOLERANCE_M && angle < REACH_AXIS_TOLERANCE_RAD {
+                return Ok(Reach {
+                    q,
+                    position_error_m: ep.norm(),
+                    axis_error_rad: angle,
+                    iterations,
+                });
+            }
+            // The rotation taking the magnet's axis onto the target's (about any perpendicular
+            // when they are opposite).
+            let cross = z.cross(axis);
+            let turn = if cross.norm() > 1e-9 {
+                cross.normalize() * angle
+            } else if angle > 1.0 {
+                z.cross(&Vector3::x())
+                    .try_normalize(1e-9)
+                    .unwrap_or(Vector3::y())
+                    * angle
+            } else {
+                Vector3::zeros()
+            };
+            let ep = ep * (0.02 / ep.norm().max(0.02));
+            let turn = turn * (0.2 / turn.norm().max(0.2));
+            let dx = Twist::new(ep.x, ep.y, ep.z, turn.x, turn.y, turn.z);
+            // A joint at its limit that the step would push further is taken out of the
+            // Jacobian and the step solved again with the others (otherwise the clamp undoes
+            // part of every step and the solve stalls short of the target).
+            let mut j = fk.magnet_jacobian();
+            let mut dq = JointVector::zeros();
+            for _ in 0..DOF {
+                dq = JacobianDecomposition::new(j)
+                    .dls(&dx, &DlsConfig::default())
+                    .dq;
+                let stuck = (0..DOF).find(|&i| {
+                    j.column(i).norm() > 0.0
+                        && ((q[i] <= self.lower[i] && dq[i] < 0.0)
+                            || (q[i] >= self.upper[i] && dq[i] > 0.0))
+                });
+                match stuck {
+                    Some(i) => j.column_mut(i).fill(0.0),
+                    None => break,
+                }
+            }
+            q = clamp(q + dq);
+        }
+        Err(Unreachable {
+            position_error_m: best_p,
+            axis_error_rad: best_a,
+            iterations: 500,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests;
