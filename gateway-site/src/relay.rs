@@ -28,7 +28,7 @@ use gateway_link::video::{ServerStats, VideoServer};
 use gateway_link::EpochClock;
 
 use crate::config::FluoroConfig;
-use crate::imaging::{FluoroSource, SourceFrame, TwinInput};
+use crate::imaging::{FluoroSource, SourceFrame, TwinInput, WireView};
 
 /// What the relay thread shares with the control loop.
 pub struct RelayIo {
@@ -45,6 +45,8 @@ pub struct RelayIo {
     pub commands_accepted: Arc<AtomicU64>,
     /// The site's RTT estimate, ns (0: none), written by the control loop every tick.
     pub rtt_ns: Arc<AtomicU64>,
+    /// The guidewire the last pulse imaged (the twin's), for the consoles' 3D view.
+    pub wire: Arc<Mutex<Option<WireView>>>,
     /// Called at each capture with (plane, id, capture instant), before the frame is sent.
     pub on_capture: Box<dyn Fn(u8, u64, Instant) + Send>,
     /// Stop.
@@ -249,6 +251,11 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
         let Some(input) = input else { break };
         let captured = Instant::now();
         let frames = io.source.pulse(&input);
+        if let Some(w) = io.source.wire() {
+            if let Ok(mut shared) = io.wire.try_lock() {
+                *shared = Some(w);
+            }
+        }
         stats.pulses += 1;
         if frames.is_empty() {
             stats.source_empty += 1;

@@ -8,6 +8,9 @@ pub const UP: &str = "tsg/up";
 pub const PROBE: &str = "tsg/down/probe";
 /// Site → remotes: state for the consoles (InteractiveHigh, drop).
 pub const STATE: &str = "tsg/down/state";
+/// Site → remotes: the 3D scene for the consoles: arm, magnet, keep-out volumes, wire and
+/// predicted tip, a few times a second (InteractiveLow, drop).
+pub const SCENE: &str = "tsg/down/scene";
 /// Site → remotes: fluoroscopy frames, one key per plane below this prefix (DataLow, drop).
 pub const FLUORO_PREFIX: &str = "tsg/down/fluoro";
 /// Everything the site publishes.

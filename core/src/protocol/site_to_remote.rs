@@ -92,6 +92,146 @@ pub enum SiteToRemote {
     Probe(ProbeMsg),
     /// State for the console.
     State(Box<SiteState>),
+    /// The 3D scene for the console.
+    Scene(Box<SiteScene>),
+}
+
+/// Points of a polyline in a scene: at most 64.
+pub const MAX_SCENE_POINTS: usize = 64;
+
+/// Keep-out volumes in a scene: at most 8.
+pub const MAX_SCENE_OBSTACLES: usize = 8;
+
+/// A keep-out volume as the console draws it (millimetres, the robot's base frame).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum SceneObstacle {
+    /// Axis-aligned ellipsoid.
+    Ellipsoid {
+        /// Centre, mm.
+        center: [f32; 3],
+        /// Semi-axes, mm.
+        semi_axes: [f32; 3],
+    },
+    /// Axis-aligned box.
+    Box {
+        /// Centre, mm.
+        center: [f32; 3],
+        /// Half extents, mm.
+        half_extents: [f32; 3],
+    },
+    /// Capsule around the segment a–b.
+    Capsule {
+        /// End, mm.
+        a: [f32; 3],
+        /// End, mm.
+        b: [f32; 3],
+        /// Radius, mm.
+        radius: f32,
+    },
+}
+
+/// What the console's 3D view draws, from the site's own models and configuration (its arm, its
+/// keep-out volumes, its twin's wire): the console never guesses the site's layout. Millimetres
+/// in the robot's base frame; sealed like the state.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SiteScene {
+    /// Site time, ns (which tick it shows).
+    pub site_time_ns: u64,
+    /// Joint origins, base to wrist, then the flange and the magnet's centre.
+    pub arm: Vec<[f32; 3]>,
+    /// The magnet's centre, mm.
+    pub magnet_center: [f32; 3],
+    /// The magnet's moment direction (unit).
+    pub magnet_axis: [f32; 3],
+    /// The magnet's radius and half height, mm.
+    pub magnet_size: [f32; 2],
+    /// The field target (the phantom's origin), mm.
+    pub target: [f32; 3],
+    /// |B| at the target, mT, and the bound, mT.
+    pub field_mt: [f32; 2],
+    /// Distance from the magnet's centre to the target, mm.
+    pub working_distance_mm: f32,
+    /// Clearance to the nearest keep-out volume, mm.
+    pub clearance_mm: f32,
+    /// The keep-out volumes.
+    pub obstacles: Vec<SceneObstacle>,
+    /// The guidewire along its route, base to the steerable segment's base, mm (empty without a
+    /// twin).
+    pub wire: Vec<[f32; 3]>,
+    /// The steerable segment: its base and its predicted free end under the field (torque and
+    /// body force), mm; none without a twin.
+    pub tip: Option<[[f32; 3]; 2]>,
+}
+
+/// Why a scene was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SceneError {
+    /// Too many points or volumes.
+    #[error("scene: {0} has too many entries")]
+    TooMany(&'static str),
+    /// A number that is not finite.
+    #[error("scene: {0} is not finite")]
+    NotFinite(&'static str),
+}
+
+impl SiteScene {
+    /// Check the bounds and that every number is finite.
+    pub fn check(&self) -> Result<(), SceneError> {
+        if self.arm.len() > 16 {
+            return Err(SceneError::TooMany("arm"));
+        }
+        if self.wire.len() > MAX_SCENE_POINTS {
+            return Err(SceneError::TooMany("wire"));
+        }
+        if self.obstacles.len() > MAX_SCENE_OBSTACLES {
+            return Err(SceneError::TooMany("obstacles"));
+        }
+        let finite = |name: &'static str, v: &[f32]| {
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                Err(SceneError::NotFinite(name))
+            }
+        };
+        for p in &self.arm {
+            finite("arm", p)?;
+        }
+        for p in &self.wire {
+            finite("wire", p)?;
+        }
+        for t in self.tip.iter().flatten() {
+            finite("tip", t)?;
+        }
+        finite("magnet", &self.magnet_center)?;
+        finite("magnet axis", &self.magnet_axis)?;
+        finite("magnet size", &self.magnet_size)?;
+        finite("target", &self.target)?;
+        finite("field", &self.field_mt)?;
+        finite("distances", &[self.working_distance_mm, self.clearance_mm])?;
+        for o in &self.obstacles {
+            match o {
+                SceneObstacle::Ellipsoid { center, semi_axes } => {
+                    finite("obstacle", center)?;
+                    finite("obstacle", semi_axes)?;
+                }
+                SceneObstacle::Box {
+                    center,
+                    half_extents,
+                } => {
+                    finite("obstacle", center)?;
+                    finite("obstacle", half_extents)?;
+                }
+                SceneObstacle::Capsule { a, b, radius } => {
+                    finite("obstacle", a)?;
+                    finite("obstacle", b)?;
+                    finite("obstacle", &[*radius])?;
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 impl SiteState {

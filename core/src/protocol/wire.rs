@@ -23,7 +23,9 @@
 
 pub use super::remote_to_site::{Authenticated, Hello, RemoteBody, RemoteToSite};
 use super::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
-pub use super::site_to_remote::{Accept, ProbeMsg, SiteState, SiteToRemote};
+pub use super::site_to_remote::{
+    Accept, ProbeMsg, SceneObstacle, SiteScene, SiteState, SiteToRemote,
+};
 use super::SessionId;
 use crate::time::RemoteTime;
 
@@ -92,6 +94,7 @@ const T_REJECT: u8 = 17;
 const T_PROBE: u8 = 18;
 const T_STATE: u8 = 19;
 const T_SEALED: u8 = 20;
+const T_SCENE: u8 = 21;
 // Authenticated body kinds.
 const B_COMMAND: u8 = 1;
 const B_PROBE_REPLY: u8 = 2;
@@ -456,6 +459,12 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             }
             w.0
         }
+        SiteToRemote::Scene(s) => {
+            // JSON inside: the scene is for drawing, a few times a second, and its lists vary.
+            let mut w = Writer::new(T_SCENE);
+            w.blob(&serde_json::to_vec(s).unwrap_or_default());
+            w.0
+        }
     }
 }
 
@@ -502,7 +511,7 @@ pub fn unseal(
     let (kind, mut r) = header(bytes)?;
     if kind != T_SEALED {
         return match kind {
-            T_ACCEPT | T_REJECT | T_PROBE | T_STATE => Err(WireError::NotSealed),
+            T_ACCEPT | T_REJECT | T_PROBE | T_STATE | T_SCENE => Err(WireError::NotSealed),
             other => Err(WireError::UnknownType(other)),
         };
     }
@@ -525,7 +534,7 @@ pub fn unseal(
     signed.extend_from_slice(&session.0.to_le_bytes());
     ring::hmac::verify(key, &signed, tag).map_err(|_| WireError::BadTag)?;
     match decode_site_to_remote(&inner)? {
-        msg @ (SiteToRemote::State(_) | SiteToRemote::Probe(_)) => Ok(msg),
+        msg @ (SiteToRemote::State(_) | SiteToRemote::Probe(_) | SiteToRemote::Scene(_)) => Ok(msg),
         _ => Err(WireError::InvalidField("sealed message")),
     }
 }
@@ -545,6 +554,15 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
         T_REJECT => {
             let b = r.blob("reason", 1024)?;
             SiteToRemote::Reject(String::from_utf8_lossy(&b).into_owned())
+        }
+        T_SCENE => {
+            let json = r.blob("scene", MAX_SEALED_LEN)?;
+            let scene: SiteScene =
+                serde_json::from_slice(&json).map_err(|_| WireError::InvalidField("scene"))?;
+            scene
+                .check()
+                .map_err(|_| WireError::InvalidField("scene"))?;
+            SiteToRemote::Scene(Box::new(scene))
         }
         T_PROBE => SiteToRemote::Probe(ProbeMsg {
             session: SessionId(r.u64()?),
@@ -719,5 +737,47 @@ mod tests {
             unseal(&reject, SessionId(5), &k5),
             Err(WireError::InvalidField("sealed message"))
         );
+    }
+
+    #[test]
+    fn a_scene_travels_sealed_and_a_bad_one_is_refused() {
+        let k = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[9; 32]);
+        let scene = SiteScene {
+            site_time_ns: 7,
+            arm: vec![[0.0, 0.0, 157.5], [610.0, 0.0, 517.7]],
+            magnet_center: [610.0, 0.0, 517.7],
+            magnet_axis: [-1.0, 0.0, 0.0],
+            magnet_size: [50.0, 50.0],
+            target: [610.0, 0.0, 275.0],
+            field_mt: [6.2, 80.0],
+            working_distance_mm: 242.7,
+            clearance_mm: 102.0,
+            obstacles: vec![SceneObstacle::Capsule {
+                a: [610.0, -600.0, 250.0],
+                b: [610.0, -400.0, 250.0],
+                radius: 150.0,
+            }],
+            wire: vec![[630.0, 10.0, 185.0], [626.0, -5.5, 269.7]],
+            tip: Some([[626.0, -5.5, 269.7], [627.2, -1.9, 268.1]]),
+        };
+        let msg = SiteToRemote::Scene(Box::new(scene.clone()));
+        let sealed = seal(&msg, [(SessionId(5), &k)]);
+        assert_eq!(unseal(&sealed, SessionId(5), &k), Ok(msg.clone()));
+        assert_eq!(
+            unseal(&encode_site_to_remote(&msg), SessionId(5), &k),
+            Err(WireError::NotSealed)
+        );
+        // Sealed by the site but not a scene it could have made: refused on decoding.
+        let mut too_long = scene.clone();
+        too_long.wire = vec![[0.0; 3]; crate::protocol::site_to_remote::MAX_SCENE_POINTS + 1];
+        let mut not_finite = scene;
+        not_finite.magnet_axis[0] = f32::NAN;
+        for bad in [too_long, not_finite] {
+            let b = seal(&SiteToRemote::Scene(Box::new(bad)), [(SessionId(5), &k)]);
+            assert_eq!(
+                unseal(&b, SessionId(5), &k),
+                Err(WireError::InvalidField("scene"))
+            );
+        }
     }
 }

@@ -15,7 +15,7 @@ use certs::{Role, TlsFiles};
 use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
-    self, Authenticated, RemoteBody, RemoteToSite, SiteState, SiteToRemote,
+    self, Authenticated, RemoteBody, RemoteToSite, SiteScene, SiteState, SiteToRemote,
 };
 use gateway_core::record::{self, schema, topics};
 use gateway_core::supervisor::{Reason, State};
@@ -28,6 +28,9 @@ use super::downlink::Downlink;
 use super::session::{alive_token, handshake, Current};
 use super::{RemoteConfig, RemoteReport};
 use crate::input::InputSource;
+
+/// The newest of a site message, and when it came.
+type Latest<T> = (Box<T>, Instant);
 
 fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
@@ -50,6 +53,7 @@ fn console_status(
     role: Role,
     session: gateway_core::protocol::SessionId,
     latest: Option<&(SiteState, Instant)>,
+    scene: Option<(&SiteScene, Duration)>,
     sent: &crate::input::OperatorInput,
     console: &crate::viewer::Console,
     forged_now: bool,
@@ -77,6 +81,8 @@ fn console_status(
         "link": latest.map_or(if forged_now { "UNAUTHENTICATED" } else { "waiting" }, |(_, r)| link_word(r.elapsed(), forged_now)),
         "sent": { "deadman": sent.deadman, "twist": sent.twist, "guidewire": sent.guidewire, "catheter": sent.catheter },
         "page_fault": console.fault().map(|f| f.describe()),
+        "scene": scene.map(|(s, _)| s),
+        "scene_age_ms": scene.map(|(_, age)| age.as_secs_f64() * 1e3),
         "awaiting_release": console.awaiting_release(),
     })
     .to_string()
@@ -281,6 +287,22 @@ pub fn run(
                     }
                     if let Ok(mut l) = latest.lock() {
                         *l = Some((*s, Instant::now()));
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+    };
+    // The site's 3D scene (its arm, magnet, keep-out volumes, twin), for the console's 3D view.
+    let latest_scene: Arc<Mutex<Option<Latest<SiteScene>>>> = Arc::new(Mutex::new(None));
+    let _scenes = {
+        let latest = latest_scene.clone();
+        let downlink = downlink.clone();
+        z.declare_subscriber(keys::SCENE)
+            .callback(move |sample| {
+                if let Some(SiteToRemote::Scene(s)) = downlink.open(&sample.payload().to_bytes()) {
+                    if let Ok(mut l) = latest.lock() {
+                        *l = Some((s, Instant::now()));
                     }
                 }
             })
@@ -510,10 +532,12 @@ pub fn run(
         if let Some(c) = &console {
             if Instant::now() >= next_console_status {
                 next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
+                let scene = latest_scene.lock().ok().and_then(|s| s.clone());
                 c.set_status(console_status(
                     role,
                     session,
                     latest.as_ref(),
+                    scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
                     &sample,
                     c,
                     downlink.counts().unauthenticated > unauthenticated_seen,

@@ -159,7 +159,7 @@ fn reply(status: StatusCode, kind: &'static str, body: Vec<u8>) -> Response<Full
     h.insert(
         "content-security-policy",
         HeaderValue::from_static(
-            "default-src 'self'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; frame-ancestors 'none'",
+            "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'unsafe-inline'; frame-ancestors 'none'",
         ),
     );
     r
@@ -286,6 +286,26 @@ fn respond<B>(
                 None => PAGE.as_bytes().to_vec(),
             },
         ),
+        "/phantom.json" => reply(
+            StatusCode::OK,
+            "application/json",
+            phantom_json().into_bytes(),
+        ),
+        "/three.module.js" => reply(
+            StatusCode::OK,
+            "text/javascript; charset=utf-8",
+            THREE_MODULE_JS.to_vec(),
+        ),
+        "/view3d.js" => reply(
+            StatusCode::OK,
+            "text/javascript; charset=utf-8",
+            VIEW3D_JS.as_bytes().to_vec(),
+        ),
+        "/three.core.js" => reply(
+            StatusCode::OK,
+            "text/javascript; charset=utf-8",
+            THREE_CORE_JS.to_vec(),
+        ),
         "/stats" => reply(
             StatusCode::OK,
             "application/json",
@@ -317,6 +337,36 @@ fn respond<B>(
             }
         }
     }
+}
+
+/// three.js, vendored from the npm registry (gateway-remote/assets/three/README.md: version,
+/// licence), for the console's 3D view; served from the binary, nothing fetched at run time.
+const THREE_MODULE_JS: &[u8] = include_bytes!("../../assets/three/three.module.js");
+const THREE_CORE_JS: &[u8] = include_bytes!("../../assets/three/three.core.js");
+
+/// The 3D view's worker (it renders off the page's main thread).
+const VIEW3D_JS: &str = include_str!("view3d.js");
+
+/// The vessel phantom's centerlines and radii (phantom frame, mm) for the 3D view, which places
+/// it at the site's field target (from the scene). The phantom is core's, the site's twin uses
+/// the same one.
+fn phantom_json() -> String {
+    let tree = gateway_core::vessel::VesselTree::left_ica_mca();
+    let segments: Vec<serde_json::Value> = tree
+        .segments()
+        .iter()
+        .map(|s| {
+            let n = 24;
+            let points: Vec<[f64; 3]> = (0..=n)
+                .map(|i| {
+                    let (p, _) = s.at(s.length_m() * i as f64 / n as f64);
+                    [p.x * 1e3, p.y * 1e3, p.z * 1e3]
+                })
+                .collect();
+            serde_json::json!({ "name": s.name, "radius_mm": s.radius_m * 1e3, "points": points })
+        })
+        .collect();
+    serde_json::json!({ "segments": segments }).to_string()
 }
 
 fn frame_body(f: &Shown) -> Vec<u8> {

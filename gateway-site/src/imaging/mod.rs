@@ -49,12 +49,26 @@ pub struct TwinInput {
     pub catheter_m: f64,
 }
 
+/// The twin's guidewire as the console's 3D view draws it, robot base frame, metres.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WireView {
+    /// Along the route, from the entry to the steerable segment's base.
+    pub route: Vec<nalgebra::Point3<f64>>,
+    /// The steerable segment's base and its predicted free end (torque and body force).
+    pub tip: Option<[nalgebra::Point3<f64>; 2]>,
+}
+
 /// A fluoroscopy source: the simulator's C-arm ([`twin::SimFluoro`]), a recorded run
 /// ([`png_folder::PngFolder`], [`dicom::DicomReplay`]), or a frame grabber on a real C-arm. The relay thread calls
 /// [`pulse`](FluoroSource::pulse) at the pulse rate and stamps the capture time itself.
 pub trait FluoroSource: Send {
     /// Planes this source delivers (1 or 2).
     fn planes(&self) -> u8;
+    /// The guidewire the last pulse imaged, if this source knows it (the twin does; a recorded
+    /// run or a real C-arm does not).
+    fn wire(&self) -> Option<WireView> {
+        None
+    }
     /// One pulse: a frame per plane; empty when the source has nothing more (a replay that
     /// ended, a grabber that lost its signal), which makes the view go stale on the remote.
     fn pulse(&mut self, input: &TwinInput) -> Vec<SourceFrame>;

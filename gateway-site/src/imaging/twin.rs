@@ -17,7 +17,7 @@ use gateway_core::magnet::CylinderMagnet;
 use gateway_core::vessel::{VesselTree, Wire, WireShape};
 
 use super::xray::{vessel_lines, CArm, Exposure, Renderer, Scene};
-use super::{FluoroSource, SourceFrame, TwinInput};
+use super::{FluoroSource, SourceFrame, TwinInput, WireView};
 use crate::config::SiteConfig;
 
 /// The display window of the simulated 12-bit frames: 0 black, just above the background white.
@@ -33,6 +33,7 @@ pub struct SimFluoro {
     origin: Point3<f64>,
     offset_m: f64,
     renderers: Vec<Renderer>,
+    last_wire: Option<WireView>,
 }
 
 impl SimFluoro {
@@ -70,6 +71,7 @@ impl SimFluoro {
             origin: config.settings.field_target,
             offset_m: config.file.sim.entry_offset_mm * 1e-3,
             renderers,
+            last_wire: None,
         }
     }
 
@@ -102,10 +104,21 @@ impl SimFluoro {
             Ok(p) => {
                 let base_s = (shape.inserted_m - wire_model.length_m()).max(0.0);
                 let mut points = self.wire.route_points(&self.tree, base_s);
+                let base = points.last().copied();
+                self.last_wire = Some(WireView {
+                    route: points.iter().map(|q| q + origin.coords).collect(),
+                    tip: base.map(|b| [b + origin.coords, p.tip_m]),
+                });
                 points.push(p.tip_m - origin.coords);
                 points
             }
-            Err(_) => shape.points.clone(),
+            Err(_) => {
+                self.last_wire = Some(WireView {
+                    route: shape.points.iter().map(|q| q + origin.coords).collect(),
+                    tip: None,
+                });
+                shape.points.clone()
+            }
         };
         let catheter_s = (input.catheter_m - self.offset_m).clamp(0.0, shape.inserted_m);
         let scene = Scene {
@@ -124,6 +137,10 @@ impl SimFluoro {
 impl FluoroSource for SimFluoro {
     fn planes(&self) -> u8 {
         self.renderers.len() as u8
+    }
+
+    fn wire(&self) -> Option<WireView> {
+        self.last_wire.clone()
     }
 
     fn pulse(&mut self, input: &TwinInput) -> Vec<SourceFrame> {

@@ -69,6 +69,7 @@ struct RelayLink {
     newest_shown_pulse: u64,
     rtt_ns: Arc<AtomicU64>,
     commands_accepted: Arc<AtomicU64>,
+    wire: Arc<Mutex<Option<crate::imaging::WireView>>>,
 }
 
 /// The site's fixed-rate loop and everything it owns.
@@ -92,6 +93,8 @@ pub struct ControlLoop {
     periods: Distribution,
     // Publishing and recording cadence.
     state_every: u64,
+    /// Ticks between scenes for the consoles' 3D view ([`super::scene::SCENE_RATE_HZ`]).
+    scene_every: u64,
     state_seq: u64,
     next_status: Instant,
     pose_every: Duration,
@@ -140,6 +143,7 @@ impl ControlLoop {
             newest_shown_pulse: 0,
             rtt_ns: Arc::new(AtomicU64::new(0)),
             commands_accepted: Arc::new(AtomicU64::new(0)),
+            wire: Arc::new(Mutex::new(None)),
         };
         if let Some(source) = drivers.fluoro.take() {
             // The relay runs on its own thread; the loop only learns of captures (for the
@@ -165,6 +169,7 @@ impl ControlLoop {
                     shown_pulses: relay.shown_pulses.clone(),
                     rtt_ns: relay.rtt_ns.clone(),
                     commands_accepted: relay.commands_accepted.clone(),
+                    wire: relay.wire.clone(),
                     on_capture: Box::new(move |plane, id, at| {
                         if frames_tx
                             .try_send(Inbound::Frame { plane, id, at })
@@ -199,6 +204,7 @@ impl ControlLoop {
             last_tick_time: Time::ZERO,
             periods: Distribution::micros(),
             state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
+            scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
             state_seq: 0,
             next_status: Instant::now(),
             pose_every: Duration::from_secs_f64(1.0 / config.file.record.pose_rate_hz),
@@ -558,6 +564,15 @@ impl ControlLoop {
             // Sealed for every open session: each console checks it came from this site.
             let sealed = self.gate.seal_for_all(&msg);
             self.wiring.publisher.send(Outbound::State, sealed);
+        }
+        if self.report.ticks.is_multiple_of(self.scene_every) {
+            let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
+            let field = (out.status.target_field_t, out.status.clearance_m);
+            let scene = super::scene::build(now, field, fk, self.sup.settings(), wire);
+            let sealed = self
+                .gate
+                .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
+            self.wiring.publisher.send(Outbound::Scene, sealed);
         }
         let Some(every) = self.status_every else {
             return;

@@ -20,6 +20,7 @@ pub mod handshake;
 pub mod publish;
 pub mod records;
 pub mod report;
+pub mod scene;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

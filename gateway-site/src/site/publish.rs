@@ -20,6 +20,8 @@ pub enum Outbound {
     Probe,
     /// The state for the consoles (InteractiveHigh, dropped under congestion).
     State,
+    /// The 3D scene for the consoles (InteractiveLow, dropped under congestion).
+    Scene,
     /// A log line for stderr.
     Log,
 }
@@ -58,6 +60,12 @@ pub fn spawn(
         .congestion_control(CongestionControl::Drop)
         .wait()
         .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let scene_pub = z
+        .declare_publisher(keys::SCENE)
+        .priority(Priority::InteractiveLow)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
     let thread = std::thread::Builder::new()
         .name("publish".into())
         .spawn(move || {
@@ -68,6 +76,7 @@ pub fn spawn(
                 let publisher = match kind {
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
+                    Outbound::Scene => &scene_pub,
                     Outbound::Log => {
                         eprintln!("{}", String::from_utf8_lossy(&bytes));
                         continue;

@@ -114,6 +114,29 @@ pub struct Site {
     pub lines: Arc<Mutex<Vec<(Instant, String)>>>,
 }
 
+/// A failed test must not leave its site running (it would load the machine for the next
+/// tests): killed when dropped, unless it was waited for.
+impl Drop for Site {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Kills process `0` when dropped (a remote a failed test would otherwise leave running).
+pub struct Reap(pub u32);
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        // SAFETY: signalling a child of ours by pid; harmless if it has exited.
+        unsafe {
+            libc::kill(self.0 as libc::pid_t, libc::SIGKILL);
+        }
+    }
+}
+
 impl Site {
     pub fn start(config: &Path, report: &Path, duration_s: f64) -> Site {
         let mut child = Command::new(exe())

@@ -167,6 +167,7 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
     let remote = console_remote(port, &pki, "operator", viewer, 70.0, &report);
+    let _reap = Reap(remote.id());
     let url = format!("http://127.0.0.1:{viewer}/");
     let profile = TempDir::new("console-chromium");
     let mut b = Browser::open(&profile.0, &url);
@@ -199,7 +200,44 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
         "plane A is flat: spread {spread}"
     );
 
-    // Holding the deadman key moves the arm; releasing it stops it. A frozen page (no script,
+    // Holding the deadman key moves the arm: the magnet in the site's scene moves by more than
+    // 0.3 mm (it stands still to the 0.1 mm the scene is rounded to) (once the site's view is fresh enough for it to allow speed: on this loaded machine
+    // the view ages past the site's 300 ms limit now and then, and the site rightly holds).
+    // The page's first seconds (Chromium starting, the script compiled, the first frames) load
+    // this machine: wait for a view the site would let move (younger than its 200 ms
+    // full-speed age) before asking for motion.
+    let settled = b.wait_for(
+        "consoleState.status.site.view_age_ms !== null && consoleState.status.site.view_age_ms < 200",
+        Duration::from_secs(20),
+    );
+    println!(
+        "view settled: {settled}, {}",
+        b.eval("consoleState.status.site.view_age_ms")
+    );
+    let at_rest = b.eval("consoleState.status.scene.magnet_center");
+    let moved_expr = format!(
+        "(() => {{ const a = {at_rest}, c = consoleState.status.scene.magnet_center; \
+         return Math.hypot(c[0] - a[0], c[1] - a[1], c[2] - a[2]) > 0.3; }})()"
+    );
+    let mut moved = false;
+    for attempt in 0..4 {
+        drive(&mut b, &site, &format!("motion {attempt}"));
+        if b.wait_for(&moved_expr, Duration::from_secs(4)) {
+            moved = true;
+            break;
+        }
+    }
+    let now_at = b.eval("consoleState.status.scene.magnet_center");
+    assert!(
+        moved,
+        "holding the deadman and w did not move the magnet: {at_rest} → {now_at}; {}",
+        b.eval("JSON.stringify(consoleState.status.site)")
+    );
+    println!("the magnet moved from {at_rest} to {now_at} (mm) under the page's keys");
+    space(&mut b, false);
+    forward(&mut b, false);
+
+    // Releasing the deadman key stops it. A frozen page (no script,
     // no animation frames) and a hidden one (another page in front) stop it too, within the TTL
     // + one tick, three times each. (A frozen page: its script paused by the debugger, as a
     // hung page; a hidden one: see `Browser::hide`.)
@@ -287,14 +325,21 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
 
     // A frozen review frame never counts as a fresh view: with the deadman held and the view
     // frozen, the site's stale-view policy takes the speed to zero.
-    drive(&mut b, &site, "before freeze-frame");
+    // (Frozen first, then driven: Teleop with the deadman held, and the speed held at zero.)
     b.key(true, "p", "KeyP", 80);
     b.key(false, "p", "KeyP", 80);
+    let stale = "consoleState.status.site.state === 'Teleop' && consoleState.status.site.reasons.includes('STALE_VIEW') \
+                 && consoleState.status.site.speed_scale === 0";
+    let mut frozen_held = false;
+    for attempt in 0..3 {
+        drive(&mut b, &site, &format!("frozen frame {attempt}"));
+        if b.wait_for(stale, Duration::from_secs(3)) {
+            frozen_held = true;
+            break;
+        }
+    }
     assert!(
-        b.wait_for(
-            "consoleState.status.site.reasons.includes('STALE_VIEW') && consoleState.status.site.speed_scale === 0",
-            Duration::from_secs(3)
-        ),
+        frozen_held,
         "a frozen frame counted as fresh: {}",
         b.eval("JSON.stringify(consoleState.status)")
     );
@@ -310,7 +355,7 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
             let _ = std::fs::copy(dir.0.join(f), Path::new(&out).join(f));
         }
     }
-    let page = b.eval("JSON.stringify({rafs: consoleState.rafs, longGaps: consoleState.longGaps, maxGap: consoleState.maxGap})");
+    let page = b.eval("JSON.stringify({rafs: consoleState.rafs, seconds: performance.now() / 1e3, longGaps: consoleState.longGaps, maxGap: consoleState.maxGap, renders3d: view3d.renders, render3dMs: view3d.renderMs})");
     drop(b);
 
     interrupt(&remote);
@@ -323,10 +368,9 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
     assert!(num(c, &["busy"]) >= 1.0, "the second page was refused: {c}");
     assert_eq!(num(c, &["refused"]), 0.0, "{c}");
     assert!(num(c, &["faults"]) >= 6.0, "{c}");
-    // The drives are short (0.3 s each) and slowed by the view's age on this loaded machine;
-    // an arm never driven reports 0 (the observer's test).
+    // An arm never driven reports 0 (the observer's test).
     let travel = num(&s, &["max_magnet_travel_m"]);
-    assert!(travel > 2e-4, "{s}");
+    assert!(travel > 1e-3, "{s}");
     let f = &r["fluoro"];
     assert!(num(f, &["painted"]) > 100.0, "{f}");
     println!(
@@ -347,6 +391,7 @@ fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
     let viewer = free_tcp_port();
     let report = dir.0.join("observer.json");
     let observer = console_remote(port, &pki, "observer", viewer, 25.0, &report);
+    let _reap = Reap(observer.id());
     let profile = TempDir::new("observer-chromium");
     let mut b = Browser::open(&profile.0, &format!("http://127.0.0.1:{viewer}/"));
     assert!(
@@ -393,6 +438,7 @@ fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
     let remote = console_remote(port, &pki, "operator", viewer, 15.0, &report);
+    let _reap = Reap(remote.id());
     std::thread::sleep(Duration::from_secs(2));
     let upgrade = |origin: Option<&str>| -> String {
         use std::io::{Read, Write};
@@ -422,6 +468,72 @@ fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
     interrupt(&remote);
     wait_ok(remote);
 
+    interrupt(&site.child);
+    site.finish(&dir.0.join("site.json"));
+}
+
+#[test]
+fn the_3d_view_draws_the_sites_own_scene() {
+    let (_serial, dir, pki, port) = setup("console-3d");
+    let site = Site::in_dir(&dir, port, "", 40.0);
+    let viewer = free_tcp_port();
+    let report = dir.0.join("remote.json");
+    let remote = console_remote(port, &pki, "operator", viewer, 25.0, &report);
+    let _reap = Reap(remote.id());
+    let profile = TempDir::new("console-3d-chromium");
+    let mut b = Browser::open(&profile.0, &format!("http://127.0.0.1:{viewer}/"));
+    assert!(
+        b.wait_for(
+            "consoleState.status && consoleState.status.scene",
+            Duration::from_secs(20)
+        ),
+        "no scene from the site: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    // Off until turned on: nothing rendered.
+    assert_eq!(b.eval("view3d.renders"), json!(0));
+    b.eval("document.getElementById('show3d').click(); true");
+    // The site's own scene: its arm (9 points: 7 joints, flange, magnet), its three keep-out
+    // volumes, its twin's wire and predicted tip; and the pixels show the arm (orange) and the
+    // magnet (red), not just "no error".
+    assert!(
+        b.wait_for("view3d.renders >= 3", Duration::from_secs(20)),
+        "the 3D view never rendered: {}",
+        b.eval("JSON.stringify(view3d)")
+    );
+    let scene = b.eval("consoleState.status.scene");
+    assert_eq!(scene["arm"].as_array().unwrap().len(), 9, "{scene}");
+    assert_eq!(scene["obstacles"].as_array().unwrap().len(), 3, "{scene}");
+    assert!(
+        scene["wire"].as_array().unwrap().len() > 2 && scene["tip"].is_array(),
+        "{scene}"
+    );
+    let px = b.eval("view3d.pixels()");
+    let lit = num(&px, &["lit"]) / num(&px, &["total"]);
+    println!(
+        "3D view pixels: {px}; render times, ms (software rendering): {}",
+        b.eval("view3d.renderMs")
+    );
+    assert!(lit > 0.05, "the 3D view is empty: {px}");
+    assert!(
+        num(&px, &["red"]) > 100.0 && num(&px, &["orange"]) > 300.0,
+        "no arm or magnet drawn: {px}"
+    );
+    b.eval("document.getElementById('c3d').scrollIntoView({block: 'center'}); true");
+    std::thread::sleep(Duration::from_millis(300));
+    b.screenshot(&dir.0.join("console-3d.jpg"));
+    if std::env::var_os("E2E_KEEP").is_some() {
+        b.screenshot(&dir.0.join("console-3d.png"));
+    }
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        let _ = std::fs::copy(
+            dir.0.join("console-3d.jpg"),
+            Path::new(&out).join("console-3d.jpg"),
+        );
+    }
+    drop(b);
+    interrupt(&remote);
+    wait_ok(remote);
     interrupt(&site.child);
     site.finish(&dir.0.join("site.json"));
 }
