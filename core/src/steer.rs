@@ -145,22 +145,11 @@ pub fn branch_candidates(
     toward: &Vector3<f64>,
 ) -> Result<Vec<SteerPlan>, SteerError> {
     let mut plans = Vec::new();
-    let steps = (MAX_TURN_DEG / TURN_STEP_DEG) as usize;
-    for step in 0..=steps {
-        for side in [*toward, -*toward] {
-            match plan_at_turn(magnet, wire, tree, parent, child, b_t, &side, step) {
-                Ok(Some(p)) => plans.push(p),
-                Ok(None) => {}
-                Err(e) => return Err(e),
-            }
-        }
-    }
-    if plans.is_empty() {
-        return Err(SteerError::Unsteerable {
-            branch: tree.segments()[child].name.clone(),
-            field_mt: b_t * 1e3,
-        });
-    }
+    let sides = [*toward, -*toward];
+    search(magnet, wire, tree, (parent, child), b_t, &sides, |p| {
+        plans.push(p);
+        true
+    })?;
     Ok(plans)
 }
 
@@ -175,16 +164,49 @@ pub fn plan_branch(
     b_t: f64,
     toward: &Vector3<f64>,
 ) -> Result<SteerPlan, SteerError> {
+    let mut first = None;
+    search(magnet, wire, tree, (parent, child), b_t, &[*toward], |p| {
+        first = Some(p);
+        false
+    })?;
+    first.ok_or_else(|| unsteerable(tree, child, b_t))
+}
+
+/// Hand `keep` every plan that steers into the branch, turn by turn and side by side, until it
+/// returns false; [`SteerError::Unsteerable`] if there is none.
+fn search(
+    magnet: &CylinderMagnet,
+    wire: &Guidewire,
+    tree: &VesselTree,
+    (parent, child): (usize, usize),
+    b_t: f64,
+    sides: &[Vector3<f64>],
+    mut keep: impl FnMut(SteerPlan) -> bool,
+) -> Result<(), SteerError> {
     let steps = (MAX_TURN_DEG / TURN_STEP_DEG) as usize;
+    let mut found = false;
     for step in 0..=steps {
-        if let Some(plan) = plan_at_turn(magnet, wire, tree, parent, child, b_t, toward, step)? {
-            return Ok(plan);
+        for side in sides {
+            if let Some(plan) = plan_at_turn(magnet, wire, tree, parent, child, b_t, side, step)? {
+                found = true;
+                if !keep(plan) {
+                    return Ok(());
+                }
+            }
         }
     }
-    Err(SteerError::Unsteerable {
+    if found {
+        Ok(())
+    } else {
+        Err(unsteerable(tree, child, b_t))
+    }
+}
+
+fn unsteerable(tree: &VesselTree, child: usize, b_t: f64) -> SteerError {
+    SteerError::Unsteerable {
         branch: tree.segments()[child].name.clone(),
         field_mt: b_t * 1e3,
-    })
+    }
 }
 
 /// The plan at field turn `step` × [`TURN_STEP_DEG`], if it steers into `child`.

@@ -279,7 +279,6 @@ impl Chain {
 mod tests {
     use super::*;
     use nalgebra::Matrix3;
-    use std::f64::consts::PI;
 
     fn uniform(b_t: f64, phi: f64) -> FieldSample {
         FieldSample {
@@ -326,6 +325,5 @@ mod tests {
         // No field: straight.
         let (tip, _) = wire.solve_in_field(&x, &uniform(0.0, 1.0)).unwrap();
         assert_eq!(tip.theta_l_rad, 0.0);
-        let _ = PI;
     }
 }

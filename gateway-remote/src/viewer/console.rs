@@ -120,12 +120,8 @@ impl Console {
             .attach()
     }
 
-    /// An attached page whose upgrade never completed.
-    pub(crate) fn abandon(&self) {
-        self.detach();
-    }
-
-    fn detach(&self) {
+    /// The attached page is gone (its socket closed, or its upgrade never completed).
+    pub(crate) fn detach(&self) {
         if let Ok(mut v) = self.view.lock() {
             v.detach();
         }

@@ -236,7 +236,7 @@ fn upgrade_console<B: Send + 'static>(
                     .serve_page(TokioIo::new(upgraded), sink, shutdown)
                     .await
             }
-            Err(_) => console.abandon(),
+            Err(_) => console.detach(),
         }
     });
     let mut r = text(StatusCode::SWITCHING_PROTOCOLS, "");

@@ -125,14 +125,25 @@ impl Drop for Site {
     }
 }
 
-/// Kills process `0` when dropped (a remote a failed test would otherwise leave running).
+/// Kills process `0` when dropped (a remote a failed test would otherwise leave running),
+/// unless [`Reap::done`] was called once the process had been waited for (its pid may then be
+/// reused).
 pub struct Reap(pub u32);
+
+impl Reap {
+    /// The process was waited for: nothing to kill.
+    pub fn done(self) {
+        std::mem::forget(self);
+    }
+}
 
 impl Drop for Reap {
     fn drop(&mut self) {
-        // SAFETY: signalling a child of ours by pid; harmless if it has exited.
-        unsafe {
-            libc::kill(self.0 as libc::pid_t, libc::SIGKILL);
+        if self.0 > 0 {
+            // SAFETY: signalling a child of ours, not yet waited for, by pid.
+            unsafe {
+                libc::kill(self.0 as libc::pid_t, libc::SIGKILL);
+            }
         }
     }
 }

@@ -167,7 +167,7 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
     let remote = console_remote(port, &pki, "operator", viewer, 70.0, &report);
-    let _reap = Reap(remote.id());
+    let reap = Reap(remote.id());
     let url = format!("http://127.0.0.1:{viewer}/");
     let profile = TempDir::new("console-chromium");
     let mut b = Browser::open(&profile.0, &url);
@@ -360,6 +360,7 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
 
     interrupt(&remote);
     wait_ok(remote);
+    reap.done();
 
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
@@ -391,7 +392,7 @@ fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
     let viewer = free_tcp_port();
     let report = dir.0.join("observer.json");
     let observer = console_remote(port, &pki, "observer", viewer, 25.0, &report);
-    let _reap = Reap(observer.id());
+    let reap = Reap(observer.id());
     let profile = TempDir::new("observer-chromium");
     let mut b = Browser::open(&profile.0, &format!("http://127.0.0.1:{viewer}/"));
     assert!(
@@ -414,6 +415,11 @@ fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
         forward(&mut b, true);
         std::thread::sleep(Duration::from_millis(800));
     }
+    // The keys did reach the page (held as the test left them), and the remote sent nothing.
+    assert_eq!(
+        b.eval("[...consoleState.keys].includes(' ') && [...consoleState.keys].includes('w')"),
+        json!(true)
+    );
     assert_eq!(b.eval("consoleState.status.sent.deadman"), json!(false));
     assert!(
         transitions(&site, m)
@@ -425,6 +431,7 @@ fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
     drop(b);
     interrupt(&observer);
     wait_ok(observer);
+    reap.done();
 
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
@@ -438,7 +445,7 @@ fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
     let remote = console_remote(port, &pki, "operator", viewer, 15.0, &report);
-    let _reap = Reap(remote.id());
+    let reap = Reap(remote.id());
     std::thread::sleep(Duration::from_secs(2));
     let upgrade = |origin: Option<&str>| -> String {
         use std::io::{Read, Write};
@@ -467,6 +474,7 @@ fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
     assert!(upgrade(Some(&own)).contains(" 101 "), "its own page may");
     interrupt(&remote);
     wait_ok(remote);
+    reap.done();
 
     interrupt(&site.child);
     site.finish(&dir.0.join("site.json"));
@@ -479,7 +487,7 @@ fn the_3d_view_draws_the_sites_own_scene() {
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
     let remote = console_remote(port, &pki, "operator", viewer, 25.0, &report);
-    let _reap = Reap(remote.id());
+    let reap = Reap(remote.id());
     let profile = TempDir::new("console-3d-chromium");
     let mut b = Browser::open(&profile.0, &format!("http://127.0.0.1:{viewer}/"));
     assert!(
@@ -534,6 +542,7 @@ fn the_3d_view_draws_the_sites_own_scene() {
     drop(b);
     interrupt(&remote);
     wait_ok(remote);
+    reap.done();
     interrupt(&site.child);
     site.finish(&dir.0.join("site.json"));
 }
