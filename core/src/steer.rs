@@ -17,6 +17,7 @@ use nalgebra::{Isometry3, Unit, Vector3};
 use crate::guidewire::{predict_tip, Guidewire, GuidewireError, TipPose, TipPrediction};
 use crate::kinematics::{ArmModel, JointVector, Reach};
 use crate::magnet::{CylinderMagnet, MagnetError};
+use crate::supervisor::config::PlannedPose;
 use crate::supervisor::keepout::nearest_clearance;
 use crate::supervisor::pipeline::magnet_bounding_radius;
 use crate::supervisor::Settings;
@@ -81,6 +82,17 @@ pub struct ArmPlan {
     pub passed_over: (usize, usize),
 }
 
+impl ArmPlan {
+    /// The plan as a pose the supervisor's go-to-pose mode can be sent to.
+    pub fn planned_pose(&self, name: String) -> PlannedPose {
+        PlannedPose {
+            name,
+            position: nalgebra::Point3::from(self.magnet_pose.translation.vector),
+            moment_axis: self.magnet_pose.rotation * Vector3::z(),
+        }
+    }
+}
+
 /// Plan for the site's arm: the first of [`branch_candidates`] whose magnet keeps at least the
 /// supervisor's stop distance from every keep-out volume (so the supervisor would let the magnet
 /// get there) and that the arm reaches from `q0` ([`ArmModel::reach_magnet`]). The phantom sits
@@ -129,6 +141,39 @@ pub fn plan_for_arm(
         keep_out,
         unreachable,
     })
+}
+
+/// The site's plan for every branch of `tree`, in the tree's order: for each segment with a
+/// parent, [`plan_for_arm`] from `q0` with a field of `b_t`, the magnet above (`+z`). A branch
+/// that cannot be planned keeps its reason. The site lists the plans it has as planned poses, so
+/// that the console's "plan to branch" is a go-to-pose to a pose the site itself planned, checked
+/// and journaled (`sim.plan_branches_field_mt`).
+pub fn plan_every_branch(
+    arm: &ArmModel,
+    settings: &Settings,
+    q0: &JointVector,
+    wire: &Guidewire,
+    tree: &VesselTree,
+    b_t: f64,
+) -> Vec<(String, Result<ArmPlan, SteerError>)> {
+    let segments = tree.segments();
+    (0..segments.len())
+        .filter_map(|child| {
+            let parent = segments.iter().position(|s| s.children.contains(&child))?;
+            let plan = plan_for_arm(
+                arm,
+                settings,
+                q0,
+                wire,
+                tree,
+                parent,
+                child,
+                b_t,
+                &Vector3::z(),
+            );
+            Some((segments[child].name.clone(), plan))
+        })
+        .collect()
 }
 
 /// Every plan that steers the tip at the end of `parent` into `child` with a field of `b_t` at

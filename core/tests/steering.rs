@@ -9,7 +9,7 @@ use gateway_core::kinematics::{
     ArmModel, JointVector, REACH_AXIS_TOLERANCE_RAD, REACH_POSITION_TOLERANCE_M,
 };
 use gateway_core::magnet::CylinderMagnet;
-use gateway_core::steer::{plan_branch, plan_for_arm, SteerError};
+use gateway_core::steer::{plan_branch, plan_every_branch, plan_for_arm, SteerError};
 use gateway_core::supervisor::Settings;
 use gateway_core::vessel::{VesselTree, Wire};
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -213,4 +213,56 @@ fn the_arm_reaches_a_planned_pose_clear_of_the_keep_out_volumes_and_it_steers_th
     ));
     let far = Point3::new(3.0, 0.0, 0.0);
     assert!(arm.reach_magnet(&start, &far, &Vector3::z_axis()).is_err());
+}
+
+#[test]
+fn the_site_plans_every_branch_it_can_and_says_why_not_for_the_others() {
+    let start =
+        JointVector::from_fn(|i, _| [0.0_f64, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0][i].to_radians());
+    let arm = ArmModel::default();
+    let settings = Settings::default_for(&arm);
+    let tree = VesselTree::left_ica_mca();
+    let model = Guidewire::default();
+    let plans = plan_every_branch(&arm, &settings, &start, &model, &tree, B_T);
+    // Every segment but the root is a branch of something, in the tree's order.
+    let names: Vec<&str> = tree.segments()[1..]
+        .iter()
+        .map(|s| s.name.as_str())
+        .collect();
+    assert_eq!(
+        plans.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(),
+        names
+    );
+    for (child, (name, plan)) in (1..).zip(&plans) {
+        let parent = tree
+            .segments()
+            .iter()
+            .position(|s| s.children.contains(&child))
+            .unwrap();
+        let alone = plan_for_arm(
+            &arm,
+            &settings,
+            &start,
+            &model,
+            &tree,
+            parent,
+            child,
+            B_T,
+            &above(),
+        );
+        assert_eq!(plan, &alone, "{name}");
+        if let Ok(p) = plan {
+            let pose = p.planned_pose(format!("steer into {name}"));
+            assert!((pose.moment_axis.norm() - 1.0).abs() < 1e-12);
+            let reached = arm.forward(&p.reach.q).magnet.translation.vector;
+            assert!((reached - pose.position.coords).norm() < REACH_POSITION_TOLERANCE_M);
+        }
+        println!(
+            "{name}: {}",
+            plan.as_ref()
+                .map_or_else(|e| e.to_string(), |_| "planned".into())
+        );
+    }
+    // The three branches off the ICA are always within reach from the start pose.
+    assert!(plans[..3].iter().all(|(_, p)| p.is_ok()));
 }

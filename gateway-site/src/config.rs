@@ -74,6 +74,14 @@ pub struct SimConfig {
     /// The clot's extra current, A. Default 1.0 A: with the 0.22 A of a 3 mm/s advance it passes
     /// the default 0.8 A limit (`supervisor.drives.guidewire.current_limit_a`).
     pub clot_current_a: f64,
+    /// Plan a magnet pose for every branch of the simulator's vessel phantom at start-up, with
+    /// this field (mT) at the branch's entry, and list each as a planned pose after
+    /// `supervisor.planned_poses` ("steer into M1", …): the console's "plan to branch" is a
+    /// go-to-pose to one of them, so the site only ever moves to a pose it planned and checked
+    /// itself (`core::steer::plan_every_branch`). Default 30 mT, inside the thesis' working
+    /// range (section 2.4; `gateway-site plan steer`'s default). The phantom is the simulator's:
+    /// a site on real hardware turns this off with `plan_branches_field_mt = 0`.
+    pub plan_branches_field_mt: f64,
 }
 
 impl Default for SimConfig {
@@ -84,6 +92,7 @@ impl Default for SimConfig {
             entry_offset_mm: 0.0,
             clot_at_mm: None,
             clot_current_a: 1.0,
+            plan_branches_field_mt: 30.0,
         }
     }
 }
@@ -350,6 +359,55 @@ fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigErro
     Ok(())
 }
 
+/// A branch of the phantom and the index of the planned pose that steers into it, or why none.
+pub type BranchPlan = (String, Result<u8, String>);
+
+/// `sim.plan_branches_field_mt`: plan every branch of the phantom from the start pose and append
+/// the plans to the planned poses (deterministic, so a replay of the recorded configuration
+/// lists the same poses).
+fn plan_branches(
+    sim: &SimConfig,
+    arm: &ArmModel,
+    settings: &mut Settings,
+    start: &JointVector,
+) -> Result<Vec<BranchPlan>, ConfigError> {
+    let field_mt = sim.plan_branches_field_mt;
+    if field_mt == 0.0 {
+        return Ok(Vec::new());
+    }
+    if !(field_mt.is_finite() && field_mt > 0.0 && field_mt * 1e-3 <= settings.max_field) {
+        return Err(ConfigError(format!(
+            "sim.plan_branches_field_mt: must be 0 (off) or within (0, {}] mT (supervisor.field.max_field_mt), got {field_mt}",
+            settings.max_field * 1e3
+        )));
+    }
+    let plans = gateway_core::steer::plan_every_branch(
+        arm,
+        settings,
+        start,
+        &gateway_core::guidewire::Guidewire::default(),
+        &gateway_core::vessel::VesselTree::left_ica_mca(),
+        field_mt * 1e-3,
+    );
+    let mut listed = Vec::new();
+    for (branch, plan) in plans {
+        let index = match plan {
+            Ok(p) => match u8::try_from(settings.planned_poses.len()) {
+                Ok(i) if i < u8::MAX => {
+                    settings
+                        .planned_poses
+                        .push(p.planned_pose(format!("steer into {branch}")));
+                    Ok(i)
+                }
+                _ => Err("255 planned poses already".to_string()),
+            },
+            Err(e) => Err(e.to_string()),
+        };
+        listed.push((branch, index));
+    }
+    Ok(listed)
+}
+
 /// A checked configuration.
 #[derive(Debug, Clone)]
 pub struct SiteConfig {
@@ -361,6 +419,9 @@ pub struct SiteConfig {
     pub settings: Settings,
     /// Start pose, rad.
     pub start: JointVector,
+    /// What `sim.plan_branches_field_mt` planned: per branch of the phantom, the planned pose's
+    /// index, or why there is none.
+    pub branch_plans: Vec<BranchPlan>,
     /// The configuration text as given (recorded, so a replay builds the same supervisor).
     pub source_toml: String,
     /// The arm description text in use (recorded for the same reason).
@@ -460,7 +521,7 @@ impl SiteConfig {
             .map_err(|e| ConfigError(e.to_string()))?;
         let magnet = CylinderMagnet::try_from(&file.magnet)
             .map_err(|e| ConfigError(format!("magnet: {e}")))?;
-        let settings = Settings::new(&file.supervisor, &arm, magnet)
+        let mut settings = Settings::new(&file.supervisor, &arm, magnet)
             .map_err(|e| ConfigError(e.to_string()))?;
         if !(file.sim.servo_lag_ms.is_finite() && file.sim.servo_lag_ms >= 0.0) {
             return Err(ConfigError("sim.servo_lag_ms: must be ≥ 0".into()));
@@ -497,11 +558,13 @@ impl SiteConfig {
                 )));
             }
         }
+        let branch_plans = plan_branches(&file.sim, &arm, &mut settings, &start)?;
         Ok(SiteConfig {
             file,
             arm,
             settings,
             start,
+            branch_plans,
             source_toml: text.to_string(),
             arm_toml: arm_text,
         })
@@ -541,6 +604,44 @@ mod tests {
         let c = SiteConfig::from_toml(text, Path::new("/tmp")).unwrap();
         let d = SiteConfig::from_toml("", Path::new("/tmp")).unwrap();
         assert_eq!(c.file, d.file);
+    }
+
+    #[test]
+    fn the_site_lists_its_plan_for_each_branch_after_the_configured_poses() {
+        let text = "[[supervisor.planned_poses]]\nname = \"parked\"\nposition_m = [0.5, 0.0, 0.6]\nmoment_axis = [0.0, 0.0, -1.0]\n";
+        let c = SiteConfig::from_toml(text, Path::new("/tmp")).unwrap();
+        let names: Vec<&str> = c
+            .settings
+            .planned_poses
+            .iter()
+            .map(|p| p.name.as_str())
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "parked",
+                "steer into M1",
+                "steer into ACA",
+                "steer into aneurysm",
+                "steer into M2 superior",
+                "steer into M2 inferior"
+            ]
+        );
+        let listed: Vec<_> = c
+            .branch_plans
+            .iter()
+            .map(|(b, i)| (b.as_str(), i.clone()))
+            .collect();
+        assert_eq!(listed[0], ("M1", Ok(1)));
+        assert_eq!(listed[4], ("M2 inferior", Ok(5)));
+        // The same text plans the same poses (a replay of the recorded configuration).
+        let again = SiteConfig::from_toml(text, Path::new("/tmp")).unwrap();
+        assert_eq!(again.settings.planned_poses, c.settings.planned_poses);
+        // Off: only the configured pose.
+        let off = format!("[sim]\nplan_branches_field_mt = 0.0\n{text}");
+        let c = SiteConfig::from_toml(&off, Path::new("/tmp")).unwrap();
+        assert_eq!(c.settings.planned_poses.len(), 1);
+        assert!(c.branch_plans.is_empty());
     }
 
     #[test]
@@ -585,6 +686,14 @@ mod tests {
                 "fluoro.video_listen",
             ),
             ("[fluoro]\nvideo_listen = \"nowhere\"\n", "video_listen"),
+            (
+                "[sim]\nplan_branches_field_mt = 90.0\n",
+                "within (0, 80] mT",
+            ),
+            (
+                "[sim]\nplan_branches_field_mt = -1.0\n",
+                "plan_branches_field_mt",
+            ),
         ] {
             let e = SiteConfig::from_toml(text, Path::new("/tmp"))
                 .unwrap_err()
@@ -606,6 +715,10 @@ mod tests {
             ("[sim]\nentry_offset_mm = nan\n", "sim.entry_offset_mm"),
             ("[sim]\nclot_at_mm = nan\n", "sim.clot_at_mm"),
             ("[sim]\nclot_current_a = nan\n", "sim.clot_current_a"),
+            (
+                "[sim]\nplan_branches_field_mt = nan\n",
+                "sim.plan_branches_field_mt",
+            ),
             ("[fluoro]\nrate_hz = nan\n", "fluoro.rate_hz"),
             ("[fluoro]\nmin_rate_hz = nan\n", "fluoro.min_rate_hz"),
             (

@@ -65,6 +65,11 @@ pub struct PageMessage {
     /// Null-space reconfiguration instead of magnet position control.
     #[serde(default)]
     pub null_space: bool,
+    /// Go to the site's planned pose with this index (the scene's `poses`; its "plan to branch"
+    /// poses among them) instead of magnet position control: held like the deadman, the site
+    /// moves toward the pose at its go-to speed while both are held.
+    #[serde(default)]
+    pub goto: Option<u8>,
 }
 
 /// The operator's intent as the next command carries it.
@@ -252,10 +257,10 @@ impl PageView {
             twist: message.twist,
             guidewire: message.guidewire,
             catheter: message.catheter,
-            mode: if message.null_space {
-                ModeRequest::NullSpace
-            } else {
-                ModeRequest::Position
+            mode: match (message.null_space, message.goto) {
+                (true, _) => ModeRequest::NullSpace,
+                (false, Some(i)) => ModeRequest::GoToPose(i),
+                (false, None) => ModeRequest::Position,
             },
         };
         Ok(newly)
@@ -336,6 +341,9 @@ pub fn parse(bytes: &[u8]) -> Result<PageMessage, PageError> {
     }
     if !unit(m.catheter) {
         return Err(PageError::OutOfRange("catheter"));
+    }
+    if m.null_space && m.goto.is_some() {
+        return Err(PageError::OutOfRange("goto together with null_space"));
     }
     Ok(m)
 }

@@ -16,6 +16,7 @@ fn beat(visible: bool, painted: [Option<u64>; 2], deadman: bool) -> Vec<u8> {
         guidewire: 0.0,
         catheter: 0.0,
         null_space: false,
+        goto: None,
     })
     .unwrap()
 }
@@ -197,6 +198,19 @@ fn bad_messages_are_refused_and_release_the_deadman() {
             "OutOfRange",
         ),
         (vec![b' '; MAX_PAGE_MESSAGE + 1], "TooLong"),
+        (
+            br#"{"visible":true,"painted":[null,null],"deadman":true,"goto":256}"#.to_vec(),
+            "Malformed",
+        ),
+        (
+            br#"{"visible":true,"painted":[null,null],"deadman":true,"goto":-1}"#.to_vec(),
+            "Malformed",
+        ),
+        (
+            br#"{"visible":true,"painted":[null,null],"deadman":true,"goto":0,"null_space":true}"#
+                .to_vec(),
+            "OutOfRange",
+        ),
     ];
     for (bytes, kind) in cases {
         let mut p = moving_page();
@@ -208,6 +222,29 @@ fn bad_messages_are_refused_and_release_the_deadman() {
         p.on_message(ms(30), &beat(true, ids, true)).unwrap();
         assert!(!p.intent(ms(30)).deadman);
     }
+}
+
+#[test]
+fn a_held_go_to_pose_is_the_commands_mode_and_letting_it_go_is_position_control() {
+    let ids = [Some(frame_id(1, 0)), Some(frame_id(1, 1))];
+    let mut p = moving_page();
+    let go = |i: Option<u8>| {
+        format!(
+            r#"{{"visible":true,"painted":[{},{}],"deadman":true,"goto":{}}}"#,
+            ids[0].unwrap(),
+            ids[1].unwrap(),
+            i.map_or("null".into(), |i| i.to_string())
+        )
+    };
+    p.on_message(ms(20), go(Some(3)).as_bytes()).unwrap();
+    let i = p.intent(ms(20));
+    assert!(i.deadman);
+    assert_eq!(i.mode, ModeRequest::GoToPose(3));
+    p.on_message(ms(36), go(None).as_bytes()).unwrap();
+    assert_eq!(p.intent(ms(36)).mode, ModeRequest::Position);
+    // A page that stops while going to a pose releases the deadman like any other.
+    p.on_message(ms(40), go(Some(3)).as_bytes()).unwrap();
+    assert_eq!(p.intent(ms(91)), PageIntent::default());
 }
 
 #[test]

@@ -102,6 +102,26 @@ pub const MAX_SCENE_POINTS: usize = 64;
 /// Keep-out volumes in a scene: at most 8.
 pub const MAX_SCENE_OBSTACLES: usize = 8;
 
+/// Planned poses in a scene: the first 8 of the site's (a scene must fit one sealed message;
+/// the console can send the arm to these only).
+pub const MAX_SCENE_POSES: usize = 8;
+
+/// A planned pose's name in a scene: at most 32 bytes (longer names are cut at a character).
+pub const MAX_POSE_NAME: usize = 32;
+
+/// A planned magnet pose as the console lists and draws it (a ghost magnet): the one the
+/// operator's go-to-pose command with the same index moves to.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenePose {
+    /// Name shown to the operator.
+    pub name: String,
+    /// Magnet centre, mm.
+    pub center: [f32; 3],
+    /// Moment direction (unit).
+    pub axis: [f32; 3],
+}
+
 /// A keep-out volume as the console draws it (millimetres, the robot's base frame).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
@@ -163,6 +183,10 @@ pub struct SiteScene {
     /// The steerable segment: its base and its predicted free end under the field (torque and
     /// body force), mm; none without a twin.
     pub tip: Option<[[f32; 3]; 2]>,
+    /// The site's planned poses, in its order (index = `ModeRequest::GoToPose`), at most
+    /// [`MAX_SCENE_POSES`].
+    #[serde(default)]
+    pub poses: Vec<ScenePose>,
 }
 
 /// Why a scene was refused.
@@ -188,6 +212,12 @@ impl SiteScene {
         if self.obstacles.len() > MAX_SCENE_OBSTACLES {
             return Err(SceneError::TooMany("obstacles"));
         }
+        if self.poses.len() > MAX_SCENE_POSES {
+            return Err(SceneError::TooMany("poses"));
+        }
+        if self.poses.iter().any(|p| p.name.len() > MAX_POSE_NAME) {
+            return Err(SceneError::TooMany("pose name"));
+        }
         let finite = |name: &'static str, v: &[f32]| {
             if v.iter().all(|x| x.is_finite()) {
                 Ok(())
@@ -203,6 +233,10 @@ impl SiteScene {
         }
         for t in self.tip.iter().flatten() {
             finite("tip", t)?;
+        }
+        for p in &self.poses {
+            finite("pose", &p.center)?;
+            finite("pose", &p.axis)?;
         }
         finite("magnet", &self.magnet_center)?;
         finite("magnet axis", &self.magnet_axis)?;

@@ -759,6 +759,11 @@ mod tests {
             }],
             wire: vec![[630.0, 10.0, 185.0], [626.0, -5.5, 269.7]],
             tip: Some([[626.0, -5.5, 269.7], [627.2, -1.9, 268.1]]),
+            poses: vec![crate::protocol::site_to_remote::ScenePose {
+                name: "steer into M1".into(),
+                center: [536.3, -46.0, 430.5],
+                axis: [0.5, 0.26, -0.83],
+            }],
         };
         let msg = SiteToRemote::Scene(Box::new(scene.clone()));
         let sealed = seal(&msg, [(SessionId(5), &k)]);
@@ -770,9 +775,16 @@ mod tests {
         // Sealed by the site but not a scene it could have made: refused on decoding.
         let mut too_long = scene.clone();
         too_long.wire = vec![[0.0; 3]; crate::protocol::site_to_remote::MAX_SCENE_POINTS + 1];
-        let mut not_finite = scene;
+        let mut not_finite = scene.clone();
         not_finite.magnet_axis[0] = f32::NAN;
-        for bad in [too_long, not_finite] {
+        let mut bad_pose = scene.clone();
+        bad_pose.poses[0].axis[2] = f32::INFINITY;
+        let mut long_name = scene.clone();
+        long_name.poses[0].name = "x".repeat(crate::protocol::site_to_remote::MAX_POSE_NAME + 1);
+        let mut many_poses = scene;
+        many_poses.poses =
+            vec![many_poses.poses[0].clone(); crate::protocol::site_to_remote::MAX_SCENE_POSES + 1];
+        for bad in [too_long, not_finite, bad_pose, long_name, many_poses] {
             let b = seal(&SiteToRemote::Scene(Box::new(bad)), [(SessionId(5), &k)]);
             assert_eq!(
                 unseal(&b, SessionId(5), &k),

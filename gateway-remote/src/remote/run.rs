@@ -13,7 +13,7 @@ use zenoh::Wait;
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
 use gateway_core::protocol::keys;
-use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
+use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, SiteScene, SiteState, SiteToRemote,
 };
@@ -79,7 +79,14 @@ fn console_status(
         "controls": !console.read_only(),
         "site": site,
         "link": latest.map_or(if forged_now { "UNAUTHENTICATED" } else { "waiting" }, |(_, r)| link_word(r.elapsed(), forged_now)),
-        "sent": { "deadman": sent.deadman, "twist": sent.twist, "guidewire": sent.guidewire, "catheter": sent.catheter },
+        "sent": {
+            "deadman": sent.deadman, "twist": sent.twist, "guidewire": sent.guidewire, "catheter": sent.catheter,
+            "mode": match sent.mode {
+                ModeRequest::Position => serde_json::json!("position"),
+                ModeRequest::NullSpace => serde_json::json!("null space"),
+                ModeRequest::GoToPose(i) => serde_json::json!({ "goto": i }),
+            },
+        },
         "page_fault": console.fault().map(|f| f.describe()),
         "scene": scene.map(|(s, _)| s),
         "scene_age_ms": scene.map(|(_, age)| age.as_secs_f64() * 1e3),

@@ -40,7 +40,20 @@ function buildFixed(s) {
   }
   const t = new THREE.Mesh(new THREE.SphereGeometry(2, 12, 8), mat(0x33ff66)); t.position.set(...s.target); fixed.add(t);
 }
-function draw(s) {
+// The planned poses as ghost magnets: the selected one brighter, with its moment's arrow. Only
+// the room view draws them (layer 1): in the close-up at the tip a ghost magnet would hide the
+// wire.
+const GHOSTS = 1;
+room.layers.enable(GHOSTS);
+function ghosts(s, selected) {
+  (s.poses || []).forEach((p, i) => {
+    const on = i === selected, c = v3(p.center), ax = v3(p.axis).normalize();
+    const g = [rod(c.clone().addScaledVector(ax, -s.magnet_size[1]), c.clone().addScaledVector(ax, s.magnet_size[1]), s.magnet_size[0], mat(0x33ccff, on ? 0.6 : 0.2))];
+    if (on) g.push(new THREE.ArrowHelper(ax, c, 220, 0x33ccff, 40, 25));
+    for (const o of g) { o.traverse(x => x.layers.set(GHOSTS)); dynamic.add(o); }
+  });
+}
+function draw(s, selected) {
   if (!renderer) return;
   const key = JSON.stringify(s.obstacles) + s.target + (phantom ? 1 : 0);
   if (key !== fixedKey) { buildFixed(s); fixedKey = key; }
@@ -53,6 +66,7 @@ function draw(s) {
   dynamic.add(mag, new THREE.ArrowHelper(ax, c, 220, 0xff4040, 40, 25));
   if (s.wire.length > 1) dynamic.add(new THREE.Line(new THREE.BufferGeometry().setFromPoints(s.wire.map(v3)), lineMat(0xffffff)));
   if (s.tip) dynamic.add(rod(v3(s.tip[0]), v3(s.tip[1]), 0.35, mat(0xffdd33)));
+  ghosts(s, selected);
   const target = v3(s.target);
   room.position.set(target.x + 1500, target.y - 1700, target.z + 1000); room.lookAt(target.x - 200, target.y, target.z + 150);
   const look = s.tip ? v3(s.tip[0]) : target;
@@ -69,25 +83,26 @@ function draw(s) {
 function pixels(gl) {
   const w = gl.drawingBufferWidth, h = gl.drawingBufferHeight, d = new Uint8Array(w * h * 4);
   gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, d);
-  let lit = 0, red = 0, orange = 0;
+  let lit = 0, red = 0, orange = 0, ghost = 0;
   for (let i = 0; i < d.length; i += 4) {
     const r = d[i], g = d[i + 1], b = d[i + 2];
     if (Math.abs(r - 0x15) + Math.abs(g - 0x15) + Math.abs(b - 0x15) > 24) lit++;
     if (r > 150 && g < 80 && b < 80) red++;
     if (r > 180 && g > 90 && g < 170 && b < 60) orange++;
+    if (b > 120 && g > 90 && r < 90 && b > r + 60) ghost++;
   }
-  return {lit, red, orange, total: w * h};
+  return {lit, red, orange, ghost, total: w * h};
 }
 // At most one render a second: in software rendering (no GPU, as on the 2-core test machine) a
 // frame costs 75–180 ms of a core the gateways also need (measured, Chromium 148 SwiftShader).
 const MIN_INTERVAL_MS = 1000;
-let pending = null, busy = false, last = -Infinity;
+let pending = null, busy = false, last = -Infinity, selected = null;
 function next() {
   if (busy || !pending || !renderer) return;
   const wait = last + MIN_INTERVAL_MS - performance.now();
   if (wait > 0) { setTimeout(next, wait); return; }
   const s = pending; pending = null; busy = true; last = performance.now();
-  try { draw(s); postMessage({rendered: renders, pixels: pixels(renderer.getContext()), ms: performance.now() - last}); }
+  try { draw(s, selected); postMessage({rendered: renders, pixels: pixels(renderer.getContext()), ms: performance.now() - last}); }
   catch (e) { postMessage({error: String(e)}); }
   busy = false;
 }
@@ -99,5 +114,5 @@ onmessage = (e) => {
     catch (err) { postMessage({error: String(err)}); }
   }
   if (m.phantom) { phantom = m.phantom; fixedKey = ''; }
-  if (m.scene) { pending = m.scene; next(); }
+  if (m.scene) { pending = m.scene; selected = m.selected ?? null; next(); }
 };

@@ -105,6 +105,12 @@ pub struct SiteIo {
 /// Run the site until `shutdown` is set. Returns the report.
 pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     config.check_pki().map_err(|e| anyhow::anyhow!(e.0))?;
+    for (branch, plan) in &config.branch_plans {
+        match plan {
+            Ok(i) => eprintln!("site: planned pose {i}: steer into {branch}"),
+            Err(why) => eprintln!("site: no planned pose for {branch}: {why}"),
+        }
+    }
     let pki = &config.file.network.pki_dir;
     let files = TlsFiles::in_dir(pki, "site");
     let identity =

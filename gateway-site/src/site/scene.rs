@@ -2,7 +2,9 @@
 //! twin, so that a console draws the site as it is configured and never a layout of its own.
 
 use gateway_core::kinematics::ForwardKinematics;
-use gateway_core::protocol::site_to_remote::MAX_SCENE_POINTS;
+use gateway_core::protocol::site_to_remote::{
+    ScenePose, MAX_POSE_NAME, MAX_SCENE_POINTS, MAX_SCENE_POSES,
+};
 use gateway_core::protocol::wire::{SceneObstacle, SiteScene};
 use gateway_core::supervisor::keepout::Obstacle;
 use gateway_core::supervisor::Settings;
@@ -75,12 +77,22 @@ pub fn build(
         }
         None => (Vec::new(), None),
     };
+    let poses = settings
+        .planned_poses
+        .iter()
+        .take(MAX_SCENE_POSES)
+        .map(|p| ScenePose {
+            name: cut(&p.name, MAX_POSE_NAME),
+            center: mm(&p.position),
+            axis: unit(&p.moment_axis),
+        })
+        .collect();
     let m = &settings.magnet;
     SiteScene {
         site_time_ns: now.as_nanos(),
         arm,
         magnet_center: mm(&magnet),
-        magnet_axis: [axis.x as f32, axis.y as f32, axis.z as f32],
+        magnet_axis: unit(&axis),
         magnet_size: [
             (m.radius_m() * 1e3) as f32,
             (m.half_height_m() * 1e3) as f32,
@@ -95,7 +107,21 @@ pub fn build(
         obstacles,
         wire: route,
         tip,
+        poses,
     }
+}
+
+fn unit(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+/// `name`, cut to at most `max` bytes at a character boundary.
+fn cut(name: &str, max: usize) -> String {
+    let mut end = name.len().min(max);
+    while !name.is_char_boundary(end) {
+        end -= 1;
+    }
+    name[..end].to_string()
 }
 
 #[cfg(test)]
@@ -108,7 +134,15 @@ mod tests {
     #[test]
     fn the_largest_scene_fits_a_seal_and_opens() {
         let arm = ArmModel::default();
-        let settings = Settings::default_for(&arm);
+        let mut settings = Settings::default_for(&arm);
+        // More planned poses than a scene lists, with long names of several-byte characters.
+        settings.planned_poses = (0..20)
+            .map(|i| gateway_core::supervisor::config::PlannedPose {
+                name: format!("{i} {}", "é".repeat(40)),
+                position: Point3::new(-1234.5678, -2345.678, -3456.789 + i as f64),
+                moment_axis: Vector3::new(-0.577_350_269, -0.577_350_269, -0.577_350_269),
+            })
+            .collect();
         let fk = arm.forward(&JointVector::from_fn(|i, _| 0.1 * i as f64));
         // A long route, far from the origin (the longest numbers), and a tip.
         let far = |i: usize| Point3::new(-1234.5678 + i as f64 * 1e-3, -2345.678, -3456.789);
@@ -125,6 +159,11 @@ mod tests {
         );
         assert!(scene.wire.len() <= MAX_SCENE_POINTS);
         assert_eq!(scene.wire.last(), Some(&mm(&far(4999))));
+        assert_eq!(scene.poses.len(), MAX_SCENE_POSES);
+        assert!(
+            scene.poses[7].name.starts_with("7 é") && scene.poses[7].name.len() <= MAX_POSE_NAME
+        );
+        assert_eq!(scene.check(), Ok(()));
         let msg = SiteToRemote::Scene(Box::new(scene));
         let inner = encode_site_to_remote(&msg).len();
         assert!(inner < 4096, "{inner} bytes");

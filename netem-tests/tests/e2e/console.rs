@@ -480,8 +480,19 @@ fn a_web_page_from_elsewhere_cannot_open_the_console_socket() {
     site.finish(&dir.0.join("site.json"));
 }
 
+/// The magnet's distance (mm) and angle (°) from planned pose `i`, from the site's scene.
+fn from_pose(b: &mut Browser, i: usize) -> (f64, f64) {
+    let v = b.eval(&format!(
+        "(() => {{ const s = consoleState.status.scene, p = s.poses[{i}], c = s.magnet_center, a = s.magnet_axis; \
+         return [Math.hypot(p.center[0] - c[0], p.center[1] - c[1], p.center[2] - c[2]), \
+         Math.acos(Math.min(1, p.axis[0] * a[0] + p.axis[1] * a[1] + p.axis[2] * a[2])) * 180 / Math.PI]; }})()"
+    ));
+    let at = |k: usize| v[k].as_f64().unwrap_or_else(|| panic!("pose distance {v}"));
+    (at(0), at(1))
+}
+
 #[test]
-fn the_3d_view_draws_the_sites_own_scene() {
+fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_plan_while_held() {
     let (_serial, dir, pki, port) = setup("console-3d");
     let site = Site::in_dir(&dir, port, "", 40.0);
     let viewer = free_tcp_port();
@@ -527,6 +538,99 @@ fn the_3d_view_draws_the_sites_own_scene() {
         num(&px, &["red"]) > 100.0 && num(&px, &["orange"]) > 300.0,
         "no arm or magnet drawn: {px}"
     );
+
+    // The site planned every branch of its phantom (sim.plan_branches_field_mt, 30 mT) and
+    // lists the plans as its planned poses; the page lists them, and the selected one is drawn
+    // as a ghost magnet (cyan pixels).
+    let names = b.eval("consoleState.status.scene.poses.map(p => p.name)");
+    assert_eq!(
+        names,
+        json!([
+            "steer into M1",
+            "steer into ACA",
+            "steer into aneurysm",
+            "steer into M2 superior",
+            "steer into M2 inferior"
+        ]),
+        "the site's planned poses"
+    );
+    assert!(
+        b.wait_for(
+            "document.querySelectorAll('#poselist input').length === 5",
+            Duration::from_secs(5)
+        ),
+        "the page does not list the poses: {}",
+        b.eval("document.getElementById('poselist').innerHTML")
+    );
+    b.eval("document.querySelector('#poselist input[value=\"0\"]').click(); true");
+    assert!(
+        b.wait_for(
+            "view3d.pixels() && view3d.pixels().ghost > 200",
+            Duration::from_secs(10)
+        ),
+        "no ghost of the selected pose drawn: {}",
+        b.eval("JSON.stringify(view3d.pixels())")
+    );
+
+    // Go to it: hold the deadman and G. The site moves the magnet toward the pose it planned
+    // (at its go-to speed, 10 mm/s by default), and stops when G is let go.
+    let (d0, a0) = from_pose(&mut b, 0);
+    let mut reached = None;
+    for attempt in 0..3 {
+        space(&mut b, false);
+        b.key(false, "g", "KeyG", 71);
+        std::thread::sleep(Duration::from_millis(200));
+        let m = mark(&site);
+        space(&mut b, true);
+        b.key(true, "g", "KeyG", 71);
+        if wait_line(&site, m, "→ Teleop", Duration::from_secs(2)).is_none() {
+            println!("go to pose, try {attempt}: no Teleop: {:?}", history(&site));
+            continue;
+        }
+        // What the remote sends (its status to the page, every 100 ms).
+        assert!(
+            b.wait_for(
+                "consoleState.status.sent.mode.goto === 0",
+                Duration::from_secs(1)
+            ),
+            "the remote does not send go-to-pose 0: {}",
+            b.eval("JSON.stringify(consoleState.status.sent)")
+        );
+        let closer = format!(
+            "(() => {{ const s = consoleState.status.scene, p = s.poses[0], c = s.magnet_center; \
+             return Math.hypot(p.center[0] - c[0], p.center[1] - c[1], p.center[2] - c[2]) < {} ; }})()",
+            d0 - 8.0
+        );
+        if b.wait_for(&closer, Duration::from_secs(6)) {
+            reached = Some(from_pose(&mut b, 0));
+            break;
+        }
+    }
+    let (d1, a1) = reached.unwrap_or_else(|| {
+        panic!(
+            "holding the deadman and G did not bring the magnet 8 mm nearer pose 0 (from {d0:.1} mm): {:?}; {}",
+            history(&site),
+            b.eval("JSON.stringify(consoleState.status.site)")
+        )
+    });
+    b.key(false, "g", "KeyG", 71);
+    assert!(
+        b.wait_for(
+            "consoleState.status.sent.mode === 'position'",
+            Duration::from_secs(2)
+        ),
+        "letting go of G did not end go-to-pose: {}",
+        b.eval("JSON.stringify(consoleState.status.sent)")
+    );
+    space(&mut b, false);
+    println!(
+        "go to 'steer into M1': {d0:.1} mm / {a0:.1}° → {d1:.1} mm / {a1:.1}° from the pose while held"
+    );
+    assert!(
+        a1 <= a0 + 0.5,
+        "the magnet turned away from the pose: {a0}° → {a1}°"
+    );
+
     b.eval("document.getElementById('c3d').scrollIntoView({block: 'center'}); true");
     std::thread::sleep(Duration::from_millis(300));
     b.screenshot(&dir.0.join("console-3d.jpg"));
