@@ -110,12 +110,27 @@ async fn accept_loop(
         tokio::spawn(async move {
             let _slot = slot;
             let service = hyper::service::service_fn(move |mut req| {
-                let response = if req.uri().path() == "/console" {
-                    upgrade_console(&mut req, &sink, console.as_ref(), port, &shutdown)
-                } else {
-                    respond(&sink, console.as_deref(), port, &req)
-                };
-                async move { Ok::<_, Infallible>(response) }
+                let upgrade = (req.uri().path() == "/console")
+                    .then(|| upgrade_console(&mut req, &sink, console.as_ref(), port, &shutdown));
+                let (sink, console) = (sink.clone(), console.clone());
+                async move {
+                    if let Some(r) = upgrade {
+                        return Ok::<_, Infallible>(r);
+                    }
+                    // A page that has the newest frame waits here for the next one (up to
+                    // FRAME_WAIT), instead of asking again and again.
+                    let deadline = tokio::time::Instant::now() + FRAME_WAIT;
+                    loop {
+                        let fresh = sink.fresh();
+                        let next = fresh.notified();
+                        let r = respond(&sink, console.as_deref(), port, &req);
+                        if r.status() != StatusCode::NO_CONTENT
+                            || tokio::time::timeout_at(deadline, next).await.is_err()
+                        {
+                            return Ok(r);
+                        }
+                    }
+                }
             });
             // With upgrades: the console's WebSocket takes the connection over (and is no longer
             // bound by the lifetime below, but by its own idle close).
@@ -129,6 +144,12 @@ async fn accept_loop(
         });
     }
 }
+
+/// How long a request for a plane's frame (`/frame/A?have=ID`) waits for a newer frame than the
+/// one the page has before answering "no content": 500 ms. The page asks again at once, so a
+/// frame is handed over as soon as it is decoded, and an idle page costs two requests a second
+/// per plane instead of one every 10 ms (measured: the console page's CPU, docs/console.md).
+pub const FRAME_WAIT: Duration = Duration::from_millis(500);
 
 /// Whether a `Host` header names this loopback server (and not a name that merely resolves
 /// to it, as in DNS rebinding).

@@ -101,6 +101,8 @@ pub struct FrameSink {
     clock: Arc<Mutex<SiteClock>>,
     /// The local clock site states are mapped with (for ages measured outside the decoder).
     local: Option<EpochClock>,
+    /// Told of every live frame shown (the page's waiting frame requests).
+    fresh: Arc<tokio::sync::Notify>,
 }
 
 impl gateway_link::video::FrameIngest for FrameSink {
@@ -159,6 +161,11 @@ impl FrameSink {
         let s = self.state.0.lock().ok()?;
         let (msg, _) = s.slots.get(plane * 2)?.as_ref()?;
         FrameHeader::decode(msg).ok().map(|(h, _)| h)
+    }
+
+    /// What is notified when a live frame is shown (a frame request waits on it).
+    pub fn fresh(&self) -> Arc<tokio::sync::Notify> {
+        self.fresh.clone()
     }
 
     /// A site state arrived (for the site-clock estimate).
@@ -285,6 +292,9 @@ impl FrameSink {
                         s.roadmap[plane] = Some(frame.clone());
                     }
                 }
+            }
+            if h.kind == Kind::Live {
+                self.fresh.notify_waiters();
             }
             shown.push(frame);
         }

@@ -157,6 +157,16 @@ impl Browser {
         false
     }
 
+    /// Load `url` in the page.
+    pub fn navigate(&mut self, url: &str) {
+        self.call("Page.navigate", json!({ "url": url }));
+    }
+
+    /// The browser's process id (its renderers and GPU process are its descendants).
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
     /// A key pressed (`down`) or released, as the keyboard would.
     pub fn key(&mut self, down: bool, key: &str, code: &str, vk: u32) {
         let mut p = json!({

@@ -10,17 +10,8 @@ use serde_json::json;
 use crate::browser::Browser;
 use crate::common::*;
 
-/// A free TCP port on loopback for the remote's viewer.
-fn free_tcp_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// A remote whose input is the console page, served on `viewer_port`.
-fn console_remote(
+pub(crate) fn console_remote(
     port: u16,
     pki: &Path,
     identity: &str,
@@ -48,7 +39,7 @@ fn console_remote(
 
 /// The site's state-change lines ("site: A → B (reasons)") after line `from`, with their
 /// arrival times.
-fn transitions(site: &Site, from: usize) -> Vec<(Instant, String)> {
+pub(crate) fn transitions(site: &Site, from: usize) -> Vec<(Instant, String)> {
     site.lines.lock().unwrap()[from..]
         .iter()
         .filter(|(_, l)| l.contains(" → "))
@@ -57,7 +48,12 @@ fn transitions(site: &Site, from: usize) -> Vec<(Instant, String)> {
 }
 
 /// Wait for a state line after `from` that contains `what`; when it came.
-fn wait_line(site: &Site, from: usize, what: &str, timeout: Duration) -> Option<Instant> {
+pub(crate) fn wait_line(
+    site: &Site,
+    from: usize,
+    what: &str,
+    timeout: Duration,
+) -> Option<Instant> {
     let t = Instant::now();
     while t.elapsed() < timeout {
         if let Some((at, _)) = transitions(site, from)
@@ -72,7 +68,7 @@ fn wait_line(site: &Site, from: usize, what: &str, timeout: Duration) -> Option<
 }
 
 /// The site's last state lines, for a failure's message.
-fn history(site: &Site) -> Vec<String> {
+pub(crate) fn history(site: &Site) -> Vec<String> {
     let t = transitions(site, 0);
     t[t.len().saturating_sub(12)..]
         .iter()
@@ -80,11 +76,11 @@ fn history(site: &Site) -> Vec<String> {
         .collect()
 }
 
-fn mark(site: &Site) -> usize {
+pub(crate) fn mark(site: &Site) -> usize {
     site.lines.lock().unwrap().len()
 }
 
-fn space(b: &mut Browser, down: bool) {
+pub(crate) fn space(b: &mut Browser, down: bool) {
     b.key(down, " ", "Space", 32);
 }
 

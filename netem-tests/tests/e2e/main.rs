@@ -7,6 +7,7 @@ mod authority;
 mod browser;
 mod common;
 mod console;
+mod console_bench;
 mod control;
 mod downlink;
 mod fluoro;
