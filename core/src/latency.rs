@@ -392,6 +392,22 @@ impl ChannelStats {
         self.last_transit_ns = Some(transit);
     }
 
+    /// Fraction of the packets expected since `earlier` (a copy of these statistics taken
+    /// then) that are lost now: the recent loss a console shows, where
+    /// [`loss_fraction`](Self::loss_fraction) is since the start. 0 when nothing was expected.
+    pub fn loss_since(&self, earlier: &ChannelStats) -> f64 {
+        let expected = |c: &ChannelStats| c.received - c.duplicates + c.lost;
+        let (e, l) = (
+            expected(self).saturating_sub(expected(earlier)),
+            self.lost.saturating_sub(earlier.lost),
+        );
+        if e == 0 {
+            0.0
+        } else {
+            l as f64 / e as f64
+        }
+    }
+
     /// Fraction of expected packets lost so far.
     pub fn loss_fraction(&self) -> f64 {
         let expected = self.received - self.duplicates + self.lost;
@@ -654,5 +670,39 @@ mod tests {
         gap.on_packet(10, 0, 0);
         assert_eq!(gap.lost, 8);
         assert!((gap.loss_fraction() - 0.8).abs() < 1e-12);
+    }
+
+    #[test]
+    fn recent_loss_counts_only_what_was_expected_since_the_snapshot() {
+        // 105 packets, every 10th lost (a loss is known once a later packet arrives); then a
+        // snapshot; then 50 with none lost, then 50 with every other one lost.
+        let mut c = ChannelStats::default();
+        let mut seq = 0;
+        let mut send = |c: &mut ChannelStats, n: u64, lose_every: u64| {
+            for _ in 0..n {
+                seq += 1;
+                if lose_every == 0 || seq % lose_every != 0 {
+                    c.on_packet(seq, seq as i64 * 20, seq as i64 * 20 + 5);
+                }
+            }
+        };
+        send(&mut c, 105, 10);
+        assert!(
+            (c.loss_fraction() - 10.0 / 105.0).abs() < 1e-9,
+            "{}",
+            c.loss_fraction()
+        );
+        let snapshot = c.clone();
+        assert_eq!(c.loss_since(&snapshot), 0.0);
+        send(&mut c, 50, 0);
+        assert_eq!(c.loss_since(&snapshot), 0.0);
+        send(&mut c, 50, 2);
+        assert!(
+            (c.loss_since(&snapshot) - 0.25).abs() < 0.02,
+            "{}",
+            c.loss_since(&snapshot)
+        );
+        // A constant transit time has no jitter.
+        assert!(c.jitter_ns < 1e-9);
     }
 }

@@ -12,6 +12,7 @@ use zenoh::Wait;
 
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
+use gateway_core::latency::ChannelStats;
 use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
@@ -47,17 +48,90 @@ fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
     }
 }
 
+/// The link's recent health for the console: the site's states (loss and jitter on the way
+/// down) and this console's commands (the share the site accepted), over the last
+/// [`LinkHistory::WINDOW`].
+#[derive(Debug, Clone, Copy)]
+struct LinkHealth {
+    /// RFC 3550 interarrival jitter of the site's states, ms.
+    down_jitter_ms: f64,
+    /// States lost in the window, fraction.
+    down_loss: f64,
+    /// Commands of this console the site accepted in the window, fraction (only the authority
+    /// holder's are ever accepted; none while this console does not hold it).
+    commands_accepted: Option<f64>,
+    /// Forged or altered site messages are arriving now.
+    forged_now: bool,
+}
+
+/// Snapshots of the state stream and the command counts, one a second, for [`LinkHealth`].
+/// The command counts start over whenever this console gains authority (before, the site
+/// refuses its commands as it must, and that is not the link's loss).
+#[derive(Default)]
+struct LinkHistory {
+    states: VecDeque<(Instant, ChannelStats)>,
+    commands: VecDeque<(Instant, (u64, u64))>,
+}
+
+impl LinkHistory {
+    /// The window the console's loss figures cover: 10 s.
+    const WINDOW: Duration = Duration::from_secs(10);
+
+    /// Keep a snapshot a second and drop those older than the window; the oldest left.
+    fn window<T: Clone>(q: &mut VecDeque<(Instant, T)>, now: Instant, v: T) -> T {
+        if q.back()
+            .is_none_or(|(t, _)| now.duration_since(*t) >= Duration::from_secs(1))
+        {
+            q.push_back((now, v.clone()));
+        }
+        while q
+            .front()
+            .is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW)
+        {
+            q.pop_front();
+        }
+        q.front().map_or(v, |(_, old)| old.clone())
+    }
+
+    fn update(
+        &mut self,
+        stream: ChannelStats,
+        holder: bool,
+        sent: u64,
+        accepted: u64,
+    ) -> LinkHealth {
+        let now = Instant::now();
+        let old = Self::window(&mut self.states, now, stream.clone());
+        let commands_accepted = if holder {
+            let (old_sent, old_accepted) = Self::window(&mut self.commands, now, (sent, accepted));
+            let sent = sent.saturating_sub(old_sent);
+            (sent > 0)
+                .then(|| (accepted.saturating_sub(old_accepted) as f64 / sent as f64).min(1.0))
+        } else {
+            self.commands.clear();
+            None
+        };
+        LinkHealth {
+            down_jitter_ms: stream.jitter_ns * 1e-6,
+            down_loss: stream.loss_since(&old),
+            commands_accepted,
+            forged_now: false,
+        }
+    }
+}
+
 /// What the console page is told every [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY):
 /// the site's state and every reason in words, authority, the link, what this console sends.
 fn console_status(
     role: Role,
     session: gateway_core::protocol::SessionId,
+    health: LinkHealth,
     latest: Option<&(SiteState, Instant)>,
     scene: Option<(&SiteScene, Duration)>,
     sent: &crate::input::OperatorInput,
     console: &crate::viewer::Console,
-    forged_now: bool,
 ) -> String {
+    let forged_now = health.forged_now;
     let site = latest.map(|(s, received)| {
         serde_json::json!({
             "state": state_name(s.state),
@@ -72,6 +146,9 @@ fn console_status(
             "view_age_ms": s.view_age_ns.map(|n| n as f64 * 1e-6),
             "link": link_word(received.elapsed(), forged_now),
             "since_state_ms": received.elapsed().as_secs_f64() * 1e3,
+            "down_jitter_ms": health.down_jitter_ms,
+            "down_loss": health.down_loss,
+            "commands_accepted": health.commands_accepted,
         })
     });
     serde_json::json!({
@@ -276,11 +353,14 @@ pub fn run(
     }
     let latest_state: Arc<Mutex<Option<(SiteState, Instant)>>> = Arc::new(Mutex::new(None));
     let states_received = Arc::new(AtomicU64::new(0));
+    // The site's states as a sequence-numbered stream: loss and RFC 3550 jitter on the way down.
+    let state_stream = Arc::new(Mutex::new(ChannelStats::default()));
     let sink = crate::viewer::FrameSink::with_local_clock(clock);
     let local_ns = move |i: Instant| clock.at(i).as_nanos();
     let _states = {
         let latest = latest_state.clone();
         let count = states_received.clone();
+        let stream = state_stream.clone();
         let rec = rec.clone();
         let sink = sink.clone();
         let downlink = downlink.clone();
@@ -288,7 +368,11 @@ pub fn run(
             .callback(move |sample| {
                 if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
                     count.fetch_add(1, Ordering::Relaxed);
-                    sink.on_state(s.site_time_ns, local_ns(Instant::now()), s.rtt_ns);
+                    let now_ns = local_ns(Instant::now());
+                    if let Ok(mut c) = stream.lock() {
+                        c.on_packet(s.seq, s.site_time_ns as i64, now_ns as i64);
+                    }
+                    sink.on_state(s.site_time_ns, now_ns, s.rtt_ns);
                     if let Some(rec) = &rec {
                         rec.record(topics::REMOTE_SITE_STATE, local_time(), (*s).clone());
                     }
@@ -357,6 +441,7 @@ pub fn run(
         }
     }
     let mut next_console_status = Instant::now();
+    let mut link_history = LinkHistory::default();
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
         let (session, key) = current
@@ -540,14 +625,27 @@ pub fn run(
             if Instant::now() >= next_console_status {
                 next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
                 let scene = latest_scene.lock().ok().and_then(|s| s.clone());
+                let stream = state_stream.lock().map(|c| c.clone()).unwrap_or_default();
+                let health = link_history.update(
+                    stream,
+                    latest
+                        .as_ref()
+                        .is_some_and(|(s, _)| s.authority == Some(session)),
+                    report.commands_sent,
+                    latest.as_ref().map_or(0, |(s, _)| s.accepted),
+                );
+                let health = LinkHealth {
+                    forged_now: downlink.counts().unauthenticated > unauthenticated_seen,
+                    ..health
+                };
                 c.set_status(console_status(
                     role,
                     session,
+                    health,
                     latest.as_ref(),
                     scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
                     &sample,
                     c,
-                    downlink.counts().unauthenticated > unauthenticated_seen,
                 ));
             }
         }

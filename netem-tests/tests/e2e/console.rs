@@ -230,6 +230,22 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
         b.eval("JSON.stringify(consoleState.status.site)")
     );
     println!("the magnet moved from {at_rest} to {now_at} (mm) under the page's keys");
+    // The link's health as the page shows it: on loopback the site accepted (nearly) every
+    // command of this console, the states come with little loss and jitter.
+    let site_now = b.eval("consoleState.status.site");
+    println!("link health on the page: {site_now}");
+    assert!(
+        num(&site_now, &["commands_accepted"]) > 0.5
+            && num(&site_now, &["down_loss"]) < 0.5
+            && num(&site_now, &["down_jitter_ms"]) < 100.0,
+        "{site_now}"
+    );
+    let rows = b.eval("document.getElementById('status').textContent");
+    assert!(
+        rows.as_str()
+            .is_some_and(|t| t.contains("jitter") && t.contains("commands accepted")),
+        "{rows}"
+    );
     space(&mut b, false);
     forward(&mut b, false);
 
@@ -345,6 +361,11 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
     b.key(false, "p", "KeyP", 80);
     space(&mut b, false);
     forward(&mut b, false);
+    // Live again: the picture once both planes have a fresh frame on them.
+    b.wait_for(
+        "['tA', 'tB'].every(t => document.getElementById(t).className === 'tag')",
+        Duration::from_secs(3),
+    );
     b.screenshot(&dir.0.join("console.jpg"));
     if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
         for f in ["console.jpg", "console-frozen.jpg"] {
