@@ -317,6 +317,11 @@ fn respond<B>(
             "text/javascript; charset=utf-8",
             THREE_MODULE_JS.to_vec(),
         ),
+        "/planes.js" => reply(
+            StatusCode::OK,
+            "text/javascript; charset=utf-8",
+            PLANES_JS.as_bytes().to_vec(),
+        ),
         "/view3d.js" => reply(
             StatusCode::OK,
             "text/javascript; charset=utf-8",
@@ -367,6 +372,8 @@ const THREE_CORE_JS: &[u8] = include_bytes!("../../assets/three/three.core.js");
 
 /// The 3D view's worker (it renders off the page's main thread).
 const VIEW3D_JS: &str = include_str!("view3d.js");
+/// The console's planes, fetched and drawn in a worker.
+const PLANES_JS: &str = include_str!("planes.js");
 
 /// The vessel phantom's centerlines and radii (phantom frame, mm) for the 3D view, which places
 /// it at the site's field target (from the scene). The phantom is core's, the site's twin uses

@@ -82,8 +82,8 @@ fn demo(args: Args) -> ExitCode {
     if console {
         eprintln!(
             "demo: the operator's console: open http://127.0.0.1:{viewer_port}/ (hold Space for the \
-             deadman, w/s a/d r/f move the magnet, i/k the guidewire; nothing moves while the page \
-             is hidden or stops painting)"
+             deadman, w/s a/d r/f move the magnet, i/k the guidewire, G goes to the planned pose \
+             chosen on the page; nothing moves while the page is hidden or stops painting)"
         );
     } else {
         eprintln!(

@@ -221,6 +221,38 @@ impl Browser {
         self.call("Page.bringToFront", json!({}));
     }
 
+    /// The spread (max − min) of the red channel over the middle of element `id` (half its width
+    /// and height), as composited on the screen: a screenshot of that box, every 97th pixel.
+    /// What the user sees, whichever thread drew it.
+    pub fn screen_spread(&mut self, id: &str) -> u8 {
+        let r = self.eval(&format!(
+            "(() => {{ const r = document.getElementById('{id}').getBoundingClientRect(); \
+             return [r.x + r.width / 4, r.y + r.height / 4, r.width / 2, r.height / 2]; }})()"
+        ));
+        let v = |i: usize| r[i].as_f64().unwrap_or_else(|| panic!("box of {id}: {r}"));
+        let shot = self.call(
+            "Page.captureScreenshot",
+            json!({ "format": "png", "clip": { "x": v(0), "y": v(1), "width": v(2), "height": v(3), "scale": 1 } }),
+        );
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(shot["data"].as_str().unwrap())
+            .unwrap();
+        let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+            .read_info()
+            .unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        let (mut lo, mut hi) = (255u8, 0u8);
+        for px in buf[..info.buffer_size()]
+            .chunks(info.color_type.samples())
+            .step_by(97)
+        {
+            lo = lo.min(px[0]);
+            hi = hi.max(px[0]);
+        }
+        hi.saturating_sub(lo)
+    }
+
     /// A picture of the page: JPEG (quality 85) for a `.jpg` path, else PNG.
     pub fn screenshot(&mut self, path: &Path) {
         let params = match path.extension().and_then(|e| e.to_str()) {

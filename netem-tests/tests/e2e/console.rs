@@ -186,14 +186,19 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
         let t = t.as_str().unwrap();
         assert!(t.contains("frame ") && t.contains(" ms"), "plane tag {t:?}");
     }
-    // Pixels, not just "no error": the canvases hold an image with contrast.
-    let spread = b.eval(
-        "(() => { const c = document.getElementById('cA'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
-         let lo = 255, hi = 0; for (let i = 0; i < d.length; i += 4 * 97) { lo = Math.min(lo, d[i]); hi = Math.max(hi, d[i]); } return hi - lo; })()",
-    );
+    // Pixels, not just "no error": both planes show an image with contrast on the screen (a
+    // screenshot of each canvas's middle), and the worker that draws them says the same.
+    for plane in ["cA", "cB"] {
+        let spread = b.screen_spread(plane);
+        assert!(
+            spread > 40,
+            "{plane} is flat on the screen: spread {spread}"
+        );
+    }
+    let drawn = b.eval("consoleState.spread");
     assert!(
-        spread.as_f64().unwrap() > 40.0,
-        "plane A is flat: spread {spread}"
+        drawn[0].as_f64().unwrap_or(0.0) > 40.0 && drawn[1].as_f64().unwrap_or(0.0) > 40.0,
+        "the worker drew flat planes: {drawn}"
     );
 
     // Holding the deadman key moves the arm: the magnet in the site's scene moves by more than
