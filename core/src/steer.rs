@@ -159,7 +159,7 @@ pub fn plan_every_branch(
     let segments = tree.segments();
     (0..segments.len())
         .filter_map(|child| {
-            let parent = segments.iter().position(|s| s.children.contains(&child))?;
+            let parent = tree.parent(child)?;
             let plan = plan_for_arm(
                 arm,
                 settings,

@@ -160,6 +160,13 @@ impl VesselTree {
         &self.segments
     }
 
+    /// The segment `child` branches off, or none (the root, or not a segment).
+    pub fn parent(&self, child: usize) -> Option<usize> {
+        self.segments
+            .iter()
+            .position(|s| s.children.contains(&child))
+    }
+
     /// The phantom modelled on the thesis' left ICA → MCA path (Fig. 5-1, 5-9): the cervical and
     /// petrous ICA rising, the cavernous siphon, the terminus; there the ACA turns medially and
     /// up, the M1 segment runs laterally, and a small aneurysm sits at the terminus; M1 divides

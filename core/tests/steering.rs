@@ -234,11 +234,7 @@ fn the_site_plans_every_branch_it_can_and_says_why_not_for_the_others() {
         names
     );
     for (child, (name, plan)) in (1..).zip(&plans) {
-        let parent = tree
-            .segments()
-            .iter()
-            .position(|s| s.children.contains(&child))
-            .unwrap();
+        let parent = tree.parent(child).unwrap();
         let alone = plan_for_arm(
             &arm,
             &settings,
@@ -263,6 +259,7 @@ fn the_site_plans_every_branch_it_can_and_says_why_not_for_the_others() {
                 .map_or_else(|e| e.to_string(), |_| "planned".into())
         );
     }
+    assert_eq!(tree.parent(0), None, "the root branches off nothing");
     // The three branches off the ICA are always within reach from the start pose.
     assert!(plans[..3].iter().all(|(_, p)| p.is_ok()));
 }

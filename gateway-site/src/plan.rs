@@ -306,21 +306,17 @@ fn steer(args: &SteerArgs) -> Result<Value, PlanError> {
     let tree = VesselTree::left_ica_mca();
     let segments = tree.segments();
     let names: Vec<&str> = segments.iter().map(|s| s.name.as_str()).collect();
-    let child = names
+    let branch = names
         .iter()
         .position(|n| n.eq_ignore_ascii_case(&args.branch.replace(['-', '_'], " ")))
-        .filter(|&c| segments.iter().any(|s| s.children.contains(&c)))
-        .ok_or_else(|| {
-            PlanError::OutOfRange(format!(
-                "--branch: {:?} is not a branch of the phantom; one of {}",
-                args.branch,
-                names[1..].join(", ")
-            ))
-        })?;
-    let parent = segments
-        .iter()
-        .position(|s| s.children.contains(&child))
-        .unwrap_or(0);
+        .and_then(|c| Some((c, tree.parent(c)?)));
+    let (child, parent) = branch.ok_or_else(|| {
+        PlanError::OutOfRange(format!(
+            "--branch: {:?} is not a branch of the phantom; one of {}",
+            args.branch,
+            names[1..].join(", ")
+        ))
+    })?;
     let wire = Guidewire::default();
     let plan = plan_for_arm(
         &config.arm,
