@@ -419,6 +419,77 @@ impl ChannelStats {
     }
 }
 
+/// The link's recent health as a console shows it ([`LinkWindow`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkHealth {
+    /// RFC 3550 interarrival jitter of the site's states, ms.
+    pub down_jitter_ms: f64,
+    /// States lost in the window, fraction.
+    pub down_loss: f64,
+    /// This console's commands the site accepted in the window, fraction: only while it holds
+    /// authority (only the holder's are ever accepted), counted from when it gained it.
+    pub commands_accepted: Option<f64>,
+}
+
+/// Snapshots of a console's view of the link, one a second over [`LinkWindow::WINDOW`]: the
+/// site's states as a [`ChannelStats`] stream, and the commands sent against those the site
+/// says it accepted. The command counts start over whenever the console gains authority:
+/// before, the site refuses its commands as it must, and that is not the link's loss.
+#[derive(Debug, Clone, Default)]
+pub struct LinkWindow {
+    states: VecDeque<(Time, ChannelStats)>,
+    commands: VecDeque<(Time, (u64, u64))>,
+}
+
+impl LinkWindow {
+    /// The window the figures cover: 10 s (long enough for a loss of a few states in 500 to
+    /// show, short enough to show a link that just got worse).
+    pub const WINDOW: Duration = Duration::from_secs(10);
+
+    /// The health at `now`, given the state stream so far, whether this console holds
+    /// authority, and the commands it sent and the site's accepted count so far.
+    pub fn update(
+        &mut self,
+        now: Time,
+        stream: &ChannelStats,
+        holder: bool,
+        sent: u64,
+        accepted: u64,
+    ) -> LinkHealth {
+        let old = Self::oldest(&mut self.states, now, stream.clone());
+        let commands_accepted = if holder {
+            let (old_sent, old_accepted) = Self::oldest(&mut self.commands, now, (sent, accepted));
+            let sent = sent.saturating_sub(old_sent);
+            (sent > 0)
+                .then(|| (accepted.saturating_sub(old_accepted) as f64 / sent as f64).min(1.0))
+        } else {
+            self.commands.clear();
+            None
+        };
+        LinkHealth {
+            down_jitter_ms: stream.jitter_ns * 1e-6,
+            down_loss: stream.loss_since(&old),
+            commands_accepted,
+        }
+    }
+
+    /// Keep a snapshot a second, drop those older than the window; the oldest left.
+    fn oldest<T: Clone>(q: &mut VecDeque<(Time, T)>, now: Time, v: T) -> T {
+        if q.back()
+            .is_none_or(|(t, _)| now.saturating_since(*t) >= Duration::from_secs(1))
+        {
+            q.push_back((now, v.clone()));
+        }
+        while q
+            .front()
+            .is_some_and(|(t, _)| now.saturating_since(*t) > Self::WINDOW)
+        {
+            q.pop_front();
+        }
+        q.front().map_or(v, |(_, old)| old.clone())
+    }
+}
+
 /// Whether `sample` disagrees with the estimate by more than a path can explain.
 ///
 /// A four-timestamp sample with round trip `r` only bounds the offset to within ±r/2 (the
@@ -704,5 +775,53 @@ mod tests {
         );
         // A constant transit time has no jitter.
         assert!(c.jitter_ns < 1e-9);
+    }
+
+    #[test]
+    fn the_consoles_link_window_covers_ten_seconds_and_counts_commands_only_while_holding() {
+        let mut w = LinkWindow::default();
+        let mut c = ChannelStats::default();
+        let at = |ms: u64| Time::from_millis(ms);
+        // 50 states/s, every 10th lost for the first 10 s, then none; 200 commands/s sent.
+        // Not holding authority for the first 3 s (nothing accepted), then every one accepted
+        // but one in 100.
+        let (mut sent, mut accepted) = (0u64, 0u64);
+        let mut health = None;
+        for ms in (0..=25_000u64).step_by(20) {
+            let seq = ms / 20 + 1;
+            if ms >= 10_000 || seq % 10 != 0 {
+                c.on_packet(
+                    seq,
+                    ms as i64 * 1_000_000,
+                    ms as i64 * 1_000_000 + 3_000_000,
+                );
+            }
+            sent += 4;
+            let holder = ms >= 3_000;
+            if holder {
+                accepted += 4;
+                if ms % 500 == 0 {
+                    accepted -= 1;
+                }
+            }
+            if ms % 100 == 0 {
+                let h = w.update(at(ms), &c, holder, sent, accepted);
+                if ms == 2_000 {
+                    assert_eq!(h.commands_accepted, None, "not the holder: no share");
+                }
+                if ms == 9_000 {
+                    // Counted from when authority came (3 s), not from the start.
+                    let share = h.commands_accepted.unwrap();
+                    assert!((share - 0.99).abs() < 0.005, "{share}");
+                    assert!((h.down_loss - 0.1).abs() < 0.02, "{}", h.down_loss);
+                }
+                health = Some(h);
+            }
+        }
+        // 15 s after the last loss, the window has none of it.
+        let h = health.unwrap();
+        assert_eq!(h.down_loss, 0.0);
+        assert!((h.commands_accepted.unwrap() - 0.99).abs() < 0.005);
+        assert!(h.down_jitter_ms < 1e-9, "constant transit");
     }
 }

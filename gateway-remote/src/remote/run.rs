@@ -12,7 +12,7 @@ use zenoh::Wait;
 
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
-use gateway_core::latency::ChannelStats;
+use gateway_core::latency::{ChannelStats, LinkHealth, LinkWindow};
 use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
@@ -48,76 +48,12 @@ fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
     }
 }
 
-/// The link's recent health for the console: the site's states (loss and jitter on the way
-/// down) and this console's commands (the share the site accepted), over the last
-/// [`LinkHistory::WINDOW`].
+/// The link as the console page is told of it: core's windowed health, and whether forged or
+/// altered site messages are arriving now.
 #[derive(Debug, Clone, Copy)]
-struct LinkHealth {
-    /// RFC 3550 interarrival jitter of the site's states, ms.
-    down_jitter_ms: f64,
-    /// States lost in the window, fraction.
-    down_loss: f64,
-    /// Commands of this console the site accepted in the window, fraction (only the authority
-    /// holder's are ever accepted; none while this console does not hold it).
-    commands_accepted: Option<f64>,
-    /// Forged or altered site messages are arriving now.
+struct LinkNow {
+    health: LinkHealth,
     forged_now: bool,
-}
-
-/// Snapshots of the state stream and the command counts, one a second, for [`LinkHealth`].
-/// The command counts start over whenever this console gains authority (before, the site
-/// refuses its commands as it must, and that is not the link's loss).
-#[derive(Default)]
-struct LinkHistory {
-    states: VecDeque<(Instant, ChannelStats)>,
-    commands: VecDeque<(Instant, (u64, u64))>,
-}
-
-impl LinkHistory {
-    /// The window the console's loss figures cover: 10 s.
-    const WINDOW: Duration = Duration::from_secs(10);
-
-    /// Keep a snapshot a second and drop those older than the window; the oldest left.
-    fn window<T: Clone>(q: &mut VecDeque<(Instant, T)>, now: Instant, v: T) -> T {
-        if q.back()
-            .is_none_or(|(t, _)| now.duration_since(*t) >= Duration::from_secs(1))
-        {
-            q.push_back((now, v.clone()));
-        }
-        while q
-            .front()
-            .is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW)
-        {
-            q.pop_front();
-        }
-        q.front().map_or(v, |(_, old)| old.clone())
-    }
-
-    fn update(
-        &mut self,
-        stream: ChannelStats,
-        holder: bool,
-        sent: u64,
-        accepted: u64,
-    ) -> LinkHealth {
-        let now = Instant::now();
-        let old = Self::window(&mut self.states, now, stream.clone());
-        let commands_accepted = if holder {
-            let (old_sent, old_accepted) = Self::window(&mut self.commands, now, (sent, accepted));
-            let sent = sent.saturating_sub(old_sent);
-            (sent > 0)
-                .then(|| (accepted.saturating_sub(old_accepted) as f64 / sent as f64).min(1.0))
-        } else {
-            self.commands.clear();
-            None
-        };
-        LinkHealth {
-            down_jitter_ms: stream.jitter_ns * 1e-6,
-            down_loss: stream.loss_since(&old),
-            commands_accepted,
-            forged_now: false,
-        }
-    }
 }
 
 /// What the console page is told every [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY):
@@ -125,13 +61,13 @@ impl LinkHistory {
 fn console_status(
     role: Role,
     session: gateway_core::protocol::SessionId,
-    health: LinkHealth,
+    link: LinkNow,
     latest: Option<&(SiteState, Instant)>,
     scene: Option<(&SiteScene, Duration)>,
     sent: &crate::input::OperatorInput,
     console: &crate::viewer::Console,
 ) -> String {
-    let forged_now = health.forged_now;
+    let (health, forged_now) = (link.health, link.forged_now);
     let site = latest.map(|(s, received)| {
         serde_json::json!({
             "state": state_name(s.state),
@@ -441,7 +377,7 @@ pub fn run(
         }
     }
     let mut next_console_status = Instant::now();
-    let mut link_history = LinkHistory::default();
+    let mut link_window = LinkWindow::default();
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
         let (session, key) = current
@@ -626,22 +562,23 @@ pub fn run(
                 next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
                 let scene = latest_scene.lock().ok().and_then(|s| s.clone());
                 let stream = state_stream.lock().map(|c| c.clone()).unwrap_or_default();
-                let health = link_history.update(
-                    stream,
+                let health = link_window.update(
+                    clock.now(),
+                    &stream,
                     latest
                         .as_ref()
                         .is_some_and(|(s, _)| s.authority == Some(session)),
                     report.commands_sent,
                     latest.as_ref().map_or(0, |(s, _)| s.accepted),
                 );
-                let health = LinkHealth {
+                let link = LinkNow {
+                    health,
                     forged_now: downlink.counts().unauthenticated > unauthenticated_seen,
-                    ..health
                 };
                 c.set_status(console_status(
                     role,
                     session,
-                    health,
+                    link,
                     latest.as_ref(),
                     scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
                     &sample,
