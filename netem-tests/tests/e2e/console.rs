@@ -652,7 +652,6 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
         a1 <= a0 + 0.5,
         "the magnet turned away from the pose: {a0}° → {a1}°"
     );
-
     b.eval("document.getElementById('c3d').scrollIntoView({block: 'center'}); true");
     std::thread::sleep(Duration::from_millis(300));
     b.screenshot(&dir.0.join("console-3d.jpg"));
@@ -665,6 +664,17 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
             Path::new(&out).join("console-3d.jpg"),
         );
     }
+    // A list that changes under the selection (the site restarted with other poses) drops it:
+    // the same index may name another pose now.
+    let dropped = b.eval(
+        "(() => { const before = consoleState.goto, s = consoleState.status.scene; \
+         poses(Object.assign({}, s, {poses: s.poses.slice().reverse()})); return [before, consoleState.goto]; })()",
+    );
+    assert_eq!(
+        dropped,
+        json!([0, null]),
+        "selection across a changed pose list"
+    );
     drop(b);
     interrupt(&remote);
     wait_ok(remote);
