@@ -113,6 +113,14 @@ pub fn role_of(cert_der: &[u8]) -> Result<Role, CertError> {
     Role::from_common_name(&cn).ok_or(CertError::NoRole(cn))
 }
 
+/// When a certificate stops being valid (its `notAfter`), seconds since the UNIX epoch: the
+/// site's staff panel warns before its own or its CA's ends (issue #15).
+pub fn not_after_unix(der: &[u8]) -> Result<i64, CertError> {
+    let (_, cert) =
+        parse_x509_certificate(der).map_err(|e| CertError::Parse(format!("certificate: {e}")))?;
+    Ok(cert.validity().not_after.timestamp())
+}
+
 /// Seconds since the UNIX epoch, for certificate validity (wall time is right here: validity is
 /// defined in wall time).
 pub fn unix_now() -> i64 {
@@ -177,6 +185,12 @@ mod tests {
             Err(CertError::Expired)
         ));
         assert!(verify_peer(b"garbage", &ca, unix_now(), Usage::Client).is_err());
+        // The end of validity, as the staff panel's certificate alarm reads it.
+        let ended = not_after_unix(&expired.cert_der().unwrap()).unwrap();
+        assert!(ended < unix_now(), "{ended}");
+        let ten_days = not_after_unix(&stranger.cert_der().unwrap()).unwrap() - unix_now();
+        assert!((9 * 86_400..=11 * 86_400).contains(&ten_days), "{ten_days}");
+        assert!(not_after_unix(b"garbage").is_err());
         // The CA itself is not a role certificate.
         assert!(verify_peer(&ca, &ca, unix_now(), Usage::Client).is_err());
     }

@@ -26,6 +26,7 @@
 //! | [`vessel`] | the vessel phantom (centerline tree, left ICA → MCA) and the guidewire's route through it, steered by the tip model at bifurcations |
 //! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, the link's send policy ([`fluoro::feed`]), the stalest-plane rule, rate/quality adaptation, the remote's site-clock estimate for frame age |
 //! | [`console`] | the operator's console page: painted (not decoded) frames as the view, the page's liveness and deadman re-arm, one page at a time |
+//! | [`panel`] | the on-site staff panel: what a tap may do (reset and grant confirmed), the alarms staff acknowledge, the event log, the state in words |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
 //! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
@@ -46,6 +47,7 @@ pub mod guidewire;
 pub mod kinematics;
 pub mod latency;
 pub mod magnet;
+pub mod panel;
 pub mod protocol;
 pub mod record;
 pub mod sim;

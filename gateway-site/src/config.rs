@@ -285,6 +285,28 @@ impl Default for DriversConfig {
     }
 }
 
+/// The staff override panel page (issue #15).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PanelConfig {
+    /// Serve the page. Default true: the bedside touch screen is the staff's panel (the
+    /// terminal panel and the physical e-stop stay).
+    pub enabled: bool,
+    /// Where, over HTTP. Default `127.0.0.1:8070` (next to the operator console's 8090).
+    /// Loopback only: the page is not authenticated, and an address on a hospital network is
+    /// refused at start-up.
+    pub listen: std::net::SocketAddr,
+}
+
+impl Default for PanelConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            listen: std::net::SocketAddr::from(([127, 0, 0, 1], 8070)),
+        }
+    }
+}
+
 /// The whole site configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -307,6 +329,8 @@ pub struct SiteConfigFile {
     pub drivers: DriversConfig,
     /// Fluoroscopy.
     pub fluoro: FluoroConfig,
+    /// The staff panel page.
+    pub panel: PanelConfig,
 }
 
 fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigError> {
@@ -484,6 +508,14 @@ impl SiteConfig {
         }
         if !file.record.dir.is_absolute() {
             file.record.dir = base.join(&file.record.dir);
+        }
+        if file.panel.enabled && !file.panel.listen.ip().is_loopback() {
+            return Err(ConfigError(format!(
+                "panel.listen: {} is not a loopback address; the staff panel page is not \
+                 authenticated and is served on this machine only (127.0.0.1 or [::1]); a \
+                 bedside screen on the hospital network is not supported yet",
+                file.panel.listen
+            )));
         }
         if !(20..=2000).contains(&file.drivers.estop_heartbeat_ms) {
             return Err(ConfigError(
@@ -686,6 +718,9 @@ mod tests {
                 "fluoro.video_listen",
             ),
             ("[fluoro]\nvideo_listen = \"nowhere\"\n", "video_listen"),
+            ("[panel]\nlisten = \"0.0.0.0:8070\"\n", "panel.listen"),
+            ("[panel]\nlisten = \"10.1.2.3:8070\"\n", "not a loopback"),
+            ("[panel]\nport = 8070\n", "unknown field"),
             (
                 "[sim]\nplan_branches_field_mt = 90.0\n",
                 "within (0, 80] mT",

@@ -105,7 +105,7 @@ fn teleop_session(
     let video_port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\nvideo_listen = \"127.0.0.1:{video_port}\"\n[record]\nenabled = {record}\ndir = \"{}\"\n",
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[panel]\nenabled = false\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\nvideo_listen = \"127.0.0.1:{video_port}\"\n[record]\nenabled = {record}\ndir = \"{}\"\n",
         pki.display(),
         dir.join("recordings").display()
     );

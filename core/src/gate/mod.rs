@@ -360,6 +360,11 @@ impl Gate {
         self.sessions.get(&session).map(|e| e.role)
     }
 
+    /// The open sessions and their roles, in session-id order.
+    pub fn sessions(&self) -> impl Iterator<Item = (SessionId, CertRole)> + '_ {
+        self.sessions.iter().map(|(s, e)| (*s, e.role))
+    }
+
     /// Sessions open now.
     pub fn len(&self) -> usize {
         self.sessions.len()

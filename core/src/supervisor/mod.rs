@@ -395,6 +395,11 @@ impl Supervisor {
         self.accepted
     }
 
+    /// The session that asked for authority and waits for a staff grant, if any.
+    pub fn pending_request(&self) -> Option<SessionId> {
+        self.pending
+    }
+
     /// The next event to record, if any.
     pub fn poll_event(&mut self) -> Option<Event> {
         self.events.pop_front()

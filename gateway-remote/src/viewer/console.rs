@@ -10,7 +10,7 @@
 //! The socket is `/console` on the loopback viewer. A WebSocket is not held back by the
 //! browser's same-origin rule, so any web page the operator opens could otherwise connect to it
 //! and drive the arm: the upgrade is refused unless its `Origin` is this server itself
-//! ([`origin_is_this_server`]). A local process can still forge an `Origin`; it runs as someone
+//! (`gateway_link::http::origin_is_this_server`). A local process can still forge an `Origin`; it runs as someone
 //! on the operator's machine, who could read the operator's key file anyway
 //! (docs/threat-model.md).
 
@@ -186,13 +186,6 @@ impl Console {
     }
 }
 
-/// Whether a WebSocket upgrade's `Origin` is this very server (`http://` and the request's own
-/// `Host`, which the caller has checked names loopback): a page served from here, not a web
-/// page from elsewhere in the operator's browser.
-pub(crate) fn origin_is_this_server(origin: Option<&str>, host: &str) -> bool {
-    origin.is_some_and(|o| o.strip_prefix("http://") == Some(host))
-}
-
 /// The command loop's input from the console page.
 pub struct ConsoleInput {
     console: Arc<Console>,
@@ -228,26 +221,5 @@ impl InputSource for ConsoleInput {
 
     fn name(&self) -> &'static str {
         "console"
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_this_servers_own_pages_may_open_the_console_socket() {
-        let host = "127.0.0.1:8090";
-        assert!(origin_is_this_server(Some("http://127.0.0.1:8090"), host));
-        for bad in [
-            None,
-            Some("null"),
-            Some("http://evil.example"),
-            Some("http://127.0.0.1:8091"),
-            Some("https://127.0.0.1:8090"),
-            Some("http://127.0.0.1:8090.evil.example"),
-        ] {
-            assert!(!origin_is_this_server(bad, host), "{bad:?}");
-        }
     }
 }

@@ -1,54 +1,33 @@
-//! The viewer's HTTP server: hyper's HTTP/1.1 on a loopback address (issue #13, defect 5).
+//! The viewer's routes on the pages' HTTP server ([`gateway_link::http`], issue #13, defect 5).
 //!
-//! The hand-written server it replaces ran one request at a time on one thread with per-read
+//! The hand-written server this replaced ran one request at a time on one thread with per-read
 //! timeouts, so a client sending a byte every half second held it for minutes, and it read any
 //! `Host`, so a web page in the operator's own browser could read patient frames by DNS
-//! rebinding. Now:
-//! - every connection is its own task, at most [`MAX_CONNECTIONS`] at once (more are closed at
-//!   once), each for at most [`CONNECTION_LIFETIME`];
-//! - a request's head must arrive within [`HEADER_TIMEOUT`] (hyper's `header_read_timeout`,
-//!   which needs a timer set or is silently off) and be at most 16 KiB;
+//! rebinding. The server's limits are `gateway_link::http`'s; here:
 //! - the `Host` must name loopback (`localhost`, `127.0.0.1`, `[::1]`, with this port or none);
 //!   anything else is `421 Misdirected Request`;
-//! - only `GET`; responses are `no-store`, `nosniff`, same-origin only
-//!   (`Cross-Origin-Resource-Policy`), with a content security policy of this page's own.
+//! - only `GET`, and the console's WebSocket only from this server's own page.
 
 use std::convert::Infallible;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-use http_body_util::Full;
-use hyper::body::Bytes;
-use hyper::header::{HeaderValue, CACHE_CONTROL, CONTENT_TYPE, HOST};
-use hyper::{Method, Request, Response, StatusCode};
-use hyper_util::rt::{TokioIo, TokioTimer};
+use gateway_link::http::{self, host_is_loopback, host_of, reply, text, Reply};
+use hyper::header::HeaderValue;
+use hyper::{Method, Request, StatusCode};
+use hyper_util::rt::TokioIo;
 
 use gateway_core::fluoro::Kind;
 
 use tokio_tungstenite::tungstenite::handshake::derive_accept_key;
 
-use super::console::origin_is_this_server;
 use super::{Console, FrameSink, Shown};
 
 /// The operator's console page (`--input console`): both planes, their painted ages, the
 /// controls and the status (issue #14; docs/console.md).
 const CONSOLE_PAGE: &str = include_str!("console.html");
-
-/// Connections served at once, at most: 256. The page needs a handful (a browser keeps about
-/// six per origin); the rest is room for a local slowloris to be timed out without turning the
-/// page away, within the process's default 1024 file descriptors (zenoh and the video link
-/// use some).
-pub const MAX_CONNECTIONS: usize = 256;
-
-/// A request's head must be in within this: 2 s, far above a loopback request's microseconds,
-/// short enough that a slowloris client holds a connection slot for no longer.
-pub const HEADER_TIMEOUT: Duration = Duration::from_secs(2);
-
-/// A connection is closed after this, kept alive or not (a browser opens a new one): 60 s, so a
-/// client that stops reading a response holds its slot for at most that.
-pub const CONNECTION_LIFETIME: Duration = Duration::from_secs(60);
 
 /// Serve the viewer on `addr` until `shutdown`; returns the bound address. Only loopback
 /// addresses are accepted: the page is not authenticated.
@@ -90,59 +69,37 @@ async fn accept_loop(
     port: u16,
     shutdown: Arc<AtomicBool>,
 ) {
-    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
-    while !shutdown.load(Ordering::Relaxed) {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
-            _ = tokio::time::sleep(Duration::from_millis(100)) => continue,
-        };
-        let Ok((stream, _)) = accepted else {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            continue;
-        };
-        // Over the limit: closed at once, so the clients being served are not slowed.
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
-            continue;
-        };
-        let sink = sink.clone();
-        let console = console.clone();
-        let shutdown = shutdown.clone();
-        tokio::spawn(async move {
-            let _slot = slot;
-            let service = hyper::service::service_fn(move |mut req| {
-                let upgrade = (req.uri().path() == "/console")
-                    .then(|| upgrade_console(&mut req, &sink, console.as_ref(), port, &shutdown));
-                let (sink, console) = (sink.clone(), console.clone());
-                async move {
-                    if let Some(r) = upgrade {
-                        return Ok::<_, Infallible>(r);
-                    }
-                    // A page that has the newest frame waits here for the next one (up to
-                    // FRAME_WAIT), instead of asking again and again.
-                    let deadline = tokio::time::Instant::now() + FRAME_WAIT;
-                    loop {
-                        let fresh = sink.fresh();
-                        let next = fresh.notified();
-                        let r = respond(&sink, console.as_deref(), port, &req);
-                        if r.status() != StatusCode::NO_CONTENT
-                            || tokio::time::timeout_at(deadline, next).await.is_err()
-                        {
-                            return Ok(r);
-                        }
+    let stop = shutdown.clone();
+    http::accept_loop(listener, stop, move |stream| {
+        let (sink, console, shutdown) = (sink.clone(), console.clone(), shutdown.clone());
+        let service = hyper::service::service_fn(move |mut req| {
+            let upgrade = (req.uri().path() == "/console")
+                .then(|| upgrade_console(&mut req, &sink, console.as_ref(), port, &shutdown));
+            let (sink, console) = (sink.clone(), console.clone());
+            async move {
+                if let Some(r) = upgrade {
+                    return Ok::<_, Infallible>(r);
+                }
+                // A page that has the newest frame waits here for the next one (up to
+                // FRAME_WAIT), instead of asking again and again.
+                let deadline = tokio::time::Instant::now() + FRAME_WAIT;
+                loop {
+                    let fresh = sink.fresh();
+                    let next = fresh.notified();
+                    let r = respond(&sink, console.as_deref(), port, &req);
+                    if r.status() != StatusCode::NO_CONTENT
+                        || tokio::time::timeout_at(deadline, next).await.is_err()
+                    {
+                        return Ok(r);
                     }
                 }
-            });
-            // With upgrades: the console's WebSocket takes the connection over (and is no longer
-            // bound by the lifetime below, but by its own idle close).
-            let connection = hyper::server::conn::http1::Builder::new()
-                .timer(TokioTimer::new())
-                .header_read_timeout(HEADER_TIMEOUT)
-                .max_buf_size(16 << 10)
-                .serve_connection(TokioIo::new(stream), service)
-                .with_upgrades();
-            let _ = tokio::time::timeout(CONNECTION_LIFETIME, connection).await;
+            }
         });
-    }
+        // With upgrades: the console's WebSocket takes the connection over (and is no longer
+        // bound by the connection's lifetime, but by its own idle close).
+        http::serve_http1(stream, service)
+    })
+    .await;
 }
 
 /// How long a request for a plane's frame (`/frame/A?have=ID`) waits for a newer frame than the
@@ -150,56 +107,6 @@ async fn accept_loop(
 /// frame is handed over as soon as it is decoded, and an idle page costs two requests a second
 /// per plane instead of one every 10 ms (measured: the console page's CPU, docs/console.md).
 pub const FRAME_WAIT: Duration = Duration::from_millis(500);
-
-/// Whether a `Host` header names this loopback server (and not a name that merely resolves
-/// to it, as in DNS rebinding).
-fn host_is_loopback(host: &str, port: u16) -> bool {
-    let (name, host_port) = match host.rsplit_once(':') {
-        // `[::1]:port`, `localhost:port`, `127.0.0.1:port`; a bare `[::1]` has no port part.
-        Some((n, p)) if !host.ends_with(']') => (n, Some(p)),
-        _ => (host, None),
-    };
-    let name_ok = matches!(name, "localhost" | "127.0.0.1" | "[::1]");
-    name_ok && host_port.is_none_or(|p| p == port.to_string())
-}
-
-fn reply(status: StatusCode, kind: &'static str, body: Vec<u8>) -> Response<Full<Bytes>> {
-    let mut r = Response::new(Full::new(Bytes::from(body)));
-    *r.status_mut() = status;
-    let h = r.headers_mut();
-    h.insert(CONTENT_TYPE, HeaderValue::from_static(kind));
-    h.insert(CACHE_CONTROL, HeaderValue::from_static("no-store"));
-    h.insert(
-        "x-content-type-options",
-        HeaderValue::from_static("nosniff"),
-    );
-    h.insert(
-        "cross-origin-resource-policy",
-        HeaderValue::from_static("same-origin"),
-    );
-    h.insert(
-        "content-security-policy",
-        HeaderValue::from_static(
-            "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'unsafe-inline'; frame-ancestors 'none'",
-        ),
-    );
-    r
-}
-
-fn text(status: StatusCode, body: &str) -> Response<Full<Bytes>> {
-    reply(
-        status,
-        "text/plain; charset=utf-8",
-        body.as_bytes().to_vec(),
-    )
-}
-
-fn host_of<B>(req: &Request<B>) -> &str {
-    req.headers()
-        .get(HOST)
-        .and_then(|h| h.to_str().ok())
-        .unwrap_or("")
-}
 
 /// The console page's WebSocket: checked (loopback `Host`, this server's own `Origin`, a
 /// console to attach to, none attached yet), answered with `101 Switching Protocols`, and
@@ -210,7 +117,7 @@ fn upgrade_console<B: Send + 'static>(
     console: Option<&Arc<Console>>,
     port: u16,
     shutdown: &Arc<AtomicBool>,
-) -> Response<Full<Bytes>> {
+) -> Reply {
     let host = host_of(req).to_string();
     if !host_is_loopback(&host, port) {
         return text(
@@ -225,7 +132,7 @@ fn upgrade_console<B: Send + 'static>(
         );
     };
     let header = |name: &str| req.headers().get(name).and_then(|v| v.to_str().ok());
-    if !origin_is_this_server(header("origin"), &host) {
+    if !http::origin_is_this_server(header("origin"), "http", &host) {
         return text(
             StatusCode::FORBIDDEN,
             "the console socket is for this server's own page only",
@@ -270,12 +177,7 @@ fn upgrade_console<B: Send + 'static>(
     r
 }
 
-fn respond<B>(
-    sink: &FrameSink,
-    console: Option<&Console>,
-    port: u16,
-    req: &Request<B>,
-) -> Response<Full<Bytes>> {
+fn respond<B>(sink: &FrameSink, console: Option<&Console>, port: u16, req: &Request<B>) -> Reply {
     let host = host_of(req);
     if !host_is_loopback(host, port) {
         return text(

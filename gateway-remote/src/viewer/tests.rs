@@ -1,10 +1,10 @@
 use std::io::{Read, Write};
 use std::net::TcpStream;
 
-use super::http::HEADER_TIMEOUT;
 use super::*;
 use gateway_core::fluoro::{Codec, FrameHeader};
 use gateway_core::time::Time;
+use gateway_link::http::HEADER_TIMEOUT;
 
 fn frame(plane: u8, id: u64, codec: Codec, w: u16) -> Vec<u8> {
     frame_in(2, plane, id, codec, w)

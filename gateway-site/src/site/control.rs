@@ -59,6 +59,8 @@ pub struct Wiring {
     pub recorder: Option<RecordHandle>,
     /// Site time.
     pub clock: EpochClock,
+    /// The staff panel page's end, if it is served.
+    pub panel: Option<super::staff::StaffPanel>,
 }
 
 /// What the loop shares with the fluoroscopy relay's thread.
@@ -103,6 +105,11 @@ pub struct ControlLoop {
     security: SecurityLog,
     tls_seen: u64,
     recorder_failed: bool,
+    /// Why the recording stopped (the panel's alarm shows it).
+    recorder_error: Option<String>,
+    /// The physical e-stop input as last read.
+    estop_input: bool,
+    panel: Option<super::staff::StaffPanel>,
     start_magnet: Vector3<f64>,
     last_accept: Option<Time>,
     last_accepted_seq: u64,
@@ -115,7 +122,8 @@ pub struct ControlLoop {
 impl ControlLoop {
     /// Build the loop: the supervisor from the configuration, the relay (if the drivers have a
     /// fluoroscopy source) on its own thread with the video link's site end.
-    pub fn new(config: &SiteConfig, io: SiteIo, wiring: Wiring) -> anyhow::Result<ControlLoop> {
+    pub fn new(config: &SiteConfig, io: SiteIo, mut wiring: Wiring) -> anyhow::Result<ControlLoop> {
+        let panel = wiring.panel.take();
         let SiteIo {
             mut drivers,
             staff,
@@ -186,7 +194,7 @@ impl ControlLoop {
         }
         let dt = period.as_secs_f64();
         let prev_state = sup.state();
-        Ok(ControlLoop {
+        let mut control = ControlLoop {
             gate: Gate::with_revoked(config.revoked()),
             sup,
             arm: config.arm.clone(),
@@ -212,6 +220,9 @@ impl ControlLoop {
             security: SecurityLog::default(),
             tls_seen: 0,
             recorder_failed: false,
+            recorder_error: None,
+            estop_input: false,
+            panel: None,
             start_magnet: config.arm.forward(&config.start).magnet.translation.vector,
             last_accept: None,
             last_accepted_seq: 0,
@@ -225,7 +236,9 @@ impl ControlLoop {
                 },
                 ..Default::default()
             },
-        })
+        };
+        control.panel = panel;
+        Ok(control)
     }
 
     /// Run until shutdown, at real-time priority where the process may have it.
@@ -250,6 +263,7 @@ impl ControlLoop {
             self.report.max_magnet_travel_m = self.report.max_magnet_travel_m.max(travel);
             self.record_extras(now, &fk);
             self.publish(now, &out, &fk);
+            self.update_panel(now, &out);
             // After the tick's work: zenoh workers started since the last look become real-time.
             self.zenoh_priority.poll(Instant::now());
         }
@@ -315,9 +329,8 @@ impl ControlLoop {
                             Ok(())
                         }
                         Output::Admission(Err(refusal)) => {
-                            let rec = self.wiring.recorder.as_ref();
                             let detail = format!("{refusal} (session {:016x})", session.0);
-                            self.security.record(rec, at, refusal.name(), detail);
+                            self.security(at, refusal.name(), detail);
                             Err(refusal)
                         }
                         _ => Err(gateway_core::gate::Refusal::Malformed),
@@ -329,10 +342,8 @@ impl ControlLoop {
                     if let Output::PresenceDeferred = self.call(Input::Close { at, session }) {
                         // Presence is not authenticated: a holder whose commands keep coming
                         // is alive whatever its token says (closed when they stop).
-                        let rec = self.wiring.recorder.as_ref();
                         let detail = format!("session {:016x} still commanding", session.0);
-                        self.security
-                            .record(rec, at, "presence_lost_while_commanding", detail);
+                        self.security(at, "presence_lost_while_commanding", detail);
                     }
                 }
                 Inbound::Alive(_, true) => {}
@@ -374,22 +385,42 @@ impl ControlLoop {
                 self.report.probe_replies.used += 1;
             }
             Output::Envelope(Err(refusal)) => {
-                let rec = self.wiring.recorder.as_ref();
                 let detail = format!("{len} bytes");
-                self.security.record(rec, at, refusal.name(), detail);
+                self.security(at, refusal.name(), detail);
             }
             _ => {}
         }
     }
 
-    /// Staff actions from the panel; refused ones are told on stderr. TLS refusals the
-    /// transport counted since the last tick become a security record.
+    /// Staff actions from the terminal panel and the panel page; refused ones are told on
+    /// stderr (and in the page's log). TLS refusals the transport counted since the last tick
+    /// become a security record.
     fn staff_input(&mut self, now: Time) {
+        let mut taps: Vec<(StaffAction, &'static str, Option<f64>)> = Vec::new();
         while let Ok(action) = self.staff.try_recv() {
-            if let Output::Action(Err(e)) = self.call(Input::Staff { at: now, action }) {
+            taps.push((action, "terminal", None));
+        }
+        if let Some(panel) = &mut self.panel {
+            let rec = self.wiring.recorder.as_ref();
+            for t in panel.drain(now, rec) {
+                taps.push((t.action, "panel", t.tapped_unix_ms));
+            }
+        }
+        for (action, source, tapped_unix_ms) in taps {
+            let result = self.call(Input::Staff { at: now, action });
+            if let Output::Action(Err(e)) = &result {
                 self.wiring
                     .publisher
                     .log(format!("site: staff action {action:?} refused: {e}"));
+            }
+            if self.report.staff_actions.len() < super::report::MAX_STAFF_RECORDS {
+                self.report.staff_actions.push(super::report::StaffRecord {
+                    action: gateway_core::panel::staff_words(action),
+                    source,
+                    taken: matches!(result, Output::Action(Ok(_))),
+                    applied_unix_ms: crate::panel::web::unix_ms(),
+                    tapped_unix_ms,
+                });
             }
         }
         let tls = self.tls_refused.load(Ordering::Relaxed);
@@ -398,8 +429,7 @@ impl ControlLoop {
                 "{} TLS handshake(s) refused by the transport",
                 tls - self.tls_seen
             );
-            let rec = self.wiring.recorder.as_ref();
-            self.security.record(rec, now, "tls_refused", detail);
+            self.security(now, "tls_refused", detail);
             self.tls_seen = tls;
         }
     }
@@ -414,6 +444,7 @@ impl ControlLoop {
             driver_fault: self.drivers.arm.fault(),
         };
         let estop_pressed = self.drivers.estop.pressed();
+        self.estop_input = estop_pressed;
         // The typed parts of `journal::apply` for a tick, recorded as the same entry.
         let (output, probe) =
             journal::tick(&mut self.gate, &mut self.sup, now, estop_pressed, &measured);
@@ -509,6 +540,9 @@ impl ControlLoop {
             if let Some(rec) = &self.wiring.recorder {
                 records::event(rec, &ev);
             }
+            if let Some(panel) = &mut self.panel {
+                panel.event(&ev);
+            }
             if let EventKind::StateChanged { from, to, reason } = ev.kind {
                 self.wiring.publisher.log(format!(
                     "site: {} → {} ({})",
@@ -531,7 +565,7 @@ impl ControlLoop {
         }
         if !self.recorder_failed && rec.health().failed.load(Ordering::Relaxed) {
             self.recorder_failed = true;
-            let why = rec
+            let why: String = rec
                 .health()
                 .error
                 .lock()
@@ -541,6 +575,7 @@ impl ControlLoop {
             self.wiring.publisher.log(format!(
                 "site: RECORDING STOPPED ({why}); control continues, tell staff"
             ));
+            self.recorder_error = Some(why);
         }
     }
 
@@ -586,6 +621,26 @@ impl ControlLoop {
             .log(super::report::status_line(&out.status));
     }
 
+    /// The panel page's alarms and state, after the tick.
+    fn update_panel(&mut self, now: Time, out: &TickOutput) {
+        let Some(panel) = &mut self.panel else {
+            return;
+        };
+        let stopped = self
+            .recorder_failed
+            .then(|| self.recorder_error.clone().unwrap_or_default());
+        panel.after_tick(
+            now,
+            self.report.ticks,
+            &out.status,
+            &self.sup,
+            &self.gate,
+            self.estop_input,
+            stopped,
+            self.wiring.recorder.as_ref(),
+        );
+    }
+
     /// One call through the journal.
     fn call(&mut self, input: Input) -> Output {
         records::call(
@@ -594,6 +649,16 @@ impl ControlLoop {
             self.wiring.recorder.as_ref(),
             input,
         )
+    }
+
+    /// A security record (under its budget), also to the panel page's log.
+    fn security(&mut self, at: Time, kind: &str, detail: String) {
+        let rec = self.wiring.recorder.as_ref();
+        if let (Some(line), Some(panel)) =
+            (self.security.record(rec, at, kind, detail), &mut self.panel)
+        {
+            panel.note(at, format!("security: {line}"));
+        }
     }
 
     /// Whether staff were told, during the run, that the recording stopped.

@@ -14,6 +14,7 @@
 //! | [`publish`] | the bounded queue to the publishing thread |
 //! | [`records`] | events, security records and poses for the recording |
 //! | [`report`] | the JSON report, and the layer counting refused TLS handshakes |
+//! | [`staff`] | the loop's end of the staff panel page: taps in, alarms and the panel's state out |
 
 pub mod control;
 pub mod handshake;
@@ -21,6 +22,7 @@ pub mod publish;
 pub mod records;
 pub mod report;
 pub mod scene;
+pub mod staff;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -200,6 +202,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
 
     let report_to = io.report.clone();
+    let (panel, panel_url) = start_panel(&config, &io, &identity)?;
     let mut control = control::ControlLoop::new(
         &config,
         io,
@@ -210,6 +213,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             publisher,
             recorder: rec,
             clock,
+            panel,
         },
     )?;
     control.run();
@@ -226,12 +230,45 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         }
     }
     report.handshakes_refused += handshakes_refused.load(Ordering::Relaxed);
+    report.panel_url = panel_url;
     if let Some(path) = &report_to {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| path.display().to_string())?;
     }
     let _ = z.close().wait();
     Ok(report)
+}
+
+/// Serve the staff panel page (if enabled) and print its address; the loop's end of it.
+fn start_panel(
+    config: &SiteConfig,
+    io: &SiteIo,
+    identity: &certs::Identity,
+) -> anyhow::Result<(Option<staff::StaffPanel>, Option<String>)> {
+    let pc = &config.file.panel;
+    if !pc.enabled {
+        return Ok((None, None));
+    }
+    let (tx, rx) = sync_channel(64);
+    let shared = crate::panel::web::PanelShared::new(tx);
+    let bound = crate::panel::web::serve(pc.listen, shared.clone(), io.shutdown.clone())
+        .with_context(|| format!("serving the staff panel on {} (panel.listen)", pc.listen))?;
+    let url = format!("http://{bound}/");
+    eprintln!("site: staff panel at {url}");
+    // The panel warns before the site's certificate or its CA ends.
+    let ca = certs::pki::pem_to_der(
+        &std::fs::read_to_string(TlsFiles::in_dir(&config.file.network.pki_dir, "site").ca)
+            .unwrap_or_default(),
+        "CERTIFICATE",
+    )
+    .ok();
+    let end = [identity.cert_der().ok(), ca]
+        .into_iter()
+        .flatten()
+        .filter_map(|der| certs::identity::not_after_unix(&der).ok())
+        .min();
+    let panel = staff::StaffPanel::new(rx, shared, io.xray_on.clone(), end, config.settings.period);
+    Ok((Some(panel), Some(url)))
 }
 
 /// Start the site's recording (if enabled), with what a replay needs in its header.

@@ -73,25 +73,32 @@ pub struct SecurityLog {
 }
 
 impl SecurityLog {
-    /// Record a security event of `kind` if the budget allows.
-    pub fn record(&mut self, rec: Option<&RecordHandle>, at: Time, kind: &str, detail: String) {
-        let Some(rec) = rec else { return };
-        let Some(suppressed) = self.budget.admit(at) else {
-            return;
-        };
+    /// Record a security event of `kind` if the budget allows; returns the line recorded (the
+    /// staff panel's log shows the same lines, under the same budget).
+    pub fn record(
+        &mut self,
+        rec: Option<&RecordHandle>,
+        at: Time,
+        kind: &str,
+        detail: String,
+    ) -> Option<String> {
+        let suppressed = self.budget.admit(at)?;
         let text = if suppressed > 0 {
             format!("{kind}: {detail} (+{suppressed} similar not recorded individually)")
         } else {
             format!("{kind}: {detail}")
         };
-        let value = foxglove_log(
-            rec.log_time(at),
-            3,
-            "security",
-            &text,
-            Some(serde_json::json!({ "kind": kind, "suppressed_before": suppressed })),
-        );
-        rec.record(topics::SITE_SECURITY, at, value);
+        if let Some(rec) = rec {
+            let value = foxglove_log(
+                rec.log_time(at),
+                3,
+                "security",
+                &text,
+                Some(serde_json::json!({ "kind": kind, "suppressed_before": suppressed })),
+            );
+            rec.record(topics::SITE_SECURITY, at, value);
+        }
+        Some(text)
     }
 }
 

@@ -20,6 +20,24 @@ pub struct StopRecord {
     pub since_last_command_ms: f64,
 }
 
+/// Staff actions kept in the report, at most: 1024 (a procedure has tens).
+pub const MAX_STAFF_RECORDS: usize = 1024;
+
+/// One staff action as the control loop took it.
+#[derive(Debug, Clone, Serialize)]
+pub struct StaffRecord {
+    /// The action in words.
+    pub action: &'static str,
+    /// `terminal` (the terminal panel, or an action given at start) or `panel` (the page).
+    pub source: &'static str,
+    /// The supervisor took it (false: refused in this state).
+    pub taken: bool,
+    /// When the tick applied it, Unix ms.
+    pub applied_unix_ms: f64,
+    /// When the page saw the tap, Unix ms (the page's own time stamp; the page only).
+    pub tapped_unix_ms: Option<f64>,
+}
+
 /// What the site did, written as JSON at exit (`--report`).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct SiteReport {
@@ -59,6 +77,10 @@ pub struct SiteReport {
     pub zenoh_threads_realtime: usize,
     /// Stops (entries into Stopping or Hold from Teleop).
     pub stops: Vec<StopRecord>,
+    /// Staff actions, in order (the first [`MAX_STAFF_RECORDS`]).
+    pub staff_actions: Vec<StaffRecord>,
+    /// The staff panel page's address, if it was served.
+    pub panel_url: Option<String>,
     /// States visited, in order (consecutive duplicates collapsed).
     pub states: Vec<&'static str>,
     /// Control period statistics, µs.

@@ -13,3 +13,4 @@ mod downlink;
 mod fluoro;
 mod handshake;
 mod recording;
+mod staff_panel;

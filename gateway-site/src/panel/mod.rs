@@ -4,7 +4,10 @@
 //! `g` grant / hand back to the remote · `v` revoke the remote · `c` clear fault ·
 //! `x` pause / resume x-ray · `q` quit
 //!
-//! (The web panel comes later; a physical e-stop is a driver input, `drivers::EStopInput`.)
+//! The page for a touch screen is [`web`] (issue #15); the physical e-stop is a driver input,
+//! `drivers::EStopInput`. Neither replaces the other: the page is never the only way to stop.
+
+pub mod web;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::SyncSender;

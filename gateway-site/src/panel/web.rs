@@ -1,0 +1,197 @@
+//! The staff override panel as a page (issue #15): served by the site on loopback, for a touch
+//! screen at the bedside.
+//!
+//! | route | what |
+//! |---|---|
+//! | `GET /` | the page (embedded in the binary; nothing fetched at run time) |
+//! | `GET /state` | [`gateway_core::panel::PanelState`] as JSON, refreshed by the control loop at [`STATE_RATE_HZ`] |
+//! | `POST /action` | one tap, a [`gateway_core::panel::PanelRequest`]: `202` queued for the next tick, `400` refused with the reason, `503` if the loop's queue is full |
+//!
+//! What a tap may do is core's ([`PanelRequest::command`]: reset and grant need the page's
+//! confirmation); the control loop applies it on its next tick, through the journal like the
+//! terminal panel's keys. Requests must name loopback in `Host` and a `POST` must come from this
+//! server's own page (`Origin`), so a web page elsewhere in the same browser can neither read the
+//! panel (DNS rebinding) nor tap it (a cross-site form post). The terminal panel and the
+//! physical e-stop line stay: the page is never the only way to stop.
+
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::atomic::AtomicBool;
+use std::sync::mpsc::{SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use gateway_core::panel::{PanelCommand, PanelRequest, MAX_PANEL_REQUEST};
+use gateway_link::http::{self, host_is_loopback, host_of, reply, text, Reply};
+use hyper::{Method, Request, StatusCode};
+
+/// The page.
+const PAGE: &str = include_str!("page.html");
+
+/// The panel state's refresh rate: 10 Hz, so a stop shows on the page within a tenth of a
+/// second of the tick that made it (the page asks as often).
+pub const STATE_RATE_HZ: f64 = 10.0;
+
+/// One tap on its way to the control loop.
+#[derive(Debug, Clone, Copy)]
+pub struct PanelInput {
+    /// What it asks for.
+    pub command: PanelCommand,
+    /// When the page saw the tap, Unix ms (measured against only).
+    pub tapped_unix_ms: Option<f64>,
+}
+
+/// What the server and the control loop share.
+pub struct PanelShared {
+    state: Mutex<String>,
+    tx: SyncSender<PanelInput>,
+}
+
+impl PanelShared {
+    /// Shared state whose taps go to `tx`.
+    pub fn new(tx: SyncSender<PanelInput>) -> Arc<Self> {
+        Arc::new(Self {
+            state: Mutex::new("{}".into()),
+            tx,
+        })
+    }
+
+    /// The state the page is sent next (JSON, set by the control loop).
+    pub fn set_state(&self, json: String) {
+        if let Ok(mut s) = self.state.try_lock() {
+            *s = json;
+        }
+    }
+
+    fn state(&self) -> String {
+        self.state.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+}
+
+/// Serve the panel on `addr` until `shutdown`; returns the bound address. Loopback only: the
+/// page is not authenticated (a hospital network needs HTTPS with staff certificates, which
+/// the configuration refuses to do without).
+pub fn serve(
+    addr: SocketAddr,
+    shared: Arc<PanelShared>,
+    shutdown: Arc<AtomicBool>,
+) -> std::io::Result<SocketAddr> {
+    if !addr.ip().is_loopback() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::PermissionDenied,
+            format!("the staff panel is served on loopback only over HTTP, not {addr}"),
+        ));
+    }
+    let listener = std::net::TcpListener::bind(addr)?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::Builder::new()
+        .name("staff-panel".into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
+                    return;
+                };
+                let port = bound.port();
+                http::accept_loop(listener, shutdown, move |stream| {
+                    let shared = shared.clone();
+                    let service = hyper::service::service_fn(move |req| {
+                        let shared = shared.clone();
+                        async move { Ok::<_, Infallible>(respond(&shared, port, req).await) }
+                    });
+                    http::serve_http1(stream, service)
+                })
+                .await;
+            })
+        })?;
+    Ok(bound)
+}
+
+async fn respond(shared: &PanelShared, port: u16, req: Request<hyper::body::Incoming>) -> Reply {
+    let host = host_of(&req).to_string();
+    if !host_is_loopback(&host, port) {
+        return text(
+            StatusCode::MISDIRECTED_REQUEST,
+            "this panel answers requests for localhost only",
+        );
+    }
+    match (req.method(), req.uri().path()) {
+        (&Method::GET, "/") => reply(
+            StatusCode::OK,
+            "text/html; charset=utf-8",
+            PAGE.as_bytes().to_vec(),
+        ),
+        (&Method::GET, "/state") => reply(
+            StatusCode::OK,
+            "application/json",
+            shared.state().into_bytes(),
+        ),
+        (&Method::POST, "/action") => {
+            let origin = req.headers().get("origin").and_then(|v| v.to_str().ok());
+            if !http::origin_is_this_server(origin, "http", &host) {
+                return text(
+                    StatusCode::FORBIDDEN,
+                    "panel actions are taken from this server's own page only",
+                );
+            }
+            let body = match http::read_body(req.into_body(), MAX_PANEL_REQUEST).await {
+                Ok(b) => b,
+                Err((status, why)) => return refused(status, why),
+            };
+            let request = match PanelRequest::parse(&body) {
+                Ok(r) => r,
+                Err(e) => return refused(StatusCode::BAD_REQUEST, &e.to_string()),
+            };
+            let command = match request.command() {
+                Ok(c) => c,
+                Err(e) => return refused(StatusCode::BAD_REQUEST, &e.to_string()),
+            };
+            let tapped_unix_ms = request
+                .tapped_unix_ms
+                .filter(|t| t.is_finite() && (0.0..1e15).contains(t));
+            match shared.tx.try_send(PanelInput {
+                command,
+                tapped_unix_ms,
+            }) {
+                Ok(()) => reply(
+                    StatusCode::ACCEPTED,
+                    "application/json",
+                    serde_json::json!({ "queued": format!("{:?}", request.action), "at_unix_ms": unix_ms() })
+                        .to_string()
+                        .into_bytes(),
+                ),
+                Err(TrySendError::Full(_)) => refused(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "the site's control loop is not taking actions (queue full): use the physical e-stop",
+                ),
+                Err(TrySendError::Disconnected(_)) => refused(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "the site's control loop has stopped: use the physical e-stop",
+                ),
+            }
+        }
+        (_, "/" | "/state" | "/action") => text(StatusCode::METHOD_NOT_ALLOWED, "wrong method"),
+        _ => text(StatusCode::NOT_FOUND, "not found"),
+    }
+}
+
+fn refused(status: StatusCode, why: &str) -> Reply {
+    reply(
+        status,
+        "application/json",
+        serde_json::json!({ "refused": why })
+            .to_string()
+            .into_bytes(),
+    )
+}
+
+/// Wall time, Unix ms (the site's report of when each staff action was applied is measured
+/// against the page's and the terminal's tap times on the same machine).
+pub fn unix_ms() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64() * 1e3)
+}

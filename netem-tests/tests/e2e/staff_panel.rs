@@ -1,0 +1,342 @@
+//! The staff override panel page in a real browser (issue #15): headless Chromium over the
+//! DevTools protocol against a real site (simulator) with a real operator console driving it.
+
+use std::io::{Read, Write};
+use std::path::Path;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use serde_json::{json, Value};
+
+use crate::browser::Browser;
+use crate::common::*;
+
+fn unix_ms() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+        * 1e3
+}
+
+/// One raw HTTP/1.1 request to the panel; the status code and the body.
+fn raw(port: u16, request: &str) -> (u16, String) {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(request.as_bytes()).unwrap();
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out).to_string();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
+    (code, body)
+}
+
+fn post(port: u16, origin: &str, host: &str, body: &str) -> (u16, String) {
+    raw(
+        port,
+        &format!(
+            "POST /action HTTP/1.1\r\nHost: {host}\r\nOrigin: {origin}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+}
+
+/// A tap at the centre of the element `id`, as a mouse press and release (the e-stop acts on
+/// the press). Returns the test's clock just before the press was dispatched, Unix ms.
+fn tap(b: &mut Browser, selector: &str) -> f64 {
+    let r = b.eval(&format!(
+        "(() => {{ const r = document.querySelector(\"{selector}\").getBoundingClientRect(); \
+         return [r.x + r.width / 2, r.y + r.height / 2]; }})()"
+    ));
+    let (x, y) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
+    let at = unix_ms();
+    for kind in ["mousePressed", "mouseReleased"] {
+        b.call(
+            "Input.dispatchMouseEvent",
+            json!({ "type": kind, "x": x, "y": y, "button": "left", "clickCount": 1 }),
+        );
+    }
+    at
+}
+
+fn page_state(b: &mut Browser) -> String {
+    b.eval("panelState.state ? panelState.state.state : ''")
+        .as_str()
+        .unwrap_or("")
+        .to_string()
+}
+
+fn wait_state(b: &mut Browser, state: &str) {
+    let ok = b.wait_for(
+        &format!("panelState.state && panelState.state.state === '{state}'"),
+        Duration::from_secs(5),
+    );
+    assert!(
+        ok,
+        "the panel never showed {state} (it shows {})",
+        page_state(b)
+    );
+}
+
+/// Armed: Ready, or Teleop once the operator's script has re-pressed its deadman.
+fn wait_armed(b: &mut Browser) {
+    let ok = b.wait_for(
+        "panelState.state && ['Ready', 'Teleop'].includes(panelState.state.state)",
+        Duration::from_secs(5),
+    );
+    assert!(
+        ok,
+        "the panel never showed the site armed (it shows {})",
+        page_state(b)
+    );
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// One operator console drives; the staff panel in Chromium shows who is connected and the
+/// certificate alarm, its e-stop stops the site at once, nothing from the console (or a page
+/// elsewhere) clears it, the reset asks twice, and taps are measured against the terminal key.
+#[test]
+fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
+    let (_serial, dir, pki, port) = setup("staff-panel");
+    let panel_port = free_tcp_port();
+    let extra = format!("[panel]\nlisten = \"127.0.0.1:{panel_port}\"\n");
+    let mut site = Site::in_dir(&dir, port, &extra, 120.0);
+    let url = format!("http://127.0.0.1:{panel_port}/");
+    let printed = Instant::now();
+    while !site
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|(_, l)| l.contains(&format!("site: staff panel at {url}")))
+    {
+        assert!(
+            printed.elapsed() < Duration::from_secs(20),
+            "the site never printed its panel's address: {:#?}",
+            site.lines.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let operator_report = dir.0.join("operator.json");
+    let operator = rearming_operator(&dir.0, &pki, port, 100.0, &operator_report);
+    let reap = Reap(operator.id());
+    let mut b = Browser::open(&dir.0.join("chromium"), &url);
+
+    // Who is connected, who holds authority, and the alarm the test PKI raises (its
+    // certificates are issued for 5 days, under the 7-day warning).
+    assert!(
+        b.wait_for(
+            "panelState.state && panelState.state.participants.some(p => p.role === 'operator' && p.holds_authority)",
+            Duration::from_secs(30)
+        ),
+        "the operator never showed as holding authority: {}",
+        b.eval("JSON.stringify(panelState.state)")
+    );
+    wait_state(&mut b, "Teleop");
+    let alarm = b.eval("JSON.stringify(panelState.state.alarms)");
+    let alarm: Value = serde_json::from_str(alarm.as_str().unwrap()).unwrap();
+    let cert = alarm
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["kind"] == "certificate_expiring")
+        .unwrap_or_else(|| panic!("no certificate alarm: {alarm}"));
+    assert_eq!(cert["acknowledged"], false);
+    assert!(
+        cert["detail"].as_str().unwrap().contains("days left"),
+        "{cert}"
+    );
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        b.screenshot(&Path::new(&out).join("staff-panel.png"));
+    }
+    tap(&mut b, "#alarms button[data-alarm='certificate_expiring']");
+    assert!(
+        b.wait_for(
+            "panelState.state.alarms.some(a => a.kind === 'certificate_expiring' && a.acknowledged && a.active)",
+            Duration::from_secs(3)
+        ),
+        "the acknowledgement did not show"
+    );
+
+    // The e-stop, tapped during teleoperation.
+    wait_state(&mut b, "Teleop");
+    let t0 = tap(&mut b, "#estop");
+    wait_state(&mut b, "EStop");
+    let seen_ms = unix_ms() - t0;
+    // Nothing from the console clears it: the operator keeps commanding (and re-arming its
+    // deadman every 3 s) for 3.5 s, and the site stays in EStop.
+    std::thread::sleep(Duration::from_millis(3500));
+    assert_eq!(page_state(&mut b), "EStop");
+    // Nor does a reset without its confirmation, nor a tap from another origin or host.
+    let host = format!("127.0.0.1:{panel_port}");
+    let own = format!("http://{host}");
+    let (code, body) = post(panel_port, &own, &host, r#"{"action":"reset_e_stop"}"#);
+    assert_eq!(code, 400, "{body}");
+    assert!(body.contains("confirmation"), "{body}");
+    let reset = r#"{"action":"reset_e_stop","confirmed":true}"#;
+    assert_eq!(post(panel_port, "http://evil.example", &host, reset).0, 403);
+    assert_eq!(post(panel_port, "null", &host, reset).0, 403);
+    assert_eq!(post(panel_port, &own, "evil.example", reset).0, 421);
+    // Hostile bodies: refused with a reason, the panel keeps serving.
+    let long = format!(r#"{{"action":"hold","x":"{}"}}"#, "a".repeat(2000));
+    assert_eq!(post(panel_port, &own, &host, &long).0, 413);
+    for bad in [
+        "",
+        "{",
+        r#"{"action":"fly"}"#,
+        r#"{"action":"hold","then":"e_stop"}"#,
+    ] {
+        let (code, body) = post(panel_port, &own, &host, bad);
+        assert_eq!(code, 400, "{bad:?}: {body}");
+        assert!(body.contains("refused"), "{body}");
+    }
+    assert_eq!(
+        raw(
+            panel_port,
+            &format!("DELETE /action HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n")
+        )
+        .0,
+        405
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(page_state(&mut b), "EStop");
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        b.screenshot(&Path::new(&out).join("staff-panel-estop.png"));
+    }
+
+    // The reset asks twice: the first tap opens the question, cancel changes nothing.
+    tap(&mut b, "button[data-action='reset_e_stop']");
+    assert!(b.wait_for(
+        "getComputedStyle(document.getElementById('modal')).display === 'flex'",
+        Duration::from_secs(2)
+    ));
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        b.screenshot(&Path::new(&out).join("staff-panel-confirm.png"));
+    }
+    tap(&mut b, "#no");
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(page_state(&mut b), "EStop");
+    tap(&mut b, "button[data-action='reset_e_stop']");
+    assert!(b.wait_for(
+        "getComputedStyle(document.getElementById('modal')).display === 'flex'",
+        Duration::from_secs(2)
+    ));
+    tap(&mut b, "#yes");
+    wait_state(&mut b, "Disarmed");
+    tap(&mut b, "button[data-action='arm']");
+    wait_armed(&mut b);
+
+    // Tap → stop commanded, page against terminal key, alternating in the same run.
+    const CYCLES: usize = 20;
+    let mut stdin = site.child.stdin.take().unwrap();
+    let mut panel_t0 = Vec::new();
+    let mut terminal_t0 = Vec::new();
+    let reset_and_arm = |b: &mut Browser| {
+        b.eval(
+            "fetch('/action',{method:'POST',body:JSON.stringify({action:'reset_e_stop',confirmed:true})})\
+             .then(() => fetch('/action',{method:'POST',body:JSON.stringify({action:'arm'})})).then(() => true)",
+        );
+    };
+    for _ in 0..CYCLES {
+        panel_t0.push(tap(&mut b, "#estop"));
+        wait_state(&mut b, "EStop");
+        reset_and_arm(&mut b);
+        wait_armed(&mut b);
+        terminal_t0.push(unix_ms());
+        stdin.write_all(b"e\n").unwrap();
+        stdin.flush().unwrap();
+        wait_state(&mut b, "EStop");
+        reset_and_arm(&mut b);
+        wait_armed(&mut b);
+    }
+    // A stop from the terminal panel shows on the page too, and the page's e-stop still works
+    // after all that.
+    tap(&mut b, "#estop");
+    wait_state(&mut b, "EStop");
+
+    interrupt(&site.child);
+    let report = site.finish(&dir.0.join("site.json"));
+    interrupt(&operator);
+    let _ = wait_any(operator);
+    reap.done();
+
+    let stops: Vec<&Value> = report["staff_actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["action"] == "EMERGENCY STOP" && a["taken"] == true)
+        .collect();
+    let by = |source: &str| -> Vec<f64> {
+        stops
+            .iter()
+            .filter(|a| a["source"] == source)
+            .map(|a| a["applied_unix_ms"].as_f64().unwrap())
+            .collect()
+    };
+    let (panel_applied, terminal_applied) = (by("panel"), by("terminal"));
+    // The first tap (during teleop), the cycles, the last one.
+    assert_eq!(panel_applied.len(), CYCLES + 2, "{stops:#?}");
+    assert_eq!(terminal_applied.len(), CYCLES, "{stops:#?}");
+    let mut panel: Vec<f64> = panel_applied[1..=CYCLES]
+        .iter()
+        .zip(&panel_t0)
+        .map(|(a, t)| a - t)
+        .collect();
+    let mut terminal: Vec<f64> = terminal_applied
+        .iter()
+        .zip(&terminal_t0)
+        .map(|(a, t)| a - t)
+        .collect();
+    assert!(
+        panel.iter().chain(&terminal).all(|d| *d > 0.0),
+        "{panel:?} {terminal:?}"
+    );
+    // The page's own time stamp of the tap came after the test dispatched it.
+    let page_seen: Vec<f64> = stops
+        .iter()
+        .filter(|a| a["source"] == "panel")
+        .skip(1)
+        .zip(&panel_t0)
+        .map(|(a, t)| a["tapped_unix_ms"].as_f64().unwrap() - t)
+        .collect();
+    let tick_ms = 2.0;
+    let (p50, p99) = (percentile(&mut panel, 0.5), percentile(&mut panel, 0.99));
+    let (t50, t99) = (
+        percentile(&mut terminal, 0.5),
+        percentile(&mut terminal, 0.99),
+    );
+    eprintln!(
+        "staff panel: tap → e-stop applied at the site p50 {p50:.1} ms p99 {p99:.1} ms (terminal key p50 {t50:.1} ms p99 {t99:.1} ms; {CYCLES} each); first tap during teleop seen on the page after {seen_ms:.0} ms; the page stamped its taps {:.1}–{:.1} ms after dispatch",
+        page_seen.iter().cloned().fold(f64::INFINITY, f64::min),
+        page_seen.iter().cloned().fold(0.0, f64::max),
+    );
+    // Goal (issue #15): within one tick + 20 ms. Asserted at the median: this 2-core machine's
+    // scheduler stalls a process now and then by up to ~65 ms (docs/console.md), which the p99
+    // reports.
+    assert!(p50 <= tick_ms + 20.0, "panel tap → stop p50 {p50:.1} ms");
+    // The first stop was taken from teleoperation (or the controlled stop of a deadman
+    // release the operator's script makes every 3 s).
+    let states: Vec<&str> = report["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s.as_str())
+        .collect();
+    let teleop_then_estop = states
+        .windows(2)
+        .any(|w| matches!(w[0], "Teleop" | "Stopping") && w[1] == "EStop");
+    assert!(teleop_then_estop, "{states:?}");
+    assert!(
+        report["panel_url"].as_str() == Some(url.as_str()),
+        "{}",
+        report["panel_url"]
+    );
+}
