@@ -27,6 +27,7 @@
 //! | [`fluoro`] | the fluoroscopy frame message, latest-frame-wins, the link's send policy ([`fluoro::feed`]), the stalest-plane rule, rate/quality adaptation, the remote's site-clock estimate for frame age |
 //! | [`console`] | the operator's console page: painted (not decoded) frames as the view, the page's liveness and deadman re-arm, one page at a time |
 //! | [`panel`] | the on-site staff panel: what a tap may do (reset and grant confirmed), the alarms staff acknowledge, the event log, the state in words |
+//! | [`proctor`] | teleproctoring: chat and telestration messages, their limits and who may send what, the per-sender rate |
 //! | [`estop`] | the physical e-stop line protocol and its fail-safe reading |
 //! | [`elliptic`] | the elliptic integrals those models are built on |
 //! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
@@ -48,6 +49,7 @@ pub mod kinematics;
 pub mod latency;
 pub mod magnet;
 pub mod panel;
+pub mod proctor;
 pub mod protocol;
 pub mod record;
 pub mod sim;

@@ -275,6 +275,7 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
         topics::SITE_LATENCY,
         topics::SITE_FRAME,
         topics::SITE_GATE,
+        topics::SITE_PROCTOR,
     ];
     let mut events = Vec::new();
     for m in &scan.messages {
@@ -285,7 +286,11 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
         } else if m.topic == topics::SITE_EVENT {
             let v: serde_json::Value =
                 serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
-            events.push(v.get("event").cloned().unwrap_or_default());
+            // The supervisor's events carry the event itself; the staff panel's lines (alarms,
+            // x-ray) on the same channel are not the supervisor's and are not replayed.
+            if let Some(e) = v.get("event") {
+                events.push(e.clone());
+            }
         }
     }
     for e in &events {

@@ -91,8 +91,8 @@ fn base(files: &TlsFiles) -> Value {
 ///
 /// | subject (CN) | may |
 /// |---|---|
-/// | operator | query the handshake, put on `tsg/up`, subscribe to `tsg/down/**`, hold a liveliness token |
-/// | observer | query the handshake, subscribe to `tsg/down/**`, hold a liveliness token — never put on `tsg/up` |
+/// | operator | query the handshake, put on `tsg/up` and `tsg/proctor/up`, subscribe to `tsg/down/**`, hold a liveliness token |
+/// | observer | query the handshake, put on `tsg/proctor/up` (chat, telestration), subscribe to `tsg/down/**`, hold a liveliness token — never put on `tsg/up` |
 /// | staff | subscribe to `tsg/down/**` (the on-site panel is local to the site process) |
 ///
 /// Nobody but the site publishes on `tsg/down/**`: no ingress put there is allowed.
@@ -107,6 +107,10 @@ pub fn site_access_control() -> Value {
             // The site's subscriber on tsg/up must be declared to the operator, or its
             // publisher has no route and sends nothing.
             { "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP] },
+            // Chat and telestration, from operator and observer consoles: a key of their own,
+            // never the command key (issue #15).
+            { "id": "proctoring", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] },
+            { "id": "proctoring-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] },
             { "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
             { "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
             { "id": "presence", "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
@@ -118,8 +122,8 @@ pub fn site_access_control() -> Value {
             { "id": "staff", "cert_common_names": ["staff"] },
         ],
         "policies": [
-            { "rules": ["handshake", "commands", "commands-route", "watch", "deliver", "presence"], "subjects": ["operator"] },
-            { "rules": ["handshake", "watch", "deliver", "presence"], "subjects": ["observer"] },
+            { "rules": ["handshake", "commands", "commands-route", "proctoring", "proctoring-route", "watch", "deliver", "presence"], "subjects": ["operator"] },
+            { "rules": ["handshake", "proctoring", "proctoring-route", "watch", "deliver", "presence"], "subjects": ["observer"] },
             { "rules": ["watch", "deliver", "presence"], "subjects": ["staff"] },
         ],
     })

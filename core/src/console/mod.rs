@@ -41,6 +41,44 @@ pub const MAX_PAGE_MESSAGE: usize = 1024;
 /// a second of frames at 15 frames/s.
 pub const SERVED_REMEMBERED: usize = 16;
 
+/// A proctor message from the page: `{"proctor": {...}}` (chat or telestration,
+/// [`crate::proctor::ProctorMsg`]). It is not a heartbeat and carries no intent: it neither
+/// keeps the page alive nor moves anything.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PageProctor {
+    /// The message.
+    pub proctor: crate::proctor::ProctorMsg,
+}
+
+/// Whether a page message is a proctor message (`Some`, parsed and checked, or why not) rather
+/// than a heartbeat (`None`). Told apart by its first key, so a malformed proctor message is
+/// refused as such and does not count against the page's heartbeat.
+pub fn page_proctor(bytes: &[u8]) -> Option<Result<crate::proctor::ProctorMsg, String>> {
+    let text = std::str::from_utf8(bytes).ok()?;
+    if !text
+        .trim_start()
+        .trim_start_matches('{')
+        .trim_start()
+        .starts_with("\"proctor\"")
+    {
+        return None;
+    }
+    if bytes.len() > crate::proctor::MAX_PROCTOR_MESSAGE + 16 {
+        return Some(Err(format!("a proctor message of {} bytes", bytes.len())));
+    }
+    Some(
+        serde_json::from_slice::<PageProctor>(bytes)
+            .map_err(|e| e.to_string())
+            .and_then(|p| {
+                p.proctor
+                    .check()
+                    .map(|()| p.proctor)
+                    .map_err(|e| e.to_string())
+            }),
+    )
+}
+
 /// What the page sends on every animation frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

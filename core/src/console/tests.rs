@@ -256,3 +256,30 @@ fn the_served_memory_is_bounded() {
     }
     assert_eq!(p.served[0].len(), SERVED_REMEMBERED);
 }
+
+#[test]
+fn proctor_messages_are_told_apart_from_heartbeats_and_checked() {
+    use super::page_proctor;
+    use crate::proctor::ProctorMsg;
+    assert_eq!(
+        page_proctor(br#"{"visible":true,"painted":[null,null],"deadman":false}"#),
+        None
+    );
+    assert_eq!(
+        page_proctor(br#" { "proctor": {"kind":"chat","text":"hello"}}"#),
+        Some(Ok(ProctorMsg::Chat {
+            text: "hello".into()
+        }))
+    );
+    for bad in [
+        &br#"{"proctor":{"kind":"chat","text":""}}"#[..],
+        br#"{"proctor":{"kind":"chat","text":"x"},"deadman":true}"#,
+        br#"{"proctor":{"kind":"pointer","plane":3,"frame":1,"at":[0.5,0.5]}}"#,
+    ] {
+        assert!(
+            matches!(page_proctor(bad), Some(Err(_))),
+            "{}",
+            String::from_utf8_lossy(bad)
+        );
+    }
+}

@@ -173,6 +173,9 @@ pub enum Refusal {
     /// The tag verifies but the body does not decode.
     #[error("authenticated but undecodable")]
     Undecodable,
+    /// A proctor message on the command key (it travels on `keys::PROCTOR_UP` only).
+    #[error("a proctor message on the command key")]
+    WrongKey,
 }
 
 impl Refusal {
@@ -190,6 +193,7 @@ impl Refusal {
             Refusal::UnknownSession => "unknown_session",
             Refusal::BadTag => "bad_tag",
             Refusal::Undecodable => "undecodable",
+            Refusal::WrongKey => "wrong_key",
         }
     }
 }
@@ -207,6 +211,10 @@ pub struct GateCounts {
     pub admissions_refused: u64,
     /// Of those, replayed Hellos.
     pub replayed_hellos: u64,
+    /// Proctor messages relayed.
+    pub proctor_relayed: u64,
+    /// Proctor messages refused (gate, limits, role, rate).
+    pub proctor_refused: u64,
 }
 
 struct Entry {
@@ -214,6 +222,8 @@ struct Entry {
     /// The site → remote key: what the site sends this session is sealed with it.
     down: ring::hmac::Key,
     role: CertRole,
+    /// Its proctor messages' rate.
+    proctor: crate::proctor::Bucket,
 }
 
 /// The session table and the envelope check.
@@ -303,6 +313,7 @@ impl Gate {
                 key: key.hmac(),
                 down: down_key.hmac(),
                 role,
+                proctor: crate::proctor::Bucket::default(),
             },
         );
         Ok(sup_role)
@@ -321,6 +332,46 @@ impl Gate {
             Err(Refusal::BadTag) => self.counts.bad_tags += 1,
             Err(Refusal::UnknownSession) => self.counts.unknown_sessions += 1,
             Err(_) => self.counts.malformed += 1,
+        }
+        result
+    }
+
+    /// Check one envelope that arrived on the proctor key at `at`: known session, valid tag, a
+    /// proctor message within its limits, allowed for the session's role, within the session's
+    /// rate. The message to relay to every console, numbered.
+    pub fn open_proctor(
+        &mut self,
+        at: Time,
+        bytes: &[u8],
+    ) -> Result<crate::proctor::Relayed, crate::proctor::ProctorRefusal> {
+        use crate::proctor::{ProctorRefusal, Relayed};
+        let result = self
+            .check(bytes)
+            .map_err(ProctorRefusal::Gate)
+            .and_then(|a| {
+                let RemoteBody::Proctor(msg) = a.body else {
+                    return Err(ProctorRefusal::WrongKey);
+                };
+                msg.check()?;
+                let entry = self
+                    .sessions
+                    .get_mut(&a.session)
+                    .ok_or(ProctorRefusal::Gate(Refusal::UnknownSession))?;
+                msg.allowed_for(entry.role)?;
+                if !entry.proctor.take(at) {
+                    return Err(ProctorRefusal::RateLimited);
+                }
+                Ok(Relayed {
+                    seq: self.counts.proctor_relayed + 1,
+                    at_ns: at.as_nanos(),
+                    author: crate::panel::short(a.session),
+                    role: entry.role,
+                    msg,
+                })
+            });
+        match &result {
+            Ok(_) => self.counts.proctor_relayed += 1,
+            Err(_) => self.counts.proctor_refused += 1,
         }
         result
     }

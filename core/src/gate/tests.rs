@@ -308,3 +308,72 @@ fn the_site_seals_for_open_sessions_only_each_under_its_own_key() {
         Err(WireError::NotForSession)
     );
 }
+
+#[test]
+fn proctor_messages_travel_on_their_own_key_within_limits_and_never_reach_the_supervisor() {
+    use crate::proctor::{ProctorMsg, ProctorRefusal, BURST};
+    use crate::record::journal::{apply, Input, Output};
+    let mut g = Gate::new();
+    let (op, obs) = (SessionId(0xA1), SessionId(0xB2));
+    admit(&mut g, op, CertRole::Operator, &key(1)).unwrap();
+    admit(&mut g, obs, CertRole::Observer, &key(2)).unwrap();
+    let chat = |text: &str| {
+        RemoteBody::Proctor(ProctorMsg::Chat {
+            text: text.to_string(),
+        })
+    };
+    let t = Time::from_millis(10);
+    // Relayed with the author's role from its certificate, numbered.
+    let r = g.open_proctor(t, &envelope(obs, chat("look at M1"), &key(2)));
+    let r = r.unwrap();
+    assert_eq!((r.seq, r.role), (1, CertRole::Observer));
+    assert_eq!(r.author, crate::panel::short(obs));
+    // A command on the proctor key, a proctor message with another's key, a forged tag.
+    assert_eq!(
+        g.open_proctor(t, &envelope(op, command(op, 1), &key(1))),
+        Err(ProctorRefusal::WrongKey)
+    );
+    assert_eq!(
+        g.open_proctor(t, &envelope(obs, chat("x"), &key(1))),
+        Err(ProctorRefusal::Gate(Refusal::BadTag))
+    );
+    // Only the operator clears everyone's drawings.
+    let clear_all = RemoteBody::Proctor(ProctorMsg::Clear { everyone: true });
+    assert!(matches!(
+        g.open_proctor(t, &envelope(obs, clear_all.clone(), &key(2))),
+        Err(ProctorRefusal::NotAllowed(..))
+    ));
+    assert!(g.open_proctor(t, &envelope(op, clear_all, &key(1))).is_ok());
+    // A flood from one observer is cut at its burst; the operator's still pass.
+    let relayed = (0..200)
+        .filter(|_| {
+            g.open_proctor(t, &envelope(obs, chat("spam"), &key(2)))
+                .is_ok()
+        })
+        .count();
+    assert_eq!(relayed, BURST as usize - 1);
+    assert!(g
+        .open_proctor(t, &envelope(op, chat("ok"), &key(1)))
+        .is_ok());
+    // On the command key a proctor message is refused before the supervisor (which would
+    // count it as a command of some kind otherwise).
+    let arm = crate::kinematics::ArmModel::default();
+    let settings =
+        crate::supervisor::Settings::new(&Default::default(), &arm, Default::default()).unwrap();
+    let q0 =
+        crate::kinematics::JointVector::from_fn(|i, _| [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0][i]);
+    let mut sup = crate::supervisor::Supervisor::new(settings, arm, q0, (0.1, 0.05));
+    let out = apply(
+        &mut g,
+        &mut sup,
+        &Input::Envelope {
+            at: t,
+            bytes: Bytes(envelope(op, chat("on the command key"), &key(1))),
+        },
+    );
+    assert_eq!(out, Output::Envelope(Err(Refusal::WrongKey)));
+    assert_eq!(sup.accepted(), 0);
+    let counts = g.counts();
+    assert_eq!(counts.proctor_relayed, 1 + 1 + (BURST as u64 - 1) + 1);
+    assert!(counts.proctor_refused >= 4, "{counts:?}");
+}

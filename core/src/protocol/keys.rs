@@ -13,6 +13,14 @@ pub const STATE: &str = "tsg/down/state";
 pub const SCENE: &str = "tsg/down/scene";
 /// Site → remotes: fluoroscopy frames, one key per plane below this prefix (DataLow, drop).
 pub const FLUORO_PREFIX: &str = "tsg/down/fluoro";
+/// Site → remotes: relayed chat and telestration, sealed for every console (InteractiveLow,
+/// drop; below control and state).
+pub const PROCTOR_DOWN: &str = "tsg/down/proctor";
+/// Remote → site: chat and telestration from any console, operator or observer, in
+/// authenticated envelopes (InteractiveLow, drop). Never the command key: the ACL lets
+/// observers put here and not on [`UP`], and the site refuses a command that comes here and a
+/// proctor message on [`UP`].
+pub const PROCTOR_UP: &str = "tsg/proctor/up";
 /// Everything the site publishes.
 pub const DOWN_ALL: &str = "tsg/down/**";
 /// The site's handshake queryable (a `Hello` in the query, an `Accept` or `Reject` in the reply).

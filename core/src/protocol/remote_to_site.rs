@@ -107,6 +107,8 @@ pub enum RemoteBody {
     RequestAuthority,
     /// The remote is leaving.
     Goodbye,
+    /// Chat or telestration (on `keys::PROCTOR_UP` only; never reaches the supervisor).
+    Proctor(crate::proctor::ProctorMsg),
 }
 
 /// An authenticated envelope as decoded, before its tag is checked.

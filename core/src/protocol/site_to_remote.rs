@@ -94,6 +94,8 @@ pub enum SiteToRemote {
     State(Box<SiteState>),
     /// The 3D scene for the console.
     Scene(Box<SiteScene>),
+    /// Chat or telestration relayed from a console.
+    Proctor(Box<crate::proctor::Relayed>),
 }
 
 /// Points of a polyline in a scene: at most 64.

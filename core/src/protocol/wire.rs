@@ -95,11 +95,13 @@ const T_PROBE: u8 = 18;
 const T_STATE: u8 = 19;
 const T_SEALED: u8 = 20;
 const T_SCENE: u8 = 21;
+const T_PROCTOR: u8 = 22;
 // Authenticated body kinds.
 const B_COMMAND: u8 = 1;
 const B_PROBE_REPLY: u8 = 2;
 const B_REQUEST_AUTHORITY: u8 = 3;
 const B_GOODBYE: u8 = 4;
+const B_PROCTOR: u8 = 5;
 
 struct Writer(Vec<u8>);
 
@@ -335,6 +337,14 @@ pub fn encode_remote_to_site(
                 }
                 RemoteBody::RequestAuthority => w.u8(B_REQUEST_AUTHORITY),
                 RemoteBody::Goodbye => w.u8(B_GOODBYE),
+                RemoteBody::Proctor(m) => {
+                    w.u8(B_PROCTOR);
+                    let json = serde_json::to_vec(m).unwrap_or_default();
+                    if json.len() > crate::proctor::MAX_PROCTOR_MESSAGE {
+                        return Err(WireError::TooLong("proctor message"));
+                    }
+                    w.blob(&json);
+                }
             }
             let tag = ring::hmac::sign(key, &w.0);
             w.bytes(tag.as_ref());
@@ -374,6 +384,13 @@ pub fn decode_remote_to_site(bytes: &[u8]) -> Result<RemoteToSite, WireError> {
                 },
                 B_REQUEST_AUTHORITY => RemoteBody::RequestAuthority,
                 B_GOODBYE => RemoteBody::Goodbye,
+                B_PROCTOR => {
+                    let json = r.blob("proctor message", crate::proctor::MAX_PROCTOR_MESSAGE)?;
+                    RemoteBody::Proctor(
+                        serde_json::from_slice(&json)
+                            .map_err(|_| WireError::InvalidField("proctor message"))?,
+                    )
+                }
                 other => return Err(WireError::UnknownType(other)),
             };
             r.finish()?;
@@ -465,6 +482,11 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             w.blob(&serde_json::to_vec(s).unwrap_or_default());
             w.0
         }
+        SiteToRemote::Proctor(p) => {
+            let mut w = Writer::new(T_PROCTOR);
+            w.blob(&serde_json::to_vec(p).unwrap_or_default());
+            w.0
+        }
     }
 }
 
@@ -511,7 +533,9 @@ pub fn unseal(
     let (kind, mut r) = header(bytes)?;
     if kind != T_SEALED {
         return match kind {
-            T_ACCEPT | T_REJECT | T_PROBE | T_STATE | T_SCENE => Err(WireError::NotSealed),
+            T_ACCEPT | T_REJECT | T_PROBE | T_STATE | T_SCENE | T_PROCTOR => {
+                Err(WireError::NotSealed)
+            }
             other => Err(WireError::UnknownType(other)),
         };
     }
@@ -534,7 +558,10 @@ pub fn unseal(
     signed.extend_from_slice(&session.0.to_le_bytes());
     ring::hmac::verify(key, &signed, tag).map_err(|_| WireError::BadTag)?;
     match decode_site_to_remote(&inner)? {
-        msg @ (SiteToRemote::State(_) | SiteToRemote::Probe(_) | SiteToRemote::Scene(_)) => Ok(msg),
+        msg @ (SiteToRemote::State(_)
+        | SiteToRemote::Probe(_)
+        | SiteToRemote::Scene(_)
+        | SiteToRemote::Proctor(_)) => Ok(msg),
         _ => Err(WireError::InvalidField("sealed message")),
     }
 }
@@ -563,6 +590,16 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
                 .check()
                 .map_err(|_| WireError::InvalidField("scene"))?;
             SiteToRemote::Scene(Box::new(scene))
+        }
+        T_PROCTOR => {
+            let json = r.blob("proctor message", MAX_SEALED_LEN)?;
+            let relayed: crate::proctor::Relayed = serde_json::from_slice(&json)
+                .map_err(|_| WireError::InvalidField("proctor message"))?;
+            relayed
+                .msg
+                .check()
+                .map_err(|_| WireError::InvalidField("proctor message"))?;
+            SiteToRemote::Proctor(Box::new(relayed))
         }
         T_PROBE => SiteToRemote::Probe(ProbeMsg {
             session: SessionId(r.u64()?),
@@ -791,5 +828,52 @@ mod tests {
                 Err(WireError::InvalidField("scene"))
             );
         }
+    }
+
+    #[test]
+    fn proctor_messages_round_trip_both_ways_and_the_largest_fits_a_seal() {
+        use crate::proctor::{ProctorMsg, Relayed, Shape, MAX_STROKE_POINTS};
+        let stroke = ProctorMsg::Stroke {
+            plane: 1,
+            frame: 4242,
+            shape: Shape::Freehand,
+            points: vec![[0.123_456_7, 0.987_654_3]; MAX_STROKE_POINTS],
+        };
+        let up = RemoteToSite::Authenticated(Authenticated {
+            session: SessionId(9),
+            body: RemoteBody::Proctor(stroke.clone()),
+        });
+        let bytes = encode_remote_to_site(&up, Some(&key())).unwrap();
+        assert_eq!(decode_remote_to_site(&bytes), Ok(up));
+        let k = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[7; 32]);
+        let relayed = SiteToRemote::Proctor(Box::new(Relayed {
+            seq: 1,
+            at_ns: 2,
+            author: "0123abcd".into(),
+            role: crate::gate::CertRole::Observer,
+            msg: stroke,
+        }));
+        // The largest stroke, relayed, sealed for the most sessions, still opens.
+        let all: Vec<_> = (0..MAX_SEALED_FOR as u64)
+            .map(|s| (SessionId(s), &k))
+            .collect();
+        let sealed = seal(&relayed, all);
+        assert_eq!(unseal(&sealed, SessionId(5), &k), Ok(relayed));
+        // A relayed message the site could not have made (a point outside the image) is refused.
+        let bad = SiteToRemote::Proctor(Box::new(Relayed {
+            seq: 1,
+            at_ns: 2,
+            author: "x".into(),
+            role: crate::gate::CertRole::Observer,
+            msg: ProctorMsg::Pointer {
+                plane: 0,
+                frame: 1,
+                at: [2.0, 0.0],
+            },
+        }));
+        assert_eq!(
+            unseal(&seal(&bad, [(SessionId(5), &k)]), SessionId(5), &k),
+            Err(WireError::InvalidField("proctor message"))
+        );
     }
 }

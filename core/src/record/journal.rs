@@ -51,6 +51,14 @@ pub enum Input {
         /// The bytes as they arrived.
         bytes: Bytes,
     },
+    /// An envelope that arrived on the proctor key (`Gate::open_proctor`): the gate alone, never
+    /// the supervisor.
+    Proctor {
+        /// Arrival time.
+        at: Time,
+        /// The bytes as they arrived.
+        bytes: Bytes,
+    },
     /// A remote session was established (`register_session`).
     Session {
         /// When.
@@ -129,6 +137,8 @@ pub enum Output {
     /// What became of an envelope: refused by the gate, or delivered and what the supervisor
     /// returned.
     Envelope(Result<Delivered, Refusal>),
+    /// A proctor message to relay, or why it was refused.
+    Proctor(Result<crate::proctor::Relayed, crate::proctor::ProctorRefusal>),
     /// Nothing to return (`register_session`, a session closed, `on_frame_captured`).
     Done,
     /// A presence loss was not acted on: the session holds authority and its commands are
@@ -190,6 +200,7 @@ impl Input {
         match self {
             Input::Admit { at, .. }
             | Input::Envelope { at, .. }
+            | Input::Proctor { at, .. }
             | Input::Session { at, .. }
             | Input::Close { at, .. }
             | Input::RequestAuthority { at, .. }
@@ -207,6 +218,7 @@ impl Input {
         use super::topics;
         match self {
             Input::Envelope { .. } => topics::SITE_GATE,
+            Input::Proctor { .. } => topics::SITE_PROCTOR,
             Input::Admit { .. }
             | Input::Session { .. }
             | Input::Close { .. }
@@ -265,9 +277,10 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             }
             Output::Admission(admitted)
         }
+        Input::Proctor { at, bytes } => Output::Proctor(gate.open_proctor(*at, &bytes.0)),
         Input::Envelope { at, bytes } => Output::Envelope(
             gate.open(&bytes.0)
-                .map(|a| deliver(sup, *at, a.session, a.body)),
+                .and_then(|a| deliver(sup, *at, a.session, a.body)),
         ),
         Input::Session { at, session, role } => {
             sup.register_session(*at, *session, *role);
@@ -310,9 +323,15 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
     }
 }
 
-/// The supervisor call a delivered envelope's body asks for.
-fn deliver(sup: &mut Supervisor, at: Time, session: SessionId, body: RemoteBody) -> Delivered {
-    match body {
+/// The supervisor call a delivered envelope's body asks for. A proctor message on the command
+/// key is refused: it never reaches the supervisor.
+fn deliver(
+    sup: &mut Supervisor,
+    at: Time,
+    session: SessionId,
+    body: RemoteBody,
+) -> Result<Delivered, Refusal> {
+    Ok(match body {
         RemoteBody::Command(command) => Delivered::Command {
             decision: sup.on_command(at, &command),
             command,
@@ -332,7 +351,8 @@ fn deliver(sup: &mut Supervisor, at: Time, session: SessionId, body: RemoteBody)
             sup.close_session(at, session);
             Delivered::Goodbye { session }
         }
-    }
+        RemoteBody::Proctor(_) => return Err(Refusal::WrongKey),
+    })
 }
 
 /// The calls of one [`Input::Tick`], returning its parts (for the control loop, which needs them

@@ -33,6 +33,14 @@ pub mod topics {
     pub const CHAIN: &str = "/record/chain";
     /// Records the recorder could not write (disk slow or full), counted by kind.
     pub const GAP: &str = "/record/gap";
+    /// Site: proctor messages through the gate, relayed or refused (journal).
+    pub const SITE_PROCTOR: &str = "/site/proctor";
+    /// Site: the relayed chat, as `foxglove.Log` (author, role, text).
+    pub const PROCTOR_CHAT: &str = "/proctor/chat";
+    /// Site: telestration on plane A, as `foxglove.ImageAnnotations` in the image's pixels.
+    pub const PROCTOR_ANNOTATIONS_A: &str = "/site/fluoro/A/annotations";
+    /// Site: telestration on plane B.
+    pub const PROCTOR_ANNOTATIONS_B: &str = "/site/fluoro/B/annotations";
     /// Site: every command received, with the supervisor's decision.
     pub const SITE_COMMAND: &str = "/site/command";
     /// Site: every control tick: measured input, setpoint and status (full rate).

@@ -190,8 +190,44 @@ pub const SITE_FLUORO_B: ChannelSpec = image(topics::SITE_FLUORO_B);
 /// Site [`topics::SITE_ROADMAP`].
 pub const SITE_ROADMAP: ChannelSpec = image(topics::SITE_ROADMAP);
 
-/// Everything the site records.
-pub const SITE_CHANNELS: [ChannelSpec; 13] = [
+/// [`topics::SITE_PROCTOR`].
+pub const SITE_PROCTOR: ChannelSpec = entry!(
+    topics::SITE_PROCTOR,
+    "tsg.ProctorEntry",
+    "a proctor message through the site's gate: the envelope, and the message relayed or why it was refused"
+);
+
+/// [`topics::PROCTOR_CHAT`] (`foxglove.Log`: name is the author's role and session).
+pub const PROCTOR_CHAT: ChannelSpec = log(topics::PROCTOR_CHAT);
+
+/// `foxglove.ImageAnnotations` (telestration on a plane, in its pixels).
+const fn annotations(topic: &'static str) -> ChannelSpec {
+    ChannelSpec {
+        topic,
+        schema_name: "foxglove.ImageAnnotations",
+        schema: IMAGE_ANNOTATIONS,
+    }
+}
+
+const IMAGE_ANNOTATIONS: &str = concat!(
+    r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.ImageAnnotations","type":"object","properties":{"circles":{"type":"array","items":{"type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}},"diameter":{"type":"number"},"thickness":{"type":"number"},"fill_color":{"type":"object"},"outline_color":{"type":"object"}}}},"points":{"type":"array","items":{"type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","type":{"type":"integer","description":"1 points, 2 line loop, 3 line strip, 4 line list"},"points":{"type":"array","items":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}}},"outline_color":{"type":"object"},"outline_colors":{"type":"array"},"fill_color":{"type":"object"},"thickness":{"type":"number"}}}},"texts":{"type":"array","items":{"type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}},"text":{"type":"string"},"font_size":{"type":"number"},"text_color":{"type":"object"},"background_color":{"type":"object"}}}}}}"#
+);
+
+/// [`topics::PROCTOR_ANNOTATIONS_A`].
+pub const PROCTOR_ANNOTATIONS_A: ChannelSpec = annotations(topics::PROCTOR_ANNOTATIONS_A);
+
+/// [`topics::PROCTOR_ANNOTATIONS_B`].
+pub const PROCTOR_ANNOTATIONS_B: ChannelSpec = annotations(topics::PROCTOR_ANNOTATIONS_B);
+
+/// Everything the site records: its channels are declared when the recording starts, the
+/// proctoring ones included, so a run without any chat still has them (issue #15).
+pub const SITE_CHANNELS: [ChannelSpec; 17] = [
     SITE_COMMAND,
     SITE_GATE,
     SITE_TICK,
@@ -205,6 +241,10 @@ pub const SITE_CHANNELS: [ChannelSpec; 13] = [
     SITE_FLUORO_A,
     SITE_FLUORO_B,
     SITE_ROADMAP,
+    SITE_PROCTOR,
+    PROCTOR_CHAT,
+    PROCTOR_ANNOTATIONS_A,
+    PROCTOR_ANNOTATIONS_B,
 ];
 
 /// Everything the remote records.

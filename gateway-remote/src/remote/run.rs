@@ -89,6 +89,8 @@ fn console_status(
     });
     serde_json::json!({
         "role": role.common_name(),
+        // As the site names this console to the others (chat and drawings' author).
+        "session": gateway_core::panel::short(session),
         "controls": !console.read_only(),
         "site": site,
         "link": latest.map_or(if forged_now { "UNAUTHENTICATED" } else { "waiting" }, |(_, r)| link_word(r.elapsed(), forged_now)),
@@ -376,6 +378,48 @@ pub fn run(
             Err(e) => eprintln!("remote: no viewer on {addr}: {e}"),
         }
     }
+    // Chat and telestration (issue #15): the page's messages sealed with this session's key on
+    // the proctor key (never the command key), and what the site relays to the page.
+    let proctor_up = z
+        .declare_publisher(keys::PROCTOR_UP)
+        .priority(zenoh::qos::Priority::InteractiveLow)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    if let Some(messages) = console.as_ref().and_then(|c| c.take_proctor_messages()) {
+        let current = current.clone();
+        std::thread::Builder::new()
+            .name("proctor".into())
+            .spawn(move || {
+                while let Ok(msg) = messages.recv() {
+                    let Ok((session, key)) = current.read().map(|c| (c.session, c.key.clone()))
+                    else {
+                        break;
+                    };
+                    let envelope = RemoteToSite::Authenticated(Authenticated {
+                        session,
+                        body: RemoteBody::Proctor(msg),
+                    });
+                    if let Ok(bytes) = wire::encode_remote_to_site(&envelope, Some(&key)) {
+                        let _ = proctor_up.put(bytes).wait();
+                    }
+                }
+            })?;
+    }
+    let _relayed = {
+        let downlink = downlink.clone();
+        let console = console.clone();
+        z.declare_subscriber(keys::PROCTOR_DOWN)
+            .callback(move |sample| {
+                if let (Some(SiteToRemote::Proctor(r)), Some(c)) =
+                    (downlink.open(&sample.payload().to_bytes()), &console)
+                {
+                    c.on_relayed(*r);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+    };
     let mut next_console_status = Instant::now();
     let mut link_window = LinkWindow::default();
 
@@ -534,9 +578,13 @@ pub fn run(
             if report.states.last() != Some(&name) {
                 report.states.push(name);
             }
-            if mine && s.last_accepted_seq > last_acked {
+            // Only a sequence number this console sent counts: after another console held
+            // authority the site's last accepted number is that console's (a higher one would
+            // otherwise hide every one of ours).
+            let ours = sent_at.iter().find(|(q, _)| *q == s.last_accepted_seq);
+            if mine && s.last_accepted_seq > last_acked && ours.is_some() {
                 last_acked = s.last_accepted_seq;
-                if let Some((_, t)) = sent_at.iter().find(|(q, _)| *q == s.last_accepted_seq) {
+                if let Some((_, t)) = ours {
                     let rtt = received.saturating_duration_since(*t).as_secs_f64() * 1e3;
                     rtts.record_ms(rtt);
                     if let Some(rec) = &rec {

@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use futures_util::{SinkExt, StreamExt};
 use gateway_core::console::{PageFault, PageView, MAX_PAGE_MESSAGE};
 use gateway_core::fluoro::FrameHeader;
+use gateway_core::proctor::{ProctorMsg, Relayed};
 use gateway_core::protocol::remote_to_site::ShownFrame;
 use gateway_link::EpochClock;
 use tokio_tungstenite::tungstenite::protocol::{Role, WebSocketConfig};
@@ -39,6 +40,13 @@ pub const STATUS_EVERY: Duration = Duration::from_millis(100);
 /// this only frees the socket of a page that froze for good.
 pub const IDLE_CLOSE: Duration = Duration::from_secs(5);
 
+/// Proctor messages from the page waiting to be sent, at most: 64 (a page sends a few a
+/// second; more are refused back to the page, never queued without bound).
+pub const PROCTOR_OUT: usize = 64;
+
+/// Relayed proctor messages waiting for the page, at most: 256 (the oldest go first).
+pub const PROCTOR_IN: usize = 256;
+
 /// The console shared by the page's socket, the frame server and the command loop.
 pub struct Console {
     view: Mutex<PageView>,
@@ -46,16 +54,27 @@ pub struct Console {
     status: Mutex<String>,
     /// An observer's console: the page shows no controls and its intents move nothing.
     read_only: AtomicBool,
+    /// Chat and telestration from the page, to the site.
+    proctor_tx: std::sync::mpsc::SyncSender<ProctorMsg>,
+    proctor_rx: Mutex<Option<std::sync::mpsc::Receiver<ProctorMsg>>>,
+    /// Chat and telestration from the site (every console's), to the page.
+    relayed: Mutex<std::collections::VecDeque<Relayed>>,
+    relayed_new: tokio::sync::Notify,
 }
 
 impl Console {
     /// A console with no page yet.
     pub fn new() -> Arc<Self> {
+        let (proctor_tx, proctor_rx) = std::sync::mpsc::sync_channel(PROCTOR_OUT);
         Arc::new(Self {
             view: Mutex::new(PageView::new()),
             clock: EpochClock::starting_now(),
             status: Mutex::new("{}".into()),
             read_only: AtomicBool::new(false),
+            proctor_tx,
+            proctor_rx: Mutex::new(Some(proctor_rx)),
+            relayed: Mutex::new(std::collections::VecDeque::new()),
+            relayed_new: tokio::sync::Notify::new(),
         })
     }
 
@@ -74,6 +93,29 @@ impl Console {
     /// Whether this console may not move anything.
     pub fn read_only(&self) -> bool {
         self.read_only.load(Ordering::Relaxed)
+    }
+
+    /// The page's proctor messages, for the sender (taken once).
+    pub fn take_proctor_messages(&self) -> Option<std::sync::mpsc::Receiver<ProctorMsg>> {
+        self.proctor_rx.lock().ok()?.take()
+    }
+
+    /// A proctor message the site relayed, for the page.
+    pub fn on_relayed(&self, r: Relayed) {
+        if let Ok(mut q) = self.relayed.lock() {
+            if q.len() == PROCTOR_IN {
+                q.pop_front();
+            }
+            q.push_back(r);
+        }
+        self.relayed_new.notify_one();
+    }
+
+    fn take_relayed(&self) -> Vec<Relayed> {
+        self.relayed
+            .lock()
+            .map(|mut q| q.drain(..).collect())
+            .unwrap_or_default()
     }
 
     /// The status the page is sent next (JSON, set by the command loop).
@@ -144,8 +186,18 @@ impl Console {
         let mut ws = WebSocketStream::from_raw_socket(io, Role::Server, Some(config)).await;
         let mut status = tokio::time::interval(STATUS_EVERY);
         let mut last_heard = Instant::now();
+        // Relayed messages from before this page attached are not replayed to it.
+        let _ = self.take_relayed();
         while !shutdown.load(Ordering::Relaxed) && last_heard.elapsed() < IDLE_CLOSE {
             tokio::select! {
+                _ = self.relayed_new.notified() => {
+                    for r in self.take_relayed() {
+                        let text = serde_json::json!({ "proctor": r }).to_string();
+                        if ws.send(Message::text(text)).await.is_err() {
+                            break;
+                        }
+                    }
+                }
                 m = ws.next() => {
                     let bytes = match m {
                         Some(Ok(Message::Text(t))) => t.as_bytes().to_vec(),
@@ -154,6 +206,25 @@ impl Console {
                         // Closed, or a protocol error (oversized, malformed frame): done.
                         Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
                     };
+                    // Chat and telestration: to the site, never to the page view (no intent,
+                    // no heartbeat).
+                    if let Some(p) = gateway_core::console::page_proctor(&bytes) {
+                        let refused = match p {
+                            Ok(msg) => self
+                                .proctor_tx
+                                .try_send(msg)
+                                .err()
+                                .map(|_| "too many proctor messages waiting".to_string()),
+                            Err(why) => Some(why),
+                        };
+                        if let Some(why) = refused {
+                            let text = serde_json::json!({ "proctor_refused": why }).to_string();
+                            if ws.send(Message::text(text)).await.is_err() {
+                                break;
+                            }
+                        }
+                        continue;
+                    }
                     last_heard = Instant::now();
                     let at = self.clock.now();
                     let result = match self.view.lock() {

@@ -61,6 +61,10 @@ pub struct Wiring {
     pub clock: EpochClock,
     /// The staff panel page's end, if it is served.
     pub panel: Option<super::staff::StaffPanel>,
+    /// Envelopes from the proctor key, and their arrival.
+    pub proctor: Receiver<(Vec<u8>, Instant)>,
+    /// Of those, dropped because their queue was full.
+    pub proctor_dropped: Arc<AtomicU64>,
 }
 
 /// What the loop shares with the fluoroscopy relay's thread.
@@ -110,6 +114,7 @@ pub struct ControlLoop {
     /// The physical e-stop input as last read.
     estop_input: bool,
     panel: Option<super::staff::StaffPanel>,
+    telestration: super::proctor::Telestration,
     start_magnet: Vector3<f64>,
     last_accept: Option<Time>,
     last_accepted_seq: u64,
@@ -223,6 +228,7 @@ impl ControlLoop {
             recorder_error: None,
             estop_input: false,
             panel: None,
+            telestration: super::proctor::Telestration::new(config.file.fluoro.pixels),
             start_magnet: config.arm.forward(&config.start).magnet.translation.vector,
             last_accept: None,
             last_accepted_seq: 0,
@@ -253,6 +259,7 @@ impl ControlLoop {
         while !self.shutdown.load(Ordering::Relaxed) {
             self.wait_for_tick();
             self.drain_inbound();
+            self.drain_proctor();
             let now = self.wiring.clock.now();
             self.staff_input(now);
             let out = self.tick(now);
@@ -349,7 +356,54 @@ impl ControlLoop {
                 Inbound::Alive(_, true) => {}
                 Inbound::Frame { plane, id, at } => {
                     let at = self.wiring.clock.at(at);
+                    self.telestration.frame(plane, id, at);
                     self.call(Input::Frame { at, plane, id });
+                }
+            }
+        }
+    }
+
+    /// Proctor envelopes, at most [`super::proctor::PER_TICK`] a tick, through the journal (the
+    /// gate alone): relayed ones sealed for every console, recorded, and shown in the panel's
+    /// log when they are chat.
+    fn drain_proctor(&mut self) {
+        for _ in 0..super::proctor::PER_TICK {
+            let Ok((bytes, at)) = self.wiring.proctor.try_recv() else {
+                return;
+            };
+            let at = self.wiring.clock.at(at);
+            let out = self.call(Input::Proctor {
+                at,
+                bytes: Bytes(bytes),
+            });
+            let Output::Proctor(result) = out else {
+                continue;
+            };
+            match result {
+                Ok(relayed) => {
+                    self.report.proctor.relayed += 1;
+                    if let (Some(panel), gateway_core::proctor::ProctorMsg::Chat { text }) =
+                        (&mut self.panel, &relayed.msg)
+                    {
+                        panel.note(
+                            at,
+                            format!(
+                                "chat from {} {}: {text}",
+                                relayed.role.common_name(),
+                                relayed.author
+                            ),
+                        );
+                    }
+                    if let Some(rec) = &self.wiring.recorder {
+                        self.telestration.record(rec, at, &relayed);
+                    }
+                    let sealed = self
+                        .gate
+                        .seal_for_all(&SiteToRemote::Proctor(Box::new(relayed)));
+                    self.wiring.publisher.send(Outbound::Proctor, sealed);
+                }
+                Err(e) => {
+                    *self.report.proctor.refused.entry(e.name()).or_default() += 1;
                 }
             }
         }
@@ -688,6 +742,7 @@ impl ControlLoop {
         report.tls_refused = self.tls_refused.load(Ordering::Relaxed);
         report.zenoh_threads_realtime = self.zenoh_priority.raised;
         report.inbound_dropped = self.wiring.inbound_dropped.load(Ordering::Relaxed);
+        report.proctor.dropped = self.wiring.proctor_dropped.load(Ordering::Relaxed);
         if !self.periods.is_empty() {
             let [p50, p99, max] = self.periods.p50_p99_max();
             report.period_us.p50 = p50;

@@ -11,6 +11,7 @@
 //! |---|---|
 //! | [`control`] | the control loop, step by step: drain inbound, staff input, tick, apply, publish, record |
 //! | [`handshake`] | the Hello queryable's thread |
+//! | [`proctor`] | teleproctoring: the proctor queue, relayed chat and drawings, their recording |
 //! | [`publish`] | the bounded queue to the publishing thread |
 //! | [`records`] | events, security records and poses for the recording |
 //! | [`report`] | the JSON report, and the layer counting refused TLS handshakes |
@@ -18,6 +19,7 @@
 
 pub mod control;
 pub mod handshake;
+pub mod proctor;
 pub mod publish;
 pub mod records;
 pub mod report;
@@ -151,6 +153,21 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
+    // Chat and telestration: a queue of their own, so a drawing proctor never crowds out the
+    // operator's commands (issue #15).
+    let (proctor_tx, proctor_rx) = sync_channel::<(Vec<u8>, Instant)>(proctor::QUEUE);
+    let proctor_dropped = Arc::new(AtomicU64::new(0));
+    let proctor_drops = proctor_dropped.clone();
+    let _proctor = z
+        .declare_subscriber(keys::PROCTOR_UP)
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes().into_owned();
+            if proctor_tx.try_send((bytes, Instant::now())).is_err() {
+                proctor_drops.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?;
     let alive_tx = tx.clone();
     let alive_dropped = dropped.clone();
     let _alive = z
@@ -214,6 +231,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             recorder: rec,
             clock,
             panel,
+            proctor: proctor_rx,
+            proctor_dropped,
         },
     )?;
     control.run();

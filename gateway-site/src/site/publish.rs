@@ -22,6 +22,8 @@ pub enum Outbound {
     State,
     /// The 3D scene for the consoles (InteractiveLow, dropped under congestion).
     Scene,
+    /// A relayed chat or telestration message (InteractiveLow, dropped under congestion).
+    Proctor,
     /// A log line for stderr.
     Log,
 }
@@ -66,6 +68,12 @@ pub fn spawn(
         .congestion_control(CongestionControl::Drop)
         .wait()
         .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let proctor_pub = z
+        .declare_publisher(keys::PROCTOR_DOWN)
+        .priority(Priority::InteractiveLow)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
     let thread = std::thread::Builder::new()
         .name("publish".into())
         .spawn(move || {
@@ -77,6 +85,7 @@ pub fn spawn(
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
                     Outbound::Scene => &scene_pub,
+                    Outbound::Proctor => &proctor_pub,
                     Outbound::Log => {
                         eprintln!("{}", String::from_utf8_lossy(&bytes));
                         continue;

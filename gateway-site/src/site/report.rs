@@ -77,6 +77,8 @@ pub struct SiteReport {
     pub zenoh_threads_realtime: usize,
     /// Stops (entries into Stopping or Hold from Teleop).
     pub stops: Vec<StopRecord>,
+    /// Chat and telestration through the site.
+    pub proctor: ProctorStats,
     /// Staff actions, in order (the first [`MAX_STAFF_RECORDS`]).
     pub staff_actions: Vec<StaffRecord>,
     /// The staff panel page's address, if it was served.
@@ -91,6 +93,17 @@ pub struct SiteReport {
     pub recording: Option<RecorderStats>,
     /// The fluoroscopy relay (None: no imaging).
     pub fluoro: Option<crate::relay::RelayStats>,
+}
+
+/// Proctor messages through the site (issue #15).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ProctorStats {
+    /// Relayed to every console.
+    pub relayed: u64,
+    /// Refused, by reason.
+    pub refused: HashMap<&'static str, u64>,
+    /// Dropped because their queue was full.
+    pub dropped: u64,
 }
 
 /// What became of the probe replies ([`gateway_core::latency::ClockSync`]).

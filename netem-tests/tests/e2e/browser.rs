@@ -81,21 +81,44 @@ impl Browser {
             target: String::new(),
             next_id: 0,
         };
-        let target = b.browser_call("Target.createTarget", json!({ "url": url }));
-        b.target = target["targetId"].as_str().unwrap().to_string();
-        let attached = b.browser_call(
-            "Target.attachToTarget",
-            json!({ "targetId": b.target, "flatten": true }),
+        b.add_page(url);
+        b
+    }
+
+    /// Open another page on `url` in a window of its own and make it the page the other calls
+    /// act on; returns its handle for [`Browser::use_page`]. (Every page stays visible in
+    /// headless Chromium 148, see [`Browser::hide`].)
+    pub fn add_page(&mut self, url: &str) -> (String, String) {
+        let target = self.browser_call(
+            "Target.createTarget",
+            json!({ "url": url, "newWindow": true }),
         );
-        b.session = attached["sessionId"].as_str().unwrap().to_string();
-        b.call("Page.enable", json!({}));
-        b.call("Runtime.enable", json!({}));
+        self.target = target["targetId"].as_str().unwrap().to_string();
+        let target = self.target.clone();
+        let attached = self.browser_call(
+            "Target.attachToTarget",
+            json!({ "targetId": target, "flatten": true }),
+        );
+        self.session = attached["sessionId"].as_str().unwrap().to_string();
+        self.call("Page.enable", json!({}));
+        self.call("Runtime.enable", json!({}));
         // Keys reach the page as if its window had focus, in headless mode too.
-        b.call(
+        self.call(
             "Emulation.setFocusEmulationEnabled",
             json!({ "enabled": true }),
         );
-        b
+        (self.target.clone(), self.session.clone())
+    }
+
+    /// The page the calls act on now (the one [`Browser::open`] opened, until another is added).
+    pub fn current_page(&self) -> (String, String) {
+        (self.target.clone(), self.session.clone())
+    }
+
+    /// Act on the page `page` (from [`Browser::add_page`]) from now on.
+    pub fn use_page(&mut self, page: &(String, String)) {
+        self.target = page.0.clone();
+        self.session = page.1.clone();
     }
 
     fn send(&mut self, session: Option<&str>, method: &str, params: Value) -> Value {

@@ -12,5 +12,6 @@ mod control;
 mod downlink;
 mod fluoro;
 mod handshake;
+mod proctoring;
 mod recording;
 mod staff_panel;

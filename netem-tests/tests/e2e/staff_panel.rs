@@ -334,6 +334,29 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
         .windows(2)
         .any(|w| matches!(w[0], "Teleop" | "Stopping") && w[1] == "EStop");
     assert!(teleop_then_estop, "{states:?}");
+    // The panel's own lines (the alarm, its acknowledgement) are in the recording, and a replay
+    // still re-derives every supervisor event.
+    let file = recording_in(&dir.0.join("recordings"));
+    let buf = std::fs::read(&file).unwrap();
+    let panel_lines: Vec<String> = gateway_core::record::scan(&buf)
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/site/event")
+        .map(|m| String::from_utf8_lossy(&m.data).to_string())
+        .filter(|d| d.contains("staff-panel"))
+        .collect();
+    assert!(
+        panel_lines
+            .iter()
+            .any(|l| l.contains("ALARM: a certificate"))
+            && panel_lines
+                .iter()
+                .any(|l| l.contains("staff acknowledged the alarm")),
+        "{panel_lines:?}"
+    );
+    let (code, v) = record_tool(&["replay"], &file);
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(v["diverged"], 0, "{v}");
     assert!(
         report["panel_url"].as_str() == Some(url.as_str()),
         "{}",
