@@ -35,8 +35,9 @@ fn python_pydicom() -> Command {
     c
 }
 
-fn fixtures() -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tsg-dicom-{}", std::process::id()));
+/// The fixtures written into a folder of this test's own (tests run side by side).
+fn fixtures(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tsg-dicom-{test}-{}", std::process::id()));
     let out = python_pydicom()
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/write_dicom.py"))
         .arg(&dir)
@@ -50,13 +51,68 @@ fn fixtures() -> PathBuf {
     dir
 }
 
+/// The patient's identifiers the fixtures carry (`write_dicom.py`, `PATIENT`).
+const IDENTIFIERS: [&str; 9] = [
+    "DOE^JANE",
+    "MRN-0042-7731",
+    "19610203",
+    "NHS-943-476-5919",
+    "Harbour Lane",
+    "ACC-88-1207",
+    "St Olav",
+    "SMITH^ANNA",
+    "JANE",
+];
+
+fn contains(hay: &[u8], needle: &str) -> bool {
+    hay.windows(needle.len()).any(|w| w == needle.as_bytes())
+}
+
+/// Privacy (issue #15): a replayed DICOM run leaves the site as pixels and geometry only. The
+/// reader keeps the pixel data, its size, bits and window, and nothing else (`SourceFrame` has
+/// no other field); what the relay sends and records is made from that alone. Checked on the
+/// bytes: the file holds the patient's name, IDs, birth date, address, accession number,
+/// institution and referring physician, and no frame as the relay encodes it, in either codec,
+/// holds any of them.
+#[test]
+fn patient_identifiers_in_a_replayed_run_never_leave_the_site() {
+    use gateway_core::fluoro::{codec, Codec};
+    let dir = fixtures("privacy");
+    let file = std::fs::read(dir.join("xa16.dcm")).unwrap();
+    for id in IDENTIFIERS {
+        assert!(contains(&file, id), "the fixture lacks {id}");
+    }
+    let mut replay = DicomReplay::open(&[dir.join("xa16.dcm")], false).unwrap();
+    let mut frames = 0;
+    loop {
+        let pulse = replay.pulse(&input());
+        if pulse.is_empty() {
+            break;
+        }
+        for f in pulse {
+            frames += 1;
+            let shown = format!("{f:?}");
+            for codec_kind in [Codec::Png, Codec::Jpeg] {
+                let bytes =
+                    codec::encode(codec_kind, &f.pixels, f.width, f.height, f.window, 90).unwrap();
+                for id in IDENTIFIERS {
+                    assert!(!contains(&bytes, id), "{id} in a {codec_kind:?} frame");
+                    assert!(!shown.contains(id), "{id} in the source frame");
+                }
+            }
+        }
+    }
+    assert_eq!(frames, 3);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 fn input() -> TwinInput {
     TwinInput::default()
 }
 
 #[test]
 fn a_multi_frame_xa_run_replays_exactly_and_anything_else_is_a_clear_error() {
-    let dir = fixtures();
+    let dir = fixtures("replay");
     let (rows, cols) = (4usize, 8usize);
 
     // 16-bit, 12 stored, MONOCHROME2, explicit VR, window centre 2000 / width 3000.

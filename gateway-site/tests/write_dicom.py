@@ -20,6 +20,21 @@ XA = "1.2.840.10008.5.1.4.1.1.12.1"
 CT = "1.2.840.10008.5.1.4.1.1.2"
 
 
+# What identifies the patient in the fixtures (PS3.15 E.1-1, the basic de-identification
+# profile's patient attributes): tests/dicom.rs checks that none of it leaves the site.
+PATIENT = {
+    "PatientName": "DOE^JANE^Q",
+    "PatientID": "MRN-0042-7731",
+    "PatientBirthDate": "19610203",
+    "PatientSex": "F",
+    "OtherPatientIDs": "NHS-943-476-5919",
+    "PatientAddress": "12 Harbour Lane, Bergen",
+    "AccessionNumber": "ACC-88-1207",
+    "InstitutionName": "St Olav Stroke Unit",
+    "ReferringPhysicianName": "SMITH^ANNA",
+}
+
+
 def write(path, sop, ts, frames, rows, cols, bits_allocated, bits_stored, photometric,
           pixels, window=None):
     meta = FileMetaDataset()
@@ -30,6 +45,8 @@ def write(path, sop, ts, frames, rows, cols, bits_allocated, bits_stored, photom
     ds.SOPClassUID = sop
     ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
     ds.Modality = "XA" if sop == XA else "CT"
+    for name, value in PATIENT.items():
+        setattr(ds, name, value)
     ds.Rows = rows
     ds.Columns = cols
     ds.SamplesPerPixel = 1
