@@ -42,6 +42,23 @@ enum Command {
         #[arg(long)]
         san: Vec<String>,
     },
+    /// Bundle an identity (NAME.pem, NAME.key) with the CA as PKCS#12 for a browser to import:
+    /// the staff's certificate for the staff panel over HTTPS (docs/staff-panel.md).
+    Bundle {
+        /// The folder with ca.pem, NAME.pem and NAME.key.
+        #[arg(long)]
+        ca_dir: PathBuf,
+        /// The identity's name (e.g. staff).
+        #[arg(long)]
+        name: String,
+        /// A file whose first line is the bundle's password (not on the command line, where
+        /// other users of the machine could read it).
+        #[arg(long)]
+        password_file: PathBuf,
+        /// Where to write the bundle (refused if it exists).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Verify a certificate against a CA and print its role.
     Verify {
         /// The CA certificate (PEM).
@@ -79,6 +96,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cert.display(),
                 key.display(),
                 certs::identity::fingerprint(&id.cert_der()?)
+            );
+        }
+        Command::Bundle {
+            ca_dir,
+            name,
+            password_file,
+            out,
+        } => {
+            let password = std::fs::read_to_string(&password_file)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", password_file.display()))?;
+            let password = password.lines().next().unwrap_or("");
+            let id = certs::pki::load_identity(&ca_dir, &name)?;
+            let ca = certs::pki::load_identity_cert(&ca_dir, "ca")?;
+            let bundle = certs::pki::pkcs12(&id, &ca, password)?;
+            certs::pki::write_secret(&out, &bundle)?;
+            println!(
+                "wrote {} ({} bytes, PKCS#12: {name}'s certificate and key, and the CA); import it into the browser of the screen that shows the panel",
+                out.display(),
+                bundle.len()
             );
         }
         Command::Verify { ca, cert } => {

@@ -272,6 +272,49 @@ pub fn load_identity(dir: &Path, name: &str) -> Result<Identity, CertError> {
     })
 }
 
+/// The certificate `<name>.pem` in `dir` (DER), without its key (the CA's certificate for a
+/// bundle).
+pub fn load_identity_cert(dir: &Path, name: &str) -> Result<Vec<u8>, CertError> {
+    pem_to_der(&read(&dir.join(format!("{name}.pem")))?, "CERTIFICATE")
+}
+
+/// Shortest bundle password: 8 characters (the bundle holds a private key and travels to the
+/// screen that shows the panel).
+pub const MIN_BUNDLE_PASSWORD: usize = 8;
+
+/// `identity`'s certificate and key, and the CA's certificate (`ca_der`), as a PKCS#12 bundle a
+/// browser imports (issue #15: the staff's certificate for the staff panel over HTTPS). PBES2
+/// with AES-256-CBC and HMAC-SHA256, p12-keystore's defaults, which current browsers (NSS) and
+/// OpenSSL 3 read.
+pub fn pkcs12(identity: &Identity, ca_der: &[u8], password: &str) -> Result<Vec<u8>, CertError> {
+    use p12_keystore::{Certificate, KeyStore, KeyStoreEntry, PrivateKey, PrivateKeyChain};
+    if password.chars().count() < MIN_BUNDLE_PASSWORD {
+        return Err(CertError::Parse(format!(
+            "a bundle password has at least {MIN_BUNDLE_PASSWORD} characters"
+        )));
+    }
+    let p12 = |e: p12_keystore::error::Error| CertError::Parse(format!("PKCS#12: {e}"));
+    let cert_der = identity.cert_der()?;
+    let leaf = Certificate::from_der(&cert_der).map_err(p12)?;
+    let ca = Certificate::from_der(ca_der).map_err(p12)?;
+    let key = PrivateKey::from_der(&identity.key_der()?).map_err(p12)?;
+    let key_id = crate::identity::fingerprint(&cert_der).0;
+    let chain = PrivateKeyChain::new(&key_id[..20], key, [leaf, ca]);
+    let mut store = KeyStore::new();
+    store.add_entry(
+        &crate::identity::role_of(&cert_der)
+            .map(|r| r.common_name().to_string())
+            .unwrap_or_else(|_| "identity".into()),
+        KeyStoreEntry::PrivateKeyChain(chain),
+    );
+    store.writer(password).write().map_err(p12)
+}
+
+/// Write `bytes` to a new file `path` (mode 0600; refused if it exists): a bundle holds a key.
+pub fn write_secret(path: &Path, bytes: &[u8]) -> Result<(), CertError> {
+    write_new(path, bytes, 0o600)
+}
+
 /// Make sure a PKI folder exists: create it on first use (the demo's dev certificates).
 /// Returns whether it was created.
 pub fn ensure_dev_pki(dir: &Path) -> Result<bool, CertError> {

@@ -292,10 +292,12 @@ pub struct PanelConfig {
     /// Serve the page. Default true: the bedside touch screen is the staff's panel (the
     /// terminal panel and the physical e-stop stay).
     pub enabled: bool,
-    /// Where, over HTTP. Default `127.0.0.1:8070` (next to the operator console's 8090).
-    /// Loopback only: the page is not authenticated, and an address on a hospital network is
-    /// refused at start-up.
+    /// Where. Default `127.0.0.1:8070` (next to the operator console's 8090).
     pub listen: std::net::SocketAddr,
+    /// Serve over HTTPS with the site's certificate, and only to browsers presenting a
+    /// certificate of the site's CA with the staff role (`certs bundle` makes one to import).
+    /// Default false (loopback, HTTP); required for any address that is not loopback.
+    pub https: bool,
 }
 
 impl Default for PanelConfig {
@@ -303,6 +305,7 @@ impl Default for PanelConfig {
         Self {
             enabled: true,
             listen: std::net::SocketAddr::from(([127, 0, 0, 1], 8070)),
+            https: false,
         }
     }
 }
@@ -509,11 +512,12 @@ impl SiteConfig {
         if !file.record.dir.is_absolute() {
             file.record.dir = base.join(&file.record.dir);
         }
-        if file.panel.enabled && !file.panel.listen.ip().is_loopback() {
+        if file.panel.enabled && !file.panel.https && !file.panel.listen.ip().is_loopback() {
             return Err(ConfigError(format!(
-                "panel.listen: {} is not a loopback address; the staff panel page is not \
-                 authenticated and is served on this machine only (127.0.0.1 or [::1]); a \
-                 bedside screen on the hospital network is not supported yet",
+                "panel.listen: {} is not a loopback address; off loopback the staff panel is \
+                 served only over HTTPS to browsers with a staff certificate: set \
+                 panel.https = true and import a `certs bundle` of a staff identity into the \
+                 screen's browser (docs/staff-panel.md)",
                 file.panel.listen
             )));
         }

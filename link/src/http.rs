@@ -98,6 +98,64 @@ where
     let _ = connection.await;
 }
 
+/// HTTPS with client certificates of the site's CA (issue #15: the staff panel on a hospital
+/// network): the site's own certificate, TLS 1.2 or 1.3 (rustls with ring), a client
+/// certificate required and verified against the CA during the handshake (a connection without
+/// one, or with another CA's, never reaches HTTP), and the role it carries handed to the caller.
+pub struct Https {
+    acceptor: tokio_rustls::TlsAcceptor,
+}
+
+impl Https {
+    /// With the certificate and key in `files` (the site's), trusting `files.ca`.
+    pub fn new(files: &certs::TlsFiles) -> anyhow::Result<Https> {
+        use anyhow::Context;
+        let m = crate::video::material(files)?;
+        let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
+            Arc::new(m.roots.clone()),
+            crate::video::provider(),
+        )
+        .build()
+        .context("client certificate verifier")?;
+        let mut tls = rustls::ServerConfig::builder_with_provider(crate::video::provider())
+            .with_safe_default_protocol_versions()
+            .context("TLS versions")?
+            .with_client_cert_verifier(verifier)
+            .with_single_cert(vec![m.cert.clone()], m.key.clone_key())
+            .with_context(|| format!("{}: certificate and key", files.cert))?;
+        tls.alpn_protocols = vec![b"http/1.1".to_vec()];
+        Ok(Https {
+            acceptor: tokio_rustls::TlsAcceptor::from(Arc::new(tls)),
+        })
+    }
+
+    /// The TLS handshake on `stream`, within [`HEADER_TIMEOUT`]: the stream and the role of the
+    /// client's verified certificate (`None`: the handshake failed or timed out; `Some(Err)`: a
+    /// certificate of the CA without a role).
+    pub async fn accept(
+        &self,
+        stream: tokio::net::TcpStream,
+    ) -> Option<(
+        tokio_rustls::server::TlsStream<tokio::net::TcpStream>,
+        Result<certs::Role, certs::CertError>,
+    )> {
+        let tls = tokio::time::timeout(HEADER_TIMEOUT, self.acceptor.accept(stream))
+            .await
+            .ok()?
+            .ok()?;
+        let role = tls
+            .get_ref()
+            .1
+            .peer_certificates()
+            .and_then(|c| c.first())
+            .map_or(
+                Err(certs::CertError::Parse("no client certificate".into())),
+                |c| certs::identity::role_of(c.as_ref()),
+            );
+        Some((tls, role))
+    }
+}
+
 /// A request body of at most `limit` bytes (`Err` with the status to answer otherwise).
 pub async fn read_body(
     body: hyper::body::Incoming,

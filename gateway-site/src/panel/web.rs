@@ -9,10 +9,13 @@
 //!
 //! What a tap may do is core's ([`PanelRequest::command`]: reset and grant need the page's
 //! confirmation); the control loop applies it on its next tick, through the journal like the
-//! terminal panel's keys. Requests must name loopback in `Host` and a `POST` must come from this
-//! server's own page (`Origin`), so a web page elsewhere in the same browser can neither read the
-//! panel (DNS rebinding) nor tap it (a cross-site form post). The terminal panel and the
-//! physical e-stop line stay: the page is never the only way to stop.
+//! terminal panel's keys. Requests must name this server in `Host` (loopback, or over HTTPS one
+//! of the site certificate's names) and a `POST` must come from this server's own page
+//! (`Origin`), so a web page elsewhere in the same browser can neither read the panel (DNS
+//! rebinding) nor tap it (a cross-site form post). Over HTTPS ([`gateway_link::http::Https`])
+//! the browser must present a certificate of the site's CA, and only the staff role gets the
+//! panel: any other role is answered `403` with why. The terminal panel and the physical e-stop
+//! line stay: the page is never the only way to stop.
 
 use std::convert::Infallible;
 use std::net::SocketAddr;
@@ -22,7 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use gateway_core::panel::{PanelCommand, PanelRequest, MAX_PANEL_REQUEST};
-use gateway_link::http::{self, host_is_loopback, host_of, reply, text, Reply};
+use gateway_link::http::{self, host_is_loopback, host_of, reply, text, Https, Reply};
 use hyper::{Method, Request, StatusCode};
 
 /// The page.
@@ -68,20 +71,30 @@ impl PanelShared {
     }
 }
 
-/// Serve the panel on `addr` until `shutdown`; returns the bound address. Loopback only: the
-/// page is not authenticated (a hospital network needs HTTPS with staff certificates, which
-/// the configuration refuses to do without).
+/// How the panel is served.
+pub struct Serving {
+    /// HTTPS with staff client certificates, and the names (the site certificate's) a request's
+    /// `Host` may carry besides loopback; `None`: plain HTTP on loopback.
+    pub https: Option<(Https, Vec<String>)>,
+}
+
+/// Serve the panel on `addr` until `shutdown`; returns the bound address. Plain HTTP only on
+/// loopback: the page is then not authenticated.
 pub fn serve(
     addr: SocketAddr,
     shared: Arc<PanelShared>,
+    serving: Serving,
     shutdown: Arc<AtomicBool>,
 ) -> std::io::Result<SocketAddr> {
-    if !addr.ip().is_loopback() {
+    if serving.https.is_none() && !addr.ip().is_loopback() {
         return Err(std::io::Error::new(
             std::io::ErrorKind::PermissionDenied,
-            format!("the staff panel is served on loopback only over HTTP, not {addr}"),
+            format!("the staff panel is served over plain HTTP on loopback only, not {addr}"),
         ));
     }
+    let https = serving
+        .https
+        .map(|(h, names)| (Arc::new(h), Arc::new(names)));
     let listener = std::net::TcpListener::bind(addr)?;
     listener.set_nonblocking(true)?;
     let bound = listener.local_addr()?;
@@ -97,12 +110,44 @@ pub fn serve(
                 };
                 let port = bound.port();
                 http::accept_loop(listener, shutdown, move |stream| {
-                    let shared = shared.clone();
-                    let service = hyper::service::service_fn(move |req| {
-                        let shared = shared.clone();
-                        async move { Ok::<_, Infallible>(respond(&shared, port, req).await) }
-                    });
-                    http::serve_http1(stream, service)
+                    let (shared, https) = (shared.clone(), https.clone());
+                    async move {
+                        let Some((tls, names)) = https else {
+                            let site = Site {
+                                port,
+                                scheme: "http",
+                                names: Arc::new(Vec::new()),
+                            };
+                            return http::serve_http1(stream, service(shared, site)).await;
+                        };
+                        let Some((stream, role)) = tls.accept(stream).await else {
+                            return; // no certificate of the CA, or no handshake in time
+                        };
+                        let site = Site {
+                            port,
+                            scheme: "https",
+                            names,
+                        };
+                        match role {
+                            Ok(certs::Role::Staff) => {
+                                http::serve_http1(stream, service(shared, site)).await
+                            }
+                            other => {
+                                let why = match other {
+                                    Ok(r) => format!(
+                                        "the staff panel is for staff certificates; this browser presented a {} certificate",
+                                        r.common_name()
+                                    ),
+                                    Err(e) => format!("the staff panel is for staff certificates: {e}"),
+                                };
+                                let refuse = hyper::service::service_fn(move |_req| {
+                                    let why = why.clone();
+                                    async move { Ok::<_, Infallible>(text(StatusCode::FORBIDDEN, &why)) }
+                                });
+                                http::serve_http1(stream, refuse).await
+                            }
+                        }
+                    }
                 })
                 .await;
             })
@@ -110,12 +155,53 @@ pub fn serve(
     Ok(bound)
 }
 
-async fn respond(shared: &PanelShared, port: u16, req: Request<hyper::body::Incoming>) -> Reply {
+/// Who this server is, for the `Host` and `Origin` checks.
+#[derive(Clone)]
+struct Site {
+    port: u16,
+    scheme: &'static str,
+    /// Over HTTPS, the site certificate's names.
+    names: Arc<Vec<String>>,
+}
+
+impl Site {
+    /// Whether a `Host` names this server: loopback, or one of the certificate's names (with
+    /// this port or none).
+    fn is(&self, host: &str) -> bool {
+        host_is_loopback(host, self.port)
+            || self.names.iter().any(|n| {
+                let (name, port) = match host.rsplit_once(':') {
+                    Some((h, p)) if !host.ends_with(']') => (h, Some(p)),
+                    _ => (host, None),
+                };
+                let name = name.trim_start_matches('[').trim_end_matches(']');
+                name.eq_ignore_ascii_case(n) && port.is_none_or(|p| p == self.port.to_string())
+            })
+    }
+}
+
+fn service(
+    shared: Arc<PanelShared>,
+    site: Site,
+) -> impl hyper::service::Service<
+    Request<hyper::body::Incoming>,
+    Response = Reply,
+    Error = Infallible,
+    Future = impl std::future::Future<Output = Result<Reply, Infallible>> + Send,
+> + Send
+       + 'static {
+    hyper::service::service_fn(move |req| {
+        let (shared, site) = (shared.clone(), site.clone());
+        async move { Ok::<_, Infallible>(respond(&shared, &site, req).await) }
+    })
+}
+
+async fn respond(shared: &PanelShared, site: &Site, req: Request<hyper::body::Incoming>) -> Reply {
     let host = host_of(&req).to_string();
-    if !host_is_loopback(&host, port) {
+    if !site.is(&host) {
         return text(
             StatusCode::MISDIRECTED_REQUEST,
-            "this panel answers requests for localhost only",
+            "this panel answers requests for its own address only",
         );
     }
     match (req.method(), req.uri().path()) {
@@ -131,7 +217,7 @@ async fn respond(shared: &PanelShared, port: u16, req: Request<hyper::body::Inco
         ),
         (&Method::POST, "/action") => {
             let origin = req.headers().get("origin").and_then(|v| v.to_str().ok());
-            if !http::origin_is_this_server(origin, "http", &host) {
+            if !http::origin_is_this_server(origin, site.scheme, &host) {
                 return text(
                     StatusCode::FORBIDDEN,
                     "panel actions are taken from this server's own page only",

@@ -270,14 +270,24 @@ fn start_panel(
     }
     let (tx, rx) = sync_channel(64);
     let shared = crate::panel::web::PanelShared::new(tx);
-    let bound = crate::panel::web::serve(pc.listen, shared.clone(), io.shutdown.clone())
-        .with_context(|| format!("serving the staff panel on {} (panel.listen)", pc.listen))?;
-    let url = format!("http://{bound}/");
+    let site_files = TlsFiles::in_dir(&config.file.network.pki_dir, "site");
+    let https = if pc.https {
+        let names = certs::identity::network_names(&identity.cert_der()?)?;
+        let tls = gateway_link::http::Https::new(&site_files)
+            .context("the staff panel's HTTPS (the site's certificate)")?;
+        Some((tls, names))
+    } else {
+        None
+    };
+    let serving = crate::panel::web::Serving { https };
+    let bound =
+        crate::panel::web::serve(pc.listen, shared.clone(), serving, io.shutdown.clone())
+            .with_context(|| format!("serving the staff panel on {} (panel.listen)", pc.listen))?;
+    let url = format!("{}://{bound}/", if pc.https { "https" } else { "http" });
     eprintln!("site: staff panel at {url}");
     // The panel warns before the site's certificate or its CA ends.
     let ca = certs::pki::pem_to_der(
-        &std::fs::read_to_string(TlsFiles::in_dir(&config.file.network.pki_dir, "site").ca)
-            .unwrap_or_default(),
+        &std::fs::read_to_string(&site_files.ca).unwrap_or_default(),
         "CERTIFICATE",
     )
     .ok();

@@ -363,3 +363,141 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
         report["panel_url"]
     );
 }
+
+/// A TLS client of its own (Python's `ssl`, an independent peer) asks the panel for its state
+/// over HTTPS with `cert` (a name in the PKI folder, or none) and taps the e-stop; what it got,
+/// one line per request: the status code, or `tls-error`.
+const HTTPS_CLIENT: &str = r#"
+import json, ssl, sys, urllib.request
+url, ca, cert, key = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
+ctx = ssl.create_default_context(cafile=ca)
+if cert != "none":
+    ctx.load_cert_chain(cert, key)
+out = {}
+def ask(name, req):
+    try:
+        with urllib.request.urlopen(req, context=ctx, timeout=5) as r:
+            out[name] = [r.status, r.read().decode()]
+    except urllib.error.HTTPError as e:
+        out[name] = [e.code, e.read().decode()]
+    except (ssl.SSLError, ConnectionError, urllib.error.URLError) as e:
+        out[name] = ["tls-error", str(e)]
+ask("state", urllib.request.Request(url + "state"))
+origin = url.rstrip("/")
+ask("estop", urllib.request.Request(url + "action", data=b'{"action":"e_stop"}', method="POST",
+    headers={"Origin": origin, "Content-Type": "application/json"}))
+print(json.dumps(out))
+"#;
+
+/// Off loopback the panel is HTTPS only, for staff certificates: staff get the panel and their
+/// e-stop stops the site; an observer's or operator's certificate of the same CA is told 403 and
+/// stops nothing; no certificate, or one of another CA, never gets past TLS.
+#[test]
+fn over_https_the_panel_is_for_staff_certificates_only() {
+    let (_serial, dir, pki, port) = setup("staff-panel-https");
+    let panel_port = free_tcp_port();
+    let extra = format!("[panel]\nlisten = \"127.0.0.1:{panel_port}\"\nhttps = true\n");
+    let site = Site::in_dir(&dir, port, &extra, 60.0);
+    let url = format!("https://127.0.0.1:{panel_port}/");
+    let t = Instant::now();
+    while !site
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|(_, l)| l.contains(&format!("site: staff panel at {url}")))
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "{:#?}",
+            site.lines.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let foreign = dir.0.join("foreign");
+    certs::Pki::create_dir(&foreign, 5).unwrap();
+    let ca = pki.join("ca.pem");
+    let ask = |cert: &Path, name: &str| -> Value {
+        let (c, k) = if name == "none" {
+            ("none".to_string(), "none".to_string())
+        } else {
+            (
+                cert.join(format!("{name}.pem")).display().to_string(),
+                cert.join(format!("{name}.key")).display().to_string(),
+            )
+        };
+        let out = std::process::Command::new("python3")
+            .args(["-c", HTTPS_CLIENT, &url])
+            .arg(&ca)
+            .args([&c, &k])
+            .output()
+            .expect("python3 is needed for the HTTPS client");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    for (who, folder) in [("observer", &pki), ("operator", &pki)] {
+        let v = ask(folder, who);
+        for k in ["state", "estop"] {
+            assert_eq!(v[k][0], 403, "{who}: {v}");
+            assert!(
+                v[k][1]
+                    .as_str()
+                    .unwrap()
+                    .contains(&format!("a {who} certificate")),
+                "{v}"
+            );
+        }
+    }
+    for (what, folder, name) in [
+        ("no certificate", &pki, "none"),
+        ("another CA", &foreign, "staff"),
+    ] {
+        let v = ask(folder, name);
+        assert_eq!(v["state"][0], "tls-error", "{what}: {v}");
+        assert_eq!(v["estop"][0], "tls-error", "{what}: {v}");
+    }
+    // Nothing so far stopped the site.
+    assert!(
+        !site
+            .lines
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|(_, l)| l.contains("→ EStop")),
+        "{:#?}",
+        site.lines.lock().unwrap()
+    );
+    let v = ask(&pki, "staff");
+    assert_eq!(v["state"][0], 200, "{v}");
+    let state: Value = serde_json::from_str(v["state"][1].as_str().unwrap()).unwrap();
+    assert!(state["state"].is_string(), "{state}");
+    assert_eq!(v["estop"][0], 202, "{v}");
+    let t = Instant::now();
+    while !site
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|(_, l)| l.contains("→ EStop"))
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "the staff's e-stop over HTTPS did not stop the site"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    interrupt(&site.child);
+    let report = site.finish(&dir.0.join("site.json"));
+    let stops: Vec<&Value> = report["staff_actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["action"] == "EMERGENCY STOP")
+        .collect();
+    assert_eq!(stops.len(), 1, "{stops:?}");
+    assert_eq!(report["panel_url"], json!(url));
+}
