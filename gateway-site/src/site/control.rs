@@ -742,7 +742,8 @@ impl ControlLoop {
         report.tls_refused = self.tls_refused.load(Ordering::Relaxed);
         report.zenoh_threads_realtime = self.zenoh_priority.raised;
         report.inbound_dropped = self.wiring.inbound_dropped.load(Ordering::Relaxed);
-        report.proctor.dropped = self.wiring.proctor_dropped.load(Ordering::Relaxed);
+        report.proctor.dropped = self.wiring.proctor_dropped.load(Ordering::Relaxed)
+            + self.wiring.publisher.proctor_dropped;
         if !self.periods.is_empty() {
             let [p50, p99, max] = self.periods.p50_p99_max();
             report.period_us.p50 = p50;

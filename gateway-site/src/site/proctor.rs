@@ -7,7 +7,9 @@
 //! alone). A relayed message is sealed for every console and recorded: chat as `foxglove.Log`
 //! on `/proctor/chat`, drawings as the plane's current `foxglove.ImageAnnotations` in its pixels,
 //! stamped with the capture time of the frame they were drawn on (so a replay in Foxglove shows
-//! them on that frame).
+//! them on that frame). A live pointer is in the journal only: it moves 20 times a second, and
+//! re-recording a plane's drawings for each move would cost the control loop for nothing a
+//! replay needs.
 
 use std::collections::VecDeque;
 
@@ -24,8 +26,9 @@ pub const PER_TICK: usize = 8;
 /// The proctor queue's length: 1024 envelopes.
 pub const QUEUE: usize = 1024;
 
-/// Drawings kept per plane for the recording's annotations: the last 32.
-const KEPT: usize = 32;
+/// Drawings kept per plane for the recording's annotations: the last 16 (a plane's message is
+/// then at most 16 × 128 points, built on the control thread when a drawing arrives).
+const KEPT: usize = 16;
 
 /// Frame capture times remembered per plane (to stamp drawings): the last 64, four seconds at
 /// 15 frames/s.
@@ -72,15 +75,10 @@ impl Telestration {
                 );
                 rec.record(topics::PROCTOR_CHAT, now, value);
             }
-            ProctorMsg::Stroke { plane, .. } | ProctorMsg::Pointer { plane, .. } => {
+            ProctorMsg::Pointer { .. } => {}
+            ProctorMsg::Stroke { plane, .. } => {
                 let p = usize::from(*plane).min(1);
                 let kept = &mut self.strokes[p];
-                // One pointer per author: the newest.
-                if matches!(r.msg, ProctorMsg::Pointer { .. }) {
-                    kept.retain(|k| {
-                        !(k.author == r.author && matches!(k.msg, ProctorMsg::Pointer { .. }))
-                    });
-                }
                 if kept.len() == KEPT {
                     kept.pop_front();
                 }
@@ -103,29 +101,29 @@ impl Telestration {
         let none = serde_json::json!({ "r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0 });
         let (mut points, mut circles, mut texts) = (Vec::new(), Vec::new(), Vec::new());
         for k in &self.strokes[plane] {
-            let frame = match &k.msg {
-                ProctorMsg::Stroke { frame, .. } | ProctorMsg::Pointer { frame, .. } => *frame,
-                _ => continue,
+            let ProctorMsg::Stroke {
+                frame,
+                shape,
+                points: p,
+                ..
+            } = &k.msg
+            else {
+                continue;
             };
+            let frame = *frame;
             let at = self.frames[plane]
                 .iter()
                 .find(|(id, _)| *id == frame)
                 .map_or(now, |(_, t)| *t);
             let ts = foxglove_time(rec.log_time(at));
-            match &k.msg {
-                ProctorMsg::Stroke {
-                    shape: Shape::Circle,
-                    points: p,
-                    ..
-                } => {
+            match shape {
+                Shape::Circle => {
                     let (c, e) = (p[0], p[1]);
                     let r = f64::from((e[0] - c[0]).hypot(e[1] - c[1])) * self.pixels;
                     circles.push(serde_json::json!({ "timestamp": ts, "position": px(&c), "diameter": 2.0 * r,
                         "thickness": 3.0, "fill_color": none, "outline_color": colour }));
                 }
-                ProctorMsg::Stroke {
-                    shape, points: p, ..
-                } => {
+                Shape::Freehand | Shape::Arrow => {
                     let mut line: Vec<_> = p.iter().map(px).collect();
                     if *shape == Shape::Arrow {
                         // Two barbs at the head, as a line strip back and forth.
@@ -142,20 +140,9 @@ impl Telestration {
                         "outline_color": colour, "thickness": 3.0 }),
                     );
                 }
-                ProctorMsg::Pointer { at: p, .. } => {
-                    points.push(
-                        serde_json::json!({ "timestamp": ts, "type": 1, "points": [px(p)],
-                        "outline_color": colour, "thickness": 10.0 }),
-                    );
-                }
-                _ => continue,
             }
-            if let Some(first) = match &k.msg {
-                ProctorMsg::Stroke { points: p, .. } => p.first().copied(),
-                ProctorMsg::Pointer { at, .. } => Some(*at),
-                _ => None,
-            } {
-                texts.push(serde_json::json!({ "timestamp": ts, "position": px(&first),
+            if let Some(first) = p.first() {
+                texts.push(serde_json::json!({ "timestamp": ts, "position": px(first),
                     "text": format!("{} {}", k.role.common_name(), k.author), "font_size": 14.0,
                     "text_color": colour, "background_color": none }));
             }

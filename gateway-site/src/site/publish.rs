@@ -28,16 +28,27 @@ pub enum Outbound {
     Log,
 }
 
-/// The control loop's end of the queue: never blocks, counts what it had to drop.
+/// The control loop's end of the queues: never blocks, counts what it had to drop.
 pub struct Publisher {
     tx: SyncSender<(Outbound, Vec<u8>)>,
+    /// Relayed proctor messages: a queue and a thread of their own, so that however much the
+    /// proctors draw, the state, probes and scene never wait behind it or are dropped for it.
+    proctor_tx: SyncSender<Vec<u8>>,
     /// Messages dropped because the queue was full.
     pub dropped: u64,
+    /// Of those, relayed proctor messages.
+    pub proctor_dropped: u64,
 }
 
 impl Publisher {
     /// Queue `bytes` for publication as `kind`.
     pub fn send(&mut self, kind: Outbound, bytes: Vec<u8>) {
+        if let Outbound::Proctor = kind {
+            if self.proctor_tx.try_send(bytes).is_err() {
+                self.proctor_dropped += 1;
+            }
+            return;
+        }
         if self.tx.try_send((kind, bytes)).is_err() {
             self.dropped += 1;
         }
@@ -74,6 +85,19 @@ pub fn spawn(
         .congestion_control(CongestionControl::Drop)
         .wait()
         .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let (proctor_tx, proctor_rx) = sync_channel::<Vec<u8>>(256);
+    {
+        let shutdown = shutdown.clone();
+        std::thread::Builder::new()
+            .name("publish-proctor".into())
+            .spawn(move || {
+                while !shutdown.load(Ordering::Relaxed) {
+                    if let Ok(bytes) = proctor_rx.recv_timeout(Duration::from_millis(100)) {
+                        let _ = proctor_pub.put(bytes).wait();
+                    }
+                }
+            })?;
+    }
     let thread = std::thread::Builder::new()
         .name("publish".into())
         .spawn(move || {
@@ -85,7 +109,7 @@ pub fn spawn(
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
                     Outbound::Scene => &scene_pub,
-                    Outbound::Proctor => &proctor_pub,
+                    Outbound::Proctor => continue, // its own thread
                     Outbound::Log => {
                         eprintln!("{}", String::from_utf8_lossy(&bytes));
                         continue;
@@ -94,5 +118,13 @@ pub fn spawn(
                 let _ = publisher.put(bytes).wait();
             }
         })?;
-    Ok((Publisher { tx, dropped: 0 }, thread))
+    Ok((
+        Publisher {
+            tx,
+            proctor_tx,
+            dropped: 0,
+            proctor_dropped: 0,
+        },
+        thread,
+    ))
 }

@@ -102,7 +102,7 @@ pub struct ProctorStats {
     pub relayed: u64,
     /// Refused, by reason.
     pub refused: HashMap<&'static str, u64>,
-    /// Dropped because their queue was full.
+    /// Dropped because their queue (in, or out to the consoles) was full.
     pub dropped: u64,
 }
 

@@ -165,8 +165,11 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
         drawing[1],
         drawing[1] / quiet[1]
     );
+    // A guard, not the goal: on this 2-core machine three pages, four remotes and the site share
+    // the cores, and the median ranged 44–145 ms over runs (docs/proctoring.md). Teleproctoring
+    // products aim at 200–400 ms (issue #15).
     assert!(
-        a50 < 100.0,
+        a50 < 250.0,
         "annotation latency p50 {a50:.1} ms on loopback"
     );
 
@@ -299,6 +302,10 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
     assert!(started.elapsed() < Duration::from_secs(20));
+    eprintln!(
+        "proctoring: site loop period over the run µs {}; proctor messages {}",
+        s["period_us"], s["proctor"]
+    );
     let relayed = num(&s, &["proctor", "relayed"]);
     assert!(relayed > 300.0, "{}", s["proctor"]);
     assert!(
