@@ -286,11 +286,7 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
         } else if m.topic == topics::SITE_EVENT {
             let v: serde_json::Value =
                 serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
-            // The supervisor's events carry the event itself; the staff panel's lines (alarms,
-            // x-ray) on the same channel are not the supervisor's and are not replayed.
-            if let Some(e) = v.get("event") {
-                events.push(e.clone());
-            }
+            events.push(v.get("event").cloned().unwrap_or_default());
         }
     }
     for e in &events {

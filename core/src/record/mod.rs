@@ -33,6 +33,9 @@ pub mod topics {
     pub const CHAIN: &str = "/record/chain";
     /// Records the recorder could not write (disk slow or full), counted by kind.
     pub const GAP: &str = "/record/gap";
+    /// Site: the staff panel's own lines (alarms raised, acknowledged, cleared; x-ray paused and
+    /// resumed), as `foxglove.Log`. Not the supervisor's events, which are on [`SITE_EVENT`].
+    pub const SITE_PANEL: &str = "/site/panel";
     /// Site: proctor messages through the gate, relayed or refused (journal).
     pub const SITE_PROCTOR: &str = "/site/proctor";
     /// Site: the relayed chat, as `foxglove.Log` (author, role, text).

@@ -197,6 +197,9 @@ pub const SITE_PROCTOR: ChannelSpec = entry!(
     "a proctor message through the site's gate: the envelope, and the message relayed or why it was refused"
 );
 
+/// [`topics::SITE_PANEL`] (`foxglove.Log`).
+pub const SITE_PANEL: ChannelSpec = log(topics::SITE_PANEL);
+
 /// [`topics::PROCTOR_CHAT`] (`foxglove.Log`: name is the author's role and session).
 pub const PROCTOR_CHAT: ChannelSpec = log(topics::PROCTOR_CHAT);
 
@@ -227,7 +230,7 @@ pub const PROCTOR_ANNOTATIONS_B: ChannelSpec = annotations(topics::PROCTOR_ANNOT
 
 /// Everything the site records: its channels are declared when the recording starts, the
 /// proctoring ones included, so a run without any chat still has them (issue #15).
-pub const SITE_CHANNELS: [ChannelSpec; 17] = [
+pub const SITE_CHANNELS: [ChannelSpec; 18] = [
     SITE_COMMAND,
     SITE_GATE,
     SITE_TICK,
@@ -241,6 +244,7 @@ pub const SITE_CHANNELS: [ChannelSpec; 17] = [
     SITE_FLUORO_A,
     SITE_FLUORO_B,
     SITE_ROADMAP,
+    SITE_PANEL,
     SITE_PROCTOR,
     PROCTOR_CHAT,
     PROCTOR_ANNOTATIONS_A,

@@ -3,7 +3,8 @@
 //! The loop drains the taps each tick (staff actions go through the journal like the terminal
 //! panel's keys; x-ray and alarm acknowledgements are handled here and logged), feeds core's
 //! [`Alarms`] and [`EventLog`], and at [`STATE_RATE_HZ`] hands the page a fresh
-//! [`PanelState`]. Alarms and acknowledgements are also written to the recording.
+//! [`PanelState`]. Alarms and acknowledgements are also written to the recording, on the panel's
+//! own channel (`/site/panel`).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::Receiver;
@@ -174,10 +175,11 @@ impl StaffPanel {
     }
 }
 
-/// A panel line in the recording, as `foxglove.Log` on the events channel.
+/// A panel line in the recording, as `foxglove.Log` on the panel's channel (the supervisor's
+/// events channel carries the supervisor's alone: a replay compares them one for one).
 fn record(rec: Option<&RecordHandle>, at: Time, level: u8, text: &str) {
     if let Some(rec) = rec {
         let value = foxglove_log(rec.log_time(at), level, "staff-panel", text, None);
-        rec.record(topics::SITE_EVENT, at, value);
+        rec.record(topics::SITE_PANEL, at, value);
     }
 }

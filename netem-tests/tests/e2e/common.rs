@@ -53,7 +53,8 @@ pub fn free_port() -> u16 {
 }
 
 /// A site configuration in `dir`. The staff panel page is served on a port of its own
-/// (`127.0.0.1:0`: tests run sites side by side) unless `extra` configures it.
+/// (`127.0.0.1:0`: tests run sites side by side) unless `extra` configures it; its table comes
+/// after `extra`, whose first lines may be `[network]` keys.
 pub fn site_config(dir: &Path, port: u16, extra: &str) -> PathBuf {
     let path = dir.join("site.toml");
     let panel = if extra.contains("[panel]") {
@@ -64,7 +65,7 @@ pub fn site_config(dir: &Path, port: u16, extra: &str) -> PathBuf {
     std::fs::write(
         &path,
         format!(
-            "[network]\nlisten = [\"quic/127.0.0.1:{port}\"]\npki_dir = \"pki\"\n{panel}{extra}"
+            "[network]\nlisten = [\"quic/127.0.0.1:{port}\"]\npki_dir = \"pki\"\n{extra}\n{panel}"
         ),
     )
     .unwrap();

@@ -341,7 +341,7 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
     let panel_lines: Vec<String> = gateway_core::record::scan(&buf)
         .messages
         .iter()
-        .filter(|m| m.topic == "/site/event")
+        .filter(|m| m.topic == "/site/panel")
         .map(|m| String::from_utf8_lossy(&m.data).to_string())
         .filter(|d| d.contains("staff-panel"))
         .collect();
