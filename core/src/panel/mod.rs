@@ -40,6 +40,19 @@ pub const EVENT_LOG_LINES: usize = 200;
 /// docs/security.md: short validity instead of revocation lists).
 pub const CERTIFICATE_WARNING: Duration = Duration::from_secs(7 * 24 * 3600);
 
+/// Whether a browser whose verified client certificate carries `role` may have the panel over
+/// HTTPS: the staff only (issue #15). `Err` says why, for the page it is shown instead.
+pub fn may_open(role: Result<crate::gate::CertRole, String>) -> Result<(), String> {
+    match role {
+        Ok(crate::gate::CertRole::Staff) => Ok(()),
+        Ok(r) => Err(format!(
+            "the staff panel is for staff certificates; this browser presented a {} certificate",
+            r.common_name()
+        )),
+        Err(e) => Err(format!("the staff panel is for staff certificates: {e}")),
+    }
+}
+
 /// What the page sends for one tap.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

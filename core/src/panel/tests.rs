@@ -54,6 +54,16 @@ fn the_estop_is_one_tap_and_reset_and_grant_need_a_confirmation() {
 }
 
 #[test]
+fn only_a_staff_certificate_opens_the_panel() {
+    assert_eq!(may_open(Ok(CertRole::Staff)), Ok(()));
+    for r in [CertRole::Operator, CertRole::Observer, CertRole::Site] {
+        let why = may_open(Ok(r)).unwrap_err();
+        assert!(why.contains(r.common_name()), "{why}");
+    }
+    assert!(may_open(Err("no role".into())).is_err());
+}
+
+#[test]
 fn bad_requests_are_refused_with_a_reason() {
     for bad in [
         "",

@@ -128,18 +128,9 @@ pub fn serve(
                             scheme: "https",
                             names,
                         };
-                        match role {
-                            Ok(certs::Role::Staff) => {
-                                http::serve_http1(stream, service(shared, site)).await
-                            }
-                            other => {
-                                let why = match other {
-                                    Ok(r) => format!(
-                                        "the staff panel is for staff certificates; this browser presented a {} certificate",
-                                        r.common_name()
-                                    ),
-                                    Err(e) => format!("the staff panel is for staff certificates: {e}"),
-                                };
+                        match gateway_core::panel::may_open(role.map_err(|e| e.to_string())) {
+                            Ok(()) => http::serve_http1(stream, service(shared, site)).await,
+                            Err(why) => {
                                 let refuse = hyper::service::service_fn(move |_req| {
                                     let why = why.clone();
                                     async move { Ok::<_, Infallible>(text(StatusCode::FORBIDDEN, &why)) }

@@ -95,6 +95,25 @@ fn wait_armed(b: &mut Browser) {
     );
 }
 
+/// Wait up to `within` for a site line containing `needle`.
+fn wait_line(site: &Site, needle: &str, within: Duration) {
+    let t = Instant::now();
+    while !site
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|(_, l)| l.contains(needle))
+    {
+        assert!(
+            t.elapsed() < within,
+            "no site line with {needle:?}: {:#?}",
+            site.lines.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[((v.len() - 1) as f64 * p).round() as usize]
@@ -110,21 +129,11 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
     let extra = format!("[panel]\nlisten = \"127.0.0.1:{panel_port}\"\n");
     let mut site = Site::in_dir(&dir, port, &extra, 120.0);
     let url = format!("http://127.0.0.1:{panel_port}/");
-    let printed = Instant::now();
-    while !site
-        .lines
-        .lock()
-        .unwrap()
-        .iter()
-        .any(|(_, l)| l.contains(&format!("site: staff panel at {url}")))
-    {
-        assert!(
-            printed.elapsed() < Duration::from_secs(20),
-            "the site never printed its panel's address: {:#?}",
-            site.lines.lock().unwrap()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_line(
+        &site,
+        &format!("site: staff panel at {url}"),
+        Duration::from_secs(20),
+    );
     let operator_report = dir.0.join("operator.json");
     let operator = rearming_operator(&dir.0, &pki, port, 100.0, &operator_report);
     let reap = Reap(operator.id());
@@ -399,21 +408,11 @@ fn over_https_the_panel_is_for_staff_certificates_only() {
     let extra = format!("[panel]\nlisten = \"127.0.0.1:{panel_port}\"\nhttps = true\n");
     let site = Site::in_dir(&dir, port, &extra, 60.0);
     let url = format!("https://127.0.0.1:{panel_port}/");
-    let t = Instant::now();
-    while !site
-        .lines
-        .lock()
-        .unwrap()
-        .iter()
-        .any(|(_, l)| l.contains(&format!("site: staff panel at {url}")))
-    {
-        assert!(
-            t.elapsed() < Duration::from_secs(20),
-            "{:#?}",
-            site.lines.lock().unwrap()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_line(
+        &site,
+        &format!("site: staff panel at {url}"),
+        Duration::from_secs(20),
+    );
     let foreign = dir.0.join("foreign");
     certs::Pki::create_dir(&foreign, 5).unwrap();
     let ca = pki.join("ca.pem");
@@ -476,20 +475,8 @@ fn over_https_the_panel_is_for_staff_certificates_only() {
     let state: Value = serde_json::from_str(v["state"][1].as_str().unwrap()).unwrap();
     assert!(state["state"].is_string(), "{state}");
     assert_eq!(v["estop"][0], 202, "{v}");
-    let t = Instant::now();
-    while !site
-        .lines
-        .lock()
-        .unwrap()
-        .iter()
-        .any(|(_, l)| l.contains("→ EStop"))
-    {
-        assert!(
-            t.elapsed() < Duration::from_secs(5),
-            "the staff's e-stop over HTTPS did not stop the site"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    // The staff's e-stop over HTTPS stops the site.
+    wait_line(&site, "→ EStop", Duration::from_secs(5));
     interrupt(&site.child);
     let report = site.finish(&dir.0.join("site.json"));
     let stops: Vec<&Value> = report["staff_actions"]
