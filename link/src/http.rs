@@ -42,6 +42,35 @@ pub const CONNECTION_LIFETIME: Duration = Duration::from_secs(60);
 /// A response.
 pub type Reply = Response<Full<Bytes>>;
 
+/// Bind `addr` and run `serve` on the bound listener in a thread of its own (`name`) with a
+/// current-thread tokio runtime; returns the bound address (port 0 picks one).
+pub fn spawn_server<F, Fut>(
+    addr: std::net::SocketAddr,
+    name: &str,
+    serve: F,
+) -> std::io::Result<std::net::SocketAddr>
+where
+    F: FnOnce(tokio::net::TcpListener, u16) -> Fut + Send + 'static,
+    Fut: Future<Output = ()>,
+{
+    let listener = std::net::TcpListener::bind(addr)?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                if let Ok(listener) = tokio::net::TcpListener::from_std(listener) {
+                    serve(listener, bound.port()).await;
+                }
+            })
+        })?;
+    Ok(bound)
+}
+
 /// Accept connections on `listener` until `shutdown`, each served by `serve` on a task of its own,
 /// at most [`MAX_CONNECTIONS`] at once and each for at most [`CONNECTION_LIFETIME`] (the future
 /// `serve` returns is dropped then; an upgraded WebSocket lives on in the task it was handed to).

@@ -43,23 +43,9 @@ pub fn serve(
             format!("the viewer serves loopback addresses only, not {addr}"),
         ));
     }
-    let listener = std::net::TcpListener::bind(addr)?;
-    listener.set_nonblocking(true)?;
-    let bound = listener.local_addr()?;
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    std::thread::Builder::new()
-        .name("viewer".into())
-        .spawn(move || {
-            runtime.block_on(async move {
-                let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
-                    return;
-                };
-                accept_loop(listener, sink, console, bound.port(), shutdown).await;
-            })
-        })?;
-    Ok(bound)
+    http::spawn_server(addr, "viewer", move |listener, port| {
+        accept_loop(listener, sink, console, port, shutdown)
+    })
 }
 
 async fn accept_loop(

@@ -95,55 +95,40 @@ pub fn serve(
     let https = serving
         .https
         .map(|(h, names)| (Arc::new(h), Arc::new(names)));
-    let listener = std::net::TcpListener::bind(addr)?;
-    listener.set_nonblocking(true)?;
-    let bound = listener.local_addr()?;
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    std::thread::Builder::new()
-        .name("staff-panel".into())
-        .spawn(move || {
-            runtime.block_on(async move {
-                let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
-                    return;
+    http::spawn_server(addr, "staff-panel", move |listener, port| async move {
+        http::accept_loop(listener, shutdown, move |stream| {
+            let (shared, https) = (shared.clone(), https.clone());
+            async move {
+                let Some((tls, names)) = https else {
+                    let site = Site {
+                        port,
+                        scheme: "http",
+                        names: Arc::new(Vec::new()),
+                    };
+                    return http::serve_http1(stream, service(shared, site)).await;
                 };
-                let port = bound.port();
-                http::accept_loop(listener, shutdown, move |stream| {
-                    let (shared, https) = (shared.clone(), https.clone());
-                    async move {
-                        let Some((tls, names)) = https else {
-                            let site = Site {
-                                port,
-                                scheme: "http",
-                                names: Arc::new(Vec::new()),
-                            };
-                            return http::serve_http1(stream, service(shared, site)).await;
-                        };
-                        let Some((stream, role)) = tls.accept(stream).await else {
-                            return; // no certificate of the CA, or no handshake in time
-                        };
-                        let site = Site {
-                            port,
-                            scheme: "https",
-                            names,
-                        };
-                        match gateway_core::panel::may_open(role.map_err(|e| e.to_string())) {
-                            Ok(()) => http::serve_http1(stream, service(shared, site)).await,
-                            Err(why) => {
-                                let refuse = hyper::service::service_fn(move |_req| {
-                                    let why = why.clone();
-                                    async move { Ok::<_, Infallible>(text(StatusCode::FORBIDDEN, &why)) }
-                                });
-                                http::serve_http1(stream, refuse).await
-                            }
-                        }
+                let Some((stream, role)) = tls.accept(stream).await else {
+                    return; // no certificate of the CA, or no handshake in time
+                };
+                let site = Site {
+                    port,
+                    scheme: "https",
+                    names,
+                };
+                match gateway_core::panel::may_open(role.map_err(|e| e.to_string())) {
+                    Ok(()) => http::serve_http1(stream, service(shared, site)).await,
+                    Err(why) => {
+                        let refuse = hyper::service::service_fn(move |_req| {
+                            let why = why.clone();
+                            async move { Ok::<_, Infallible>(text(StatusCode::FORBIDDEN, &why)) }
+                        });
+                        http::serve_http1(stream, refuse).await
                     }
-                })
-                .await;
-            })
-        })?;
-    Ok(bound)
+                }
+            }
+        })
+        .await;
+    })
 }
 
 /// Who this server is, for the `Host` and `Origin` checks.
