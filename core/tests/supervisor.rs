@@ -260,15 +260,7 @@ fn observers_never_command_and_staff_grant_policy_waits() {
         Decision::Rejected(Rejection::NoAuthority)
     );
 
-    let mut config = no_view_config();
-    config.authority.policy = gateway_core::supervisor::config::AuthorityPolicy::StaffGrant;
-    let arm = ArmModel::default();
-    let mut sup = Supervisor::new(
-        Settings::new(&config, &arm, Default::default()).unwrap(),
-        arm,
-        home(),
-        (0.1, 0.05),
-    );
+    let mut sup = staff_grant_supervisor();
     let op = SessionId(5);
     sup.register_session(Time::ZERO, op, Role::Operator);
     assert_eq!(
@@ -935,4 +927,142 @@ fn a_lost_presence_ends_nothing_while_the_holder_commands_and_ends_it_when_comma
     let (mut sup, a) = synced(no_view_config());
     assert!(sup.presence_lost(Time::from_millis(1000), a));
     assert_eq!(sup.authority(), Authority::Staff);
+}
+
+/// One command from `s` (deadman as given, sent 5 ms before it arrives), then one tick, with the
+/// due probe answered by the holder (its clock 5 s ahead, as in [`synced`]).
+fn drive(sup: &mut Supervisor, s: SessionId, seq: u64, now: Time, deadman: bool) -> Decision {
+    let mut c = command(s, seq, now - ms(5));
+    c.deadman = deadman;
+    let decision = sup.on_command(now, &c);
+    sup.tick(now, &Measured::default());
+    if let (Some(p), Some(peer)) = (sup.poll_probe(now), sup.probe_peer()) {
+        let _ = sup.on_probe_reply(now + ms(1), peer, &reply_to(p, 5_000_000_000));
+    }
+    decision
+}
+
+#[test]
+fn a_handover_is_asked_for_released_by_the_holder_and_re_armed_by_the_next() {
+    // Issue #15: a proctor holding an operator certificate asks for control; the operator
+    // releases; the site's policy hands it over; the motion stops and the new holder re-arms.
+    let (mut sup, a) = synced(no_view_config());
+    let (b, c, observer) = (SessionId(43), SessionId(44), SessionId(99));
+    let t = Time::from_millis(1000);
+    sup.register_session(t, b, Role::Operator);
+    sup.register_session(t, c, Role::Operator);
+    sup.register_session(t, observer, Role::Observer);
+    let mut now = t;
+    for seq in 1..=150 {
+        now = t + ms(2 * seq);
+        drive(&mut sup, a, seq, now, seq > 10);
+    }
+    assert_eq!(sup.state(), State::Teleop);
+    while sup.poll_event().is_some() {}
+    // B asks: shown to everyone, nothing else changes.
+    assert_eq!(sup.request_handover(now, b), Err(ActionError::Pending));
+    assert_eq!(sup.pending_request(), Some(b));
+    let events: Vec<_> = std::iter::from_fn(|| sup.poll_event()).collect();
+    assert!(
+        events.iter().any(|e| matches!(
+            e.kind,
+            gateway_core::supervisor::EventKind::HandoverRequested { session } if session == b
+        )),
+        "{events:?}"
+    );
+    assert!(matches!(
+        drive(&mut sup, a, 151, now + ms(2), true),
+        Decision::Accepted { .. }
+    ));
+    assert_eq!(sup.state(), State::Teleop);
+    // An observer never asks; a second request waits its turn; only the holder releases.
+    assert_eq!(
+        sup.request_handover(now, observer),
+        Err(ActionError::Observer)
+    );
+    assert_eq!(sup.request_handover(now, c), Err(ActionError::OtherPending));
+    assert_eq!(sup.release_authority(now, b), Err(ActionError::NotHolder));
+    assert_eq!(
+        sup.release_authority(now, observer),
+        Err(ActionError::NotHolder)
+    );
+    // A releases while moving: motion stops, B holds authority and the probes.
+    now = now + ms(4);
+    sup.release_authority(now, a).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(b));
+    assert_eq!(sup.probe_peer(), Some(b));
+    assert_eq!(sup.pending_request(), None);
+    assert_eq!(sup.state(), State::Stopping);
+    let status = sup.tick(now, &Measured::default()).status;
+    assert!(
+        status.reasons.contains(Reason::AUTHORITY_RELEASED),
+        "{:?}",
+        status.reasons.names()
+    );
+    assert_eq!(
+        drive(&mut sup, a, 152, now + ms(2), true),
+        Decision::Rejected(Rejection::NoAuthority)
+    );
+    // B's held deadman moves nothing until B has released it once (the re-arm).
+    let mut teleop_at = None;
+    for k in 1..=600u64 {
+        let at = now + ms(2 * k);
+        let held = !(200..210).contains(&k);
+        drive(&mut sup, b, k, at, held);
+        if sup.state() == State::Teleop && teleop_at.is_none() {
+            teleop_at = Some(k);
+        }
+        if k < 200 {
+            assert_ne!(sup.state(), State::Teleop, "moved before the re-arm, k={k}");
+        }
+    }
+    assert!(teleop_at.is_some_and(|k| k >= 210), "{teleop_at:?}");
+    assert_eq!(sup.state(), State::Teleop);
+    // C asked while B held? Its earlier request was refused, not queued: nothing waits.
+    assert_eq!(sup.pending_request(), None);
+}
+
+#[test]
+fn under_the_staff_grant_policy_a_release_goes_to_the_staff_and_the_queue_holds() {
+    let mut sup = staff_grant_supervisor();
+    let (a, b) = (SessionId(5), SessionId(6));
+    sup.register_session(Time::ZERO, a, Role::Operator);
+    sup.register_session(Time::ZERO, b, Role::Operator);
+    assert_eq!(
+        sup.request_authority(Time::ZERO, a),
+        Err(ActionError::Pending)
+    );
+    sup.on_staff(Time::ZERO, StaffAction::GrantRemote).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(a));
+    let t = Time::from_millis(100);
+    assert_eq!(sup.request_handover(t, b), Err(ActionError::Pending));
+    sup.release_authority(t, a).unwrap();
+    assert_eq!(sup.authority(), Authority::Staff, "the staff grant it");
+    assert_eq!(sup.pending_request(), Some(b));
+    // A asking straight back does not jump the queue.
+    assert_eq!(sup.request_authority(t, a), Err(ActionError::OtherPending));
+    assert_eq!(sup.request_handover(t, a), Err(ActionError::OtherPending));
+    sup.on_staff(t, StaffAction::GrantRemote).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(b));
+    // The staff may also grant away from a holder: the holder's motion stops at once.
+    assert_eq!(sup.request_handover(t, a), Err(ActionError::Pending));
+    sup.on_staff(t, StaffAction::GrantRemote).unwrap();
+    assert_eq!(sup.authority(), Authority::Remote(a));
+    // A closed session's request is dropped.
+    assert_eq!(sup.request_handover(t, b), Err(ActionError::Pending));
+    sup.close_session(t, b);
+    assert_eq!(sup.pending_request(), None);
+}
+
+/// A supervisor under the `staff_grant` authority policy, nobody registered.
+fn staff_grant_supervisor() -> Supervisor {
+    let mut config = no_view_config();
+    config.authority.policy = gateway_core::supervisor::config::AuthorityPolicy::StaffGrant;
+    let arm = ArmModel::default();
+    Supervisor::new(
+        Settings::new(&config, &arm, Default::default()).unwrap(),
+        arm,
+        home(),
+        (0.1, 0.05),
+    )
 }

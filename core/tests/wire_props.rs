@@ -66,9 +66,13 @@ fn remote_message() -> impl Strategy<Value = RemoteToSite> {
                 },
             })
         }),
-        any::<u64>().prop_map(|s| RemoteToSite::Authenticated(Authenticated {
+        (any::<u64>(), 0..3u8).prop_map(|(s, k)| RemoteToSite::Authenticated(Authenticated {
             session: SessionId(s),
-            body: RemoteBody::RequestAuthority
+            body: match k {
+                0 => RemoteBody::RequestAuthority,
+                1 => RemoteBody::RequestHandover,
+                _ => RemoteBody::ReleaseAuthority,
+            }
         })),
         (
             any::<i64>(),

@@ -109,6 +109,10 @@ pub struct Cli {
     /// No viewer.
     #[arg(long)]
     pub no_viewer: bool,
+    /// Ask for authority only when the operator asks on the console page (a proctor with an
+    /// operator certificate), not on start nor whenever it is free.
+    #[arg(long)]
+    pub ask_when_told: bool,
     /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
     #[arg(long)]
     pub video_connect: Option<std::net::SocketAddr>,
@@ -179,6 +183,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         viewer: (!cli.no_viewer).then_some(cli.viewer),
         video_connect: cli.video_connect,
         site_name: cli.site_name,
+        ask_for_authority: !cli.ask_when_told,
         #[cfg(feature = "fault-injection")]
         faults: match faults(cli.inject, cli.clock_step_at_s, cli.clock_step_s) {
             Ok(f) => f,

@@ -55,13 +55,7 @@ pub struct PageProctor {
 /// than a heartbeat (`None`). Told apart by its first key, so a malformed proctor message is
 /// refused as such and does not count against the page's heartbeat.
 pub fn page_proctor(bytes: &[u8]) -> Option<Result<crate::proctor::ProctorMsg, String>> {
-    let text = std::str::from_utf8(bytes).ok()?;
-    if !text
-        .trim_start()
-        .trim_start_matches('{')
-        .trim_start()
-        .starts_with("\"proctor\"")
-    {
+    if !first_key_is(bytes, "proctor") {
         return None;
     }
     if bytes.len() > crate::proctor::MAX_PROCTOR_MESSAGE + 16 {
@@ -76,6 +70,60 @@ pub fn page_proctor(bytes: &[u8]) -> Option<Result<crate::proctor::ProctorMsg, S
                     .map(|()| p.proctor)
                     .map_err(|e| e.to_string())
             }),
+    )
+}
+
+/// Whether `bytes` are a JSON object whose first key is `key`.
+fn first_key_is(bytes: &[u8], key: &str) -> bool {
+    let Ok(text) = std::str::from_utf8(bytes) else {
+        return false;
+    };
+    text.trim_start()
+        .trim_start_matches('{')
+        .trim_start()
+        .strip_prefix('"')
+        .and_then(|t| t.strip_prefix(key))
+        .is_some_and(|t| t.starts_with('"'))
+}
+
+/// What an operator's page asks about authority (issue #15, the handover): ask for control, also
+/// from the console holding it, or hand it over. The command loop sends it to the site, which
+/// decides ([`crate::supervisor::Supervisor::request_handover`],
+/// [`crate::supervisor::Supervisor::release_authority`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AuthorityIntent {
+    /// Ask for control.
+    Request,
+    /// Hand control over (release it).
+    Release,
+}
+
+/// `{"authority": "request" | "release"}` from the page.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PageAuthority {
+    /// What the page asks.
+    pub authority: AuthorityIntent,
+}
+
+/// Whether a page message is about authority (`Some`, parsed, or why not) rather than a
+/// heartbeat (`None`); told apart by its first key, as [`page_proctor`]. Like a proctor
+/// message it is no heartbeat and carries no motion.
+pub fn page_authority(bytes: &[u8]) -> Option<Result<AuthorityIntent, String>> {
+    if !first_key_is(bytes, "authority") {
+        return None;
+    }
+    if bytes.len() > 64 {
+        return Some(Err(format!(
+            "an authority message of {} bytes",
+            bytes.len()
+        )));
+    }
+    Some(
+        serde_json::from_slice::<PageAuthority>(bytes)
+            .map(|p| p.authority)
+            .map_err(|e| e.to_string()),
     )
 }
 

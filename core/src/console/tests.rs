@@ -283,3 +283,37 @@ fn proctor_messages_are_told_apart_from_heartbeats_and_checked() {
         );
     }
 }
+
+#[test]
+fn authority_messages_are_told_apart_from_heartbeats_and_checked() {
+    assert_eq!(
+        page_authority(br#"{"authority":"request"}"#),
+        Some(Ok(AuthorityIntent::Request))
+    );
+    assert_eq!(
+        page_authority(br#" { "authority" : "release" }"#),
+        Some(Ok(AuthorityIntent::Release))
+    );
+    assert!(matches!(
+        page_authority(br#"{"authority":"take"}"#),
+        Some(Err(_))
+    ));
+    assert!(matches!(
+        page_authority(br#"{"authority":"request","deadman":true}"#),
+        Some(Err(_))
+    ));
+    // A heartbeat, a proctor message, a key that only begins the same: not authority.
+    assert_eq!(
+        page_authority(br#"{"visible":true,"painted":[null,null],"deadman":false}"#),
+        None
+    );
+    assert_eq!(
+        page_authority(br#"{"proctor":{"chat":{"text":"x"}}}"#),
+        None
+    );
+    assert_eq!(page_authority(br#"{"authorityx":"request"}"#), None);
+    assert_eq!(page_proctor(br#"{"authority":"request"}"#), None);
+    assert_eq!(page_proctor(br#"{"proctorx":1}"#), None);
+    let long = format!(r#"{{"authority":"request"{}}}"#, " ".repeat(100));
+    assert!(matches!(page_authority(long.as_bytes()), Some(Err(_))));
+}

@@ -29,6 +29,7 @@
 
 pub mod budget;
 pub mod freshness;
+pub mod heard;
 pub mod role;
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -37,6 +38,24 @@ use serde::{Deserialize, Serialize};
 
 pub use freshness::{Digest, Freshness, HelloStamp};
 pub use role::CertRole;
+
+/// One participant in the list every console and the staff panel show (issue #15).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Participant {
+    /// The session's short name (the first 8 hex digits of its id; chat shows the same).
+    pub session: String,
+    /// The role its certificate carries.
+    pub role: CertRole,
+    /// It holds authority.
+    pub holds_authority: bool,
+    /// It asked for authority and waits (for the holder's release or a staff grant).
+    pub requests_authority: bool,
+    /// How well the site hears it.
+    pub health: heard::LinkHealth,
+    /// The round-trip time the site measures, ms (the holder only: the clock probes go to it).
+    pub rtt_ms: Option<f32>,
+}
 
 use crate::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, SiteToRemote, WireError,
@@ -224,6 +243,8 @@ struct Entry {
     role: CertRole,
     /// Its proctor messages' rate.
     proctor: crate::proctor::Bucket,
+    /// How well it is heard.
+    heard: heard::Heard,
 }
 
 /// The session table and the envelope check.
@@ -314,19 +335,27 @@ impl Gate {
                 down: down_key.hmac(),
                 role,
                 proctor: crate::proctor::Bucket::default(),
+                heard: heard::Heard::default(),
             },
         );
         Ok(sup_role)
     }
 
-    /// Check one envelope as it arrived: known session, valid tag, decodable body. A Goodbye
-    /// closes the session in the table.
-    pub fn open(&mut self, bytes: &[u8]) -> Result<Authenticated, Refusal> {
+    /// Check one envelope as it arrived at `at`: known session, valid tag, decodable body. A
+    /// Goodbye closes the session in the table; anything else authenticated counts as the
+    /// session heard ([`heard`]).
+    pub fn open(&mut self, at: Time, bytes: &[u8]) -> Result<Authenticated, Refusal> {
         let result = self.check(bytes);
         match &result {
             Ok(a) => {
                 if matches!(a.body, RemoteBody::Goodbye) {
                     self.close(a.session);
+                } else if let Some(e) = self.sessions.get_mut(&a.session) {
+                    let seq = match &a.body {
+                        RemoteBody::Command(c) => Some(c.seq),
+                        _ => None,
+                    };
+                    e.heard.on_message(at, seq);
                 }
             }
             Err(Refusal::BadTag) => self.counts.bad_tags += 1,
@@ -338,39 +367,47 @@ impl Gate {
 
     /// Check one envelope that arrived on the proctor key at `at`: known session, valid tag, a
     /// proctor message within its limits, allowed for the session's role, within the session's
-    /// rate. The message to relay to every console, numbered.
+    /// rate. The message to relay to every console, numbered; none for an observer console's
+    /// beat ([`RemoteBody::Beat`]), which only counts the console as heard.
     pub fn open_proctor(
         &mut self,
         at: Time,
         bytes: &[u8],
-    ) -> Result<crate::proctor::Relayed, crate::proctor::ProctorRefusal> {
+    ) -> Result<Option<crate::proctor::Relayed>, crate::proctor::ProctorRefusal> {
         use crate::proctor::{ProctorRefusal, Relayed};
         let result = self
             .check(bytes)
             .map_err(ProctorRefusal::Gate)
             .and_then(|a| {
-                let RemoteBody::Proctor(msg) = a.body else {
-                    return Err(ProctorRefusal::WrongKey);
-                };
-                msg.check()?;
                 let entry = self
                     .sessions
                     .get_mut(&a.session)
                     .ok_or(ProctorRefusal::Gate(Refusal::UnknownSession))?;
+                let msg = match a.body {
+                    RemoteBody::Beat { seq } => {
+                        entry.heard.on_message(at, Some(seq));
+                        return Ok(None);
+                    }
+                    RemoteBody::Proctor(msg) => msg,
+                    _ => return Err(ProctorRefusal::WrongKey),
+                };
+                entry.heard.on_message(at, None);
+                msg.check()?;
                 msg.allowed_for(entry.role)?;
                 if !entry.proctor.take(at) {
                     return Err(ProctorRefusal::RateLimited);
                 }
-                Ok(Relayed {
+                Ok(Some(Relayed {
                     seq: self.counts.proctor_relayed + 1,
                     at_ns: at.as_nanos(),
                     author: crate::panel::short(a.session),
                     role: entry.role,
                     msg,
-                })
+                }))
             });
         match &result {
-            Ok(_) => self.counts.proctor_relayed += 1,
+            Ok(Some(_)) => self.counts.proctor_relayed += 1,
+            Ok(None) => {}
             Err(_) => self.counts.proctor_refused += 1,
         }
         result
@@ -414,6 +451,33 @@ impl Gate {
     /// The open sessions and their roles, in session-id order.
     pub fn sessions(&self) -> impl Iterator<Item = (SessionId, CertRole)> + '_ {
         self.sessions.iter().map(|(s, e)| (*s, e.role))
+    }
+
+    /// Every open session as the participants list shows it at `now`: its role, whether it
+    /// holds `authority` or is the `pending` request, how well it is heard, and for the holder
+    /// the round-trip time the site measures (`rtt`).
+    pub fn roster(
+        &mut self,
+        now: Time,
+        authority: crate::supervisor::Authority,
+        pending: Option<SessionId>,
+        rtt: Option<std::time::Duration>,
+    ) -> Vec<Participant> {
+        use crate::supervisor::Authority;
+        self.sessions
+            .iter_mut()
+            .map(|(s, e)| {
+                let holds = authority == Authority::Remote(*s);
+                Participant {
+                    session: crate::panel::short(*s),
+                    role: e.role,
+                    holds_authority: holds,
+                    requests_authority: pending == Some(*s),
+                    health: e.heard.health(now),
+                    rtt_ms: rtt.filter(|_| holds).map(|d| d.as_secs_f32() * 1e3),
+                }
+            })
+            .collect()
     }
 
     /// Sessions open now.

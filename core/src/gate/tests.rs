@@ -118,16 +118,16 @@ fn envelopes_are_delivered_only_with_a_known_session_and_a_valid_tag() {
     let (s, k) = (SessionId(7), key(7));
     admit(&mut g, s, CertRole::Operator, &k).unwrap();
     let good = envelope(s, command(s, 1), &k);
-    assert!(matches!(g.open(&good), Ok(a) if a.session == s));
+    assert!(matches!(g.open(Time::from_millis(0), &good), Ok(a) if a.session == s));
 
     // Another session's key (a forgery by a party that knows only its own key).
     let forged = envelope(s, command(s, 2), &key(8));
-    assert_eq!(g.open(&forged), Err(Refusal::BadTag));
+    assert_eq!(g.open(Time::from_millis(0), &forged), Err(Refusal::BadTag));
     // One flipped bit anywhere in the signed part.
     for i in 4..good.len() - wire::TAG_LEN {
         let mut altered = good.clone();
         altered[i] ^= 0x01;
-        let r = g.open(&altered);
+        let r = g.open(Time::from_millis(0), &altered);
         assert!(
             matches!(
                 r,
@@ -138,9 +138,15 @@ fn envelopes_are_delivered_only_with_a_known_session_and_a_valid_tag() {
     }
     // An unknown session, garbage, an empty message.
     let stranger = envelope(SessionId(99), command(SessionId(99), 1), &key(99));
-    assert_eq!(g.open(&stranger), Err(Refusal::UnknownSession));
-    assert_eq!(g.open(b"not an envelope"), Err(Refusal::Malformed));
-    assert_eq!(g.open(&[]), Err(Refusal::Malformed));
+    assert_eq!(
+        g.open(Time::from_millis(0), &stranger),
+        Err(Refusal::UnknownSession)
+    );
+    assert_eq!(
+        g.open(Time::from_millis(0), b"not an envelope"),
+        Err(Refusal::Malformed)
+    );
+    assert_eq!(g.open(Time::from_millis(0), &[]), Err(Refusal::Malformed));
     let c = g.counts();
     assert!(
         c.bad_tags >= 1 && c.unknown_sessions >= 1 && c.malformed >= 2,
@@ -154,11 +160,15 @@ fn goodbye_closes_the_session() {
     let (a, b) = (SessionId(1), SessionId(2));
     admit(&mut g, a, CertRole::Operator, &key(1)).unwrap();
     admit(&mut g, b, CertRole::Observer, &key(2)).unwrap();
-    g.open(&envelope(a, RemoteBody::Goodbye, &key(1))).unwrap();
+    g.open(
+        Time::from_millis(0),
+        &envelope(a, RemoteBody::Goodbye, &key(1)),
+    )
+    .unwrap();
     assert_eq!(g.role(a), None);
     assert_eq!(g.role(b), Some(CertRole::Observer));
     assert_eq!(
-        g.open(&envelope(a, command(a, 5), &key(1))),
+        g.open(Time::from_millis(0), &envelope(a, command(a, 5), &key(1))),
         Err(Refusal::UnknownSession),
         "nothing after goodbye"
     );
@@ -325,7 +335,7 @@ fn proctor_messages_travel_on_their_own_key_within_limits_and_never_reach_the_su
     let t = Time::from_millis(10);
     // Relayed with the author's role from its certificate, numbered.
     let r = g.open_proctor(t, &envelope(obs, chat("look at M1"), &key(2)));
-    let r = r.unwrap();
+    let r = r.unwrap().unwrap();
     assert_eq!((r.seq, r.role), (1, CertRole::Observer));
     assert_eq!(r.author, crate::panel::short(obs));
     // A command on the proctor key, a proctor message with another's key, a forged tag.
@@ -351,6 +361,12 @@ fn proctor_messages_travel_on_their_own_key_within_limits_and_never_reach_the_su
                 .is_ok()
         })
         .count();
+    // An observer's beat is heard, never relayed nor counted as proctoring; on the command
+    // key it is refused like any proctor message.
+    assert_eq!(
+        g.open_proctor(t, &envelope(obs, RemoteBody::Beat { seq: 1 }, &key(2))),
+        Ok(None)
+    );
     assert_eq!(relayed, BURST as usize - 1);
     assert!(g
         .open_proctor(t, &envelope(op, chat("ok"), &key(1)))
@@ -376,4 +392,67 @@ fn proctor_messages_travel_on_their_own_key_within_limits_and_never_reach_the_su
     let counts = g.counts();
     assert_eq!(counts.proctor_relayed, 1 + 1 + (BURST as u64 - 1) + 1);
     assert!(counts.proctor_refused >= 4, "{counts:?}");
+}
+
+#[test]
+fn the_roster_says_who_is_connected_how_well_they_are_heard_and_who_asks_for_control() {
+    use crate::supervisor::Authority;
+    let mut g = Gate::new();
+    let (op, other, obs) = (
+        SessionId(0xA1 << 32),
+        SessionId(0xA2 << 32),
+        SessionId(0xB3 << 32),
+    );
+    admit(&mut g, op, CertRole::Operator, &key(1)).unwrap();
+    admit(&mut g, other, CertRole::Operator, &key(3)).unwrap();
+    admit(&mut g, obs, CertRole::Observer, &key(2)).unwrap();
+    // One second: the holder at 200 Hz, the other operator console losing a tenth of its
+    // commands, the observer beating at 10 Hz; then the observer falls silent.
+    for i in 0..200u64 {
+        let at = Time::from_millis(i * 5);
+        g.open(at, &envelope(op, command(op, i + 1), &key(1)))
+            .unwrap();
+        if i % 10 != 3 {
+            g.open(at, &envelope(other, command(other, i + 1), &key(3)))
+                .unwrap();
+        }
+        if i % 20 == 0 {
+            let beat = RemoteBody::Beat { seq: i / 20 + 1 };
+            assert_eq!(g.open_proctor(at, &envelope(obs, beat, &key(2))), Ok(None));
+        }
+    }
+    // A forged beat for the observer counts for nothing.
+    let forged = envelope(obs, RemoteBody::Beat { seq: 99 }, &key(1));
+    assert!(g.open_proctor(Time::from_millis(999), &forged).is_err());
+    let rtt = Some(std::time::Duration::from_millis(42));
+    let roster = g.roster(
+        Time::from_millis(1000),
+        Authority::Remote(op),
+        Some(other),
+        rtt,
+    );
+    let by = |s: SessionId| {
+        roster
+            .iter()
+            .find(|p| p.session == crate::panel::short(s))
+            .unwrap()
+    };
+    assert_eq!(roster.len(), 3);
+    let (h, o, w) = (by(op), by(other), by(obs));
+    assert!(h.holds_authority && !h.requests_authority);
+    assert_eq!(h.rtt_ms, Some(42.0));
+    use crate::gate::heard::Health;
+    assert_eq!((h.health.word, h.health.per_s), (Health::Good, 200));
+    assert!(!o.holds_authority && o.requests_authority && o.rtt_ms.is_none());
+    assert_eq!(o.health.word, Health::Lossy);
+    assert!(
+        (o.health.loss_pct.unwrap() - 10.0).abs() < 0.6,
+        "{:?}",
+        o.health
+    );
+    assert_eq!(w.role, CertRole::Observer);
+    assert_eq!(w.health.per_s, 10);
+    // The observer's last beat was at 900 ms: silent for the command TTL is late.
+    assert_eq!(w.health.word, Health::Late);
+    assert_eq!(w.health.heard_ms_ago, Some(100));
 }

@@ -436,6 +436,7 @@ pub fn reason_words(reasons: Reason) -> Vec<&'static str> {
             "AWAITING_ARM" => "waiting for staff to arm",
             "LOCAL_CONTROL" => "staff took local control",
             "GOAL_REACHED" => "the planned pose is reached",
+            "AUTHORITY_RELEASED" => "the operator handed authority over",
             _ => "another reason (see the recording)",
         })
         .collect()
@@ -480,6 +481,13 @@ pub fn event_words(kind: &EventKind) -> Option<String> {
             short(*session),
             if *open { "opened" } else { "closed" }
         ),
+        EventKind::HandoverRequested { session } => format!(
+            "console {} asks for control (the holder releases, or staff grant)",
+            short(*session)
+        ),
+        EventKind::Released { session } => {
+            format!("console {} handed authority over", short(*session))
+        }
         EventKind::LimitEngaged(_) => return None,
     })
 }
@@ -499,18 +507,7 @@ pub fn staff_words(a: StaffAction) -> &'static str {
     }
 }
 
-/// One participant as the panel lists it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Participant {
-    /// The session's short name.
-    pub session: String,
-    /// The role its certificate carries.
-    pub role: crate::gate::CertRole,
-    /// It holds authority.
-    pub holds_authority: bool,
-    /// It asked for authority and waits for a staff grant.
-    pub requests_authority: bool,
-}
+pub use crate::gate::Participant;
 
 /// Everything the panel page shows.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -549,10 +546,8 @@ pub struct PanelInputs<'a> {
     pub reasons: Reason,
     /// The holder.
     pub authority: Authority,
-    /// A session waiting for a staff grant.
-    pub pending: Option<SessionId>,
-    /// The open sessions and their roles.
-    pub sessions: &'a [(SessionId, crate::gate::CertRole)],
+    /// The open sessions as the participants list shows them ([`crate::gate::Gate::roster`]).
+    pub participants: &'a [Participant],
     /// The x-ray is on.
     pub xray_on: bool,
     /// The physical e-stop input.
@@ -578,16 +573,7 @@ impl PanelState {
             staff_hold_authority: i.authority == Authority::Staff,
             xray_on: i.xray_on,
             estop_input: i.estop_input,
-            participants: i
-                .sessions
-                .iter()
-                .map(|(s, role)| Participant {
-                    session: short(*s),
-                    role: *role,
-                    holds_authority: i.authority == Authority::Remote(*s),
-                    requests_authority: i.pending == Some(*s),
-                })
-                .collect(),
+            participants: i.participants.to_vec(),
             alarms: i.alarms.shown().to_vec(),
             log: i.log.lines().skip(skip).cloned().collect(),
         }

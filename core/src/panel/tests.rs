@@ -198,18 +198,26 @@ fn the_log_keeps_its_last_lines_and_the_state_is_in_words() {
     assert_eq!(log.lines().count(), EVENT_LOG_LINES);
     assert_eq!(log.lines().next().unwrap().text, "line 5");
     assert_eq!(log.pushed(), EVENT_LOG_LINES as u64 + 5);
-    let sessions = [
-        (SessionId(0xaaaa_bbbb_0000_0001), CertRole::Operator),
-        (SessionId(0xcccc_dddd_0000_0002), CertRole::Observer),
+    let holder = SessionId(0xaaaa_bbbb_0000_0001);
+    let participant = |session: &str, role, holds| Participant {
+        session: session.into(),
+        role,
+        holds_authority: holds,
+        requests_authority: false,
+        health: crate::gate::heard::Heard::default().health(at(1000)),
+        rtt_ms: None,
+    };
+    let participants = [
+        participant("aaaabbbb", CertRole::Operator, true),
+        participant("ccccdddd", CertRole::Observer, false),
     ];
     let alarms = Alarms::new();
     let s = PanelState::build(PanelInputs {
         at: at(1000),
         state: State::Hold,
         reasons: Reason::COMMAND_EXPIRED | Reason::AWAITING_REARM,
-        authority: Authority::Remote(sessions[0].0),
-        pending: None,
-        sessions: &sessions,
+        authority: Authority::Remote(holder),
+        participants: &participants,
         xray_on: true,
         estop_input: false,
         alarms: &alarms,
@@ -224,7 +232,7 @@ fn the_log_keeps_its_last_lines_and_the_state_is_in_words() {
         s.reasons
     );
     assert_eq!(s.authority, "remote operator (session aaaabbbb)");
-    assert!(s.participants[0].holds_authority && !s.participants[1].holds_authority);
+    assert_eq!(s.participants, participants);
     assert_eq!(s.log.len(), 3);
     assert_eq!(s.log[2].text, format!("line {}", EVENT_LOG_LINES + 4));
     // Every reason and state has words of its own.

@@ -21,6 +21,9 @@ pub const PROCTOR_DOWN: &str = "tsg/down/proctor";
 /// observers put here and not on [`UP`], and the site refuses a command that comes here and a
 /// proctor message on [`UP`].
 pub const PROCTOR_UP: &str = "tsg/proctor/up";
+/// Site → remotes: the participants list (roles, authority, link health), sealed for every
+/// console, four times a second (InteractiveLow, drop).
+pub const ROSTER: &str = "tsg/down/roster";
 /// Everything the site publishes.
 pub const DOWN_ALL: &str = "tsg/down/**";
 /// The site's handshake queryable (a `Hello` in the query, an `Accept` or `Reject` in the reply).

@@ -105,8 +105,21 @@ pub enum RemoteBody {
     },
     /// Ask for authority.
     RequestAuthority,
+    /// Ask for authority on purpose, also from the console holding it (a handover request,
+    /// issue #15; `Supervisor::request_handover`).
+    RequestHandover,
+    /// Give authority up (`Supervisor::release_authority`).
+    ReleaseAuthority,
     /// The remote is leaving.
     Goodbye,
+    /// An observer console's heartbeat, numbered, a few times a second (on `keys::PROCTOR_UP`
+    /// only: an observer may not put on the command key, whose commands are every other
+    /// console's heartbeat). The site counts it for the participants' link health; nothing
+    /// else.
+    Beat {
+        /// Counts up by one per beat: gaps are loss.
+        seq: u64,
+    },
     /// Chat or telestration (on `keys::PROCTOR_UP` only; never reaches the supervisor).
     Proctor(crate::proctor::ProctorMsg),
 }

@@ -96,6 +96,39 @@ pub enum SiteToRemote {
     Scene(Box<SiteScene>),
     /// Chat or telestration relayed from a console.
     Proctor(Box<crate::proctor::Relayed>),
+    /// Who is connected, with roles, authority and link health, for every console (issue #15).
+    Roster(Box<Roster>),
+}
+
+/// The participants list as the site sends it to every console, a few times a second.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Roster {
+    /// Site time, ns.
+    pub site_time_ns: u64,
+    /// Every open session ([`crate::gate::Gate::roster`]).
+    pub participants: Vec<crate::gate::Participant>,
+}
+
+impl Roster {
+    /// Within the bounds a console accepts: no more entries than the site has sessions, short
+    /// names, finite numbers.
+    pub fn check(&self) -> Result<(), SceneError> {
+        if self.participants.len() > crate::gate::Gate::MAX_SESSIONS {
+            return Err(SceneError::TooMany("participants"));
+        }
+        for p in &self.participants {
+            if p.session.len() > 16 {
+                return Err(SceneError::TooMany("participant name"));
+            }
+            if p.rtt_ms.is_some_and(|r| !r.is_finite())
+                || p.health.loss_pct.is_some_and(|l| !l.is_finite())
+            {
+                return Err(SceneError::TooMany("participant figures"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Points of a polyline in a scene: at most 64.

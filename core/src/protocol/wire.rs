@@ -24,9 +24,11 @@
 pub use super::remote_to_site::{Authenticated, Hello, RemoteBody, RemoteToSite};
 use super::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 pub use super::site_to_remote::{
-    Accept, ProbeMsg, SceneObstacle, SiteScene, SiteState, SiteToRemote,
+    Accept, ProbeMsg, Roster, SceneObstacle, SiteScene, SiteState, SiteToRemote,
 };
 use super::SessionId;
+use crate::gate::heard::{Health, LinkHealth};
+use crate::gate::CertRole;
 use crate::time::RemoteTime;
 
 /// The protocol version this build speaks (2: the Hello carries its signed time; 3: and the
@@ -96,12 +98,16 @@ const T_STATE: u8 = 19;
 const T_SEALED: u8 = 20;
 const T_SCENE: u8 = 21;
 const T_PROCTOR: u8 = 22;
+const T_ROSTER: u8 = 23;
 // Authenticated body kinds.
 const B_COMMAND: u8 = 1;
 const B_PROBE_REPLY: u8 = 2;
 const B_REQUEST_AUTHORITY: u8 = 3;
 const B_GOODBYE: u8 = 4;
 const B_PROCTOR: u8 = 5;
+const B_REQUEST_HANDOVER: u8 = 6;
+const B_RELEASE_AUTHORITY: u8 = 7;
+const B_BEAT: u8 = 8;
 
 struct Writer(Vec<u8>);
 
@@ -336,6 +342,12 @@ pub fn encode_remote_to_site(
                     w.i64(t3.0);
                 }
                 RemoteBody::RequestAuthority => w.u8(B_REQUEST_AUTHORITY),
+                RemoteBody::RequestHandover => w.u8(B_REQUEST_HANDOVER),
+                RemoteBody::ReleaseAuthority => w.u8(B_RELEASE_AUTHORITY),
+                RemoteBody::Beat { seq } => {
+                    w.u8(B_BEAT);
+                    w.u64(*seq);
+                }
                 RemoteBody::Goodbye => w.u8(B_GOODBYE),
                 RemoteBody::Proctor(m) => {
                     w.u8(B_PROCTOR);
@@ -383,6 +395,9 @@ pub fn decode_remote_to_site(bytes: &[u8]) -> Result<RemoteToSite, WireError> {
                     t3: RemoteTime(r.i64()?),
                 },
                 B_REQUEST_AUTHORITY => RemoteBody::RequestAuthority,
+                B_REQUEST_HANDOVER => RemoteBody::RequestHandover,
+                B_RELEASE_AUTHORITY => RemoteBody::ReleaseAuthority,
+                B_BEAT => RemoteBody::Beat { seq: r.u64()? },
                 B_GOODBYE => RemoteBody::Goodbye,
                 B_PROCTOR => {
                     let json = r.blob("proctor message", crate::proctor::MAX_PROCTOR_MESSAGE)?;
@@ -487,6 +502,24 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             w.blob(&serde_json::to_vec(p).unwrap_or_default());
             w.0
         }
+        SiteToRemote::Roster(r) => {
+            // Binary, about 40 bytes a participant: the list for the most sessions fits a seal.
+            let mut w = Writer::new(T_ROSTER);
+            w.u64(r.site_time_ns);
+            w.u8(r.participants.len().min(255) as u8);
+            for p in r.participants.iter().take(255) {
+                w.blob(p.session.as_bytes());
+                w.u8(CertRole::ALL.iter().position(|c| *c == p.role).unwrap_or(0) as u8);
+                w.u8(u8::from(p.holds_authority) | u8::from(p.requests_authority) << 1);
+                let h = &p.health;
+                w.opt_u64(h.heard_ms_ago.map(u64::from));
+                w.u32(h.per_s);
+                w.opt_u64(h.loss_pct.map(|l| u64::from(l.to_bits())));
+                w.u8(Health::ALL.iter().position(|c| *c == h.word).unwrap_or(3) as u8);
+                w.opt_u64(p.rtt_ms.map(|v| u64::from(v.to_bits())));
+            }
+            w.0
+        }
     }
 }
 
@@ -533,7 +566,7 @@ pub fn unseal(
     let (kind, mut r) = header(bytes)?;
     if kind != T_SEALED {
         return match kind {
-            T_ACCEPT | T_REJECT | T_PROBE | T_STATE | T_SCENE | T_PROCTOR => {
+            T_ACCEPT | T_REJECT | T_PROBE | T_STATE | T_SCENE | T_PROCTOR | T_ROSTER => {
                 Err(WireError::NotSealed)
             }
             other => Err(WireError::UnknownType(other)),
@@ -561,7 +594,8 @@ pub fn unseal(
         msg @ (SiteToRemote::State(_)
         | SiteToRemote::Probe(_)
         | SiteToRemote::Scene(_)
-        | SiteToRemote::Proctor(_)) => Ok(msg),
+        | SiteToRemote::Proctor(_)
+        | SiteToRemote::Roster(_)) => Ok(msg),
         _ => Err(WireError::InvalidField("sealed message")),
     }
 }
@@ -600,6 +634,58 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
                 .check()
                 .map_err(|_| WireError::InvalidField("proctor message"))?;
             SiteToRemote::Proctor(Box::new(relayed))
+        }
+        T_ROSTER => {
+            let site_time_ns = r.u64()?;
+            let n = r.u8()?;
+            let mut participants = Vec::with_capacity(usize::from(n));
+            let f32_of = |v: Option<u64>| -> Result<Option<f32>, WireError> {
+                v.map(|b| u32::try_from(b).map(f32::from_bits))
+                    .transpose()
+                    .map_err(|_| WireError::InvalidField("roster"))
+            };
+            for _ in 0..n {
+                let session = String::from_utf8(r.blob("participant", 16)?)
+                    .map_err(|_| WireError::InvalidField("participant"))?;
+                let role = *CertRole::ALL
+                    .get(usize::from(r.u8()?))
+                    .ok_or(WireError::InvalidField("participant role"))?;
+                let flags = r.u8()?;
+                if flags > 3 {
+                    return Err(WireError::InvalidField("participant flags"));
+                }
+                let heard_ms_ago = r
+                    .opt_u64("heard")?
+                    .map(|v| u32::try_from(v).map_err(|_| WireError::InvalidField("heard")))
+                    .transpose()?;
+                let per_s = r.u32()?;
+                let loss_pct = f32_of(r.opt_u64("loss")?)?;
+                let word = *Health::ALL
+                    .get(usize::from(r.u8()?))
+                    .ok_or(WireError::InvalidField("participant health"))?;
+                let rtt_ms = f32_of(r.opt_u64("rtt")?)?;
+                participants.push(crate::gate::Participant {
+                    session,
+                    role,
+                    holds_authority: flags & 1 != 0,
+                    requests_authority: flags & 2 != 0,
+                    health: LinkHealth {
+                        heard_ms_ago,
+                        per_s,
+                        loss_pct,
+                        word,
+                    },
+                    rtt_ms,
+                });
+            }
+            let roster = Roster {
+                site_time_ns,
+                participants,
+            };
+            roster
+                .check()
+                .map_err(|_| WireError::InvalidField("roster"))?;
+            SiteToRemote::Roster(Box::new(roster))
         }
         T_PROBE => SiteToRemote::Probe(ProbeMsg {
             session: SessionId(r.u64()?),
@@ -875,5 +961,56 @@ mod tests {
             unseal(&seal(&bad, [(SessionId(5), &k)]), SessionId(5), &k),
             Err(WireError::InvalidField("proctor message"))
         );
+    }
+
+    #[test]
+    fn the_roster_for_the_most_sessions_fits_a_seal_and_a_bad_one_is_refused() {
+        use crate::gate::heard::{Health, LinkHealth};
+        use crate::gate::{CertRole, Gate, Participant};
+        let k = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[7; 32]);
+        let participant = |i: u64| Participant {
+            session: format!("{:08x}", 0xdead_0000 + i),
+            role: if i.is_multiple_of(3) {
+                CertRole::Operator
+            } else {
+                CertRole::Observer
+            },
+            holds_authority: i == 0,
+            requests_authority: i == 1,
+            health: LinkHealth {
+                heard_ms_ago: Some(u32::MAX - i as u32),
+                per_s: 200,
+                loss_pct: i.is_multiple_of(2).then_some(12.5),
+                word: Health::ALL[i as usize % 4],
+            },
+            rtt_ms: (i == 0).then_some(41.75),
+        };
+        let roster = SiteToRemote::Roster(Box::new(Roster {
+            site_time_ns: 123,
+            participants: (0..Gate::MAX_SESSIONS as u64).map(participant).collect(),
+        }));
+        let all: Vec<_> = (0..MAX_SEALED_FOR as u64)
+            .map(|s| (SessionId(s), &k))
+            .collect();
+        let sealed = seal(&roster, all);
+        assert_eq!(unseal(&sealed, SessionId(7), &k), Ok(roster));
+        // A name longer than a session's, or a figure that is not a number, is refused.
+        let mut bad = participant(0);
+        bad.rtt_ms = Some(f32::NAN);
+        let bad = SiteToRemote::Roster(Box::new(Roster {
+            site_time_ns: 1,
+            participants: vec![bad],
+        }));
+        assert_eq!(
+            unseal(&seal(&bad, [(SessionId(5), &k)]), SessionId(5), &k),
+            Err(WireError::InvalidField("roster"))
+        );
+        let mut long = participant(0);
+        long.session = "x".repeat(17);
+        let long = SiteToRemote::Roster(Box::new(Roster {
+            site_time_ns: 1,
+            participants: vec![long],
+        }));
+        assert!(unseal(&seal(&long, [(SessionId(5), &k)]), SessionId(5), &k).is_err());
     }
 }

@@ -138,7 +138,7 @@ pub enum Output {
     /// returned.
     Envelope(Result<Delivered, Refusal>),
     /// A proctor message to relay, or why it was refused.
-    Proctor(Result<crate::proctor::Relayed, crate::proctor::ProctorRefusal>),
+    Proctor(Result<Option<crate::proctor::Relayed>, crate::proctor::ProctorRefusal>),
     /// Nothing to return (`register_session`, a session closed, `on_frame_captured`).
     Done,
     /// A presence loss was not acted on: the session holds authority and its commands are
@@ -182,6 +182,20 @@ pub enum Delivered {
     },
     /// A request for authority.
     RequestAuthority {
+        /// The session.
+        session: SessionId,
+        /// The outcome.
+        result: Result<(), ActionError>,
+    },
+    /// A handover request (issue #15).
+    RequestHandover {
+        /// The session.
+        session: SessionId,
+        /// The outcome.
+        result: Result<(), ActionError>,
+    },
+    /// The holder released authority.
+    ReleaseAuthority {
         /// The session.
         session: SessionId,
         /// The outcome.
@@ -251,9 +265,10 @@ impl Entry {
             (Input::Envelope { .. }, Output::Envelope(Ok(d))) => match d {
                 Delivered::Command { .. } => topics::SITE_COMMAND,
                 Delivered::ProbeReply { .. } => topics::SITE_LATENCY,
-                Delivered::RequestAuthority { .. } | Delivered::Goodbye { .. } => {
-                    topics::SITE_SESSION
-                }
+                Delivered::RequestAuthority { .. }
+                | Delivered::RequestHandover { .. }
+                | Delivered::ReleaseAuthority { .. }
+                | Delivered::Goodbye { .. } => topics::SITE_SESSION,
             },
             (input, _) => input.topic(),
         }
@@ -279,7 +294,7 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
         }
         Input::Proctor { at, bytes } => Output::Proctor(gate.open_proctor(*at, &bytes.0)),
         Input::Envelope { at, bytes } => Output::Envelope(
-            gate.open(&bytes.0)
+            gate.open(*at, &bytes.0)
                 .and_then(|a| deliver(sup, *at, a.session, a.body)),
         ),
         Input::Session { at, session, role } => {
@@ -347,11 +362,19 @@ fn deliver(
             session,
             result: sup.request_authority(at, session),
         },
+        RemoteBody::RequestHandover => Delivered::RequestHandover {
+            session,
+            result: sup.request_handover(at, session),
+        },
+        RemoteBody::ReleaseAuthority => Delivered::ReleaseAuthority {
+            session,
+            result: sup.release_authority(at, session),
+        },
         RemoteBody::Goodbye => {
             sup.close_session(at, session);
             Delivered::Goodbye { session }
         }
-        RemoteBody::Proctor(_) => return Err(Refusal::WrongKey),
+        RemoteBody::Proctor(_) | RemoteBody::Beat { .. } => return Err(Refusal::WrongKey),
     })
 }
 

@@ -90,8 +90,80 @@ impl Supervisor {
         std::mem::take(&mut self.closed)
     }
 
-    /// The remote asks for authority; the answer follows the site's policy.
+    /// The remote asks for authority; the answer follows the site's policy. A request never
+    /// displaces another console's that is already waiting (first asked, first served): a
+    /// console that released to hand over and asks again at once cannot jump the queue.
     pub fn request_authority(&mut self, at: Time, session: SessionId) -> Result<(), ActionError> {
+        self.operator(session)?;
+        match self.authority {
+            Authority::Remote(s) if s == session => return Ok(()),
+            Authority::Remote(_) => return Err(ActionError::HeldByOther),
+            Authority::Staff => {}
+        }
+        if self.other_pending(session) {
+            return Err(ActionError::OtherPending);
+        }
+        if self.staff_busy()
+            || self.settings.authority_policy == config::AuthorityPolicy::StaffGrant
+        {
+            self.pending = Some(session);
+            return Err(ActionError::Pending);
+        }
+        self.set_authority(at, Authority::Remote(session));
+        Ok(())
+    }
+
+    /// An operator console asks for authority on purpose, also while another console holds it
+    /// (issue #15, "a proctor who holds an operator certificate can request control"). While
+    /// staff hold authority this is [`request_authority`](Self::request_authority); while
+    /// another console does, the request waits, shown to everyone, for that console's
+    /// [`release_authority`](Self::release_authority) or a staff grant. Nothing moves or stops
+    /// because of a request.
+    pub fn request_handover(&mut self, at: Time, session: SessionId) -> Result<(), ActionError> {
+        self.operator(session)?;
+        match self.authority {
+            Authority::Remote(s) if s == session => Ok(()),
+            Authority::Staff => self.request_authority(at, session),
+            Authority::Remote(_) => {
+                if self.other_pending(session) {
+                    return Err(ActionError::OtherPending);
+                }
+                if self.pending != Some(session) {
+                    self.pending = Some(session);
+                    self.emit(at, EventKind::HandoverRequested { session });
+                }
+                Err(ActionError::Pending)
+            }
+        }
+    }
+
+    /// The holder gives authority up (a handover): motion stops as for any loss of authority,
+    /// and authority goes to the console waiting for it if the site's policy grants by itself
+    /// and the staff are not busy, else to the staff (who grant it from the panel). Whoever
+    /// holds it next re-arms from Hold: nothing resumes from the old holder's deadman.
+    pub fn release_authority(&mut self, at: Time, session: SessionId) -> Result<(), ActionError> {
+        if self.authority != Authority::Remote(session) {
+            return Err(ActionError::NotHolder);
+        }
+        self.emit(at, EventKind::Released { session });
+        self.set_authority(at, Authority::Staff);
+        self.stop(at, Reason::AUTHORITY_RELEASED);
+        let next = self
+            .pending
+            .filter(|p| *p != session && self.sessions.contains_key(p));
+        if let Some(next) = next {
+            if !self.staff_busy()
+                && self.settings.authority_policy == config::AuthorityPolicy::AutoGrant
+            {
+                self.pending = None;
+                self.set_authority(at, Authority::Remote(next));
+            }
+        }
+        Ok(())
+    }
+
+    /// `session` is open with an operator certificate.
+    fn operator(&self, session: SessionId) -> Result<(), ActionError> {
         let info = self
             .sessions
             .get(&session)
@@ -99,22 +171,22 @@ impl Supervisor {
         if info.role != Role::Operator {
             return Err(ActionError::Observer);
         }
-        match self.authority {
-            Authority::Remote(s) if s == session => return Ok(()),
-            Authority::Remote(_) => return Err(ActionError::HeldByOther),
-            Authority::Staff => {}
-        }
-        let staff_busy = self.staff_reserved
+        Ok(())
+    }
+
+    /// Another open session's request is waiting.
+    fn other_pending(&self, session: SessionId) -> bool {
+        self.pending
+            .is_some_and(|p| p != session && self.sessions.contains_key(&p))
+    }
+
+    /// The staff reserved authority (revoke, local control) or a latched stop needs them.
+    fn staff_busy(&self) -> bool {
+        self.staff_reserved
             || matches!(
                 self.state,
                 State::LocalControl | State::EStop | State::Fault
-            );
-        if staff_busy || self.settings.authority_policy == config::AuthorityPolicy::StaffGrant {
-            self.pending = Some(session);
-            return Err(ActionError::Pending);
-        }
-        self.set_authority(at, Authority::Remote(session));
-        Ok(())
+            )
     }
 
     // ----- staff ------------------------------------------------------------------------------
@@ -218,7 +290,13 @@ impl Supervisor {
                 }
                 self.pending = None;
                 self.staff_reserved = false;
+                let from_other = matches!(self.authority, Authority::Remote(s) if s != target);
                 self.set_authority(at, Authority::Remote(target));
+                if from_other {
+                    // Granted away from another console: its motion stops now, not a tick
+                    // later, and the new holder re-arms.
+                    self.stop(at, Reason::AUTHORITY_LOST);
+                }
                 if self.state == LocalControl {
                     // Hand back: stop local motion; the remote re-arms from Hold.
                     self.stop(at, Reason::AWAITING_REARM);

@@ -123,6 +123,12 @@ pub enum ActionError {
     /// Non-finite or out-of-range local input.
     #[error("invalid local input")]
     InvalidValue,
+    /// Only the session holding authority may release it.
+    #[error("this session does not hold authority")]
+    NotHolder,
+    /// Another console's request is already waiting (first asked, first served).
+    #[error("another console's request is waiting")]
+    OtherPending,
 }
 
 /// What the arm driver is asked to do.
@@ -208,6 +214,17 @@ pub enum EventKind {
     EStopInput(bool),
     /// A clock step was detected and the offset re-seeded.
     ClockStep,
+    /// An operator console asked the holder to hand over authority (issue #15); it waits
+    /// for the holder's release or a staff grant.
+    HandoverRequested {
+        /// The asking session.
+        session: SessionId,
+    },
+    /// The holder released authority.
+    Released {
+        /// The session that released it.
+        session: SessionId,
+    },
     /// A session was registered or closed.
     Session {
         /// The session.

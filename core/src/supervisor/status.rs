@@ -147,6 +147,9 @@ flag_set! {
         LOCAL_CONTROL = 18,
         /// The go-to-pose target is reached.
         GOAL_REACHED = 19,
+        /// The operator released authority (a handover, issue #15): motion stopped; the next
+        /// holder re-arms.
+        AUTHORITY_RELEASED = 20,
     }
 }
 

@@ -65,6 +65,11 @@ pub struct RemoteSettings {
     /// Hello for a name its certificate does not carry. None: the first `connect` endpoint's
     /// host (what TLS checks too). Needed when a router is dialled instead of the site.
     pub site_name: Option<String>,
+    /// Ask the site for authority on start and whenever the staff hold it (an operator's
+    /// console, as before issue #15). Off: only when the operator asks on the page (a proctor
+    /// holding an operator certificate, whose console must not take control as soon as it is
+    /// free). Default on. Observers never ask.
+    pub ask_for_authority: bool,
     /// The site's video link (None: the first `connect` endpoint's host, port + 1, as the site
     /// derives its own; [`gateway_link::video::default_addr`]).
     pub video_connect: Option<std::net::SocketAddr>,
@@ -90,6 +95,7 @@ impl Default for RemoteSettings {
             viewer: None,
             video_connect: None,
             site_name: None,
+            ask_for_authority: true,
             #[cfg(feature = "fault-injection")]
             faults: Faults::default(),
         }

@@ -64,4 +64,12 @@ pub struct RemoteReport {
     pub downlink_refused: downlink::DownlinkCounts,
     /// The console page's counters (`--input console`).
     pub console: Option<gateway_core::console::PageCounts>,
+    /// Beats sent (an observer console's heartbeat for the site's participants list).
+    pub beats_sent: u64,
+    /// Times the operator asked for control on the page (issue #15).
+    pub authority_asked: u64,
+    /// Times the operator handed control over on the page.
+    pub authority_released: u64,
+    /// The participants list as last received from the site.
+    pub participants: Vec<gateway_core::gate::Participant>,
 }

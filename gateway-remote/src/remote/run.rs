@@ -12,11 +12,12 @@ use zenoh::Wait;
 
 use certs::session::Signer;
 use certs::{Role, TlsFiles};
+use gateway_core::console::AuthorityIntent;
 use gateway_core::latency::{ChannelStats, LinkHealth, LinkWindow};
 use gateway_core::protocol::keys;
 use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
-    self, Authenticated, RemoteBody, RemoteToSite, SiteScene, SiteState, SiteToRemote,
+    self, Authenticated, RemoteBody, RemoteToSite, Roster, SiteScene, SiteState, SiteToRemote,
 };
 use gateway_core::record::{self, schema, topics};
 use gateway_core::supervisor::{Reason, State};
@@ -32,6 +33,10 @@ use crate::input::InputSource;
 
 /// The newest of a site message, and when it came.
 type Latest<T> = (Box<T>, Instant);
+
+/// An observer console's beat period: 100 ms, ten a second (enough for the site's 1 s health
+/// window to see a loss of a tenth; `gateway_core::gate::heard`).
+const BEAT_EVERY: Duration = Duration::from_millis(100);
 
 fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
@@ -58,15 +63,54 @@ struct LinkNow {
 
 /// What the console page is told every [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY):
 /// the site's state and every reason in words, authority, the link, what this console sends.
+/// The newest message of one kind the site sealed for this session on `key` (and when it came),
+/// kept by a subscriber (returned: it lives as long as it is held).
+#[allow(clippy::type_complexity)]
+fn keep_latest<T: Send + 'static>(
+    z: &zenoh::Session,
+    key: &'static str,
+    downlink: &Downlink,
+    pick: fn(SiteToRemote) -> Option<Box<T>>,
+) -> anyhow::Result<(Arc<Mutex<Option<Latest<T>>>>, zenoh::pubsub::Subscriber<()>)> {
+    let latest: Arc<Mutex<Option<Latest<T>>>> = Arc::new(Mutex::new(None));
+    let subscriber = {
+        let latest = latest.clone();
+        let downlink = downlink.clone();
+        z.declare_subscriber(key)
+            .callback(move |sample| {
+                if let Some(m) = downlink.open(&sample.payload().to_bytes()).and_then(pick) {
+                    if let Ok(mut l) = latest.lock() {
+                        *l = Some((m, Instant::now()));
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+    };
+    Ok((latest, subscriber))
+}
+
+/// What the console has of the site's messages: the newest state (and when it came), the
+/// newest scene and participants list (and their ages).
+struct FromSite<'a> {
+    latest: Option<&'a (SiteState, Instant)>,
+    scene: Option<(&'a SiteScene, Duration)>,
+    roster: Option<(&'a Roster, Duration)>,
+}
+
 fn console_status(
     role: Role,
     session: gateway_core::protocol::SessionId,
     link: LinkNow,
-    latest: Option<&(SiteState, Instant)>,
-    scene: Option<(&SiteScene, Duration)>,
+    from_site: FromSite<'_>,
     sent: &crate::input::OperatorInput,
     console: &crate::viewer::Console,
 ) -> String {
+    let FromSite {
+        latest,
+        scene,
+        roster,
+    } = from_site;
     let (health, forged_now) = (link.health, link.forged_now);
     let site = latest.map(|(s, received)| {
         serde_json::json!({
@@ -106,6 +150,8 @@ fn console_status(
         "scene": scene.map(|(s, _)| s),
         "scene_age_ms": scene.map(|(_, age)| age.as_secs_f64() * 1e3),
         "awaiting_release": console.awaiting_release(),
+        "participants": roster.map(|(r, _)| &r.participants),
+        "roster_age_ms": roster.map(|(_, age)| age.as_secs_f64() * 1e3),
     })
     .to_string()
 }
@@ -322,22 +368,16 @@ pub fn run(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
-    // The site's 3D scene (its arm, magnet, keep-out volumes, twin), for the console's 3D view.
-    let latest_scene: Arc<Mutex<Option<Latest<SiteScene>>>> = Arc::new(Mutex::new(None));
-    let _scenes = {
-        let latest = latest_scene.clone();
-        let downlink = downlink.clone();
-        z.declare_subscriber(keys::SCENE)
-            .callback(move |sample| {
-                if let Some(SiteToRemote::Scene(s)) = downlink.open(&sample.payload().to_bytes()) {
-                    if let Ok(mut l) = latest.lock() {
-                        *l = Some((s, Instant::now()));
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
-    };
+    // The site's 3D scene (its arm, magnet, keep-out volumes, twin), for the console's 3D view,
+    // and who is connected with their link health (issue #15), for its participants list.
+    let (latest_scene, _scenes) = keep_latest(&z, keys::SCENE, &downlink, |m| match m {
+        SiteToRemote::Scene(s) => Some(s),
+        _ => None,
+    })?;
+    let (latest_roster, _roster) = keep_latest(&z, keys::ROSTER, &downlink, |m| match m {
+        SiteToRemote::Roster(r) => Some(r),
+        _ => None,
+    })?;
     let video = gateway_link::video::VideoClient::start(video_addr, &files, Arc::new(sink.clone()))
         .with_context(|| format!("the video link to {video_addr}"))?;
     let decoder_stop = Arc::new(AtomicBool::new(false));
@@ -434,7 +474,23 @@ pub fn run(
         )?;
         Ok(bytes)
     };
-    let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+    let is_operator = role == Role::Operator;
+    // Whether this console asks for authority by itself (on start, and whenever the staff hold
+    // it); after the operator hands over on the page, only when asked again.
+    let mut asking = is_operator && config.ask_for_authority;
+    if asking {
+        let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+    }
+    // An observer's beats (it may not put on the command key, whose commands are every other
+    // console's heartbeat): the site's participants list tells how well it hears each console.
+    let beat_up = z
+        .declare_publisher(keys::PROCTOR_UP)
+        .priority(zenoh::qos::Priority::InteractiveLow)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let mut beat_seq = 0u64;
+    let mut next_beat = Instant::now();
 
     let mut next = Instant::now();
     let mut seq = 0u64;
@@ -449,7 +505,6 @@ pub fn run(
     let mut unauthenticated_seen = 0u64;
     let mut next_forgery_note = Instant::now();
     let mut next_authority_request = Instant::now() + Duration::from_secs(1);
-    let is_operator = role == Role::Operator;
     let mut next_reconnect = Instant::now();
     let mut reconnect: Option<
         std::sync::mpsc::Receiver<anyhow::Result<certs::session::Established>>,
@@ -518,7 +573,9 @@ pub fn run(
                     if config.status_every.is_some() {
                         eprintln!("remote: link lost and back: new session {:016x}", session.0);
                     }
-                    let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+                    if asking {
+                        let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
+                    }
                 }
                 Err(e) => log_event(3, format!("re-handshake failed: {e:#}")),
             }
@@ -593,10 +650,7 @@ pub fn run(
                     }
                 }
             }
-            if is_operator
-                && !mine
-                && s.authority.is_none()
-                && Instant::now() >= next_authority_request
+            if asking && !mine && s.authority.is_none() && Instant::now() >= next_authority_request
             {
                 next_authority_request = Instant::now() + Duration::from_secs(1);
                 let _ = up.put(send(RemoteBody::RequestAuthority)?).wait();
@@ -605,10 +659,39 @@ pub fn run(
             report.site_accepted = s.accepted;
             report.site_rejected = s.rejected;
         }
+        // The operator's ask on the page: for control (also from another console, a handover
+        // request), or to hand it over. The site decides; the state and the roster show it.
+        if let Some(intent) = console.as_ref().and_then(|c| c.take_authority_intent()) {
+            let (body, what) = match intent {
+                AuthorityIntent::Request => {
+                    asking = true;
+                    report.authority_asked += 1;
+                    (RemoteBody::RequestHandover, "asked for control")
+                }
+                AuthorityIntent::Release => {
+                    asking = false;
+                    report.authority_released += 1;
+                    (RemoteBody::ReleaseAuthority, "handed control over")
+                }
+            };
+            let _ = up.put(send(body)?).wait();
+            log_event(2, format!("the operator {what} on the console page"));
+        }
+        if role == Role::Observer && Instant::now() >= next_beat {
+            next_beat = Instant::now() + BEAT_EVERY;
+            beat_seq += 1;
+            let _ = beat_up
+                .put(send(RemoteBody::Beat { seq: beat_seq })?)
+                .wait();
+        }
         if let Some(c) = &console {
             if Instant::now() >= next_console_status {
                 next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
                 let scene = latest_scene.lock().ok().and_then(|s| s.clone());
+                let roster = latest_roster.lock().ok().and_then(|r| r.clone());
+                if let Some((r, _)) = &roster {
+                    report.participants = r.participants.clone();
+                }
                 let stream = state_stream.lock().map(|c| c.clone()).unwrap_or_default();
                 let health = link_window.update(
                     clock.now(),
@@ -627,8 +710,11 @@ pub fn run(
                     role,
                     session,
                     link,
-                    latest.as_ref(),
-                    scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
+                    FromSite {
+                        latest: latest.as_ref(),
+                        scene: scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
+                        roster: roster.as_ref().map(|(r, at)| (&**r, at.elapsed())),
+                    },
                     &sample,
                     c,
                 ));
@@ -688,6 +774,7 @@ pub fn run(
     report.fluoro = sink.stats();
     report.downlink_refused = downlink.counts();
     report.console = console.as_ref().map(|c| c.counts());
+    report.beats_sent = beat_seq;
     if !rtts.is_empty() {
         report.control_rtt_ms = rtts.p50_p99_max();
     }

@@ -19,7 +19,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
-use gateway_core::console::{PageFault, PageView, MAX_PAGE_MESSAGE};
+use gateway_core::console::{AuthorityIntent, PageFault, PageView, MAX_PAGE_MESSAGE};
 use gateway_core::fluoro::FrameHeader;
 use gateway_core::proctor::{ProctorMsg, Relayed};
 use gateway_core::protocol::remote_to_site::ShownFrame;
@@ -60,6 +60,9 @@ pub struct Console {
     /// Chat and telestration from the site (every console's), to the page.
     relayed: Mutex<std::collections::VecDeque<Relayed>>,
     relayed_new: tokio::sync::Notify,
+    /// The page's newest ask about authority, for the command loop (the newest wins: asking
+    /// and then handing over is a hand-over).
+    authority: Mutex<Option<AuthorityIntent>>,
 }
 
 impl Console {
@@ -75,6 +78,7 @@ impl Console {
             proctor_rx: Mutex::new(Some(proctor_rx)),
             relayed: Mutex::new(std::collections::VecDeque::new()),
             relayed_new: tokio::sync::Notify::new(),
+            authority: Mutex::new(None),
         })
     }
 
@@ -98,6 +102,11 @@ impl Console {
     /// The page's proctor messages, for the sender (taken once).
     pub fn take_proctor_messages(&self) -> Option<std::sync::mpsc::Receiver<ProctorMsg>> {
         self.proctor_rx.lock().ok()?.take()
+    }
+
+    /// The page's ask about authority since the last call, if any (for the command loop).
+    pub fn take_authority_intent(&self) -> Option<AuthorityIntent> {
+        self.authority.lock().ok()?.take()
     }
 
     /// A proctor message the site relayed, for the page.
@@ -169,6 +178,35 @@ impl Console {
         }
     }
 
+    /// A proctor message from the page, queued for the site; why not, if it is refused.
+    fn proctor_out(&self, p: Result<ProctorMsg, String>) -> Option<String> {
+        match p {
+            Ok(msg) => self
+                .proctor_tx
+                .try_send(msg)
+                .err()
+                .map(|_| "too many proctor messages waiting".to_string()),
+            Err(why) => Some(why),
+        }
+    }
+
+    /// The page's ask about authority, for the command loop (an observer's page has no such
+    /// controls, and is refused); why not, if it is refused.
+    fn authority_ask(&self, a: Result<AuthorityIntent, String>) -> Option<String> {
+        match a {
+            Ok(_) if self.read_only() => {
+                Some("an observer console cannot hold authority".to_string())
+            }
+            Ok(intent) => {
+                if let Ok(mut slot) = self.authority.lock() {
+                    *slot = Some(intent);
+                }
+                None
+            }
+            Err(why) => Some(why),
+        }
+    }
+
     /// Serve an attached page's socket until it closes, is idle for [`IDLE_CLOSE`], or
     /// `shutdown`. The page must already be [`attach`](Self::attach)ed; it is detached here
     /// however this ends.
@@ -206,19 +244,17 @@ impl Console {
                         // Closed, or a protocol error (oversized, malformed frame): done.
                         Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
                     };
-                    // Chat and telestration: to the site, never to the page view (no intent,
-                    // no heartbeat).
-                    if let Some(p) = gateway_core::console::page_proctor(&bytes) {
-                        let refused = match p {
-                            Ok(msg) => self
-                                .proctor_tx
-                                .try_send(msg)
-                                .err()
-                                .map(|_| "too many proctor messages waiting".to_string()),
-                            Err(why) => Some(why),
-                        };
+                    // Chat and telestration to the site, asking for or handing over control to
+                    // the command loop: never to the page view (no intent, no heartbeat).
+                    let aside = if let Some(p) = gateway_core::console::page_proctor(&bytes) {
+                        Some(("proctor_refused", self.proctor_out(p)))
+                    } else {
+                        gateway_core::console::page_authority(&bytes)
+                            .map(|a| ("refused", self.authority_ask(a)))
+                    };
+                    if let Some((key, refused)) = aside {
                         if let Some(why) = refused {
-                            let text = serde_json::json!({ "proctor_refused": why }).to_string();
+                            let text = serde_json::json!({ key: why }).to_string();
                             if ws.send(Message::text(text)).await.is_err() {
                                 break;
                             }

@@ -21,7 +21,7 @@ use nalgebra::Vector3;
 use certs::TlsFiles;
 use gateway_core::gate::{Bytes, Gate};
 use gateway_core::kinematics::ArmModel;
-use gateway_core::protocol::wire::{ProbeMsg, SiteState, SiteToRemote};
+use gateway_core::protocol::wire::{ProbeMsg, Roster, SiteState, SiteToRemote};
 use gateway_core::record::journal::{self, Delivered, Entry, Input, Output};
 use gateway_core::record::topics;
 use gateway_core::supervisor::{
@@ -40,6 +40,10 @@ use crate::config::SiteConfig;
 use crate::drivers::Drivers;
 use crate::imaging::TwinInput;
 use crate::relay::RelayStats;
+
+/// Participants lists a second for the consoles and the panel: 4 (a handover request or a
+/// console going silent shows within 250 ms; the list is a few hundred bytes per console).
+pub const ROSTER_RATE_HZ: f64 = 4.0;
 
 /// SCHED_FIFO priority of the loop: on a loaded 2-core machine a normal-priority loop was seen
 /// to start the TTL stop up to 30 ms late (above the harness relay's 45 and the remote's 40).
@@ -101,6 +105,10 @@ pub struct ControlLoop {
     state_every: u64,
     /// Ticks between scenes for the consoles' 3D view ([`super::scene::SCENE_RATE_HZ`]).
     scene_every: u64,
+    /// Ticks between participants lists ([`ROSTER_RATE_HZ`]).
+    roster_every: u64,
+    /// The participants list as last built (the consoles and the panel show it).
+    roster: Vec<gateway_core::gate::Participant>,
     state_seq: u64,
     next_status: Instant,
     pose_every: Duration,
@@ -218,6 +226,8 @@ impl ControlLoop {
             periods: Distribution::micros(),
             state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
             scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
+            roster_every: ((1.0 / ROSTER_RATE_HZ) / dt).round().max(1.0) as u64,
+            roster: Vec::new(),
             state_seq: 0,
             next_status: Instant::now(),
             pose_every: Duration::from_secs_f64(1.0 / config.file.record.pose_rate_hz),
@@ -380,7 +390,8 @@ impl ControlLoop {
                 continue;
             };
             match result {
-                Ok(relayed) => {
+                Ok(None) => self.report.proctor.beats += 1,
+                Ok(Some(relayed)) => {
                     self.report.proctor.relayed += 1;
                     if let (Some(panel), gateway_core::proctor::ProctorMsg::Chat { text }) =
                         (&mut self.panel, &relayed.msg)
@@ -663,6 +674,22 @@ impl ControlLoop {
                 .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
             self.wiring.publisher.send(Outbound::Scene, sealed);
         }
+        if self.report.ticks.is_multiple_of(self.roster_every) {
+            self.roster = self.gate.roster(
+                now,
+                out.status.authority,
+                self.sup.pending_request(),
+                out.status.rtt,
+            );
+            let roster = Roster {
+                site_time_ns: now.as_nanos(),
+                participants: self.roster.clone(),
+            };
+            let sealed = self
+                .gate
+                .seal_for_all(&SiteToRemote::Roster(Box::new(roster)));
+            self.wiring.publisher.send(Outbound::Roster, sealed);
+        }
         let Some(every) = self.status_every else {
             return;
         };
@@ -687,8 +714,7 @@ impl ControlLoop {
             now,
             self.report.ticks,
             &out.status,
-            &self.sup,
-            &self.gate,
+            &self.roster,
             self.estop_input,
             stopped,
             self.wiring.recorder.as_ref(),

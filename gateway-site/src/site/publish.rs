@@ -24,6 +24,8 @@ pub enum Outbound {
     Scene,
     /// A relayed chat or telestration message (InteractiveLow, dropped under congestion).
     Proctor,
+    /// The participants list (InteractiveLow, dropped under congestion).
+    Roster,
     /// A log line for stderr.
     Log,
 }
@@ -67,24 +69,18 @@ pub fn spawn(
 ) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
     let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
     let probe_pub = gateway_link::zenoh_config::control_publisher(z, keys::PROBE)?;
-    let state_pub = z
-        .declare_publisher(keys::STATE)
-        .priority(Priority::InteractiveHigh)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
-    let scene_pub = z
-        .declare_publisher(keys::SCENE)
-        .priority(Priority::InteractiveLow)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
-    let proctor_pub = z
-        .declare_publisher(keys::PROCTOR_DOWN)
-        .priority(Priority::InteractiveLow)
-        .congestion_control(CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    // Every publication drops rather than queues under congestion (docs/protocol.md).
+    let dropping = |key: &'static str, priority: Priority| {
+        z.declare_publisher(key)
+            .priority(priority)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publisher: {e}"))
+    };
+    let state_pub = dropping(keys::STATE, Priority::InteractiveHigh)?;
+    let scene_pub = dropping(keys::SCENE, Priority::InteractiveLow)?;
+    let roster_pub = dropping(keys::ROSTER, Priority::InteractiveLow)?;
+    let proctor_pub = dropping(keys::PROCTOR_DOWN, Priority::InteractiveLow)?;
     let (proctor_tx, proctor_rx) = sync_channel::<Vec<u8>>(256);
     {
         let shutdown = shutdown.clone();
@@ -109,6 +105,7 @@ pub fn spawn(
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
                     Outbound::Scene => &scene_pub,
+                    Outbound::Roster => &roster_pub,
                     Outbound::Proctor => continue, // its own thread
                     Outbound::Log => {
                         eprintln!("{}", String::from_utf8_lossy(&bytes));

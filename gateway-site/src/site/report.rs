@@ -100,6 +100,8 @@ pub struct SiteReport {
 pub struct ProctorStats {
     /// Relayed to every console.
     pub relayed: u64,
+    /// Observer consoles' beats counted for the participants' link health (not relayed).
+    pub beats: u64,
     /// Refused, by reason.
     pub refused: HashMap<&'static str, u64>,
     /// Dropped because their queue (in, or out to the consoles) was full.

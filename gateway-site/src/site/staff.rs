@@ -11,12 +11,11 @@ use std::sync::mpsc::Receiver;
 use std::sync::Arc;
 use std::time::Duration;
 
-use gateway_core::gate::Gate;
 use gateway_core::panel::{
     event_words, AlarmChange, Alarms, Conditions, EventLog, PanelCommand, PanelInputs, PanelState,
 };
 use gateway_core::record::{foxglove_log, topics};
-use gateway_core::supervisor::{Event, StaffAction, Status, Supervisor};
+use gateway_core::supervisor::{Event, StaffAction, Status};
 use gateway_core::time::Time;
 use gateway_link::recorder::RecordHandle;
 
@@ -110,8 +109,7 @@ impl StaffPanel {
         now: Time,
         tick: u64,
         status: &Status,
-        sup: &Supervisor,
-        gate: &Gate,
+        participants: &[gateway_core::gate::Participant],
         estop_input: bool,
         recording_stopped: Option<String>,
         rec: Option<&RecordHandle>,
@@ -141,14 +139,12 @@ impl StaffPanel {
         };
         let changes = self.alarms.update(now, &conditions);
         self.alarm_changes(now, &changes, rec);
-        let sessions: Vec<_> = gate.sessions().collect();
         let state = PanelState::build(PanelInputs {
             at: now,
             state: status.state,
             reasons: status.reasons,
             authority: status.authority,
-            pending: sup.pending_request(),
-            sessions: &sessions,
+            participants,
             xray_on: xray,
             estop_input,
             alarms: &self.alarms,

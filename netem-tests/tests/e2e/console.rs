@@ -19,7 +19,21 @@ pub(crate) fn console_remote(
     duration_s: f64,
     report: &Path,
 ) -> Child {
+    console_remote_with(port, pki, identity, viewer_port, duration_s, report, &[])
+}
+
+/// [`console_remote`] with more arguments.
+pub(crate) fn console_remote_with(
+    port: u16,
+    pki: &Path,
+    identity: &str,
+    viewer_port: u16,
+    duration_s: f64,
+    report: &Path,
+    extra: &[&str],
+) -> Child {
     remote_command(port, pki, identity)
+        .args(extra)
         .args([
             "--input",
             "console",
@@ -91,7 +105,7 @@ fn forward(b: &mut Browser, down: bool) {
 /// Press the deadman (after a release) and drive +x until the site is in Teleop. A try can
 /// miss when this 2-core machine stalls a gateway while Chromium renders (the commands expire
 /// and the site holds, as it must): up to three tries.
-fn drive(b: &mut Browser, site: &Site, what: &str) {
+pub(crate) fn drive(b: &mut Browser, site: &Site, what: &str) {
     for _ in 0..3 {
         space(b, false);
         forward(b, false);
@@ -113,7 +127,7 @@ fn drive(b: &mut Browser, site: &Site, what: &str) {
     );
 }
 
-fn in_teleop(site: &Site) -> bool {
+pub(crate) fn in_teleop(site: &Site) -> bool {
     transitions(site, 0)
         .last()
         .is_some_and(|(_, l)| l.ends_with("→ Teleop ()"))

@@ -41,7 +41,7 @@ fn p50_p99(v: &[f64]) -> [f64; 2] {
 }
 
 /// CPU seconds used so far by `root` and every process under it (utime + stime, `/proc`).
-fn tree_cpu_s(root: u32) -> f64 {
+pub(crate) fn tree_cpu_s(root: u32) -> f64 {
     let mut procs = Vec::new();
     for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
         let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {

@@ -11,6 +11,7 @@ mod console_bench;
 mod control;
 mod downlink;
 mod fluoro;
+mod handover;
 mod handshake;
 mod proctoring;
 mod recording;

@@ -10,6 +10,7 @@ use serde_json::{json, Value};
 use crate::browser::Browser;
 use crate::common::*;
 use crate::console::console_remote;
+use crate::console_bench::tree_cpu_s;
 
 fn value(b: &mut Browser, expr: &str) -> Value {
     let v = b.eval(&format!("JSON.stringify({expr})"));
@@ -46,6 +47,56 @@ fn operator_phase(dir: &TempDir, pki: &Path, port: u16, seconds: f64, name: &str
     [rtt(0), rtt(1)]
 }
 
+/// Pointer latency (ms) from the page `from` to each of `to`: its pointer messages as the
+/// others received them (Unix ms on both sides, the same machine's clock), matched by the x each
+/// pointer names (0.1 + k / 10000). Asserts that nine in ten arrived.
+fn pointer_latency(b: &mut Browser, from: &(String, String), to: &[(String, String)]) -> Vec<f64> {
+    b.use_page(from);
+    let me = value(b, "consoleState.status.session");
+    let sent = value(b, "proctorState.sent");
+    let own: std::collections::HashMap<i64, f64> = sent
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["x"].is_number())
+        .map(|s| {
+            (
+                (s["x"].as_f64().unwrap() * 1e6).round() as i64,
+                s["t"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let mut latency = Vec::new();
+    for p in to {
+        b.use_page(p);
+        let got = value(b, "proctorState.got");
+        let from_first: Vec<(i64, f64)> = got
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|g| g["author"] == me && g["x"].is_number())
+            .map(|g| {
+                (
+                    (g["x"].as_f64().unwrap() * 1e6).round() as i64,
+                    g["t"].as_f64().unwrap(),
+                )
+            })
+            .collect();
+        assert!(
+            from_first.len() * 10 >= own.len() * 9,
+            "{} of the drawer's {} pointer messages arrived",
+            from_first.len(),
+            own.len()
+        );
+        latency.extend(
+            from_first
+                .iter()
+                .filter_map(|(x, g)| own.get(x).map(|s| g - s)),
+        );
+    }
+    latency
+}
+
 /// Draw continuously on the page: a pointer at 20 Hz and a freehand stroke every 500 ms, both
 /// planes (what a proctor does while explaining).
 const DRAW: &str = "(() => { let k = 0; window.drawing = setInterval(() => { k++; \
@@ -60,7 +111,15 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
     let (_serial, dir, pki, port) = setup("proctoring");
     let panel_port = free_tcp_port();
     let extra = format!("[fluoro]\npixels = 256\n[panel]\nlisten = \"127.0.0.1:{panel_port}\"\n");
-    let site = Site::in_dir(&dir, port, &extra, 150.0);
+    let site = Site::in_dir(&dir, port, &extra, 170.0);
+    // The site's CPU while the operator drives alone, with three proctors connected, and with
+    // them drawing: each phase the same length, the same operator script.
+    let site_cpu = |phase: &mut dyn FnMut() -> [f64; 2]| {
+        let before = tree_cpu_s(site.child.id());
+        let rtt = phase();
+        (rtt, tree_cpu_s(site.child.id()) - before)
+    };
+    let (_, cpu_alone) = site_cpu(&mut || operator_phase(&dir, &pki, port, 8.0, "alone"));
     let names = ["proctor1", "proctor2", "proctor3"];
     let mut remotes = Vec::new();
     let mut urls = Vec::new();
@@ -96,62 +155,26 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
     }
 
     // Control path, quiet then with three proctors drawing continuously: same site, same pages.
-    let quiet = operator_phase(&dir, &pki, port, 8.0, "quiet");
+    let (quiet, cpu_quiet) = site_cpu(&mut || operator_phase(&dir, &pki, port, 8.0, "quiet"));
     for p in &pages {
         b.use_page(p);
         b.eval(DRAW);
     }
-    let drawing = operator_phase(&dir, &pki, port, 8.0, "drawing");
+    let (drawing, cpu_drawing) = site_cpu(&mut || operator_phase(&dir, &pki, port, 8.0, "drawing"));
+    // Per proctor, in percent of one core over the phase (the phase's length as the operator's
+    // run, its start-up included: about 8.5 s).
+    let per = |more: f64, less: f64| (more - less) / 3.0 / 8.5 * 100.0;
+    eprintln!(
+        "proctoring: site CPU s per phase: alone {cpu_alone:.2}, three proctors connected {cpu_quiet:.2}, drawing {cpu_drawing:.2}; per added proctor ~{:.1} % of a core connected, ~{:.1} % more drawing",
+        per(cpu_quiet, cpu_alone),
+        per(cpu_drawing, cpu_quiet)
+    );
     for p in &pages {
         b.use_page(p);
         b.eval("clearInterval(window.drawing), true");
     }
-    // Annotation latency: proctor1's messages as the other two received them (Unix ms on both
-    // sides, the same machine's clock), matched by order.
-    b.use_page(&pages[0]);
-    let me = value(&mut b, "consoleState.status.session");
-    let sent = value(&mut b, "proctorState.sent");
-    // Each pointer's x names it (0.1 + k / 10000): sent and received are matched by it.
-    let own: std::collections::HashMap<i64, f64> = sent
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|s| s["x"].is_number())
-        .map(|s| {
-            (
-                (s["x"].as_f64().unwrap() * 1e6).round() as i64,
-                s["t"].as_f64().unwrap(),
-            )
-        })
-        .collect();
-    let mut latency = Vec::new();
-    for p in &pages[1..] {
-        b.use_page(p);
-        let got = value(&mut b, "proctorState.got");
-        let from_first: Vec<(i64, f64)> = got
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|g| g["author"] == me && g["x"].is_number())
-            .map(|g| {
-                (
-                    (g["x"].as_f64().unwrap() * 1e6).round() as i64,
-                    g["t"].as_f64().unwrap(),
-                )
-            })
-            .collect();
-        assert!(
-            from_first.len() * 10 >= own.len() * 9,
-            "{} of proctor1's {} pointer messages arrived",
-            from_first.len(),
-            own.len()
-        );
-        latency.extend(
-            from_first
-                .iter()
-                .filter_map(|(x, g)| own.get(x).map(|s| g - s)),
-        );
-    }
+    // Annotation latency: proctor1's messages as the other two received them.
+    let mut latency = pointer_latency(&mut b, &pages[0], &pages[1..]);
     let (a50, a99) = (
         percentile(&mut latency, 0.5),
         percentile(&mut latency, 0.99),
@@ -353,4 +376,95 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
     let (code, v) = record_tool(&["replay"], &file);
     assert_eq!(code, 0, "{v}");
     assert_eq!(v["diverged"], 0, "{v}");
+}
+
+#[test]
+fn through_the_harness_at_continental_delay_a_drawing_reaches_the_other_proctor_within_a_round_trip(
+) {
+    // Each proctor's console through an impairment relay of its own with the catalog's
+    // `continental` link (25 ms each way, 2 ms jitter), so a pointer crosses the delay twice:
+    // drawer → site, site → the other console.
+    let (_serial, dir, pki, port) = setup("proctoring-continental");
+    let site = Site::in_dir(&dir, port, "[fluoro]\npixels = 256\n", 120.0);
+    let scenario = netem_tests::scenario::Scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/continental.toml"),
+    )
+    .unwrap();
+    let plan = scenario.plan().unwrap();
+    let site_addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let video_addr: std::net::SocketAddr = format!("127.0.0.1:{}", port + 1).parse().unwrap();
+    let names = ["proctor1", "proctor2"];
+    let mut remotes = Vec::new();
+    let mut relays = Vec::new();
+    let mut urls = Vec::new();
+    for (i, n) in names.iter().enumerate() {
+        issue_as(&pki, certs::Role::Observer, n);
+        let relay = netem_tests::relay::Relay::start(
+            site_addr,
+            video_addr,
+            plan.up.clone(),
+            plan.down.clone(),
+            scenario.seed + i as u64,
+            Vec::new(),
+        )
+        .unwrap();
+        let viewer = free_tcp_port();
+        let video = relay.video_addr.to_string();
+        let r = crate::console::console_remote_with(
+            relay.addr.port(),
+            &pki,
+            n,
+            viewer,
+            100.0,
+            &dir.0.join(format!("{n}.json")),
+            &["--video-connect", &video],
+        );
+        remotes.push((Reap(r.id()), r));
+        relays.push(relay);
+        urls.push(format!("http://127.0.0.1:{viewer}/"));
+    }
+    let mut b = Browser::open(&dir.0.join("chromium"), &urls[0]);
+    let pages = [b.current_page(), b.add_page(&urls[1])];
+    for (i, p) in pages.iter().enumerate() {
+        b.use_page(p);
+        assert!(
+            b.wait_for(
+                "consoleState.open && consoleState.status && consoleState.status.site && consoleState.status.participants && consoleState.status.participants.length === 2",
+                Duration::from_secs(40)
+            ),
+            "{}'s page: {}",
+            names[i],
+            b.eval("JSON.stringify(consoleState.status)")
+        );
+    }
+    b.use_page(&pages[0]);
+    b.eval(DRAW);
+    std::thread::sleep(Duration::from_secs(8));
+    b.eval("clearInterval(window.drawing), true");
+    std::thread::sleep(Duration::from_millis(500));
+    let mut latency = pointer_latency(&mut b, &pages[0], &pages[1..]);
+    let (a50, a99) = (
+        percentile(&mut latency, 0.5),
+        percentile(&mut latency, 0.99),
+    );
+    drop(b);
+    for (reap, r) in remotes {
+        interrupt(&r);
+        let _ = wait_any(r);
+        reap.done();
+    }
+    let relayed: Vec<_> = relays.into_iter().map(|r| r.finish()).collect();
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    eprintln!(
+        "proctoring at continental delay (25 ms each way, twice): annotation drawer → other console p50 {a50:.1} ms p99 {a99:.1} ms ({} deliveries); relays forwarded up {:?} down {:?}",
+        latency.len(),
+        relayed.iter().map(|r| r.up_out).collect::<Vec<_>>(),
+        relayed.iter().map(|r| r.down_out).collect::<Vec<_>>(),
+    );
+    // The path crosses the delay twice: no faster than 50 ms, or the relay was not in it.
+    assert!(a50 >= 50.0, "p50 {a50:.1} ms: the relay's delay is missing");
+    // Teleproctoring products aim at 200–400 ms (issue #15); a guard as on loopback.
+    assert!(a50 < 250.0, "annotation latency p50 {a50:.1} ms");
+    assert_eq!(num(&s, &["sessions", "observer"]), 2.0, "{s}");
 }

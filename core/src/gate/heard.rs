@@ -1,0 +1,243 @@
+//! How well the site hears each console: the link health in the participants list (issue #15,
+//! "a participants list with roles and link health").
+//!
+//! Every console, operator or observer, sends commands at its fixed rate whether or not it holds
+//! authority (the others are refused as `NoAuthority`, and counted), so the commands are a
+//! heartbeat the site can judge without trusting anything the console says about itself: how
+//! long since the last authenticated message, how many arrived in the last whole second, and,
+//! from the gaps in their sequence numbers, how many were lost on the way. Only authenticated
+//! envelopes count (the gate has checked their tag), so nobody can make another console look
+//! healthy or sick.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::time::Time;
+
+/// The window a rate and a loss are counted over: 1 s.
+pub const WINDOW: Duration = Duration::from_secs(1);
+
+/// Silent this long, a console is `late`: 100 ms, the command time-to-live (the holder's motion
+/// stops after it; MISSION.md, MoveIt Servo's 0.1 s).
+pub const LATE_AFTER: Duration = Duration::from_millis(100);
+
+/// Silent this long, a console is `silent`: 500 ms, the zenoh lease the consoles announce by
+/// default (after it the transport takes the console as gone).
+pub const SILENT_AFTER: Duration = Duration::from_millis(500);
+
+/// More than this share of a window's commands lost, the link is `lossy`: 2 % (at 200 Hz, four
+/// commands a second; the harness's `lossy-wifi` loses more).
+pub const LOSSY_ABOVE: f64 = 0.02;
+
+/// One console as heard.
+#[derive(Debug, Clone, Default)]
+pub struct Heard {
+    last: Option<Time>,
+    window: Option<Window>,
+    done: Option<Counted>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    start: Time,
+    received: u32,
+    /// The highest sequence number before this window (the last window's highest), if any.
+    before: Option<u64>,
+    first: Option<u64>,
+    highest: Option<u64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Counted {
+    end: Time,
+    received: u32,
+    sent: Option<u64>,
+    highest: Option<u64>,
+}
+
+/// A console's link health as the participants list shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkHealth {
+    /// Time since its last authenticated message, ms (none heard yet: none).
+    pub heard_ms_ago: Option<u32>,
+    /// Messages heard in the last whole window, per second.
+    pub per_s: u32,
+    /// Commands lost in the last whole window, percent (from the sequence numbers; none
+    /// before a whole window with commands).
+    pub loss_pct: Option<f32>,
+    /// In a word.
+    pub word: Health,
+}
+
+/// A console's link health in a word.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Health {
+    /// Heard within the command TTL, at most 2 % lost.
+    Good,
+    /// More than [`LOSSY_ABOVE`] of the last second's commands lost.
+    Lossy,
+    /// Nothing for [`LATE_AFTER`].
+    Late,
+    /// Nothing for [`SILENT_AFTER`], or never heard.
+    Silent,
+}
+
+impl Health {
+    /// Every word, in code order (the wire's `u8`).
+    pub const ALL: [Health; 4] = [Health::Good, Health::Lossy, Health::Late, Health::Silent];
+}
+
+impl Heard {
+    /// An authenticated message arrived at `at`; `seq` is a command's sequence number.
+    pub fn on_message(&mut self, at: Time, seq: Option<u64>) {
+        self.roll(at);
+        self.last = Some(self.last.map_or(at, |l| l.max(at)));
+        let before = self.done.and_then(|d| d.highest);
+        let w = self.window.get_or_insert(Window {
+            start: at,
+            received: 0,
+            before,
+            first: None,
+            highest: None,
+        });
+        w.received = w.received.saturating_add(1);
+        if let Some(seq) = seq {
+            w.first.get_or_insert(seq);
+            w.highest = Some(w.highest.map_or(seq, |h| h.max(seq)));
+        }
+    }
+
+    /// Close the windows that ended by `now`.
+    fn roll(&mut self, now: Time) {
+        let Some(w) = self.window else {
+            return;
+        };
+        if now < w.start + WINDOW {
+            return;
+        }
+        // Sent in the window: from the highest before it (or its first, less one) to its highest.
+        let sent = w.highest.map(|h| {
+            let from = w
+                .before
+                .or(w.first.map(|f| f.saturating_sub(1)))
+                .unwrap_or(h);
+            h.saturating_sub(from)
+        });
+        self.done = Some(Counted {
+            end: w.start + WINDOW,
+            received: w.received,
+            sent,
+            highest: w.highest.or(w.before),
+        });
+        self.window = None;
+    }
+
+    /// The health at `now` (closing windows that ended by then).
+    pub fn health(&mut self, now: Time) -> LinkHealth {
+        self.roll(now);
+        let ago = self.last.map(|l| now.saturating_since(l));
+        let (per_s, loss) = match self.done {
+            // A whole window has passed since the counted one: nothing was heard in it.
+            Some(d) if now >= d.end + WINDOW => (0, None),
+            Some(d) => (
+                d.received,
+                d.sent.filter(|s| *s > 0).map(|s| {
+                    let commands = u64::from(d.received).min(s);
+                    1.0 - commands as f64 / s as f64
+                }),
+            ),
+            None => (0, None),
+        };
+        let word = match ago {
+            None => Health::Silent,
+            Some(a) if a >= SILENT_AFTER => Health::Silent,
+            Some(a) if a >= LATE_AFTER => Health::Late,
+            _ if loss.is_some_and(|l| l > LOSSY_ABOVE) => Health::Lossy,
+            _ => Health::Good,
+        };
+        LinkHealth {
+            heard_ms_ago: ago.map(|a| u32::try_from(a.as_millis()).unwrap_or(u32::MAX)),
+            per_s,
+            loss_pct: loss.map(|l| (l * 100.0) as f32),
+            word,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(n: u64) -> Time {
+        Time::from_nanos(n * 1_000_000)
+    }
+
+    #[test]
+    fn a_steady_console_is_good_and_counted_per_second() {
+        let mut h = Heard::default();
+        for i in 0..400u64 {
+            h.on_message(ms(i * 5), Some(i + 1));
+        }
+        let now = ms(2000);
+        let health = h.health(now);
+        assert_eq!(health.per_s, 200);
+        assert_eq!(health.loss_pct, Some(0.0));
+        assert_eq!(health.heard_ms_ago, Some(5));
+        assert_eq!(health.word, Health::Good);
+    }
+
+    #[test]
+    fn gaps_in_the_sequence_are_loss() {
+        let mut h = Heard::default();
+        // 200 Hz for 2 s, every tenth command lost on the way.
+        for i in 0..400u64 {
+            if i % 10 != 9 {
+                h.on_message(ms(i * 5), Some(i + 1));
+            }
+        }
+        let health = h.health(ms(1999));
+        assert_eq!(health.per_s, 180);
+        let loss = health.loss_pct.unwrap();
+        assert!((loss - 10.0).abs() < 0.6, "{loss}");
+        assert_eq!(health.word, Health::Lossy);
+    }
+
+    #[test]
+    fn silence_is_late_then_silent_and_a_dead_window_counts_nothing() {
+        let mut h = Heard::default();
+        for i in 0..200u64 {
+            h.on_message(ms(i * 5), Some(i + 1));
+        }
+        assert_eq!(h.health(ms(995 + 99)).word, Health::Good);
+        assert_eq!(h.health(ms(995 + 100)).word, Health::Late);
+        assert_eq!(h.health(ms(995 + 500)).word, Health::Silent);
+        let later = h.health(ms(5000));
+        assert_eq!(later.word, Health::Silent);
+        assert_eq!(later.per_s, 0);
+        assert_eq!(later.heard_ms_ago, Some(4005));
+    }
+
+    #[test]
+    fn never_heard_is_silent() {
+        let mut h = Heard::default();
+        let health = h.health(ms(10));
+        assert_eq!(health.word, Health::Silent);
+        assert_eq!(health.heard_ms_ago, None);
+        assert_eq!(health.loss_pct, None);
+    }
+
+    #[test]
+    fn messages_without_a_sequence_number_count_but_say_nothing_about_loss() {
+        let mut h = Heard::default();
+        for i in 0..20u64 {
+            h.on_message(ms(i * 50), None);
+        }
+        let health = h.health(ms(1000));
+        assert_eq!(health.per_s, 20);
+        assert_eq!(health.loss_pct, None);
+        assert_eq!(health.word, Health::Good);
+    }
+}
