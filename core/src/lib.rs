@@ -45,6 +45,7 @@ pub mod estop;
 pub mod fluoro;
 pub mod gate;
 pub mod guidewire;
+pub mod igtl;
 pub mod kinematics;
 pub mod latency;
 pub mod magnet;
