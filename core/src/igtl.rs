@@ -225,19 +225,45 @@ pub struct ImageGeometry {
     pub centre: [f32; 3],
 }
 
-/// An IMAGE of 8-bit grey pixels, row by row (`pixels.len()` = columns × rows), in the RAS
-/// frame: the 72-byte image header (version 1, one component, scalar type 3 = uint8, endian 1 =
-/// big, coordinate 1 = RAS, the size, the matrix (direction × spacing for i, j, k, then the
-/// centre), the whole image as the subvolume) and the pixels. None if the pixels do not match
-/// the size.
-pub fn image(device: &str, timestamp: u64, g: &ImageGeometry, pixels: &[u8]) -> Option<Vec<u8>> {
+/// Grey pixels, row by row.
+#[derive(Debug, Clone, Copy)]
+pub enum Pixels<'a> {
+    /// 8-bit (scalar type 3, uint8).
+    U8(&'a [u8]),
+    /// 16-bit (scalar type 5, uint16; sent big-endian), a detector's raw counts.
+    U16(&'a [u16]),
+}
+
+impl Pixels<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Pixels::U8(p) => p.len(),
+            Pixels::U16(p) => p.len(),
+        }
+    }
+}
+
+/// An IMAGE of grey pixels in the RAS frame: the 72-byte image header (version 1, one
+/// component, the scalar type, endian 1 = big, coordinate 1 = RAS, the size, the matrix
+/// (direction × spacing for i, j, k, then the centre), the whole image as the subvolume) and
+/// the pixels. None if the pixels do not match the size.
+pub fn image(
+    device: &str,
+    timestamp: u64,
+    g: &ImageGeometry,
+    pixels: Pixels<'_>,
+) -> Option<Vec<u8>> {
     let [w, h] = g.size;
     if pixels.len() != usize::from(w) * usize::from(h) || w == 0 || h == 0 {
         return None;
     }
-    let mut body = Vec::with_capacity(72 + pixels.len());
+    let scalar = match pixels {
+        Pixels::U8(_) => 3,
+        Pixels::U16(_) => 5,
+    };
+    let mut body = Vec::with_capacity(72 + pixels.len() * 2);
     body.extend_from_slice(&1u16.to_be_bytes());
-    body.extend_from_slice(&[1, 3, 1, 1]);
+    body.extend_from_slice(&[1, scalar, 1, 1]);
     for v in [w, h, 1] {
         body.extend_from_slice(&v.to_be_bytes());
     }
@@ -248,8 +274,33 @@ pub fn image(device: &str, timestamp: u64, g: &ImageGeometry, pixels: &[u8]) -> 
     for v in [0, 0, 0, w, h, 1] {
         body.extend_from_slice(&v.to_be_bytes());
     }
-    body.extend_from_slice(pixels);
+    match pixels {
+        Pixels::U8(p) => body.extend_from_slice(p),
+        Pixels::U16(p) => body.extend(p.iter().flat_map(|v| v.to_be_bytes())),
+    }
     Some(message("IMAGE", device, timestamp, &body))
+}
+
+/// The STATUS the supervisor's state is shown as (the specification's codes): OK while the
+/// system may move (ready, teleoperation), manual mode under the staff's local control, panic on
+/// the emergency stop, time out when the remote's commands expired, hardware failure on a fault,
+/// not ready otherwise (disarmed, stopping, holding). With the state's name as the error name.
+pub fn status_of(
+    state: crate::supervisor::State,
+    reasons: crate::supervisor::Reason,
+) -> (StatusCode, &'static str) {
+    use crate::supervisor::{Reason, State};
+    let code = match state {
+        State::Ready | State::Teleop => StatusCode::Ok,
+        State::LocalControl => StatusCode::ManualMode,
+        State::EStop => StatusCode::Panic,
+        State::Fault => StatusCode::HardwareFailure,
+        State::Stopping | State::Hold if reasons.contains(Reason::COMMAND_EXPIRED) => {
+            StatusCode::TimeOut
+        }
+        State::Disarmed | State::Stopping | State::Hold => StatusCode::NotReady,
+    };
+    (code, state.name())
 }
 
 /// A client's byte stream, framed: each message's header is checked as soon as its 58 bytes are

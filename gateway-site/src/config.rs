@@ -310,6 +310,35 @@ impl Default for PanelConfig {
     }
 }
 
+/// The OpenIGTLink server for 3D Slicer and PLUS (issue #16): read-only, fluoroscopy as IMAGE,
+/// the magnet and the predicted tip as TRANSFORM and POSITION, the supervisor as STATUS.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IgtlConfig {
+    /// Serve it. Default false (issue #16: off by default; the demo turns it on).
+    pub enabled: bool,
+    /// Where. Default `127.0.0.1:18944`, the port Slicer's OpenIGTLinkIF connects to. Loopback
+    /// only: OpenIGTLink has no authentication or encryption, so a workstation elsewhere reaches
+    /// it through a tunnel of the hospital's, never an open port of the site.
+    pub listen: std::net::SocketAddr,
+    /// Pose and status messages a second to each client. Default 20 (Slicer's tracking panels
+    /// refresh at about that; PLUS sends tracking at 20–50 Hz).
+    pub rate_hz: f64,
+    /// Clients at once. Default 8; more are refused at connect.
+    pub max_clients: usize,
+}
+
+impl Default for IgtlConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: std::net::SocketAddr::from(([127, 0, 0, 1], gateway_core::igtl::DEFAULT_PORT)),
+            rate_hz: 20.0,
+            max_clients: 8,
+        }
+    }
+}
+
 /// The whole site configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -334,6 +363,8 @@ pub struct SiteConfigFile {
     pub fluoro: FluoroConfig,
     /// The staff panel page.
     pub panel: PanelConfig,
+    /// OpenIGTLink.
+    pub igtl: IgtlConfig,
 }
 
 fn check_fluoro(file: &mut SiteConfigFile, base: &Path) -> Result<(), ConfigError> {
@@ -520,6 +551,23 @@ impl SiteConfig {
                  screen's browser (docs/staff-panel.md)",
                 file.panel.listen
             )));
+        }
+        let igtl = &file.igtl;
+        if igtl.enabled && !igtl.listen.ip().is_loopback() {
+            return Err(ConfigError(format!(
+                "igtl.listen: {} is not a loopback address; OpenIGTLink has no authentication \
+                 or encryption, so the site serves it on loopback only (reach it through a \
+                 tunnel; docs/integrations.md)",
+                igtl.listen
+            )));
+        }
+        if !(igtl.rate_hz.is_finite() && igtl.rate_hz > 0.0 && igtl.rate_hz <= 100.0) {
+            return Err(ConfigError("igtl.rate_hz: must be within (0, 100]".into()));
+        }
+        if !(1..=64).contains(&igtl.max_clients) {
+            return Err(ConfigError(
+                "igtl.max_clients: must be within 1..=64".into(),
+            ));
         }
         if !(20..=2000).contains(&file.drivers.estop_heartbeat_ms) {
             return Err(ConfigError(
@@ -725,6 +773,13 @@ mod tests {
             ("[panel]\nlisten = \"0.0.0.0:8070\"\n", "panel.listen"),
             ("[panel]\nlisten = \"10.1.2.3:8070\"\n", "not a loopback"),
             ("[panel]\nport = 8070\n", "unknown field"),
+            (
+                "[igtl]\nenabled = true\nlisten = \"0.0.0.0:18944\"\n",
+                "igtl.listen",
+            ),
+            ("[igtl]\nrate_hz = 0.0\n", "igtl.rate_hz"),
+            ("[igtl]\nmax_clients = 0\n", "igtl.max_clients"),
+            ("[igtl]\nport = 18944\n", "unknown field"),
             (
                 "[sim]\nplan_branches_field_mt = 90.0\n",
                 "within (0, 80] mT",

@@ -25,6 +25,7 @@
 pub mod cli;
 pub mod config;
 pub mod drivers;
+pub mod igtl;
 pub mod imaging;
 pub mod panel;
 pub mod plan;

@@ -55,6 +55,13 @@ pub struct RelayIo {
     pub recorder: Option<RecordHandle>,
     /// Site time's epoch.
     pub epoch: Instant,
+    /// The OpenIGTLink server's feed, if it is on: each live frame's raw pixels and where they
+    /// lie (the configured C-arm of each plane).
+    pub igtl: Option<Arc<crate::igtl::Feed>>,
+    /// The patient frame's origin in the robot base frame, mm: the phantom sits at the
+    /// supervisor's field target, axes parallel (`imaging::twin`), so an image's centre in the
+    /// robot base frame is this plus the configured isocentre.
+    pub patient_origin_mm: [f64; 3],
 }
 
 /// What the relay did (part of the site's report).
@@ -270,6 +277,33 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             }
             let id = frame_id(pulse, f.plane);
             (io.on_capture)(f.plane, id, captured);
+            if let (Some(feed), Some(plane)) = (&io.igtl, config.planes.get(usize::from(f.plane))) {
+                let carm = crate::imaging::xray::CArm {
+                    lao_deg: plane.lao_deg,
+                    cranial_deg: plane.cranial_deg,
+                    pixels: config.pixels,
+                    ..Default::default()
+                };
+                let unix_ns = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64)
+                    .saturating_sub(captured.elapsed().as_nanos() as u64);
+                feed.on_frame(
+                    f.plane,
+                    crate::igtl::PlaneFrame {
+                        id,
+                        unix_ns,
+                        geometry: carm.image_geometry(
+                            std::array::from_fn(|k| {
+                                io.patient_origin_mm[k] + config.isocentre_mm[k]
+                            }),
+                            f.width,
+                            f.height,
+                        ),
+                        pixels: f.pixels.clone(),
+                    },
+                );
+            }
             if let Some((payload, ms)) = send(&f, Kind::Live, id, captured, quality, &mut stats) {
                 stats.frames_sent[usize::from(f.plane.min(1))] += 1;
                 frame_bytes += payload.len() as u64;

@@ -106,7 +106,7 @@ fn an_image_header_is_the_72_bytes_the_specification_lays_out() {
         centre: [10.0, 20.0, 30.0],
     };
     let pixels: Vec<u8> = (0..8).collect();
-    let msg = image("FluoroA", timestamp(0), &g, &pixels).unwrap();
+    let msg = image("FluoroA", timestamp(0), &g, Pixels::U8(&pixels)).unwrap();
     let body = &msg[HEADER_LEN..];
     assert_eq!(body.len(), 72 + 8);
     assert_eq!(&body[..6], &[0, 1, 1, 3, 1, 1]);
@@ -122,7 +122,14 @@ fn an_image_header_is_the_72_bytes_the_specification_lays_out() {
     let h = Header::parse(msg[..HEADER_LEN].try_into().unwrap()).unwrap();
     assert_eq!((h.kind.as_str(), h.device.as_str()), ("IMAGE", "FluoroA"));
     assert_eq!(h.crc, crc64(body));
-    assert!(image("FluoroA", 0, &g, &pixels[1..]).is_none());
+    assert!(image("FluoroA", 0, &g, Pixels::U8(&pixels[1..])).is_none());
+    // 16-bit: scalar type 5, big-endian values.
+    let wide: Vec<u16> = (0..8).map(|v| 0x0100 * v + 1).collect();
+    let msg = image("FluoroB", 0, &g, Pixels::U16(&wide)).unwrap();
+    let body = &msg[HEADER_LEN..];
+    assert_eq!(body[3], 5);
+    assert_eq!(&body[72..76], &[0x00, 0x01, 0x01, 0x01]);
+    assert_eq!(body.len(), 72 + 16);
 }
 
 #[test]
@@ -158,4 +165,19 @@ fn a_clients_stream_is_framed_in_any_pieces_and_bad_messages_are_refused() {
         Incoming::default().push(&junk),
         Err(IgtlError::NotAscii("type"))
     );
+}
+
+#[test]
+fn the_supervisors_state_is_shown_with_the_specifications_status_codes() {
+    use crate::supervisor::{Reason, State};
+    let code = |s, r| status_of(s, r).0 as u16;
+    assert_eq!(code(State::Teleop, Reason::empty()), 1);
+    assert_eq!(code(State::LocalControl, Reason::LOCAL_CONTROL), 14);
+    assert_eq!(code(State::EStop, Reason::ESTOP), 3);
+    assert_eq!(code(State::Hold, Reason::COMMAND_EXPIRED), 7);
+    assert_eq!(code(State::Hold, Reason::DEADMAN_RELEASED), 13);
+    assert_eq!(code(State::Fault, Reason::FAULT), 18);
+    assert!(State::ALL
+        .iter()
+        .all(|s| status_of(*s, Reason::empty()).1.len() <= 20));
 }

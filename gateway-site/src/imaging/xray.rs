@@ -112,6 +112,32 @@ impl CArm {
         ))
     }
 
+    /// Where a `width` × `height` image of this C-arm lies, for OpenIGTLink (issue #16): at the
+    /// isocentre `iso_mm` (the image's centre), columns along the rotated x axis and rows down
+    /// the rotated −z axis (as [`project`](Self::project) draws them), the beam's direction as
+    /// the third axis, and the spacing the detector's pitch scaled back to the isocentre plane
+    /// (pitch / magnification), times the downscaling if the image is smaller than the detector.
+    pub fn image_geometry(
+        &self,
+        iso_mm: [f64; 3],
+        width: u16,
+        height: u16,
+    ) -> gateway_core::igtl::ImageGeometry {
+        let r = self.rotation();
+        let axis = |v: Vector3<f64>| {
+            let d = r * v;
+            [d.x as f32, d.y as f32, d.z as f32]
+        };
+        let pitch_mm = self.detector_m / self.pixels as f64 / self.magnification() * 1e3;
+        let scale = |n: u16| (pitch_mm * self.pixels as f64 / f64::from(n.max(1))) as f32;
+        gateway_core::igtl::ImageGeometry {
+            size: [width, height],
+            spacing: [scale(width), scale(height), scale(width)],
+            directions: [axis(Vector3::x()), axis(-Vector3::z()), axis(Vector3::y())],
+            centre: iso_mm.map(|v| v as f32),
+        }
+    }
+
     /// The magnification at the isocentre (detector size over the imaged field there).
     pub fn magnification(&self) -> f64 {
         self.source_detector_m / self.source_iso_m

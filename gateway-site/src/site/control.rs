@@ -65,6 +65,8 @@ pub struct Wiring {
     pub clock: EpochClock,
     /// The staff panel page's end, if it is served.
     pub panel: Option<super::staff::StaffPanel>,
+    /// The OpenIGTLink server's feed, if it is on.
+    pub igtl: Option<Arc<crate::igtl::Feed>>,
     /// Envelopes from the proctor key, and their arrival.
     pub proctor: Receiver<(Vec<u8>, Instant)>,
     /// Of those, dropped because their queue was full.
@@ -109,6 +111,8 @@ pub struct ControlLoop {
     roster_every: u64,
     /// The participants list as last built (the consoles and the panel show it).
     roster: Vec<gateway_core::gate::Participant>,
+    /// Ticks between poses for the OpenIGTLink server (`igtl.rate_hz`).
+    igtl_every: u64,
     state_seq: u64,
     next_status: Instant,
     pose_every: Duration,
@@ -191,6 +195,8 @@ impl ControlLoop {
                     rtt_ns: relay.rtt_ns.clone(),
                     commands_accepted: relay.commands_accepted.clone(),
                     wire: relay.wire.clone(),
+                    igtl: wiring.igtl.clone(),
+                    patient_origin_mm: config.settings.field_target.coords.map(|v| v * 1e3).into(),
                     on_capture: Box::new(move |plane, id, at| {
                         if frames_tx
                             .try_send(Inbound::Frame { plane, id, at })
@@ -228,6 +234,7 @@ impl ControlLoop {
             scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
             roster_every: ((1.0 / ROSTER_RATE_HZ) / dt).round().max(1.0) as u64,
             roster: Vec::new(),
+            igtl_every: ((1.0 / config.file.igtl.rate_hz) / dt).round().max(1.0) as u64,
             state_seq: 0,
             next_status: Instant::now(),
             pose_every: Duration::from_secs_f64(1.0 / config.file.record.pose_rate_hz),
@@ -280,6 +287,7 @@ impl ControlLoop {
             self.report.max_magnet_travel_m = self.report.max_magnet_travel_m.max(travel);
             self.record_extras(now, &fk);
             self.publish(now, &out, &fk);
+            self.feed_igtl(&out, &fk);
             self.update_panel(now, &out);
             // After the tick's work: zenoh workers started since the last look become real-time.
             self.zenoh_priority.poll(Instant::now());
@@ -700,6 +708,57 @@ impl ControlLoop {
         self.wiring
             .publisher
             .log(super::report::status_line(&out.status));
+    }
+
+    /// The magnet's pose, the predicted tip and the state for the OpenIGTLink server, at its
+    /// rate (millimetres, robot base frame).
+    fn feed_igtl(&mut self, out: &TickOutput, fk: &gateway_core::kinematics::ForwardKinematics) {
+        let Some(feed) = &self.wiring.igtl else {
+            return;
+        };
+        if !self.report.ticks.is_multiple_of(self.igtl_every) {
+            return;
+        }
+        let upper = |r: &nalgebra::Rotation3<f64>, t: Vector3<f64>| -> [[f32; 4]; 3] {
+            let m = r.matrix();
+            std::array::from_fn(|i| {
+                [
+                    m[(i, 0)] as f32,
+                    m[(i, 1)] as f32,
+                    m[(i, 2)] as f32,
+                    (t[i] * 1e3) as f32,
+                ]
+            })
+        };
+        let magnet_r = fk.magnet.rotation.to_rotation_matrix();
+        let q = fk.magnet.rotation.coords;
+        let tip =
+            self.relay
+                .wire
+                .try_lock()
+                .ok()
+                .and_then(|w| w.as_ref().and_then(|w| w.tip))
+                .map(|[base, end]| {
+                    let dir = end - base;
+                    let r = nalgebra::Rotation3::rotation_between(&Vector3::z(), &dir)
+                        .unwrap_or_else(|| {
+                            nalgebra::Rotation3::from_axis_angle(
+                                &Vector3::x_axis(),
+                                std::f64::consts::PI,
+                            )
+                        });
+                    upper(&r, end.coords)
+                });
+        let (status, state) = gateway_core::igtl::status_of(out.status.state, out.status.reasons);
+        feed.on_pose(crate::igtl::Pose {
+            unix_ns: certs::identity::unix_now_ms().max(0) as u64 * 1_000_000,
+            magnet: upper(&magnet_r, fk.magnet.translation.vector),
+            magnet_quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
+            tip,
+            status,
+            state,
+            reasons: gateway_core::panel::reason_words(out.status.reasons).join("; "),
+        });
     }
 
     /// The panel page's alarms and state, after the tick.

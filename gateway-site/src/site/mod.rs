@@ -220,6 +220,24 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
 
     let report_to = io.report.clone();
     let (panel, panel_url) = start_panel(&config, &io, &identity)?;
+    // OpenIGTLink for 3D Slicer and PLUS (issue #16), if on: read-only.
+    let igtl = if config.file.igtl.enabled {
+        let feed = Arc::new(crate::igtl::Feed::default());
+        let server = crate::igtl::serve(&config.file.igtl, feed.clone(), io.shutdown.clone())
+            .with_context(|| {
+                format!(
+                    "serving OpenIGTLink on {} (igtl.listen)",
+                    config.file.igtl.listen
+                )
+            })?;
+        eprintln!(
+            "site: OpenIGTLink (3D Slicer, PLUS) at {} (read-only: FluoroA, FluoroB, MagnetToRobotBase, TipToRobotBase, Supervisor)",
+            server.addr
+        );
+        Some((feed, server))
+    } else {
+        None
+    };
     let mut control = control::ControlLoop::new(
         &config,
         io,
@@ -233,6 +251,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             panel,
             proctor: proctor_rx,
             proctor_dropped,
+            igtl: igtl.as_ref().map(|(feed, _)| feed.clone()),
         },
     )?;
     control.run();
@@ -250,6 +269,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     }
     report.handshakes_refused += handshakes_refused.load(Ordering::Relaxed);
     report.panel_url = panel_url;
+    if let Some((_, server)) = igtl {
+        report.igtl_url = Some(format!("igtl://{}", server.addr));
+        report.igtl = Some(server.finish());
+    }
     if let Some(path) = &report_to {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| path.display().to_string())?;

@@ -93,6 +93,10 @@ pub struct SiteReport {
     pub recording: Option<RecorderStats>,
     /// The fluoroscopy relay (None: no imaging).
     pub fluoro: Option<crate::relay::RelayStats>,
+    /// The OpenIGTLink server's address, if it was on.
+    pub igtl_url: Option<String>,
+    /// What it did.
+    pub igtl: Option<crate::igtl::IgtlStats>,
 }
 
 /// Proctor messages through the site (issue #15).

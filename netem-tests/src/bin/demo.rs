@@ -33,6 +33,10 @@ struct Args {
     /// The remote's fluoroscopy viewer page on 127.0.0.1 at this port.
     #[arg(long, default_value_t = 8090)]
     viewer_port: u16,
+    /// The site's OpenIGTLink server (3D Slicer's OpenIGTLinkIF, PLUS) on 127.0.0.1 at this
+    /// port; 0 turns it off.
+    #[arg(long, default_value_t = gateway_core::igtl::DEFAULT_PORT)]
+    igtl_port: u16,
     /// Drive from the console page in the browser instead of the demo script (hold Space for
     /// the deadman, w/s a/d r/f to move; docs/console.md).
     #[arg(long)]
@@ -49,6 +53,7 @@ fn demo(args: Args) -> ExitCode {
         pki_dir,
         port,
         viewer_port,
+        igtl_port,
         console,
     } = args;
     match certs::pki::ensure_dev_pki(&pki_dir) {
@@ -63,8 +68,13 @@ fn demo(args: Args) -> ExitCode {
         }
     }
     let endpoint = format!("quic/127.0.0.1:{port}");
+    let igtl = if igtl_port == 0 {
+        String::new()
+    } else {
+        format!("[igtl]\nenabled = true\nlisten = \"127.0.0.1:{igtl_port}\"\n")
+    };
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n",
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n{igtl}",
         pki_dir.display().to_string().replace('\\', "/")
     );
     let config = match SiteConfig::from_toml(&text, Path::new(".")) {

@@ -278,27 +278,45 @@ pub fn topic_counts(buf: &[u8]) -> std::collections::BTreeMap<String, u64> {
 /// `python3` with the PyPI `mcap` reader importable: the installed one, or one installed once
 /// into this build's target folder (no system-wide install; `.ci/run` does the same).
 pub fn python_mcap() -> Command {
+    python_with(
+        "import mcap.reader, zstandard",
+        &["mcap==1.6.0", "zstandard", "lz4"],
+    )
+}
+
+/// `python3` with PyPI's `pyigtl` (and the `crcmod` and `numpy` it brings) importable, as
+/// [`python_mcap`]: the OpenIGTLink client the tests check the site's server with.
+pub fn python_igtl() -> Command {
+    python_with("import pyigtl, crcmod, numpy", &["pyigtl==0.3.4"])
+}
+
+/// `python3` where `probe` (an import statement) runs: with this build's target folder on its
+/// path, `packages` installed there first if needed.
+fn python_with(probe: &str, packages: &[&str]) -> Command {
     let deps = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pydeps");
-    let probe = |with_path: bool| {
+    let runs = |with_path: bool| {
         let mut c = Command::new("python3");
         if with_path {
             c.env("PYTHONPATH", &deps);
         }
-        c.args(["-c", "import mcap.reader, zstandard"])
+        c.args(["-c", probe])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .status()
             .is_ok_and(|s| s.success())
     };
-    if !probe(true) {
+    if !runs(true) {
         let status = Command::new("python3")
             .args(["-m", "pip", "install", "--quiet", "--target"])
             .arg(&deps)
-            .args(["mcap==1.6.0", "zstandard", "lz4"])
+            .args(packages)
             .status()
-            .expect("python3 is needed to check recordings with the independent mcap reader");
-        assert!(status.success(), "pip install mcap failed");
-        assert!(probe(true), "mcap not importable after installing it");
+            .expect("python3 is needed for the independent Python peers of these tests");
+        assert!(status.success(), "pip install {packages:?} failed");
+        assert!(
+            runs(true),
+            "{probe}: not importable after installing {packages:?}"
+        );
     }
     let mut c = Command::new("python3");
     c.env("PYTHONPATH", &deps);

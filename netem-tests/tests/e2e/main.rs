@@ -13,6 +13,7 @@ mod downlink;
 mod fluoro;
 mod handover;
 mod handshake;
+mod igtl;
 mod proctoring;
 mod recording;
 mod staff_panel;
