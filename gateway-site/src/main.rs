@@ -40,6 +40,11 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Record { command } => gateway_site::record_cli::run(&command),
         Command::Plan { command } => match plan::run(&command) {
+            // Text (the URDF) as it is; everything else as JSON.
+            Ok(serde_json::Value::String(text)) => {
+                print!("{text}");
+                ExitCode::SUCCESS
+            }
             Ok(value) => {
                 println!(
                     "{}",

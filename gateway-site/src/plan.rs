@@ -41,6 +41,9 @@ pub enum PlanError {
 pub enum PlanCommand {
     /// Forward kinematics: flange and magnet-centre poses for the given joint angles.
     Fk(JointArgs),
+    /// The arm as a URDF (links robot_base, link_1…7, flange, magnet), printed as XML: the
+    /// shipped core/config/lbr_med14_r820.urdf is this for the bundled arm.
+    Urdf(ArmArgs),
     /// The 6×7 geometric Jacobian at the flange (rows vx vy vz wx wy wz, per rad).
     Jacobian(JointArgs),
     /// Field and gradient of the magnet at a point (metres; axis = magnetization direction).
@@ -84,6 +87,14 @@ pub struct JointArgs {
     /// Seven joint angles in degrees, comma-separated: q1,q2,q3,q4,q5,q6,q7.
     #[arg(long, allow_hyphen_values = true)]
     pub joints_deg: String,
+    /// Arm description (TOML, see core/config/lbr_med14_r820.toml). Default: KUKA LBR Med 14 R820.
+    #[arg(long)]
+    pub arm: Option<PathBuf>,
+}
+
+/// An arm description.
+#[derive(Debug, Args)]
+pub struct ArmArgs {
     /// Arm description (TOML, see core/config/lbr_med14_r820.toml). Default: KUKA LBR Med 14 R820.
     #[arg(long)]
     pub arm: Option<PathBuf>,
@@ -155,6 +166,10 @@ pub fn parse_list<const N: usize>(arg: &'static str, text: &str) -> Result<[f64;
 }
 
 fn load_arm(path: &Option<PathBuf>) -> Result<ArmModel, PlanError> {
+    load_arm_config(path).map(|(_, arm)| arm)
+}
+
+fn load_arm_config(path: &Option<PathBuf>) -> Result<(ArmConfig, ArmModel), PlanError> {
     let (name, text) = match path {
         None => ("(bundled)".to_string(), DEFAULT_ARM_TOML.to_string()),
         Some(p) => (
@@ -170,7 +185,8 @@ fn load_arm(path: &Option<PathBuf>) -> Result<ArmModel, PlanError> {
         reason,
     };
     let config = ArmConfig::from_toml(&text).map_err(|e| arm_error(e.to_string()))?;
-    ArmModel::try_from(&config).map_err(|e| arm_error(e.to_string()))
+    let arm = ArmModel::try_from(&config).map_err(|e| arm_error(e.to_string()))?;
+    Ok((config, arm))
 }
 
 fn joints(args: &JointArgs, arm: &ArmModel) -> Result<JointVector, PlanError> {
@@ -221,6 +237,12 @@ pub fn run(command: &PlanCommand) -> Result<Value, PlanError> {
                 "flange": pose_json(&fk.flange),
                 "magnet_center": pose_json(&fk.magnet),
             }))
+        }
+        PlanCommand::Urdf(args) => {
+            let (config, arm) = load_arm_config(&args.arm)?;
+            Ok(Value::String(gateway_core::kinematics::urdf::urdf(
+                &config, &arm,
+            )))
         }
         PlanCommand::Jacobian(args) => {
             let arm = load_arm(&args.arm)?;

@@ -572,5 +572,7 @@ impl ArmModel {
     }
 }
 
+pub mod urdf;
+
 #[cfg(test)]
 mod tests;

@@ -17,3 +17,4 @@ mod igtl;
 mod proctoring;
 mod recording;
 mod staff_panel;
+mod urdf;
