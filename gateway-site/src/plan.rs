@@ -166,10 +166,6 @@ pub fn parse_list<const N: usize>(arg: &'static str, text: &str) -> Result<[f64;
 }
 
 fn load_arm(path: &Option<PathBuf>) -> Result<ArmModel, PlanError> {
-    load_arm_config(path).map(|(_, arm)| arm)
-}
-
-fn load_arm_config(path: &Option<PathBuf>) -> Result<(ArmConfig, ArmModel), PlanError> {
     let (name, text) = match path {
         None => ("(bundled)".to_string(), DEFAULT_ARM_TOML.to_string()),
         Some(p) => (
@@ -185,8 +181,7 @@ fn load_arm_config(path: &Option<PathBuf>) -> Result<(ArmConfig, ArmModel), Plan
         reason,
     };
     let config = ArmConfig::from_toml(&text).map_err(|e| arm_error(e.to_string()))?;
-    let arm = ArmModel::try_from(&config).map_err(|e| arm_error(e.to_string()))?;
-    Ok((config, arm))
+    ArmModel::try_from(&config).map_err(|e| arm_error(e.to_string()))
 }
 
 fn joints(args: &JointArgs, arm: &ArmModel) -> Result<JointVector, PlanError> {
@@ -239,10 +234,8 @@ pub fn run(command: &PlanCommand) -> Result<Value, PlanError> {
             }))
         }
         PlanCommand::Urdf(args) => {
-            let (config, arm) = load_arm_config(&args.arm)?;
-            Ok(Value::String(gateway_core::kinematics::urdf::urdf(
-                &config, &arm,
-            )))
+            let arm = load_arm(&args.arm)?;
+            Ok(Value::String(gateway_core::kinematics::urdf::urdf(&arm)))
         }
         PlanCommand::Jacobian(args) => {
             let arm = load_arm(&args.arm)?;

@@ -308,6 +308,19 @@ impl ArmModel {
     }
 
     /// Forward kinematics at joint angles `q` (radians).
+    /// Each joint's transform from its parent link to its own (the URDF's joint: origin, then
+    /// the rotation about its axis by `q`), base to tip, then the flange on the last link and
+    /// the magnet on the flange: the chain the site's `/tf` publishes.
+    pub fn chain(&self, q: &JointVector) -> [Isometry3<f64>; DOF + 2] {
+        let mut out = [Isometry3::identity(); DOF + 2];
+        for i in 0..DOF {
+            out[i] = self.origins[i] * UnitQuaternion::from_axis_angle(&self.axes[i], q[i]);
+        }
+        out[DOF] = self.flange;
+        out[DOF + 1] = self.magnet_mount;
+        out
+    }
+
     pub fn forward(&self, q: &JointVector) -> ForwardKinematics {
         let mut t = Isometry3::identity();
         let mut joint_origins = [Point3::origin(); DOF];

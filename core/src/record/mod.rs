@@ -36,6 +36,10 @@ pub mod topics {
     /// Site: the staff panel's own lines (alarms raised, acknowledged, cleared; x-ray paused and
     /// resumed), as `foxglove.Log`. Not the supervisor's events, which are on [`SITE_EVENT`].
     pub const SITE_PANEL: &str = "/site/panel";
+    /// Site: the arm's URDF (`kinematics::urdf`), once when the recording starts, as a
+    /// `std_msgs/String` (`data`): the robot description Foxglove's 3D panel can take from a
+    /// topic, its links placed from [`TF`].
+    pub const ROBOT_DESCRIPTION: &str = "/robot_description";
     /// Site: proctor messages through the gate, relayed or refused (journal).
     pub const SITE_PROCTOR: &str = "/site/proctor";
     /// Site: the relayed chat, as `foxglove.Log` (author, role, text).

@@ -228,9 +228,16 @@ pub const PROCTOR_ANNOTATIONS_A: ChannelSpec = annotations(topics::PROCTOR_ANNOT
 /// [`topics::PROCTOR_ANNOTATIONS_B`].
 pub const PROCTOR_ANNOTATIONS_B: ChannelSpec = annotations(topics::PROCTOR_ANNOTATIONS_B);
 
+/// [`topics::ROBOT_DESCRIPTION`]: the URDF as a `std_msgs/String`.
+pub const ROBOT_DESCRIPTION: ChannelSpec = ChannelSpec {
+    topic: topics::ROBOT_DESCRIPTION,
+    schema_name: "std_msgs/String",
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"std_msgs/String","type":"object","properties":{"data":{"type":"string","description":"the arm's URDF (gateway_core::kinematics::urdf)"}}}"#,
+};
+
 /// Everything the site records: its channels are declared when the recording starts, the
 /// proctoring ones included, so a run without any chat still has them (issue #15).
-pub const SITE_CHANNELS: [ChannelSpec; 18] = [
+pub const SITE_CHANNELS: [ChannelSpec; 19] = [
     SITE_COMMAND,
     SITE_GATE,
     SITE_TICK,
@@ -241,6 +248,7 @@ pub const SITE_CHANNELS: [ChannelSpec; 18] = [
     SITE_FRAME,
     SITE_SECURITY,
     TF,
+    ROBOT_DESCRIPTION,
     SITE_FLUORO_A,
     SITE_FLUORO_B,
     SITE_ROADMAP,

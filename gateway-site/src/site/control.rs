@@ -285,7 +285,7 @@ impl ControlLoop {
             let fk = self.arm.forward(&out.setpoint.q);
             let travel = (fk.magnet.translation.vector - self.start_magnet).norm();
             self.report.max_magnet_travel_m = self.report.max_magnet_travel_m.max(travel);
-            self.record_extras(now, &fk);
+            self.record_extras(now, &out.setpoint.q);
             self.publish(now, &out, &fk);
             self.feed_igtl(&out, &fk);
             self.update_panel(now, &out);
@@ -628,13 +628,17 @@ impl ControlLoop {
     }
 
     /// Poses at their rate; the recorder's health (a stopped recording is told at once).
-    fn record_extras(&mut self, now: Time, fk: &gateway_core::kinematics::ForwardKinematics) {
+    fn record_extras(&mut self, now: Time, q: &gateway_core::kinematics::JointVector) {
         let Some(rec) = &self.wiring.recorder else {
             return;
         };
         if Instant::now() >= self.next_pose {
             self.next_pose += self.pose_every;
-            rec.record_bulk(topics::TF, now, records::poses(rec.log_time(now), fk));
+            rec.record_bulk(
+                topics::TF,
+                now,
+                records::poses(rec.log_time(now), &self.arm, q),
+            );
         }
         if !self.recorder_failed && rec.health().failed.load(Ordering::Relaxed) {
             self.recorder_failed = true;

@@ -138,6 +138,15 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let clock = EpochClock::new(io.epoch.unwrap_or_else(Instant::now));
     let recorder = start_recorder(&config, &io.drivers, signer.clone(), clock)?;
     let rec = recorder.as_ref().map(Recorder::handle);
+    // The arm's URDF, once, so a viewer of the recording has the robot its /tf moves.
+    if let Some(rec) = &rec {
+        let urdf = gateway_core::kinematics::urdf::urdf(&config.arm);
+        rec.record(
+            gateway_core::record::topics::ROBOT_DESCRIPTION,
+            gateway_core::time::Time::ZERO,
+            serde_json::json!({ "data": urdf }),
+        );
+    }
 
     let (tx, rx) = sync_channel::<Inbound>(8192);
     let dropped = Arc::new(AtomicU64::new(0));

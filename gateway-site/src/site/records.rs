@@ -3,7 +3,7 @@
 
 use gateway_core::gate::budget::Budget;
 use gateway_core::gate::Gate;
-use gateway_core::kinematics::ForwardKinematics;
+use gateway_core::kinematics::{ArmModel, JointVector};
 use gateway_core::record::journal::{self, Entry, Input, Output};
 use gateway_core::record::{foxglove_log, foxglove_time, topics};
 use gateway_core::supervisor::{Event, EventKind, State, Supervisor};
@@ -102,17 +102,36 @@ impl SecurityLog {
     }
 }
 
-/// `/tf`: the flange and magnet poses in the robot base frame, as `foxglove.FrameTransforms`.
-pub fn poses(ns: u64, fk: &ForwardKinematics) -> serde_json::Value {
-    let tf = |child: &str, p: &nalgebra::Isometry3<f64>| {
-        let (t, r) = (p.translation.vector, p.rotation);
-        serde_json::json!({
-            "timestamp": foxglove_time(ns),
-            "parent_frame_id": "robot_base",
-            "child_frame_id": child,
-            "translation": {"x": t.x, "y": t.y, "z": t.z},
-            "rotation": {"x": r.i, "y": r.j, "z": r.k, "w": r.w},
-        })
+/// `/tf`: the arm's chain as `foxglove.FrameTransforms`, each frame relative to its parent as
+/// the URDF names them (`robot_base` → `link_1` … `link_7` → `flange` → `magnet`;
+/// [`gateway_core::kinematics::ArmModel::chain`]), so Foxglove's 3D panel places the URDF's links
+/// (`/robot_description`) from it, and the magnet in the base frame is the chain's product.
+pub fn poses(ns: u64, arm: &ArmModel, q: &JointVector) -> serde_json::Value {
+    use gateway_core::kinematics::urdf::link_name;
+    let chain = arm.chain(q);
+    let n = chain.len();
+    let name = |i: usize| match i {
+        i if i + 2 == n => "flange".to_string(),
+        i if i + 1 == n => "magnet".to_string(),
+        i => link_name(i + 1),
     };
-    serde_json::json!({ "transforms": [tf("flange", &fk.flange), tf("magnet", &fk.magnet)] })
+    let parent = |i: usize| match i {
+        0 => "robot_base".to_string(),
+        i => name(i - 1),
+    };
+    let transforms: Vec<serde_json::Value> = chain
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let (t, r) = (p.translation.vector, p.rotation);
+            serde_json::json!({
+                "timestamp": foxglove_time(ns),
+                "parent_frame_id": parent(i),
+                "child_frame_id": name(i),
+                "translation": {"x": t.x, "y": t.y, "z": t.z},
+                "rotation": {"x": r.i, "y": r.j, "z": r.k, "w": r.w},
+            })
+        })
+        .collect();
+    serde_json::json!({ "transforms": transforms })
 }

@@ -5,6 +5,8 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
+use serde_json::Value;
+
 use crate::common::*;
 
 #[test]
@@ -57,6 +59,41 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
     );
     assert!(counts["/site/fluoro/roadmap"] >= 2, "{counts:?}");
     assert!(counts["/tf"] >= 100, "{counts:?}");
+    // The arm's URDF once, and /tf as its chain: each link on its parent, the magnet on the
+    // flange (issue #16), so Foxglove's 3D panel can draw the robot from the file alone.
+    assert_eq!(counts["/robot_description"], 1, "{counts:?}");
+    let scan = gateway_core::record::scan(&buf);
+    let urdf: Value = scan
+        .messages
+        .iter()
+        .find(|m| m.topic == "/robot_description")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .unwrap();
+    assert_eq!(
+        urdf["data"].as_str().unwrap(),
+        gateway_core::kinematics::urdf::urdf(&gateway_core::kinematics::ArmModel::default())
+    );
+    let tf: Value = scan
+        .messages
+        .iter()
+        .find(|m| m.topic == "/tf")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .unwrap();
+    let pairs: Vec<(String, String)> = tf["transforms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["parent_frame_id"].as_str().unwrap().to_string(),
+                t["child_frame_id"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    assert_eq!(pairs.len(), 9, "{pairs:?}");
+    assert_eq!(pairs[0], ("robot_base".into(), "link_1".into()));
+    assert_eq!(pairs[6], ("link_6".into(), "link_7".into()));
+    assert_eq!(pairs[8], ("flange".into(), "magnet".into()));
     assert!(counts["/record/chain"] >= 8, "{counts:?}"); // ≥ one per 500 ms over 5 s
     assert_eq!(counts["/record/session"], 1);
     let stats = &site_report["recording"];

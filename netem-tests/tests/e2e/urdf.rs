@@ -83,7 +83,7 @@ fn the_urdfs_forward_kinematics_is_the_supervisors_for_random_joints() {
     let dir = std::env::temp_dir().join(format!("urdf-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("tilted.urdf");
-    std::fs::write(&file, gateway_core::kinematics::urdf::urdf(&config, &arm)).unwrap();
+    std::fs::write(&file, gateway_core::kinematics::urdf::urdf(&arm)).unwrap();
     let worst = differences(&arm, &file, 0xbeef);
     eprintln!(
         "urdf: tilted frames, largest difference {:.1e} m, {:.1e}",
