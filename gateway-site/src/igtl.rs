@@ -67,9 +67,17 @@ pub struct Pose {
 pub struct Feed {
     frames: [Mutex<Option<Arc<PlaneFrame>>>; 2],
     pose: Mutex<Option<Pose>>,
+    /// Clients connected now: with none, the relay does not copy its frames here (a 1024²
+    /// 16-bit frame is 2 MiB, 30 of them a second).
+    clients: AtomicUsize,
 }
 
 impl Feed {
+    /// Whether any client is connected (frames are worth handing over).
+    pub fn wanted(&self) -> bool {
+        self.clients.load(Ordering::Relaxed) > 0
+    }
+
     /// A live frame of `plane` (0 or 1).
     pub fn on_frame(&self, plane: u8, frame: PlaneFrame) {
         if let Some(slot) = self.frames.get(usize::from(plane)) {
@@ -176,30 +184,25 @@ pub fn serve(
         std::thread::Builder::new()
             .name("igtl-accept".into())
             .spawn(move || {
-                let connected = Arc::new(AtomicUsize::new(0));
                 while !shutdown.load(Ordering::Relaxed) {
                     match listener.accept() {
-                        Ok((stream, _)) if connected.load(Ordering::Relaxed) >= max => {
+                        Ok((stream, _)) if feed.clients.load(Ordering::Relaxed) >= max => {
                             counters.refused_full.fetch_add(1, Ordering::Relaxed);
                             let _ = stream.shutdown(Shutdown::Both);
                         }
                         Ok((stream, _)) => {
                             counters.clients.fetch_add(1, Ordering::Relaxed);
-                            connected.fetch_add(1, Ordering::Relaxed);
-                            let (feed, counters, shutdown, leaving) = (
-                                feed.clone(),
-                                counters.clone(),
-                                shutdown.clone(),
-                                connected.clone(),
-                            );
+                            feed.clients.fetch_add(1, Ordering::Relaxed);
+                            let (mine, counters, shutdown) =
+                                (feed.clone(), counters.clone(), shutdown.clone());
                             let spawned = std::thread::Builder::new()
                                 .name("igtl-client".into())
                                 .spawn(move || {
-                                    client(stream, &feed, &counters, &shutdown, period);
-                                    leaving.fetch_sub(1, Ordering::Relaxed);
+                                    client(stream, &mine, &counters, &shutdown, period);
+                                    mine.clients.fetch_sub(1, Ordering::Relaxed);
                                 });
                             if spawned.is_err() {
-                                connected.fetch_sub(1, Ordering::Relaxed);
+                                feed.clients.fetch_sub(1, Ordering::Relaxed);
                             }
                         }
                         Err(_) => std::thread::sleep(Duration::from_millis(20)),

@@ -277,7 +277,10 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             }
             let id = frame_id(pulse, f.plane);
             (io.on_capture)(f.plane, id, captured);
-            if let (Some(feed), Some(plane)) = (&io.igtl, config.planes.get(usize::from(f.plane))) {
+            if let (Some(feed), Some(plane)) = (
+                io.igtl.as_ref().filter(|feed| feed.wanted()),
+                config.planes.get(usize::from(f.plane)),
+            ) {
                 let carm = crate::imaging::xray::CArm {
                     lao_deg: plane.lao_deg,
                     cranial_deg: plane.cranial_deg,
