@@ -203,6 +203,17 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
         "the operator's page: {}",
         b.eval("JSON.stringify(consoleState.status.site)")
     );
+    // The participants list follows at its own 4 Hz: the proctor shown holding control.
+    assert!(
+        b.wait_for(
+            &format!(
+                "consoleState.status.participants.some(p => p.session === {proctor_session} && p.holds_authority) && !consoleState.status.participants.some(p => p.session === {op_session} && p.holds_authority)"
+            ),
+            Duration::from_secs(3)
+        ),
+        "the operator's participants list: {}",
+        b.eval("JSON.stringify(consoleState.status.participants)")
+    );
     if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
         b.screenshot(&Path::new(&out).join("handover.jpg"));
     }
