@@ -496,5 +496,42 @@ impl Gate {
     }
 }
 
+/// When the participants list goes out: every `every` ticks, and at once when who holds or
+/// who asks for authority, or how many sessions are open, changed since it last went out (so
+/// a console never shows an old holder "holding control" for up to a cadence after a
+/// handover, issue #15).
+#[derive(Debug, Clone)]
+pub struct RosterCadence {
+    every: u64,
+    sent_for: Option<(crate::supervisor::Authority, Option<SessionId>, usize)>,
+}
+
+impl RosterCadence {
+    /// A list every `every` ticks (at least 1) and on every change.
+    pub fn new(every: u64) -> Self {
+        Self {
+            every: every.max(1),
+            sent_for: None,
+        }
+    }
+
+    /// Whether the list goes out at `tick`, given who holds authority, the pending request and
+    /// the open sessions now; if it does, this is remembered as what it was sent for.
+    pub fn due(
+        &mut self,
+        tick: u64,
+        authority: crate::supervisor::Authority,
+        pending: Option<SessionId>,
+        sessions: usize,
+    ) -> bool {
+        let now = Some((authority, pending, sessions));
+        let due = tick.is_multiple_of(self.every) || self.sent_for != now;
+        if due {
+            self.sent_for = now;
+        }
+        due
+    }
+}
+
 #[cfg(test)]
 mod tests;

@@ -456,3 +456,24 @@ fn the_roster_says_who_is_connected_how_well_they_are_heard_and_who_asks_for_con
     assert_eq!(w.health.word, Health::Late);
     assert_eq!(w.health.heard_ms_ago, Some(100));
 }
+
+#[test]
+fn the_participants_list_goes_out_on_its_cadence_and_at_once_on_a_handover() {
+    use crate::supervisor::Authority;
+    let (a, b) = (SessionId(1), SessionId(2));
+    let mut c = RosterCadence::new(125);
+    let mut due = |tick, auth, pending, n| c.due(tick, auth, pending, n);
+    // The first tick sends (nothing was sent yet), then only the cadence.
+    assert!(due(1, Authority::Remote(a), None, 2));
+    assert!(!(2..125).any(|t| due(t, Authority::Remote(a), None, 2)));
+    assert!(due(125, Authority::Remote(a), None, 2));
+    // A request, the release, the new holder, a console that joins: each at once, once.
+    assert!(due(130, Authority::Remote(a), Some(b), 2));
+    assert!(!due(131, Authority::Remote(a), Some(b), 2));
+    assert!(due(140, Authority::Remote(b), None, 2));
+    assert!(!due(141, Authority::Remote(b), None, 2));
+    assert!(due(150, Authority::Remote(b), None, 3));
+    assert!(due(151, Authority::Staff, None, 3));
+    assert!(!(152..250).any(|t| due(t, Authority::Staff, None, 3)));
+    assert!(due(250, Authority::Staff, None, 3));
+}

@@ -41,8 +41,9 @@ use crate::drivers::Drivers;
 use crate::imaging::TwinInput;
 use crate::relay::RelayStats;
 
-/// Participants lists a second for the consoles and the panel: 4 (a handover request or a
-/// console going silent shows within 250 ms; the list is a few hundred bytes per console).
+/// Participants lists a second for the consoles and the panel: 4 (a console going silent
+/// shows within 250 ms; the list is a few hundred bytes per console). A change of who holds or
+/// asks for authority, or of who is connected, sends the list at once.
 pub const ROSTER_RATE_HZ: f64 = 4.0;
 
 /// SCHED_FIFO priority of the loop: on a loaded 2-core machine a normal-priority loop was seen
@@ -103,14 +104,16 @@ pub struct ControlLoop {
     last_tick: Option<Instant>,
     last_tick_time: Time,
     periods: Distribution,
+    /// Each tick's work, from its start to its last publication (the tick budget is the period).
+    work: Distribution,
     // Publishing and recording cadence.
     state_every: u64,
     /// Ticks between scenes for the consoles' 3D view ([`super::scene::SCENE_RATE_HZ`]).
     scene_every: u64,
-    /// Ticks between participants lists ([`ROSTER_RATE_HZ`]).
-    roster_every: u64,
     /// The participants list as last built (the consoles and the panel show it).
     roster: Vec<gateway_core::gate::Participant>,
+    /// When the list goes out: at [`ROSTER_RATE_HZ`] and at once on a change of authority.
+    roster_cadence: gateway_core::gate::RosterCadence,
     /// Ticks between poses for the OpenIGTLink server (`igtl.rate_hz`).
     igtl_every: u64,
     state_seq: u64,
@@ -230,10 +233,13 @@ impl ControlLoop {
             last_tick: None,
             last_tick_time: Time::ZERO,
             periods: Distribution::micros(),
+            work: Distribution::micros(),
             state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
             scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
-            roster_every: ((1.0 / ROSTER_RATE_HZ) / dt).round().max(1.0) as u64,
             roster: Vec::new(),
+            roster_cadence: gateway_core::gate::RosterCadence::new(
+                ((1.0 / ROSTER_RATE_HZ) / dt).round().max(1.0) as u64,
+            ),
             igtl_every: ((1.0 / config.file.igtl.rate_hz) / dt).round().max(1.0) as u64,
             state_seq: 0,
             next_status: Instant::now(),
@@ -289,6 +295,10 @@ impl ControlLoop {
             self.publish(now, &out, &fk);
             self.feed_igtl(&out, &fk);
             self.update_panel(now, &out);
+            // The tick's work, against its budget (the period).
+            if let Some(start) = self.last_tick {
+                self.work.record_us(start.elapsed().as_secs_f64() * 1e6);
+            }
             // After the tick's work: zenoh workers started since the last look become real-time.
             self.zenoh_priority.poll(Instant::now());
         }
@@ -686,7 +696,12 @@ impl ControlLoop {
                 .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
             self.wiring.publisher.send(Outbound::Scene, sealed);
         }
-        if self.report.ticks.is_multiple_of(self.roster_every) {
+        if self.roster_cadence.due(
+            self.report.ticks,
+            out.status.authority,
+            self.sup.pending_request(),
+            self.gate.len(),
+        ) {
             self.roster = self.gate.roster(
                 now,
                 out.status.authority,
@@ -838,6 +853,9 @@ impl ControlLoop {
             report.period_us.p50 = p50;
             report.period_us.p99 = p99;
             report.period_us.max = max;
+        }
+        if !self.work.is_empty() {
+            report.tick_work_us = self.work.p50_p99_max();
         }
         report
     }

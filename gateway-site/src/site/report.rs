@@ -87,6 +87,9 @@ pub struct SiteReport {
     pub states: Vec<&'static str>,
     /// Control period statistics, µs.
     pub period_us: PeriodStats,
+    /// Each tick's work (inbound, supervisor, drivers, publication), µs: p50, p99, max. The
+    /// tick's budget is the period.
+    pub tick_work_us: [f64; 3],
     /// Largest magnet displacement from the start pose, m.
     pub max_magnet_travel_m: f64,
     /// The recording (None: recording disabled).

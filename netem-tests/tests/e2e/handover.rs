@@ -184,6 +184,19 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
             None
         }
     };
+    // The participants list goes out at once on a handover, not at its next 4 Hz tick
+    // (`RosterCadence`): the operator's page shows the proctor holding control.
+    assert!(
+        b.wait_for(
+            &format!(
+                "consoleState.status.participants.some(p => p.session === {proctor_session} && p.holds_authority) && !consoleState.status.participants.some(p => p.session === {op_session} && p.holds_authority)"
+            ),
+            Duration::from_secs(3)
+        ),
+        "the operator's participants list: {}",
+        b.eval("JSON.stringify(consoleState.status.participants)")
+    );
+    let listed_ms = t0.elapsed().as_secs_f64() * 1e3;
     b.use_page(proctor);
     b.freeze(false);
     assert!(
@@ -203,17 +216,6 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
         "the operator's page: {}",
         b.eval("JSON.stringify(consoleState.status.site)")
     );
-    // The participants list follows at its own 4 Hz: the proctor shown holding control.
-    assert!(
-        b.wait_for(
-            &format!(
-                "consoleState.status.participants.some(p => p.session === {proctor_session} && p.holds_authority) && !consoleState.status.participants.some(p => p.session === {op_session} && p.holds_authority)"
-            ),
-            Duration::from_secs(3)
-        ),
-        "the operator's participants list: {}",
-        b.eval("JSON.stringify(consoleState.status.participants)")
-    );
     if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
         b.screenshot(&Path::new(&out).join("handover.jpg"));
     }
@@ -222,7 +224,7 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
     b.use_page(proctor);
     drive(&mut b, &site, "the proctor after the handover");
     eprintln!(
-        "handover: release tap → stop at the site {release_ms:?} ms; operator {op_session}, proctor {proctor_session}"
+        "handover: release tap → stop at the site {release_ms:?} ms, → the new holder in the operator's participants list {listed_ms:.1} ms; operator {op_session}, proctor {proctor_session}"
     );
 
     // The staff panel's log tells the story in words.
