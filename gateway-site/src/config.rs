@@ -221,7 +221,7 @@ impl Default for FluoroConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StateConfig {
-    /// State messages per second. Default 100 Hz (every fifth 500 Hz tick).
+    /// State messages per second. Default 100 Hz (every tenth 1 kHz tick).
     pub rate_hz: f64,
 }
 

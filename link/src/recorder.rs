@@ -39,9 +39,9 @@ pub struct RecorderOptions {
     /// How often a signed checkpoint ends a chunk. Default 500 ms (issue #5: chunks of at most
     /// 1 s, so a crash loses at most that much).
     pub chunk_period: Duration,
-    /// Critical queue length. Default 131 072 records: about 60 s of a 500 Hz site's ticks,
-    /// commands at 200 Hz and events, so a stalled disk has a minute before anything critical is
-    /// lost.
+    /// Critical queue length. Default 131 072 records: about 110 s of a site's ticks at 1 kHz
+    /// plus commands at 200 Hz and events, so a stalled disk has over a minute before anything
+    /// critical is lost.
     pub critical_capacity: usize,
     /// Bulk queue length. Default 64 (about 2 s of biplane frames at 15 fps).
     pub bulk_capacity: usize,

@@ -84,6 +84,21 @@ pub struct LatencyResult {
     pub frames_shown_sent: [u64; 4],
     /// Mean encoded frame size, bytes.
     pub mean_frame_bytes: f64,
+    /// The recorded session with video at a 1 kHz loop (1000 µs period) instead of 500 Hz.
+    pub control_path_1khz_ms: Stats,
+    /// Control-path p99 at 1 kHz / at 500 Hz.
+    pub khz_ratio_p99: f64,
+    /// Control-path p99 at 1 kHz − the raw zenoh one-way p99, ms (issue #17's goal: ≤ 1.1).
+    pub khz_over_raw_p99_ms: f64,
+    /// Site loop period at 1 kHz, µs: p50, p99, max.
+    pub site_period_1khz_us: [f64; 3],
+    /// Each tick's work at 500 Hz (recorded, with video), µs: p50, p99, max; the budget is
+    /// 2000 µs.
+    pub tick_work_us: [f64; 3],
+    /// The same at 1 kHz; the budget is 1000 µs.
+    pub tick_work_1khz_us: [f64; 3],
+    /// Commands the site accepted at 1 kHz.
+    pub accepted_1khz: u64,
 }
 
 fn free_port() -> anyhow::Result<u16> {
@@ -100,12 +115,13 @@ fn teleop_session(
     seconds: f64,
     record: bool,
     video: bool,
+    period_us: u64,
 ) -> anyhow::Result<(Stats, SiteReport, gateway_remote::remote::RemoteReport)> {
     let port = free_port()?;
     let video_port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
     let text = format!(
-        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[panel]\nenabled = false\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\nvideo_listen = \"127.0.0.1:{video_port}\"\n[record]\nenabled = {record}\ndir = \"{}\"\n",
+        "[network]\nlisten = [\"{endpoint}\"]\npki_dir = \"{}\"\n[panel]\nenabled = false\n[supervisor.timing]\ncontrol_period_us = {period_us}\n[supervisor.view]\nrequire_fresh_view = {video}\n[fluoro]\nenabled = {video}\nvideo_listen = \"127.0.0.1:{video_port}\"\n[record]\nenabled = {record}\ndir = \"{}\"\n",
         pki.display(),
         dir.join("recordings").display()
     );
@@ -137,6 +153,11 @@ fn teleop_session(
         epoch: Some(epoch),
         record_dir: record.then(|| dir.join("recordings")),
         video_connect: Some(format!("127.0.0.1:{video_port}").parse()?),
+        // Not a divisor of the loop's rate: site and remote share one clock here, and at 200 Hz
+        // every command would meet the tick at the same phase for the whole session (measured:
+        // p50 1.32 ms at 500 Hz against 0.44 ms at 1 kHz, a fixed phase, not the loop). At
+        // 199 Hz the phase sweeps the whole period every 0.2–0.4 s, as between two machines.
+        rate_hz: 199.0,
         ..Default::default()
     };
     let remote_config = gateway_remote::remote::RemoteConfig::try_from(remote_config)?;
@@ -154,17 +175,21 @@ fn teleop_session(
     Ok((control, report, remote))
 }
 
-/// Run the benchmark: `seconds` of teleoperation without recording, with recording, and with
-/// recording but without fluoroscopy, then `pings` raw round trips.
+/// Run the benchmark: `seconds` of teleoperation without recording, with recording, with
+/// recording but without fluoroscopy, and with recording at a 1 kHz loop, then `pings` raw
+/// round trips.
 pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let dir = std::env::temp_dir().join(format!("netem-latency-{}", std::process::id()));
     // Fresh certificates each run (a PKI folder's files are never replaced).
     let _ = std::fs::remove_dir_all(&dir);
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
-    let (unrecorded, unrecorded_report, _) = teleop_session(&dir, &pki, seconds, false, true)?;
-    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true)?;
-    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false)?;
+    let (unrecorded, unrecorded_report, _) =
+        teleop_session(&dir, &pki, seconds, false, true, 2000)?;
+    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true, 2000)?;
+    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false, 2000)?;
+    // The production configuration (recorded, with video) with a 1 kHz loop (issue #17).
+    let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000)?;
     let fluoro = report.fluoro.clone().unwrap_or_default();
     let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 
@@ -223,7 +248,15 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let _ = std::fs::remove_dir_all(&dir);
     let raw = stats(raw);
     let video_ratio_p99 = control.p99 / no_video.p99;
+    let period = |r: &SiteReport| [r.period_us.p50, r.period_us.p99, r.period_us.max];
     Ok(LatencyResult {
+        khz_ratio_p99: khz.p99 / control.p99,
+        khz_over_raw_p99_ms: khz.p99 - raw.p99,
+        site_period_1khz_us: period(&khz_report),
+        tick_work_us: report.tick_work_us,
+        tick_work_1khz_us: khz_report.tick_work_us,
+        accepted_1khz: khz_report.accepted,
+        control_path_1khz_ms: khz,
         recording_ratio_p99: control.p99 / unrecorded.p99,
         ratio_p50: control.p50 / raw.p50,
         ratio_p99: control.p99 / raw.p99,

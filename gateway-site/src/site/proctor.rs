@@ -18,7 +18,7 @@ use gateway_core::record::{foxglove_log, foxglove_time, topics};
 use gateway_core::time::Time;
 use gateway_link::recorder::RecordHandle;
 
-/// Proctor envelopes taken per tick, at most: 8 (4000 a second at 500 Hz, a hundred times
+/// Proctor envelopes taken per tick, at most: 8 (8000 a second at 1 kHz, two hundred times
 /// what four proctors drawing send); the rest wait for the next tick or are dropped by the
 /// bounded queue.
 pub const PER_TICK: usize = 8;

@@ -139,12 +139,14 @@ fn pausing_x_ray_makes_the_view_stale_and_stops_motion_until_it_resumes() {
         "fresh again after the resume"
     );
     // Stale for about the 1.5 s pause, less the 300 ms stale age, plus however long the first
-    // new frame takes after the resume (500 Hz ticks; 1295 ticks seen in this test build on the
-    // loaded VM): at least 0.8 s, at most 5 s.
+    // new frame takes after the resume (1295 ticks of 2 ms seen in this test build on the
+    // loaded VM): at least 0.8 s, at most 5 s of the default loop's ticks.
+    let hz =
+        1e6 / gateway_core::supervisor::config::TimingConfig::default().control_period_us as f64;
     let stale_ticks = phases.iter().filter(|p| p.0).count();
     assert!(
-        (400..=2500).contains(&stale_ticks),
-        "{stale_ticks} stale ticks"
+        ((0.8 * hz) as usize..=(5.0 * hz) as usize).contains(&stale_ticks),
+        "{stale_ticks} stale ticks at {hz} Hz"
     );
     // No joint motion commanded while stale, after each stale stretch's stop ramp (the view can
     // go stale more than once when frames arrive near the 300 ms limit; each time the arm

@@ -196,7 +196,7 @@ fn kill_9_leaves_a_recording_whose_completed_chunks_read_back_and_recover() {
         .iter()
         .filter(|m| m.topic == "/site/tick")
         .count();
-    // About 3.7 s of 500 Hz ticks ran; with 500 ms chunks at most ~0.5 s (+ a stall) is lost.
+    // About 3.7 s of 1 kHz ticks ran; with 500 ms chunks at most ~0.5 s (+ a stall) is lost.
     assert!(ticks > 1000, "only {ticks} ticks readable after kill -9");
     let (code, v) = record_tool(
         &["verify", "--ca", pki.join("ca.pem").to_str().unwrap()],

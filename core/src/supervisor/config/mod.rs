@@ -27,7 +27,11 @@ fn err(field: &str, reason: impl Into<String>) -> ConfigError {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimingConfig {
-    /// Control period in microseconds. Default 2000 µs (500 Hz; MISSION.md "site control loop").
+    /// Control period in microseconds. Default 1000 µs (1 kHz: MISSION.md "site control loop",
+    /// 500 Hz, capable of 1 kHz; KUKA's FRI runs at 1–5 ms cycles, libfranka at 1 kHz). Chosen
+    /// by measurement (issue #17, `netem-tests latency`, docs/netem.md): on the 2-core VM the
+    /// 1 kHz loop held a period p99 of 1011–1013 µs with a tick work p99 of 77–80 µs, and halved
+    /// the control path's p99 (2.18 → 1.19 ms).
     pub control_period_us: u64,
     /// Time-to-live of the last accepted command before a controlled stop, ms. Default 100 ms
     /// (MoveIt Servo halts after 0.1 s without commands; MISSION.md).
@@ -45,7 +49,7 @@ pub struct TimingConfig {
 impl Default for TimingConfig {
     fn default() -> Self {
         Self {
-            control_period_us: 2000,
+            control_period_us: 1000,
             command_ttl_ms: 100,
             command_max_age_ms: 250,
             future_tolerance_ms: 20,

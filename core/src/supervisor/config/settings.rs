@@ -398,7 +398,7 @@ mod tests {
     #[test]
     fn empty_toml_gives_the_documented_defaults() {
         let s = settings("").unwrap();
-        assert_eq!(s.period, Duration::from_millis(2));
+        assert_eq!(s.period, Duration::from_millis(1));
         assert_eq!(s.command_ttl, Duration::from_millis(100));
         assert_eq!(s.command_max_age, Duration::from_millis(250));
         for (got, want) in [
