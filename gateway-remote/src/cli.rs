@@ -75,8 +75,9 @@ pub struct Cli {
     /// Write a JSON report here at exit.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Lease announced to the site, ms.
-    #[arg(long, default_value_t = 500)]
+    /// Lease announced to the site, ms (more than the path's RTT + a quarter of it, or the
+    /// link expires as it opens; see `RemoteSettings::lease_ms`).
+    #[arg(long, default_value_t = 2000)]
     pub lease_ms: u64,
     /// Connect timeout, ms.
     #[arg(long, default_value_t = 5000)]
@@ -103,6 +104,11 @@ pub struct Cli {
     #[cfg(feature = "fault-injection")]
     #[arg(long, allow_hyphen_values = true)]
     pub clock_step_s: Option<f64>,
+    /// Fault injection: run the remote's message clock fast (+) or slow (−) by this many parts
+    /// per million (at most ±10000).
+    #[cfg(feature = "fault-injection")]
+    #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+    pub clock_drift_ppm: f64,
     /// Serve the fluoroscopy viewer (a web page with both planes) on this loopback address.
     #[arg(long, default_value = "127.0.0.1:8090")]
     pub viewer: std::net::SocketAddr,
@@ -117,6 +123,10 @@ pub struct Cli {
     #[arg(long)]
     pub video_connect: Option<std::net::SocketAddr>,
 }
+
+/// The exit code when the remote never had a session with the site (it could not connect, or
+/// no handshake answer verified). The others: 0 done, 1 failed, 2 bad arguments or settings.
+pub const EXIT_NO_SESSION: u8 = 3;
 
 /// Run the remote from parsed arguments.
 pub fn run_cli(cli: Cli) -> ExitCode {
@@ -185,7 +195,12 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         site_name: cli.site_name,
         ask_for_authority: !cli.ask_when_told,
         #[cfg(feature = "fault-injection")]
-        faults: match faults(cli.inject, cli.clock_step_at_s, cli.clock_step_s) {
+        faults: match faults(
+            cli.inject,
+            cli.clock_step_at_s,
+            cli.clock_step_s,
+            cli.clock_drift_ppm,
+        ) {
             Ok(f) => f,
             Err(e) => {
                 eprintln!("error: {e}");
@@ -206,7 +221,11 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::from(1)
+            if e.downcast_ref::<remote::NoSession>().is_some() {
+                ExitCode::from(EXIT_NO_SESSION)
+            } else {
+                ExitCode::from(1)
+            }
         }
     }
 }
@@ -216,7 +235,13 @@ fn faults(
     inject: InjectKind,
     at_s: Option<f64>,
     step_s: Option<f64>,
+    drift_ppm: f64,
 ) -> Result<remote::Faults, String> {
+    if !(drift_ppm.is_finite() && drift_ppm.abs() <= 10_000.0) {
+        return Err(format!(
+            "--clock-drift-ppm must be within ±10000, got {drift_ppm}"
+        ));
+    }
     use remote::Inject;
     Ok(remote::Faults {
         inject: match inject {
@@ -231,6 +256,7 @@ fn faults(
             (None, None) => None,
             _ => return Err("--clock-step-at-s needs --clock-step-s, both finite, at ≥ 0".into()),
         },
+        clock_drift_ppm: drift_ppm,
     })
 }
 

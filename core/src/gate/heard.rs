@@ -22,8 +22,8 @@ pub const WINDOW: Duration = Duration::from_secs(1);
 /// stops after it; MISSION.md, MoveIt Servo's 0.1 s).
 pub const LATE_AFTER: Duration = Duration::from_millis(100);
 
-/// Silent this long, a console is `silent`: 500 ms, the zenoh lease the consoles announce by
-/// default (after it the transport takes the console as gone).
+/// Silent this long, a console is `silent`: 500 ms, five command TTLs: staff see a console
+/// silent well before its transport's lease (2 s by default) lets the site take it as gone.
 pub const SILENT_AFTER: Duration = Duration::from_millis(500);
 
 /// More than this share of a window's commands lost, the link is `lossy`: 2 % (at 200 Hz, four

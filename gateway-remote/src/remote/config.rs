@@ -20,13 +20,17 @@ pub enum Inject {
 
 /// Test-only faults (feature `fault-injection`).
 #[cfg(feature = "fault-injection")]
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Faults {
     /// Alter or replay commands.
     pub inject: Inject,
     /// Step the clock the remote stamps its messages with by this many ns once this long has
     /// passed (the harness's "remote clock stepped" scenario).
     pub clock_step: Option<(Duration, i64)>,
+    /// Run the remote's message clock fast (+) or slow (−) by this many parts per million from
+    /// the start (the harness's "clock drift" scenario: a console without NTP; PC crystals are
+    /// specified to ±50–100 ppm).
+    pub clock_drift_ppm: f64,
 }
 
 /// The remote's settings as given (command line, a test, the demo): checked once by
@@ -43,7 +47,13 @@ pub struct RemoteSettings {
     /// Command rate, Hz. Default 200 (MISSION.md: 100–250 Hz); 10–1000 accepted.
     pub rate_hz: f64,
     /// Lease announced to the site, ms (how soon the site's transport notices this remote is
-    /// gone; the safety stop is the site's command TTL, independent of it). Default 500.
+    /// gone; the safety stop is the site's command TTL, independent of it). Default 2000: the
+    /// site expires the link when nothing came for this long, and right after a link opens
+    /// only keep-alives (one per quarter lease) come, one RTT late, so the lease must exceed
+    /// the RTT + a quarter lease. With 500 ms a 560 ms-RTT satellite link expired 500 ms after
+    /// every open and no handshake ever got through (issue #17, `satellite`); 2000 ms holds up
+    /// to a 1.5 s RTT, or a lost keep-alive at 600 ms. A dead console now leaves the session
+    /// table 2 s after it went; its motion still stops on the 100 ms TTL.
     pub lease_ms: u64,
     /// How long to try to connect, ms. Default 5000.
     pub connect_timeout_ms: u64,
@@ -85,7 +95,7 @@ impl Default for RemoteSettings {
             pki_dir: PathBuf::from("dev-certs"),
             identity: "operator".into(),
             rate_hz: 200.0,
-            lease_ms: 500,
+            lease_ms: 2000,
             connect_timeout_ms: 5000,
             status_every: Some(Duration::from_millis(250)),
             duration: None,

@@ -20,7 +20,7 @@ use gateway_link::recorder::RecorderStats;
 pub use config::{ConfigError, RemoteConfig, RemoteSettings};
 #[cfg(feature = "fault-injection")]
 pub use config::{Faults, Inject};
-pub use run::run;
+pub use run::{run, NoSession};
 
 /// What the remote saw, written as JSON at exit.
 #[derive(Debug, Clone, Default, Serialize)]

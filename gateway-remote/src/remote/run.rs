@@ -156,6 +156,14 @@ fn console_status(
     .to_string()
 }
 
+/// The remote never had a session with the site: it could not connect, or the handshake got
+/// no answer that verified within the connect timeout. Distinct from every other failure (the
+/// command line exits 3 for it), so a harness can tell a link too bad to hand-shake over from a
+/// gateway that broke.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct NoSession(pub String);
+
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
 pub fn run(
     config: RemoteConfig,
@@ -197,10 +205,10 @@ pub fn run(
     let zc = zenoh::Config::from_json5(&zc.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
     let z = zenoh::open(zc).wait().map_err(|e| {
-        anyhow::anyhow!(
+        NoSession(format!(
             "could not connect to the site at {:?}: {e} (is it running, and do both use certificates from the same CA?)",
             config.connect
-        )
+        ))
     })?;
 
     let first = handshake(
@@ -209,7 +217,8 @@ pub fn run(
         &ca_der,
         &site_name,
         Duration::from_millis(config.connect_timeout_ms),
-    )?;
+    )
+    .map_err(|e| NoSession(format!("no session with the site: {e:#}")))?;
     let mut session = first.session;
     let current = Arc::new(RwLock::new(Current::of(&first)));
     let downlink = Downlink::new(current.clone());
@@ -238,12 +247,13 @@ pub fn run(
     };
     let clock = EpochClock::new(epoch);
     #[cfg(feature = "fault-injection")]
-    let clock_step = config.faults.clock_step;
+    let (clock_step, drift_ppm) = (config.faults.clock_step, config.faults.clock_drift_ppm);
     let remote_now = move || {
         let ns = clock.signed_nanos(Instant::now());
         #[cfg(feature = "fault-injection")]
-        let ns =
-            ns + clock_step.map_or(0, |(at, step)| if epoch.elapsed() >= at { step } else { 0 });
+        let ns = ns
+            + (ns as f64 * drift_ppm * 1e-6) as i64
+            + clock_step.map_or(0, |(at, step)| if epoch.elapsed() >= at { step } else { 0 });
         RemoteTime(ns)
     };
     let local_time = move || clock.now();

@@ -107,8 +107,9 @@ fn foreign_expired_and_missing_certificates_are_refused() {
         )
         .wait_with_output()
         .unwrap();
-        assert!(!out.status.success(), "{name}: connected");
         let err = String::from_utf8_lossy(&out.stderr);
+        // Exit 3: no session with the site (the harness tells that from a remote that broke).
+        assert_eq!(out.status.code(), Some(3), "{name}: {err}");
         assert!(err.contains("could not connect"), "{name}: {err}");
         assert!(
             start.elapsed() < Duration::from_secs(8),
@@ -244,8 +245,8 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
                 .unwrap();
             stops.push((x, y));
         }
-        // The next remote gets authority once this session is gone (its 500 ms lease).
-        std::thread::sleep(Duration::from_millis(900));
+        // The next remote gets authority once this session is gone (its 2 s lease).
+        std::thread::sleep(Duration::from_millis(2400));
     }
     let mut site = site;
     let _ = site.child.kill();
