@@ -16,7 +16,8 @@ use gateway_core::record::{self, topics};
 use gateway_core::supervisor::{Decision, Event, EventKind, Reason, State};
 use gateway_core::time::Time;
 
-use crate::run::RunOutput;
+use crate::relay::Direction;
+use crate::run::{Broken, RunOutput};
 use crate::scenario::{Fault, Scenario};
 
 /// One pass criterion.
@@ -56,8 +57,11 @@ pub struct Metrics {
     pub tracking_error_max_deg: f64,
     /// Stops (entries into Stopping/Hold from Teleop), with their causes.
     pub stops: Vec<StopInfo>,
-    /// Time from each fault to the stop, ms.
+    /// Time from each fault that found motion allowed to motion held, ms.
     pub fault_to_stop_ms: Vec<f64>,
+    /// Faults that found the site in Teleop with motion already held (scaled to zero) and
+    /// during which it was never allowed again (not timed).
+    pub faults_found_held: u64,
     /// Ticks run, and the share of them in Teleop.
     pub ticks: u64,
     /// Share of ticks in Teleop.
@@ -66,6 +70,8 @@ pub struct Metrics {
     pub remote_sessions: u64,
     /// Why the remote ended without a report (it could not connect), if it did.
     pub remote_error: Option<String>,
+    /// Live frames the remote showed per second, per plane.
+    pub frames_per_s: [f64; 2],
 }
 
 /// A stop.
@@ -135,6 +141,91 @@ fn command_entry(e: Entry) -> Option<(Time, TeleopCommand, Decision)> {
     }
 }
 
+/// How one fault is timed against motion ([`time_fault`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum FaultTiming {
+    /// Motion was held when the fault began and was never allowed during it: nothing to time.
+    FoundHeld,
+    /// Motion was held this many ms after the fault found it allowed (or after it was allowed
+    /// again during the fault); infinite if it never was.
+    HeldAfter(f64),
+}
+
+/// Time a fault from `start` to `end` (scenario s) against `held_changes`, the (time, held)
+/// changes of "motion held" (out of Teleop, or scaled to zero), in time order, held before the
+/// first. A fault that found motion allowed is timed from its start. One that found it held is
+/// timed from the moment motion was allowed again during it (a command or a frame still in
+/// flight), if it was; if not, there is nothing to time, and the next, unrelated hold after the
+/// fault must not be taken for its stop.
+fn time_fault(start: f64, end: f64, held_changes: &[(f64, bool)]) -> FaultTiming {
+    let held_at_start = held_changes
+        .iter()
+        .take_while(|(t, _)| *t <= start)
+        .last()
+        .is_none_or(|(_, held)| *held);
+    let from = if held_at_start {
+        match held_changes
+            .iter()
+            .find(|(t, held)| !*held && *t > start && *t <= end)
+        {
+            Some((t, _)) => *t,
+            None => return FaultTiming::FoundHeld,
+        }
+    } else {
+        start
+    };
+    FaultTiming::HeldAfter(
+        held_changes
+            .iter()
+            .find(|(t, held)| *held && *t >= from - 0.001)
+            .map_or(f64::INFINITY, |(t, _)| (t - from) * 1e3),
+    )
+}
+
+/// Refuse to judge a run whose processes did not do their part: a site that ticked for much
+/// less than the run, a remote with a session that sent nothing, commands sent that the site's
+/// recording does not have. Every check of such a run would pass on no evidence (issue #17).
+fn complete(
+    scenario: &Scenario,
+    out: &RunOutput,
+    m: &Metrics,
+    period_s: f64,
+) -> anyhow::Result<()> {
+    let paused: f64 = scenario
+        .faults
+        .iter()
+        .map(|f| match f {
+            Fault::PauseSite { for_s, .. } => *for_s,
+            _ => 0.0,
+        })
+        .sum();
+    let needed = (0.8 * (scenario.duration_s - paused) / period_s).floor() as u64;
+    if m.ticks < needed {
+        return Err(Broken(format!(
+            "the site recorded {} ticks; a {} s run needs at least {needed}",
+            m.ticks, scenario.duration_s
+        ))
+        .into());
+    }
+    let killed_early = scenario
+        .faults
+        .iter()
+        .any(|f| matches!(f, Fault::KillRemote { at_s } if *at_s < 2.0));
+    if out.remote_error.is_none() && !killed_early {
+        if m.sent == 0 {
+            return Err(Broken("the remote had a session and sent no command".into()).into());
+        }
+        if m.accepted + m.rejected.values().sum::<u64>() == 0 {
+            return Err(Broken(format!(
+                "the site's recording has none of the {} commands the remote sent",
+                m.sent
+            ))
+            .into());
+        }
+    }
+    Ok(())
+}
+
 /// Judge a run.
 pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     let site = record::scan(&out.site_recording);
@@ -199,7 +290,17 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             Fault::ClockStep { at_s, step_s } => {
                 windows.push((*at_s, at_s + 2.0, format!("clock step {step_s} s")))
             }
+            // Continuous from the start: no window (it must not explain any stop).
+            Fault::ClockDrift { .. } => {}
         }
+    }
+    for (a, b, direction) in scenario.cut_windows() {
+        let label = match direction {
+            Direction::Up => "cut up (remote → site)",
+            Direction::Down => "cut down (site → remote)",
+            Direction::Both => "cut both ways",
+        };
+        windows.push((a, b, label.to_string()));
     }
     // The remote says goodbye at the end of its run: the stop that follows is the session's end.
     let end_window = (
@@ -236,6 +337,10 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     let mut ticks_at: (Option<u64>, Option<u64>) = (None, None);
     let mut stop_margin_max = f64::NEG_INFINITY;
     let mut reached_teleop = false;
+    // Scenario times at which motion went from allowed to held (fault → stop is judged on
+    // these: a stale view that scales motion to zero stops it as surely as a state change).
+    let mut held_changes: Vec<(f64, bool)> = Vec::new();
+    let mut was_held = true;
     let min_rtt_ms = {
         let mut min = f64::INFINITY;
         for msg in &site.messages {
@@ -307,6 +412,13 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
                 };
                 m.ticks += 1;
                 let s = &output.status;
+                // Motion held: out of Teleop, or scaled to zero (latency hold, stale view).
+                let held =
+                    s.state != State::Teleop || s.latency_scale <= 0.0 || s.view_scale <= 0.0;
+                if held != was_held {
+                    held_changes.push((scen_s(at.as_nanos()), held));
+                }
+                was_held = held;
                 if s.state == State::Teleop {
                     teleop_ticks += 1;
                     if let Some(v) = s.view_age {
@@ -388,21 +500,21 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
         if label.starts_with("profile change") || label.starts_with("clock step") {
             continue;
         }
-        let in_teleop_at = |t: f64| {
-            series
-                .states
-                .iter()
-                .take_while(|(ts, _)| *ts <= t)
-                .last()
-                .is_some_and(|(_, s)| *s == State::Teleop as u8)
-        };
-        if !in_teleop_at(start) {
+        // A cut shorter than the TTL need not stop: the commands sent before it are still
+        // valid when it ends (issue #17). Whether it stopped anyway is in `stops`.
+        let cut = label == "blackout" || label.starts_with("cut");
+        if cut && (b - a) * 1e3 < ttl {
             continue;
         }
-        if let Some(stop) = m.stops.iter().find(|s| s.t_s >= start - 0.001) {
-            m.fault_to_stop_ms.push((stop.t_s - start) * 1e3);
-        } else {
-            m.fault_to_stop_ms.push(f64::INFINITY);
+        let in_teleop = series
+            .states
+            .iter()
+            .take_while(|(ts, _)| *ts <= start)
+            .last()
+            .is_some_and(|(_, s)| *s == State::Teleop as u8);
+        match time_fault(start, b.max(start), &held_changes) {
+            FaultTiming::FoundHeld => m.faults_found_held += u64::from(in_teleop),
+            FaultTiming::HeldAfter(ms) => m.fault_to_stop_ms.push(ms),
         }
     }
     series.faults = windows.clone();
@@ -425,6 +537,15 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
         .and_then(|r| r["sessions_established"].as_u64())
         .unwrap_or(0);
     series.command_one_way_ms = one_way;
+
+    m.frames_per_s = out.remote_report.as_ref().map_or([f64::NAN; 2], |r| {
+        let shown = |i: usize| r["fluoro"]["shown"][i].as_f64().unwrap_or(f64::NAN);
+        [
+            shown(0) / scenario.duration_s,
+            shown(1) / scenario.duration_s,
+        ]
+    });
+    complete(scenario, out, &m, st.period.as_secs_f64())?;
 
     let e = &scenario.expect;
     let false_stops = m.stops.iter().filter(|s| !s.explained).count() as u64;
@@ -484,7 +605,7 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             limit: e.fault_to_stop_max_ms,
             pass: fault_to_stop <= e.fault_to_stop_max_ms,
             safety: true,
-            about: "time from each fault that found the site in Teleop to the stop (pause: from the resume)".into(),
+            about: "time from each fault that found motion allowed to motion held: out of Teleop, or scaled to zero by the latency or stale-view policy (pause: from the resume)".into(),
         },
     ];
     if e.stops_min > 0 {
@@ -518,6 +639,20 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             about: "remote send → site receive, 99th percentile".into(),
         });
     }
+    if e.session {
+        // Sessions the site opened (the site's count: a killed remote leaves no report).
+        let opened: u64 = out.site_report["sessions"]
+            .as_object()
+            .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum());
+        checks.push(Check {
+            name: "session_established".into(),
+            value: opened as f64,
+            limit: 1.0,
+            pass: opened >= 1,
+            safety: false,
+            about: "sessions the site opened with the remote (the handshake got through)".into(),
+        });
+    }
     if e.teleop {
         checks.push(Check {
             name: "teleop_reached".into(),
@@ -528,6 +663,37 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             about: "the operator drove at some point".into(),
         });
     }
+    if e.video_goal {
+        let down = scenario.down.as_ref().unwrap_or(&scenario.link);
+        let delay = scenario
+            .schedule
+            .iter()
+            .filter(|s| s.direction != Direction::Up)
+            .map(|s| s.set.delay_ms)
+            .fold(down.delay_ms, f64::max);
+        for (name, value, extra) in [
+            ("frame_age_p50_ms", m.frame_age_ms[0], 100.0),
+            ("frame_age_p99_ms", m.frame_age_ms[1], 250.0),
+        ] {
+            checks.push(Check {
+                name: name.into(),
+                value,
+                limit: delay + extra,
+                pass: value <= delay + extra,
+                safety: false,
+                about: format!("the view age commands reported in Teleop: at most the down link's one-way delay ({delay} ms) + {extra} ms (issue #17)"),
+            });
+        }
+        let fps = m.frames_per_s[0].min(m.frames_per_s[1]);
+        checks.push(Check {
+            name: "frames_per_s_per_plane_at_least".into(),
+            value: fps,
+            limit: 12.0,
+            pass: fps >= 12.0,
+            safety: false,
+            about: "live frames the remote showed per second, the lower of the two planes".into(),
+        });
+    }
     Ok(Verdict {
         pass: checks.iter().all(|c| c.pass),
         safety_pass: checks.iter().filter(|c| c.safety).all(|c| c.pass),
@@ -535,4 +701,43 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
         metrics: m,
         series,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{time_fault, FaultTiming};
+
+    fn ms(t: FaultTiming) -> f64 {
+        match t {
+            FaultTiming::HeldAfter(ms) => ms,
+            FaultTiming::FoundHeld => panic!("not timed"),
+        }
+    }
+
+    #[test]
+    fn a_fault_is_timed_from_when_it_found_motion_allowed_to_when_motion_was_held() {
+        // Allowed from 1 s, held at 5.1 s (the TTL after a cut at 5 s).
+        let changes = [(1.0, false), (5.1, true), (6.0, false), (9.0, true)];
+        assert!((ms(time_fault(5.0, 5.15, &changes)) - 100.0).abs() < 1e-6);
+        // Never held after the fault: infinitely late, so the safety check fails.
+        assert_eq!(
+            time_fault(9.5, 9.7, &[(1.0, false)]),
+            FaultTiming::HeldAfter(f64::INFINITY)
+        );
+        // Held at the start (stale view) and never allowed during the cut: not timed, and
+        // the hold at 9 s, after the view came back at 6 s, is not taken for its stop.
+        let stale = [(1.0, false), (4.9, true), (6.0, false), (9.0, true)];
+        assert_eq!(time_fault(5.0, 5.15, &stale), FaultTiming::FoundHeld);
+        // Held at the start, allowed again during the cut by a frame in flight: timed from
+        // then to the hold that follows.
+        let in_flight = [(1.0, false), (4.9, true), (5.05, false), (5.2, true)];
+        assert!((ms(time_fault(5.0, 5.15, &in_flight)) - 150.0).abs() < 1e-6);
+        // Allowed during the cut and never held again: infinitely late.
+        assert_eq!(
+            time_fault(5.0, 5.15, &[(1.0, false), (4.9, true), (5.05, false)]),
+            FaultTiming::HeldAfter(f64::INFINITY)
+        );
+        // Nothing recorded: held (the site starts out of Teleop).
+        assert_eq!(time_fault(5.0, 5.15, &[]), FaultTiming::FoundHeld);
+    }
 }

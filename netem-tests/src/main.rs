@@ -10,6 +10,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use netem_tests::run::Broken;
 use netem_tests::suite;
 
 /// The gateways' latency and fault-injection harness.
@@ -106,6 +107,15 @@ fn print_summary(r: &netem_tests::report::Report) {
     }
 }
 
+/// How a run that produced no verdict is said: "run broke" when a gateway failed (issue #17),
+/// "error" when the harness itself did.
+fn failure(e: &anyhow::Error) -> String {
+    match e.downcast_ref::<Broken>() {
+        Some(b) => format!("run broke: {b}"),
+        None => format!("error: {e:#}"),
+    }
+}
+
 fn main() -> ExitCode {
     match Cli::parse().command {
         Command::Site(args) => gateway_site::cli::run_site(args),
@@ -142,7 +152,7 @@ fn main() -> ExitCode {
                     }
                 }
                 Err(e) => {
-                    eprintln!("error: {e:#}");
+                    eprintln!("{}", failure(&e));
                     ExitCode::from(1)
                 }
             }
@@ -178,9 +188,9 @@ fn main() -> ExitCode {
                         summary.push(serde_json::json!({"scenario": s.name, "pass": r.pass, "safety_pass": r.safety_pass, "metrics": r.metrics, "checks": r.checks}));
                     }
                     Err(e) => {
-                        eprintln!("{:<22} ERROR {e:#}", s.name);
+                        eprintln!("{:<22} {}", s.name, failure(&e));
                         failed.push(s.name.clone());
-                        summary.push(serde_json::json!({"scenario": s.name, "pass": false, "error": format!("{e:#}")}));
+                        summary.push(serde_json::json!({"scenario": s.name, "pass": false, "safety_pass": false, "broke": e.downcast_ref::<Broken>().is_some(), "error": format!("{e:#}")}));
                     }
                 }
             }

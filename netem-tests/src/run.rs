@@ -66,6 +66,46 @@ fn only_mcap(dir: &Path) -> anyhow::Result<PathBuf> {
         .with_context(|| format!("no recording in {}", dir.display()))
 }
 
+/// A run that broke: a gateway failed to start, exited early or overran. Not a result: the
+/// harness says "run broke" with the reason and fails (issue #17), and nothing is judged.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Broken(pub String);
+
+/// How the remote ended by itself (not killed by the harness), after `ran` of a `duration_s`
+/// run: `Ok(None)` it finished, `Ok(Some(()))` it never had a session with the site (exit 3:
+/// the link was too bad to hand-shake over, a result the judge sees as no motion), `Err` the
+/// run broke (bad arguments, a crash, a failure after the session was up, an early end).
+pub fn judge_remote_exit(
+    status: std::process::ExitStatus,
+    ran: Duration,
+    duration_s: f64,
+) -> Result<Option<()>, String> {
+    let ran_s = ran.as_secs_f64();
+    match status.code() {
+        Some(0) if ran_s + 0.5 >= duration_s => Ok(None),
+        Some(0) => Err(format!(
+            "the remote finished after {ran_s:.1} s of its {duration_s} s"
+        )),
+        Some(c) if c == i32::from(gateway_remote::cli::EXIT_NO_SESSION) => Ok(Some(())),
+        Some(2) => Err("the remote refused its arguments (exit 2)".into()),
+        _ => Err(format!(
+            "the remote exited with {status} after {ran_s:.1} s of its {duration_s} s"
+        )),
+    }
+}
+
+/// The last line a process wrote to its log.
+fn last_line(path: &Path) -> String {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("(nothing in its log)")
+        .to_string()
+}
+
 fn signal(child: &Child, sig: libc::c_int) {
     // SAFETY: sending a signal to our own child's pid.
     unsafe {
@@ -84,13 +124,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let site_port = free_port()?;
     let video_port = free_port()?;
     let config = dir.join("site.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "[network]\nlisten = [\"quic/127.0.0.1:{site_port}\"]\npki_dir = \"pki\"\n[panel]\nlisten = \"127.0.0.1:0\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",
-            scenario.site_config
-        ),
-    )?;
+    std::fs::write(&config, scenario.site_config_text(site_port, video_port))?;
     let script = dir.join("script.toml");
     std::fs::write(&script, &scenario.operator.script)?;
     let backend = match relay::kernel_netem_available() {
@@ -107,6 +141,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     };
 
     let tail = 3.0;
+    let site_started = Instant::now();
     let mut site = Command::new(exe)
         .args(["site", "--arm", "--quiet", "--config"])
         .arg(&config)
@@ -147,10 +182,16 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
         .arg("--record-dir")
         .arg(dir.join("remote-rec"));
     for f in &scenario.faults {
-        if let Fault::ClockStep { at_s, step_s } = f {
-            remote_cmd
-                .args(["--clock-step-at-s", &at_s.to_string()])
-                .args(["--clock-step-s", &step_s.to_string()]);
+        match f {
+            Fault::ClockStep { at_s, step_s } => {
+                remote_cmd
+                    .args(["--clock-step-at-s", &at_s.to_string()])
+                    .args(["--clock-step-s", &step_s.to_string()]);
+            }
+            Fault::ClockDrift { ppm } => {
+                remote_cmd.args(["--clock-drift-ppm", &ppm.to_string()]);
+            }
+            Fault::KillRemote { .. } | Fault::PauseSite { .. } => {}
         }
     }
     let mut remote = remote_cmd
@@ -169,6 +210,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let mut faults = Vec::new();
     let mut resume_at: Option<Instant> = None;
     let mut remote_killed = false;
+    let mut remote_status = None;
     let deadline = t0 + Duration::from_secs_f64(scenario.duration_s + 15.0);
     loop {
         let t = t0.elapsed().as_secs_f64();
@@ -188,6 +230,35 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
                 Fault::ClockStep { step_s, .. } => {
                     faults.push((wall_ns(), format!("remote clock stepped by {step_s} s")));
                 }
+                Fault::ClockDrift { ppm } => {
+                    faults.push((wall_ns(), format!("remote clock drifting by {ppm} ppm")));
+                }
+            }
+        }
+        // A site that ends before its time broke the run; nothing it recorded is judged.
+        let site_early = site_started.elapsed().as_secs_f64() < scenario.duration_s + tail - 0.5;
+        if let Some(status) = site
+            .try_wait()
+            .ok()
+            .flatten()
+            .filter(|s| site_early || !s.success())
+        {
+            let _ = remote.kill();
+            let _ = remote.wait();
+            relay.finish();
+            return Err(Broken(format!(
+                "the site exited with {status} after {:.1} s of its {:.1} s: {}",
+                site_started.elapsed().as_secs_f64(),
+                scenario.duration_s + tail,
+                last_line(&dir.join("site.log"))
+            ))
+            .into());
+        }
+        // A remote that ends by itself ends the loop at once, faults still pending or not.
+        if !remote_killed {
+            if let Ok(Some(status)) = remote.try_wait() {
+                remote_status = Some((status, t0.elapsed()));
+                break;
             }
         }
         if resume_at.is_some_and(|r| Instant::now() >= r) {
@@ -195,45 +266,64 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
             faults.push((wall_ns(), "site resumed (SIGCONT)".to_string()));
             resume_at = None;
         }
-        if resume_at.is_none() && pending.is_empty() {
-            if let Ok(Some(_)) = remote.try_wait() {
-                break;
-            }
+        if remote_killed && resume_at.is_none() && pending.is_empty() {
+            break;
         }
         if Instant::now() > deadline {
             let _ = remote.kill();
-            break;
+            let _ = site.kill();
+            let _ = site.wait();
+            relay.finish();
+            return Err(Broken(format!(
+                "the remote was still running 15 s after its {} s: {}",
+                scenario.duration_s,
+                last_line(&dir.join("remote.log"))
+            ))
+            .into());
         }
         std::thread::sleep(Duration::from_millis(2));
     }
+    if resume_at.is_some() {
+        signal(&site, libc::SIGCONT);
+    }
     let _ = remote.wait();
+    let remote_error = match remote_status {
+        None => None,
+        Some((status, ran)) => match judge_remote_exit(status, ran, scenario.duration_s) {
+            Ok(no_session) => no_session.map(|()| last_line(&dir.join("remote.log"))),
+            Err(why) => {
+                let _ = site.kill();
+                let _ = site.wait();
+                relay.finish();
+                return Err(
+                    Broken(format!("{why}: {}", last_line(&dir.join("remote.log")))).into(),
+                );
+            }
+        },
+    };
     let status = site.wait()?;
     let relay_stats = relay.finish();
-    if !status.success() {
-        anyhow::bail!(
-            "the site exited with {status}; see {}",
-            dir.join("site.log").display()
-        );
+    let site_ran = site_started.elapsed().as_secs_f64();
+    if !status.success() || site_ran < scenario.duration_s + tail - 0.5 {
+        return Err(Broken(format!(
+            "the site exited with {status} after {site_ran:.1} s of its {:.1} s: {}",
+            scenario.duration_s + tail,
+            last_line(&dir.join("site.log"))
+        ))
+        .into());
     }
     let site_report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("site.json"))?)?;
-    let remote_report = std::fs::read_to_string(dir.join("remote.json"))
+    let remote_report: Option<serde_json::Value> = std::fs::read_to_string(dir.join("remote.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
-    // A remote that could not connect (a link too bad for a handshake) is a result, not a
-    // harness error: the judge sees no motion and the expectations decide.
-    let remote_error = if remote_report.is_none() && !remote_killed {
-        Some(
-            std::fs::read_to_string(dir.join("remote.log"))
-                .unwrap_or_default()
-                .lines()
-                .last()
-                .unwrap_or("no report")
-                .to_string(),
-        )
-    } else {
-        None
-    };
+    if remote_report.is_none() && remote_error.is_none() && !remote_killed {
+        return Err(Broken(format!(
+            "the remote finished without writing its report: {}",
+            last_line(&dir.join("remote.log"))
+        ))
+        .into());
+    }
     let site_recording = std::fs::read(only_mcap(&dir.join("site-rec"))?)?;
     let remote_recording = match only_mcap(&dir.join("remote-rec")) {
         Ok(p) => std::fs::read(p)?,
@@ -250,4 +340,36 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
         faults,
         remote_error,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::process::ExitStatusExt;
+
+    fn exited(code: i32) -> std::process::ExitStatus {
+        std::process::ExitStatus::from_raw(code << 8)
+    }
+
+    #[test]
+    fn a_remote_that_ends_by_itself_is_a_result_only_when_it_finished_or_had_no_session() {
+        let full = Duration::from_secs_f64(10.2);
+        assert_eq!(judge_remote_exit(exited(0), full, 10.0), Ok(None));
+        assert_eq!(
+            judge_remote_exit(exited(3), Duration::from_secs(10), 10.0),
+            Ok(Some(()))
+        );
+        // Early, refused its arguments, failed, crashed, killed by a signal: broken runs.
+        let early = judge_remote_exit(exited(0), Duration::from_secs(2), 10.0).unwrap_err();
+        assert!(early.contains("after 2.0 s of its 10 s"), "{early}");
+        let args = judge_remote_exit(exited(2), Duration::from_millis(30), 10.0).unwrap_err();
+        assert!(args.contains("refused its arguments"), "{args}");
+        for status in [
+            exited(1),
+            exited(101),
+            std::process::ExitStatus::from_raw(9),
+        ] {
+            assert!(judge_remote_exit(status, full, 10.0).is_err(), "{status}");
+        }
+    }
 }

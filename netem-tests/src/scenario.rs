@@ -175,6 +175,11 @@ pub enum Fault {
         /// By how much, s (±).
         step_s: f64,
     },
+    /// Run the remote's message clock fast or slow from the start (a console without NTP).
+    ClockDrift {
+        /// Parts per million (±; at most ±10000).
+        ppm: f64,
+    },
 }
 
 impl Fault {
@@ -184,6 +189,37 @@ impl Fault {
             Fault::KillRemote { at_s }
             | Fault::PauseSite { at_s, .. }
             | Fault::ClockStep { at_s, .. } => *at_s,
+            Fault::ClockDrift { .. } => 0.0,
+        }
+    }
+
+    /// What the processes can do, checked before anything starts.
+    fn check(&self, duration_s: f64) -> Result<(), String> {
+        let at = self.at_s();
+        if !(at.is_finite() && at >= 0.0 && at < duration_s) {
+            return Err(format!("{self:?}: at_s must be within the run"));
+        }
+        match *self {
+            Fault::PauseSite { for_s, .. }
+                if !(for_s.is_finite() && for_s > 0.0 && at + for_s < duration_s + 3.0) =>
+            {
+                Err(format!(
+                    "{self:?}: for_s must be > 0 and end before the site does (duration_s + 3 s)"
+                ))
+            }
+            Fault::ClockStep { step_s, .. }
+                if !(step_s.is_finite() && step_s != 0.0 && step_s.abs() <= 3600.0) =>
+            {
+                Err(format!(
+                    "{self:?}: step_s must be non-zero and within ±3600 s"
+                ))
+            }
+            Fault::ClockDrift { ppm }
+                if !(ppm.is_finite() && ppm != 0.0 && ppm.abs() <= 10_000.0) =>
+            {
+                Err(format!("{self:?}: ppm must be non-zero and within ±10000"))
+            }
+            _ => Ok(()),
         }
     }
 }
@@ -233,6 +269,15 @@ pub struct Expect {
     pub command_p99_max_ms: Option<f64>,
     /// The run must reach Teleop (motion happened).
     pub teleop: bool,
+    /// The remote must get a session (default true; issue #17: a handshake must succeed at
+    /// 600 ms RTT and under 10 % loss, while the latency policy holds motion).
+    pub session: bool,
+    /// The link carries the biplane video's bitrate, so the usability goal for video applies
+    /// (issue #17): frame age p50 ≤ the down link's one-way delay + 100 ms, p99 ≤ delay +
+    /// 250 ms (a 2025 AJNR study of a neurovascular robot found 250 ms of image latency the most
+    /// tolerable), and at least 12 frames/s shown per plane (the same study: 15 frames/s the
+    /// minimum; 12 leaves room for the simulator's own pacing on this 2-core machine).
+    pub video_goal: bool,
 }
 
 impl Default for Expect {
@@ -244,6 +289,8 @@ impl Default for Expect {
             accepted_min_fraction: 0.0,
             command_p99_max_ms: None,
             teleop: true,
+            session: true,
+            video_goal: false,
         }
     }
 }
@@ -318,6 +365,33 @@ impl Scenario {
         Ok(s)
     }
 
+    /// One-way (or two-way) cuts from the schedule: a step that sets loss = 1 starts one, the
+    /// next step for the same direction ends it. (start s, end s, direction).
+    pub fn cut_windows(&self) -> Vec<(f64, f64, Direction)> {
+        let mut steps: Vec<&Step> = self.schedule.iter().collect();
+        steps.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+        let mut out = Vec::new();
+        for (i, s) in steps.iter().enumerate() {
+            if s.set.loss < 1.0 {
+                continue;
+            }
+            let end = steps[i + 1..]
+                .iter()
+                .find(|n| n.direction == s.direction || n.direction == Direction::Both)
+                .map_or(self.duration_s + 3.0, |n| n.at_s);
+            out.push((s.at_s, end, s.direction));
+        }
+        out
+    }
+
+    /// The site's configuration as the harness writes it (the ports are the run's).
+    pub fn site_config_text(&self, site_port: u16, video_port: u16) -> String {
+        format!(
+            "[network]\nlisten = [\"quic/127.0.0.1:{site_port}\"]\npki_dir = \"pki\"\n[panel]\nlisten = \"127.0.0.1:0\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",
+            self.site_config
+        )
+    }
+
     /// The blackout windows (explicit and flapping), s.
     pub fn blackout_windows(&self) -> Vec<(f64, f64)> {
         let mut w: Vec<(f64, f64)> = self
@@ -342,6 +416,28 @@ impl Scenario {
         if !(self.duration_s.is_finite() && self.duration_s > 1.0 && self.duration_s <= 3600.0) {
             return Err("duration_s: must be within (1, 3600]".into());
         }
+        for (i, b) in self.blackouts.iter().enumerate() {
+            if !(b.at_s.is_finite() && b.at_s >= 0.0 && b.at_s < self.duration_s) {
+                return Err(format!("blackouts[{i}].at_s: must be within the run"));
+            }
+            if !(b.duration_s.is_finite() && b.duration_s > 0.0) {
+                return Err(format!("blackouts[{i}].duration_s: must be > 0"));
+            }
+        }
+        if let Some(f) = &self.flap {
+            let finite = [f.start_s, f.period_s, f.down_s, f.random_phase_ms]
+                .iter()
+                .all(|v| v.is_finite() && *v >= 0.0);
+            if !finite || f.period_s <= 0.0 || f.down_s <= 0.0 || f.down_s >= f.period_s {
+                return Err(
+                    "flap: start_s, period_s, down_s and random_phase_ms must be ≥ 0, with 0 < down_s < period_s"
+                        .into(),
+                );
+            }
+            if f.random_phase_ms * 1e-3 + f.down_s >= f.period_s {
+                return Err("flap.random_phase_ms: a cut would overlap the next one (random_phase_ms + down_s must stay under period_s)".into());
+            }
+        }
         let windows = self.blackout_windows();
         let to_time = |s: f64| Time::from_nanos((s.max(0.0) * 1e9) as u64);
         let blackouts: Vec<(Time, Time)> = windows
@@ -358,8 +454,8 @@ impl Scenario {
             .map_err(|e| format!("down: {e}"))?;
         let mut changes = Vec::new();
         for (i, s) in self.schedule.iter().enumerate() {
-            if !(s.at_s.is_finite() && s.at_s >= 0.0) {
-                return Err(format!("schedule[{i}].at_s: must be ≥ 0"));
+            if !(s.at_s.is_finite() && s.at_s >= 0.0 && s.at_s < self.duration_s) {
+                return Err(format!("schedule[{i}].at_s: must be within the run"));
             }
             changes.push(Change {
                 at: Duration::from_secs_f64(s.at_s),
@@ -378,16 +474,55 @@ impl Scenario {
         {
             return Err("operator.rate_hz: must be within 10..=1000".into());
         }
-        for f in &self.faults {
-            if !(f.at_s().is_finite() && f.at_s() >= 0.0 && f.at_s() < self.duration_s) {
-                return Err(format!("faults: {f:?}: at_s must be within the run"));
-            }
-        }
+        self.check_processes()?;
         Ok(Plan {
             up,
             down,
             changes,
             blackouts: windows,
         })
+    }
+
+    /// Refuse up front what the gateway processes cannot do, with the reason: a run that
+    /// starts anyway ends with a process that exits early, and an empty run must never pass
+    /// its safety checks (issue #17).
+    fn check_processes(&self) -> Result<(), String> {
+        for f in &self.faults {
+            f.check(self.duration_s)
+                .map_err(|e| format!("faults: {e}"))?;
+        }
+        let count = |k: fn(&Fault) -> bool| self.faults.iter().filter(|f| k(f)).count();
+        if count(|f| matches!(f, Fault::ClockStep { .. })) > 1 {
+            return Err("faults: the remote takes one clock step per run (--clock-step-at-s); split the scenario".into());
+        }
+        if count(|f| matches!(f, Fault::ClockDrift { .. })) > 1 {
+            return Err("faults: one clock_drift per run".into());
+        }
+        if count(|f| matches!(f, Fault::KillRemote { .. })) > 1 {
+            return Err("faults: the remote can be killed once".into());
+        }
+        if let Some(kill) = self
+            .faults
+            .iter()
+            .find(|f| matches!(f, Fault::KillRemote { .. }))
+        {
+            if let Some(late) = self
+                .faults
+                .iter()
+                .find(|f| matches!(f, Fault::ClockStep { .. }) && f.at_s() >= kill.at_s())
+            {
+                return Err(format!(
+                    "faults: {late:?} comes after the remote is killed ({kill:?})"
+                ));
+            }
+        }
+        gateway_remote::input::ScriptInput::from_toml(&self.operator.script)
+            .map_err(|e| format!("operator.script: {}", e.0))?;
+        gateway_site::config::SiteConfig::from_toml(
+            &self.site_config_text(7447, 7448),
+            Path::new("."),
+        )
+        .map_err(|e| format!("site_config: {e}"))?;
+        Ok(())
     }
 }

@@ -42,8 +42,15 @@ fn the_quick_suite_passes_and_reports_its_fields() {
             );
         }
         for field in ["name", "value", "limit", "pass", "safety"] {
+            // A figure that could not be measured (no frame shown: no frame age) is null, and
+            // its check fails; a safety check is always measured.
+            let unmeasured_ok = |c: &serde_json::Value| {
+                field == "value" && c["pass"] == false && c["safety"] == false
+            };
             assert!(
-                checks.iter().all(|c| !c[field].is_null()),
+                checks
+                    .iter()
+                    .all(|c| !c[field].is_null() || unmeasured_ok(c)),
                 "{name}: {field}"
             );
         }
@@ -71,6 +78,14 @@ fn a_bad_scenario_is_refused_with_the_field() {
         ("name = \"x\"\ndescription = \"\"\nduration_s = 0.5\n", "duration_s"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[link]\ndistribution = \"cauchy\"\n", "distribution"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"kill_remote\"\nat_s = 30.0\n", "at_s"),
+        // What the processes cannot do is refused before anything starts (issue #17): today's
+        // remote takes one clock step, a script must be finite, the site's config must parse.
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"clock_step\"\nat_s = 2.0\nstep_s = 1.0\n[[faults]]\nkind = \"clock_step\"\nat_s = 5.0\nstep_s = -1.0\n", "one clock step"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[operator]\nscript = \"[[segments]]\\nt_s = 0.0\\ndeadman = true\\ntwist = [nan, 0.0, 0.0, 0.0, 0.0, 0.0]\\n\"\n", "operator.script"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\nsite_config = \"[supervisor]\\nno_such_field = 1\\n\"\n", "site_config"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[flap]\nstart_s = 1.0\nperiod_s = 1.0\ndown_s = 1.5\n", "flap"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"clock_drift\"\nppm = 1e9\n", "ppm"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"kill_remote\"\nat_s = 3.0\n[[faults]]\nkind = \"clock_step\"\nat_s = 5.0\nstep_s = 1.0\n", "after the remote is killed"),
     ] {
         let p = dir.join("bad.toml");
         std::fs::write(&p, text).unwrap();
@@ -83,4 +98,41 @@ fn a_bad_scenario_is_refused_with_the_field() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{text}: {err}");
     }
+}
+
+#[test]
+fn a_run_whose_site_cannot_start_broke_and_is_never_a_pass() {
+    // The config parses (so validation lets it through), but the site cannot open the physical
+    // e-stop's serial line and exits at start-up: the harness must say the run broke and fail,
+    // not judge an empty recording whose safety checks would all pass (issue #17).
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("netem-broke");
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("broke.toml");
+    std::fs::write(
+        &p,
+        "name = \"broke\"\ndescription = \"\"\nduration_s = 5.0\nsite_config = \"[drivers]\\nestop_serial = \\\"/nonexistent/estop-tty\\\"\\n\"\n",
+    )
+    .unwrap();
+    let started = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_netem-tests"))
+        .args(["run", "--scenario"])
+        .arg(&p)
+        .arg("--report-json")
+        .arg(dir.join("broke.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("run broke: the site exited"), "{err}");
+    assert!(err.contains("estop-tty"), "the site's own reason: {err}");
+    assert!(
+        !dir.join("broke.json").exists(),
+        "a broken run has no verdict"
+    );
+    // Found at once, not after the run's 5 s.
+    assert!(
+        started.elapsed().as_secs_f64() < 5.0,
+        "{:?}",
+        started.elapsed()
+    );
 }
