@@ -33,6 +33,7 @@
 //! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
+//! | [`preflight`] | the pre-flight verdict: GO / DEGRADED / NO-GO from what a console measured, against the site's policy |
 //! | [`protocol`] | the messages between the gateways, by direction |
 //! | [`record`] | the recording format: channels, hash chain and signatures, verify, recover, the supervisor journal and replay |
 //! | [`time`] | site time and remote time as values, never clock reads |
@@ -50,6 +51,7 @@ pub mod kinematics;
 pub mod latency;
 pub mod magnet;
 pub mod panel;
+pub mod preflight;
 pub mod proctor;
 pub mod protocol;
 pub mod record;

@@ -42,12 +42,8 @@ impl Supervisor {
         }
         let scale = if self.latency_hold {
             0.0
-        } else if x <= s.rtt_full {
-            1.0
-        } else if x >= s.rtt_floor {
-            s.floor_scale
         } else {
-            1.0 - (1.0 - s.floor_scale) * (x - s.rtt_full) / (s.rtt_floor - s.rtt_full)
+            s.rtt_scale(x)
         };
         (scale, rtt)
     }
@@ -59,15 +55,7 @@ impl Supervisor {
             return (1.0, age);
         }
         let Some(a) = age else { return (0.0, None) };
-        let x = a.as_secs_f64();
-        let scale = if x <= s.view_full {
-            1.0
-        } else if x >= s.view_stale {
-            0.0
-        } else {
-            (s.view_stale - x) / (s.view_stale - s.view_full)
-        };
-        (scale, age)
+        (s.view_scale(a.as_secs_f64()), age)
     }
 
     fn check_faults(&mut self, now: Time, m: &Measured) {

@@ -384,6 +384,32 @@ impl Settings {
         Settings::new(&SupervisorConfig::default(), arm, CylinderMagnet::default())
             .expect("the default supervisor config is valid")
     }
+
+    /// The latency policy's speed scale at an RTT of `rtt_s` seconds, outside a latency hold:
+    /// 1 up to `rtt_full`, down linearly to `floor_scale` at `rtt_floor`, `floor_scale` beyond
+    /// (MISSION.md safety rule 4; the hold and its hysteresis are the supervisor's state).
+    pub fn rtt_scale(&self, rtt_s: f64) -> f64 {
+        if rtt_s <= self.rtt_full {
+            1.0
+        } else if rtt_s >= self.rtt_floor {
+            self.floor_scale
+        } else {
+            1.0 - (1.0 - self.floor_scale) * (rtt_s - self.rtt_full)
+                / (self.rtt_floor - self.rtt_full)
+        }
+    }
+
+    /// The stale-view policy's speed scale at a view age of `age_s` seconds: 1 up to
+    /// `view_full`, down linearly to 0 at `view_stale` (MISSION.md safety rule 5).
+    pub fn view_scale(&self, age_s: f64) -> f64 {
+        if age_s <= self.view_full {
+            1.0
+        } else if age_s >= self.view_stale {
+            0.0
+        } else {
+            (self.view_stale - age_s) / (self.view_stale - self.view_full)
+        }
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,356 @@
+//! The pre-flight verdict (issue #17): what a console measured to the site, over the real
+//! QUIC/mTLS path, judged against the site's policy and the video's needs before a procedure.
+//!
+//! `gateway-remote preflight` measures ([`Measured`]); [`judge`] decides, here, with no I/O:
+//! **GO** (the site would run at full speed and the video meets its goal), **DEGRADED** (usable,
+//! but slowed or with stops to expect; every reason says which), **NO-GO** (the site would hold
+//! motion, or there is no session or no picture). The thresholds are the supervisor's own
+//! ([`Settings`]: latency and stale-view policy, command TTL) and the video goal of issue #17.
+
+use serde::Serialize;
+
+use crate::gate::heard::LOSSY_ABOVE;
+use crate::supervisor::Settings;
+
+/// Frames per second per plane below which the video is degraded: 12 (issue #17's goal, ≥ 12
+/// shown where the link allows the C-arm's 15; the AJNR 2025 neurovascular robot study found
+/// 15 frames/s the minimum).
+pub const MIN_FRAMES_PER_S: f64 = 12.0;
+
+/// What a pre-flight run measured.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Measured {
+    /// Seconds measured (after the session and the first frame of each plane, or a timeout).
+    pub window_s: f64,
+    /// Hello sent → Accept verified, ms.
+    pub handshake_ms: f64,
+    /// Round-trip time of the QUIC/mTLS path, ms: p50, p99 (None: nothing measured it).
+    pub rtt_ms: Option<[f64; 2]>,
+    /// RFC 3550 interarrival jitter of the site's states on the way down, ms.
+    pub down_jitter_ms: f64,
+    /// How late the site's states arrived against the earliest one (one-way delay above its
+    /// minimum), ms: p50, p99. A command that late on the way up outlives its TTL.
+    pub down_delay_spread_ms: [f64; 2],
+    /// Share of the site's states lost on the way down.
+    pub down_loss: f64,
+    /// Share of this console's messages the site did not hear (its participants list), if it
+    /// said.
+    pub up_loss: Option<f64>,
+    /// Live frames received whole per second, per plane (what the link delivers; decoding is
+    /// the console machine's cost, not the link's).
+    pub frames_per_s: [f64; 2],
+    /// Capture → received whole, ms, both planes: p50, p99 (None: no frame).
+    pub frame_age_ms: Option<[f64; 2]>,
+    /// Video bytes received, Mbit/s (the bandwidth the frame bursts got).
+    pub video_mbit_s: f64,
+    /// The site's message clock minus this console's, ms, if states came: the offset the
+    /// site's clock sync estimates to judge the age of commands (each gateway's clock counts
+    /// from its own start; wall clocks do not enter).
+    pub clock_offset_ms: Option<f64>,
+    /// Its error bound, ms (half the RTT: the path's asymmetry is unknown).
+    pub clock_error_ms: Option<f64>,
+}
+
+/// The verdict in a word.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Level {
+    /// Full speed, video on goal.
+    #[serde(rename = "GO")]
+    Go,
+    /// Usable, slowed or with stops to expect.
+    #[serde(rename = "DEGRADED")]
+    Degraded,
+    /// The site would hold motion, or there is no session or no picture.
+    #[serde(rename = "NO-GO")]
+    NoGo,
+}
+
+impl Level {
+    /// As printed.
+    pub fn word(self) -> &'static str {
+        match self {
+            Level::Go => "GO",
+            Level::Degraded => "DEGRADED",
+            Level::NoGo => "NO-GO",
+        }
+    }
+}
+
+/// The verdict, its reasons and the speed scale the site's policy would apply.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Verdict {
+    /// GO, DEGRADED or NO-GO.
+    pub verdict: Level,
+    /// Every reason for a verdict below GO, in words: what makes it NO-GO first, then what
+    /// degrades it.
+    pub reasons: Vec<String>,
+    /// Latency scale × view scale at the measured RTT and frame age (p50s), as the site's
+    /// policy computes them; 0 where it would hold.
+    pub expected_speed_scale: f64,
+}
+
+impl Verdict {
+    /// No session with the site: NO-GO, with why.
+    pub fn no_session(why: impl Into<String>) -> Verdict {
+        Verdict {
+            verdict: Level::NoGo,
+            reasons: vec![why.into()],
+            expected_speed_scale: 0.0,
+        }
+    }
+}
+
+/// Judge a measurement against the site's policy `s`.
+pub fn judge(m: &Measured, s: &Settings) -> Verdict {
+    let mut no_go = Vec::new();
+    let mut degraded = Vec::new();
+    let ms = |secs: f64| secs * 1e3;
+    // The latency policy (MISSION.md rule 4).
+    let latency_scale = match m.rtt_ms {
+        None => {
+            no_go.push("no round-trip time measured (the path carried nothing back)".to_string());
+            0.0
+        }
+        Some([p50, _]) if p50 > ms(s.rtt_hold) => {
+            no_go.push(format!(
+                "RTT p50 {p50:.0} ms is beyond the site's {:.0} ms latency hold: motion would be held",
+                ms(s.rtt_hold)
+            ));
+            0.0
+        }
+        Some([p50, p99]) => {
+            let scale = s.rtt_scale(p50 / 1e3);
+            if scale < 1.0 {
+                degraded.push(format!(
+                    "RTT p50 {p50:.0} ms is over the {:.0} ms of full speed: the site scales speed to {scale:.2}",
+                    ms(s.rtt_full)
+                ));
+            }
+            if p99 > ms(s.rtt_hold) {
+                degraded.push(format!(
+                    "RTT p99 {p99:.0} ms passes the {:.0} ms latency hold: holds to expect, each needing a re-arm",
+                    ms(s.rtt_hold)
+                ));
+            }
+            scale
+        }
+    };
+    // The stale-view policy (MISSION.md rule 5) and the video goal.
+    for (plane, fps) in ["A", "B"].iter().zip(m.frames_per_s) {
+        if fps <= 0.0 {
+            no_go.push(format!(
+                "no live frame of plane {plane} arrived: no picture to steer by"
+            ));
+        } else if fps < MIN_FRAMES_PER_S {
+            degraded.push(format!(
+                "plane {plane} at {fps:.1} frames/s, under the {MIN_FRAMES_PER_S} the video needs"
+            ));
+        }
+    }
+    let view_scale = match m.frame_age_ms {
+        None => 0.0,
+        Some([p50, _]) if s.require_fresh_view && p50 >= ms(s.view_stale) => {
+            no_go.push(format!(
+                "frames {p50:.0} ms old at p50, past the site's {:.0} ms stale-view limit: motion would be held",
+                ms(s.view_stale)
+            ));
+            0.0
+        }
+        Some([p50, p99]) if s.require_fresh_view => {
+            let scale = s.view_scale(p50 / 1e3);
+            if scale < 1.0 {
+                degraded.push(format!(
+                    "frames {p50:.0} ms old at p50, over the {:.0} ms of full speed: the site scales speed to {scale:.2}",
+                    ms(s.view_full)
+                ));
+            }
+            if p99 >= ms(s.view_stale) {
+                degraded.push(format!(
+                    "frames {p99:.0} ms old at p99, past the {:.0} ms stale-view limit: stops to expect",
+                    ms(s.view_stale)
+                ));
+            }
+            scale
+        }
+        Some(_) => 1.0,
+    };
+    // What would make commands expire or go missing on the way.
+    let ttl = ms(s.command_ttl.as_secs_f64());
+    let spread = m.down_delay_spread_ms[1];
+    if spread >= ttl {
+        degraded.push(format!(
+            "messages up to {spread:.0} ms later than the fastest at p99 (loss recovered by retransmission, or jitter): commands that late outlive their {ttl:.0} ms TTL, stops to expect"
+        ));
+    }
+    for (dir, loss) in [("down", Some(m.down_loss)), ("up", m.up_loss)] {
+        if let Some(l) = loss.filter(|l| *l > LOSSY_ABOVE) {
+            degraded.push(format!(
+                "{:.1} % of messages lost on the way {dir} (over {:.0} % is a lossy link)",
+                l * 100.0,
+                LOSSY_ABOVE * 100.0
+            ));
+        }
+    }
+    let verdict = if !no_go.is_empty() {
+        Level::NoGo
+    } else if !degraded.is_empty() {
+        Level::Degraded
+    } else {
+        Level::Go
+    };
+    // Every reason, the ones that make it NO-GO first.
+    let reasons = no_go.into_iter().chain(degraded).collect();
+    Verdict {
+        verdict,
+        reasons,
+        expected_speed_scale: if verdict == Level::NoGo {
+            0.0
+        } else {
+            latency_scale * view_scale
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::ArmModel;
+
+    fn settings() -> Settings {
+        Settings::default_for(&ArmModel::default())
+    }
+
+    /// A clean LAN as measured: 1.6 ms RTT, 15 frames/s, 89 ms old.
+    fn lan() -> Measured {
+        Measured {
+            window_s: 5.0,
+            handshake_ms: 12.0,
+            rtt_ms: Some([1.6, 2.4]),
+            down_jitter_ms: 0.3,
+            down_delay_spread_ms: [0.4, 3.0],
+            down_loss: 0.0,
+            up_loss: Some(0.0),
+            frames_per_s: [15.0, 15.0],
+            frame_age_ms: Some([89.0, 137.0]),
+            video_mbit_s: 20.0,
+            clock_offset_ms: Some(0.1),
+            clock_error_ms: Some(0.8),
+        }
+    }
+
+    #[test]
+    fn a_clean_link_is_go_at_full_speed() {
+        let v = judge(&lan(), &settings());
+        assert_eq!(v.verdict, Level::Go, "{:?}", v.reasons);
+        assert!(v.reasons.is_empty());
+        assert_eq!(v.expected_speed_scale, 1.0);
+    }
+
+    #[test]
+    fn a_slow_path_is_degraded_with_the_policys_scale() {
+        // 175 ms: halfway from 100 (full) to 250 (floor 0.25) → 0.625.
+        let m = Measured {
+            rtt_ms: Some([175.0, 190.0]),
+            ..lan()
+        };
+        let v = judge(&m, &settings());
+        assert_eq!(v.verdict, Level::Degraded);
+        assert!((v.expected_speed_scale - 0.625).abs() < 1e-9, "{v:?}");
+        assert!(v.reasons[0].contains("scales speed to 0.62"), "{v:?}");
+    }
+
+    #[test]
+    fn loss_late_messages_and_few_frames_each_degrade_and_say_so() {
+        for (m, says) in [
+            (
+                Measured {
+                    down_loss: 0.05,
+                    ..lan()
+                },
+                "5.0 % of messages lost on the way down",
+            ),
+            (
+                Measured {
+                    up_loss: Some(0.03),
+                    ..lan()
+                },
+                "on the way up",
+            ),
+            (
+                Measured {
+                    down_delay_spread_ms: [3.0, 180.0],
+                    ..lan()
+                },
+                "outlive their 100 ms TTL",
+            ),
+            (
+                Measured {
+                    frames_per_s: [15.0, 7.9],
+                    ..lan()
+                },
+                "plane B at 7.9 frames/s",
+            ),
+            (
+                Measured {
+                    frame_age_ms: Some([174.0, 2655.0]),
+                    ..lan()
+                },
+                "stops to expect",
+            ),
+            (
+                Measured {
+                    rtt_ms: Some([50.0, 450.0]),
+                    ..lan()
+                },
+                "holds to expect",
+            ),
+        ] {
+            let v = judge(&m, &settings());
+            assert_eq!(v.verdict, Level::Degraded, "{says}: {v:?}");
+            assert!(v.reasons.iter().any(|r| r.contains(says)), "{says}: {v:?}");
+        }
+    }
+
+    #[test]
+    fn a_hold_no_picture_or_no_session_is_no_go() {
+        let satellite = Measured {
+            rtt_ms: Some([598.0, 640.0]),
+            ..lan()
+        };
+        let stale = Measured {
+            frame_age_ms: Some([320.0, 500.0]),
+            ..lan()
+        };
+        let blind = Measured {
+            frames_per_s: [0.0, 14.0],
+            ..lan()
+        };
+        let nothing_back = Measured {
+            rtt_ms: None,
+            ..lan()
+        };
+        for (m, says) in [
+            (satellite, "latency hold"),
+            (stale, "stale-view limit"),
+            (blind, "no live frame of plane A"),
+            (nothing_back, "no round-trip time"),
+        ] {
+            let v = judge(&m, &settings());
+            assert_eq!(v.verdict, Level::NoGo, "{says}: {v:?}");
+            assert_eq!(v.expected_speed_scale, 0.0);
+            assert!(v.reasons.iter().any(|r| r.contains(says)), "{says}: {v:?}");
+        }
+        let v = Verdict::no_session("could not connect");
+        assert_eq!((v.verdict, v.reasons.len()), (Level::NoGo, 1));
+    }
+
+    #[test]
+    fn the_policy_scales_are_the_supervisors() {
+        let s = settings();
+        assert_eq!(s.rtt_scale(0.05), 1.0);
+        assert_eq!(s.rtt_scale(0.3), s.floor_scale);
+        assert_eq!(s.view_scale(0.1), 1.0);
+        assert_eq!(s.view_scale(0.25), 0.5);
+        assert_eq!(s.view_scale(0.4), 0.0);
+    }
+}
