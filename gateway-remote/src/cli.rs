@@ -277,3 +277,145 @@ fn gamepad(mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
 fn gamepad(_mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
     Err("this build has no gamepad support: rebuild gateway-remote with `--features gamepad` (needs libudev-dev on Linux)".into())
 }
+
+/// `gateway-remote preflight`: measure the link to the site before a procedure and say GO,
+/// DEGRADED or NO-GO (issue #17; `docs/netem.md`, "Pre-flight").
+#[derive(Debug, Clone, clap::Args)]
+pub struct PreflightArgs {
+    /// Site endpoint(s).
+    #[arg(long, default_value = "quic/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// The site's name signed into the Hello (default: the first endpoint's host).
+    #[arg(long)]
+    pub site_name: Option<String>,
+    /// PKI folder (ca.pem and the identity's .pem/.key).
+    #[arg(long, default_value = "dev-certs")]
+    pub pki_dir: PathBuf,
+    /// Certificate to present: operator or observer (the console that will be used).
+    #[arg(long, default_value = "operator")]
+    pub identity: String,
+    /// Seconds to measure, after the session and the first frames (1–120).
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// How long to try to connect and hand-shake, ms.
+    #[arg(long, default_value_t = 5000)]
+    pub connect_timeout_ms: u64,
+    /// Lease announced to the site, ms.
+    #[arg(long, default_value_t = 2000)]
+    pub lease_ms: u64,
+    /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
+    #[arg(long)]
+    pub video_connect: Option<std::net::SocketAddr>,
+    /// The site's configuration file (its `[supervisor]` policy is what the verdict is judged
+    /// against); default: the supervisor's defaults.
+    #[arg(long)]
+    pub site_config: Option<PathBuf>,
+    /// Print the verdict and the measurement as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Pre-flight exit codes: 0 GO, [`EXIT_DEGRADED`], [`EXIT_NO_GO`] (also when the site cannot be
+/// reached), 1 the check itself failed (e.g. a missing certificate), 2 bad arguments.
+pub const EXIT_DEGRADED: u8 = 4;
+/// See [`EXIT_DEGRADED`].
+pub const EXIT_NO_GO: u8 = 5;
+
+/// The policy the verdict is judged against: the `[supervisor]` table of the site's file, or
+/// the supervisor's defaults.
+fn site_policy(path: &Option<PathBuf>) -> Result<gateway_core::supervisor::Settings, String> {
+    use gateway_core::kinematics::ArmModel;
+    use gateway_core::magnet::CylinderMagnet;
+    use gateway_core::supervisor::{Settings, SupervisorConfig};
+    let config = match path {
+        None => SupervisorConfig::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            let file: toml::Table = text.parse().map_err(|e| format!("{}: {e}", p.display()))?;
+            match file.get("supervisor") {
+                Some(section) => section
+                    .clone()
+                    .try_into::<SupervisorConfig>()
+                    .map_err(|e| format!("{}: [supervisor] {e}", p.display()))?,
+                None => SupervisorConfig::default(),
+            }
+        }
+    };
+    Settings::new(&config, &ArmModel::default(), CylinderMagnet::default())
+        .map_err(|e| format!("the site's policy: {e}"))
+}
+
+/// Run the pre-flight check from parsed arguments.
+pub fn run_preflight(a: PreflightArgs) -> ExitCode {
+    use gateway_core::preflight::{judge, Level, Verdict};
+    if !(a.seconds.is_finite() && (1.0..=120.0).contains(&a.seconds)) {
+        eprintln!("error: --seconds must be within 1–120, got {}", a.seconds);
+        return ExitCode::from(2);
+    }
+    let policy = match site_policy(&a.site_config) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let settings = RemoteSettings {
+        connect: a.connect,
+        pki_dir: a.pki_dir,
+        identity: a.identity,
+        lease_ms: a.lease_ms,
+        connect_timeout_ms: a.connect_timeout_ms,
+        video_connect: a.video_connect,
+        site_name: a.site_name,
+        record_dir: None,
+        viewer: None,
+        status_every: None,
+        ..RemoteSettings::default()
+    };
+    let config = match RemoteConfig::try_from(settings) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let (verdict, measured) =
+        match remote::preflight::measure(config, Duration::from_secs_f64(a.seconds)) {
+            Ok(m) => (judge(&m, &policy), Some(m)),
+            Err(e) if e.downcast_ref::<remote::NoSession>().is_some() => {
+                (Verdict::no_session(format!("{e:#}")), None)
+            }
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                return ExitCode::from(1);
+            }
+        };
+    if a.json {
+        let out = serde_json::json!({ "verdict": verdict, "measured": measured });
+        println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+    } else {
+        println!(
+            "{}  (expected speed scale {:.2})",
+            verdict.verdict.word(),
+            verdict.expected_speed_scale
+        );
+        for r in &verdict.reasons {
+            println!("  - {r}");
+        }
+        if let Some(m) = &measured {
+            let pair =
+                |v: Option<[f64; 2]>| v.map_or("-".into(), |[a, b]| format!("{a:.1} / {b:.1}"));
+            println!("  handshake {:.0} ms; RTT p50/p99 {} ms; state jitter {:.1} ms, late p50/p99 {:.1} / {:.1} ms, lost {:.1} % down, {} up",
+                m.handshake_ms, pair(m.rtt_ms), m.down_jitter_ms, m.down_delay_spread_ms[0], m.down_delay_spread_ms[1], m.down_loss * 100.0,
+                m.up_loss.map_or("-".into(), |l| format!("{:.1} %", l * 100.0)));
+            println!("  video {:.1} / {:.1} frames/s (A / B), age p50/p99 {} ms, {:.1} Mbit/s; clock offset {} ms over {:.1} s",
+                m.frames_per_s[0], m.frames_per_s[1], pair(m.frame_age_ms), m.video_mbit_s,
+                m.clock_offset_ms.zip(m.clock_error_ms).map_or("-".into(), |(o, e)| format!("{o:.1} ± {e:.1}")), m.window_s);
+        }
+    }
+    match verdict.verdict {
+        Level::Go => ExitCode::SUCCESS,
+        Level::Degraded => ExitCode::from(EXIT_DEGRADED),
+        Level::NoGo => ExitCode::from(EXIT_NO_GO),
+    }
+}

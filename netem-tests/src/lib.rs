@@ -11,10 +11,12 @@
 //! | [`judge`] | the checks, from the recordings (wall-clock ground truth for command ages) |
 //! | [`report`] | JSON and HTML reports |
 //! | [`suite`] | the scenario catalog runner |
+//! | [`preflight`] | `gateway-remote preflight` through a scenario's link, and against a site that is down |
 //! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run |
 
 pub mod judge;
 pub mod latency;
+pub mod preflight;
 pub mod relay;
 pub mod report;
 pub mod run;

@@ -1,7 +1,8 @@
 //! netem-tests: the latency and fault-injection harness (docs/netem.md).
 //!
 //! `run --scenario FILE` runs one scenario, `suite [--quick]` the catalog, `latency` the
-//! control-path benchmark. `site` and `remote` are the gateways themselves (the same code as
+//! control-path benchmark, `preflight --scenario FILE` the pre-flight check through a scenario's
+//! link. `site` and `remote` are the gateways themselves (the same code as
 //! `gateway-site run` and `gateway-remote`): the harness spawns its own binary as both, so a run
 //! needs nothing else built.
 
@@ -65,6 +66,19 @@ enum Command {
         #[arg(long)]
         report_json: Option<PathBuf>,
     },
+    /// The pre-flight check (`gateway-remote preflight`) through a scenario's link to a site
+    /// the harness starts; prints its JSON and exits with its code (0 GO, 4 DEGRADED, 5 NO-GO).
+    Preflight {
+        /// The scenario file whose link to use (its faults and schedule are not applied).
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Seconds to measure.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+    },
+    /// The pre-flight check (as `gateway-remote preflight`), for the harness to spawn.
+    #[command(hide = true)]
+    RemotePreflight(gateway_remote::cli::PreflightArgs),
     /// The site gateway (as `gateway-site run`), for the harness to spawn.
     #[command(hide = true)]
     Site(gateway_site::cli::RunArgs),
@@ -121,6 +135,30 @@ fn main() -> ExitCode {
         Command::Site(args) => gateway_site::cli::run_site(args),
         Command::Remote(cli) => gateway_remote::cli::run_cli(*cli),
         Command::Record { command } => gateway_site::record_cli::run(&command),
+        Command::RemotePreflight(a) => gateway_remote::cli::run_preflight(a),
+        Command::Preflight { scenario, seconds } => {
+            let s = match netem_tests::scenario::Scenario::load(&scenario) {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            match netem_tests::preflight::run(&s, &exe(), &work_dir(&s.name), seconds) {
+                Ok(r) => {
+                    eprint!("{}", r.stderr);
+                    println!(
+                        "{}",
+                        serde_json::to_string_pretty(&r.output).unwrap_or_default()
+                    );
+                    ExitCode::from(r.code.and_then(|c| u8::try_from(c).ok()).unwrap_or(1))
+                }
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
         Command::Run {
             scenario,
             report_json,

@@ -113,55 +113,94 @@ fn signal(child: &Child, sig: libc::c_int) {
     }
 }
 
+/// A scenario's site (the harness binary as `site`, armed, recording into `dir/site-rec`) and
+/// the impairment relay in front of it, started; the PKI in `dir/pki`.
+pub struct Rig {
+    /// The site process.
+    pub site: Child,
+    /// The impairment between the remote and the site.
+    pub relay: Relay,
+    /// The certificates.
+    pub pki: PathBuf,
+    /// When the site was spawned.
+    pub site_started: Instant,
+    /// Which backend impairs.
+    pub backend: Backend,
+}
+
+impl Rig {
+    /// Start the site for `site_duration_s` and the relay with the scenario's link.
+    pub fn start(
+        scenario: &Scenario,
+        exe: &Path,
+        dir: &Path,
+        site_duration_s: f64,
+    ) -> anyhow::Result<Rig> {
+        let plan = scenario.plan().map_err(|e| anyhow::anyhow!(e))?;
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::create_dir_all(dir)?;
+        let pki = dir.join("pki");
+        certs::Pki::create_dir(&pki, 2)?;
+        let site_port = free_port()?;
+        let video_port = free_port()?;
+        let config = dir.join("site.toml");
+        std::fs::write(&config, scenario.site_config_text(site_port, video_port))?;
+        let backend = match relay::kernel_netem_available() {
+            Ok(()) => Backend {
+                name: "userspace-udp-relay".into(),
+                note: "kernel netem is available here, but the kernel backend is not implemented yet; \
+                       the userspace relay ran"
+                    .into(),
+            },
+            Err(why) => Backend {
+                name: "userspace-udp-relay".into(),
+                note: format!("kernel netem unavailable ({why}); the userspace relay ran"),
+            },
+        };
+        let site_started = Instant::now();
+        let site = Command::new(exe)
+            .args(["site", "--arm", "--quiet", "--config"])
+            .arg(&config)
+            .arg("--report")
+            .arg(dir.join("site.json"))
+            .args(["--duration-s", &site_duration_s.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("site.log"))?)
+            .spawn()
+            .context("spawning the site")?;
+        std::thread::sleep(Duration::from_millis(700));
+        let relay = Relay::start(
+            format!("127.0.0.1:{site_port}").parse()?,
+            format!("127.0.0.1:{video_port}").parse()?,
+            plan.up,
+            plan.down,
+            scenario.seed,
+            plan.changes,
+        )?;
+        Ok(Rig {
+            site,
+            relay,
+            pki,
+            site_started,
+            backend,
+        })
+    }
+}
+
 /// Run `scenario`, spawning `exe site …` and `exe remote …` (the harness binary itself), with
 /// work files in `dir`.
 pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOutput> {
-    let plan = scenario.plan().map_err(|e| anyhow::anyhow!(e))?;
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::create_dir_all(dir)?;
-    let pki = dir.join("pki");
-    certs::Pki::create_dir(&pki, 2)?;
-    let site_port = free_port()?;
-    let video_port = free_port()?;
-    let config = dir.join("site.toml");
-    std::fs::write(&config, scenario.site_config_text(site_port, video_port))?;
+    let tail = 3.0;
+    let Rig {
+        mut site,
+        relay,
+        pki,
+        site_started,
+        backend,
+    } = Rig::start(scenario, exe, dir, scenario.duration_s + tail)?;
     let script = dir.join("script.toml");
     std::fs::write(&script, &scenario.operator.script)?;
-    let backend = match relay::kernel_netem_available() {
-        Ok(()) => Backend {
-            name: "userspace-udp-relay".into(),
-            note: "kernel netem is available here, but the kernel backend is not implemented yet; \
-                   the userspace relay ran"
-                .into(),
-        },
-        Err(why) => Backend {
-            name: "userspace-udp-relay".into(),
-            note: format!("kernel netem unavailable ({why}); the userspace relay ran"),
-        },
-    };
-
-    let tail = 3.0;
-    let site_started = Instant::now();
-    let mut site = Command::new(exe)
-        .args(["site", "--arm", "--quiet", "--config"])
-        .arg(&config)
-        .arg("--report")
-        .arg(dir.join("site.json"))
-        .args(["--duration-s", &(scenario.duration_s + tail).to_string()])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(dir.join("site.log"))?)
-        .spawn()
-        .context("spawning the site")?;
-    std::thread::sleep(Duration::from_millis(700));
-    let relay = Relay::start(
-        format!("127.0.0.1:{site_port}").parse()?,
-        format!("127.0.0.1:{video_port}").parse()?,
-        plan.up,
-        plan.down,
-        scenario.seed,
-        plan.changes,
-    )?;
     let t0 = Instant::now();
     let t0_unix_ns = wall_ns();
     let mut remote_cmd = Command::new(exe);

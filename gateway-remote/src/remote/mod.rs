@@ -7,9 +7,11 @@
 //! | [`session`] | the session handshake with the site and the presence token |
 //! | [`downlink`] | the site's state and probes, believed only when sealed for this session |
 //! | [`run`](mod@run) | the connection and the fixed-rate command loop |
+//! | [`preflight`] | `gateway-remote preflight`: the link measured to the site, for core's GO / DEGRADED / NO-GO |
 
 pub mod config;
 pub mod downlink;
+pub mod preflight;
 pub mod run;
 pub mod session;
 
@@ -20,7 +22,8 @@ use gateway_link::recorder::RecorderStats;
 pub use config::{ConfigError, RemoteConfig, RemoteSettings};
 #[cfg(feature = "fault-injection")]
 pub use config::{Faults, Inject};
-pub use run::{run, NoSession};
+pub use run::run;
+pub use session::NoSession;
 
 /// What the remote saw, written as JSON at exit.
 #[derive(Debug, Clone, Default, Serialize)]

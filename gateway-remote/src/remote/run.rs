@@ -10,8 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use zenoh::Wait;
 
-use certs::session::Signer;
-use certs::{Role, TlsFiles};
+use certs::Role;
 use gateway_core::console::AuthorityIntent;
 use gateway_core::latency::{ChannelStats, LinkHealth, LinkWindow};
 use gateway_core::protocol::keys;
@@ -27,7 +26,7 @@ use gateway_link::rt::{set_realtime_priority, RealtimeGuard, ZenohPriority, ZENO
 use gateway_link::EpochClock;
 
 use super::downlink::Downlink;
-use super::session::{alive_token, handshake, Current};
+use super::session::{alive_token, handshake, open_zenoh, ConsoleIdentity, Current, NoSession};
 use super::{RemoteConfig, RemoteReport};
 use crate::input::InputSource;
 
@@ -66,7 +65,7 @@ struct LinkNow {
 /// The newest message of one kind the site sealed for this session on `key` (and when it came),
 /// kept by a subscriber (returned: it lives as long as it is held).
 #[allow(clippy::type_complexity)]
-fn keep_latest<T: Send + 'static>(
+pub(crate) fn keep_latest<T: Send + 'static>(
     z: &zenoh::Session,
     key: &'static str,
     downlink: &Downlink,
@@ -156,14 +155,6 @@ fn console_status(
     .to_string()
 }
 
-/// The remote never had a session with the site: it could not connect, or the handshake got
-/// no answer that verified within the connect timeout. Distinct from every other failure (the
-/// command line exits 3 for it), so a harness can tell a link too bad to hand-shake over from a
-/// gateway that broke.
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct NoSession(pub String);
-
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
 pub fn run(
     config: RemoteConfig,
@@ -176,40 +167,13 @@ pub fn run(
     // site's certificate, as its TLS checks): a Hello for one site opens nothing at another.
     let site_name = config.site_name.clone();
     let config = config.settings;
-    let files = TlsFiles::in_dir(&config.pki_dir, &config.identity);
-    for f in [&files.ca, &files.cert, &files.key] {
-        if !std::path::Path::new(f).is_file() {
-            bail!("missing certificate file {f}");
-        }
-    }
-    let identity = certs::pki::load_identity(&config.pki_dir, &config.identity)?;
-    let signer = Arc::new(Signer::new(&identity)?);
-    let ca_der = certs::pki::pem_to_der(&std::fs::read_to_string(&files.ca)?, "CERTIFICATE")?;
-    // Who this console is comes from its certificate, as the site will read it, not from the
-    // file's name.
-    let role = certs::identity::role_of(&identity.cert_der()?)
-        .with_context(|| format!("{}: this console's certificate", files.cert))?;
-    if !matches!(role, Role::Operator | Role::Observer) {
-        bail!(
-            "{}: the certificate carries the role {}; a remote console needs an operator or observer certificate",
-            files.cert,
-            role.common_name()
-        );
-    }
-    let zc = gateway_link::zenoh_config::remote(
-        &files,
-        &config.connect,
-        config.connect_timeout_ms,
-        config.lease_ms,
-    );
-    let zc = zenoh::Config::from_json5(&zc.to_string())
-        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
-    let z = zenoh::open(zc).wait().map_err(|e| {
-        NoSession(format!(
-            "could not connect to the site at {:?}: {e} (is it running, and do both use certificates from the same CA?)",
-            config.connect
-        ))
-    })?;
+    let ConsoleIdentity {
+        files,
+        signer,
+        ca_der,
+        role,
+    } = ConsoleIdentity::load(&config.pki_dir, &config.identity)?;
+    let z = open_zenoh(&files, &config)?;
 
     let first = handshake(
         &z,

@@ -4,12 +4,83 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::bail;
+use anyhow::{bail, Context};
 use zenoh::Wait;
 
 use certs::session::{ClientHandshake, Signer};
+use certs::{Role, TlsFiles};
 use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
 use gateway_core::protocol::{keys, SessionId};
+
+/// The remote never had a session with the site: it could not connect, or the handshake got
+/// no answer that verified within the connect timeout. Distinct from every other failure (the
+/// command line exits 3 for it), so a harness can tell a link too bad to hand-shake over from a
+/// gateway that broke.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct NoSession(pub String);
+
+/// Who this console is: its certificate files, its signing key, the CA, and the role its
+/// certificate carries (as the site will read it, not from the file's name).
+pub(crate) struct ConsoleIdentity {
+    pub(crate) files: TlsFiles,
+    pub(crate) signer: Arc<Signer>,
+    pub(crate) ca_der: Vec<u8>,
+    pub(crate) role: Role,
+}
+
+impl ConsoleIdentity {
+    /// Load `identity`'s certificate and key and the CA from `pki_dir`; refused unless the
+    /// certificate is an operator's or an observer's.
+    pub(crate) fn load(pki_dir: &std::path::Path, identity: &str) -> anyhow::Result<Self> {
+        let files = TlsFiles::in_dir(pki_dir, identity);
+        for f in [&files.ca, &files.cert, &files.key] {
+            if !std::path::Path::new(f).is_file() {
+                bail!("missing certificate file {f}");
+            }
+        }
+        let id = certs::pki::load_identity(pki_dir, identity)?;
+        let signer = Arc::new(Signer::new(&id)?);
+        let ca_der = certs::pki::pem_to_der(&std::fs::read_to_string(&files.ca)?, "CERTIFICATE")?;
+        let role = certs::identity::role_of(&id.cert_der()?)
+            .with_context(|| format!("{}: this console's certificate", files.cert))?;
+        if !matches!(role, Role::Operator | Role::Observer) {
+            bail!(
+                "{}: the certificate carries the role {}; a remote console needs an operator or observer certificate",
+                files.cert,
+                role.common_name()
+            );
+        }
+        Ok(ConsoleIdentity {
+            files,
+            signer,
+            ca_der,
+            role,
+        })
+    }
+}
+
+/// Open the zenoh session to the site over QUIC with mutual TLS ([`NoSession`] when it cannot).
+pub(crate) fn open_zenoh(
+    files: &TlsFiles,
+    config: &super::RemoteSettings,
+) -> anyhow::Result<zenoh::Session> {
+    let zc = gateway_link::zenoh_config::remote(
+        files,
+        &config.connect,
+        config.connect_timeout_ms,
+        config.lease_ms,
+    );
+    let zc = zenoh::Config::from_json5(&zc.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    zenoh::open(zc).wait().map_err(|e| {
+        NoSession(format!(
+            "could not connect to the site at {:?}: {e} (is it running, and do both use certificates from the same CA?)",
+            config.connect
+        ))
+        .into()
+    })
+}
 
 /// The session in use (replaced after a re-handshake).
 pub(crate) struct Current {

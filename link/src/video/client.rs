@@ -52,6 +52,8 @@ struct ClientCounters {
     broken: AtomicU64,
     too_large: AtomicU64,
     bytes: AtomicU64,
+    /// The connection's smoothed RTT (quinn's estimate), µs; 0 while not connected.
+    rtt_us: AtomicU64,
     last_error: std::sync::Mutex<Option<String>>,
 }
 
@@ -108,6 +110,20 @@ impl VideoClient {
         })
     }
 
+    /// The link's round-trip time as QUIC estimates it now (smoothed, from its acknowledgements;
+    /// sampled every [`RTT_SAMPLE`]), None while not connected.
+    pub fn rtt(&self) -> Option<Duration> {
+        match self.counters.rtt_us.load(Ordering::Relaxed) {
+            0 => None,
+            us => Some(Duration::from_micros(us)),
+        }
+    }
+
+    /// Bytes of frame messages received whole so far.
+    pub fn bytes(&self) -> u64 {
+        self.counters.bytes.load(Ordering::Relaxed)
+    }
+
     /// Stop and return the figures.
     pub fn finish(mut self) -> ClientStats {
         self.link.stop();
@@ -129,6 +145,10 @@ impl VideoClient {
 
 /// How long to wait between attempts to reach the site.
 const REDIAL: Duration = Duration::from_millis(500);
+
+/// How often the connection's RTT estimate is read: 20 ms (fifty samples a second for the
+/// pre-flight check's percentiles).
+pub const RTT_SAMPLE: Duration = Duration::from_millis(20);
 
 async fn dial_loop(
     endpoint: &quinn::Endpoint,
@@ -181,9 +201,15 @@ async fn dial_loop(
             }
         };
         c.connections.fetch_add(1, Ordering::Relaxed);
+        let mut sample = tokio::time::interval(RTT_SAMPLE);
         loop {
             let stream = tokio::select! {
                 s = conn.accept_uni() => match s { Ok(s) => s, Err(_) => break },
+                _ = sample.tick() => {
+                    let us = conn.rtt().as_micros().clamp(1, u128::from(u64::MAX)) as u64;
+                    c.rtt_us.store(us, Ordering::Relaxed);
+                    continue;
+                }
                 _ = stop.changed() => return,
             };
             let (sink, c) = (sink.clone(), c.clone());
@@ -205,6 +231,7 @@ async fn dial_loop(
                 }
             });
         }
+        c.rtt_us.store(0, Ordering::Relaxed);
         sleep_or_stop(&mut stop).await;
     }
 }
