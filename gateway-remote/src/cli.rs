@@ -38,9 +38,9 @@ pub enum InjectKind {
     Tamper,
 }
 
-/// Expert-side gateway: operator input to authenticated commands over zenoh/QUIC with mTLS.
+/// Where the site is and who this console is (the console and `preflight` alike).
 #[derive(Debug, Clone, clap::Args)]
-pub struct Cli {
+pub struct SiteLink {
     /// Site endpoint(s).
     #[arg(long, default_value = "quic/127.0.0.1:7447")]
     pub connect: Vec<String>,
@@ -54,6 +54,40 @@ pub struct Cli {
     /// Certificate to present: operator or observer.
     #[arg(long, default_value = "operator")]
     pub identity: String,
+    /// Lease announced to the site, ms (more than the path's RTT + a quarter of it, or the
+    /// link expires as it opens; see `RemoteSettings::lease_ms`).
+    #[arg(long, default_value_t = 2000)]
+    pub lease_ms: u64,
+    /// How long to try to connect and hand-shake, ms.
+    #[arg(long, default_value_t = 5000)]
+    pub connect_timeout_ms: u64,
+    /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
+    #[arg(long)]
+    pub video_connect: Option<std::net::SocketAddr>,
+}
+
+impl SiteLink {
+    /// These, on top of `base`.
+    fn settings(self, base: RemoteSettings) -> RemoteSettings {
+        RemoteSettings {
+            connect: self.connect,
+            pki_dir: self.pki_dir,
+            identity: self.identity,
+            lease_ms: self.lease_ms,
+            connect_timeout_ms: self.connect_timeout_ms,
+            video_connect: self.video_connect,
+            site_name: self.site_name,
+            ..base
+        }
+    }
+}
+
+/// Expert-side gateway: operator input to authenticated commands over zenoh/QUIC with mTLS.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Cli {
+    /// Where the site is and who this console is.
+    #[command(flatten)]
+    pub link: SiteLink,
     /// Command rate, Hz (100–250 typical).
     #[arg(long, default_value_t = 200.0)]
     pub rate_hz: f64,
@@ -75,13 +109,6 @@ pub struct Cli {
     /// Write a JSON report here at exit.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Lease announced to the site, ms (more than the path's RTT + a quarter of it, or the
-    /// link expires as it opens; see `RemoteSettings::lease_ms`).
-    #[arg(long, default_value_t = 2000)]
-    pub lease_ms: u64,
-    /// Connect timeout, ms.
-    #[arg(long, default_value_t = 5000)]
-    pub connect_timeout_ms: u64,
     /// No status line.
     #[arg(long)]
     pub quiet: bool,
@@ -119,9 +146,6 @@ pub struct Cli {
     /// operator certificate), not on start nor whenever it is free.
     #[arg(long)]
     pub ask_when_told: bool,
-    /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
-    #[arg(long)]
-    pub video_connect: Option<std::net::SocketAddr>,
 }
 
 /// The exit code when the remote never had a session with the site (it could not connect, or
@@ -179,20 +203,13 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         }
     };
     let settings = RemoteSettings {
-        connect: cli.connect,
-        pki_dir: cli.pki_dir,
-        identity: cli.identity,
         rate_hz: cli.rate_hz,
-        lease_ms: cli.lease_ms,
-        connect_timeout_ms: cli.connect_timeout_ms,
         status_every: (!cli.quiet).then_some(Duration::from_millis(250)),
         duration: cli.duration_s.map(Duration::from_secs_f64),
         report: cli.report,
         epoch: None,
         record_dir: (!cli.no_record).then_some(cli.record_dir),
         viewer: (!cli.no_viewer).then_some(cli.viewer),
-        video_connect: cli.video_connect,
-        site_name: cli.site_name,
         ask_for_authority: !cli.ask_when_told,
         #[cfg(feature = "fault-injection")]
         faults: match faults(
@@ -207,8 +224,9 @@ pub fn run_cli(cli: Cli) -> ExitCode {
                 return ExitCode::from(2);
             }
         },
+        ..RemoteSettings::default()
     };
-    let config = match RemoteConfig::try_from(settings) {
+    let config = match RemoteConfig::try_from(cli.link.settings(settings)) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e}");
@@ -282,30 +300,12 @@ fn gamepad(_mapping: &Option<PathBuf>) -> Result<Box<dyn InputSource>, String> {
 /// DEGRADED or NO-GO (issue #17; `docs/netem.md`, "Pre-flight").
 #[derive(Debug, Clone, clap::Args)]
 pub struct PreflightArgs {
-    /// Site endpoint(s).
-    #[arg(long, default_value = "quic/127.0.0.1:7447")]
-    pub connect: Vec<String>,
-    /// The site's name signed into the Hello (default: the first endpoint's host).
-    #[arg(long)]
-    pub site_name: Option<String>,
-    /// PKI folder (ca.pem and the identity's .pem/.key).
-    #[arg(long, default_value = "dev-certs")]
-    pub pki_dir: PathBuf,
-    /// Certificate to present: operator or observer (the console that will be used).
-    #[arg(long, default_value = "operator")]
-    pub identity: String,
+    /// Where the site is and who this console is (the certificate of the console to be used).
+    #[command(flatten)]
+    pub link: SiteLink,
     /// Seconds to measure, after the session and the first frames (1–120).
     #[arg(long, default_value_t = 5.0)]
     pub seconds: f64,
-    /// How long to try to connect and hand-shake, ms.
-    #[arg(long, default_value_t = 5000)]
-    pub connect_timeout_ms: u64,
-    /// Lease announced to the site, ms.
-    #[arg(long, default_value_t = 2000)]
-    pub lease_ms: u64,
-    /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
-    #[arg(long)]
-    pub video_connect: Option<std::net::SocketAddr>,
     /// The site's configuration file (its `[supervisor]` policy is what the verdict is judged
     /// against); default: the supervisor's defaults.
     #[arg(long)]
@@ -359,19 +359,12 @@ pub fn run_preflight(a: PreflightArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let settings = RemoteSettings {
-        connect: a.connect,
-        pki_dir: a.pki_dir,
-        identity: a.identity,
-        lease_ms: a.lease_ms,
-        connect_timeout_ms: a.connect_timeout_ms,
-        video_connect: a.video_connect,
-        site_name: a.site_name,
+    let settings = a.link.settings(RemoteSettings {
         record_dir: None,
         viewer: None,
         status_every: None,
         ..RemoteSettings::default()
-    };
+    });
     let config = match RemoteConfig::try_from(settings) {
         Ok(c) => c,
         Err(e) => {
