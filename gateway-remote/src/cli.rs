@@ -412,3 +412,44 @@ pub fn run_preflight(a: PreflightArgs) -> ExitCode {
         Level::NoGo => ExitCode::from(EXIT_NO_GO),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::site_policy;
+    use std::path::PathBuf;
+
+    fn file(name: &str, text: &str) -> Option<PathBuf> {
+        let p = std::env::temp_dir().join(format!("preflight-{}-{name}.toml", std::process::id()));
+        std::fs::write(&p, text).unwrap();
+        Some(p)
+    }
+
+    #[test]
+    fn the_preflight_judges_against_the_sites_own_policy_file() {
+        let defaults = site_policy(&None).unwrap();
+        assert_eq!(defaults.rtt_hold, 0.4);
+        // The shipped example reads, and its latency policy is the default one.
+        let example = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../gateway-site/config/site.example.toml");
+        let p = site_policy(&Some(example)).unwrap();
+        assert_eq!(
+            (p.rtt_full, p.rtt_hold),
+            (defaults.rtt_full, defaults.rtt_hold)
+        );
+        // A site with a stricter hold: the verdict uses it.
+        let strict = file(
+            "strict",
+            "[supervisor.latency]\nhold_rtt_ms = 300.0\nresume_rtt_ms = 250.0\n",
+        );
+        assert_eq!(site_policy(&strict).unwrap().rtt_hold, 0.3);
+        // Unknown fields and impossible policies are refused, naming what is wrong.
+        let unknown = file("unknown", "[supervisor]\nhold_rtt = 1\n");
+        assert!(site_policy(&unknown).unwrap_err().contains("hold_rtt"));
+        let bad = file("bad", "[supervisor.latency]\nfloor_scale = 2.0\n");
+        assert!(site_policy(&bad).unwrap_err().contains("floor_scale"));
+        let missing = Some(PathBuf::from("/nonexistent/site.toml"));
+        assert!(site_policy(&missing)
+            .unwrap_err()
+            .contains("/nonexistent/site.toml"));
+    }
+}

@@ -99,6 +99,10 @@ pub struct LatencyResult {
     pub tick_work_1khz_us: [f64; 3],
     /// Commands the site accepted at 1 kHz.
     pub accepted_1khz: u64,
+    /// The recorded session at 1 kHz without fluoroscopy.
+    pub control_path_1khz_video_off_ms: Stats,
+    /// Control-path p99 with video / without, at 1 kHz (issue #17's goal: ≤ 1.1).
+    pub video_ratio_1khz_p99: f64,
 }
 
 fn free_port() -> anyhow::Result<u16> {
@@ -190,6 +194,8 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false, 2000)?;
     // The production configuration (recorded, with video) with a 1 kHz loop (issue #17).
     let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000)?;
+    // And without video at 1 kHz: video must not hurt control at the default loop either.
+    let (khz_no_video, _, _) = teleop_session(&dir, &pki, seconds, true, false, 1000)?;
     let fluoro = report.fluoro.clone().unwrap_or_default();
     let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 
@@ -251,6 +257,8 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let period = |r: &SiteReport| [r.period_us.p50, r.period_us.p99, r.period_us.max];
     Ok(LatencyResult {
         khz_ratio_p99: khz.p99 / control.p99,
+        video_ratio_1khz_p99: khz.p99 / khz_no_video.p99,
+        control_path_1khz_video_off_ms: khz_no_video,
         khz_over_raw_p99_ms: khz.p99 - raw.p99,
         site_period_1khz_us: period(&khz_report),
         tick_work_us: report.tick_work_us,
