@@ -148,7 +148,17 @@ pub fn judge(m: &Measured, s: &Settings) -> Verdict {
         }
     }
     let view_scale = match m.frame_age_ms {
-        None => 0.0,
+        None => {
+            // Frames without an age: no state of the site's came to time them by (the link
+            // carries the video but not the control stream), or no frame at all (said above).
+            if m.frames_per_s.iter().any(|f| *f > 0.0) {
+                no_go.push(
+                    "no frame could be timed: no site state arrived to tell the site's clock by"
+                        .to_string(),
+                );
+            }
+            0.0
+        }
         Some([p50, _]) if s.require_fresh_view && p50 >= ms(s.view_stale) => {
             no_go.push(format!(
                 "frames {p50:.0} ms old at p50, past the site's {:.0} ms stale-view limit: motion would be held",
@@ -329,11 +339,17 @@ mod tests {
             rtt_ms: None,
             ..lan()
         };
+        // The video comes, the site's states do not: frames that cannot be timed.
+        let untimed = Measured {
+            frame_age_ms: None,
+            ..lan()
+        };
         for (m, says) in [
             (satellite, "latency hold"),
             (stale, "stale-view limit"),
             (blind, "no live frame of plane A"),
             (nothing_back, "no round-trip time"),
+            (untimed, "no frame could be timed"),
         ] {
             let v = judge(&m, &settings());
             assert_eq!(v.verdict, Level::NoGo, "{says}: {v:?}");
