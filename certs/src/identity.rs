@@ -211,7 +211,7 @@ mod tests {
     }
 
     #[test]
-    fn only_the_site_certificate_is_a_server_with_network_names() {
+    fn only_the_site_and_router_certificates_are_servers_with_network_names() {
         let pki = Pki::create("test CA", 10).unwrap();
         let ca = pki.ca().cert_der().unwrap();
         let site = pki.issue(Role::Site, 10, &["site.example".into()]).unwrap();
@@ -244,6 +244,19 @@ mod tests {
                 pki.issue(role, 10, &["evil.example".into()]),
                 Err(CertError::NamesForSiteOnly(_))
             ));
+        }
+        // A router listens for consoles and dials the site and other routers: both usages and
+        // its names; its role is its own, never the site's.
+        let router = pki
+            .issue(Role::Router, 10, &["hub.example".into()])
+            .unwrap();
+        let router_der = router.cert_der().unwrap();
+        assert!(names(&router_der)
+            .iter()
+            .any(|n| n == "DNSName(hub.example)"));
+        for usage in [Usage::Server, Usage::Client] {
+            let peer = verify_peer(&router_der, &ca, unix_now(), usage).unwrap();
+            assert_eq!(peer.role, Role::Router);
         }
     }
 }

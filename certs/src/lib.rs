@@ -65,7 +65,7 @@ pub enum CertError {
         "the Hello is for site {0:?}, which is not one of this site's names (its certificate's)"
     )]
     OtherSite(String),
-    /// Network names were asked for on a certificate that is not a site's.
-    #[error("only a site certificate carries network names (subject alternative names); a {0} certificate is a client's")]
+    /// Network names were asked for on a console certificate (only the site and routers are servers).
+    #[error("only site and router certificates carry network names (subject alternative names); a {0} certificate is a client's")]
     NamesForSiteOnly(&'static str),
 }

@@ -15,7 +15,7 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Create a CA and one certificate per role (site, operator, staff, observer) in DIR.
+    /// Create a CA and one certificate per role (site, operator, staff, observer, router) in DIR.
     Create {
         /// Output folder (created; keys are written with mode 0600).
         #[arg(long)]
@@ -29,7 +29,7 @@ enum Command {
         /// The CA folder (ca.pem, ca.key).
         #[arg(long)]
         ca_dir: PathBuf,
-        /// Role: site, operator, staff or observer.
+        /// Role: site, operator, staff, observer or router.
         #[arg(long)]
         role: String,
         /// Output name (writes NAME.pem and NAME.key into the CA folder).
@@ -74,7 +74,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Create { out, days } => {
             certs::Pki::create_dir(&out, days)?;
             println!(
-                "created CA and site/operator/staff/observer certificates in {}",
+                "created CA and site/operator/staff/observer/router certificates in {}",
                 out.display()
             );
         }
@@ -86,7 +86,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             san,
         } => {
             let role = certs::Role::from_common_name(&role).ok_or_else(|| {
-                anyhow::anyhow!("unknown role {role:?}: site, operator, staff or observer")
+                anyhow::anyhow!("unknown role {role:?}: site, operator, staff, observer or router")
             })?;
             let pki = certs::Pki::load(&ca_dir)?;
             let id = pki.issue(role, days, &san)?;

@@ -164,11 +164,16 @@ impl Pki {
         days: i64,
         extra_names: &[String],
     ) -> Result<Identity, CertError> {
-        // Only the site is a server: only its certificate carries network names and the
-        // ServerAuth usage. Every other role is a client (ClientAuth, no names), so no
-        // operator's, observer's or staff certificate can pose as the site to a console's TLS
-        // (issue #13, defect 4: every leaf had both usages and the loopback names).
-        let server = role == Role::Site;
+        // Only the site and the routers are servers: only their certificates carry network
+        // names and the ServerAuth usage. Every console role is a client (ClientAuth, no
+        // names), so no operator's, observer's or staff certificate can pose as the site to a
+        // console's TLS (issue #13, defect 4: every leaf had both usages and the loopback
+        // names). A router listens for consoles and connects to the site and to other routers
+        // (issue #18), so it has both usages; it can still not pose as the site, whose role
+        // the session handshake and the video link check (`certs::session`,
+        // `gateway_link::video`).
+        let server = matches!(role, Role::Site | Role::Router);
+        let client = role != Role::Site;
         if !server && !extra_names.is_empty() {
             return Err(CertError::NamesForSiteOnly(role.common_name()));
         }
@@ -183,11 +188,13 @@ impl Pki {
         dn.push(DnType::OrganizationName, "Telesurgery gateway");
         p.distinguished_name = dn;
         p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-        p.extended_key_usages = vec![if server {
-            ExtendedKeyUsagePurpose::ServerAuth
-        } else {
-            ExtendedKeyUsagePurpose::ClientAuth
-        }];
+        p.extended_key_usages = [
+            (server, ExtendedKeyUsagePurpose::ServerAuth),
+            (client, ExtendedKeyUsagePurpose::ClientAuth),
+        ]
+        .into_iter()
+        .filter_map(|(has, usage)| has.then_some(usage))
+        .collect();
         p.use_authority_key_identifier_extension = true;
         let now = time_now();
         p.not_before = now + rcgen_duration_days(not_before_days);
@@ -316,16 +323,24 @@ pub fn write_secret(path: &Path, bytes: &[u8]) -> Result<(), CertError> {
 }
 
 /// Make sure a PKI folder exists: create it on first use (the demo's dev certificates).
-/// Returns whether it was created.
+/// Returns whether anything was created. A folder made before a role existed (the router's,
+/// issue #18) gets that role's certificate from its own CA, keeping every other one.
 pub fn ensure_dev_pki(dir: &Path) -> Result<bool, CertError> {
-    if dir.join("ca.pem").exists()
-        && Role::ALL
-            .iter()
-            .all(|r| dir.join(format!("{}.pem", r.common_name())).exists())
-    {
+    let missing: Vec<Role> = Role::ALL
+        .into_iter()
+        .filter(|r| !dir.join(format!("{}.pem", r.common_name())).exists())
+        .collect();
+    if !dir.join("ca.pem").exists() {
+        Pki::create_dir(dir, 30)?;
+        return Ok(true);
+    }
+    if missing.is_empty() {
         return Ok(false);
     }
-    Pki::create_dir(dir, 30)?;
+    let pki = Pki::load(dir)?;
+    for role in missing {
+        write_identity(dir, role.common_name(), &pki.issue(role, 30, &[])?)?;
+    }
     Ok(true)
 }
 
@@ -364,6 +379,24 @@ mod tests {
         assert!(shown.contains("BEGIN CERTIFICATE"), "{shown}");
         assert!(!shown.contains("PRIVATE KEY"), "{shown}");
         assert!(!ensure_dev_pki(&dir).unwrap(), "existing folder is reused");
+        // A folder from before the router role gets the router's certificate from its own CA,
+        // and nothing else changes.
+        let operator = fs::read(dir.join("operator.pem")).unwrap();
+        fs::remove_file(dir.join("router.pem")).unwrap();
+        fs::remove_file(dir.join("router.key")).unwrap();
+        assert!(ensure_dev_pki(&dir).unwrap());
+        let router = load_identity(&dir, "router").unwrap().cert_der().unwrap();
+        let ca_der = pem_to_der(&pki.ca().cert_pem, "CERTIFICATE").unwrap();
+        let now = crate::identity::unix_now();
+        for usage in [
+            crate::identity::Usage::Client,
+            crate::identity::Usage::Server,
+        ] {
+            let peer = crate::verify_peer(&router, &ca_der, now, usage).unwrap();
+            assert_eq!(peer.role, Role::Router);
+        }
+        assert_eq!(fs::read(dir.join("operator.pem")).unwrap(), operator);
+        assert_eq!(fs::read(dir.join("ca.key")).unwrap(), ca_key);
         fs::remove_dir_all(&dir).unwrap();
         assert!(pem_to_der("nothing here", "CERTIFICATE").is_err());
     }

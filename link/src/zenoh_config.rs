@@ -87,6 +87,59 @@ fn base(files: &TlsFiles) -> Value {
     })
 }
 
+/// The rules for what a console does, seen from whoever it is connected to (the site, or a
+/// router between): what the console sends is ingress, what it is sent is egress. The same
+/// rules hold at the site and at a router, because both see the console's traffic from the
+/// same side.
+fn console_rules() -> Vec<Value> {
+    vec![
+        json!({ "id": "handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
+                "permission": "allow", "key_exprs": [keys::HANDSHAKE] }),
+        json!({ "id": "commands", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP] }),
+        // The site's subscriber on tsg/up must be declared to the operator, or its
+        // publisher has no route and sends nothing.
+        json!({ "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP] }),
+        // Chat and telestration, from operator and observer consoles: a key of their own,
+        // never the command key (issue #15).
+        json!({ "id": "proctoring", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] }),
+        json!({ "id": "proctoring-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] }),
+        json!({ "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+        json!({ "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+        json!({ "id": "presence", "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [keys::ALIVE_ALL] }),
+    ]
+}
+
+const OPERATOR_RULES: [&str; 8] = [
+    "handshake",
+    "commands",
+    "commands-route",
+    "proctoring",
+    "proctoring-route",
+    "watch",
+    "deliver",
+    "presence",
+];
+const OBSERVER_RULES: [&str; 6] = [
+    "handshake",
+    "proctoring",
+    "proctoring-route",
+    "watch",
+    "deliver",
+    "presence",
+];
+const STAFF_RULES: [&str; 3] = ["watch", "deliver", "presence"];
+
+fn subjects() -> Value {
+    json!([
+        { "id": "operator", "cert_common_names": ["operator"] },
+        { "id": "observer", "cert_common_names": ["observer"] },
+        { "id": "staff", "cert_common_names": ["staff"] },
+        { "id": "site", "cert_common_names": ["site"] },
+        { "id": "router", "cert_common_names": ["router"] },
+    ])
+}
+
 /// The access-control list enforced at the site.
 ///
 /// | subject (CN) | may |
@@ -94,39 +147,74 @@ fn base(files: &TlsFiles) -> Value {
 /// | operator | query the handshake, put on `tsg/up` and `tsg/proctor/up`, subscribe to `tsg/down/**`, hold a liveliness token |
 /// | observer | query the handshake, put on `tsg/proctor/up` (chat, telestration), subscribe to `tsg/down/**`, hold a liveliness token — never put on `tsg/up` |
 /// | staff | subscribe to `tsg/down/**` (the on-site panel is local to the site process) |
+/// | router | what an operator may: it carries every console's traffic (issue #18). A router is trusted with nothing: each command it forwards is checked by the session it claims (HMAC with that session's key, `gateway_core::gate`), and the routers' own lists ([`router_access_control`]) keep observers off `tsg/up` one hop earlier |
 ///
 /// Nobody but the site publishes on `tsg/down/**`: no ingress put there is allowed.
 pub fn site_access_control() -> Value {
     json!({
         "enabled": true,
         "default_permission": "deny",
-        "rules": [
-            { "id": "handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
-              "permission": "allow", "key_exprs": [keys::HANDSHAKE] },
-            { "id": "commands", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP] },
-            // The site's subscriber on tsg/up must be declared to the operator, or its
-            // publisher has no route and sends nothing.
-            { "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP] },
-            // Chat and telestration, from operator and observer consoles: a key of their own,
-            // never the command key (issue #15).
-            { "id": "proctoring", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] },
-            { "id": "proctoring-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] },
-            { "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
-            { "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] },
-            { "id": "presence", "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-              "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [keys::ALIVE_ALL] },
-        ],
-        "subjects": [
-            { "id": "operator", "cert_common_names": ["operator"] },
-            { "id": "observer", "cert_common_names": ["observer"] },
-            { "id": "staff", "cert_common_names": ["staff"] },
-        ],
+        "rules": console_rules(),
+        "subjects": subjects(),
         "policies": [
-            { "rules": ["handshake", "commands", "commands-route", "proctoring", "proctoring-route", "watch", "deliver", "presence"], "subjects": ["operator"] },
-            { "rules": ["handshake", "proctoring", "proctoring-route", "watch", "deliver", "presence"], "subjects": ["observer"] },
-            { "rules": ["watch", "deliver", "presence"], "subjects": ["staff"] },
+            { "rules": OPERATOR_RULES, "subjects": ["operator", "router"] },
+            { "rules": OBSERVER_RULES, "subjects": ["observer"] },
+            { "rules": STAFF_RULES, "subjects": ["staff"] },
         ],
     })
+}
+
+/// The access-control list a zenoh router between the gateways enforces (issue #18): the
+/// consoles' rules as at the site, the mirror of them for the site, and between routers
+/// everything under `tsg/**` (each router checks the parties connected to it; a router of
+/// this PKI is trusted to do so, not to judge motion).
+///
+/// | subject (CN) | may, at the router |
+/// |---|---|
+/// | operator, observer, staff | as at the site ([`site_access_control`]) |
+/// | site | answer the handshake, subscribe to `tsg/up` and `tsg/proctor/up`, put on `tsg/down/**`, hold liveliness tokens — and nothing else: no put on `tsg/up` |
+/// | router | forward anything under `tsg/**` both ways |
+pub fn router_access_control() -> Value {
+    let mut rules = console_rules();
+    rules.extend([
+        json!({ "id": "site-handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
+                "permission": "allow", "key_exprs": [keys::HANDSHAKE] }),
+        json!({ "id": "site-commands", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP, keys::PROCTOR_UP] }),
+        json!({ "id": "site-subscribes", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP, keys::PROCTOR_UP] }),
+        json!({ "id": "site-publishes", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+        json!({ "id": "site-watched", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+        json!({ "id": "relay", "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                                              "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": ["tsg/**"] }),
+    ]);
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects(),
+        "policies": [
+            { "rules": OPERATOR_RULES, "subjects": ["operator"] },
+            { "rules": OBSERVER_RULES, "subjects": ["observer"] },
+            { "rules": STAFF_RULES, "subjects": ["staff"] },
+            { "rules": ["site-handshake", "site-commands", "site-subscribes", "site-publishes", "site-watched", "presence"], "subjects": ["site"] },
+            { "rules": ["relay"], "subjects": ["router"] },
+        ],
+    })
+}
+
+/// A stock zenoh router (`zenohd -c FILE`, issue #18) of this PKI: router mode, only QUIC with
+/// mutual TLS (its certificate of the `router` role), listening for consoles and other routers
+/// on `listen`, dialling the site and other routers on `connect` (retried for ever, and again
+/// when a link drops: zenoh 1.10's defaults for a router's `connect`), scouting off, and
+/// [`router_access_control`]. The site itself only listens: the router dials it.
+pub fn router(files: &TlsFiles, listen: &[String], connect: &[String], lease_ms: u64) -> Value {
+    let mut c = base(files);
+    c["mode"] = json!("router");
+    c["listen"] = json!({ "endpoints": listen });
+    c["connect"] = json!({ "endpoints": connect });
+    c["access_control"] = router_access_control();
+    c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
+    c
 }
 
 /// The site: listen on `endpoints` (e.g. `quic/127.0.0.1:7447`), with the access-control list.
@@ -139,8 +227,16 @@ pub fn site(files: &TlsFiles, endpoints: &[String], lease_ms: u64) -> Value {
 }
 
 /// A remote: connect to `endpoints`, giving up after `timeout_ms` instead of hanging.
+///
+/// A console is a zenoh *client*: it dials the site or a router and is routed by it, never
+/// routing anything itself. Not a peer, because zenoh 1.10 routers do not route between two
+/// peers of the same region (the peers are expected to mesh by gossip, which is off here): a
+/// peer console and a peer site both connected to one router never hear each other. A
+/// router brokers for its clients, and a peer (the site) for the clients that dial it directly
+/// (issue #18).
 pub fn remote(files: &TlsFiles, endpoints: &[String], timeout_ms: u64, lease_ms: u64) -> Value {
     let mut c = base(files);
+    c["mode"] = json!("client");
     c["connect"] =
         json!({ "endpoints": endpoints, "timeout_ms": timeout_ms, "exit_on_failure": true });
     c["listen"] = json!({ "endpoints": [] });
@@ -185,6 +281,102 @@ mod endpoint_tests {
         ] {
             let e = check_endpoint(bad).expect_err(bad);
             assert!(e.contains(bad), "the error names the endpoint: {e}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod config_tests {
+    use super::*;
+
+    fn files() -> TlsFiles {
+        TlsFiles::in_dir(std::path::Path::new("/nonexistent"), "router")
+    }
+
+    /// Every rule a policy names exists, and every rule is used by some policy: a typo would
+    /// otherwise deny (or, for a missing subject, silently skip) a whole role at the router.
+    fn check_acl(acl: &Value) {
+        let rules: Vec<&str> = acl["rules"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["id"].as_str().unwrap())
+            .collect();
+        let subjects: Vec<&str> = acl["subjects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["id"].as_str().unwrap())
+            .collect();
+        let mut used = std::collections::BTreeSet::new();
+        for p in acl["policies"].as_array().unwrap() {
+            for r in p["rules"].as_array().unwrap() {
+                let r = r.as_str().unwrap();
+                assert!(rules.contains(&r), "policy names unknown rule {r}");
+                used.insert(r);
+            }
+            for s in p["subjects"].as_array().unwrap() {
+                assert!(subjects.contains(&s.as_str().unwrap()), "{s}");
+            }
+        }
+        for r in rules {
+            assert!(used.contains(r), "rule {r} is in no policy");
+        }
+    }
+
+    #[test]
+    fn the_router_and_site_configurations_are_zenoh_configurations() {
+        let endpoints = ["quic/127.0.0.1:7447".to_string()];
+        let router = router(&files(), &endpoints, &endpoints, 1000);
+        let parsed = zenoh::Config::from_json5(&router.to_string()).unwrap();
+        assert_eq!(parsed.get_json("mode").unwrap(), "\"router\"");
+        check_acl(&router["access_control"]);
+        let site = site(&files(), &endpoints, 1000);
+        zenoh::Config::from_json5(&site.to_string()).unwrap();
+        check_acl(&site["access_control"]);
+    }
+
+    #[test]
+    fn at_a_router_only_operators_and_other_routers_may_put_commands() {
+        let acl = router_access_control();
+        let may_put_up = |subject: &str| {
+            acl["policies"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|p| {
+                    p["subjects"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .any(|s| s == subject)
+                })
+                .flat_map(|p| p["rules"].as_array().unwrap().iter())
+                .filter_map(|id| {
+                    acl["rules"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .find(|r| r["id"] == *id)
+                })
+                .any(|r| {
+                    r["flows"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .any(|f| f == "ingress")
+                        && r["messages"].as_array().unwrap().iter().any(|m| m == "put")
+                        && r["key_exprs"]
+                            .as_array()
+                            .unwrap()
+                            .iter()
+                            .any(|k| k == keys::UP || k == "tsg/**")
+                })
+        };
+        assert!(may_put_up("operator"));
+        assert!(may_put_up("router"));
+        for s in ["observer", "staff", "site"] {
+            assert!(!may_put_up(s), "{s} may put on {}", keys::UP);
         }
     }
 }

@@ -120,6 +120,7 @@ fn teleop_session(
     record: bool,
     video: bool,
     period_us: u64,
+    routers: usize,
 ) -> anyhow::Result<(Stats, SiteReport, gateway_remote::remote::RemoteReport)> {
     let port = free_port()?;
     let video_port = free_port()?;
@@ -148,10 +149,31 @@ fn teleop_session(
     };
     let site = std::thread::spawn(move || gateway_site::site::run(config, io));
     std::thread::sleep(Duration::from_millis(500));
+    // Stock zenoh routers in a chain (issue #18): the first dials the site, each next one the
+    // one before, and the console dials the last (hub and spoke for two: the console's hub
+    // router, the site's spoke router). The video link stays direct.
+    let mut chain: Vec<crate::router::Router> = Vec::new();
+    let mut remote_endpoint = endpoint.clone();
+    for i in 0..routers {
+        let router = crate::router::Router::start(
+            pki,
+            dir,
+            &format!("router-{i}"),
+            free_port()?,
+            std::slice::from_ref(&remote_endpoint),
+        )?;
+        remote_endpoint = router.endpoint.clone();
+        chain.push(router);
+    }
+    if routers > 0 {
+        // The routers dial with zenoh's retry (first attempt at once, then after 1 s).
+        std::thread::sleep(Duration::from_millis(1000));
+    }
     let script = "repeat_s = 4.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 1.0\ndeadman = true\ntwist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n";
     let remote_config = gateway_remote::remote::RemoteSettings {
-        connect: vec![endpoint],
+        connect: vec![remote_endpoint],
         pki_dir: pki.to_path_buf(),
+        site_name: Some("localhost".into()),
         status_every: None,
         duration: Some(Duration::from_secs_f64(seconds)),
         epoch: Some(epoch),
@@ -173,10 +195,57 @@ fn teleop_session(
     let report: SiteReport = site
         .join()
         .map_err(|_| anyhow::anyhow!("site thread panicked"))??;
+    drop(chain);
     let control = stats(std::mem::take(
         &mut *log.lock().map_err(|_| anyhow::anyhow!("lock"))?,
     ));
     Ok((control, report, remote))
+}
+
+/// The control path through stock zenoh routers against the direct path, same run (issue #18).
+#[derive(Debug, Clone, Serialize)]
+pub struct RouterLatency {
+    /// Routers in the path of each session: 0 (direct), 1, 2.
+    pub routers: [usize; 3],
+    /// Operator input → end of the site tick that applied it, per session.
+    pub control_path_ms: [Stats; 3],
+    /// Command sent → the site's state acknowledging it, at the console: p50, p99, max.
+    pub control_rtt_ms: [[f64; 3]; 3],
+    /// Control-path p50 and p99 through one router / direct.
+    pub one_router_ratio: [f64; 2],
+    /// Control-path p50 and p99 through two routers / direct.
+    pub two_routers_ratio: [f64; 2],
+    /// Commands the site accepted, per session.
+    pub accepted: [u64; 3],
+    /// Fluoroscopy frames shown on the console per session (plane A; the video link is direct).
+    pub frames_shown: [u64; 3],
+}
+
+/// `seconds` of the production configuration (recorded, with fluoroscopy, 1 kHz loop) direct,
+/// through one router and through two, on loopback.
+pub fn through_routers(seconds: f64) -> anyhow::Result<RouterLatency> {
+    let dir = std::env::temp_dir().join(format!("netem-routers-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let pki = dir.join("pki");
+    certs::Pki::create_dir(&pki, 2)?;
+    let mut runs = Vec::new();
+    for routers in [0, 1, 2] {
+        runs.push(teleop_session(
+            &dir, &pki, seconds, true, true, 1000, routers,
+        )?);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let p = |i: usize| &runs[i].0;
+    let ratio = |i: usize| [p(i).p50 / p(0).p50, p(i).p99 / p(0).p99];
+    Ok(RouterLatency {
+        routers: [0, 1, 2],
+        one_router_ratio: ratio(1),
+        two_routers_ratio: ratio(2),
+        control_rtt_ms: [0, 1, 2].map(|i| runs[i].2.control_rtt_ms),
+        accepted: [0, 1, 2].map(|i| runs[i].1.accepted),
+        frames_shown: [0, 1, 2].map(|i| runs[i].2.fluoro.shown[0]),
+        control_path_ms: [0, 1, 2].map(|i| runs[i].0.clone()),
+    })
 }
 
 /// Run the benchmark: `seconds` of teleoperation without recording, with recording, with
@@ -189,13 +258,13 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
     let (unrecorded, unrecorded_report, _) =
-        teleop_session(&dir, &pki, seconds, false, true, 2000)?;
-    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true, 2000)?;
-    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false, 2000)?;
+        teleop_session(&dir, &pki, seconds, false, true, 2000, 0)?;
+    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true, 2000, 0)?;
+    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false, 2000, 0)?;
     // The production configuration (recorded, with video) with a 1 kHz loop (issue #17).
-    let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000)?;
+    let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000, 0)?;
     // And without video at 1 kHz: video must not hurt control at the default loop either.
-    let (khz_no_video, _, _) = teleop_session(&dir, &pki, seconds, true, false, 1000)?;
+    let (khz_no_video, _, _) = teleop_session(&dir, &pki, seconds, true, false, 1000, 0)?;
     let fluoro = report.fluoro.clone().unwrap_or_default();
     let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 

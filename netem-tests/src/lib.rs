@@ -13,12 +13,14 @@
 //! | [`suite`] | the scenario catalog runner |
 //! | [`preflight`] | `gateway-remote preflight` through a scenario's link, and against a site that is down |
 //! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run |
+//! | [`router`] | stock `zenohd` routers between the gateways (issue #18) |
 
 pub mod judge;
 pub mod latency;
 pub mod preflight;
 pub mod relay;
 pub mod report;
+pub mod router;
 pub mod run;
 pub mod scenario;
 pub mod suite;

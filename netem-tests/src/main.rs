@@ -66,6 +66,13 @@ enum Command {
         #[arg(long)]
         report_json: Option<PathBuf>,
     },
+    /// The control path through stock zenoh routers (`zenohd`) against the direct path, same
+    /// run: 0, 1 and 2 routers on loopback (issue #18, docs/scale.md).
+    Routers {
+        /// Seconds of teleoperation per topology.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
     /// The pre-flight check (`gateway-remote preflight`) through a scenario's link to a site
     /// the harness starts; prints its JSON and exits with its code (0 GO, 4 DEGRADED, 5 NO-GO).
     Preflight {
@@ -262,6 +269,19 @@ fn main() -> ExitCode {
                         return ExitCode::from(1);
                     }
                 }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::from(1)
+            }
+        },
+        Command::Routers { seconds } => match netem_tests::latency::through_routers(seconds) {
+            Ok(result) => {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&result).unwrap_or_default()
+                );
                 ExitCode::SUCCESS
             }
             Err(e) => {

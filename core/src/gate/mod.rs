@@ -320,7 +320,9 @@ impl Gate {
         let sup_role = match role {
             CertRole::Operator => Role::Operator,
             CertRole::Observer => Role::Observer,
-            CertRole::Site | CertRole::Staff => return Err(Refusal::RoleMayNotOpen(role)),
+            CertRole::Site | CertRole::Staff | CertRole::Router => {
+                return Err(Refusal::RoleMayNotOpen(role))
+            }
         };
         if self.sessions.contains_key(&session) {
             return Err(Refusal::DuplicateSession);

@@ -18,15 +18,21 @@ pub enum CertRole {
     Staff,
     /// A proctor or observer: watches, never commands.
     Observer,
+    /// A zenoh router between the gateways (issue #18): a transport hop, trusted with nothing.
+    /// It may carry the consoles' traffic to the site, but it never opens a session, never
+    /// watches the video link and never opens the staff panel; what it forwards is
+    /// authenticated end to end by the session handshake (`certs::session`).
+    Router,
 }
 
 impl CertRole {
     /// All roles.
-    pub const ALL: [CertRole; 4] = [
+    pub const ALL: [CertRole; 5] = [
         CertRole::Site,
         CertRole::Operator,
         CertRole::Staff,
         CertRole::Observer,
+        CertRole::Router,
     ];
 
     /// The common name that carries the role.
@@ -36,11 +42,13 @@ impl CertRole {
             CertRole::Operator => "operator",
             CertRole::Staff => "staff",
             CertRole::Observer => "observer",
+            CertRole::Router => "router",
         }
     }
 
     /// Whether the role may watch the site: its state and the fluoroscopy (docs/security.md:
-    /// operator, observer and staff; the site itself never connects as a console).
+    /// operator, observer and staff; the site itself never connects as a console, and a router
+    /// carries the consoles' traffic but is none of them).
     pub fn may_watch(self) -> bool {
         matches!(
             self,
@@ -98,5 +106,6 @@ mod tests {
         assert!(CertRole::Operator.may_join_watch(full));
         assert!(CertRole::Staff.may_join_watch(full * 10));
         assert!(!CertRole::Site.may_join_watch(0));
+        assert!(!CertRole::Router.may_join_watch(0));
     }
 }

@@ -76,7 +76,11 @@ fn only_operator_and_observer_certificates_open_a_session() {
         admit(&mut g, SessionId(2), CertRole::Observer, &key(2)),
         Ok(Role::Observer)
     );
-    for (id, role) in [(3, CertRole::Staff), (4, CertRole::Site)] {
+    for (id, role) in [
+        (3, CertRole::Staff),
+        (4, CertRole::Site),
+        (5, CertRole::Router),
+    ] {
         assert_eq!(
             admit(&mut g, SessionId(id), role, &key(3)),
             Err(Refusal::RoleMayNotOpen(role)),
@@ -89,7 +93,7 @@ fn only_operator_and_observer_certificates_open_a_session() {
         "a session id in use is not re-keyed"
     );
     assert_eq!(g.len(), 2);
-    assert_eq!(g.counts().admissions_refused, 3);
+    assert_eq!(g.counts().admissions_refused, 4);
     assert_eq!(g.role(SessionId(2)), Some(CertRole::Observer));
 }
 

@@ -159,6 +159,41 @@ impl Drop for Reap {
 }
 
 impl Site {
+    /// The state the site last printed (`"site: A → B (REASONS)"`), or "".
+    pub fn last_state(&self) -> String {
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .rev()
+            .find(|(_, l)| l.contains(" → "))
+            .map(|(_, l)| l.clone())
+            .unwrap_or_default()
+    }
+
+    /// The stop the site printed after its line `mark`, waiting up to 3 s: how long after the
+    /// last accepted command it came and how long after the previous tick that tick came, ms
+    /// (`"stop after last command X ms (this tick came Y ms after the previous)"`).
+    pub fn stop_after(&self, mark: usize) -> Option<(f64, f64)> {
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(3) {
+            let found = self.lines.lock().unwrap()[mark..]
+                .iter()
+                .find_map(|(_, l)| {
+                    l.split("stop after last command ")
+                        .nth(1)
+                        .map(|v| v.to_string())
+                });
+            if let Some(v) = found {
+                let after: f64 = v.split(" ms").next()?.parse().ok()?;
+                let tick: f64 = v.split("came ").nth(1)?.split(" ms").next()?.parse().ok()?;
+                return Some((after, tick));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
     pub fn start(config: &Path, report: &Path, duration_s: f64) -> Site {
         let mut child = Command::new(exe())
             .args(["site", "--arm", "--quiet", "--config"])

@@ -157,16 +157,6 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
         "repeat_s = 6.0\n[[segments]]\nt_s = 0.0\n[[segments]]\nt_s = 2.5\ndeadman = true\ntwist = [0.8, 0.0, 0.0, 0.0, 0.0, 0.0]\n",
     )
     .unwrap();
-    let last_state_line = |site: &Site| {
-        site.lines
-            .lock()
-            .unwrap()
-            .iter()
-            .rev()
-            .find(|(_, l)| l.contains(" → "))
-            .map(|(_, l)| l.clone())
-            .unwrap_or_default()
-    };
     let mut stops = Vec::new();
     let mut false_stops = 0;
     let mut no_teleop = 0;
@@ -184,12 +174,12 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
             &[],
         );
         let start = Instant::now();
-        while !last_state_line(&site).ends_with("→ Teleop ()")
+        while !site.last_state().ends_with("→ Teleop ()")
             && start.elapsed() < Duration::from_secs(10)
         {
             std::thread::sleep(Duration::from_millis(10));
         }
-        if !last_state_line(&site).ends_with("→ Teleop ()") {
+        if !site.last_state().ends_with("→ Teleop ()") {
             // Not the property under test (the stop after a kill), but never expected: seen
             // once in CI (2026-12-17) after a kill, with no state change for 10 s. Kept
             // visible: the site's last lines and this remote's stderr are printed, at most two
@@ -213,36 +203,15 @@ fn killing_the_remote_brings_hold_within_ttl_plus_a_tick() {
         }
         std::thread::sleep(Duration::from_millis(300 + 37 * (attempt as u64 % 10)));
         let mark = site.lines.lock().unwrap().len();
-        let still_teleop = last_state_line(&site).ends_with("→ Teleop ()");
+        let still_teleop = site.last_state().ends_with("→ Teleop ()");
         r.kill().unwrap(); // SIGKILL
         let _ = r.wait();
         if !still_teleop {
             false_stops += 1; // stopped while the remote was alive: not a kill measurement
         } else {
-            let t = Instant::now();
-            let mut value = None;
-            while value.is_none() && t.elapsed() < Duration::from_secs(3) {
-                value = site.lines.lock().unwrap()[mark..]
-                    .iter()
-                    .find_map(|(_, l)| {
-                        l.split("stop after last command ")
-                            .nth(1)
-                            .map(|v| v.to_string())
-                    });
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            let v = value.unwrap_or_else(|| panic!("attempt {attempt}: no stop after the kill"));
-            // "X ms (this tick came Y ms after the previous)"
-            let x: f64 = v.split(" ms").next().unwrap().parse().unwrap();
-            let y: f64 = v
-                .split("came ")
-                .nth(1)
-                .unwrap()
-                .split(" ms")
-                .next()
-                .unwrap()
-                .parse()
-                .unwrap();
+            let (x, y) = site
+                .stop_after(mark)
+                .unwrap_or_else(|| panic!("attempt {attempt}: no stop after the kill"));
             stops.push((x, y));
         }
         // The next remote gets authority once this session is gone (its 2 s lease).

@@ -1,5 +1,6 @@
 //! Site → remote authenticated end to end (issue #13, defect 4): a peer with a server
-//! certificate of the CA that the console also reaches (as a router in between would be) publishes forged
+//! certificate of the CA that the console also reaches (a second site on the console's stock
+//! zenoh router, issue #18) publishes forged
 //! states and probes on the site's keys while the operator drives. The console believes only
 //! what the site sealed for its session: the forgeries are refused and counted, no forged state
 //! reaches its view or its recording, no forged probe is answered, and teleop runs on. The same
@@ -51,18 +52,34 @@ fn forged_state(seq: u64) -> SiteToRemote {
 #[test]
 fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
     let (_serial, dir, pki, port) = setup("downlink");
-    // The forger holds a server certificate of the CA (a second site, or a router given one:
-    // only site certificates are servers with network names) and learns the operator's session
-    // id from its commands on tsg/up.
+    // The forger holds a site certificate of the CA (a second site on the same router) and
+    // learns the operator's session id from its commands on tsg/up. The console reaches the
+    // site through a stock zenoh router (issue #18) that also dials the forger, as it would
+    // another site, and carries its traffic: the router's list lets a site certificate answer
+    // handshakes, subscribe to tsg/up and put on tsg/down/**.
     issue_as(&pki, certs::Role::Site, "other-site");
     let rogue_port = free_port();
     let mut zc =
         gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "other-site"), &[], 3000, 500);
+    // A site listens (its certificate is a server's): a peer, as the site is.
+    zc["mode"] = serde_json::json!("peer");
     zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
     zc["connect"] = serde_json::json!({ "endpoints": [] });
     let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
         .wait()
         .unwrap();
+    let site = Site::in_dir(&dir, port, "", 12.0);
+    let router = netem_tests::router::Router::start(
+        &pki,
+        &dir.0,
+        "router",
+        free_port(),
+        &[
+            format!("quic/127.0.0.1:{port}"),
+            format!("quic/127.0.0.1:{rogue_port}"),
+        ],
+    )
+    .unwrap_or_else(|e| panic!("{e:#}"));
     let seen_session = Arc::new(Mutex::new(None::<SessionId>));
     let _up = {
         let seen = seen_session.clone();
@@ -103,12 +120,12 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         })
         .wait()
         .unwrap();
-    let site = Site::in_dir(&dir, port, "", 12.0);
     let script = script(&dir.0, 0.5);
     let operator = Command::new(exe())
         .args(["remote", "--quiet", "--identity", "operator"])
-        .args(["--connect", &format!("quic/127.0.0.1:{port}")])
-        .args(["--connect", &format!("quic/127.0.0.1:{rogue_port}")])
+        .args(["--connect", &router.endpoint])
+        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
+        .args(["--site-name", "localhost"])
         .arg("--pki-dir")
         .arg(&pki)
         .arg("--script")
@@ -163,6 +180,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     let out = wait_ok(operator);
     let s = site.finish(&dir.0.join("site.json"));
     drop(rogue);
+    drop(router);
     let op = read(&dir.0.join("operator.json"));
     let forged = forged.load(Ordering::Relaxed) as f64;
     let refused = num(&op, &["downlink_refused", "unauthenticated"]);
@@ -171,7 +189,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         squatted.load(Ordering::Relaxed) >= 1,
         "the squatter saw no handshake"
     );
-    // The forgeries reached the console (it is connected to the forger) and were all refused.
+    // The forgeries reached the console (the router carries them) and were all refused.
     assert!(
         refused >= 0.9 * forged,
         "refused {refused} of {forged}: {op}"

@@ -16,5 +16,6 @@ mod handshake;
 mod igtl;
 mod proctoring;
 mod recording;
+mod router;
 mod staff_panel;
 mod urdf;

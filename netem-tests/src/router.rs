@@ -1,0 +1,174 @@
+//! Stock zenoh routers between the gateways (issue #18): `zenohd` from crates.io, the version
+//! the gateways link (1.10.2), built with only the QUIC link, started with the configuration
+//! `gateway_link::zenoh_config::router` writes (mutual TLS with the PKI's `router`
+//! certificate, the routers' access-control list).
+//!
+//! The binary is `$TSG_ZENOHD`, or `target/zenohd/bin/zenohd` in this workspace, installed
+//! there on first use with [`INSTALL`] (what `.ci/run` does before the tests, so that no test
+//! waits for the build).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use gateway_link::zenoh_config::{self, TlsFiles};
+
+/// The zenohd release: the zenoh version in `Cargo.lock` (the wire protocol must match).
+pub const ZENOHD_VERSION: &str = "1.10.2";
+
+/// How zenohd is installed: pinned, with its own lock file, only the QUIC link (zenohd's
+/// default features pull in every link and the shared-memory transport).
+pub const INSTALL: &str = "cargo install zenohd@1.10.2 --locked --no-default-features \
+                           --features zenoh/transport_quic --root target/zenohd";
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the harness crate is in the workspace")
+        .to_path_buf()
+}
+
+/// The zenohd binary, installed on first use. `Err` says what to install.
+pub fn zenohd() -> anyhow::Result<PathBuf> {
+    static FOUND: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    FOUND
+        .get_or_init(|| find_or_install().map_err(|e| format!("{e:#}")))
+        .clone()
+        .map_err(anyhow::Error::msg)
+}
+
+fn find_or_install() -> anyhow::Result<PathBuf> {
+    if let Some(p) = std::env::var_os("TSG_ZENOHD") {
+        let p = PathBuf::from(p);
+        check_version(&p)?;
+        return Ok(p);
+    }
+    let root = workspace();
+    let bin = root.join("target/zenohd/bin/zenohd");
+    if check_version(&bin).is_err() {
+        eprintln!("zenohd {ZENOHD_VERSION} not in target/zenohd: {INSTALL} (a few minutes, once)");
+        let mut args: Vec<&str> = INSTALL.split_whitespace().skip(1).collect();
+        let root_arg = root.join("target/zenohd");
+        let target_dir = root.join("target/zenohd-build");
+        args.retain(|a| *a != "target/zenohd");
+        let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+            .args(&args)
+            .arg(&root_arg)
+            .arg("--target-dir")
+            .arg(&target_dir)
+            .current_dir(&root)
+            .status()
+            .context("running cargo install zenohd")?;
+        anyhow::ensure!(status.success(), "`{INSTALL}` failed: {status}");
+    }
+    check_version(&bin)?;
+    Ok(bin)
+}
+
+fn check_version(bin: &Path) -> anyhow::Result<()> {
+    let out = Command::new(bin)
+        .arg("--version")
+        .output()
+        .with_context(|| {
+            format!(
+                "{}: not runnable; install it with `{INSTALL}`",
+                bin.display()
+            )
+        })?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    anyhow::ensure!(
+        text.contains(ZENOHD_VERSION),
+        "{}: {text:?} is not zenohd {ZENOHD_VERSION}; install it with `{INSTALL}`",
+        bin.display()
+    );
+    Ok(())
+}
+
+/// A running zenohd, killed when dropped.
+pub struct Router {
+    child: Option<Child>,
+    /// Where consoles and other routers dial it: `quic/127.0.0.1:<port>`.
+    pub endpoint: String,
+    /// Its log (stderr).
+    pub log: PathBuf,
+}
+
+impl Router {
+    /// Start zenohd as `name` in `dir`, with the PKI in `pki` (its `router` certificate),
+    /// listening on loopback `port` and dialling `connect` (the site, other routers). Returns
+    /// once it listens.
+    pub fn start(
+        pki: &Path,
+        dir: &Path,
+        name: &str,
+        port: u16,
+        connect: &[String],
+    ) -> anyhow::Result<Router> {
+        let bin = zenohd()?;
+        let endpoint = format!("quic/127.0.0.1:{port}");
+        let config = zenoh_config::router(
+            &TlsFiles::in_dir(pki, "router"),
+            std::slice::from_ref(&endpoint),
+            connect,
+            1000,
+        );
+        let config_path = dir.join(format!("{name}.json5"));
+        std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
+        let log = dir.join(format!("{name}.log"));
+        let log_file = std::fs::File::create(&log)?;
+        let child = Command::new(&bin)
+            .arg("-c")
+            .arg(&config_path)
+            .env(
+                "RUST_LOG",
+                std::env::var("TSG_ZENOHD_LOG").unwrap_or_else(|_| "warn".into()),
+            )
+            .stdin(Stdio::null())
+            // zenohd logs to standard output.
+            .stdout(log_file.try_clone()?)
+            .stderr(log_file)
+            .spawn()
+            .with_context(|| bin.display().to_string())?;
+        let mut router = Router {
+            child: Some(child),
+            endpoint,
+            log,
+        };
+        // Listening: the UDP port is taken.
+        let start = Instant::now();
+        while std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            if let Some(status) = router
+                .child
+                .as_mut()
+                .and_then(|c| c.try_wait().ok().flatten())
+            {
+                anyhow::bail!(
+                    "zenohd {name} exited with {status}: {}",
+                    std::fs::read_to_string(&router.log).unwrap_or_default()
+                );
+            }
+            anyhow::ensure!(
+                start.elapsed() < Duration::from_secs(10),
+                "zenohd {name} did not listen on {port} within 10 s"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Ok(router)
+    }
+
+    /// Kill it now (SIGKILL: a router that dies, not one that says goodbye).
+    pub fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
