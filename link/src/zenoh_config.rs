@@ -241,6 +241,11 @@ pub fn remote(files: &TlsFiles, endpoints: &[String], timeout_ms: u64, lease_ms:
         json!({ "endpoints": endpoints, "timeout_ms": timeout_ms, "exit_on_failure": true });
     c["listen"] = json!({ "endpoints": [] });
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
+    // One endpoint's attempt (QUIC, TLS and zenoh's open) is bounded by the same timeout,
+    // not zenoh's 10 s default: a console whose router died tries the next one it knows after
+    // `timeout_ms`, not after 10 s spent on the dead one (measured: teleop back 11.5 s after a
+    // router was killed, the console's connection to the second router 10.8 s after the kill).
+    c["transport"]["unicast"] = json!({ "open_timeout": timeout_ms });
     c
 }
 

@@ -120,8 +120,9 @@ fn teleop_session(
     record: bool,
     video: bool,
     period_us: u64,
-    routers: usize,
+    routers: (usize, crate::router::Priority),
 ) -> anyhow::Result<(Stats, SiteReport, gateway_remote::remote::RemoteReport)> {
+    let (routers, priority) = routers;
     let port = free_port()?;
     let video_port = free_port()?;
     let endpoint = format!("quic/127.0.0.1:{port}");
@@ -155,12 +156,13 @@ fn teleop_session(
     let mut chain: Vec<crate::router::Router> = Vec::new();
     let mut remote_endpoint = endpoint.clone();
     for i in 0..routers {
-        let router = crate::router::Router::start(
+        let router = crate::router::Router::start_with(
             pki,
             dir,
             &format!("router-{i}"),
             free_port()?,
             std::slice::from_ref(&remote_endpoint),
+            priority,
         )?;
         remote_endpoint = router.endpoint.clone();
         chain.push(router);
@@ -202,50 +204,62 @@ fn teleop_session(
     Ok((control, report, remote))
 }
 
-/// The control path through stock zenoh routers against the direct path, same run (issue #18).
+const DIRECT: (usize, crate::router::Priority) = (0, crate::router::Priority::Normal);
+
+/// One session of the router benchmark.
 #[derive(Debug, Clone, Serialize)]
-pub struct RouterLatency {
-    /// Routers in the path of each session: 0 (direct), 1, 2.
-    pub routers: [usize; 3],
-    /// Operator input → end of the site tick that applied it, per session.
-    pub control_path_ms: [Stats; 3],
+pub struct RoutedSession {
+    /// Routers in the path (0: the console dials the site).
+    pub routers: usize,
+    /// Their scheduling.
+    pub priority: crate::router::Priority,
+    /// Operator input → end of the site tick that applied it.
+    pub control_path_ms: Stats,
+    /// Control-path p50 and p99 / the direct session's.
+    pub ratio: [f64; 2],
     /// Command sent → the site's state acknowledging it, at the console: p50, p99, max.
-    pub control_rtt_ms: [[f64; 3]; 3],
-    /// Control-path p50 and p99 through one router / direct.
-    pub one_router_ratio: [f64; 2],
-    /// Control-path p50 and p99 through two routers / direct.
-    pub two_routers_ratio: [f64; 2],
-    /// Commands the site accepted, per session.
-    pub accepted: [u64; 3],
-    /// Fluoroscopy frames shown on the console per session (plane A; the video link is direct).
-    pub frames_shown: [u64; 3],
+    pub control_rtt_ms: [f64; 3],
+    /// Commands the site accepted.
+    pub accepted: u64,
+    /// Fluoroscopy frames shown on the console, plane A (the video link stays direct).
+    pub frames_shown: u64,
 }
 
 /// `seconds` of the production configuration (recorded, with fluoroscopy, 1 kHz loop) direct,
-/// through one router and through two, on loopback.
-pub fn through_routers(seconds: f64) -> anyhow::Result<RouterLatency> {
+/// then through one and two stock zenoh routers at zenohd's default scheduling, then the same at
+/// the gateways' zenoh priority, on loopback, same run (issue #18).
+pub fn through_routers(seconds: f64) -> anyhow::Result<Vec<RoutedSession>> {
+    use crate::router::Priority;
     let dir = std::env::temp_dir().join(format!("netem-routers-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
-    let mut runs = Vec::new();
-    for routers in [0, 1, 2] {
-        runs.push(teleop_session(
-            &dir, &pki, seconds, true, true, 1000, routers,
-        )?);
+    let plan = [
+        DIRECT,
+        (1, Priority::Normal),
+        (2, Priority::Normal),
+        (1, Priority::Realtime),
+        (2, Priority::Realtime),
+    ];
+    let mut out: Vec<RoutedSession> = Vec::new();
+    for (routers, priority) in plan {
+        let (control, site, remote) =
+            teleop_session(&dir, &pki, seconds, true, true, 1000, (routers, priority))?;
+        let direct = out.first().map_or([control.p50, control.p99], |d| {
+            [d.control_path_ms.p50, d.control_path_ms.p99]
+        });
+        out.push(RoutedSession {
+            routers,
+            priority,
+            ratio: [control.p50 / direct[0], control.p99 / direct[1]],
+            control_path_ms: control,
+            control_rtt_ms: remote.control_rtt_ms,
+            accepted: site.accepted,
+            frames_shown: remote.fluoro.shown[0],
+        });
     }
     let _ = std::fs::remove_dir_all(&dir);
-    let p = |i: usize| &runs[i].0;
-    let ratio = |i: usize| [p(i).p50 / p(0).p50, p(i).p99 / p(0).p99];
-    Ok(RouterLatency {
-        routers: [0, 1, 2],
-        one_router_ratio: ratio(1),
-        two_routers_ratio: ratio(2),
-        control_rtt_ms: [0, 1, 2].map(|i| runs[i].2.control_rtt_ms),
-        accepted: [0, 1, 2].map(|i| runs[i].1.accepted),
-        frames_shown: [0, 1, 2].map(|i| runs[i].2.fluoro.shown[0]),
-        control_path_ms: [0, 1, 2].map(|i| runs[i].0.clone()),
-    })
+    Ok(out)
 }
 
 /// Run the benchmark: `seconds` of teleoperation without recording, with recording, with
@@ -258,13 +272,14 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let pki = dir.join("pki");
     certs::Pki::create_dir(&pki, 2)?;
     let (unrecorded, unrecorded_report, _) =
-        teleop_session(&dir, &pki, seconds, false, true, 2000, 0)?;
-    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true, 2000, 0)?;
-    let (no_video, _, no_video_remote) = teleop_session(&dir, &pki, seconds, true, false, 2000, 0)?;
+        teleop_session(&dir, &pki, seconds, false, true, 2000, DIRECT)?;
+    let (control, report, remote) = teleop_session(&dir, &pki, seconds, true, true, 2000, DIRECT)?;
+    let (no_video, _, no_video_remote) =
+        teleop_session(&dir, &pki, seconds, true, false, 2000, DIRECT)?;
     // The production configuration (recorded, with video) with a 1 kHz loop (issue #17).
-    let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000, 0)?;
+    let (khz, khz_report, _) = teleop_session(&dir, &pki, seconds, true, true, 1000, DIRECT)?;
     // And without video at 1 kHz: video must not hurt control at the default loop either.
-    let (khz_no_video, _, _) = teleop_session(&dir, &pki, seconds, true, false, 1000, 0)?;
+    let (khz_no_video, _, _) = teleop_session(&dir, &pki, seconds, true, false, 1000, DIRECT)?;
     let fluoro = report.fluoro.clone().unwrap_or_default();
     let recorded_bytes = report.recording.as_ref().map_or(0, |r| r.bytes);
 

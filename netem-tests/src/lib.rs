@@ -12,7 +12,7 @@
 //! | [`report`] | JSON and HTML reports |
 //! | [`suite`] | the scenario catalog runner |
 //! | [`preflight`] | `gateway-remote preflight` through a scenario's link, and against a site that is down |
-//! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run |
+//! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run; direct against through routers |
 //! | [`router`] | stock `zenohd` routers between the gateways (issue #18) |
 
 pub mod judge;

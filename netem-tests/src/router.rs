@@ -86,6 +86,18 @@ fn check_version(bin: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The scheduling a router runs with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Priority {
+    /// As `zenohd` starts by default (SCHED_OTHER, nice 0).
+    Normal,
+    /// SCHED_FIFO at the priority the gateways give their own zenoh threads
+    /// (`gateway_link::rt::ZENOH_PRIORITY`), through `chrt`: a router sharing a host with the
+    /// site's loop and its video encoder then does not wait behind them (docs/scale.md).
+    Realtime,
+}
+
 /// A running zenohd, killed when dropped.
 pub struct Router {
     child: Option<Child>,
@@ -106,6 +118,18 @@ impl Router {
         port: u16,
         connect: &[String],
     ) -> anyhow::Result<Router> {
+        Self::start_with(pki, dir, name, port, connect, Priority::Normal)
+    }
+
+    /// As [`Router::start`], with `priority`.
+    pub fn start_with(
+        pki: &Path,
+        dir: &Path,
+        name: &str,
+        port: u16,
+        connect: &[String],
+        priority: Priority,
+    ) -> anyhow::Result<Router> {
         let bin = zenohd()?;
         let endpoint = format!("quic/127.0.0.1:{port}");
         let config = zenoh_config::router(
@@ -118,7 +142,16 @@ impl Router {
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
         let log = dir.join(format!("{name}.log"));
         let log_file = std::fs::File::create(&log)?;
-        let child = Command::new(&bin)
+        let mut command = match priority {
+            Priority::Normal => Command::new(&bin),
+            Priority::Realtime => {
+                let mut c = Command::new("chrt");
+                c.args(["-f", &gateway_link::rt::ZENOH_PRIORITY.to_string()])
+                    .arg(&bin);
+                c
+            }
+        };
+        let child = command
             .arg("-c")
             .arg(&config_path)
             .env(

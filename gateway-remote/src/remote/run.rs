@@ -37,6 +37,13 @@ type Latest<T> = (Box<T>, Instant);
 /// window to see a loss of a tenth; `gateway_core::gate::heard`).
 const BEAT_EVERY: Duration = Duration::from_millis(100);
 
+/// How long without a state sealed for this session, while states sealed for others still
+/// arrive, before the console takes its session as closed by the site and hand-shakes again:
+/// 1 s, the site's default zenoh lease (`network.lease_ms`, after which the site gives up on a
+/// silent transport), a hundred states at the site's default 100 Hz. Forged sealed messages
+/// alone cannot trigger it: the site's own authenticated states must have stopped too.
+const SESSION_CLOSED_AFTER: Duration = Duration::from_secs(1);
+
 fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
 }
@@ -491,6 +498,7 @@ pub fn run(
         eprintln!("remote: no real-time priority for the command loop; running at normal priority");
     }
     report.sessions_established = 1;
+    let mut not_for_session_seen = 0;
     while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
         zenoh_priority.poll(Instant::now());
         let now = Instant::now();
@@ -498,6 +506,29 @@ pub fn run(
             std::thread::sleep(next - now);
         }
         next += period;
+        // The site's states still arrive but are no longer sealed for this session, and none
+        // that is has come for a while: the site closed it (the console's presence went with
+        // a router that died, issue #18) and the liveliness Delete that marks a lost site may
+        // never come, because the site's token is back through the next router at once.
+        let not_for_session = downlink.counts().not_for_session;
+        if not_for_session > not_for_session_seen {
+            not_for_session_seen = not_for_session;
+            let silent = latest_state
+                .lock()
+                .ok()
+                .and_then(|l| l.as_ref().map(|(_, at)| at.elapsed()))
+                .is_none_or(|age| age >= SESSION_CLOSED_AFTER);
+            if silent && !site_lost.load(Ordering::Relaxed) {
+                site_lost.store(true, Ordering::Relaxed);
+                log_event(
+                    3,
+                    format!(
+                        "the site no longer seals its states for session {:016x}: a new handshake",
+                        session.0
+                    ),
+                );
+            }
+        }
         // The site closed this session when the link went down for longer than the lease: open
         // a new one on a helper thread (a handshake can take seconds on a bad link, and the
         // command stream must not wait for it), then switch to it. The operator re-arms anyway.

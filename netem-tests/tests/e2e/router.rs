@@ -164,3 +164,114 @@ fn through_a_stock_router_the_operator_drives_an_observer_cannot_and_its_death_s
         "stop {after_ms} ms after the last command with a {tick_ms} ms tick: not the first tick after the TTL"
     );
 }
+
+#[test]
+fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a_re_arm() {
+    let (_serial, dir, pki, port) = setup("routers");
+    let site = Site::in_dir(&dir, port, "", 30.0);
+    let site_endpoint = [format!("quic/127.0.0.1:{port}")];
+    let mut first = Router::start(&pki, &dir.0, "router-1", free_port(), &site_endpoint)
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    let second = Router::start(&pki, &dir.0, "router-2", free_port(), &site_endpoint)
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    // The console knows both routers and dials the first; a release every 3 s re-arms.
+    let script = rearming_script(&dir.0);
+    let operator = std::process::Command::new(exe())
+        .args(["remote", "--quiet", "--identity", "operator"])
+        .args(["--connect-timeout-ms", "3000", "--pki-dir"])
+        .arg(&pki)
+        .args(["--connect", &first.endpoint, "--connect", &second.endpoint])
+        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
+        .args(["--site-name", "localhost", "--no-viewer"])
+        .arg("--script")
+        .arg(&script)
+        .args(["--duration-s", "26"])
+        .arg("--report")
+        .arg(dir.0.join("operator.json"))
+        .arg("--record-dir")
+        .arg(dir.0.join("operator-recordings"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let reap = Reap(operator.id());
+    let teleop = |site: &Site, from: usize, within: Duration| {
+        let t = Instant::now();
+        while t.elapsed() < within {
+            if site.lines.lock().unwrap()[from..]
+                .iter()
+                .any(|(_, l)| l.ends_with("→ Teleop ()"))
+            {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        false
+    };
+    assert!(
+        teleop(&site, 0, Duration::from_secs(10)),
+        "no teleop through the first router: {:#?}",
+        site.lines.lock().unwrap()
+    );
+    // Kill the first router during a stretch of motion (the script drives from 0.3 s to 3 s of
+    // every 3 s).
+    let t0 = Instant::now();
+    while !site.last_state().ends_with("→ Teleop ()") && t0.elapsed() < Duration::from_secs(6) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        site.last_state().ends_with("→ Teleop ()"),
+        "{}",
+        site.last_state()
+    );
+    let mark = site.lines.lock().unwrap().len();
+    first.kill();
+    let killed = Instant::now();
+    let (after_ms, tick_ms) = site.stop_after(mark).unwrap_or_else(|| {
+        panic!(
+            "no stop after the first router was killed: {:#?}",
+            &site.lines.lock().unwrap()[mark..]
+        )
+    });
+    let back = teleop(&site, mark, Duration::from_secs(15));
+    let back_after = killed.elapsed();
+    let lines: Vec<String> = site.lines.lock().unwrap()[mark..]
+        .iter()
+        .map(|(_, l)| l.clone())
+        .collect();
+    interrupt(&operator);
+    let out = wait_any(operator);
+    reap.done();
+    let report = site.finish(&dir.0.join("site.json"));
+    drop(second);
+    let op = read(&dir.0.join("operator.json"));
+    println!(
+        "two routers, the first killed in teleop: stop {after_ms} ms after the last command \
+         ({tick_ms} ms tick); teleop again {:.1} s after the kill; sessions at the console {}, at \
+         the site {}; states after the kill {lines:?}",
+        back_after.as_secs_f64(),
+        op["sessions_established"],
+        report["sessions"],
+    );
+    assert!(
+        after_ms <= 100.0 + tick_ms + 0.05,
+        "stop {after_ms} ms with a {tick_ms} ms tick: not the first tick after the TTL"
+    );
+    assert!(
+        back,
+        "teleop did not come back through the second router within 15 s: {lines:#?}\nconsole: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // It came back in a new session, after the stop and a hold: the re-arm.
+    assert_eq!(num(&op, &["sessions_established"]), 2.0, "{op}");
+    let hold = lines
+        .iter()
+        .position(|l| l.contains("→ Hold"))
+        .expect("a hold");
+    let again = lines
+        .iter()
+        .position(|l| l.ends_with("→ Teleop ()"))
+        .unwrap();
+    assert!(hold < again, "{lines:#?}");
+}
