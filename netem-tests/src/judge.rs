@@ -292,6 +292,12 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             }
             // Continuous from the start: no window (it must not explain any stop).
             Fault::ClockDrift { .. } => {}
+            // The only path dies with it: a stop is expected, to the end of the run.
+            Fault::KillRouter { at_s, router } => windows.push((
+                *at_s,
+                scenario.duration_s + 10.0,
+                format!("router {router} killed"),
+            )),
         }
     }
     for (a, b, direction) in scenario.cut_windows() {

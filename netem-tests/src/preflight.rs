@@ -40,6 +40,7 @@ fn preflight(
     let mut child = Command::new(exe)
         .args(["remote-preflight", "--json", "--connect", connect])
         .args(["--video-connect", video])
+        .args(["--site-name", "localhost"])
         .arg("--pki-dir")
         .arg(pki)
         .args(["--seconds", &seconds.to_string()])
@@ -79,7 +80,7 @@ pub fn run(
     let result = preflight(
         exe,
         &rig.pki,
-        &format!("quic/{}", rig.relay.addr),
+        &rig.console_endpoint,
         &rig.relay.video_addr.to_string(),
         seconds,
         10_000,

@@ -17,6 +17,8 @@ pub struct Report {
     pub backend: String,
     /// Why that backend.
     pub backend_note: String,
+    /// How the console reached the site (`scenario::Topology::name`).
+    pub topology: String,
     /// Scenario name.
     pub scenario: String,
     /// Its description.
@@ -49,6 +51,7 @@ impl Report {
         Report {
             backend: backend.name.clone(),
             backend_note: backend.note.clone(),
+            topology: scenario.topology.name().to_string(),
             scenario: scenario.name.clone(),
             description: scenario.description.clone(),
             pass: verdict.pass,
@@ -204,7 +207,7 @@ pub fn html(r: &Report, duration_s: f64) -> String {
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>netem {name}</title>\
 <style>body{{font-family:sans-serif;max-width:960px;margin:auto}}td,th{{padding:2px 8px;text-align:left}}\
 tr.bad{{background:#fdd}}tr.ok{{background:#efe}}</style></head><body>\
-<h1>{name}: {verdict}</h1><p>{desc}</p><p>Backend: <b>{backend}</b> — {note}</p>\
+<h1>{name}: {verdict}</h1><p>{desc}</p><p>Backend: <b>{backend}</b> — {note}</p><p>Topology: {topology}</p>\
 <table><tr><th>check</th><th>value</th><th>limit</th><th></th><th>meaning</th></tr>{rows}</table>\
 <h2>Figures</h2><ul><li>commands sent {sent}, accepted {acc}; refused {rej:?}</li>\
 <li>command one-way p50/p99/max {ow:.1?} ms; site RTT p50/p99/max {rtt:.1?} ms</li>\
@@ -216,6 +219,7 @@ tr.bad{{background:#fdd}}tr.ok{{background:#efe}}</style></head><body>\
         desc = html_escape(&r.description),
         backend = html_escape(&r.backend),
         note = html_escape(&r.backend_note),
+        topology = html_escape(&r.topology),
         sent = m.sent,
         acc = m.accepted,
         rej = m.rejected,

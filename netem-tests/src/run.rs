@@ -126,6 +126,10 @@ pub struct Rig {
     pub site_started: Instant,
     /// Which backend impairs.
     pub backend: Backend,
+    /// The topology's stock zenoh routers, 0 the site's (killed when dropped).
+    pub routers: Vec<crate::router::Router>,
+    /// Where the console dials zenoh: the relay, or the hub router.
+    pub console_endpoint: String,
 }
 
 impl Rig {
@@ -170,20 +174,53 @@ impl Rig {
             .spawn()
             .context("spawning the site")?;
         std::thread::sleep(Duration::from_millis(700));
+        // The topology (issue #18): the site's router dials the site, the relay carries the
+        // link in front of it, and a hub router, if any, dials the relay.
+        let mut routers = Vec::new();
+        let mut zenoh_target = site_port;
+        if scenario.topology.routers >= 1 {
+            let port = free_port()?;
+            routers.push(crate::router::Router::start(
+                &pki,
+                dir,
+                "router-site",
+                port,
+                &[format!("quic/127.0.0.1:{site_port}")],
+            )?);
+            zenoh_target = port;
+        }
         let relay = Relay::start(
-            format!("127.0.0.1:{site_port}").parse()?,
+            format!("127.0.0.1:{zenoh_target}").parse()?,
             format!("127.0.0.1:{video_port}").parse()?,
             plan.up,
             plan.down,
             scenario.seed,
             plan.changes,
         )?;
+        let mut console_endpoint = format!("quic/{}", relay.addr);
+        if scenario.topology.routers >= 2 {
+            let hub = crate::router::Router::start(
+                &pki,
+                dir,
+                "router-hub",
+                free_port()?,
+                std::slice::from_ref(&console_endpoint),
+            )?;
+            console_endpoint = hub.endpoint.clone();
+            routers.push(hub);
+        }
+        if !routers.is_empty() {
+            // The routers dial with zenoh's retry (at once, then after 1 s).
+            std::thread::sleep(Duration::from_millis(1000));
+        }
         Ok(Rig {
             site,
             relay,
             pki,
             site_started,
             backend,
+            routers,
+            console_endpoint,
         })
     }
 }
@@ -198,6 +235,8 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
         pki,
         site_started,
         backend,
+        mut routers,
+        console_endpoint,
     } = Rig::start(scenario, exe, dir, scenario.duration_s + tail)?;
     let script = dir.join("script.toml");
     std::fs::write(&script, &scenario.operator.script)?;
@@ -206,9 +245,11 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let mut remote_cmd = Command::new(exe);
     remote_cmd
         .args(["remote", "--quiet", "--no-viewer", "--connect"])
-        .arg(format!("quic/{}", relay.addr))
+        .arg(&console_endpoint)
         .arg("--video-connect")
         .arg(relay.video_addr.to_string())
+        // The site by its certificate's name, whichever hop the console dials.
+        .args(["--site-name", "localhost"])
         .arg("--pki-dir")
         .arg(&pki)
         .arg("--script")
@@ -230,7 +271,7 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
             Fault::ClockDrift { ppm } => {
                 remote_cmd.args(["--clock-drift-ppm", &ppm.to_string()]);
             }
-            Fault::KillRemote { .. } | Fault::PauseSite { .. } => {}
+            Fault::KillRemote { .. } | Fault::PauseSite { .. } | Fault::KillRouter { .. } => {}
         }
     }
     let mut remote = remote_cmd
@@ -271,6 +312,12 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
                 }
                 Fault::ClockDrift { ppm } => {
                     faults.push((wall_ns(), format!("remote clock drifting by {ppm} ppm")));
+                }
+                Fault::KillRouter { router, .. } => {
+                    if let Some(r) = routers.get_mut(router) {
+                        r.kill();
+                    }
+                    faults.push((wall_ns(), format!("router {router} killed (SIGKILL)")));
                 }
             }
         }

@@ -180,6 +180,13 @@ pub enum Fault {
         /// Parts per million (±; at most ±10000).
         ppm: f64,
     },
+    /// `kill -9` one of the topology's routers (issue #18).
+    KillRouter {
+        /// When, s.
+        at_s: f64,
+        /// Which: 0 is the site's (the one that dials the site), 1 the console's hub.
+        router: usize,
+    },
 }
 
 impl Fault {
@@ -188,7 +195,8 @@ impl Fault {
         match self {
             Fault::KillRemote { at_s }
             | Fault::PauseSite { at_s, .. }
-            | Fault::ClockStep { at_s, .. } => *at_s,
+            | Fault::ClockStep { at_s, .. }
+            | Fault::KillRouter { at_s, .. } => *at_s,
             Fault::ClockDrift { .. } => 0.0,
         }
     }
@@ -220,6 +228,33 @@ impl Fault {
                 Err(format!("{self:?}: ppm must be non-zero and within ±10000"))
             }
             _ => Ok(()),
+        }
+    }
+}
+
+/// How the console reaches the site (issue #18): through how many stock zenoh routers.
+///
+/// | routers | shape |
+/// |---|---|
+/// | 0 | direct: console → impairment → site |
+/// | 1 | one router: console → impairment → router → site |
+/// | 2 | hub and spoke: console → hub router → impairment (the WAN hop) → spoke router → site |
+///
+/// The fluoroscopy link stays direct through the impairment in every shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Topology {
+    /// Routers in the path: 0, 1 or 2.
+    pub routers: usize,
+}
+
+impl Topology {
+    /// The shape in words, for reports.
+    pub fn name(&self) -> &'static str {
+        match self.routers {
+            0 => "direct",
+            1 => "one zenoh router (the impairment on the console's link)",
+            _ => "hub and spoke: two zenoh routers, the impairment on the WAN hop between them",
         }
     }
 }
@@ -329,6 +364,9 @@ pub struct Scenario {
     /// Process faults.
     #[serde(default)]
     pub faults: Vec<Fault>,
+    /// Routers between the console and the site.
+    #[serde(default)]
+    pub topology: Topology,
     /// The operator.
     #[serde(default)]
     pub operator: Operator,
@@ -487,7 +525,18 @@ impl Scenario {
     /// starts anyway ends with a process that exits early, and an empty run must never pass
     /// its safety checks (issue #17).
     fn check_processes(&self) -> Result<(), String> {
+        if self.topology.routers > 2 {
+            return Err("topology.routers: 0, 1 or 2".into());
+        }
         for f in &self.faults {
+            if let Fault::KillRouter { router, .. } = f {
+                if *router >= self.topology.routers {
+                    return Err(format!(
+                        "{f:?}: the topology has {} router(s)",
+                        self.topology.routers
+                    ));
+                }
+            }
             f.check(self.duration_s)
                 .map_err(|e| format!("faults: {e}"))?;
         }

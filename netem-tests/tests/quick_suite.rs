@@ -65,7 +65,31 @@ fn the_quick_suite_passes_and_reports_its_fields() {
         }
         let html = std::fs::read_to_string(out.join(format!("{name}.html"))).unwrap();
         assert!(html.matches("<svg").count() >= 3, "{name}: plots");
+        // Through stock zenoh routers (issue #18): the run says so, and the killed hub router
+        // stopped the site like a dead console.
+        if name == "router-killed" {
+            assert!(
+                report["topology"]
+                    .as_str()
+                    .unwrap()
+                    .starts_with("hub and spoke"),
+                "{}",
+                report["topology"]
+            );
+            let stops = checks
+                .iter()
+                .find(|c| c["name"] == "stops_at_least")
+                .unwrap();
+            assert_eq!(stops["pass"], true, "{stops}");
+            assert!(report["faults"].to_string().contains("router 1 killed"));
+        } else {
+            assert_eq!(report["topology"], "direct", "{name}");
+        }
     }
+    assert!(
+        runs.iter().any(|r| r["scenario"] == "router-killed"),
+        "the quick suite runs one scenario through routers"
+    );
 }
 
 #[test]
@@ -86,6 +110,10 @@ fn a_bad_scenario_is_refused_with_the_field() {
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[flap]\nstart_s = 1.0\nperiod_s = 1.0\ndown_s = 1.5\n", "flap"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"clock_drift\"\nppm = 1e9\n", "ppm"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[[faults]]\nkind = \"kill_remote\"\nat_s = 3.0\n[[faults]]\nkind = \"clock_step\"\nat_s = 5.0\nstep_s = 1.0\n", "after the remote is killed"),
+        // Routers (issue #18): at most two, and a router fault names one the topology has.
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 3\n", "topology.routers"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 1\n[[faults]]\nkind = \"kill_router\"\nat_s = 3.0\nrouter = 1\n", "the topology has 1 router"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nhops = 1\n", "unknown field"),
     ] {
         let p = dir.join("bad.toml");
         std::fs::write(&p, text).unwrap();
