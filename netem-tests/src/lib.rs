@@ -14,7 +14,9 @@
 //! | [`preflight`] | `gateway-remote preflight` through a scenario's link, and against a site that is down |
 //! | [`latency`] | operator input → site setpoint latency against a raw zenoh ping-pong, same run; direct against through routers |
 //! | [`router`] | stock `zenohd` routers between the gateways (issue #18) |
+//! | [`fanout`] | the site's uplink and CPU as observers join, direct and through a router (a network namespace) |
 
+pub mod fanout;
 pub mod judge;
 pub mod latency;
 pub mod preflight;

@@ -73,6 +73,17 @@ enum Command {
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
     },
+    /// The site's uplink and CPU with 1, 4, 16 and 32 observer consoles, each dialling the
+    /// site or all through one stock zenoh router (issue #18, docs/scale.md). Needs root: the
+    /// site runs in a network namespace of its own, whose veth counts what it sends.
+    Fanout {
+        /// Observer counts.
+        #[arg(long, value_delimiter = ',', default_value = "1,4,16,32")]
+        observers: Vec<usize>,
+        /// Seconds measured per point.
+        #[arg(long, default_value_t = 10.0)]
+        window_s: f64,
+    },
     /// The pre-flight check (`gateway-remote preflight`) through a scenario's link to a site
     /// the harness starts; prints its JSON and exits with its code (0 GO, 4 DEGRADED, 5 NO-GO).
     Preflight {
@@ -269,6 +280,22 @@ fn main() -> ExitCode {
                         return ExitCode::from(1);
                     }
                 }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::from(1)
+            }
+        },
+        Command::Fanout {
+            observers,
+            window_s,
+        } => match netem_tests::fanout::run(&exe(), &observers, window_s) {
+            Ok(points) => {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&points).unwrap_or_default()
+                );
                 ExitCode::SUCCESS
             }
             Err(e) => {

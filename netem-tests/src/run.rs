@@ -48,7 +48,8 @@ fn wall_ns() -> u64 {
         .unwrap_or(0)
 }
 
-fn free_port() -> anyhow::Result<u16> {
+/// A free UDP port on loopback (bound and released).
+pub(crate) fn free_port() -> anyhow::Result<u16> {
     Ok(std::net::UdpSocket::bind("127.0.0.1:0")?
         .local_addr()?
         .port())

@@ -1,0 +1,264 @@
+//! What the site's uplink carries as observers join (issue #18): the site in a network
+//! namespace of its own behind a veth pair, so that every byte it sends crosses one interface
+//! whose counters the kernel keeps; 1, 4, 16 and 32 observer consoles (real `remote`
+//! processes) either dialling the site directly or through one stock zenoh router outside the
+//! namespace. The zenoh plane only (state, roster, scene, probes): the fluoroscopy link is a
+//! direct connection per console whose fan-out through routers is not built yet, so the site
+//! runs without fluoroscopy here.
+//!
+//! Needs root (it creates the namespace and the veth pair, and removes them after).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::router::Router;
+
+/// One measurement.
+#[derive(Debug, Clone, Serialize)]
+pub struct FanoutPoint {
+    /// Observer consoles connected.
+    pub observers: usize,
+    /// Through a router (else each dials the site).
+    pub router: bool,
+    /// Bytes per second the site sent (its veth's counter), over the window.
+    pub site_uplink_bytes_per_s: f64,
+    /// The site process's CPU over the window, % of one core.
+    pub site_cpu_percent: f64,
+    /// Observer sessions the site established (all of them, or the point is not valid).
+    pub observer_sessions: usize,
+}
+
+/// The namespace and the veth pair, removed when dropped.
+struct Netns {
+    name: String,
+    host_if: String,
+}
+
+impl Netns {
+    fn create(tag: u32) -> anyhow::Result<Netns> {
+        let name = format!("tsg-fanout-{tag}");
+        let host_if = format!("tsgf{}h", tag % 10_000);
+        let site_if = format!("tsgf{}s", tag % 10_000);
+        let ns = Netns {
+            name: name.clone(),
+            host_if: host_if.clone(),
+        };
+        let run = |args: &[&str]| -> anyhow::Result<()> {
+            let out = Command::new("ip")
+                .args(args)
+                .output()
+                .context("running ip")?;
+            anyhow::ensure!(
+                out.status.success(),
+                "ip {}: {} (the fan-out benchmark needs root: it creates a network namespace)",
+                args.join(" "),
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+            Ok(())
+        };
+        run(&["netns", "add", &name])?;
+        run(&[
+            "link", "add", &host_if, "type", "veth", "peer", "name", &site_if,
+        ])?;
+        run(&["link", "set", &site_if, "netns", &name])?;
+        run(&["addr", "add", &format!("{HOST_IP}/24"), "dev", &host_if])?;
+        run(&["link", "set", &host_if, "up"])?;
+        run(&[
+            "netns",
+            "exec",
+            &name,
+            "ip",
+            "addr",
+            "add",
+            &format!("{SITE_IP}/24"),
+            "dev",
+            &site_if,
+        ])?;
+        run(&["netns", "exec", &name, "ip", "link", "set", &site_if, "up"])?;
+        run(&["netns", "exec", &name, "ip", "link", "set", "lo", "up"])?;
+        Ok(ns)
+    }
+
+    /// Bytes the site has sent: what the host's end of the pair received.
+    fn site_sent(&self) -> anyhow::Result<u64> {
+        let p = format!("/sys/class/net/{}/statistics/rx_bytes", self.host_if);
+        Ok(std::fs::read_to_string(&p)
+            .with_context(|| p.clone())?
+            .trim()
+            .parse()?)
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["link", "del", &self.host_if])
+            .status();
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .status();
+    }
+}
+
+const HOST_IP: &str = "10.77.0.1";
+const SITE_IP: &str = "10.77.0.2";
+const SITE_PORT: u16 = 7447;
+
+/// CPU seconds a process has used (utime + stime).
+fn cpu_s(pid: u32) -> anyhow::Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    // Fields after the command name in parentheses; utime and stime are the 14th and 15th.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 =
+        f.get(11).unwrap_or(&"0").parse::<f64>()? + f.get(12).unwrap_or(&"0").parse::<f64>()?;
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    Ok(ticks / hz)
+}
+
+/// The site's PID inside `ip netns exec`: `ip` execs the command, so it is the child's.
+fn site(exe: &Path, ns: &Netns, dir: &Path, pki: &Path, seconds: f64) -> anyhow::Result<Child> {
+    let config = dir.join("site.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[network]\nlisten = [\"quic/{SITE_IP}:{SITE_PORT}\"]\npki_dir = \"{}\"\n[panel]\nenabled = false\n[fluoro]\nenabled = false\n[record]\nenabled = false\n",
+            pki.display()
+        ),
+    )?;
+    Command::new("ip")
+        .args(["netns", "exec", &ns.name])
+        .arg(exe)
+        .args(["site", "--arm", "--quiet", "--config"])
+        .arg(&config)
+        .arg("--report")
+        .arg(dir.join("site.json"))
+        .args(["--duration-s", &seconds.to_string()])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("site.log"))?)
+        .spawn()
+        .context("spawning the site in its namespace")
+}
+
+fn observer(exe: &Path, pki: &Path, dir: &Path, connect: &str, i: usize) -> anyhow::Result<Child> {
+    let script = dir.join("idle.toml");
+    if !script.exists() {
+        std::fs::write(&script, "[[segments]]\nt_s = 0.0\n")?;
+    }
+    Command::new(exe)
+        .args(["remote", "--quiet", "--no-viewer", "--identity", "observer"])
+        .args(["--connect", connect, "--site-name", SITE_IP])
+        .args(["--video-connect", &format!("{SITE_IP}:{}", SITE_PORT + 1)])
+        .args(["--connect-timeout-ms", "10000"])
+        .arg("--pki-dir")
+        .arg(pki)
+        .arg("--script")
+        .arg(&script)
+        .args(["--duration-s", "600"])
+        .arg("--record-dir")
+        .arg(dir.join(format!("observer-{i}")))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .context("spawning an observer")
+}
+
+/// The PKI, with the site's certificate naming the namespace's address.
+fn pki(dir: &Path) -> anyhow::Result<PathBuf> {
+    let pki = dir.join("pki");
+    let ca = certs::Pki::create_dir(&pki, 2)?;
+    for f in ["site.pem", "site.key"] {
+        std::fs::remove_file(pki.join(f))?;
+    }
+    let site = ca.issue(certs::Role::Site, 2, &[SITE_IP.to_string()])?;
+    certs::pki::write_identity(&pki, "site", &site)?;
+    Ok(pki)
+}
+
+/// Measure for each count in `counts`, direct and through a router, over `window_s` each.
+pub fn run(exe: &Path, counts: &[usize], window_s: f64) -> anyhow::Result<Vec<FanoutPoint>> {
+    let dir = std::env::temp_dir().join(format!("netem-fanout-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let pki = pki(&dir)?;
+    let ns = Netns::create(std::process::id())?;
+    let mut points = Vec::new();
+    for router in [false, true] {
+        for &n in counts {
+            points.push(point(exe, &ns, &dir, &pki, n, router, window_s)?);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(points)
+}
+
+fn point(
+    exe: &Path,
+    ns: &Netns,
+    dir: &Path,
+    pki: &Path,
+    n: usize,
+    via_router: bool,
+    window_s: f64,
+) -> anyhow::Result<FanoutPoint> {
+    let mut site = site(exe, ns, dir, pki, 600.0)?;
+    std::thread::sleep(Duration::from_millis(1500));
+    let router = if via_router {
+        let r = Router::start(
+            pki,
+            dir,
+            "router",
+            crate::run::free_port()?,
+            &[format!("quic/{SITE_IP}:{SITE_PORT}")],
+        )?;
+        std::thread::sleep(Duration::from_millis(1000));
+        Some(r)
+    } else {
+        None
+    };
+    let connect = router
+        .as_ref()
+        .map_or(format!("quic/{SITE_IP}:{SITE_PORT}"), |r| {
+            r.endpoint.clone()
+        });
+    let mut observers = Vec::new();
+    for i in 0..n {
+        observers.push(observer(exe, pki, dir, &connect, i)?);
+    }
+    // Every observer hand-shakes and settles.
+    std::thread::sleep(Duration::from_secs_f64(3.0 + 0.1 * n as f64));
+    let (b0, c0, t0) = (ns.site_sent()?, cpu_s(site.id())?, Instant::now());
+    std::thread::sleep(Duration::from_secs_f64(window_s));
+    let (b1, c1, dt) = (
+        ns.site_sent()?,
+        cpu_s(site.id())?,
+        t0.elapsed().as_secs_f64(),
+    );
+    for mut o in observers {
+        let _ = o.kill();
+        let _ = o.wait();
+    }
+    drop(router);
+    // SIGINT: the site writes its report (sessions open) and exits.
+    // SAFETY: signalling our own child.
+    unsafe {
+        libc::kill(site.id() as libc::pid_t, libc::SIGINT);
+    }
+    let _ = site.wait();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("site.json")).unwrap_or_default())
+            .unwrap_or_default();
+    Ok(FanoutPoint {
+        observers: n,
+        router: via_router,
+        site_uplink_bytes_per_s: (b1 - b0) as f64 / dt,
+        site_cpu_percent: 100.0 * (c1 - c0) / dt,
+        observer_sessions: report["sessions"]["observer"].as_u64().unwrap_or(0) as usize,
+    })
+}
