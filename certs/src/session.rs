@@ -218,6 +218,8 @@ pub struct ClientHandshake {
     private: EphemeralPrivateKey,
     client_nonce: [u8; 32],
     hello_hash: [u8; 32],
+    /// The site this Hello is for: the Accept's certificate must carry the name.
+    site: String,
 }
 
 /// A session both ends agree on.
@@ -260,6 +262,7 @@ impl ClientHandshake {
                 private,
                 client_nonce,
                 hello_hash,
+                site: site.to_string(),
             },
             Hello {
                 sent_unix_ms: now_unix_ms,
@@ -287,6 +290,12 @@ impl ClientHandshake {
         let peer = verify_peer(&accept.certificate, ca_der, now_secs, Usage::Server)?;
         if peer.role != Role::Site {
             return Err(CertError::Handshake("the peer is not a site"));
+        }
+        // The site this console asked for, not any site of the CA: with several sites on one
+        // router every one of them hears the Hello (issue #18), and another site that answered
+        // it anyway (its own check skipped) would otherwise get the operator's commands.
+        if !crate::identity::network_names(&accept.certificate)?.contains(&self.site) {
+            return Err(CertError::OtherSite(self.site.clone()));
         }
         let transcript = accept_hash(
             &self.hello_hash,
@@ -462,6 +471,18 @@ mod tests {
         let (_, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
         assert!(accept(&a, &hello, &ca, unix_now(), SessionId(1)).is_ok());
         match accept(&b, &hello, &ca, unix_now(), SessionId(2)) {
+            Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
+            other => panic!("{:?}", other.map(|_| ())),
+        }
+        // A site that answers a Hello for another site anyway (its own check skipped: a
+        // compromised site B on the same router) is refused by the console: B's certificate
+        // does not carry the name the console asked for.
+        let (client, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
+        let mut rogue_b =
+            Signer::new(&pki.issue(Role::Site, 5, &["b.example".into()]).unwrap()).unwrap();
+        rogue_b.names.push("a.example".into());
+        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), SessionId(3)).unwrap();
+        match client.finish(&from_b, &ca, unix_now()) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
         }

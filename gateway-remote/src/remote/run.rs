@@ -499,6 +499,7 @@ pub fn run(
     }
     report.sessions_established = 1;
     let mut not_for_session_seen = 0;
+    let mut session_since = Instant::now();
     while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
         zenoh_priority.poll(Instant::now());
         let now = Instant::now();
@@ -513,11 +514,15 @@ pub fn run(
         let not_for_session = downlink.counts().not_for_session;
         if not_for_session > not_for_session_seen {
             not_for_session_seen = not_for_session;
-            let silent = latest_state
+            // Silent since the newest state for this session, or since the session opened if
+            // none came yet (states for other sessions, another site's on a shared router,
+            // arrive from the start).
+            let heard = latest_state
                 .lock()
                 .ok()
-                .and_then(|l| l.as_ref().map(|(_, at)| at.elapsed()))
-                .is_none_or(|age| age >= SESSION_CLOSED_AFTER);
+                .and_then(|l| l.as_ref().map(|(_, at)| *at))
+                .map_or(session_since, |at| at.max(session_since));
+            let silent = heard.elapsed() >= SESSION_CLOSED_AFTER;
             if silent && !site_lost.load(Ordering::Relaxed) {
                 site_lost.store(true, Ordering::Relaxed);
                 log_event(
@@ -563,6 +568,7 @@ pub fn run(
                         Err(e) => log_event(3, format!("liveliness token: {e}")),
                     }
                     session = est.session;
+                    session_since = Instant::now();
                     if let Ok(mut c) = current.write() {
                         *c = Current::of(&est);
                     }

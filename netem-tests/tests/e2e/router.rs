@@ -12,31 +12,48 @@ use zenoh::Wait;
 
 use crate::common::*;
 
-/// A console of `identity` that dials the router on `router_port` and the site's video link
-/// directly (the operator keeps the direct path where it has one), naming the site by its
-/// certificate's name rather than by the address it dials.
-fn console_via(
+/// Where a console dials and which site it asks for.
+struct Route<'a> {
+    /// Zenoh endpoints (routers), in order.
+    connect: &'a [&'a str],
+    /// The site's video link port (the console keeps the direct path to it).
+    video_port: u16,
+    /// The site by its certificate's name, not by the address dialled.
+    site_name: &'a str,
+}
+
+/// A console of `identity` on `route`, running `script` for `duration_s`, reporting to
+/// `dir/<identity>.json`.
+fn console(
     dir: &TempDir,
-    router_port: u16,
-    site_port: u16,
+    route: &Route,
     identity: &str,
+    script: &std::path::Path,
     duration_s: f64,
 ) -> Child {
-    let script = script(&dir.0, 1.0);
-    remote_command(router_port, &dir.0.join("pki"), identity)
-        .args(["--video-connect", &format!("127.0.0.1:{}", site_port + 1)])
-        .args(["--site-name", "localhost", "--no-viewer"])
-        .arg("--script")
-        .arg(&script)
-        .args(["--duration-s", &duration_s.to_string()])
-        .arg("--report")
-        .arg(dir.0.join(format!("{identity}.json")))
-        .arg("--record-dir")
-        .arg(dir.0.join(format!("{identity}-recordings")))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    let mut c = std::process::Command::new(exe());
+    c.args(["remote", "--quiet", "--no-viewer", "--identity", identity])
+        .args(["--connect-timeout-ms", "3000", "--pki-dir"])
+        .arg(dir.0.join("pki"));
+    for e in route.connect {
+        c.args(["--connect", e]);
+    }
+    c.args([
+        "--video-connect",
+        &format!("127.0.0.1:{}", route.video_port),
+    ])
+    .args(["--site-name", route.site_name])
+    .arg("--script")
+    .arg(script)
+    .args(["--duration-s", &duration_s.to_string()])
+    .arg("--report")
+    .arg(dir.0.join(format!("{identity}.json")))
+    .arg("--record-dir")
+    .arg(dir.0.join(format!("{identity}-recordings")))
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap()
 }
 
 #[test]
@@ -52,9 +69,15 @@ fn through_a_stock_router_the_operator_drives_an_observer_cannot_and_its_death_s
         &[format!("quic/127.0.0.1:{port}")],
     )
     .unwrap_or_else(|e| panic!("{e:#}"));
-    let operator = console_via(&dir, router_port, port, "operator", 14.0);
+    let route = Route {
+        connect: &[&router.endpoint],
+        video_port: port + 1,
+        site_name: "localhost",
+    };
+    let script = script(&dir.0, 1.0);
+    let operator = console(&dir, &route, "operator", &script, 14.0);
     let _reap_operator = Reap(operator.id());
-    let observer = console_via(&dir, router_port, port, "observer", 14.0);
+    let observer = console(&dir, &route, "observer", &script, 14.0);
     let _reap_observer = Reap(observer.id());
 
     let start = Instant::now();
@@ -176,24 +199,12 @@ fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a
         .unwrap_or_else(|e| panic!("{e:#}"));
     // The console knows both routers and dials the first; a release every 3 s re-arms.
     let script = rearming_script(&dir.0);
-    let operator = std::process::Command::new(exe())
-        .args(["remote", "--quiet", "--identity", "operator"])
-        .args(["--connect-timeout-ms", "3000", "--pki-dir"])
-        .arg(&pki)
-        .args(["--connect", &first.endpoint, "--connect", &second.endpoint])
-        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
-        .args(["--site-name", "localhost", "--no-viewer"])
-        .arg("--script")
-        .arg(&script)
-        .args(["--duration-s", "26"])
-        .arg("--report")
-        .arg(dir.0.join("operator.json"))
-        .arg("--record-dir")
-        .arg(dir.0.join("operator-recordings"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let route = Route {
+        connect: &[&first.endpoint, &second.endpoint],
+        video_port: port + 1,
+        site_name: "localhost",
+    };
+    let operator = console(&dir, &route, "operator", &script, 26.0);
     let reap = Reap(operator.id());
     let teleop = |site: &Site, from: usize, within: Duration| {
         let t = Instant::now();
@@ -274,4 +285,105 @@ fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a
         .position(|l| l.ends_with("→ Teleop ()"))
         .unwrap();
     assert!(hold < again, "{lines:#?}");
+}
+
+/// A site of the test's CA in `dir/<name>`, its certificate naming `<name>.example`.
+fn named_site(pki: &std::path::Path, root: &std::path::Path, name: &str, port: u16) -> Site {
+    let dir = root.join(name);
+    let own = dir.join("pki");
+    std::fs::create_dir_all(&own).unwrap();
+    for f in ["ca.pem", "ca.key"] {
+        std::fs::copy(pki.join(f), own.join(f)).unwrap();
+    }
+    let ca = certs::Pki::load(pki).unwrap();
+    let id = ca
+        .issue(certs::Role::Site, 5, &[format!("{name}.example")])
+        .unwrap();
+    certs::pki::write_identity(&own, "site", &id).unwrap();
+    Site::start(&site_config(&dir, port, ""), &dir.join("site.json"), 16.0)
+}
+
+#[test]
+fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
+    let (_serial, dir, pki, port_a) = setup("two-sites");
+    let port_b = free_port();
+    issue_as(&pki, certs::Role::Operator, "operator-b");
+    let site_a = named_site(&pki, &dir.0, "site-a", port_a);
+    let site_b = named_site(&pki, &dir.0, "site-b", port_b);
+    let router = Router::start(
+        &pki,
+        &dir.0,
+        "router",
+        free_port(),
+        &[
+            format!("quic/127.0.0.1:{port_a}"),
+            format!("quic/127.0.0.1:{port_b}"),
+        ],
+    )
+    .unwrap_or_else(|e| panic!("{e:#}"));
+    let script = script(&dir.0, 1.0);
+    let endpoint = [router.endpoint.as_str()];
+    let route_a = Route {
+        connect: &endpoint,
+        video_port: port_a + 1,
+        site_name: "site-a.example",
+    };
+    let route_b = Route {
+        connect: &endpoint,
+        video_port: port_b + 1,
+        site_name: "site-b.example",
+    };
+    let a = console(&dir, &route_a, "operator", &script, 10.0);
+    let _reap_a = Reap(a.id());
+    let b = console(&dir, &route_b, "operator-b", &script, 10.0);
+    let _reap_b = Reap(b.id());
+    let a_out = wait_any(a);
+    let b_out = wait_any(b);
+    let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
+    let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
+    drop(router);
+    let op_a = read(&dir.0.join("operator.json"));
+    let op_b = read(&dir.0.join("operator-b.json"));
+    println!(
+        "two sites on one zenohd: A accepted {} of operator A's {} (unknown sessions {}, \
+         handshakes refused {}); B accepted {} of operator B's {} (unknown sessions {}, \
+         handshakes refused {})",
+        report_a["accepted"],
+        op_a["commands_sent"],
+        report_a["unknown_sessions"],
+        report_a["handshakes_refused"],
+        report_b["accepted"],
+        op_b["commands_sent"],
+        report_b["unknown_sessions"],
+        report_b["handshakes_refused"],
+    );
+    for (site, report, op, out) in [
+        ("A", &report_a, &op_a, &a_out),
+        ("B", &report_b, &op_b, &b_out),
+    ] {
+        // Each operator drove its own site: one session there, in Teleop, its commands taken…
+        assert_eq!(
+            num(report, &["sessions", "operator"]),
+            1.0,
+            "site {site}: {report}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert_eq!(op["had_authority"], true, "site {site}: {op}");
+        let sent = num(op, &["commands_sent"]);
+        let accepted = num(report, &["accepted"]);
+        assert!(
+            accepted > 0.8 * sent && accepted <= sent,
+            "site {site} accepted {accepted} of its operator's {sent}: {report}"
+        );
+        // …and the other operator's Hello, heard through the shared router, opened nothing
+        // here, and its commands (on the same key) were refused as an unknown session.
+        assert!(
+            num(report, &["handshakes_refused"]) >= 1.0,
+            "site {site}: {report}"
+        );
+        assert!(
+            num(report, &["unknown_sessions"]) > 100.0,
+            "site {site} heard the other operator's commands and refused them: {report}"
+        );
+    }
 }
