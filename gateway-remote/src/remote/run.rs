@@ -33,9 +33,12 @@ use crate::input::InputSource;
 /// The newest of a site message, and when it came.
 type Latest<T> = (Box<T>, Instant);
 
-/// An observer console's beat period: 100 ms, ten a second (enough for the site's 1 s health
-/// window to see a loss of a tenth; `gateway_core::gate::heard`).
-const BEAT_EVERY: Duration = Duration::from_millis(100);
+/// An observer console's beat period: 50 ms, twenty a second, half the site's `late`
+/// threshold (`gateway_core::gate::heard::LATE_AFTER`, 100 ms), so that `late` means a beat
+/// missed. At 100 ms, the threshold itself, a console beating on time (taken from a 200 Hz
+/// loop, so 100–105 ms apart) showed `late` at the end of every period: seen in CI as an
+/// observer's `late` in the participants list of an otherwise quiet run.
+const BEAT_EVERY: Duration = Duration::from_millis(50);
 
 /// How long without a state sealed for this session, while states sealed for others still
 /// arrive, before the console takes its session as closed by the site and hand-shakes again:
