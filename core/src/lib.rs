@@ -33,6 +33,7 @@
 //! | [`gate`] | the session gate: admission by the certificate's role, the session-key table, the envelope check, the security-record budget |
 //! | [`supervisor`] | the site supervisor: states, command acceptance, deadman, latency and view policies, authority, the limit pipeline |
 //! | [`latency`] | four-timestamp RTT and clock-offset estimation, per-channel loss/jitter statistics |
+//! | [`session_watch`] | the console's side: whether the site closed its session, from what the site seals for it |
 //! | [`preflight`] | the pre-flight verdict: GO / DEGRADED / NO-GO from what a console measured, against the site's policy |
 //! | [`protocol`] | the messages between the gateways, by direction |
 //! | [`record`] | the recording format: channels, hash chain and signatures, verify, recover, the supervisor journal and replay |
@@ -55,6 +56,7 @@ pub mod preflight;
 pub mod proctor;
 pub mod protocol;
 pub mod record;
+pub mod session_watch;
 pub mod sim;
 pub mod steer;
 pub mod supervisor;

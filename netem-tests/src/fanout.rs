@@ -28,7 +28,7 @@ pub struct FanoutPoint {
     pub site_uplink_bytes_per_s: f64,
     /// The site process's CPU over the window, % of one core.
     pub site_cpu_percent: f64,
-    /// Observer sessions the site established (all of them, or the point is not valid).
+    /// Observer sessions the site established: all of them (else the point is an error).
     pub observer_sessions: usize,
 }
 
@@ -245,7 +245,7 @@ fn point(
         let _ = o.wait();
     }
     drop(router);
-    // SIGINT: the site writes its report (sessions open) and exits.
+    // SIGINT: the site writes its report (the sessions it established) and exits.
     // SAFETY: signalling our own child.
     unsafe {
         libc::kill(site.id() as libc::pid_t, libc::SIGINT);
@@ -254,11 +254,22 @@ fn point(
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("site.json")).unwrap_or_default())
             .unwrap_or_default();
+    let observer_sessions = report["sessions"]["observer"].as_u64().unwrap_or(0) as usize;
+    // A point where not every observer hand-shook measured fewer consoles than it says.
+    anyhow::ensure!(
+        observer_sessions == n,
+        "{n} observers ({}): the site established {observer_sessions} observer sessions",
+        if via_router {
+            "through the router"
+        } else {
+            "direct"
+        }
+    );
     Ok(FanoutPoint {
         observers: n,
         router: via_router,
         site_uplink_bytes_per_s: (b1 - b0) as f64 / dt,
         site_cpu_percent: 100.0 * (c1 - c0) / dt,
-        observer_sessions: report["sessions"]["observer"].as_u64().unwrap_or(0) as usize,
+        observer_sessions,
     })
 }

@@ -19,9 +19,20 @@ use gateway_link::zenoh_config::{self, TlsFiles};
 pub const ZENOHD_VERSION: &str = "1.10.2";
 
 /// How zenohd is installed: pinned, with its own lock file, only the QUIC link (zenohd's
-/// default features pull in every link and the shared-memory transport).
+/// default features pull in every link and the shared-memory transport), into
+/// `target/zenohd`, built in `target/zenohd-build` (as `.ci/run` does).
 pub const INSTALL: &str = "cargo install zenohd@1.10.2 --locked --no-default-features \
                            --features zenoh/transport_quic --root target/zenohd";
+
+/// [`INSTALL`]'s arguments after `cargo`, without the folders.
+const INSTALL_ARGS: [&str; 6] = [
+    "install",
+    "zenohd@1.10.2",
+    "--locked",
+    "--no-default-features",
+    "--features",
+    "zenoh/transport_quic",
+];
 
 fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -49,15 +60,12 @@ fn find_or_install() -> anyhow::Result<PathBuf> {
     let bin = root.join("target/zenohd/bin/zenohd");
     if check_version(&bin).is_err() {
         eprintln!("zenohd {ZENOHD_VERSION} not in target/zenohd: {INSTALL} (a few minutes, once)");
-        let mut args: Vec<&str> = INSTALL.split_whitespace().skip(1).collect();
-        let root_arg = root.join("target/zenohd");
-        let target_dir = root.join("target/zenohd-build");
-        args.retain(|a| *a != "target/zenohd");
         let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-            .args(&args)
-            .arg(&root_arg)
+            .args(INSTALL_ARGS)
+            .arg("--root")
+            .arg(root.join("target/zenohd"))
             .arg("--target-dir")
-            .arg(&target_dir)
+            .arg(root.join("target/zenohd-build"))
             .current_dir(&root)
             .status()
             .context("running cargo install zenohd")?;
@@ -203,5 +211,17 @@ impl Router {
 impl Drop for Router {
     fn drop(&mut self) {
         self.kill();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_install_arguments_are_the_documented_command() {
+        let documented: Vec<&str> = super::INSTALL.split_whitespace().collect();
+        assert_eq!(documented[0], "cargo");
+        assert_eq!(&documented[1..7], &super::INSTALL_ARGS[..]);
+        assert_eq!(&documented[7..], ["--root", "target/zenohd"]);
+        assert!(super::INSTALL.contains(super::ZENOHD_VERSION));
     }
 }

@@ -19,6 +19,7 @@ use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, Roster, SiteScene, SiteState, SiteToRemote,
 };
 use gateway_core::record::{self, schema, topics};
+use gateway_core::session_watch::SessionWatch;
 use gateway_core::supervisor::{Reason, State};
 use gateway_core::time::RemoteTime;
 use gateway_link::recorder::{self, Recorder, RecorderOptions};
@@ -39,13 +40,6 @@ type Latest<T> = (Box<T>, Instant);
 /// loop, so 100–105 ms apart) showed `late` at the end of every period: seen in CI as an
 /// observer's `late` in the participants list of an otherwise quiet run.
 const BEAT_EVERY: Duration = Duration::from_millis(50);
-
-/// How long without a state sealed for this session, while states sealed for others still
-/// arrive, before the console takes its session as closed by the site and hand-shakes again:
-/// 1 s, the site's default zenoh lease (`network.lease_ms`, after which the site gives up on a
-/// silent transport), a hundred states at the site's default 100 Hz. Forged sealed messages
-/// alone cannot trigger it: the site's own authenticated states must have stopped too.
-const SESSION_CLOSED_AFTER: Duration = Duration::from_secs(1);
 
 fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
@@ -502,7 +496,7 @@ pub fn run(
     }
     report.sessions_established = 1;
     let mut not_for_session_seen = 0;
-    let mut session_since = Instant::now();
+    let mut watch = SessionWatch::opened(clock.at(Instant::now()));
     while !shutdown.load(Ordering::Relaxed) && config.duration.is_none_or(|d| start.elapsed() < d) {
         zenoh_priority.poll(Instant::now());
         let now = Instant::now();
@@ -510,32 +504,31 @@ pub fn run(
             std::thread::sleep(next - now);
         }
         next += period;
-        // The site's states still arrive but are no longer sealed for this session, and none
-        // that is has come for a while: the site closed it (the console's presence went with
-        // a router that died, issue #18) and the liveliness Delete that marks a lost site may
-        // never come, because the site's token is back through the next router at once.
+        // The site's states still arrive but are no longer sealed for this session: the site
+        // closed it (core's `session_watch`; issue #18, a router that died took the console's
+        // presence with it, and the site's liveliness Delete may never come through the next).
+        let now_t = clock.at(Instant::now());
         let not_for_session = downlink.counts().not_for_session;
         if not_for_session > not_for_session_seen {
             not_for_session_seen = not_for_session;
-            // Silent since the newest state for this session, or since the session opened if
-            // none came yet (states for other sessions, another site's on a shared router,
-            // arrive from the start).
-            let heard = latest_state
-                .lock()
-                .ok()
-                .and_then(|l| l.as_ref().map(|(_, at)| *at))
-                .map_or(session_since, |at| at.max(session_since));
-            let silent = heard.elapsed() >= SESSION_CLOSED_AFTER;
-            if silent && !site_lost.load(Ordering::Relaxed) {
-                site_lost.store(true, Ordering::Relaxed);
-                log_event(
-                    3,
-                    format!(
-                        "the site no longer seals its states for session {:016x}: a new handshake",
-                        session.0
-                    ),
-                );
-            }
+            watch.on_foreign(now_t);
+        }
+        if let Some(at) = latest_state
+            .lock()
+            .ok()
+            .and_then(|l| l.as_ref().map(|(_, at)| *at))
+        {
+            watch.on_own(clock.at(at));
+        }
+        if watch.closed_by_site(now_t) && !site_lost.load(Ordering::Relaxed) {
+            site_lost.store(true, Ordering::Relaxed);
+            log_event(
+                3,
+                format!(
+                    "the site no longer seals its states for session {:016x}: a new handshake",
+                    session.0
+                ),
+            );
         }
         // The site closed this session when the link went down for longer than the lease: open
         // a new one on a helper thread (a handshake can take seconds on a bad link, and the
@@ -571,7 +564,7 @@ pub fn run(
                         Err(e) => log_event(3, format!("liveliness token: {e}")),
                     }
                     session = est.session;
-                    session_since = Instant::now();
+                    watch = SessionWatch::opened(clock.at(Instant::now()));
                     if let Ok(mut c) = current.write() {
                         *c = Current::of(&est);
                     }
