@@ -199,6 +199,51 @@ impl Router {
         Ok(router)
     }
 
+    /// Wait until `sites` sites answer the handshake key through this router, asking as the
+    /// console whose certificate is `files` (the router dials its sites in the background, so
+    /// returning from [`Router::start`] says nothing about them). Each round costs every site
+    /// that hears it one refused handshake (`not a Hello`), which its report counts.
+    pub fn wait_for_sites(
+        &self,
+        files: &TlsFiles,
+        sites: usize,
+        within: Duration,
+    ) -> anyhow::Result<()> {
+        use zenoh::Wait;
+        let config = zenoh_config::remote(files, std::slice::from_ref(&self.endpoint), 3000, 1000);
+        let z = zenoh::open(
+            zenoh::Config::from_json5(&config.to_string()).map_err(|e| anyhow::anyhow!("{e}"))?,
+        )
+        .wait()
+        .map_err(|e| anyhow::anyhow!("a client of {}: {e}", self.endpoint))?;
+        let start = Instant::now();
+        let mut heard = 0;
+        while start.elapsed() < within {
+            let replies = z
+                .get(gateway_core::protocol::keys::HANDSHAKE)
+                .target(zenoh::query::QueryTarget::All)
+                .consolidation(zenoh::query::ConsolidationMode::None)
+                .payload(b"are you there".to_vec())
+                .timeout(Duration::from_millis(1000))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            heard = 0;
+            while let Ok(Some(_)) = replies.recv_timeout(Duration::from_millis(1000)) {
+                heard += 1;
+            }
+            if heard >= sites {
+                let _ = z.close().wait();
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        anyhow::bail!(
+            "{} sites answered through {} after {within:?}, not {sites}",
+            heard,
+            self.endpoint
+        )
+    }
+
     /// Kill it now (SIGKILL: a router that dies, not one that says goodbye).
     pub fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {

@@ -107,8 +107,10 @@ impl Current {
 /// Every reply to a query is read, not just the first: anybody the console reaches (a router,
 /// a peer with any certificate of the CA) could answer on the handshake key, so the first
 /// Accept that verifies as the site's wins. A Reject cannot be verified (it comes before any
-/// key), so it ends the handshake only when no Accept came with it, and it is reported as the
-/// site's word only by its text.
+/// key), so it ends nothing: the console asks again until the timeout and reports the last
+/// Reject's text only then. Through a router that reaches several sites, the other sites' Rejects
+/// (the Hello names another site) often come before this site's link is up; a forger's Reject
+/// must not end a handshake the site would have accepted either.
 pub(crate) fn handshake(
     z: &zenoh::Session,
     signer: &Signer,
@@ -118,6 +120,7 @@ pub(crate) fn handshake(
 ) -> anyhow::Result<certs::session::Established> {
     let deadline = Instant::now() + timeout;
     let mut last_error = None;
+    let mut rejected = None;
     while Instant::now() < deadline {
         // A fresh Hello for every query: the site takes each Hello once (its gate refuses a
         // repeat as a replay), so one whose answer was lost is not sent again.
@@ -136,7 +139,6 @@ pub(crate) fn handshake(
             .timeout(wait)
             .wait()
             .map_err(|e| anyhow::anyhow!("handshake query: {e}"))?;
-        let mut rejected = None;
         let answers_until = Instant::now() + wait;
         while let Ok(Some(reply)) =
             replies.recv_timeout(answers_until.saturating_duration_since(Instant::now()))
@@ -158,10 +160,10 @@ pub(crate) fn handshake(
                 Err(e) => last_error = Some(anyhow::anyhow!("undecodable handshake answer: {e}")),
             }
         }
-        if let Some(reason) = rejected {
-            bail!("the site refused the session: {reason}");
-        }
         std::thread::sleep(Duration::from_millis(200));
+    }
+    if let Some(reason) = rejected {
+        bail!("the site refused the session: {reason}");
     }
     Err(last_error
         .unwrap_or_else(|| anyhow::anyhow!("no answer"))

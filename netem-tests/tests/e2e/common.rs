@@ -214,7 +214,21 @@ impl Site {
                 sink.lock().unwrap().push((Instant::now(), line));
             }
         });
-        std::thread::sleep(Duration::from_millis(700));
+        // Ready when it names its staff panel: it prints that after its zenoh session listens
+        // and its handshake queryable is declared (a fixed 700 ms was not always enough on a
+        // fresh two-core CI run). Every site here serves a panel.
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(20) {
+            let ready = lines
+                .lock()
+                .unwrap()
+                .iter()
+                .any(|(_, l)| l.contains("staff panel at"));
+            if ready || child.try_wait().ok().flatten().is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
         Site { child, lines }
     }
 

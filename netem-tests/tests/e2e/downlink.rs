@@ -10,7 +10,7 @@
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use zenoh::Wait;
 
@@ -68,7 +68,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
         .wait()
         .unwrap();
-    let site = Site::in_dir(&dir, port, "", 12.0);
+    let site = Site::in_dir(&dir, port, "", 15.0);
     let router = netem_tests::router::Router::start(
         &pki,
         &dir.0,
@@ -132,7 +132,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         .arg(&script)
         .args([
             "--duration-s",
-            "9",
+            "12",
             "--connect-timeout-ms",
             "3000",
             "--no-viewer",
@@ -148,11 +148,19 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     // Forge for 4 s at 100 Hz each: states unsealed, states sealed under a key the forger made
     // up, and probes for the operator's session (a console that answered them would hand the
     // forger's timestamps to the site's clock sync).
-    std::thread::sleep(Duration::from_millis(1500));
-    let session = seen_session
-        .lock()
-        .unwrap()
-        .expect("the forger saw the operator's commands");
+    // The console drives for 12 s; the forger waits up to 6 s for its first command (a fresh
+    // CI run on two cores took more than 1.5 s to open the router's links and hand-shake).
+    let seen_by = Instant::now() + Duration::from_secs(6);
+    let session = loop {
+        if let Some(id) = *seen_session.lock().unwrap() {
+            break id;
+        }
+        assert!(
+            Instant::now() < seen_by,
+            "the forger saw none of the operator's commands in 6 s"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
     let made_up = gateway_core::gate::SessionKey([0x66; 32]).hmac();
     let forged = AtomicU64::new(0);
     for i in 0..400u64 {

@@ -160,7 +160,8 @@ fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_driv
         &dir,
         port,
         &format!("revoked_certificates = [\"{bob}\"]\n"),
-        7.0,
+        // Bob's console asks until its 3 s connect timeout, then Alice drives for 4 s.
+        10.0,
     );
     let bob_run = wait_any(remote_in(&dir, &pki, port, "bob", 0.5, 2.0, "bob.json"));
     let alice = remote_in(&dir, &pki, port, "alice", 0.5, 4.0, "alice.json");
@@ -178,7 +179,9 @@ fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_driv
 #[test]
 fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
     let (_serial, dir, pki, port) = setup("other-site");
-    let site = Site::in_dir(&dir, port, "", 6.0);
+    // The wrong console asks until its 3 s connect timeout (a Reject proves nothing), the right
+    // one then drives for 2 s.
+    let site = Site::in_dir(&dir, port, "", 9.0);
     let script = script(&dir.0, 0.5);
     // The console believes it is talking to another hospital's site (the name is signed into
     // its Hello); this site's certificate carries only the loopback names.

@@ -321,6 +321,12 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         ],
     )
     .unwrap_or_else(|e| panic!("{e:#}"));
+    // Both sites reachable before either console asks: otherwise one Hello can reach only its
+    // own site, and the other site never shows that it refuses it.
+    issue_as(&pki, certs::Role::Observer, "probe");
+    router
+        .wait_for_sites(&TlsFiles::in_dir(&pki, "probe"), 2, Duration::from_secs(10))
+        .unwrap_or_else(|e| panic!("{e:#}"));
     let script = script(&dir.0, 1.0);
     let endpoint = [router.endpoint.as_str()];
     let route_a = Route {
@@ -339,9 +345,25 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
     let _reap_b = Reap(b.id());
     let a_out = wait_any(a);
     let b_out = wait_any(b);
+    let lines = |site: &Site| -> Vec<String> {
+        site.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(_, l)| l.clone())
+            .collect()
+    };
+    let (lines_a, lines_b) = (lines(&site_a), lines(&site_b));
     let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
     let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
     drop(router);
+    for (who, out) in [("A", &a_out), ("B", &b_out)] {
+        assert!(
+            out.status.success(),
+            "operator {who}'s console failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     let op_a = read(&dir.0.join("operator.json"));
     let op_b = read(&dir.0.join("operator-b.json"));
     println!(
@@ -357,9 +379,9 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         report_b["unknown_sessions"],
         report_b["handshakes_refused"],
     );
-    for (site, report, op, out) in [
-        ("A", &report_a, &op_a, &a_out),
-        ("B", &report_b, &op_b, &b_out),
+    for (site, report, op, out, lines, other) in [
+        ("A", &report_a, &op_a, &a_out, &lines_a, "site-b.example"),
+        ("B", &report_b, &op_b, &b_out, &lines_b, "site-a.example"),
     ] {
         // Each operator drove its own site: one session there, in Teleop, its commands taken…
         assert_eq!(
@@ -377,9 +399,10 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         );
         // …and the other operator's Hello, heard through the shared router, opened nothing
         // here, and its commands (on the same key) were refused as an unknown session.
+        let for_other = format!("the Hello is for site \"{other}\"");
         assert!(
-            num(report, &["handshakes_refused"]) >= 1.0,
-            "site {site}: {report}"
+            lines.iter().any(|l| l.contains(&for_other)),
+            "site {site} never refused the other operator's Hello: {lines:#?}"
         );
         assert!(
             num(report, &["unknown_sessions"]) > 100.0,
