@@ -179,7 +179,7 @@ impl Pki {
         }
         let mut names = Vec::new();
         if server {
-            names.extend(["localhost", "127.0.0.1", "::1"].map(String::from));
+            names.extend(gateway_core::protocol::keys::LOOPBACK_NAMES.map(String::from));
             names.extend_from_slice(extra_names);
         }
         let mut p = CertificateParams::new(names)?;

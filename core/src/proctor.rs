@@ -2,7 +2,7 @@
 //! recorded by the site.
 //!
 //! A console (operator or observer) sends a [`ProctorMsg`] in an authenticated envelope on its
-//! own key (`keys::PROCTOR_UP`), never on the command key; the site's gate checks the tag, the
+//! own key (`keys::SiteKeys::proctor_up`), never on the command key; the site's gate checks the tag, the
 //! body ([`ProctorMsg::check`]), who may do what ([`ProctorMsg::allowed_for`]) and the
 //! sender's rate ([`Bucket`]), and returns a [`Relayed`] message that the site seals for every
 //! console and records. Nothing here reaches the supervisor: no proctor message can move

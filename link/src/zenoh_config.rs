@@ -19,11 +19,11 @@ use gateway_core::protocol::keys;
 /// MISSION.md). The one place the control plane's QoS is chosen; zenoh 1.10's `qos` options.
 pub fn control_publisher(
     z: &zenoh::Session,
-    key: &'static str,
+    key: String,
 ) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
     use zenoh::qos::{CongestionControl, Priority};
     use zenoh::Wait;
-    z.declare_publisher(key)
+    z.declare_publisher(key.clone())
         .priority(Priority::RealTime)
         .express(true)
         .congestion_control(CongestionControl::Drop)
@@ -89,24 +89,26 @@ fn base(files: &TlsFiles) -> Value {
 
 /// The rules for what a console does, seen from whoever it is connected to (the site, or a
 /// router between): what the console sends is ingress, what it is sent is egress. The same
-/// rules hold at the site and at a router, because both see the console's traffic from the
-/// same side.
-fn console_rules() -> Vec<Value> {
+/// rules hold at the site (for its own key space, `space`) and at a router (for every site's,
+/// [`keys::SiteKeys::any`]), because both see the console's traffic from the same side. The
+/// handshake is by any name (a site answers under each of its certificate's names).
+fn console_rules(space: &keys::SiteKeys) -> Vec<Value> {
+    let handshake = keys::SiteKeys::any().handshake();
     vec![
         json!({ "id": "handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
-                "permission": "allow", "key_exprs": [keys::HANDSHAKE] }),
-        json!({ "id": "commands", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP] }),
-        // The site's subscriber on tsg/up must be declared to the operator, or its
+                "permission": "allow", "key_exprs": [handshake] }),
+        json!({ "id": "commands", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [space.up()] }),
+        // The site's subscriber on the command key must be declared to the operator, or its
         // publisher has no route and sends nothing.
-        json!({ "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP] }),
+        json!({ "id": "commands-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [space.up()] }),
         // Chat and telestration, from operator and observer consoles: a key of their own,
         // never the command key (issue #15).
-        json!({ "id": "proctoring", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] }),
-        json!({ "id": "proctoring-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::PROCTOR_UP] }),
-        json!({ "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
-        json!({ "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+        json!({ "id": "proctoring", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [space.proctor_up()] }),
+        json!({ "id": "proctoring-route", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [space.proctor_up()] }),
+        json!({ "id": "watch", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [space.down_all()] }),
+        json!({ "id": "deliver", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [space.down_all()] }),
         json!({ "id": "presence", "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-                "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [keys::ALIVE_ALL] }),
+                "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [space.alive_all()] }),
     ]
 }
 
@@ -140,21 +142,23 @@ fn subjects() -> Value {
     ])
 }
 
-/// The access-control list enforced at the site.
+/// The access-control list enforced at the site, for its own key space `space`
+/// (`tsg/<site>/…`, [`keys::SiteKeys`]); the handshake by any name.
 ///
 /// | subject (CN) | may |
 /// |---|---|
-/// | operator | query the handshake, put on `tsg/up` and `tsg/proctor/up`, subscribe to `tsg/down/**`, hold a liveliness token |
-/// | observer | query the handshake, put on `tsg/proctor/up` (chat, telestration), subscribe to `tsg/down/**`, hold a liveliness token — never put on `tsg/up` |
-/// | staff | subscribe to `tsg/down/**` (the on-site panel is local to the site process) |
-/// | router | what an operator may: it carries every console's traffic (issue #18). A router is trusted with nothing: each command it forwards is checked by the session it claims (HMAC with that session's key, `gateway_core::gate`), and the routers' own lists ([`router_access_control`]) keep observers off `tsg/up` one hop earlier |
+/// | operator | query the handshake, put on `…/up` and `…/proctor/up`, subscribe to `…/down/**`, hold a liveliness token under `…/alive/**` |
+/// | observer | query the handshake, put on `…/proctor/up` (chat, telestration), subscribe to `…/down/**`, hold a liveliness token — never put on `…/up` |
+/// | staff | subscribe to `…/down/**` (the on-site panel is local to the site process) |
+/// | router | what an operator may: it carries every console's traffic (issue #18). A router is trusted with nothing: each command it forwards is checked by the session it claims (HMAC with that session's key, `gateway_core::gate`), and the routers' own lists ([`router_access_control`]) keep observers off the command key one hop earlier |
 ///
-/// Nobody but the site publishes on `tsg/down/**`: no ingress put there is allowed.
-pub fn site_access_control() -> Value {
+/// Nobody but the site publishes on `…/down/**`: no ingress put there is allowed. Nothing
+/// of another site's space is allowed at all.
+pub fn site_access_control(space: &keys::SiteKeys) -> Value {
     json!({
         "enabled": true,
         "default_permission": "deny",
-        "rules": console_rules(),
+        "rules": console_rules(space),
         "subjects": subjects(),
         "policies": [
             { "rules": OPERATOR_RULES, "subjects": ["operator", "router"] },
@@ -172,17 +176,23 @@ pub fn site_access_control() -> Value {
 /// | subject (CN) | may, at the router |
 /// |---|---|
 /// | operator, observer, staff | as at the site ([`site_access_control`]) |
-/// | site | answer the handshake, subscribe to `tsg/up` and `tsg/proctor/up`, put on `tsg/down/**`, hold liveliness tokens — and nothing else: no put on `tsg/up` |
+/// | site | answer the handshake, subscribe to `tsg/*/up` and `tsg/*/proctor/up`, put on `tsg/*/down/**`, hold liveliness tokens — and nothing else: no put on a command key |
+///
+/// Every site's space (`tsg/*/…`): all sites hold the CN `site`, so this list cannot keep one
+/// site's certificate out of another's space (a per-site name in the certificate would; not
+/// done). What a site could forge there, the consoles refuse: every state and probe is sealed
+/// for the console's session by the site it hand-shook with (`wire::seal`).
 /// | router | forward anything under `tsg/**` both ways |
 pub fn router_access_control() -> Value {
-    let mut rules = console_rules();
+    let any = keys::SiteKeys::any();
+    let mut rules = console_rules(&any);
     rules.extend([
         json!({ "id": "site-handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
-                "permission": "allow", "key_exprs": [keys::HANDSHAKE] }),
-        json!({ "id": "site-commands", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::UP, keys::PROCTOR_UP] }),
-        json!({ "id": "site-subscribes", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::UP, keys::PROCTOR_UP] }),
-        json!({ "id": "site-publishes", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
-        json!({ "id": "site-watched", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [keys::DOWN_ALL] }),
+                "permission": "allow", "key_exprs": [any.handshake()] }),
+        json!({ "id": "site-commands", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [any.up(), any.proctor_up()] }),
+        json!({ "id": "site-subscribes", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [any.up(), any.proctor_up()] }),
+        json!({ "id": "site-publishes", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [any.down_all()] }),
+        json!({ "id": "site-watched", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [any.down_all()] }),
         json!({ "id": "relay", "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                                               "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
                 "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": ["tsg/**"] }),
@@ -218,10 +228,15 @@ pub fn router(files: &TlsFiles, listen: &[String], connect: &[String], lease_ms:
 }
 
 /// The site: listen on `endpoints` (e.g. `quic/127.0.0.1:7447`), with the access-control list.
-pub fn site(files: &TlsFiles, endpoints: &[String], lease_ms: u64) -> Value {
+pub fn site(
+    files: &TlsFiles,
+    endpoints: &[String],
+    lease_ms: u64,
+    space: &keys::SiteKeys,
+) -> Value {
     let mut c = base(files);
     c["listen"] = json!({ "endpoints": endpoints });
-    c["access_control"] = site_access_control();
+    c["access_control"] = site_access_control(space);
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
 }
@@ -336,9 +351,33 @@ mod config_tests {
         let parsed = zenoh::Config::from_json5(&router.to_string()).unwrap();
         assert_eq!(parsed.get_json("mode").unwrap(), "\"router\"");
         check_acl(&router["access_control"]);
-        let site = site(&files(), &endpoints, 1000);
+        let site = site(
+            &files(),
+            &endpoints,
+            1000,
+            &keys::SiteKeys::new("localhost").unwrap(),
+        );
         zenoh::Config::from_json5(&site.to_string()).unwrap();
         check_acl(&site["access_control"]);
+    }
+
+    #[test]
+    fn a_sites_list_covers_its_own_key_space_and_the_handshake_only() {
+        let acl = site_access_control(&keys::SiteKeys::new("st-mary.example").unwrap());
+        let exprs: Vec<&str> = acl["rules"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r["key_exprs"].as_array().unwrap())
+            .map(|k| k.as_str().unwrap())
+            .collect();
+        assert!(exprs.contains(&"tsg/st-mary.example/up"), "{exprs:?}");
+        for k in exprs {
+            assert!(
+                k.starts_with("tsg/st-mary.example/") || k == "tsg/*/handshake",
+                "{k} is outside the site's space"
+            );
+        }
     }
 
     #[test]
@@ -375,13 +414,13 @@ mod config_tests {
                             .as_array()
                             .unwrap()
                             .iter()
-                            .any(|k| k == keys::UP || k == "tsg/**")
+                            .any(|k| k == "tsg/*/up" || k == "tsg/**")
                 })
         };
         assert!(may_put_up("operator"));
         assert!(may_put_up("router"));
         for s in ["observer", "staff", "site"] {
-            assert!(!may_put_up(s), "{s} may put on {}", keys::UP);
+            assert!(!may_put_up(s), "{s} may put on a command key");
         }
     }
 }

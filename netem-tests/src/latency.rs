@@ -286,8 +286,12 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     // Baseline: 64-byte ping-pong between two fresh sessions with the same TLS settings.
     let port = free_port()?;
     let endpoint = vec![format!("quic/127.0.0.1:{port}")];
-    let mut listen =
-        gateway_link::zenoh_config::site(&TlsFiles::in_dir(&pki, "site"), &endpoint, 1000);
+    let mut listen = gateway_link::zenoh_config::site(
+        &TlsFiles::in_dir(&pki, "site"),
+        &endpoint,
+        1000,
+        &gateway_core::protocol::keys::SiteKeys::new("localhost")?,
+    );
     listen.as_object_mut().map(|o| o.remove("access_control"));
     let connect = gateway_link::zenoh_config::remote(
         &TlsFiles::in_dir(&pki, "operator"),
@@ -305,7 +309,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     )
     .wait()
     .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let pong = gateway_link::zenoh_config::control_publisher(&a, "bench/pong")?;
+    let pong = gateway_link::zenoh_config::control_publisher(&a, "bench/pong".into())?;
     let _echo = a
         .declare_subscriber("bench/ping")
         .callback(move |s| {
@@ -321,7 +325,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let ping = gateway_link::zenoh_config::control_publisher(&b, "bench/ping")?;
+    let ping = gateway_link::zenoh_config::control_publisher(&b, "bench/ping".into())?;
     std::thread::sleep(Duration::from_millis(500));
     let mut raw = Vec::with_capacity(pings);
     for _ in 0..pings {

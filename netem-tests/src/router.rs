@@ -199,14 +199,15 @@ impl Router {
         Ok(router)
     }
 
-    /// Wait until `sites` sites answer the handshake key through this router, asking as the
-    /// console whose certificate is `files` (the router dials its sites in the background, so
-    /// returning from [`Router::start`] says nothing about them). Each round costs every site
-    /// that hears it one refused handshake (`not a Hello`), which its report counts.
+    /// Wait until every site in `names` answers its handshake key through this router, asking
+    /// as the console whose certificate is `files` (the router dials its sites in the
+    /// background, so returning from [`Router::start`] says nothing about them). Each round
+    /// costs each site that hears it one refused handshake (`expected a Hello`), which its
+    /// report counts.
     pub fn wait_for_sites(
         &self,
         files: &TlsFiles,
-        sites: usize,
+        names: &[&str],
         within: Duration,
     ) -> anyhow::Result<()> {
         use zenoh::Wait;
@@ -217,31 +218,37 @@ impl Router {
         .wait()
         .map_err(|e| anyhow::anyhow!("a client of {}: {e}", self.endpoint))?;
         let start = Instant::now();
-        let mut heard = 0;
-        while start.elapsed() < within {
-            let replies = z
-                .get(gateway_core::protocol::keys::HANDSHAKE)
-                .target(zenoh::query::QueryTarget::All)
-                .consolidation(zenoh::query::ConsolidationMode::None)
-                .payload(b"are you there".to_vec())
-                .timeout(Duration::from_millis(1000))
-                .wait()
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            heard = 0;
-            while let Ok(Some(_)) = replies.recv_timeout(Duration::from_millis(1000)) {
-                heard += 1;
+        let mut waiting: Vec<&str> = names.to_vec();
+        while start.elapsed() < within && !waiting.is_empty() {
+            let mut still = Vec::new();
+            for name in waiting {
+                let replies = z
+                    .get(gateway_core::protocol::keys::handshake(name)?)
+                    .target(zenoh::query::QueryTarget::All)
+                    .consolidation(zenoh::query::ConsolidationMode::None)
+                    .payload(b"are you there".to_vec())
+                    .timeout(Duration::from_millis(1000))
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                if !matches!(
+                    replies.recv_timeout(Duration::from_millis(1000)),
+                    Ok(Some(_))
+                ) {
+                    still.push(name);
+                }
             }
-            if heard >= sites {
-                let _ = z.close().wait();
-                return Ok(());
+            waiting = still;
+            if !waiting.is_empty() {
+                std::thread::sleep(Duration::from_millis(100));
             }
-            std::thread::sleep(Duration::from_millis(100));
         }
-        anyhow::bail!(
-            "{} sites answered through {} after {within:?}, not {sites}",
-            heard,
+        let _ = z.close().wait();
+        anyhow::ensure!(
+            waiting.is_empty(),
+            "sites {waiting:?} did not answer through {} within {within:?}",
             self.endpoint
-        )
+        );
+        Ok(())
     }
 
     /// Kill it now (SIGKILL: a router that dies, not one that says goodbye).

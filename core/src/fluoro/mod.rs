@@ -2,7 +2,7 @@
 //! latest-frame-wins filter, the site's rate and quality adaptation, and the remote's estimate of
 //! site time (for a frame's age when shown).
 //!
-//! ## The frame message (`tsg/down/fluoro/<plane>`)
+//! ## The frame message (one stream of the video link per frame, docs/fluoroscopy.md)
 //!
 //! A fixed 64-byte little-endian header, then the encoded image:
 //!

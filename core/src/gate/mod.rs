@@ -192,7 +192,7 @@ pub enum Refusal {
     /// The tag verifies but the body does not decode.
     #[error("authenticated but undecodable")]
     Undecodable,
-    /// A proctor message on the command key (it travels on `keys::PROCTOR_UP` only).
+    /// A proctor message on the command key (it travels on `keys::SiteKeys::proctor_up` only).
     #[error("a proctor message on the command key")]
     WrongKey,
 }

@@ -112,7 +112,7 @@ pub enum RemoteBody {
     ReleaseAuthority,
     /// The remote is leaving.
     Goodbye,
-    /// An observer console's heartbeat, numbered, a few times a second (on `keys::PROCTOR_UP`
+    /// An observer console's heartbeat, numbered, a few times a second (on `keys::SiteKeys::proctor_up`
     /// only: an observer may not put on the command key, whose commands are every other
     /// console's heartbeat). The site counts it for the participants' link health; nothing
     /// else.
@@ -120,7 +120,7 @@ pub enum RemoteBody {
         /// Counts up by one per beat: gaps are loss.
         seq: u64,
     },
-    /// Chat or telestration (on `keys::PROCTOR_UP` only; never reaches the supervisor).
+    /// Chat or telestration (on `keys::SiteKeys::proctor_up` only; never reaches the supervisor).
     Proctor(crate::proctor::ProctorMsg),
 }
 

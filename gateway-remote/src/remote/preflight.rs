@@ -17,7 +17,6 @@ use zenoh::Wait;
 use gateway_core::fluoro::{FrameHeader, Kind, SiteClock};
 use gateway_core::latency::ChannelStats;
 use gateway_core::preflight::Measured;
-use gateway_core::protocol::keys;
 use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite, SiteToRemote};
 use gateway_link::stats::Distribution;
 use gateway_link::EpochClock;
@@ -108,13 +107,15 @@ pub fn measure(config: RemoteConfig, window: Duration) -> anyhow::Result<Measure
         &ca_der,
         &site_name,
         Duration::from_millis(config.connect_timeout_ms),
+        None,
     )
     .map_err(|e| NoSession(format!("no session with the site: {e:#}")))?;
+    let (est, space) = est;
     let handshake_ms = asked.elapsed().as_secs_f64() * 1e3;
     let session = est.session;
     let current = Arc::new(RwLock::new(Current::of(&est)));
     let downlink = Downlink::new(current.clone());
-    let token = alive_token(&z, session)?;
+    let token = alive_token(&z, &space, session)?;
     let clock = EpochClock::new(Instant::now());
     // The path's RTT as QUIC estimates it, ns (0: none yet), for the frames' age.
     let rtt_ns = Arc::new(AtomicU64::new(0));
@@ -129,7 +130,7 @@ pub fn measure(config: RemoteConfig, window: Duration) -> anyhow::Result<Measure
     });
     let _states = {
         let (w, downlink, rtt_ns) = (w.clone(), downlink.clone(), rtt_ns.clone());
-        z.declare_subscriber(keys::STATE)
+        z.declare_subscriber(space.state())
             .callback(move |sample| {
                 if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
                     let now = clock.at(Instant::now()).as_nanos();
@@ -152,14 +153,14 @@ pub fn measure(config: RemoteConfig, window: Duration) -> anyhow::Result<Measure
             .wait()
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
-    let (roster, _roster) = keep_latest(&z, keys::ROSTER, &downlink, |m| match m {
+    let (roster, _roster) = keep_latest(&z, space.roster(), &downlink, |m| match m {
         SiteToRemote::Roster(r) => Some(r),
         _ => None,
     })?;
     let video =
         gateway_link::video::VideoClient::start(video_addr, &files, Arc::new(Frames(w.clone())))?;
     let beat_up = z
-        .declare_publisher(keys::PROCTOR_UP)
+        .declare_publisher(space.proctor_up())
         .priority(zenoh::qos::Priority::InteractiveLow)
         .congestion_control(zenoh::qos::CongestionControl::Drop)
         .wait()
@@ -210,7 +211,7 @@ pub fn measure(config: RemoteConfig, window: Duration) -> anyhow::Result<Measure
     });
     // Goodbye on the command key (an observer's is refused by the ACL there: the site then
     // closes the session when its presence token goes).
-    if let Ok(up) = gateway_link::zenoh_config::control_publisher(&z, keys::UP) {
+    if let Ok(up) = gateway_link::zenoh_config::control_publisher(&z, space.up()) {
         let _ = up.put(seal(RemoteBody::Goodbye)?).wait();
     }
     drop(token);

@@ -13,7 +13,7 @@ use zenoh::Wait;
 use certs::Role;
 use gateway_core::console::AuthorityIntent;
 use gateway_core::latency::{ChannelStats, LinkHealth, LinkWindow};
-use gateway_core::protocol::keys;
+use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
     self, Authenticated, RemoteBody, RemoteToSite, Roster, SiteScene, SiteState, SiteToRemote,
@@ -71,7 +71,7 @@ struct LinkNow {
 #[allow(clippy::type_complexity)]
 pub(crate) fn keep_latest<T: Send + 'static>(
     z: &zenoh::Session,
-    key: &'static str,
+    key: String,
     downlink: &Downlink,
     pick: fn(SiteToRemote) -> Option<Box<T>>,
 ) -> anyhow::Result<(Arc<Mutex<Option<Latest<T>>>>, zenoh::pubsub::Subscriber<()>)> {
@@ -185,19 +185,21 @@ pub fn run(
         &ca_der,
         &site_name,
         Duration::from_millis(config.connect_timeout_ms),
+        None,
     )
     .map_err(|e| NoSession(format!("no session with the site: {e:#}")))?;
+    let (first, space) = first;
     let mut session = first.session;
     let current = Arc::new(RwLock::new(Current::of(&first)));
     let downlink = Downlink::new(current.clone());
-    let mut token = Some(alive_token(&z, session)?);
+    let mut token = Some(alive_token(&z, &space, session)?);
     // The site's liveliness: when its token goes away the transport was lost for longer than the
     // lease, and the site has closed this session; a fresh handshake is needed to go on.
     let site_lost = Arc::new(AtomicBool::new(false));
     let _site_alive = {
         let lost = site_lost.clone();
         z.liveliness()
-            .declare_subscriber(keys::ALIVE_SITE)
+            .declare_subscriber(space.alive_site())
             .callback(move |sample| {
                 if sample.kind() == zenoh::sample::SampleKind::Delete {
                     lost.store(true, Ordering::Relaxed);
@@ -206,7 +208,10 @@ pub fn run(
             .wait()
             .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?
     };
-    let up = Arc::new(gateway_link::zenoh_config::control_publisher(&z, keys::UP)?);
+    let up = Arc::new(gateway_link::zenoh_config::control_publisher(
+        &z,
+        space.up(),
+    )?);
     let start = Instant::now();
     let epoch = config.epoch.unwrap_or(start);
     let mut report = RemoteReport {
@@ -275,7 +280,7 @@ pub fn run(
     let (probe_tx, probe_rx) = sync_channel::<(u64, RemoteTime)>(64);
     let probe_downlink = downlink.clone();
     let _probes = z
-        .declare_subscriber(keys::PROBE)
+        .declare_subscriber(space.probe())
         .callback(move |sample| {
             let t2 = remote_now();
             // Only a probe the site sealed for this session is answered (`Downlink::open`).
@@ -326,7 +331,7 @@ pub fn run(
         let rec = rec.clone();
         let sink = sink.clone();
         let downlink = downlink.clone();
-        z.declare_subscriber(keys::STATE)
+        z.declare_subscriber(space.state())
             .callback(move |sample| {
                 if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
                     count.fetch_add(1, Ordering::Relaxed);
@@ -348,11 +353,11 @@ pub fn run(
     };
     // The site's 3D scene (its arm, magnet, keep-out volumes, twin), for the console's 3D view,
     // and who is connected with their link health (issue #15), for its participants list.
-    let (latest_scene, _scenes) = keep_latest(&z, keys::SCENE, &downlink, |m| match m {
+    let (latest_scene, _scenes) = keep_latest(&z, space.scene(), &downlink, |m| match m {
         SiteToRemote::Scene(s) => Some(s),
         _ => None,
     })?;
-    let (latest_roster, _roster) = keep_latest(&z, keys::ROSTER, &downlink, |m| match m {
+    let (latest_roster, _roster) = keep_latest(&z, space.roster(), &downlink, |m| match m {
         SiteToRemote::Roster(r) => Some(r),
         _ => None,
     })?;
@@ -399,7 +404,7 @@ pub fn run(
     // Chat and telestration (issue #15): the page's messages sealed with this session's key on
     // the proctor key (never the command key), and what the site relays to the page.
     let proctor_up = z
-        .declare_publisher(keys::PROCTOR_UP)
+        .declare_publisher(space.proctor_up())
         .priority(zenoh::qos::Priority::InteractiveLow)
         .congestion_control(zenoh::qos::CongestionControl::Drop)
         .wait()
@@ -427,7 +432,7 @@ pub fn run(
     let _relayed = {
         let downlink = downlink.clone();
         let console = console.clone();
-        z.declare_subscriber(keys::PROCTOR_DOWN)
+        z.declare_subscriber(space.proctor_down())
             .callback(move |sample| {
                 if let (Some(SiteToRemote::Proctor(r)), Some(c)) =
                     (downlink.open(&sample.payload().to_bytes()), &console)
@@ -462,7 +467,7 @@ pub fn run(
     // An observer's beats (it may not put on the command key, whose commands are every other
     // console's heartbeat): the site's participants list tells how well it hears each console.
     let beat_up = z
-        .declare_publisher(keys::PROCTOR_UP)
+        .declare_publisher(space.proctor_up())
         .priority(zenoh::qos::Priority::InteractiveLow)
         .congestion_control(zenoh::qos::CongestionControl::Drop)
         .wait()
@@ -484,8 +489,9 @@ pub fn run(
     let mut next_forgery_note = Instant::now();
     let mut next_authority_request = Instant::now() + Duration::from_secs(1);
     let mut next_reconnect = Instant::now();
+    #[allow(clippy::type_complexity)]
     let mut reconnect: Option<
-        std::sync::mpsc::Receiver<anyhow::Result<certs::session::Established>>,
+        std::sync::mpsc::Receiver<anyhow::Result<(certs::session::Established, SiteKeys)>>,
     > = None;
     let realtime = set_realtime_priority(40);
     let mut zenoh_priority = ZenohPriority::new(ZENOH_PRIORITY, realtime);
@@ -539,7 +545,7 @@ pub fn run(
         {
             let (tx, rx) = sync_channel(1);
             let (z2, signer2, ca2) = (z.clone(), signer.clone(), ca_der.clone());
-            let site2 = site_name.clone();
+            let (site2, space2) = (site_name.clone(), space.clone());
             std::thread::spawn(move || {
                 let _ = tx.send(handshake(
                     &z2,
@@ -547,6 +553,7 @@ pub fn run(
                     &ca2,
                     &site2,
                     Duration::from_millis(3000),
+                    Some(&space2),
                 ));
             });
             reconnect = Some(rx);
@@ -556,10 +563,10 @@ pub fn run(
             reconnect = None;
             next_reconnect = Instant::now() + Duration::from_millis(500);
             match result {
-                Ok(est) => {
+                Ok((est, _)) => {
                     site_lost.store(false, Ordering::Relaxed);
                     token = None;
-                    match alive_token(&z, est.session) {
+                    match alive_token(&z, &space, est.session) {
                         Ok(t) => token = Some(t),
                         Err(e) => log_event(3, format!("liveliness token: {e}")),
                     }

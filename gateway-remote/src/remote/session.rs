@@ -9,8 +9,9 @@ use zenoh::Wait;
 
 use certs::session::{ClientHandshake, Signer};
 use certs::{Role, TlsFiles};
+use gateway_core::protocol::keys::{self, SiteKeys};
 use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
-use gateway_core::protocol::{keys, SessionId};
+use gateway_core::protocol::SessionId;
 
 /// The remote never had a session with the site: it could not connect, or the handshake got
 /// no answer that verified within the connect timeout. Distinct from every other failure (the
@@ -111,13 +112,20 @@ impl Current {
 /// Reject's text only then. Through a router that reaches several sites, the other sites' Rejects
 /// (the Hello names another site) often come before this site's link is up; a forger's Reject
 /// must not end a handshake the site would have accepted either.
+///
+/// Returns the session and the site's key space (`tsg/<site>/…`), read from the certificate
+/// of the Accept that verified (`keys::key_name`), never from the router. A console that asks
+/// again after the link was lost passes the space it has: an Accept from another space (a
+/// second site that carries the same name) is not its site's.
 pub(crate) fn handshake(
     z: &zenoh::Session,
     signer: &Signer,
     ca_der: &[u8],
     site: &str,
     timeout: Duration,
-) -> anyhow::Result<certs::session::Established> {
+    expect: Option<&SiteKeys>,
+) -> anyhow::Result<(certs::session::Established, SiteKeys)> {
+    let key = keys::handshake(site)?;
     let deadline = Instant::now() + timeout;
     let mut last_error = None;
     let mut rejected = None;
@@ -132,7 +140,7 @@ pub(crate) fn handshake(
         // Every queryable on the key, every reply: zenoh's defaults (best matching, replies
         // consolidated by key) could hand over only the one a forger sent.
         let replies = z
-            .get(keys::HANDSHAKE)
+            .get(&key)
             .target(zenoh::query::QueryTarget::All)
             .consolidation(zenoh::query::ConsolidationMode::None)
             .payload(hello_bytes)
@@ -147,11 +155,25 @@ pub(crate) fn handshake(
             match wire::decode_site_to_remote(&sample.payload().to_bytes()) {
                 Ok(SiteToRemote::Accept(a)) => {
                     let now = certs::identity::unix_now();
-                    match client.verify(&a, ca_der, now) {
-                        Ok(_) => return Ok(client.finish(&a, ca_der, now)?),
+                    let verified = client.verify(&a, ca_der, now).map_err(anyhow::Error::from);
+                    let space = verified.and_then(|_| {
+                        let names = certs::identity::network_names(&a.certificate)?;
+                        Ok(SiteKeys::new(&keys::key_name(&names)?)?)
+                    });
+                    match space {
+                        Ok(space) if expect.is_none_or(|e| *e == space) => {
+                            return Ok((client.finish(&a, ca_der, now)?, space))
+                        }
+                        Ok(space) => {
+                            last_error = Some(anyhow::anyhow!(
+                                "an Accept from the site of key space {:?}, not {:?}",
+                                space.name(),
+                                expect.map(SiteKeys::name)
+                            ))
+                        }
                         Err(e) => {
                             last_error =
-                                Some(anyhow::anyhow!("an answer that is not the site's: {e}"))
+                                Some(anyhow::anyhow!("an answer that is not the site's: {e:#}"))
                         }
                     }
                 }
@@ -172,10 +194,11 @@ pub(crate) fn handshake(
 
 pub(crate) fn alive_token(
     z: &zenoh::Session,
+    space: &SiteKeys,
     session: SessionId,
 ) -> anyhow::Result<zenoh::liveliness::LivelinessToken> {
     z.liveliness()
-        .declare_token(format!("{}/{:016x}", keys::ALIVE_REMOTE_PREFIX, session.0))
+        .declare_token(space.alive_remote(session.0))
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness: {e}"))
 }

@@ -108,16 +108,37 @@ impl Handshakes {
     }
 }
 
-/// Start the thread answering Hellos on `queryable`.
-pub fn spawn(
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
-    hs: Handshakes,
-) -> std::io::Result<JoinHandle<()>> {
-    std::thread::Builder::new()
+/// Hellos waiting for the handshake thread, at most; more are dropped (and their consoles ask
+/// again): each verification is an ECDSA check, and a flood must not queue without bound.
+const QUEUE: usize = 64;
+
+/// Declare the handshake queryables on `z`, one for each of the site's names (a console asks
+/// under the name it knows the site by: `tsg/<name>/handshake`), and start the thread that
+/// answers them. Through a router that carries many sites, a Hello reaches only the sites
+/// whose certificate has the name it asks for.
+pub fn spawn(z: &zenoh::Session, hs: Handshakes) -> anyhow::Result<JoinHandle<()>> {
+    let (tx, rx) = sync_channel::<zenoh::query::Query>(QUEUE);
+    let mut queryables = Vec::new();
+    for name in hs.signer.names() {
+        let key = gateway_core::protocol::keys::handshake(name)
+            .map_err(|e| anyhow::anyhow!("the site certificate's name {name:?}: {e}"))?;
+        let tx = tx.clone();
+        queryables.push(
+            z.declare_queryable(key)
+                .callback(move |q| {
+                    let _ = tx.try_send(q);
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("handshake queryable: {e}"))?,
+        );
+    }
+    drop(tx);
+    Ok(std::thread::Builder::new()
         .name("handshake".into())
         .spawn(move || {
+            let _queryables = queryables;
             while !hs.shutdown.load(Ordering::Relaxed) {
-                let Ok(Some(query)) = queryable.recv_timeout(Duration::from_millis(100)) else {
+                let Ok(query) = rx.recv_timeout(Duration::from_millis(100)) else {
                     continue;
                 };
                 let payload = query
@@ -127,10 +148,10 @@ pub fn spawn(
                 let answer = hs.answer(&payload);
                 let _ = query
                     .reply(
-                        gateway_core::protocol::keys::HANDSHAKE,
+                        query.key_expr().clone(),
                         wire::encode_site_to_remote(&answer),
                     )
                     .wait();
             }
-        })
+        })?)
 }

@@ -124,10 +124,21 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         &std::fs::read_to_string(&files.ca).with_context(|| files.ca.clone())?,
         "CERTIFICATE",
     )?;
+    // The site's key space, `tsg/<name>/…`, from its certificate (issue #18): the consoles
+    // derive the same name from the certificate of the Accept they verify.
+    let space = keys::key_name(signer.names())
+        .and_then(|name| keys::SiteKeys::new(&name))
+        .context("the site certificate's names")?;
+    eprintln!(
+        "site: key space {}/ (answers handshakes for {})",
+        space.handshake().trim_end_matches("/handshake"),
+        signer.names().join(", ")
+    );
     let zconfig = gateway_link::zenoh_config::site(
         &files,
         &config.file.network.listen,
         config.file.network.lease_ms,
+        &space,
     );
     let zconfig = zenoh::Config::from_json5(&zconfig.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
@@ -153,7 +164,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let up_tx = tx.clone();
     let up_dropped = dropped.clone();
     let _up = z
-        .declare_subscriber(keys::UP)
+        .declare_subscriber(space.up())
         .callback(move |sample| {
             let bytes = sample.payload().to_bytes().into_owned();
             if up_tx.try_send(Inbound::Up(bytes, Instant::now())).is_err() {
@@ -168,7 +179,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let proctor_dropped = Arc::new(AtomicU64::new(0));
     let proctor_drops = proctor_dropped.clone();
     let _proctor = z
-        .declare_subscriber(keys::PROCTOR_UP)
+        .declare_subscriber(space.proctor_up())
         .callback(move |sample| {
             let bytes = sample.payload().to_bytes().into_owned();
             if proctor_tx.try_send((bytes, Instant::now())).is_err() {
@@ -181,7 +192,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let alive_dropped = dropped.clone();
     let _alive = z
         .liveliness()
-        .declare_subscriber(format!("{}/*", keys::ALIVE_REMOTE_PREFIX))
+        .declare_subscriber(space.alive_remotes())
         .callback(move |sample| {
             let key = sample.key_expr().as_str();
             let Some(id) = key
@@ -204,12 +215,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
 
     let handshakes_refused = Arc::new(AtomicU64::new(0));
-    let queryable = z
-        .declare_queryable(keys::HANDSHAKE)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("queryable: {e}"))?;
     let handshake_thread = handshake::spawn(
-        queryable,
+        &z,
         handshake::Handshakes {
             signer,
             ca_der,
@@ -220,10 +227,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             shutdown: io.shutdown.clone(),
         },
     )?;
-    let (publisher, publisher_thread) = publish::spawn(&z, io.shutdown.clone())?;
+    let (publisher, publisher_thread) = publish::spawn(&z, &space, io.shutdown.clone())?;
     let _token = z
         .liveliness()
-        .declare_token(keys::ALIVE_SITE)
+        .declare_token(space.alive_site())
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
 

@@ -1,7 +1,7 @@
 //! The control loop's side of teleproctoring (issue #15): proctor envelopes in, relayed
 //! messages out, chat and telestration into the recording.
 //!
-//! Envelopes that arrived on `keys::PROCTOR_UP` wait in a bounded queue of their own (never
+//! Envelopes that arrived on `keys::SiteKeys::proctor_up` wait in a bounded queue of their own (never
 //! the commands' queue, so a drawing proctor cannot crowd out the operator's commands) and are
 //! taken at most [`PER_TICK`] per tick, each through the journal (`Input::Proctor`, the gate
 //! alone). A relayed message is sealed for every console and recorded: chat as `foxglove.Log`

@@ -65,22 +65,23 @@ impl Publisher {
 /// Start the publishing thread on `z`; it runs until `shutdown`.
 pub fn spawn(
     z: &zenoh::Session,
+    space: &keys::SiteKeys,
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
     let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
-    let probe_pub = gateway_link::zenoh_config::control_publisher(z, keys::PROBE)?;
+    let probe_pub = gateway_link::zenoh_config::control_publisher(z, space.probe())?;
     // Every publication drops rather than queues under congestion (docs/protocol.md).
-    let dropping = |key: &'static str, priority: Priority| {
+    let dropping = |key: String, priority: Priority| {
         z.declare_publisher(key)
             .priority(priority)
             .congestion_control(CongestionControl::Drop)
             .wait()
             .map_err(|e| anyhow::anyhow!("publisher: {e}"))
     };
-    let state_pub = dropping(keys::STATE, Priority::InteractiveHigh)?;
-    let scene_pub = dropping(keys::SCENE, Priority::InteractiveLow)?;
-    let roster_pub = dropping(keys::ROSTER, Priority::InteractiveLow)?;
-    let proctor_pub = dropping(keys::PROCTOR_DOWN, Priority::InteractiveLow)?;
+    let state_pub = dropping(space.state(), Priority::InteractiveHigh)?;
+    let scene_pub = dropping(space.scene(), Priority::InteractiveLow)?;
+    let roster_pub = dropping(space.roster(), Priority::InteractiveLow)?;
+    let proctor_pub = dropping(space.proctor_down(), Priority::InteractiveLow)?;
     let (proctor_tx, proctor_rx) = sync_channel::<Vec<u8>>(256);
     {
         let shutdown = shutdown.clone();

@@ -53,10 +53,10 @@ fn forged_state(seq: u64) -> SiteToRemote {
 fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
     let (_serial, dir, pki, port) = setup("downlink");
     // The forger holds a site certificate of the CA (a second site on the same router) and
-    // learns the operator's session id from its commands on tsg/up. The console reaches the
+    // learns the operator's session id from its commands on the site's command key. The console reaches the
     // site through a stock zenoh router (issue #18) that also dials the forger, as it would
     // another site, and carries its traffic: the router's list lets a site certificate answer
-    // handshakes, subscribe to tsg/up and put on tsg/down/**.
+    // handshakes, subscribe to every site's command key and put on every site's tsg/*/down/**.
     issue_as(&pki, certs::Role::Site, "other-site");
     let rogue_port = free_port();
     let mut zc =
@@ -80,11 +80,14 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         ],
     )
     .unwrap_or_else(|e| panic!("{e:#}"));
+    // The real site's key space (the development PKI's site: `localhost`), which the forger
+    // squats and forges into.
+    let space = keys::SiteKeys::new("localhost").unwrap();
     let seen_session = Arc::new(Mutex::new(None::<SessionId>));
     let _up = {
         let seen = seen_session.clone();
         rogue
-            .declare_subscriber(keys::UP)
+            .declare_subscriber(space.up())
             .callback(move |s| {
                 if let Ok(id) = wire::envelope_session(&s.payload().to_bytes()) {
                     *seen.lock().unwrap() = Some(id);
@@ -98,7 +101,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     let squatted = Arc::new(AtomicU64::new(0));
     let squatted_in = squatted.clone();
     let _squat = rogue
-        .declare_queryable(keys::HANDSHAKE)
+        .declare_queryable(space.handshake())
         .callback(move |q| {
             squatted_in.fetch_add(1, Ordering::Relaxed);
             let answers = [
@@ -114,7 +117,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
             ];
             for a in answers {
                 let _ = q
-                    .reply(keys::HANDSHAKE, wire::encode_site_to_remote(&a))
+                    .reply(q.key_expr().clone(), wire::encode_site_to_remote(&a))
                     .wait();
             }
         })
@@ -174,13 +177,13 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
             wire::encode_site_to_remote(&state),
             wire::seal(&state, [(session, &made_up)]),
         ] {
-            rogue.put(keys::STATE, bytes).wait().unwrap();
+            rogue.put(space.state(), bytes).wait().unwrap();
         }
         for bytes in [
             wire::encode_site_to_remote(&probe),
             wire::seal(&probe, [(session, &made_up)]),
         ] {
-            rogue.put(keys::PROBE, bytes).wait().unwrap();
+            rogue.put(space.probe(), bytes).wait().unwrap();
         }
         forged.fetch_add(4, Ordering::Relaxed);
         std::thread::sleep(Duration::from_millis(10));

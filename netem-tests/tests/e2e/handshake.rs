@@ -75,7 +75,7 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
         for start in (0..times).step_by(batch) {
             let pending: Vec<_> = (start..times.min(start + batch))
                 .map(|_| {
-                    z.get(keys::HANDSHAKE)
+                    z.get(keys::handshake("localhost").unwrap())
                         .payload(captured.clone())
                         .timeout(Duration::from_secs(5))
                         .wait()
@@ -179,12 +179,12 @@ fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_driv
 #[test]
 fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
     let (_serial, dir, pki, port) = setup("other-site");
-    // The wrong console asks until its 3 s connect timeout (a Reject proves nothing), the right
-    // one then drives for 2 s.
+    // The wrong console asks until its 3 s connect timeout, the right one then drives for 2 s.
     let site = Site::in_dir(&dir, port, "", 9.0);
     let script = script(&dir.0, 0.5);
-    // The console believes it is talking to another hospital's site (the name is signed into
-    // its Hello); this site's certificate carries only the loopback names.
+    // The console believes it is talking to another hospital's site: it asks under that name
+    // (`tsg/st-elsewhere.example/handshake`), which this site, whose certificate carries only
+    // the loopback names, does not answer.
     let wrong = wait_any(remote(
         port,
         &pki,
@@ -194,6 +194,36 @@ fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
         &dir.0.join("wrong.json"),
         &["--site-name", "st-elsewhere.example"],
     ));
+    // A Hello signed for that other site but sent under this site's name (as a console that
+    // ignored the key layout would) is refused by the site's own check of the signed name.
+    let signer = Signer::new(&certs::pki::load_identity(&pki, "operator").unwrap()).unwrap();
+    let (_, hello) = ClientHandshake::start(
+        &signer,
+        certs::identity::unix_now_ms(),
+        "st-elsewhere.example",
+    )
+    .unwrap();
+    let zc = gateway_link::zenoh_config::remote(
+        &TlsFiles::in_dir(&pki, "operator"),
+        &[format!("quic/127.0.0.1:{port}")],
+        3000,
+        500,
+    );
+    let z = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap();
+    let answer = z
+        .get(keys::handshake("localhost").unwrap())
+        .payload(wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap())
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(4))
+        .ok()
+        .flatten()
+        .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
+        .and_then(|b| wire::decode_site_to_remote(&b).ok());
+    drop(z);
     let right = wait_any(remote(
         port,
         &pki,
@@ -207,14 +237,21 @@ fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
     let why = String::from_utf8_lossy(&wrong.stderr);
     assert!(!wrong.status.success(), "{why}");
     assert!(
-        why.contains("the Hello is for site \"st-elsewhere.example\""),
+        why.contains("the site did not answer the session handshake"),
         "{why}"
+    );
+    let answer = answer_kind(answer);
+    assert!(
+        answer.contains("the Hello is for site \"st-elsewhere.example\""),
+        "{answer}"
     );
     assert!(
         right.status.success(),
         "{}",
         String::from_utf8_lossy(&right.stderr)
     );
-    assert!(num(&s, &["handshakes_refused"]) >= 1.0, "{s}");
+    // The one refused Hello is the one sent under this site's name: the wrong console's never
+    // reached it.
+    assert_eq!(num(&s, &["handshakes_refused"]), 1.0, "{s}");
     assert_eq!(num(&s, &["sessions", "operator"]), 1.0, "{s}");
 }

@@ -116,10 +116,14 @@ fn through_a_stock_router_the_operator_drives_an_observer_cannot_and_its_death_s
     .wait()
     .unwrap();
     std::thread::sleep(Duration::from_millis(500));
+    // The development PKI's one site: its key name is `localhost`.
+    let space = keys::SiteKeys::new("localhost").unwrap();
     const PUTS: u64 = 20;
     for _ in 0..PUTS {
-        z.put(keys::UP, b"not an envelope".to_vec()).wait().unwrap();
-        z.put(keys::PROCTOR_UP, b"not an envelope".to_vec())
+        z.put(space.up(), b"not an envelope".to_vec())
+            .wait()
+            .unwrap();
+        z.put(space.proctor_up(), b"not an envelope".to_vec())
             .wait()
             .unwrap();
         std::thread::sleep(Duration::from_millis(20));
@@ -325,7 +329,11 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
     // own site, and the other site never shows that it refuses it.
     issue_as(&pki, certs::Role::Observer, "probe");
     router
-        .wait_for_sites(&TlsFiles::in_dir(&pki, "probe"), 2, Duration::from_secs(10))
+        .wait_for_sites(
+            &TlsFiles::in_dir(&pki, "probe"),
+            &["site-a.example", "site-b.example"],
+            Duration::from_secs(10),
+        )
         .unwrap_or_else(|e| panic!("{e:#}"));
     let script = script(&dir.0, 1.0);
     let endpoint = [router.endpoint.as_str()];
@@ -397,16 +405,28 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
             accepted > 0.8 * sent && accepted <= sent,
             "site {site} accepted {accepted} of its operator's {sent}: {report}"
         );
-        // …and the other operator's Hello, heard through the shared router, opened nothing
-        // here, and its commands (on the same key) were refused as an unknown session.
+        // …and nothing of the other site's reached it: each site has its key space
+        // (`tsg/<site>/…`), so the router routes the other operator's Hello and commands to
+        // the other site only (with one shared space this site refused ~2200 of them as an
+        // unknown session, and the other's Hello as one for another site).
         let for_other = format!("the Hello is for site \"{other}\"");
         assert!(
-            lines.iter().any(|l| l.contains(&for_other)),
-            "site {site} never refused the other operator's Hello: {lines:#?}"
+            !lines.iter().any(|l| l.contains(&for_other)),
+            "site {site} heard the other operator's Hello: {lines:#?}"
         );
+        for counter in ["bad_tags", "malformed"] {
+            assert_eq!(
+                num(report, &[counter]),
+                0.0,
+                "site {site} heard the other operator's commands: {report}"
+            );
+        }
+        // At most a command or two of its own console's, in flight when that console said
+        // goodbye (seen once in 4 runs: 1); the other operator's would be ~2000.
         assert!(
-            num(report, &["unknown_sessions"]) > 100.0,
-            "site {site} heard the other operator's commands and refused them: {report}"
+            num(report, &["unknown_sessions"]) <= 3.0,
+            "site {site} heard the other operator's commands: {report}"
         );
+        assert!(num(op, &["states_received"]) > 100.0, "site {site}: {op}");
     }
 }
