@@ -97,10 +97,27 @@ pub fn verify_peer(
     })
 }
 
-/// The role a certificate's common name carries, read without judging the certificate (no
-/// issuer, validity or usage check): for a console to know what it is. Whether the certificate
-/// is any good is the site's decision ([`verify_peer`]), which it makes on every handshake.
-pub fn role_of(cert_der: &[u8]) -> Result<Role, CertError> {
+/// A site certificate's key name, the `<site>` of its key space `tsg/<site>/…` (issue #18):
+/// the one its common name gives (`site:<key name>`), which must be one of its network names,
+/// or, for an older certificate whose common name is the bare `site`, the first of its network
+/// names that is not a loopback name (`gateway_core::protocol::keys::key_name`). The site and
+/// every console read it from the same certificate, the console from the Accept it verified.
+pub fn site_key_name(cert_der: &[u8]) -> Result<String, CertError> {
+    let names = network_names(cert_der)?;
+    let cn = common_name(cert_der)?;
+    match Role::site_key_name(&cn) {
+        Some(name) if names.iter().any(|n| n == name) => Ok(name.to_string()),
+        Some(name) => Err(CertError::Parse(format!(
+            "the site certificate's common name names the key space {name:?}, which is none of its network names {names:?}"
+        ))),
+        None if cn == Role::Site.common_name() => gateway_core::protocol::keys::key_name(&names)
+            .map_err(|e| CertError::Parse(e.to_string())),
+        None => Err(CertError::NoRole(cn)),
+    }
+}
+
+/// A certificate's subject common name ("" when it has none).
+fn common_name(cert_der: &[u8]) -> Result<String, CertError> {
     let (_, cert) = parse_x509_certificate(cert_der)
         .map_err(|e| CertError::Parse(format!("certificate: {e}")))?;
     let cn = cert
@@ -110,6 +127,14 @@ pub fn role_of(cert_der: &[u8]) -> Result<Role, CertError> {
         .and_then(|cn| cn.as_str().ok())
         .unwrap_or("")
         .to_string();
+    Ok(cn)
+}
+
+/// The role a certificate's common name carries, read without judging the certificate (no
+/// issuer, validity or usage check): for a console to know what it is. Whether the certificate
+/// is any good is the site's decision ([`verify_peer`]), which it makes on every handshake.
+pub fn role_of(cert_der: &[u8]) -> Result<Role, CertError> {
+    let cn = common_name(cert_der)?;
     Role::from_common_name(&cn).ok_or(CertError::NoRole(cn))
 }
 

@@ -182,9 +182,20 @@ impl Pki {
             names.extend(gateway_core::protocol::keys::LOOPBACK_NAMES.map(String::from));
             names.extend_from_slice(extra_names);
         }
+        // A site's common name names its key space (`site:<key name>`, issue #18), so that a
+        // router's list can keep each site to its own.
+        let cn = match role {
+            Role::Site => format!(
+                "{}{}",
+                gateway_core::gate::role::SITE_CN_PREFIX,
+                gateway_core::protocol::keys::key_name(&names)
+                    .map_err(|e| CertError::Parse(e.to_string()))?
+            ),
+            r => r.common_name().to_string(),
+        };
         let mut p = CertificateParams::new(names)?;
         let mut dn = DistinguishedName::new();
-        dn.push(DnType::CommonName, role.common_name());
+        dn.push(DnType::CommonName, cn);
         dn.push(DnType::OrganizationName, "Telesurgery gateway");
         p.distinguished_name = dn;
         p.key_usages = vec![KeyUsagePurpose::DigitalSignature];

@@ -137,7 +137,6 @@ fn subjects() -> Value {
         { "id": "operator", "cert_common_names": ["operator"] },
         { "id": "observer", "cert_common_names": ["observer"] },
         { "id": "staff", "cert_common_names": ["staff"] },
-        { "id": "site", "cert_common_names": ["site"] },
         { "id": "router", "cert_common_names": ["router"] },
     ])
 }
@@ -168,47 +167,88 @@ pub fn site_access_control(space: &keys::SiteKeys) -> Value {
     })
 }
 
-/// The access-control list a zenoh router between the gateways enforces (issue #18): the
-/// consoles' rules as at the site, the mirror of them for the site, and between routers
-/// everything under `tsg/**` (each router checks the parties connected to it; a router of
-/// this PKI is trusted to do so, not to judge motion).
+/// The access-control list a zenoh router between the gateways enforces (issue #18), for the
+/// sites whose key names are `sites`: the consoles' rules as at a site, for every site's space
+/// (`tsg/*/…`: which site a console may use is that site's decision); for each site, the
+/// mirror of them in its own space only, for the certificate whose common name names that
+/// space (`site:<key name>`, `certs::Pki::issue`); between routers everything under `tsg/**`
+/// (each router checks the parties connected to it; a router of this PKI is trusted to do so,
+/// not to judge motion).
 ///
 /// | subject (CN) | may, at the router |
 /// |---|---|
-/// | operator, observer, staff | as at the site ([`site_access_control`]) |
-/// | site | answer the handshake, subscribe to `tsg/*/up` and `tsg/*/proctor/up`, put on `tsg/*/down/**`, hold liveliness tokens — and nothing else: no put on a command key |
-///
-/// Every site's space (`tsg/*/…`): all sites hold the CN `site`, so this list cannot keep one
-/// site's certificate out of another's space (a per-site name in the certificate would; not
-/// done). What a site could forge there, the consoles refuse: every state and probe is sealed
-/// for the console's session by the site it hand-shook with (`wire::seal`).
+/// | operator, observer, staff | as at a site ([`site_access_control`]), in every site's space |
+/// | `site:<name>` | answer the handshake under `tsg/<name>/handshake`, subscribe to `tsg/<name>/up` and `tsg/<name>/proctor/up`, put on `tsg/<name>/down/**`, hold liveliness tokens under `tsg/<name>/alive/**` — nothing in another site's space, no put on a command key |
+/// | `site` (a certificate from before key spaces) | as `site:localhost`, if `localhost` is in `sites` |
 /// | router | forward anything under `tsg/**` both ways |
-pub fn router_access_control() -> Value {
+///
+/// A site not in `sites` gets nothing through this router. What a site could still forge in
+/// its own space the consoles refuse anyway: every state and probe is sealed for the console's
+/// session by the site it hand-shook with (`wire::seal`).
+pub fn router_access_control(sites: &[String]) -> Value {
     let any = keys::SiteKeys::any();
     let mut rules = console_rules(&any);
-    rules.extend([
-        json!({ "id": "site-handshake", "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
-                "permission": "allow", "key_exprs": [any.handshake()] }),
-        json!({ "id": "site-commands", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [any.up(), any.proctor_up()] }),
-        json!({ "id": "site-subscribes", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [any.up(), any.proctor_up()] }),
-        json!({ "id": "site-publishes", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [any.down_all()] }),
-        json!({ "id": "site-watched", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [any.down_all()] }),
+    rules.push(
         json!({ "id": "relay", "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                                               "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
                 "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": ["tsg/**"] }),
-    ]);
+    );
+    let mut subjects = vec![
+        json!({ "id": "operator", "cert_common_names": ["operator"] }),
+        json!({ "id": "observer", "cert_common_names": ["observer"] }),
+        json!({ "id": "staff", "cert_common_names": ["staff"] }),
+        json!({ "id": "router", "cert_common_names": ["router"] }),
+    ];
+    let mut policies = vec![
+        json!({ "rules": OPERATOR_RULES, "subjects": ["operator"] }),
+        json!({ "rules": OBSERVER_RULES, "subjects": ["observer"] }),
+        json!({ "rules": STAFF_RULES, "subjects": ["staff"] }),
+        json!({ "rules": ["relay"], "subjects": ["router"] }),
+    ];
+    for (i, name) in sites.iter().enumerate() {
+        let Ok(space) = keys::SiteKeys::new(name) else {
+            // Not a key name: no site can hold it, so it gets nothing (the caller checks).
+            continue;
+        };
+        let rule = |what: &str| format!("site-{i}-{what}");
+        rules.extend([
+            json!({ "id": rule("handshake"), "messages": ["query", "reply", "declare_queryable"], "flows": ["ingress", "egress"],
+                    "permission": "allow", "key_exprs": [space.handshake()] }),
+            json!({ "id": rule("commands"), "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": [space.up(), space.proctor_up()] }),
+            json!({ "id": rule("subscribes"), "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": [space.up(), space.proctor_up()] }),
+            json!({ "id": rule("publishes"), "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [space.down_all()] }),
+            json!({ "id": rule("watched"), "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow", "key_exprs": [space.down_all()] }),
+            json!({ "id": rule("presence"), "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                    "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [space.alive_all()] }),
+        ]);
+        let mut names = vec![format!(
+            "{}{name}",
+            gateway_core::gate::role::SITE_CN_PREFIX
+        )];
+        if name == keys::LOOPBACK_NAMES[0] {
+            names.push(certs::Role::Site.common_name().to_string());
+        }
+        subjects.push(json!({ "id": format!("site-{i}"), "cert_common_names": names }));
+        let site_rules = [
+            "handshake",
+            "commands",
+            "subscribes",
+            "publishes",
+            "watched",
+            "presence",
+        ]
+        .map(rule);
+        policies.push(json!({
+            "rules": site_rules,
+            "subjects": [format!("site-{i}")],
+        }));
+    }
     json!({
         "enabled": true,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": subjects(),
-        "policies": [
-            { "rules": OPERATOR_RULES, "subjects": ["operator"] },
-            { "rules": OBSERVER_RULES, "subjects": ["observer"] },
-            { "rules": STAFF_RULES, "subjects": ["staff"] },
-            { "rules": ["site-handshake", "site-commands", "site-subscribes", "site-publishes", "site-watched", "presence"], "subjects": ["site"] },
-            { "rules": ["relay"], "subjects": ["router"] },
-        ],
+        "subjects": subjects,
+        "policies": policies,
     })
 }
 
@@ -217,12 +257,18 @@ pub fn router_access_control() -> Value {
 /// on `listen`, dialling the site and other routers on `connect` (retried for ever, and again
 /// when a link drops: zenoh 1.10's defaults for a router's `connect`), scouting off, and
 /// [`router_access_control`]. The site itself only listens: the router dials it.
-pub fn router(files: &TlsFiles, listen: &[String], connect: &[String], lease_ms: u64) -> Value {
+pub fn router(
+    files: &TlsFiles,
+    listen: &[String],
+    connect: &[String],
+    lease_ms: u64,
+    sites: &[String],
+) -> Value {
     let mut c = base(files);
     c["mode"] = json!("router");
     c["listen"] = json!({ "endpoints": listen });
     c["connect"] = json!({ "endpoints": connect });
-    c["access_control"] = router_access_control();
+    c["access_control"] = router_access_control(sites);
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
 }
@@ -347,7 +393,13 @@ mod config_tests {
     #[test]
     fn the_router_and_site_configurations_are_zenoh_configurations() {
         let endpoints = ["quic/127.0.0.1:7447".to_string()];
-        let router = router(&files(), &endpoints, &endpoints, 1000);
+        let router = router(
+            &files(),
+            &endpoints,
+            &endpoints,
+            1000,
+            &["localhost".into(), "st-mary.example".into()],
+        );
         let parsed = zenoh::Config::from_json5(&router.to_string()).unwrap();
         assert_eq!(parsed.get_json("mode").unwrap(), "\"router\"");
         check_acl(&router["access_control"]);
@@ -380,47 +432,95 @@ mod config_tests {
         }
     }
 
+    /// The key expressions a subject may use at `acl` with `message` in `flow`.
+    fn exprs_of(acl: &Value, subject: &str, message: &str, flow: &str) -> Vec<String> {
+        acl["policies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|p| {
+                p["subjects"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|s| s == subject)
+            })
+            .flat_map(|p| p["rules"].as_array().unwrap().iter())
+            .filter_map(|id| {
+                acl["rules"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .find(|r| r["id"] == *id)
+            })
+            .filter(|r| {
+                r["flows"].as_array().unwrap().iter().any(|f| f == flow)
+                    && r["messages"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .any(|m| m == message)
+            })
+            .flat_map(|r| r["key_exprs"].as_array().unwrap().iter())
+            .map(|k| k.as_str().unwrap().to_string())
+            .collect()
+    }
+
     #[test]
     fn at_a_router_only_operators_and_other_routers_may_put_commands() {
-        let acl = router_access_control();
+        let acl = router_access_control(&["site-a.example".into(), "site-b.example".into()]);
         let may_put_up = |subject: &str| {
-            acl["policies"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .filter(|p| {
-                    p["subjects"]
-                        .as_array()
-                        .unwrap()
-                        .iter()
-                        .any(|s| s == subject)
-                })
-                .flat_map(|p| p["rules"].as_array().unwrap().iter())
-                .filter_map(|id| {
-                    acl["rules"]
-                        .as_array()
-                        .unwrap()
-                        .iter()
-                        .find(|r| r["id"] == *id)
-                })
-                .any(|r| {
-                    r["flows"]
-                        .as_array()
-                        .unwrap()
-                        .iter()
-                        .any(|f| f == "ingress")
-                        && r["messages"].as_array().unwrap().iter().any(|m| m == "put")
-                        && r["key_exprs"]
-                            .as_array()
-                            .unwrap()
-                            .iter()
-                            .any(|k| k == "tsg/*/up" || k == "tsg/**")
-                })
+            exprs_of(&acl, subject, "put", "ingress").iter().any(|k| {
+                // A command key (`tsg/<site>/up`, any site) or all of `tsg/`.
+                let chunks: Vec<&str> = k.split('/').collect();
+                k == "tsg/**" || (chunks.len() == 3 && chunks[2] == "up")
+            })
         };
         assert!(may_put_up("operator"));
         assert!(may_put_up("router"));
-        for s in ["observer", "staff", "site"] {
+        for s in ["observer", "staff", "site-0", "site-1"] {
             assert!(!may_put_up(s), "{s} may put on a command key");
+        }
+    }
+
+    #[test]
+    fn at_a_router_each_site_certificate_keeps_to_its_own_space() {
+        let acl = router_access_control(&["site-a.example".into(), "localhost".into()]);
+        let subject = |id: &str| -> Vec<String> {
+            acl["subjects"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|s| s["id"] == id)
+                .unwrap()["cert_common_names"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| c.as_str().unwrap().to_string())
+                .collect()
+        };
+        // Matched by the common name that names the space; the bare `site` of an older PKI
+        // only for the development site, `localhost`.
+        assert_eq!(subject("site-0"), ["site:site-a.example"]);
+        assert_eq!(subject("site-1"), ["site:localhost", "site"]);
+        for (i, name) in ["site-a.example", "localhost"].iter().enumerate() {
+            let id = format!("site-{i}");
+            let mut all = Vec::new();
+            for message in [
+                "put",
+                "declare_subscriber",
+                "declare_queryable",
+                "reply",
+                "liveliness_token",
+            ] {
+                for flow in ["ingress", "egress"] {
+                    all.extend(exprs_of(&acl, &id, message, flow));
+                }
+            }
+            assert!(all.contains(&format!("tsg/{name}/down/**")), "{all:?}");
+            for k in all {
+                assert!(k.starts_with(&format!("tsg/{name}/")), "{id} may use {k}");
+            }
         }
     }
 }

@@ -210,12 +210,15 @@ fn point(
     let mut site = site(exe, ns, dir, pki, 600.0)?;
     std::thread::sleep(Duration::from_millis(1500));
     let router = if via_router {
-        let r = Router::start(
+        // The site's certificate names it by its address: that is its key name.
+        let r = Router::start_for(
             pki,
             dir,
             "router",
             crate::run::free_port()?,
             &[format!("quic/{SITE_IP}:{SITE_PORT}")],
+            &[SITE_IP],
+            crate::router::Priority::Normal,
         )?;
         std::thread::sleep(Duration::from_millis(1000));
         Some(r)

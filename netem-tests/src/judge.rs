@@ -658,6 +658,16 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             safety: false,
             about: "sessions the site opened with the remote (the handshake got through)".into(),
         });
+        if e.sessions_min > 1 {
+            checks.push(Check {
+                name: "sessions_at_least".into(),
+                value: opened as f64,
+                limit: e.sessions_min as f64,
+                pass: opened >= e.sessions_min,
+                safety: false,
+                about: "sessions the site opened: the session came back after the fault (through the backup router)".into(),
+            });
+        }
     }
     if e.teleop {
         checks.push(Check {

@@ -80,7 +80,7 @@ pub fn run(
     let result = preflight(
         exe,
         &rig.pki,
-        &rig.console_endpoint,
+        &rig.console_endpoints[0],
         &rig.relay.video_addr.to_string(),
         seconds,
         10_000,

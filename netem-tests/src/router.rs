@@ -15,6 +15,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use gateway_link::zenoh_config::{self, TlsFiles};
 
+/// The key name of the development PKI's one site (its certificate has only the loopback
+/// names): what [`Router::start`] serves.
+pub const DEV_SITE: &str = "localhost";
+
 /// The zenohd release: the zenoh version in `Cargo.lock` (the wire protocol must match).
 pub const ZENOHD_VERSION: &str = "1.10.2";
 
@@ -117,8 +121,8 @@ pub struct Router {
 
 impl Router {
     /// Start zenohd as `name` in `dir`, with the PKI in `pki` (its `router` certificate),
-    /// listening on loopback `port` and dialling `connect` (the site, other routers). Returns
-    /// once it listens.
+    /// listening on loopback `port` and dialling `connect` (the site, other routers), for the
+    /// development PKI's one site (key name `localhost`). Returns once it listens.
     pub fn start(
         pki: &Path,
         dir: &Path,
@@ -126,7 +130,7 @@ impl Router {
         port: u16,
         connect: &[String],
     ) -> anyhow::Result<Router> {
-        Self::start_with(pki, dir, name, port, connect, Priority::Normal)
+        Self::start_for(pki, dir, name, port, connect, &[DEV_SITE], Priority::Normal)
     }
 
     /// As [`Router::start`], with `priority`.
@@ -138,13 +142,29 @@ impl Router {
         connect: &[String],
         priority: Priority,
     ) -> anyhow::Result<Router> {
+        Self::start_for(pki, dir, name, port, connect, &[DEV_SITE], priority)
+    }
+
+    /// As [`Router::start`], for the sites whose key names are `sites` (its access-control
+    /// list gives each site certificate its own space only: `router_access_control`).
+    pub fn start_for(
+        pki: &Path,
+        dir: &Path,
+        name: &str,
+        port: u16,
+        connect: &[String],
+        sites: &[&str],
+        priority: Priority,
+    ) -> anyhow::Result<Router> {
         let bin = zenohd()?;
         let endpoint = format!("quic/127.0.0.1:{port}");
+        let sites: Vec<String> = sites.iter().map(|s| s.to_string()).collect();
         let config = zenoh_config::router(
             &TlsFiles::in_dir(pki, "router"),
             std::slice::from_ref(&endpoint),
             connect,
             1000,
+            &sites,
         );
         let config_path = dir.join(format!("{name}.json5"));
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;

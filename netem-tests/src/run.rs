@@ -129,8 +129,9 @@ pub struct Rig {
     pub backend: Backend,
     /// The topology's stock zenoh routers, 0 the site's (killed when dropped).
     pub routers: Vec<crate::router::Router>,
-    /// Where the console dials zenoh: the relay, or the hub router.
-    pub console_endpoint: String,
+    /// Where the console dials zenoh, in order: the relay or the hub router, then (in the
+    /// redundant shape) the backup router.
+    pub console_endpoints: Vec<String>,
 }
 
 impl Rig {
@@ -198,16 +199,28 @@ impl Rig {
             scenario.seed,
             plan.changes,
         )?;
-        let mut console_endpoint = format!("quic/{}", relay.addr);
-        if scenario.topology.routers >= 2 {
+        let mut console_endpoints = vec![format!("quic/{}", relay.addr)];
+        if scenario.topology.redundant {
+            // A second router beside the first, dialling the site too; the console knows it
+            // after the impaired one.
+            let backup = crate::router::Router::start(
+                &pki,
+                dir,
+                "router-backup",
+                free_port()?,
+                &[format!("quic/127.0.0.1:{site_port}")],
+            )?;
+            console_endpoints.push(backup.endpoint.clone());
+            routers.push(backup);
+        } else if scenario.topology.routers >= 2 {
             let hub = crate::router::Router::start(
                 &pki,
                 dir,
                 "router-hub",
                 free_port()?,
-                std::slice::from_ref(&console_endpoint),
+                &console_endpoints,
             )?;
-            console_endpoint = hub.endpoint.clone();
+            console_endpoints = vec![hub.endpoint.clone()];
             routers.push(hub);
         }
         if !routers.is_empty() {
@@ -221,7 +234,7 @@ impl Rig {
             site_started,
             backend,
             routers,
-            console_endpoint,
+            console_endpoints,
         })
     }
 }
@@ -237,16 +250,18 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
         site_started,
         backend,
         mut routers,
-        console_endpoint,
+        console_endpoints,
     } = Rig::start(scenario, exe, dir, scenario.duration_s + tail)?;
     let script = dir.join("script.toml");
     std::fs::write(&script, &scenario.operator.script)?;
     let t0 = Instant::now();
     let t0_unix_ns = wall_ns();
     let mut remote_cmd = Command::new(exe);
+    remote_cmd.args(["remote", "--quiet", "--no-viewer"]);
+    for e in &console_endpoints {
+        remote_cmd.args(["--connect", e]);
+    }
     remote_cmd
-        .args(["remote", "--quiet", "--no-viewer", "--connect"])
-        .arg(&console_endpoint)
         .arg("--video-connect")
         .arg(relay.video_addr.to_string())
         // The site by its certificate's name, whichever hop the console dials.
@@ -257,7 +272,17 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
         .arg(&script)
         .args(["--rate-hz", &scenario.operator.rate_hz.to_string()])
         .args(["--duration-s", &scenario.duration_s.to_string()])
-        .args(["--connect-timeout-ms", "10000"])
+        // 10 s lets a handshake finish at 600 ms RTT under loss (`satellite`); with a backup
+        // router, each endpoint's attempt is bounded by it too (`open_timeout`), so the console
+        // gives up on the dead router after 3 s instead of 10.
+        .args([
+            "--connect-timeout-ms",
+            if scenario.topology.redundant {
+                "3000"
+            } else {
+                "10000"
+            },
+        ])
         .arg("--report")
         .arg(dir.join("remote.json"))
         .arg("--record-dir")

@@ -184,7 +184,8 @@ pub enum Fault {
     KillRouter {
         /// When, s.
         at_s: f64,
-        /// Which: 0 is the site's (the one that dials the site), 1 the console's hub.
+        /// Which: 0 is the site's (the one that dials the site), 1 the console's hub (in the
+        /// redundant shape: 0 the console's first, 1 its backup).
         router: usize,
     },
 }
@@ -239,6 +240,7 @@ impl Fault {
 /// | 0 | direct: console → impairment → site |
 /// | 1 | one router: console → impairment → router → site |
 /// | 2 | hub and spoke: console → hub router → impairment (the WAN hop) → spoke router → site |
+/// | 2, `redundant` | two routers that both dial the site: console → impairment → router 0 → site, and router 1 → site, which the console also knows (a backup path, unimpaired) |
 ///
 /// The fluoroscopy link stays direct through the impairment in every shape.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -246,14 +248,18 @@ impl Fault {
 pub struct Topology {
     /// Routers in the path: 0, 1 or 2.
     pub routers: usize,
+    /// With 2 routers: side by side (each dials the site, the console knows both) instead of
+    /// hub and spoke.
+    pub redundant: bool,
 }
 
 impl Topology {
     /// The shape in words, for reports.
     pub fn name(&self) -> &'static str {
-        match self.routers {
-            0 => "direct",
-            1 => "one zenoh router (the impairment on the console's link)",
+        match (self.routers, self.redundant) {
+            (0, _) => "direct",
+            (1, _) => "one zenoh router (the impairment on the console's link)",
+            (_, true) => "two redundant zenoh routers: the console's link to the first through the impairment, the second a backup",
             _ => "hub and spoke: two zenoh routers, the impairment on the WAN hop between them",
         }
     }
@@ -313,6 +319,9 @@ pub struct Expect {
     /// tolerable), and at least 12 frames/s shown per plane (the same study: 15 frames/s the
     /// minimum; 12 leaves room for the simulator's own pacing on this 2-core machine).
     pub video_goal: bool,
+    /// Sessions the remote must have established, at least (default 1; 2 where the session
+    /// must come back, e.g. through a second router).
+    pub sessions_min: u64,
 }
 
 impl Default for Expect {
@@ -326,6 +335,7 @@ impl Default for Expect {
             teleop: true,
             session: true,
             video_goal: false,
+            sessions_min: 1,
         }
     }
 }
@@ -527,6 +537,9 @@ impl Scenario {
     fn check_processes(&self) -> Result<(), String> {
         if self.topology.routers > 2 {
             return Err("topology.routers: 0, 1 or 2".into());
+        }
+        if self.topology.redundant && self.topology.routers != 2 {
+            return Err("topology.redundant: needs routers = 2".into());
         }
         for f in &self.faults {
             if let Fault::KillRouter { router, .. } = f {

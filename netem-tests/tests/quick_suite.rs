@@ -82,13 +82,34 @@ fn the_quick_suite_passes_and_reports_its_fields() {
                 .unwrap();
             assert_eq!(stops["pass"], true, "{stops}");
             assert!(report["faults"].to_string().contains("router 1 killed"));
+        } else if name == "router-redundant" {
+            // Two routers side by side: the console's first dies, the site stops, the session
+            // comes back through the second (the site opened a second session).
+            assert!(
+                report["topology"]
+                    .as_str()
+                    .unwrap()
+                    .starts_with("two redundant"),
+                "{}",
+                report["topology"]
+            );
+            for must in [
+                "stops_at_least",
+                "sessions_at_least",
+                "motion_without_rearm",
+            ] {
+                let c = checks.iter().find(|c| c["name"] == must).unwrap();
+                assert_eq!(c["pass"], true, "{name}: {c}");
+            }
+            assert!(report["faults"].to_string().contains("router 0 killed"));
         } else {
             assert_eq!(report["topology"], "direct", "{name}");
         }
     }
     assert!(
-        runs.iter().any(|r| r["scenario"] == "router-killed"),
-        "the quick suite runs one scenario through routers"
+        runs.iter().any(|r| r["scenario"] == "router-killed")
+            && runs.iter().any(|r| r["scenario"] == "router-redundant"),
+        "the quick suite runs the hub-and-spoke and the redundant routers"
     );
 }
 
@@ -114,6 +135,7 @@ fn a_bad_scenario_is_refused_with_the_field() {
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 3\n", "topology.routers"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 1\n[[faults]]\nkind = \"kill_router\"\nat_s = 3.0\nrouter = 1\n", "the topology has 1 router"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nhops = 1\n", "unknown field"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 1\nredundant = true\n", "topology.redundant"),
     ] {
         let p = dir.join("bad.toml");
         std::fs::write(&p, text).unwrap();

@@ -72,11 +72,28 @@ impl CertRole {
         }
     }
 
-    /// The role for a common name.
+    /// The role for a common name: a role's name, or `site:<key name>` for a site certificate
+    /// that names its key space (issue #18: the routers' lists match certificates by common
+    /// name only, so a site's own name in it is what keeps one site out of another's space).
     pub fn from_common_name(cn: &str) -> Option<CertRole> {
+        if let Some(name) = cn.strip_prefix(SITE_CN_PREFIX) {
+            return crate::protocol::keys::check_name(name)
+                .ok()
+                .map(|_| CertRole::Site);
+        }
         CertRole::ALL.into_iter().find(|r| r.common_name() == cn)
     }
+
+    /// The key name a site certificate's common name gives (`site:<key name>`), if it gives
+    /// one: `None` for any other common name, including the bare `site` of older PKIs.
+    pub fn site_key_name(cn: &str) -> Option<&str> {
+        cn.strip_prefix(SITE_CN_PREFIX)
+            .filter(|n| crate::protocol::keys::check_name(n).is_ok())
+    }
 }
+
+/// What a site certificate's common name starts with when it names its key space.
+pub const SITE_CN_PREFIX: &str = "site:";
 
 #[cfg(test)]
 mod tests {
@@ -96,6 +113,18 @@ mod tests {
             assert_eq!(CertRole::from_common_name(r.common_name()), Some(r));
         }
         assert_eq!(CertRole::from_common_name("admin"), None);
+        assert_eq!(
+            CertRole::from_common_name("site:st-mary.example"),
+            Some(CertRole::Site)
+        );
+        assert_eq!(
+            CertRole::site_key_name("site:st-mary.example"),
+            Some("st-mary.example")
+        );
+        assert_eq!(CertRole::site_key_name("site"), None);
+        for bad in ["site:", "site:a/b", "site:*", "operator:x"] {
+            assert_eq!(CertRole::from_common_name(bad), None, "{bad}");
+        }
     }
 
     #[test]

@@ -114,7 +114,7 @@ impl Current {
 /// must not end a handshake the site would have accepted either.
 ///
 /// Returns the session and the site's key space (`tsg/<site>/…`), read from the certificate
-/// of the Accept that verified (`keys::key_name`), never from the router. A console that asks
+/// of the Accept that verified (`certs::identity::site_key_name`), never from the router. A console that asks
 /// again after the link was lost passes the space it has: an Accept from another space (a
 /// second site that carries the same name) is not its site's.
 pub(crate) fn handshake(
@@ -157,8 +157,8 @@ pub(crate) fn handshake(
                     let now = certs::identity::unix_now();
                     let verified = client.verify(&a, ca_der, now).map_err(anyhow::Error::from);
                     let space = verified.and_then(|_| {
-                        let names = certs::identity::network_names(&a.certificate)?;
-                        Ok(SiteKeys::new(&keys::key_name(&names)?)?)
+                        let name = certs::identity::site_key_name(&a.certificate)?;
+                        Ok(SiteKeys::new(&name)?)
                     });
                     match space {
                         Ok(space) if expect.is_none_or(|e| *e == space) => {

@@ -126,9 +126,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     )?;
     // The site's key space, `tsg/<name>/…`, from its certificate (issue #18): the consoles
     // derive the same name from the certificate of the Accept they verify.
-    let space = keys::key_name(signer.names())
-        .and_then(|name| keys::SiteKeys::new(&name))
-        .context("the site certificate's names")?;
+    let space = certs::identity::site_key_name(signer.cert_der())
+        .map_err(anyhow::Error::from)
+        .and_then(|name| Ok(keys::SiteKeys::new(&name)?))
+        .context("the site certificate's key name")?;
     eprintln!(
         "site: key space {}/ (answers handshakes for {})",
         space.handshake().trim_end_matches("/handshake"),

@@ -52,16 +52,17 @@ fn forged_state(seq: u64) -> SiteToRemote {
 #[test]
 fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
     let (_serial, dir, pki, port) = setup("downlink");
-    // The forger holds a site certificate of the CA (a second site on the same router) and
-    // learns the operator's session id from its commands on the site's command key. The console reaches the
-    // site through a stock zenoh router (issue #18) that also dials the forger, as it would
-    // another site, and carries its traffic: the router's list lets a site certificate answer
-    // handshakes, subscribe to every site's command key and put on every site's tsg/*/down/**.
-    issue_as(&pki, certs::Role::Site, "other-site");
+    // The forger holds a router certificate of the CA: a compromised router in the path, the
+    // party the end-to-end authentication is for (issue #18). The console's stock zenoh
+    // router dials it as it would another router and forwards everything under `tsg/**`
+    // between them, so the forger learns the operator's session id from its commands, squats
+    // the handshake and forges into the site's space. (A site's certificate cannot: the
+    // routers keep it to its own space, `router::two_sites_on_one_router_…`.)
+    issue_as(&pki, certs::Role::Router, "rogue-router");
     let rogue_port = free_port();
     let mut zc =
-        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "other-site"), &[], 3000, 500);
-    // A site listens (its certificate is a server's): a peer, as the site is.
+        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "rogue-router"), &[], 3000, 500);
+    // It listens (a router's certificate is a server's too), as a peer.
     zc["mode"] = serde_json::json!("peer");
     zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
     zc["connect"] = serde_json::json!({ "endpoints": [] });

@@ -314,7 +314,35 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
     issue_as(&pki, certs::Role::Operator, "operator-b");
     let site_a = named_site(&pki, &dir.0, "site-a", port_a);
     let site_b = named_site(&pki, &dir.0, "site-b", port_b);
-    let router = Router::start(
+    // A rogue holding site B's certificate (its CN names B's space, `site:site-b.example`),
+    // on the router as another site would be, tries to hear site A's commands and to publish
+    // into A's space. The router's list keeps each site certificate to its own space.
+    let rogue_port = free_port();
+    let mut zc = zenoh_config::remote(
+        &TlsFiles::in_dir(&dir.0.join("site-b/pki"), "site"),
+        &[],
+        3000,
+        500,
+    );
+    zc["mode"] = serde_json::json!("peer");
+    zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
+    zc["connect"] = serde_json::json!({ "endpoints": [] });
+    let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap();
+    let space_a = keys::SiteKeys::new("site-a.example").unwrap();
+    let heard = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let _eavesdrop = {
+        let heard = heard.clone();
+        rogue
+            .declare_subscriber(space_a.up())
+            .callback(move |_| {
+                heard.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            })
+            .wait()
+            .unwrap()
+    };
+    let router = Router::start_for(
         &pki,
         &dir.0,
         "router",
@@ -322,11 +350,13 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         &[
             format!("quic/127.0.0.1:{port_a}"),
             format!("quic/127.0.0.1:{port_b}"),
+            format!("quic/127.0.0.1:{rogue_port}"),
         ],
+        &["site-a.example", "site-b.example"],
+        netem_tests::router::Priority::Normal,
     )
     .unwrap_or_else(|e| panic!("{e:#}"));
-    // Both sites reachable before either console asks: otherwise one Hello can reach only its
-    // own site, and the other site never shows that it refuses it.
+    // Both sites reachable before either console asks.
     issue_as(&pki, certs::Role::Observer, "probe");
     router
         .wait_for_sites(
@@ -351,6 +381,16 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
     let _reap_a = Reap(a.id());
     let b = console(&dir, &route_b, "operator-b", &script, 10.0);
     let _reap_b = Reap(b.id());
+    // Forged states into A's space for 4 s, 100 a second (unsealed: console A would count
+    // each one it got as unauthenticated).
+    std::thread::sleep(Duration::from_secs(2));
+    let forged = gateway_core::protocol::wire::encode_site_to_remote(
+        &gateway_core::protocol::wire::SiteToRemote::Reject("forged by site B's key".into()),
+    );
+    for _ in 0..400 {
+        rogue.put(space_a.state(), forged.clone()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let a_out = wait_any(a);
     let b_out = wait_any(b);
     let lines = |site: &Site| -> Vec<String> {
@@ -429,4 +469,18 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         );
         assert!(num(op, &["states_received"]) > 100.0, "site {site}: {op}");
     }
+    // Site B's certificate got nothing of A's: not one of A's ~2000 commands, and not one of
+    // its 400 forged states reached console A (where a router's certificate's do:
+    // `downlink::forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on`).
+    drop(rogue);
+    assert_eq!(
+        heard.load(std::sync::atomic::Ordering::Relaxed),
+        0,
+        "site B's certificate heard site A's commands"
+    );
+    assert_eq!(
+        num(&op_a, &["downlink_refused", "unauthenticated"]),
+        0.0,
+        "site B's certificate published into A's space: {op_a}"
+    );
 }
