@@ -114,9 +114,9 @@ impl Current {
 /// must not end a handshake the site would have accepted either.
 ///
 /// Returns the session and the site's key space (`tsg/<site>/…`), read from the certificate
-/// of the Accept that verified (`certs::identity::site_key_name`), never from the router. A console that asks
-/// again after the link was lost passes the space it has: an Accept from another space (a
-/// second site that carries the same name) is not its site's.
+/// of the Accept that verified (`certs::identity::site_key_name`), never from the router. A
+/// console that asks again after the link was lost passes the space it has: an Accept from
+/// another space (a second site that carries the same name) is not its site's.
 pub(crate) fn handshake(
     z: &zenoh::Session,
     signer: &Signer,
