@@ -484,3 +484,129 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
         "site B's certificate published into A's space: {op_a}"
     );
 }
+
+#[test]
+fn a_router_that_delays_and_drops_one_sites_traffic_leaves_the_other_site_alone() {
+    let (_serial, dir, pki, port_a) = setup("one-site-impaired");
+    let port_b = free_port();
+    issue_as(&pki, certs::Role::Operator, "operator-b");
+    let site_a = named_site(&pki, &dir.0, "site-a", port_a);
+    let site_b = named_site(&pki, &dir.0, "site-b", port_b);
+    // The router's path to site B (and only B's) delays 80 ms each way and drops 2 %: what a
+    // router that mistreats one site's traffic looks like from either end.
+    let bad = gateway_core::sim::LinkProfile {
+        delay: Duration::from_millis(80),
+        loss: 0.02,
+        ..Default::default()
+    };
+    let relay = netem_tests::relay::Relay::start(
+        format!("127.0.0.1:{port_b}").parse().unwrap(),
+        format!("127.0.0.1:{}", port_b + 1).parse().unwrap(),
+        bad.clone(),
+        bad,
+        7,
+        Vec::new(),
+    )
+    .unwrap();
+    let router = Router::start_for(
+        &pki,
+        &dir.0,
+        "router",
+        free_port(),
+        &[
+            format!("quic/127.0.0.1:{port_a}"),
+            format!("quic/{}", relay.addr),
+        ],
+        &["site-a.example", "site-b.example"],
+        netem_tests::router::Priority::Normal,
+    )
+    .unwrap_or_else(|e| panic!("{e:#}"));
+    issue_as(&pki, certs::Role::Observer, "probe");
+    router
+        .wait_for_sites(
+            &TlsFiles::in_dir(&pki, "probe"),
+            &["site-a.example", "site-b.example"],
+            Duration::from_secs(15),
+        )
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    let script = script(&dir.0, 1.0);
+    let endpoint = [router.endpoint.as_str()];
+    let route = |port: u16, site_name| Route {
+        connect: &endpoint,
+        video_port: port + 1,
+        site_name,
+    };
+    let a = console(
+        &dir,
+        &route(port_a, "site-a.example"),
+        "operator",
+        &script,
+        10.0,
+    );
+    let _reap_a = Reap(a.id());
+    let b = console(
+        &dir,
+        &route(port_b, "site-b.example"),
+        "operator-b",
+        &script,
+        10.0,
+    );
+    let _reap_b = Reap(b.id());
+    let (a_out, b_out) = (wait_any(a), wait_any(b));
+    let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
+    let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
+    drop(router);
+    let relayed = relay.finish();
+    for (who, out) in [("A", &a_out), ("B", &b_out)] {
+        assert!(
+            out.status.success(),
+            "operator {who}'s console failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let op_a = read(&dir.0.join("operator.json"));
+    let op_b = read(&dir.0.join("operator-b.json"));
+    let rtt = |op: &serde_json::Value, i: usize| op["control_rtt_ms"][i].as_f64().unwrap();
+    let (sent_a, accepted_a) = (
+        num(&op_a, &["commands_sent"]),
+        num(&report_a, &["accepted"]),
+    );
+    let (sent_b, accepted_b) = (
+        num(&op_b, &["commands_sent"]),
+        num(&report_b, &["accepted"]),
+    );
+    println!(
+        "one site's router path impaired: A accepted {accepted_a} of {sent_a}, control RTT p50/p99 \
+         {:.1}/{:.1} ms, stops {}; B accepted {accepted_b} of {sent_b}, RTT p50/p99 {:.1}/{:.1} ms, \
+         stops {}; relay {relayed:?}",
+        rtt(&op_a, 0),
+        rtt(&op_a, 1),
+        report_a["stops"],
+        rtt(&op_b, 0),
+        rtt(&op_b, 1),
+        report_b["stops"],
+    );
+    // B's traffic went through the bad path: its round trip carries the 160 ms.
+    assert!(rtt(&op_b, 0) > 150.0, "B: {op_b}");
+    // A's did not: it drove as on a clean router, its round trip two orders below B's, all
+    // but a few of its commands taken, and no stop before its console said goodbye.
+    assert!(rtt(&op_a, 0) < 40.0, "A: {op_a}");
+    assert!(
+        accepted_a > 0.97 * sent_a,
+        "A accepted {accepted_a} of {sent_a}: {report_a}"
+    );
+    assert_eq!(op_a["had_authority"], true, "{op_a}");
+    let early_stops: Vec<&serde_json::Value> = report_a["stops"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| {
+            !s["cause"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|c| c == "AUTHORITY_LOST")
+        })
+        .collect();
+    assert!(early_stops.is_empty(), "A stopped: {early_stops:?}");
+}
