@@ -534,3 +534,25 @@ pub fn remote_in(
         &[],
     )
 }
+
+/// A zenoh client of `endpoint` with the certificate `files` (a console's configuration).
+pub fn zenoh_client(files: &certs::pki::TlsFiles, endpoint: &str) -> zenoh::Session {
+    use zenoh::Wait;
+    let zc = gateway_link::zenoh_config::remote(files, &[endpoint.to_string()], 3000, 500);
+    zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap()
+}
+
+/// A zenoh peer with the certificate `files` listening on loopback `port` and dialling
+/// nobody: a party a router dials (a rogue site or router in the tests).
+pub fn zenoh_listening_peer(files: &certs::pki::TlsFiles, port: u16) -> zenoh::Session {
+    use zenoh::Wait;
+    let mut zc = gateway_link::zenoh_config::remote(files, &[], 3000, 500);
+    zc["mode"] = serde_json::json!("peer");
+    zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{port}")] });
+    zc["connect"] = serde_json::json!({ "endpoints": [] });
+    zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
+        .wait()
+        .unwrap()
+}

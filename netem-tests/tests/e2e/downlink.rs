@@ -60,15 +60,8 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     // routers keep it to its own space, `router::two_sites_on_one_router_…`.)
     issue_as(&pki, certs::Role::Router, "rogue-router");
     let rogue_port = free_port();
-    let mut zc =
-        gateway_link::zenoh_config::remote(&TlsFiles::in_dir(&pki, "rogue-router"), &[], 3000, 500);
     // It listens (a router's certificate is a server's too), as a peer.
-    zc["mode"] = serde_json::json!("peer");
-    zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
-    zc["connect"] = serde_json::json!({ "endpoints": [] });
-    let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
-        .wait()
-        .unwrap();
+    let rogue = zenoh_listening_peer(&TlsFiles::in_dir(&pki, "rogue-router"), rogue_port);
     let site = Site::in_dir(&dir, port, "", 15.0);
     let router = netem_tests::router::Router::start(
         &pki,

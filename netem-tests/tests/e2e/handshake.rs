@@ -60,15 +60,10 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
     )
     .unwrap();
     let captured = wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap();
-    let zc = gateway_link::zenoh_config::remote(
+    let z = zenoh_client(
         &TlsFiles::in_dir(&pki, "observer"),
-        &[format!("quic/127.0.0.1:{port}")],
-        3000,
-        500,
+        &format!("quic/127.0.0.1:{port}"),
     );
-    let z = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
-        .wait()
-        .unwrap();
     // Queries in flight at once, up to `batch`; answers in the order asked.
     let ask = |times: usize, batch: usize| -> Vec<String> {
         let mut kinds = Vec::with_capacity(times);
@@ -203,15 +198,10 @@ fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
         "st-elsewhere.example",
     )
     .unwrap();
-    let zc = gateway_link::zenoh_config::remote(
+    let z = zenoh_client(
         &TlsFiles::in_dir(&pki, "operator"),
-        &[format!("quic/127.0.0.1:{port}")],
-        3000,
-        500,
+        &format!("quic/127.0.0.1:{port}"),
     );
-    let z = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
-        .wait()
-        .unwrap();
     let answer = z
         .get(keys::handshake("localhost").unwrap())
         .payload(wire::encode_remote_to_site(&RemoteToSite::Hello(hello), None).unwrap())

@@ -318,18 +318,10 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
     // on the router as another site would be, tries to hear site A's commands and to publish
     // into A's space. The router's list keeps each site certificate to its own space.
     let rogue_port = free_port();
-    let mut zc = zenoh_config::remote(
+    let rogue = zenoh_listening_peer(
         &TlsFiles::in_dir(&dir.0.join("site-b/pki"), "site"),
-        &[],
-        3000,
-        500,
+        rogue_port,
     );
-    zc["mode"] = serde_json::json!("peer");
-    zc["listen"] = serde_json::json!({ "endpoints": [format!("quic/127.0.0.1:{rogue_port}")] });
-    zc["connect"] = serde_json::json!({ "endpoints": [] });
-    let rogue = zenoh::open(zenoh::Config::from_json5(&zc.to_string()).unwrap())
-        .wait()
-        .unwrap();
     let space_a = keys::SiteKeys::new("site-a.example").unwrap();
     let heard = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let _eavesdrop = {
