@@ -75,6 +75,9 @@ pub struct Health {
     pub dropped_bulk: AtomicU64,
     /// Critical records lost (queue full, or after a write error).
     pub lost_critical: AtomicU64,
+    /// Records that could not be serialized (a value JSON cannot hold): each is lost alone, counted
+    /// here and in the next gap record; the recording goes on.
+    pub unserializable: AtomicU64,
     /// Writing failed for good.
     pub failed: AtomicBool,
     /// The write error, if any.
@@ -94,6 +97,8 @@ pub struct RecorderStats {
     pub dropped_bulk: u64,
     /// Critical records lost.
     pub lost_critical: u64,
+    /// Records that could not be serialized.
+    pub unserializable: u64,
     /// Checkpoints written.
     pub checkpoints: u64,
     /// The write error, if writing failed.
@@ -286,6 +291,7 @@ impl Recorder {
                         options,
                         reported_bulk: 0,
                         reported_critical: 0,
+                        reported_unserializable: 0,
                     }
                     .run(&stop, path)
                 })?
@@ -343,6 +349,7 @@ struct WriterLoop {
     options: RecorderOptions,
     reported_bulk: u64,
     reported_critical: u64,
+    reported_unserializable: u64,
 }
 
 impl WriterLoop {
@@ -377,10 +384,18 @@ impl WriterLoop {
             lost(&self.health);
             return;
         }
+        // A value that cannot be serialized is this record's problem, not the disk's: it is
+        // lost alone and counted (the next gap record says so). It used to stop the recording,
+        // and after a disk failure it overwrote the disk's error with its own.
         let data = match (item.body)() {
             Ok(d) => d,
             Err(e) => {
-                self.fail(e.into());
+                if self.health.unserializable.fetch_add(1, Ordering::Relaxed) == 0 {
+                    eprintln!(
+                        "recorder: a {} record could not be serialized: {e}",
+                        item.topic
+                    );
+                }
                 return;
             }
         };
@@ -410,18 +425,28 @@ impl WriterLoop {
     fn gap(&mut self) {
         let bulk = self.health.dropped_bulk.load(Ordering::Relaxed);
         let critical = self.health.lost_critical.load(Ordering::Relaxed);
+        let unserializable = self.health.unserializable.load(Ordering::Relaxed);
         if self.writer.is_none()
-            || (bulk == self.reported_bulk && critical == self.reported_critical)
+            || (bulk == self.reported_bulk
+                && critical == self.reported_critical
+                && unserializable == self.reported_unserializable)
         {
             return;
         }
+        let reason = if unserializable > self.reported_unserializable {
+            "a record could not be serialized"
+        } else {
+            "queue full (disk slower than the data rate)"
+        };
         let value = serde_json::json!({
             "dropped_bulk": bulk - self.reported_bulk,
             "lost_critical": critical - self.reported_critical,
-            "reason": "queue full (disk slower than the data rate)",
+            "unserializable": unserializable - self.reported_unserializable,
+            "reason": reason,
         });
         self.reported_bulk = bulk;
         self.reported_critical = critical;
+        self.reported_unserializable = unserializable;
         let now = self.now();
         self.write(
             Item {
@@ -503,6 +528,7 @@ impl WriterLoop {
             bytes: self.health.bytes.load(Ordering::Relaxed),
             dropped_bulk: self.health.dropped_bulk.load(Ordering::Relaxed),
             lost_critical: self.health.lost_critical.load(Ordering::Relaxed),
+            unserializable: self.health.unserializable.load(Ordering::Relaxed),
             checkpoints: checkpoints + u64::from(closed),
             error: self.health.error.lock().ok().and_then(|e| e.clone()),
             closed,
@@ -540,5 +566,75 @@ fn ignore_sigxfsz() {
     // SAFETY: setting a signal's disposition to SIG_IGN has no preconditions.
     unsafe {
         libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    /// A record JSON cannot hold (a map with non-string keys) is lost alone: the records after
+    /// it are written, the gap record names it, the recording closes with no error. Before, one
+    /// such record stopped the recording, and after a disk failure replaced the disk's error.
+    #[test]
+    fn a_record_that_cannot_be_serialized_is_lost_alone_and_the_recording_goes_on() {
+        let dir = std::env::temp_dir().join(format!("tsg-recorder-unser-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let pki = dir.join("pki");
+        certs::Pki::create_dir(&pki, 2).unwrap();
+        let id = certs::pki::load_identity(&pki, "site").unwrap();
+        let signer = Arc::new(Signer::new(&id).unwrap());
+        let path = dir.join("site.mcap");
+        let rec = Recorder::start(
+            &path,
+            "site",
+            &[record::schema::SITE_EVENT],
+            serde_json::json!({}),
+            signer,
+            Instant::now(),
+            RecorderOptions {
+                fsync: false,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let h = rec.handle();
+        let bad: BTreeMap<(u8, u8), u8> = [((1, 2), 3)].into_iter().collect();
+        assert!(
+            serde_json::to_vec(&bad).is_err(),
+            "the test needs a value JSON refuses"
+        );
+        h.record(topics::SITE_EVENT, Time::ZERO, serde_json::json!({"n": 1}));
+        h.record(topics::SITE_EVENT, Time::ZERO, bad);
+        h.record(topics::SITE_EVENT, Time::ZERO, serde_json::json!({"n": 2}));
+        let stats = rec.finish();
+        assert_eq!(stats.error, None);
+        assert!(stats.closed);
+        assert_eq!(stats.unserializable, 1);
+        assert_eq!(stats.lost_critical, 0);
+
+        let scan = record::scan(&std::fs::read(&path).unwrap());
+        assert_eq!(scan.error, None);
+        let events: Vec<serde_json::Value> = scan
+            .messages
+            .iter()
+            .filter(|m| m.topic == topics::SITE_EVENT)
+            .map(|m| serde_json::from_slice(&m.data).unwrap())
+            .collect();
+        assert_eq!(
+            events,
+            [serde_json::json!({"n": 1}), serde_json::json!({"n": 2})]
+        );
+        let gaps: Vec<serde_json::Value> = scan
+            .messages
+            .iter()
+            .filter(|m| m.topic == topics::GAP)
+            .map(|m| serde_json::from_slice(&m.data).unwrap())
+            .collect();
+        assert_eq!(gaps.len(), 1, "{gaps:?}");
+        assert_eq!(gaps[0]["unserializable"], 1);
+        assert_eq!(gaps[0]["reason"], "a record could not be serialized");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -68,7 +68,7 @@ pub const CHAIN: ChannelSpec = ChannelSpec {
 pub const GAP: ChannelSpec = ChannelSpec {
     topic: topics::GAP,
     schema_name: "tsg.RecordGap",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordGap","type":"object","properties":{"dropped_bulk":{"type":"integer","description":"frames and poses dropped (disk slow) since the last gap record"},"lost_critical":{"type":"integer","description":"commands, decisions, state or events lost (queue overflow) since the last gap record"},"reason":{"type":"string"}}}"#,
+    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordGap","type":"object","properties":{"dropped_bulk":{"type":"integer","description":"frames and poses dropped (disk slow) since the last gap record"},"lost_critical":{"type":"integer","description":"commands, decisions, state or events lost (queue overflow) since the last gap record"},"unserializable":{"type":"integer","description":"records that could not be serialized since the last gap record"},"reason":{"type":"string"}}}"#,
 };
 
 /// Site [`topics::SITE_COMMAND`].
