@@ -7,10 +7,15 @@
 //! motion, or there is no session or no picture). The thresholds are the supervisor's own
 //! ([`Settings`]: latency and stale-view policy, command TTL) and the video goal of issue #17.
 
+use std::collections::VecDeque;
+use std::time::Duration;
+
 use serde::Serialize;
 
 use crate::gate::heard::LOSSY_ABOVE;
+use crate::latency::LinkHealth;
 use crate::supervisor::Settings;
+use crate::time::Time;
 
 /// Frames per second per plane below which the video is degraded: 12 (issue #17's goal, ≥ 12
 /// shown where the link allows the C-arm's 15; the AJNR 2025 neurovascular robot study found
@@ -221,6 +226,160 @@ pub fn judge(m: &Measured, s: &Settings) -> Verdict {
     }
 }
 
+/// What a console sees of its link at one moment, for [`LiveJudge`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LiveSample {
+    /// Round-trip time now, ms: the site's probe RTT while this console holds authority (the
+    /// one the site's supervisor scales and holds by), else the video link's (QUIC's estimate);
+    /// None when neither has one.
+    pub rtt_ms: Option<f64>,
+    /// The newest site state: its sequence number and its one-way delay as seen here (local
+    /// arrival − the site's stamp, ns; the clocks' offset is in it, and the spread removes it).
+    pub newest_state: Option<(u64, i64)>,
+    /// Live frames shown so far, per plane.
+    pub shown: [u64; 2],
+    /// The newest live frame shown, per plane: its id and its age when shown (capture →
+    /// decoded here), ms.
+    pub newest_frame: [Option<(u64, f64)>; 2],
+    /// Video bytes received so far, if the console knows.
+    pub video_bytes: Option<u64>,
+    /// Down jitter and loss over the console's link window ([`crate::latency::LinkWindow`]).
+    pub health: Option<LinkHealth>,
+    /// Share of this console's messages the site did not hear (its participants list).
+    pub up_loss: Option<f64>,
+}
+
+/// The pre-flight's judgement kept up for as long as a console runs (issue #17: "a panel in the
+/// console"): the same [`Measured`] figures over the last [`LiveJudge::WINDOW`], from what the
+/// console already has, for [`judge`]. Fed a [`LiveSample`] at the console's status rate;
+/// every queue is pruned to the window and capped, so it stays bounded however it is fed.
+#[derive(Debug, Clone)]
+pub struct LiveJudge {
+    handshake_ms: f64,
+    counts: VecDeque<(Time, [u64; 2], Option<u64>)>,
+    rtts: VecDeque<(Time, f64)>,
+    delays: VecDeque<(Time, i64)>,
+    ages: VecDeque<(Time, f64)>,
+    last_state: Option<u64>,
+    last_frames: [Option<u64>; 2],
+}
+
+impl LiveJudge {
+    /// The window: 10 s, the console's link window ([`crate::latency::LinkWindow::WINDOW`]),
+    /// so the verdict and the link figures beside it cover the same time.
+    pub const WINDOW: Duration = crate::latency::LinkWindow::WINDOW;
+    /// Most samples kept per queue: 4096 (the window at 10 Hz needs 100 per queue, 200 for
+    /// the two planes' frames; the cap only matters if fed far faster than that).
+    pub const CAP: usize = 4096;
+
+    /// A judge for a session whose hand-shake took `handshake_ms`.
+    pub fn new(handshake_ms: f64) -> Self {
+        Self {
+            handshake_ms,
+            counts: VecDeque::new(),
+            rtts: VecDeque::new(),
+            delays: VecDeque::new(),
+            ages: VecDeque::new(),
+            last_state: None,
+            last_frames: [None; 2],
+        }
+    }
+
+    /// Take `sample` at `now` and return the figures over the window that ends there.
+    pub fn observe(&mut self, now: Time, sample: &LiveSample) -> Measured {
+        push(&mut self.counts, (now, sample.shown, sample.video_bytes));
+        if let Some(rtt) = sample.rtt_ms.filter(|r| r.is_finite() && *r >= 0.0) {
+            push(&mut self.rtts, (now, rtt));
+        }
+        if let Some((seq, delay)) = sample.newest_state {
+            if self.last_state != Some(seq) {
+                self.last_state = Some(seq);
+                push(&mut self.delays, (now, delay));
+            }
+        }
+        for (last, newest) in self.last_frames.iter_mut().zip(sample.newest_frame) {
+            if let Some((id, age)) = newest {
+                if *last != Some(id) && age.is_finite() {
+                    *last = Some(id);
+                    push(&mut self.ages, (now, age));
+                }
+            }
+        }
+        let gone = |t: &Time| now.saturating_since(*t) > Self::WINDOW;
+        for q in [&mut self.rtts, &mut self.ages] {
+            while q.front().is_some_and(|(t, _)| gone(t)) {
+                q.pop_front();
+            }
+        }
+        while self.delays.front().is_some_and(|(t, _)| gone(t)) {
+            self.delays.pop_front();
+        }
+        while self.counts.front().is_some_and(|(t, _, _)| gone(t)) {
+            self.counts.pop_front();
+        }
+        let (since, shown0, bytes0) =
+            self.counts
+                .front()
+                .copied()
+                .unwrap_or((now, sample.shown, None));
+        let window_s = now.saturating_since(since).as_secs_f64();
+        let per_s = |n: u64| {
+            if window_s > 0.0 {
+                n as f64 / window_s
+            } else {
+                0.0
+            }
+        };
+        let frames_per_s = [0, 1].map(|p| per_s(sample.shown[p].saturating_sub(shown0[p])));
+        let video_mbit_s = match (bytes0, sample.video_bytes) {
+            (Some(a), Some(b)) => per_s(b.saturating_sub(a)) * 8.0 / 1e6,
+            _ => 0.0,
+        };
+        let rtt_ms = p50_p99(self.rtts.iter().map(|(_, r)| *r));
+        let min_delay = self.delays.iter().map(|(_, d)| *d).min().unwrap_or(0);
+        let spread = p50_p99(
+            self.delays
+                .iter()
+                .map(|(_, d)| (d - min_delay) as f64 * 1e-6),
+        );
+        let health = sample.health;
+        Measured {
+            window_s,
+            handshake_ms: self.handshake_ms,
+            rtt_ms,
+            down_jitter_ms: health.map_or(0.0, |h| h.down_jitter_ms),
+            down_delay_spread_ms: spread.unwrap_or([0.0; 2]),
+            down_loss: health.map_or(0.0, |h| h.down_loss),
+            up_loss: sample.up_loss,
+            frames_per_s,
+            frame_age_ms: p50_p99(self.ages.iter().map(|(_, a)| *a)),
+            video_mbit_s,
+            // The console's clock sync is the site's business (it probes the authority
+            // holder); the live panel does not estimate it again.
+            clock_offset_ms: None,
+            clock_error_ms: None,
+        }
+    }
+}
+
+fn push<T>(q: &mut VecDeque<T>, v: T) {
+    if q.len() >= LiveJudge::CAP {
+        q.pop_front();
+    }
+    q.push_back(v);
+}
+
+/// Nearest-rank p50 and p99 (None: no sample).
+fn p50_p99(values: impl Iterator<Item = f64>) -> Option<[f64; 2]> {
+    let mut v: Vec<f64> = values.collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    Some([rank(0.50), rank(0.99)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -368,5 +527,124 @@ mod tests {
         assert_eq!(s.view_scale(0.1), 1.0);
         assert_eq!(s.view_scale(0.25), 0.5);
         assert_eq!(s.view_scale(0.4), 0.0);
+    }
+
+    /// A console's view of a clean LAN at 10 Hz: 1.6 ms RTT, 15 frames/s a plane 90 ms old,
+    /// a state every 2 ms (the newest one sampled), nothing lost.
+    fn clean(i: u64) -> LiveSample {
+        LiveSample {
+            rtt_ms: Some(1.6),
+            newest_state: Some((i * 50, 400_000 + (i % 3) as i64 * 100_000)),
+            shown: [i * 3 / 2, i * 3 / 2],
+            newest_frame: [Some((i * 3 / 2, 90.0)), Some((i * 3 / 2, 92.0))],
+            video_bytes: Some(i * 250_000),
+            health: Some(LinkHealth {
+                down_jitter_ms: 0.3,
+                down_loss: 0.0,
+                commands_accepted: Some(1.0),
+            }),
+            up_loss: Some(0.0),
+        }
+    }
+
+    fn at(i: u64) -> Time {
+        Time::ZERO + Duration::from_millis(100 * i)
+    }
+
+    #[test]
+    fn the_live_judge_finds_a_clean_link_go_over_its_window() {
+        let mut live = LiveJudge::new(12.0);
+        let mut m = Measured::default();
+        for i in 0..300 {
+            m = live.observe(at(i), &clean(i));
+        }
+        // The window is 10 s, not the 30 s fed.
+        assert!((m.window_s - 10.0).abs() < 1e-9, "{m:?}");
+        assert!((m.frames_per_s[0] - 15.0).abs() < 0.2, "{m:?}");
+        assert_eq!(m.rtt_ms, Some([1.6, 1.6]));
+        assert_eq!(m.frame_age_ms, Some([90.0, 92.0]));
+        let [s50, s99] = m.down_delay_spread_ms;
+        assert!(
+            (s50 - 0.1).abs() < 1e-9 && (s99 - 0.2).abs() < 1e-9,
+            "{m:?}"
+        );
+        assert!((m.video_mbit_s - 20.0).abs() < 0.01, "{m:?}");
+        let v = judge(&m, &settings());
+        assert_eq!(v.verdict, Level::Go, "{v:?}");
+        // Bounded: only the window is kept.
+        assert!(
+            live.counts.len() <= 102 && live.ages.len() <= 202,
+            "{live:?}"
+        );
+    }
+
+    #[test]
+    fn the_live_verdict_follows_the_link_as_it_gets_worse_and_recovers() {
+        let mut live = LiveJudge::new(12.0);
+        let s = settings();
+        for i in 0..100 {
+            live.observe(at(i), &clean(i));
+        }
+        // Plane B's frames stop: its rate falls through the window, then no frame at all.
+        let frozen = |i: u64, b: u64| LiveSample {
+            shown: [i * 3 / 2, b],
+            newest_frame: [Some((i * 3 / 2, 90.0)), Some((b, 92.0))],
+            ..clean(i)
+        };
+        // Half a second in, the window still holds 9.5 s of its frames: GO.
+        let v = judge(&live.observe(at(105), &frozen(105, 150)), &s);
+        assert_eq!(v.verdict, Level::Go, "{v:?}");
+        // 2.5 s in, 11.3 frames/s over the window.
+        let mut v = v;
+        for i in 106..=125 {
+            v = judge(&live.observe(at(i), &frozen(i, 150)), &s);
+        }
+        assert_eq!(v.verdict, Level::Degraded, "{v:?}");
+        assert!(v.reasons[0].contains("plane B at 11.3"), "{v:?}");
+        for i in 126..=205 {
+            v = judge(&live.observe(at(i), &frozen(i, 150)), &s);
+        }
+        assert_eq!(v.verdict, Level::NoGo, "{v:?}");
+        assert!(v.reasons[0].contains("no live frame of plane B"), "{v:?}");
+        // Then the RTT climbs past the latency hold, with the frames back.
+        for i in 206..=320 {
+            let sample = LiveSample {
+                rtt_ms: Some(480.0),
+                ..clean(i)
+            };
+            v = judge(&live.observe(at(i), &sample), &s);
+        }
+        assert_eq!(v.verdict, Level::NoGo, "{v:?}");
+        assert!(
+            v.reasons.iter().any(|r| r.contains("latency hold")),
+            "{v:?}"
+        );
+        // And recovers: 10 s of clean link later it is GO again.
+        for i in 321..=430 {
+            v = judge(&live.observe(at(i), &clean(i)), &s);
+        }
+        assert_eq!(v.verdict, Level::Go, "{v:?}");
+    }
+
+    #[test]
+    fn the_live_judge_stays_bounded_however_fast_it_is_fed() {
+        let mut live = LiveJudge::new(1.0);
+        for i in 0..20_000u64 {
+            let t = Time::ZERO + Duration::from_micros(100 * i);
+            live.observe(
+                t,
+                &LiveSample {
+                    rtt_ms: Some(f64::NAN),
+                    newest_state: Some((i, 0)),
+                    newest_frame: [Some((i, 1.0)), Some((i, f64::INFINITY))],
+                    ..LiveSample::default()
+                },
+            );
+        }
+        assert!(live.counts.len() <= LiveJudge::CAP && live.delays.len() <= LiveJudge::CAP);
+        assert!(
+            live.ages.len() <= LiveJudge::CAP && live.rtts.is_empty(),
+            "NaN is no RTT"
+        );
     }
 }

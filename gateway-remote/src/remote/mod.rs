@@ -27,6 +27,17 @@ pub use config::{Faults, Inject};
 pub use run::run;
 pub use session::NoSession;
 
+/// The share of `session`'s messages the site did not hear, as its participants list says
+/// (None: it is not listed, or the site has not counted yet).
+pub(crate) fn up_loss(
+    roster: &gateway_core::protocol::wire::Roster,
+    session: gateway_core::protocol::SessionId,
+) -> Option<f64> {
+    let me = gateway_core::panel::short(session);
+    let p = roster.participants.iter().find(|p| p.session == me)?;
+    p.health.loss_pct.map(|l| f64::from(l) / 100.0)
+}
+
 /// What the remote saw, written as JSON at exit.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct RemoteReport {

@@ -203,12 +203,10 @@ pub fn measure(
     let window_s = started.elapsed().as_secs_f64();
     let bytes = video.bytes() - bytes_before;
     // How well the site heard this console, as its participants list says.
-    let me = gateway_core::panel::short(session);
-    let up_loss = roster.lock().ok().and_then(|r| {
-        let (r, _) = r.as_ref()?;
-        let p = r.participants.iter().find(|p| p.session == me)?;
-        p.health.loss_pct.map(|l| f64::from(l) / 100.0)
-    });
+    let up_loss = roster
+        .lock()
+        .ok()
+        .and_then(|r| super::up_loss(&r.as_ref()?.0, session));
     // Goodbye on the command key (an observer's is refused by the ACL there: the site then
     // closes the session when its presence token goes).
     if let Ok(up) = gateway_link::zenoh_config::control_publisher(&z, space.up()) {

@@ -13,6 +13,7 @@ use zenoh::Wait;
 use certs::Role;
 use gateway_core::console::AuthorityIntent;
 use gateway_core::latency::{ChannelStats, LinkHealth, LinkWindow};
+use gateway_core::preflight::{self, LiveJudge, LiveSample};
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 use gateway_core::protocol::wire::{
@@ -20,7 +21,7 @@ use gateway_core::protocol::wire::{
 };
 use gateway_core::record::{self, schema, topics};
 use gateway_core::session_watch::SessionWatch;
-use gateway_core::supervisor::{Reason, State};
+use gateway_core::supervisor::{LinkPolicy, Reason, Settings, State};
 use gateway_core::time::RemoteTime;
 use gateway_link::recorder::{self, Recorder, RecorderOptions};
 use gateway_link::rt::{set_realtime_priority, RealtimeGuard, ZenohPriority, ZENOH_PRIORITY};
@@ -62,6 +63,67 @@ fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
 struct LinkNow {
     health: LinkHealth,
     forged_now: bool,
+}
+
+/// The pre-flight's verdict kept up on the console page (issue #17): [`LiveJudge`]'s figures
+/// over the link window, judged by the policy the site publishes in its scene (else the
+/// supervisor's defaults, and the page says so).
+struct LiveVerdict {
+    judge: LiveJudge,
+    /// The policy last judged by, its settings and where it came from.
+    by: Option<(Option<LinkPolicy>, Settings, String)>,
+}
+
+impl LiveVerdict {
+    fn new(handshake: Duration) -> Self {
+        Self {
+            judge: LiveJudge::new(handshake.as_secs_f64() * 1e3),
+            by: None,
+        }
+    }
+
+    fn update(
+        &mut self,
+        now: gateway_core::time::Time,
+        sample: &LiveSample,
+        rtt_from: &'static str,
+        published: Option<&LinkPolicy>,
+    ) -> serde_json::Value {
+        let measured = self.judge.observe(now, sample);
+        if self
+            .by
+            .as_ref()
+            .is_none_or(|(p, _, _)| p.as_ref() != published)
+        {
+            let defaults = || Settings::default_for(&gateway_core::kinematics::ArmModel::default());
+            let (settings, from) = match published.map(|p| p.settings()) {
+                Some(Ok(s)) => (s, "the site's published policy".to_string()),
+                Some(Err(e)) => (
+                    defaults(),
+                    format!(
+                        "the supervisor's defaults (the site's published policy is not valid: {e})"
+                    ),
+                ),
+                None => (
+                    defaults(),
+                    "the supervisor's defaults (the site publishes no policy)".to_string(),
+                ),
+            };
+            self.by = Some((published.cloned(), settings, from));
+        }
+        let Some((_, settings, from)) = &self.by else {
+            return serde_json::Value::Null;
+        };
+        let verdict = preflight::judge(&measured, settings);
+        serde_json::json!({
+            "verdict": verdict.verdict,
+            "reasons": verdict.reasons,
+            "expected_speed_scale": verdict.expected_speed_scale,
+            "judged_by": from,
+            "rtt_from": rtt_from,
+            "measured": measured,
+        })
+    }
 }
 
 /// What the console page is told every [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY):
@@ -139,6 +201,7 @@ fn console_status(
     from_site: FromSite<'_>,
     sent: &crate::input::OperatorInput,
     console: &crate::viewer::Console,
+    verdict: serde_json::Value,
 ) -> String {
     let FromSite {
         latest,
@@ -186,6 +249,7 @@ fn console_status(
         "awaiting_release": console.awaiting_release(),
         "participants": roster.map(|(r, _)| &r.participants),
         "roster_age_ms": roster.map(|(_, age)| age.as_secs_f64() * 1e3),
+        "verdict": verdict,
     })
     .to_string()
 }
@@ -213,7 +277,7 @@ pub fn run(
         z,
         established: first,
         space,
-        ..
+        handshake_time,
     } = connect(&config, &site_name)?;
     let mut session = first.session;
     let current = Arc::new(RwLock::new(Current::of(&first)));
@@ -486,6 +550,7 @@ pub fn run(
     };
     let mut next_console_status = Instant::now();
     let mut link_window = LinkWindow::default();
+    let mut live_verdict = LiveVerdict::new(handshake_time);
 
     let send = |body: RemoteBody| -> anyhow::Result<Vec<u8>> {
         let (session, key) = current
@@ -776,6 +841,40 @@ pub fn run(
                     health,
                     forged_now: downlink.counts().unauthenticated > unauthenticated_seen,
                 };
+                // The RTT the site's supervisor judges this console by while it holds
+                // authority (its probes), else the video link's (QUIC's estimate).
+                let holder_rtt = latest
+                    .as_ref()
+                    .filter(|(s, _)| s.authority == Some(session))
+                    .and_then(|(s, _)| s.rtt_ns);
+                let video_rtt = video.as_ref().and_then(|v| v.rtt());
+                let (rtt_ms, rtt_from) = match (holder_rtt, video_rtt) {
+                    (Some(ns), _) => (Some(ns as f64 * 1e-6), "the site's probes"),
+                    (None, Some(d)) => (Some(d.as_secs_f64() * 1e3), "the video link"),
+                    (None, None) => (None, "none"),
+                };
+                let seen = LiveSample {
+                    rtt_ms,
+                    newest_state: latest.as_ref().map(|(s, received)| {
+                        let here = clock.at(*received).as_nanos() as i64;
+                        (s.seq, here - s.site_time_ns as i64)
+                    }),
+                    shown: sink.stats().shown,
+                    newest_frame: [0, 1].map(|p| {
+                        let f = sink.live(p)?;
+                        Some((f.header.id, f.age_ms?))
+                    }),
+                    video_bytes: video
+                        .as_ref()
+                        .map(|v| v.bytes())
+                        .or_else(|| video_routers.as_ref().map(|r| r.stats().bytes)),
+                    health: Some(health),
+                    up_loss: roster
+                        .as_ref()
+                        .and_then(|(r, _)| super::up_loss(r, session)),
+                };
+                let published = scene.as_ref().and_then(|(s, _)| s.policy.as_ref());
+                let verdict = live_verdict.update(clock.now(), &seen, rtt_from, published);
                 c.set_status(console_status(
                     role,
                     session,
@@ -787,6 +886,7 @@ pub fn run(
                     },
                     &sample,
                     c,
+                    verdict,
                 ));
             }
         }

@@ -600,6 +600,11 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
         ),
         "{table}"
     );
+    // The live verdict beside it is judged by that same published policy.
+    assert_eq!(
+        b.eval("consoleState.status.verdict.judged_by"),
+        json!("the site's published policy")
+    );
     assert_eq!(scene["obstacles"].as_array().unwrap().len(), 3, "{scene}");
     assert!(
         scene["wire"].as_array().unwrap().len() > 2 && scene["tip"].is_array(),
@@ -731,6 +736,97 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
         json!([0, null]),
         "selection across a changed pose list"
     );
+    drop(b);
+    remote.finish();
+    interrupt(&site.child);
+    site.finish(&dir.0.join("site.json"));
+}
+
+/// The pre-flight's verdict kept up on the console page (issue #17): over the last 10 s of the
+/// session, by the policy the site publishes. A site whose stale-view limit is 20 ms (frames
+/// here are ~90 ms old on loopback) makes the page say NO-GO with that reason, while the RTT and
+/// the frames are measured (it is not NO-GO for having nothing); the row is coloured as a stop.
+#[test]
+fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy() {
+    let (_serial, dir, pki, port) = setup("console-verdict");
+    let site = Site::in_dir(
+        &dir,
+        port,
+        "[supervisor.view]\nfull_speed_age_ms = 10.0\nstale_age_ms = 20.0\n",
+        40.0,
+    );
+    let remote = PageConsole::start(&dir, &pki, port, "operator", "remote.json", 25.0);
+    let profile = TempDir::new("console-verdict-chromium");
+    let mut b = Browser::open(&profile.0, &remote.url());
+    let warm = "consoleState.status && consoleState.status.verdict && \
+                consoleState.status.verdict.measured && \
+                consoleState.status.verdict.measured.window_s >= 4";
+    assert!(
+        b.wait_for(warm, Duration::from_secs(30)),
+        "no verdict on the page: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    let v = b.eval("consoleState.status.verdict");
+    println!("the page's verdict: {v}");
+    assert_eq!(v["verdict"], "NO-GO", "{v}");
+    assert_eq!(v["judged_by"], "the site's published policy", "{v}");
+    let reasons: Vec<&str> = v["reasons"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|r| r.as_str())
+        .collect();
+    assert!(
+        reasons
+            .iter()
+            .any(|r| r.contains("past the site's 20 ms stale-view limit")),
+        "{v}"
+    );
+    // Measured, not missing: an RTT, both planes' frames, their ages.
+    let m = &v["measured"];
+    assert!(m["rtt_ms"][0].as_f64().is_some(), "{v}");
+    assert!(
+        ["the site's probes", "the video link"].contains(&v["rtt_from"].as_str().unwrap()),
+        "{v}"
+    );
+    assert!(m["frames_per_s"][0].as_f64().unwrap() > 3.0, "{v}");
+    assert!(m["frames_per_s"][1].as_f64().unwrap() > 3.0, "{v}");
+    assert!(m["frame_age_ms"][0].as_f64().unwrap() > 20.0, "{v}");
+    assert!(
+        !reasons
+            .iter()
+            .any(|r| r.contains("no live frame") || r.contains("no round-trip")),
+        "{v}"
+    );
+    // On the page, in words, coloured as a stop.
+    let row = b.eval(
+        "(() => { const r = [...document.querySelectorAll('#status tr')].find(t => t.cells[0].textContent === 'link verdict'); \
+         return r ? [r.cells[1].textContent, r.cells[1].className] : null; })()",
+    );
+    let text = row[0].as_str().unwrap_or_default();
+    assert!(
+        text.starts_with("NO-GO · expected speed ×0.00")
+            && text.contains("judged by the site's published policy"),
+        "{row}"
+    );
+    assert_eq!(row[1], "bad", "{row}");
+    let table = b.eval("document.getElementById('status').textContent");
+    assert!(
+        table
+            .as_str()
+            .unwrap()
+            .contains("past the site's 20 ms stale-view limit"),
+        "{table}"
+    );
+    b.eval("document.getElementById('status').scrollIntoView({block: 'center'}); true");
+    std::thread::sleep(Duration::from_millis(300));
+    b.screenshot(&dir.0.join("console-verdict.jpg"));
+    if let Ok(out) = std::env::var("CONSOLE_SCREENSHOTS") {
+        let _ = std::fs::copy(
+            dir.0.join("console-verdict.jpg"),
+            Path::new(&out).join("console-verdict.jpg"),
+        );
+    }
     drop(b);
     remote.finish();
     interrupt(&site.child);
