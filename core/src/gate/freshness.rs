@@ -10,12 +10,17 @@
 //! a replay look new.
 //!
 //! What is remembered is bounded ([`Freshness::MAX_REMEMBERED`]): only Hellos that passed the
-//! signature check get here, so only a holder of a client key can fill it, and then new sessions
-//! wait for the window to pass ([`Refusal::HandshakeFlood`]) while open ones go on. One
-//! certificate holds at most [`Freshness::PER_CERTIFICATE`] of it
-//! ([`Refusal::CertificateFlood`] beyond): one stolen or runaway key, credentialed or not, can
-//! not fill it and hold off every other console's next session (issue #18); it takes
-//! `MAX_REMEMBERED / PER_CERTIFICATE` keys working together.
+//! signature check get here, so only a holder of a client key can fill it. One certificate holds
+//! at most [`Freshness::PER_CERTIFICATE`] of it ([`Refusal::CertificateFlood`] beyond): one
+//! stolen or runaway key, credentialed or not, cannot fill it (issue #18). When several keys
+//! fill it together, it is shared fairly: a certificate with fewer Hellos remembered takes the
+//! place of the oldest Hello of the one with the most (if that one still has more after), so
+//! any number of flooding keys hold off no other console's next session, and a flooder gets
+//! no place back from a console with fewer ([`Refusal::HandshakeFlood`] then, until the window
+//! passes). A Hello forgotten that way raises its certificate's floor: a Hello of that
+//! certificate signed no later is refused ([`Refusal::SupersededHello`]), so the forgotten one
+//! cannot be replayed. The cost falls on the flooding certificate alone (and on a console
+//! sharing it whose clock is behind the flooder's, until its next Hello is signed later).
 //!
 //! Residual: a site whose wall clock steps back by more than the window after a Hello was
 //! remembered and forgotten would take its replay again; the site's clock is NTP-disciplined
@@ -75,10 +80,17 @@ super::hex32_serde!(Digest, "a SHA-256 digest");
 #[derive(Debug, Default)]
 pub struct Freshness {
     seen: BTreeMap<Digest, Time>,
-    /// When each was seen, its digest and its certificate, oldest first.
-    order: VecDeque<(Time, Digest, Digest)>,
+    /// When each was seen, its digest, its certificate and its signed time, oldest first.
+    order: VecDeque<(Time, Digest, Digest, i64)>,
     /// How many of `seen` each certificate signed (no entry: none).
     per_certificate: BTreeMap<Digest, usize>,
+    /// Per certificate whose Hellos were forgotten early to make room (fair share): the newest
+    /// signed time forgotten, and when. A Hello of that certificate signed at or before it may
+    /// be a replay of a forgotten one and is refused ([`Refusal::SupersededHello`]); kept for
+    /// `2 × WINDOW`, like what it stands for.
+    floors: BTreeMap<Digest, (i64, Time)>,
+    /// Hellos forgotten early to make room.
+    evicted: u64,
 }
 
 impl Freshness {
@@ -92,8 +104,8 @@ impl Freshness {
     pub const MAX_REMEMBERED: usize = 1024;
 
     /// Hellos of one certificate remembered at once, at most: a quarter of
-    /// [`Self::MAX_REMEMBERED`], so four keys must flood together to hold off everybody's next
-    /// session. A console asks again at most every [`crate::pacing::HelloPacing::CAP`] (mean
+    /// [`Self::MAX_REMEMBERED`] (beyond it, several keys flooding together are shared out
+    /// fairly: [`Freshness::check`]). A console asks again at most every [`crate::pacing::HelloPacing::CAP`] (mean
     /// 2 s) once its first Hellos opened nothing, about 35 Hellos in the 60 s a Hello is
     /// remembered; the shared development certificates (one per role, `certs create`) let 32
     /// observers of one certificate all reconnect at once and ask again with room to spare.
@@ -103,19 +115,14 @@ impl Freshness {
     /// Let a Hello through, or say why not. `at` is site time (monotonic): what was remembered
     /// is forgotten `2 × WINDOW` after it was seen, when its time is stale anyway.
     pub fn check(&mut self, at: Time, stamp: &HelloStamp) -> Result<(), Refusal> {
-        while let Some(&(when, digest, certificate)) = self.order.front() {
+        while let Some(&(when, _, _, _)) = self.order.front() {
             if at.saturating_since(when) < 2 * Self::WINDOW {
                 break;
             }
-            self.order.pop_front();
-            self.seen.remove(&digest);
-            if let Some(n) = self.per_certificate.get_mut(&certificate) {
-                *n -= 1;
-                if *n == 0 {
-                    self.per_certificate.remove(&certificate);
-                }
-            }
+            self.forget(0);
         }
+        self.floors
+            .retain(|_, (_, when)| at.saturating_since(*when) < 2 * Self::WINDOW);
         let skew = stamp.sent_unix_ms.abs_diff(stamp.received_unix_ms);
         if u128::from(skew) > Self::WINDOW.as_millis() {
             return Err(Refusal::StaleHello);
@@ -123,16 +130,77 @@ impl Freshness {
         if self.seen.contains_key(&stamp.digest) {
             return Err(Refusal::ReplayedHello);
         }
-        if self.remembered_of(&stamp.certificate) >= Self::PER_CERTIFICATE {
+        if self
+            .floors
+            .get(&stamp.certificate)
+            .is_some_and(|(floor, _)| stamp.sent_unix_ms <= *floor)
+        {
+            return Err(Refusal::SupersededHello);
+        }
+        let mine = self.remembered_of(&stamp.certificate);
+        if mine >= Self::PER_CERTIFICATE {
             return Err(Refusal::CertificateFlood);
         }
-        if self.seen.len() >= Self::MAX_REMEMBERED {
+        if self.seen.len() >= Self::MAX_REMEMBERED && !self.make_room(mine) {
             return Err(Refusal::HandshakeFlood);
         }
         *self.per_certificate.entry(stamp.certificate).or_default() += 1;
         self.seen.insert(stamp.digest, at);
-        self.order.push_back((at, stamp.digest, stamp.certificate));
+        self.order
+            .push_back((at, stamp.digest, stamp.certificate, stamp.sent_unix_ms));
         Ok(())
+    }
+
+    /// The memory is full and a certificate with `newcomer` Hellos remembered asks: forget the
+    /// oldest Hello of the certificate with the most remembered (the lowest fingerprint among
+    /// equals), if that one has at least `newcomer + 2`, and raise its floor so the forgotten
+    /// Hello cannot be replayed. Several flooding keys then hold off nobody else: each new
+    /// certificate takes its place from the biggest, and the biggest cannot take it back.
+    /// Whether room was made.
+    fn make_room(&mut self, newcomer: usize) -> bool {
+        let Some((&certificate, &most)) = self
+            .per_certificate
+            .iter()
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+        else {
+            return false;
+        };
+        // A floor per certificate, at most as many as Hellos remembered: past that, the old
+        // answer (wait for the window).
+        if most < newcomer + 2
+            || (self.floors.len() >= Self::MAX_REMEMBERED
+                && !self.floors.contains_key(&certificate))
+        {
+            return false;
+        }
+        let Some(i) = self.order.iter().position(|(_, _, c, _)| *c == certificate) else {
+            return false;
+        };
+        let (when, sent) = (self.order[i].0, self.order[i].3);
+        self.forget(i);
+        let floor = self.floors.entry(certificate).or_insert((sent, when));
+        *floor = (floor.0.max(sent), floor.1.max(when));
+        self.evicted += 1;
+        true
+    }
+
+    /// Forget the `i`-th remembered Hello (oldest first).
+    fn forget(&mut self, i: usize) {
+        let Some((_, digest, certificate, _)) = self.order.remove(i) else {
+            return;
+        };
+        self.seen.remove(&digest);
+        if let Some(n) = self.per_certificate.get_mut(&certificate) {
+            *n -= 1;
+            if *n == 0 {
+                self.per_certificate.remove(&certificate);
+            }
+        }
+    }
+
+    /// Hellos forgotten early to make room for a certificate with fewer remembered.
+    pub fn evicted(&self) -> u64 {
+        self.evicted
     }
 
     /// Hellos remembered now.
@@ -228,17 +296,87 @@ mod tests {
         for i in 0..Freshness::MAX_REMEMBERED {
             assert_eq!(f.check(t, &nth(i, (i % 8) as u8)), Ok(()), "hello {i}");
         }
-        assert_eq!(f.check(t, &nth(0, 0xEE)), Err(Refusal::HandshakeFlood));
+        // Full, and a ninth certificate asks: it takes the place of the oldest Hello of one
+        // with the most (the lowest fingerprint of the eight), which then asks in vain.
+        assert_eq!(f.check(t, &nth(0, 0xEE)), Ok(()));
         assert_eq!(f.remembered(), Freshness::MAX_REMEMBERED);
-        assert_eq!(f.remembered_of(&Digest([0xEE; 32])), 0);
-        // Once the window has passed twice, new Hellos are taken again.
+        assert_eq!(f.remembered_of(&Digest([0; 32])), 127);
+        assert_eq!(f.evicted(), 1);
+        let mut later_zero = nth(5_000, 0);
+        later_zero.sent_unix_ms += 1;
+        assert_eq!(f.check(t, &later_zero), Err(Refusal::HandshakeFlood));
+        // Once the window has passed twice, everything is forgotten and new Hellos are taken.
         let later = t + 2 * Freshness::WINDOW;
-        let mut fresh = nth(0, 0xEE);
+        let mut fresh = nth(1, 0xEE);
         fresh.sent_unix_ms += 60_000;
         fresh.received_unix_ms += 60_000;
         assert_eq!(f.check(later, &fresh), Ok(()));
         assert_eq!(f.remembered(), 1);
         assert_eq!(f.remembered_of(&Digest([0; 32])), 0);
+        assert!(f.floors.is_empty(), "floors go with what they stand for");
+    }
+
+    /// Issue #13/#18: four keys flooding together used to fill the memory (a quarter each) and
+    /// hold off every other console's next session for a minute. By fair share every other
+    /// certificate still gets in, the flooders get nothing back, and a forgotten Hello cannot
+    /// be replayed (its certificate's floor).
+    #[test]
+    fn four_flooding_keys_hold_off_nobody_and_what_they_lose_cannot_be_replayed() {
+        let mut f = Freshness::default();
+        let t = Time::from_millis(5_000);
+        let signed = |i: usize, cert: u8, ms: i64| {
+            let mut s = nth(i, cert);
+            s.sent_unix_ms = NOW + ms;
+            s.received_unix_ms = NOW + ms;
+            s
+        };
+        // Four keys, a Hello a millisecond each, until they fill the memory.
+        let mut first_of: [Option<HelloStamp>; 4] = Default::default();
+        for i in 0..Freshness::MAX_REMEMBERED {
+            let k = i % 4;
+            let s = signed(i, 0xF0 + k as u8, i as i64);
+            first_of[k].get_or_insert(s.clone());
+            assert_eq!(
+                f.check(t + Duration::from_millis(i as u64), &s),
+                Ok(()),
+                "{i}"
+            );
+        }
+        // They keep flooding: refused, for their share (or the whole memory) is full.
+        for i in 1024..4096 {
+            let s = signed(i, 0xF0 + (i % 4) as u8, i as i64);
+            let got = f.check(t + Duration::from_millis(i as u64), &s);
+            assert!(
+                matches!(
+                    got,
+                    Err(Refusal::CertificateFlood | Refusal::HandshakeFlood)
+                ),
+                "{i}: {got:?}"
+            );
+        }
+        // 200 consoles of their own certificates, a Hello each, all taken.
+        let at = t + Duration::from_secs(5);
+        for c in 0..200usize {
+            let mut s = signed(100_000 + c, 0, 5_000);
+            s.certificate.0[..8].copy_from_slice(&(c as u64).to_le_bytes());
+            assert_eq!(f.check(at, &s), Ok(()), "console {c}");
+        }
+        assert_eq!(f.remembered(), Freshness::MAX_REMEMBERED);
+        assert_eq!(f.evicted(), 200);
+        let flooders: usize = (0..4)
+            .map(|k| f.remembered_of(&Digest([0xF0 + k; 32])))
+            .sum();
+        assert_eq!(flooders, Freshness::MAX_REMEMBERED - 200);
+        // A flooder's first Hello, forgotten to make room, replayed while still fresh: refused.
+        let replay = first_of[0].clone().unwrap();
+        assert_eq!(f.check(at, &replay), Err(Refusal::SupersededHello));
+        // A flooder's new Hello, signed later: the memory is full and it has the most, so it
+        // waits; it takes no place back from a console with one.
+        assert_eq!(
+            f.check(at, &signed(9_999, 0xF0, 6_000)),
+            Err(Refusal::HandshakeFlood)
+        );
+        assert_eq!(f.remembered(), Freshness::MAX_REMEMBERED);
     }
 
     #[test]

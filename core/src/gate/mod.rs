@@ -18,7 +18,10 @@
 //! - The table is bounded ([`Gate::MAX_SESSIONS`]): a flood of handshakes cannot grow it, and
 //!   one certificate holds at most half of it ([`Gate::MAX_SESSIONS_PER_CERTIFICATE`]), and a
 //!   session from which nothing authenticated ever came is closed
-//!   ([`Gate::NEVER_HEARD_CLOSE`]): a handshake alone cannot hold a place in the table.
+//!   ([`Gate::NEVER_HEARD_CLOSE`]): a handshake alone cannot hold a place in the table. A full
+//!   table is shared fairly ([`Gate::admit_protecting`]): a certificate with fewer sessions
+//!   takes the newest of the one with the most, so keys whose sessions keep sending cannot
+//!   hold it against another console, and the authority holder's session is never taken.
 //! - A certificate on the site's revoked list opens nothing ([`Gate::with_revoked`]): one person's
 //!   certificate is locked out without re-issuing everybody's.
 //! - Where the site lists the operators credentialed to drive there ([`CertPolicy::operators`]),
@@ -188,6 +191,11 @@ pub enum Refusal {
     /// This Hello was already taken.
     #[error("replayed hello")]
     ReplayedHello,
+    /// Signed no later than a Hello of its certificate the site forgot early to make room in a
+    /// flood ([`Freshness`]): it may be that Hello replayed. A console's next Hello, signed
+    /// later, is taken.
+    #[error("hello signed before one its certificate sent in a flood; send a new one")]
+    SupersededHello,
     /// Too many Hellos within the freshness window.
     #[error("too many handshakes; try again shortly")]
     HandshakeFlood,
@@ -226,6 +234,7 @@ impl Refusal {
             Refusal::NotCredentialed => "not_credentialed",
             Refusal::StaleHello => "stale_hello",
             Refusal::ReplayedHello => "replayed_hello",
+            Refusal::SupersededHello => "superseded_hello",
             Refusal::HandshakeFlood => "handshake_flood",
             Refusal::CertificateFlood => "certificate_flood",
             Refusal::CertificateSessions => "certificate_sessions",
@@ -285,6 +294,12 @@ pub struct GateCounts {
     /// Sessions closed because nothing authenticated came from them within
     /// [`Gate::NEVER_HEARD_CLOSE`] of their admission.
     pub never_heard_closed: u64,
+    /// Sessions closed to make room in a full table for a certificate with fewer open
+    /// ([`Gate::admit_protecting`]).
+    pub evicted: u64,
+    /// Hellos forgotten early to make room in a full freshness memory for a certificate with
+    /// fewer remembered ([`Freshness::check`]).
+    pub hellos_forgotten: u64,
     /// Proctor messages relayed.
     pub proctor_relayed: u64,
     /// Proctor messages refused (gate, limits, role, rate).
@@ -371,9 +386,30 @@ impl Gate {
         at: Time,
         session: SessionId,
         role: CertRole,
-        (key, down_key): (&SessionKey, &SessionKey),
+        keys: (&SessionKey, &SessionKey),
         hello: &HelloStamp,
     ) -> Result<Role, Refusal> {
+        self.admit_protecting(at, session, role, keys, hello, &[])
+            .map(|(role, _)| role)
+    }
+
+    /// [`Self::admit`], making room in a full table by fair share: when every place is taken,
+    /// a certificate with fewer sessions open than another's takes the newest session of the
+    /// certificate with the most, provided that one still has more than the newcomer's after
+    /// (so two flooding keys cannot hold the table against a third, and a re-admitted flooder
+    /// never takes a place back from a console with fewer). No session in `protect` (the
+    /// authority holder, the pending request) is ever taken. Returns the role and the session
+    /// closed to make room, if one was; the caller closes it in the supervisor
+    /// ([`crate::record::journal::apply`]).
+    pub fn admit_protecting(
+        &mut self,
+        at: Time,
+        session: SessionId,
+        role: CertRole,
+        (key, down_key): (&SessionKey, &SessionKey),
+        hello: &HelloStamp,
+        protect: &[SessionId],
+    ) -> Result<(Role, Option<SessionId>), Refusal> {
         // Who it is first, then whether the Hello is fresh: only a Hello that could open a
         // session is remembered, so a revoked, uncredentialed or staff certificate asking again
         // and again cannot fill the freshness memory and hold off everybody else's sessions.
@@ -388,8 +424,8 @@ impl Gate {
                     session,
                     (role, hello.certificate),
                     sup_role,
-                    key,
-                    down_key,
+                    (key, down_key),
+                    protect,
                 )
             });
         match result {
@@ -420,9 +456,9 @@ impl Gate {
         session: SessionId,
         (role, certificate): (CertRole, Digest),
         sup_role: Role,
-        key: &SessionKey,
-        down_key: &SessionKey,
-    ) -> Result<Role, Refusal> {
+        (key, down_key): (&SessionKey, &SessionKey),
+        protect: &[SessionId],
+    ) -> Result<(Role, Option<SessionId>), Refusal> {
         if self.sessions.contains_key(&session) {
             return Err(Refusal::DuplicateSession);
         }
@@ -434,8 +470,14 @@ impl Gate {
         if of_certificate >= Self::MAX_SESSIONS_PER_CERTIFICATE {
             return Err(Refusal::CertificateSessions);
         }
+        let mut evicted = None;
         if self.sessions.len() >= Self::MAX_SESSIONS {
-            return Err(Refusal::TableFull);
+            let victim = self
+                .fair_share_victim(of_certificate, protect)
+                .ok_or(Refusal::TableFull)?;
+            self.sessions.remove(&victim);
+            self.counts.evicted += 1;
+            evicted = Some(victim);
         }
         self.sessions.insert(
             session,
@@ -449,7 +491,33 @@ impl Gate {
                 heard: heard::Heard::default(),
             },
         );
-        Ok(sup_role)
+        Ok((sup_role, evicted))
+    }
+
+    /// The session a newcomer whose certificate has `newcomer` sessions open may take in a
+    /// full table: the newest unprotected session of the certificate with the most open (the
+    /// lowest fingerprint among equals), if that certificate has at least `newcomer + 2`.
+    fn fair_share_victim(&self, newcomer: usize, protect: &[SessionId]) -> Option<SessionId> {
+        let mut open: BTreeMap<Digest, usize> = BTreeMap::new();
+        for e in self.sessions.values() {
+            *open.entry(e.certificate).or_default() += 1;
+        }
+        let (certificate, most) = open
+            .iter()
+            .filter(|(c, _)| {
+                self.sessions
+                    .iter()
+                    .any(|(s, e)| e.certificate == **c && !protect.contains(s))
+            })
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))?;
+        if *most < newcomer + 2 {
+            return None;
+        }
+        self.sessions
+            .iter()
+            .filter(|(s, e)| e.certificate == *certificate && !protect.contains(s))
+            .max_by_key(|(s, e)| (e.admitted, **s))
+            .map(|(s, _)| *s)
     }
 
     /// Check one envelope as it arrived at `at`: known session, valid tag, decodable body. A
@@ -622,7 +690,10 @@ impl Gate {
 
     /// What the gate counted.
     pub fn counts(&self) -> GateCounts {
-        self.counts
+        GateCounts {
+            hellos_forgotten: self.hellos.evicted(),
+            ..self.counts
+        }
     }
 }
 

@@ -163,11 +163,127 @@ fn one_certificate_holds_at_most_half_the_table_and_others_still_open() {
             "session {n}"
         );
     }
-    assert_eq!(open(&mut g, 232, 0x07), Err(Refusal::TableFull));
+    // Full: a certificate with none open still gets in, taking the flooding key's newest
+    // session (its fair share), and the flooder cannot take it back.
+    assert_eq!(open(&mut g, 232, 0x07), Ok(Role::Observer));
+    assert_eq!(g.len(), Gate::MAX_SESSIONS);
+    assert_eq!(
+        g.role(SessionId(31)),
+        None,
+        "the flooder's newest session made room"
+    );
+    assert_eq!(g.counts().evicted, 1);
+    assert_eq!(open(&mut g, 233, 0xF1), Err(Refusal::TableFull));
     // When one of the key's sessions closes, it may open one more, and only one.
     assert!(g.close(SessionId(0)));
-    assert_eq!(open(&mut g, 233, 0xF1), Ok(Role::Observer));
-    assert_eq!(open(&mut g, 234, 0xF1), Err(Refusal::CertificateSessions));
+    assert_eq!(open(&mut g, 234, 0xF1), Ok(Role::Observer));
+    assert_eq!(open(&mut g, 235, 0xF1), Err(Refusal::TableFull));
+}
+
+/// Issue #13/#18: two keys whose sessions keep sending used to hold the whole table (32 each,
+/// heard from, so never closed as silent) against every other console. By fair share, each
+/// new certificate takes a place from the key with the most, the flooders cannot take them
+/// back, and the authority holder's session is never the one taken.
+#[test]
+fn two_flooding_keys_cannot_hold_the_table_against_a_third_and_the_holder_keeps_its_place() {
+    let mut g = Gate::new();
+    let open = |g: &mut Gate, n: u64, cert: u8, protect: &[SessionId]| {
+        let k = key(n as u8);
+        let mut digest = [cert; 32];
+        digest[..8].copy_from_slice(&n.to_le_bytes());
+        let hello = HelloStamp {
+            certificate: Digest([cert; 32]),
+            ..stamp(digest)
+        };
+        g.admit_protecting(
+            Time::from_millis(n),
+            SessionId(n),
+            CertRole::Operator,
+            (&k, &down(&k)),
+            &hello,
+            protect,
+        )
+    };
+    // Key A's first session holds authority; A and B fill the table, 32 each.
+    let holder = SessionId(0);
+    for n in 0..64 {
+        let cert = if n < 32 { 0xA1 } else { 0xB1 };
+        assert_eq!(
+            open(&mut g, n, cert, &[holder]),
+            Ok((Role::Operator, None)),
+            "session {n}"
+        );
+    }
+    // Both keep asking: refused, the table is theirs already.
+    for n in 64..200 {
+        let cert = if n % 2 == 0 { 0xA1 } else { 0xB1 };
+        assert_eq!(
+            open(&mut g, n, cert, &[holder]),
+            Err(Refusal::CertificateSessions),
+            "session {n}"
+        );
+    }
+    // Sixteen other consoles, each its own certificate, all get in; each takes the newest
+    // session of whichever flooder has the most at the time.
+    for (i, n) in (1000..1016u64).enumerate() {
+        let got = open(&mut g, n, 0x10 + i as u8, &[holder]);
+        let (role, evicted) = got.unwrap_or_else(|e| panic!("console {i}: {e:?}"));
+        assert_eq!(role, Role::Operator);
+        let evicted = evicted.expect("room was made");
+        assert_ne!(evicted, holder);
+        assert!(evicted.0 < 64, "a flooder's session, not {evicted:?}");
+    }
+    assert_eq!(g.len(), Gate::MAX_SESSIONS);
+    assert_eq!(g.counts().evicted, 16);
+    let of = |g: &Gate, c: u8| {
+        g.sessions
+            .values()
+            .filter(|e| e.certificate == Digest([c; 32]))
+            .count()
+    };
+    assert_eq!((of(&g, 0xA1), of(&g, 0xB1)), (24, 24));
+    assert!(g.role(holder).is_some(), "the holder keeps its place");
+    // A flooder asking again cannot take a place back from a console with fewer.
+    for n in 2000..2100 {
+        let cert = if n % 2 == 0 { 0xA1 } else { 0xB1 };
+        assert_eq!(
+            open(&mut g, n, cert, &[holder]),
+            Err(Refusal::TableFull),
+            "{n}"
+        );
+    }
+    // The holder's own key with two sessions in a table of one-session keys: a newcomer takes
+    // the key's other session, never the holder's; the next newcomer finds nothing to take.
+    let mut g = Gate::new();
+    let holder = SessionId(1);
+    assert!(open(&mut g, 1, 0xC1, &[]).is_ok());
+    assert!(open(&mut g, 2, 0xC1, &[holder]).is_ok());
+    for n in 3..65u64 {
+        let k = key(n as u8);
+        let mut cert = [0x77; 32];
+        cert[..8].copy_from_slice(&n.to_le_bytes());
+        let mut digest = [0x78; 32];
+        digest[..8].copy_from_slice(&n.to_le_bytes());
+        let hello = HelloStamp {
+            certificate: Digest(cert),
+            ..stamp(digest)
+        };
+        let got = g.admit(
+            Time::from_millis(n),
+            SessionId(n),
+            CertRole::Observer,
+            (&k, &down(&k)),
+            &hello,
+        );
+        assert!(got.is_ok(), "{n}: {got:?}");
+    }
+    assert_eq!(g.len(), Gate::MAX_SESSIONS);
+    assert_eq!(
+        open(&mut g, 100, 0xD1, &[holder]),
+        Ok((Role::Operator, Some(SessionId(2))))
+    );
+    assert_eq!(open(&mut g, 101, 0xD2, &[holder]), Err(Refusal::TableFull));
+    assert!(g.role(holder).is_some());
 }
 
 #[test]

@@ -286,11 +286,24 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
             down_key,
             hello,
         } => {
-            let admitted = gate.admit(*at, *session, *role, (key, down_key), hello);
-            if let Ok(role) = admitted {
+            // The authority holder and the pending request keep their places whatever the
+            // table's fair share asks (Gate::admit_protecting).
+            let protect: Vec<SessionId> = match sup.authority() {
+                crate::supervisor::Authority::Remote(s) => Some(s),
+                _ => None,
+            }
+            .into_iter()
+            .chain(sup.pending_request())
+            .collect();
+            let admitted =
+                gate.admit_protecting(*at, *session, *role, (key, down_key), hello, &protect);
+            if let Ok((role, evicted)) = admitted {
+                if let Some(evicted) = evicted {
+                    sup.close_session(*at, evicted);
+                }
                 sup.register_session(*at, *session, role);
             }
-            Output::Admission(admitted)
+            Output::Admission(admitted.map(|(role, _)| role))
         }
         Input::Proctor { at, bytes } => Output::Proctor(gate.open_proctor(*at, &bytes.0)),
         Input::Envelope { at, bytes } => Output::Envelope(

@@ -366,10 +366,18 @@ impl ControlLoop {
                         down_key,
                         hello,
                     };
+                    let evicted_before = self.gate.counts().evicted;
                     let out = self.call(input);
                     let answer = match out {
                         Output::Admission(Ok(_)) => {
                             *self.report.sessions.entry(role.common_name()).or_default() += 1;
+                            if self.gate.counts().evicted > evicted_before {
+                                let detail = format!(
+                                    "the session table was full: a session of the certificate with the most open was closed for session {:016x}",
+                                    session.0
+                                );
+                                self.security(at, "session_evicted", detail);
+                            }
                             Ok(())
                         }
                         Output::Admission(Err(refusal)) => {
@@ -853,6 +861,8 @@ impl ControlLoop {
         report.handshakes_refused = gate.admissions_refused;
         report.replayed_hellos = gate.replayed_hellos;
         report.never_heard_closed = gate.never_heard_closed;
+        report.sessions_evicted = gate.evicted;
+        report.hellos_forgotten = gate.hellos_forgotten;
         report.sessions_open_at_end = self.gate.len();
         report.tls_refused = self.tls_refused.load(Ordering::Relaxed);
         report.zenoh_threads_realtime = self.zenoh_priority.raised;

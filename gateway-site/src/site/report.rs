@@ -63,6 +63,12 @@ pub struct SiteReport {
     /// Sessions closed because nothing authenticated ever came from them
     /// (`gateway_core::gate::Gate::NEVER_HEARD_CLOSE`).
     pub never_heard_closed: u64,
+    /// Sessions closed to make room in a full table for a certificate with fewer sessions
+    /// open (`gateway_core::gate::Gate::admit_protecting`).
+    pub sessions_evicted: u64,
+    /// Hellos forgotten early to make room for a certificate with fewer remembered
+    /// (`gateway_core::gate::freshness`).
+    pub hellos_forgotten: u64,
     /// Hellos not verified because the handshake queue (64) was full, answered that the site is
     /// busy: a flood, or more consoles asking at once than the thread verifies (each pauses and
     /// asks again until its connect timeout, `gateway_core::pacing`).
