@@ -164,6 +164,33 @@ pub fn transform(device: &str, timestamp: u64, m: &[[f32; 4]; 3]) -> Vec<u8> {
     message("TRANSFORM", device, timestamp, &body)
 }
 
+/// The upper 3×4 of the pose `rotation` at `translation_mm`, as [`transform`] sends it.
+pub fn pose_rows(
+    rotation: &nalgebra::UnitQuaternion<f64>,
+    translation_mm: nalgebra::Vector3<f64>,
+) -> [[f32; 4]; 3] {
+    let r = rotation.to_rotation_matrix();
+    let m = r.matrix();
+    std::array::from_fn(|i| {
+        [
+            m[(i, 0)] as f32,
+            m[(i, 1)] as f32,
+            m[(i, 2)] as f32,
+            translation_mm[i] as f32,
+        ]
+    })
+}
+
+/// The predicted wire tip's pose from the steerable segment's base and free end, mm: at the
+/// free end, z along the tip (a tip along −z gets a half turn about x). Both gateways send
+/// `TipToRobotBase` this way.
+pub fn tip_rows(base_mm: nalgebra::Vector3<f64>, end_mm: nalgebra::Vector3<f64>) -> [[f32; 4]; 3] {
+    use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+    let r = Rotation3::rotation_between(&Vector3::z(), &(end_mm - base_mm))
+        .unwrap_or_else(|| Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    pose_rows(&UnitQuaternion::from_rotation_matrix(&r), end_mm)
+}
+
 /// A POSITION: a position in mm and an orientation quaternion (x, y, z, w).
 pub fn position(device: &str, timestamp: u64, p: [f32; 3], q: [f32; 4]) -> Vec<u8> {
     let mut body = Vec::with_capacity(28);

@@ -148,6 +148,11 @@ pub struct Cli {
     /// No viewer.
     #[arg(long)]
     pub no_viewer: bool,
+    /// Serve OpenIGTLink (3D Slicer's OpenIGTLinkIF) on this loopback address: the frames this
+    /// console shows, the magnet and tip poses, the site's state; read-only. Off by default
+    /// (the site's own server takes 18944; the demo gives the console 18945).
+    #[arg(long)]
+    pub igtl: Option<std::net::SocketAddr>,
     /// Ask for authority only when the operator asks on the console page (a proctor with an
     /// operator certificate), not on start nor whenever it is free.
     #[arg(long)]
@@ -216,6 +221,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         epoch: None,
         record_dir: (!cli.no_record).then_some(cli.record_dir),
         viewer: (!cli.no_viewer).then_some(cli.viewer),
+        igtl: cli.igtl,
         ask_for_authority: !cli.ask_when_told,
         #[cfg(feature = "fault-injection")]
         faults: match faults(

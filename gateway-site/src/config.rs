@@ -342,6 +342,17 @@ pub struct IgtlConfig {
     pub max_clients: usize,
 }
 
+impl IgtlConfig {
+    /// What the server takes.
+    pub fn serve_options(&self) -> gateway_link::igtl::ServeOptions {
+        gateway_link::igtl::ServeOptions {
+            listen: self.listen,
+            rate_hz: self.rate_hz,
+            max_clients: self.max_clients,
+        }
+    }
+}
+
 impl Default for IgtlConfig {
     fn default() -> Self {
         Self {

@@ -25,7 +25,6 @@
 pub mod cli;
 pub mod config;
 pub mod drivers;
-pub mod igtl;
 pub mod imaging;
 pub mod panel;
 pub mod plan;

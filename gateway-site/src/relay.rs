@@ -27,7 +27,7 @@ use gateway_link::stats::Distribution;
 use gateway_link::video::{ServerStats, VideoServer};
 use gateway_link::EpochClock;
 
-use crate::config::FluoroConfig;
+use crate::config::{FluoroConfig, PlaneConfig};
 use crate::imaging::{FluoroSource, SourceFrame, TwinInput, WireView};
 
 /// What the relay thread shares with the control loop.
@@ -57,7 +57,7 @@ pub struct RelayIo {
     pub epoch: Instant,
     /// The OpenIGTLink server's feed, if it is on: each live frame's raw pixels and where they
     /// lie (the configured C-arm of each plane).
-    pub igtl: Option<Arc<crate::igtl::Feed>>,
+    pub igtl: Option<Arc<gateway_link::igtl::Feed>>,
     /// The patient frame's origin in the robot base frame, mm: the phantom sits at the
     /// supervisor's field target, axes parallel (`imaging::twin`), so an image's centre in the
     /// robot base frame is this plus the configured isocentre.
@@ -347,19 +347,14 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
                 io.igtl.as_ref().filter(|feed| feed.wanted()),
                 config.planes.get(usize::from(f.plane)),
             ) {
-                let carm = crate::imaging::xray::CArm {
-                    lao_deg: plane.lao_deg,
-                    cranial_deg: plane.cranial_deg,
-                    pixels: config.pixels,
-                    ..Default::default()
-                };
+                let carm = carm_of(&config, plane);
                 let unix_ns = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.as_nanos() as u64)
                     .saturating_sub(captured.elapsed().as_nanos() as u64);
                 feed.on_frame(
                     f.plane,
-                    crate::igtl::PlaneFrame {
+                    gateway_link::igtl::PlaneFrame {
                         id,
                         unix_ns,
                         geometry: carm.image_geometry(
@@ -369,7 +364,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
                             f.width,
                             f.height,
                         ),
-                        pixels: f.pixels.clone(),
+                        pixels: gateway_link::igtl::FramePixels::U16(f.pixels.clone()),
                     },
                 );
             }
@@ -411,4 +406,39 @@ fn record_image(
         format: codec.format(),
     };
     rec.record_bulk(topic, at, value);
+}
+
+/// A plane's C-arm as the fluoroscopy configuration sets it.
+fn carm_of(config: &FluoroConfig, plane: &PlaneConfig) -> crate::imaging::xray::CArm {
+    crate::imaging::xray::CArm {
+        lao_deg: plane.lao_deg,
+        cranial_deg: plane.cranial_deg,
+        pixels: config.pixels,
+        ..Default::default()
+    }
+}
+
+/// Each plane's full-size geometry for the consoles' scene (issue #16: a console's OpenIGTLink
+/// server places its frames as this site's server does, [`ScenePlane::geometry`]):
+/// `patient_origin_mm` is the field target, the planes' isocentre is offset from it.
+pub fn scene_planes(
+    config: &FluoroConfig,
+    patient_origin_mm: [f64; 3],
+) -> Vec<gateway_core::protocol::site_to_remote::ScenePlane> {
+    let iso: [f64; 3] = std::array::from_fn(|k| patient_origin_mm[k] + config.isocentre_mm[k]);
+    let full = u16::try_from(config.pixels).unwrap_or(u16::MAX);
+    config
+        .planes
+        .iter()
+        .take(2)
+        .map(|plane| {
+            let g = carm_of(config, plane).image_geometry(iso, full, full);
+            gateway_core::protocol::site_to_remote::ScenePlane {
+                detector_px: full,
+                spacing_mm: g.spacing[0],
+                directions: g.directions,
+                centre: g.centre,
+            }
+        })
+        .collect()
 }

@@ -10,6 +10,7 @@
 //! | [`video`] | the fluoroscopy link's two ends (quinn, mutual TLS): the site's [`video::VideoServer`], the remote's [`video::VideoClient`]; the send policy is core's [`gateway_core::fluoro::feed`] |
 //! | [`recorder`] | the recorder shell: bounded queues, a writer thread, a signed MCAP file (format in `gateway_core::record`) |
 //! | [`rt`] | thread priorities: real-time loops, zenoh's threads just below, background work at nice 10 |
+//! | [`igtl`] | the OpenIGTLink server (3D Slicer, PLUS): fluoroscopy, the magnet and tip poses, the supervisor's status, read-only, loopback |
 //! | [`foxglove`] | the live Foxglove WebSocket: the recording's channels as the recorder writes them, loopback, read-only |
 //! | [`http`] | the pages' HTTP/1.1 server with its limits (the operator's console, the staff panel) |
 //! | [`clock`] | the epoch clock: the only conversion from a clock reading to core's `Time` |
@@ -26,6 +27,7 @@
 pub mod clock;
 pub mod foxglove;
 pub mod http;
+pub mod igtl;
 pub mod recorder;
 pub mod rt;
 pub mod shutdown;

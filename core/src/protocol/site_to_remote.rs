@@ -157,6 +157,38 @@ pub struct ScenePose {
     pub axis: [f32; 3],
 }
 
+/// Where a fluoroscopy plane's image lies at full size, as the site's C-arm geometry says
+/// (issue #16): a console's OpenIGTLink server places the frames it shows as the site's own
+/// server does. Millimetres, the robot's base frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenePlane {
+    /// The detector's width and height in pixels: a frame's full size (the site's adaptation
+    /// sends smaller ones, spaced wider).
+    pub detector_px: u16,
+    /// Millimetres per pixel at the isocentre plane, at full size.
+    pub spacing_mm: f32,
+    /// Unit directions of the image's columns (i), rows (j) and the beam (k).
+    pub directions: [[f32; 3]; 3],
+    /// The image's centre (the plane's isocentre), mm.
+    pub centre: [f32; 3],
+}
+
+impl ScenePlane {
+    /// Where a `width` × `height` frame of this plane lies: the spacing scaled by how much
+    /// smaller than the detector it is.
+    pub fn geometry(&self, width: u16, height: u16) -> crate::igtl::ImageGeometry {
+        let full = f32::from(self.detector_px.max(1));
+        let scale = |n: u16| self.spacing_mm * full / f32::from(n.max(1));
+        crate::igtl::ImageGeometry {
+            size: [width, height],
+            spacing: [scale(width), scale(height), scale(width)],
+            directions: self.directions,
+            centre: self.centre,
+        }
+    }
+}
+
 /// A keep-out volume as the console draws it (millimetres, the robot's base frame).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
@@ -231,6 +263,14 @@ pub struct SiteScene {
     /// judges against it. None from a site that did not publish it.
     #[serde(default)]
     pub policy: Option<crate::supervisor::LinkPolicy>,
+    /// The magnet's orientation as a unit quaternion (x, y, z, w), robot base frame: with
+    /// `magnet_center`, its full pose (a console's OpenIGTLink TRANSFORM). None from a site
+    /// that did not publish it.
+    #[serde(default)]
+    pub magnet_rotation: Option<[f32; 4]>,
+    /// Each fluoroscopy plane's geometry (A, then B), at most 2; empty without fluoroscopy.
+    #[serde(default)]
+    pub fluoro_planes: Vec<ScenePlane>,
 }
 
 /// Why a scene was refused.
@@ -262,6 +302,9 @@ impl SiteScene {
         if self.poses.iter().any(|p| p.name.len() > MAX_POSE_NAME) {
             return Err(SceneError::TooMany("pose name"));
         }
+        if self.fluoro_planes.len() > 2 {
+            return Err(SceneError::TooMany("fluoro planes"));
+        }
         let finite = |name: &'static str, v: &[f32]| {
             if v.iter().all(|x| x.is_finite()) {
                 Ok(())
@@ -281,6 +324,16 @@ impl SiteScene {
         for p in &self.poses {
             finite("pose", &p.center)?;
             finite("pose", &p.axis)?;
+        }
+        for p in &self.fluoro_planes {
+            finite("fluoro plane", &[p.spacing_mm])?;
+            finite("fluoro plane", &p.centre)?;
+            for d in &p.directions {
+                finite("fluoro plane", d)?;
+            }
+        }
+        if let Some(q) = &self.magnet_rotation {
+            finite("magnet rotation", q)?;
         }
         finite("magnet", &self.magnet_center)?;
         finite("magnet axis", &self.magnet_axis)?;

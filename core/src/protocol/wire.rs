@@ -900,6 +900,16 @@ mod tests {
                     .ok()
                 })
                 .map(|s| s.link_policy()),
+            magnet_rotation: Some([0.0, -0.70710677, 0.0, 0.70710677]),
+            fluoro_planes: vec![
+                crate::protocol::site_to_remote::ScenePlane {
+                    detector_px: 1024,
+                    spacing_mm: 0.2963,
+                    directions: [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
+                    centre: [646.0, 0.0, 255.0],
+                };
+                2
+            ],
         };
         let msg = SiteToRemote::Scene(Box::new(scene.clone()));
         let sealed = seal(&msg, [(SessionId(5), &k)]);
@@ -920,7 +930,24 @@ mod tests {
         let mut many_poses = scene.clone();
         many_poses.poses =
             vec![many_poses.poses[0].clone(); crate::protocol::site_to_remote::MAX_SCENE_POSES + 1];
-        for bad in [too_long, not_finite, bad_pose, long_name, many_poses] {
+        let mut three_planes = scene.clone();
+        three_planes
+            .fluoro_planes
+            .push(three_planes.fluoro_planes[0]);
+        let mut bad_plane = scene.clone();
+        bad_plane.fluoro_planes[1].directions[2][0] = f32::NAN;
+        let mut bad_rotation = scene.clone();
+        bad_rotation.magnet_rotation = Some([f32::INFINITY, 0.0, 0.0, 1.0]);
+        for bad in [
+            too_long,
+            not_finite,
+            bad_pose,
+            long_name,
+            many_poses,
+            three_planes,
+            bad_plane,
+            bad_rotation,
+        ] {
             let b = seal(&SiteToRemote::Scene(Box::new(bad)), [(SessionId(5), &k)]);
             assert_eq!(
                 unseal(&b, SessionId(5), &k),

@@ -72,6 +72,11 @@ pub struct RemoteSettings {
     pub record_dir: Option<PathBuf>,
     /// Serve the fluoroscopy viewer page here (None: no viewer). Loopback only.
     pub viewer: Option<std::net::SocketAddr>,
+    /// Serve OpenIGTLink here for a 3D Slicer on this machine (issue #16: a server at both
+    /// gateways): the frames this console shows, the magnet and tip poses from the site's scene,
+    /// the site's state. None: off (the default). Loopback only: OpenIGTLink has no
+    /// authentication or encryption.
+    pub igtl: Option<std::net::SocketAddr>,
     /// The name of the site this console is for, signed into its Hello; the site refuses a
     /// Hello for a name its certificate does not carry. None: the first `connect` endpoint's
     /// host (what TLS checks too). Needed when a router is dialled instead of the site.
@@ -106,6 +111,7 @@ impl Default for RemoteSettings {
             epoch: None,
             record_dir: Some(PathBuf::from("recordings")),
             viewer: None,
+            igtl: None,
             video_connect: None,
             video: VideoPath::Link,
             site_name: None,
@@ -157,6 +163,9 @@ pub enum ConfigError {
     /// The viewer would be reachable from the network.
     #[error("the viewer must be on a loopback address (the page is not authenticated), got {0}")]
     ViewerNotLoopback(std::net::SocketAddr),
+    /// The OpenIGTLink server would be reachable from the network.
+    #[error("OpenIGTLink must be on a loopback address (it has no authentication or encryption), got {0}")]
+    IgtlNotLoopback(std::net::SocketAddr),
     /// No usable site name.
     #[error("site name {0:?}: give a DNS name or IP address of the site (one its certificate carries), at most 253 characters")]
     SiteName(String),
@@ -224,6 +233,9 @@ impl TryFrom<RemoteSettings> for RemoteConfig {
         }
         if let Some(v) = s.viewer.filter(|v| !v.ip().is_loopback()) {
             return Err(ConfigError::ViewerNotLoopback(v));
+        }
+        if let Some(a) = s.igtl.filter(|a| !a.ip().is_loopback()) {
+            return Err(ConfigError::IgtlNotLoopback(a));
         }
         let video_addr = match s.video {
             VideoPath::Zenoh => None,
@@ -355,6 +367,10 @@ mod tests {
                 connect: vec!["quic/127.0.0.1:7447#enable_mtls=false".into()],
                 ..Default::default()
             },
+            RemoteSettings {
+                igtl: Some("192.168.1.20:18944".parse().unwrap()),
+                ..Default::default()
+            },
         ];
         let errors: Vec<String> = bad
             .into_iter()
@@ -366,5 +382,9 @@ mod tests {
         assert!(errors[3].contains("loopback"), "{errors:?}");
         assert!(errors[4].contains("--video-connect"), "{errors:?}");
         assert!(errors[5].contains("enable_mtls=false"), "{errors:?}");
+        assert!(
+            errors[6].contains("OpenIGTLink must be on a loopback"),
+            "{errors:?}"
+        );
     }
 }

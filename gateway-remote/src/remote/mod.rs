@@ -56,6 +56,10 @@ pub struct RemoteReport {
     pub fluoro: crate::viewer::ViewStats,
     /// Where the viewer was served.
     pub viewer: Option<String>,
+    /// Where OpenIGTLink was served (`--igtl`).
+    pub igtl_url: Option<String>,
+    /// What the OpenIGTLink server did.
+    pub igtl: Option<gateway_link::igtl::IgtlStats>,
     /// The video link's counters.
     pub video_link: gateway_link::video::ClientStats,
     /// The frames that came through the routers instead (`--video zenoh`; None on the link).

@@ -254,6 +254,68 @@ fn console_status(
     .to_string()
 }
 
+/// The console's OpenIGTLink server's pose and status rate: 20 Hz, the site's default
+/// (`igtl.rate_hz`: Slicer's tracking panels refresh at about that).
+const IGTL_RATE_HZ: f64 = 20.0;
+/// Its clients at once: 4 (a Slicer or two on the operator's own machine).
+const IGTL_MAX_CLIENTS: usize = 4;
+
+/// A live frame this console showed, for its OpenIGTLink clients: placed where the site's
+/// scene says its plane lies; none before the scene has said.
+fn igtl_frame(
+    feed: &gateway_link::igtl::Feed,
+    scene: &Mutex<Option<Latest<SiteScene>>>,
+    f: &crate::viewer::Shown,
+) {
+    let h = &f.header;
+    if h.kind != gateway_core::fluoro::Kind::Live {
+        return;
+    }
+    let plane = scene.lock().ok().and_then(|s| {
+        s.as_ref()?
+            .0
+            .fluoro_planes
+            .get(usize::from(h.plane))
+            .copied()
+    });
+    let Some(plane) = plane else { return };
+    let age_ns = f.age_ms.map_or(0, |a| (a * 1e6) as u64);
+    feed.on_frame(
+        h.plane,
+        gateway_link::igtl::PlaneFrame {
+            id: h.id,
+            unix_ns: gateway_link::clock::unix_nanos().saturating_sub(age_ns),
+            geometry: plane.geometry(h.width, h.height),
+            pixels: gateway_link::igtl::FramePixels::U8(f.pixels.clone()),
+        },
+    );
+}
+
+/// The magnet's and the tip's poses from the site's newest scene, and its state, for this
+/// console's OpenIGTLink clients (the site's own server sends the same from its loop).
+fn igtl_pose(scene: &SiteScene, state: &SiteState) -> Option<gateway_link::igtl::Pose> {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    let [x, y, z, w] = scene.magnet_rotation?;
+    let rotation =
+        UnitQuaternion::from_quaternion(Quaternion::new(w.into(), x.into(), y.into(), z.into()));
+    let v = |p: [f32; 3]| Vector3::new(p[0].into(), p[1].into(), p[2].into());
+    let q = rotation.coords;
+    let st = State::from_code(state.state)?;
+    let reasons = Reason::from_bits_truncate(state.reasons);
+    let (status, state_name) = gateway_core::igtl::status_of(st, reasons);
+    Some(gateway_link::igtl::Pose {
+        unix_ns: gateway_link::clock::unix_nanos(),
+        magnet: gateway_core::igtl::pose_rows(&rotation, v(scene.magnet_center)),
+        magnet_quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
+        tip: scene
+            .tip
+            .map(|[base, end]| gateway_core::igtl::tip_rows(v(base), v(end))),
+        status,
+        state: state_name,
+        reasons: gateway_core::panel::reason_words(reasons).join("; "),
+    })
+}
+
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
 pub fn run(
     config: RemoteConfig,
@@ -469,9 +531,35 @@ pub fn run(
         ),
     };
     let decoder_stop = Arc::new(AtomicBool::new(false));
+    // OpenIGTLink for a Slicer on this machine (issue #16): the frames as this console shows
+    // them, placed by the site's C-arm geometry (its scene), and the poses and state.
+    let igtl = match config.igtl {
+        Some(listen) => {
+            let feed = Arc::new(gateway_link::igtl::Feed::default());
+            let options = gateway_link::igtl::ServeOptions {
+                listen,
+                rate_hz: IGTL_RATE_HZ,
+                max_clients: IGTL_MAX_CLIENTS,
+            };
+            let server = gateway_link::igtl::serve(&options, feed.clone(), shutdown.clone())
+                .with_context(|| format!("serving OpenIGTLink on {listen} (--igtl)"))?;
+            report.igtl_url = Some(format!("igtl://{}", server.addr));
+            if config.status_every.is_some() {
+                eprintln!("remote: OpenIGTLink at igtl://{}", server.addr);
+            }
+            Some((feed, server))
+        }
+        None => None,
+    };
     let decoder = {
         let rec = rec.clone();
+        let igtl_frames = igtl
+            .as_ref()
+            .map(|(feed, _)| (feed.clone(), latest_scene.clone()));
         sink.spawn_decoder(decoder_stop.clone(), local_ns, move |f| {
+            if let Some((feed, scene)) = igtl_frames.as_ref().filter(|(feed, _)| feed.wanted()) {
+                igtl_frame(feed, scene, f);
+            }
             if let Some(rec) = &rec {
                 let value = serde_json::json!({
                     "plane": f.header.plane,
@@ -549,6 +637,7 @@ pub fn run(
             .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
     };
     let mut next_console_status = Instant::now();
+    let mut next_igtl_pose = Instant::now();
     let mut link_window = LinkWindow::default();
     let mut live_verdict = LiveVerdict::new(handshake_time);
 
@@ -819,6 +908,15 @@ pub fn run(
                 .put(send(RemoteBody::Beat { seq: beat_seq })?)
                 .wait();
         }
+        if let (Some((feed, _)), Some((state, _))) = (&igtl, &latest) {
+            if feed.wanted() && Instant::now() >= next_igtl_pose {
+                next_igtl_pose = Instant::now() + Duration::from_secs_f64(1.0 / IGTL_RATE_HZ);
+                let scene = latest_scene.lock().ok().and_then(|s| s.clone());
+                if let Some(pose) = scene.and_then(|(scene, _)| igtl_pose(&scene, state)) {
+                    feed.on_pose(pose);
+                }
+            }
+        }
         if let Some(c) = &console {
             if Instant::now() >= next_console_status {
                 next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
@@ -939,6 +1037,9 @@ pub fn run(
     report.video_routers = video_routers.map(super::fanout::RouterVideo::finish);
     report.zenoh_threads_realtime = zenoh_priority.raised;
     decoder_stop.store(true, Ordering::Relaxed);
+    if let Some((_, server)) = igtl {
+        report.igtl = Some(server.finish());
+    }
     let _ = decoder.join();
     report.recording = recorder.map(Recorder::finish);
     report.states_received = states_received.load(Ordering::Relaxed);

@@ -67,7 +67,7 @@ pub struct Wiring {
     /// The staff panel page's end, if it is served.
     pub panel: Option<super::staff::StaffPanel>,
     /// The OpenIGTLink server's feed, if it is on.
-    pub igtl: Option<Arc<crate::igtl::Feed>>,
+    pub igtl: Option<Arc<gateway_link::igtl::Feed>>,
     /// Envelopes from the proctor key, and their arrival.
     pub proctor: Receiver<(Vec<u8>, Instant)>,
     /// Of those, dropped because their queue was full.
@@ -87,6 +87,8 @@ struct RelayLink {
     wire: Arc<Mutex<Option<crate::imaging::WireView>>>,
     /// The relay's stream id, named in every scene (None: no fluoroscopy).
     stream: Option<u64>,
+    /// Each plane's geometry, named in every scene (empty: no fluoroscopy).
+    planes: Vec<gateway_core::protocol::site_to_remote::ScenePlane>,
 }
 
 /// The site's fixed-rate loop and everything it owns.
@@ -177,6 +179,7 @@ impl ControlLoop {
             commands_accepted: Arc::new(AtomicU64::new(0)),
             wire: Arc::new(Mutex::new(None)),
             stream: None,
+            planes: Vec::new(),
         };
         if let Some(source) = drivers.fluoro.take() {
             // The relay runs on its own thread; the loop only learns of captures (for the
@@ -194,6 +197,10 @@ impl ControlLoop {
                 (wiring.frames.clone(), wiring.inbound_dropped.clone());
             let stream = crate::relay::random_stream();
             relay.stream = Some(stream);
+            relay.planes = crate::relay::scene_planes(
+                &config.file.fluoro,
+                config.settings.field_target.coords.map(|v| v * 1e3).into(),
+            );
             relay.thread = Some(crate::relay::spawn(
                 link,
                 &config.file.fluoro,
@@ -707,8 +714,14 @@ impl ControlLoop {
         if self.report.ticks.is_multiple_of(self.scene_every) {
             let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
             let field = (out.status.target_field_t, out.status.clearance_m);
-            let scene =
-                super::scene::build(now, field, fk, self.sup.settings(), wire, self.relay.stream);
+            let scene = super::scene::build(
+                now,
+                field,
+                fk,
+                self.sup.settings(),
+                wire,
+                (self.relay.stream, &self.relay.planes),
+            );
             let sealed = self
                 .gate
                 .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
@@ -756,40 +769,21 @@ impl ControlLoop {
         if !self.report.ticks.is_multiple_of(self.igtl_every) {
             return;
         }
-        let upper = |r: &nalgebra::Rotation3<f64>, t: Vector3<f64>| -> [[f32; 4]; 3] {
-            let m = r.matrix();
-            std::array::from_fn(|i| {
-                [
-                    m[(i, 0)] as f32,
-                    m[(i, 1)] as f32,
-                    m[(i, 2)] as f32,
-                    (t[i] * 1e3) as f32,
-                ]
-            })
-        };
-        let magnet_r = fk.magnet.rotation.to_rotation_matrix();
         let q = fk.magnet.rotation.coords;
-        let tip =
-            self.relay
-                .wire
-                .try_lock()
-                .ok()
-                .and_then(|w| w.as_ref().and_then(|w| w.tip))
-                .map(|[base, end]| {
-                    let dir = end - base;
-                    let r = nalgebra::Rotation3::rotation_between(&Vector3::z(), &dir)
-                        .unwrap_or_else(|| {
-                            nalgebra::Rotation3::from_axis_angle(
-                                &Vector3::x_axis(),
-                                std::f64::consts::PI,
-                            )
-                        });
-                    upper(&r, end.coords)
-                });
+        let tip = self
+            .relay
+            .wire
+            .try_lock()
+            .ok()
+            .and_then(|w| w.as_ref().and_then(|w| w.tip))
+            .map(|[base, end]| gateway_core::igtl::tip_rows(base.coords * 1e3, end.coords * 1e3));
         let (status, state) = gateway_core::igtl::status_of(out.status.state, out.status.reasons);
-        feed.on_pose(crate::igtl::Pose {
+        feed.on_pose(gateway_link::igtl::Pose {
             unix_ns: certs::identity::unix_now_ms().max(0) as u64 * 1_000_000,
-            magnet: upper(&magnet_r, fk.magnet.translation.vector),
+            magnet: gateway_core::igtl::pose_rows(
+                &fk.magnet.rotation,
+                fk.magnet.translation.vector * 1e3,
+            ),
             magnet_quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
             tip,
             status,

@@ -268,14 +268,18 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let (panel, panel_url) = start_panel(&config, &io, &identity)?;
     // OpenIGTLink for 3D Slicer and PLUS (issue #16), if on: read-only.
     let igtl = if config.file.igtl.enabled {
-        let feed = Arc::new(crate::igtl::Feed::default());
-        let server = crate::igtl::serve(&config.file.igtl, feed.clone(), io.shutdown.clone())
-            .with_context(|| {
-                format!(
-                    "serving OpenIGTLink on {} (igtl.listen)",
-                    config.file.igtl.listen
-                )
-            })?;
+        let feed = Arc::new(gateway_link::igtl::Feed::default());
+        let server = gateway_link::igtl::serve(
+            &config.file.igtl.serve_options(),
+            feed.clone(),
+            io.shutdown.clone(),
+        )
+        .with_context(|| {
+            format!(
+                "serving OpenIGTLink on {} (igtl.listen)",
+                config.file.igtl.listen
+            )
+        })?;
         eprintln!(
             "site: OpenIGTLink (3D Slicer, PLUS) at {} (read-only: FluoroA, FluoroB, MagnetToRobotBase, TipToRobotBase, Supervisor)",
             server.addr

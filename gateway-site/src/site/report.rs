@@ -112,7 +112,7 @@ pub struct SiteReport {
     /// The OpenIGTLink server's address, if it was on.
     pub igtl_url: Option<String>,
     /// What it did.
-    pub igtl: Option<crate::igtl::IgtlStats>,
+    pub igtl: Option<gateway_link::igtl::IgtlStats>,
     /// The live Foxglove socket's address, if it was on.
     pub foxglove_url: Option<String>,
     /// What it did.

@@ -3,7 +3,7 @@
 
 use gateway_core::kinematics::ForwardKinematics;
 use gateway_core::protocol::site_to_remote::{
-    ScenePose, MAX_POSE_NAME, MAX_SCENE_POINTS, MAX_SCENE_POSES,
+    ScenePlane, ScenePose, MAX_POSE_NAME, MAX_SCENE_POINTS, MAX_SCENE_POSES,
 };
 use gateway_core::protocol::wire::{SceneObstacle, SiteScene};
 use gateway_core::supervisor::keepout::Obstacle;
@@ -23,6 +23,12 @@ fn mm(p: &Point3<f64>) -> [f32; 3] {
     [r(p.x), r(p.y), r(p.z)]
 }
 
+/// Millimetres at f32's precision, unrounded: the poses a console's OpenIGTLink server sends
+/// (the magnet's centre, the tip) are the site's own, not a drawing's 0.1 mm.
+fn mm_exact(p: &Point3<f64>) -> [f32; 3] {
+    [(p.x * 1e3) as f32, (p.y * 1e3) as f32, (p.z * 1e3) as f32]
+}
+
 fn mm_v(v: &Vector3<f64>) -> [f32; 3] {
     mm(&Point3::from(*v))
 }
@@ -34,7 +40,7 @@ pub fn build(
     fk: &ForwardKinematics,
     settings: &Settings,
     wire: Option<WireView>,
-    fluoro_stream: Option<u64>,
+    (fluoro_stream, fluoro_planes): (Option<u64>, &[ScenePlane]),
 ) -> SiteScene {
     let magnet = Point3::from(fk.magnet.translation.vector);
     let axis = fk.magnet.rotation * Vector3::z();
@@ -74,7 +80,7 @@ pub fn build(
                     route.push(mm(last));
                 }
             }
-            (route, w.tip.map(|[a, b]| [mm(&a), mm(&b)]))
+            (route, w.tip.map(|[a, b]| [mm_exact(&a), mm_exact(&b)]))
         }
         None => (Vec::new(), None),
     };
@@ -92,7 +98,7 @@ pub fn build(
     SiteScene {
         site_time_ns: now.as_nanos(),
         arm,
-        magnet_center: mm(&magnet),
+        magnet_center: mm_exact(&magnet),
         magnet_axis: unit(&axis),
         magnet_size: [
             (m.radius_m() * 1e3) as f32,
@@ -112,6 +118,11 @@ pub fn build(
         fluoro_stream,
         // What a console's link is judged by (issue #17: its pre-flight reads it here).
         policy: Some(settings.link_policy()),
+        magnet_rotation: {
+            let q = fk.magnet.rotation.coords;
+            Some([q.x as f32, q.y as f32, q.z as f32, q.w as f32])
+        },
+        fluoro_planes: fluoro_planes.iter().take(2).copied().collect(),
     }
 }
 
@@ -160,7 +171,15 @@ mod tests {
             &fk,
             &settings,
             Some(wire),
-            Some(u64::MAX),
+            (
+                Some(u64::MAX),
+                &[ScenePlane {
+                    detector_px: u16::MAX,
+                    spacing_mm: -1234.5678,
+                    directions: [[-0.577_350_3; 3]; 3],
+                    centre: [-1234.5678, -2345.678, -3456.789],
+                }; 2],
+            ),
         );
         assert!(scene.wire.len() <= MAX_SCENE_POINTS);
         assert_eq!(scene.fluoro_stream, Some(u64::MAX));

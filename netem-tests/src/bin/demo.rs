@@ -37,6 +37,10 @@ struct Args {
     /// port; 0 turns it off.
     #[arg(long, default_value_t = gateway_core::igtl::DEFAULT_PORT)]
     igtl_port: u16,
+    /// The console's own OpenIGTLink server (a Slicer on the operator's machine: the frames the
+    /// console shows, the poses from the site's scene) on 127.0.0.1 at this port; 0 turns it off.
+    #[arg(long, default_value_t = gateway_core::igtl::DEFAULT_PORT + 1)]
+    console_igtl_port: u16,
     /// The site's live Foxglove WebSocket (Foxglove's "Foxglove WebSocket" connection) on
     /// 127.0.0.1 at this port; 0 turns it off.
     #[arg(long, default_value_t = 8765)]
@@ -58,6 +62,7 @@ fn demo(args: Args) -> ExitCode {
         port,
         viewer_port,
         igtl_port,
+        console_igtl_port,
         foxglove_port,
         console,
     } = args;
@@ -129,6 +134,8 @@ fn demo(args: Args) -> ExitCode {
             connect: vec![endpoint],
             pki_dir: remote_pki,
             viewer: Some(std::net::SocketAddr::from(([127, 0, 0, 1], viewer_port))),
+            igtl: (console_igtl_port != 0)
+                .then(|| std::net::SocketAddr::from(([127, 0, 0, 1], console_igtl_port))),
             ..Default::default()
         };
         let config = gateway_remote::remote::RemoteConfig::try_from(settings);

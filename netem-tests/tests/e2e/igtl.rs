@@ -243,3 +243,101 @@ fn with_the_twin_the_predicted_tip_arrives_as_a_transform() {
     interrupt(&site.child);
     let _ = site.finish(&dir.0.join("site.json"));
 }
+
+/// The console's own OpenIGTLink server (`gateway-remote --igtl`, issue #16: "a server at both
+/// gateways"), for a Slicer on the operator's machine, against the site's in the same run, both
+/// read by the independent peer: the frames the console shows (8-bit, placed by the C-arm
+/// geometry the site's scene publishes, the same placement as the site's), the magnet where the
+/// site's forward kinematics put it, the tip, the state; garbage closes only its client.
+#[test]
+fn the_consoles_server_gives_slicer_the_frames_it_shows_placed_and_posed_as_the_sites() {
+    let (_serial, dir, pki, port) = setup("igtl-remote");
+    let (site_igtl, remote_igtl) = (free_tcp_port(), free_tcp_port());
+    let extra = format!(
+        "[fluoro]\npixels = 256\n[igtl]\nenabled = true\nlisten = \"127.0.0.1:{site_igtl}\"\n"
+    );
+    let site = Site::in_dir(&dir, port, &extra, 60.0);
+    // An operator that never holds the deadman: the arm stays where it started.
+    let script = script(&dir.0, 1000.0);
+    let listen = format!("127.0.0.1:{remote_igtl}");
+    let console = remote(
+        port,
+        &pki,
+        "operator",
+        &script,
+        40.0,
+        &dir.0.join("remote.json"),
+        &["--igtl", &listen],
+    );
+    let reap = Reap(console.id());
+    std::thread::sleep(Duration::from_secs(3));
+    let at_console = pyigtl_client(remote_igtl, &["TipToRobotBase"]);
+    let at_site = pyigtl_client(site_igtl, &["TipToRobotBase"]);
+    eprintln!("igtl: console {at_console}");
+
+    for device in ["FluoroA", "FluoroB"] {
+        let (c, s) = (&at_console[device], &at_site[device]);
+        assert_eq!(c["type"], "IMAGE", "{device}: {c}");
+        // The frame as the console shows it: 8-bit display levels, as big as it arrived.
+        assert_eq!(c["dtype"], "uint8", "{device}: {}", c["dtype"]);
+        let shape = c["shape"].as_array().unwrap();
+        let (h, w) = (shape[1].as_f64().unwrap(), shape[2].as_f64().unwrap());
+        assert!(w >= 64.0 && h >= 64.0, "{device}: {shape:?}");
+        let hex = c["pixels_hex"].as_str().unwrap();
+        assert!(
+            hex.len() > 1000 && hex.chars().any(|ch| ch != '0'),
+            "{device}: an empty picture"
+        );
+        // Placed as the site places its own (which the test above checks against the C-arm):
+        // the same axes and centre, the spacing scaled by the size it arrived at.
+        let sw = s["shape"][2].as_f64().unwrap();
+        let sh = s["shape"][1].as_f64().unwrap();
+        let (cm, sm) = (&c["ijk_to_world"], &s["ijk_to_world"]);
+        for (col, ratio) in [(0, sw / w), (1, sh / h)] {
+            let want = column(sm, col).map(|x| x * ratio);
+            let got = column(cm, col);
+            assert!(
+                close(got, want, 1e-3),
+                "{device} axis {col}: {got:?} vs {want:?}"
+            );
+        }
+        let centre = |m: &Value, w: f64, h: f64| -> [f64; 3] {
+            let (o, i, j) = (column(m, 3), column(m, 0), column(m, 1));
+            std::array::from_fn(|r| o[r] + i[r] * (w - 1.0) / 2.0 + j[r] * (h - 1.0) / 2.0)
+        };
+        let (cc, sc) = (centre(cm, w, h), centre(sm, sw, sh));
+        assert!(close(cc, sc, 1e-2), "{device} centre {cc:?} vs {sc:?}");
+    }
+    // The magnet and the tip where the site's own server puts them (through the scene's
+    // f32s: within a micrometre and 1e-5 of a rotation).
+    for (device, tol_mm) in [("MagnetToRobotBase", 1e-3), ("TipToRobotBase", 0.5)] {
+        let (c, s) = (&at_console[device]["matrix"], &at_site[device]["matrix"]);
+        assert!(c.is_array(), "{device} at the console: {at_console}");
+        for col in 0..3 {
+            let (a, b) = (column(c, col), column(s, col));
+            assert!(close(a, b, 1e-4), "{device} column {col}: {a:?} vs {b:?}");
+        }
+        let (a, b) = (column(c, 3), column(s, 3));
+        assert!(close(a, b, tol_mm), "{device} position: {a:?} vs {b:?}");
+    }
+    let (cs, ss) = (&at_console["raw"]["status"], &at_site["raw"]["status"]);
+    assert_eq!(cs["name"], ss["name"], "{cs} vs {ss}");
+    assert_eq!(cs["code"], ss["code"], "{cs} vs {ss}");
+    assert_eq!(at_console["raw"]["bad_crc"], 0);
+    assert_eq!(at_console["garbage_closed"], true);
+    assert_eq!(at_console["well_formed_served"], true);
+
+    interrupt(&console);
+    wait_ok(console);
+    reap.done();
+    let r = read(&dir.0.join("remote.json"));
+    let igtl = &r["igtl"];
+    eprintln!("igtl: console {igtl}, at {}", r["igtl_url"]);
+    assert_eq!(r["igtl_url"], format!("igtl://{listen}"));
+    assert_eq!(num(&r, &["igtl", "closed_bad"]), 1.0, "{igtl}");
+    assert!(num(&r, &["igtl", "images_sent"]) >= 2.0, "{igtl}");
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    // The console drove nothing (its deadman never held), and nothing its clients sent did.
+    assert!(s["max_magnet_travel_m"].as_f64().unwrap() < 1e-9, "{s}");
+}

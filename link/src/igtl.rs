@@ -1,15 +1,15 @@
-//! The site's OpenIGTLink server (issue #16): 3D Slicer (OpenIGTLinkIF) or PLUS connect to it
-//! and receive, read-only:
+//! The OpenIGTLink server both gateways run (issue #16: "a server at both gateways"): 3D Slicer
+//! (OpenIGTLinkIF) or PLUS connect to it and receive, read-only:
 //!
 //! | device | message | what |
 //! |---|---|---|
-//! | `FluoroA`, `FluoroB` | IMAGE, 16-bit | each live frame of the plane, the detector's counts, placed at the C-arm's isocentre plane (spacing = detector pitch / magnification) with the plane's axes, in the robot base frame (the patient frame's origin is the field target) |
+//! | `FluoroA`, `FluoroB` | IMAGE | each live frame of the plane, placed at the C-arm's isocentre plane (spacing = detector pitch / magnification) with the plane's axes, in the robot base frame (the patient frame's origin is the field target): at the site the detector's 16-bit counts, at the remote the 8-bit frame it shows |
 //! | `MagnetToRobotBase` | TRANSFORM and POSITION | the magnet's pose (the setpoint's forward kinematics), mm, robot base frame |
 //! | `TipToRobotBase` | TRANSFORM | the twin's predicted wire tip: at the free end, z along the tip |
 //! | `Supervisor` | STATUS | the state (`gateway_core::igtl::status_of`), on change and every second |
 //!
 //! The codec and every decision about what a client sent are core's (`gateway_core::igtl`);
-//! this is the sockets: an accept thread, a writer and a reader per client. Nothing a client
+//! this is the sockets (moved here from the site when the remote got its own server): an accept thread, a writer and a reader per client. Nothing a client
 //! sends is used: its messages are framed, checked and dropped, and a bad or oversized one
 //! closes that client only. A client that cannot keep up loses frames (the newest is sent),
 //! and one whose socket stops taking bytes for 2 s is closed.
@@ -25,7 +25,17 @@ use serde::Serialize;
 
 use gateway_core::igtl::{self, ImageGeometry, Incoming, Pixels, StatusCode};
 
-use crate::config::IgtlConfig;
+/// Where and how fast a server serves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServeOptions {
+    /// Where it listens (loopback: the gateways' configurations refuse anything else, for
+    /// OpenIGTLink has no authentication or encryption).
+    pub listen: SocketAddr,
+    /// Pose and status messages a second to each client.
+    pub rate_hz: f64,
+    /// Clients at once; more are refused at connect.
+    pub max_clients: usize,
+}
 
 /// A client whose socket takes no bytes for this long is closed: 2 s (a frame of 1024² 16-bit
 /// pixels is 2 MiB; loopback takes it in milliseconds).
@@ -40,7 +50,25 @@ pub struct PlaneFrame {
     /// Where it lies.
     pub geometry: ImageGeometry,
     /// Row by row.
-    pub pixels: Vec<u16>,
+    pub pixels: FramePixels,
+}
+
+/// A frame's grey pixels.
+#[derive(Debug, Clone)]
+pub enum FramePixels {
+    /// The detector's counts (the site).
+    U16(Vec<u16>),
+    /// Display levels (the remote's decoded frame, shared with its viewer).
+    U8(Arc<Vec<u8>>),
+}
+
+impl FramePixels {
+    fn as_pixels(&self) -> Pixels<'_> {
+        match self {
+            FramePixels::U16(p) => Pixels::U16(p),
+            FramePixels::U8(p) => Pixels::U8(p),
+        }
+    }
 }
 
 /// The poses and the state, as the control loop last set them.
@@ -169,7 +197,7 @@ impl Server {
 
 /// Listen on `config.listen` and serve `feed` until `shutdown`.
 pub fn serve(
-    config: &IgtlConfig,
+    config: &ServeOptions,
     feed: Arc<Feed>,
     shutdown: Arc<AtomicBool>,
 ) -> std::io::Result<Server> {
@@ -255,7 +283,7 @@ fn client(
                 }
                 *sent = f.id;
                 let ts = igtl::timestamp(f.unix_ns);
-                if let Some(msg) = igtl::image(name, ts, &f.geometry, Pixels::U16(&f.pixels)) {
+                if let Some(msg) = igtl::image(name, ts, &f.geometry, f.pixels.as_pixels()) {
                     out.write_all(&msg)?;
                     counters.images_sent.fetch_add(1, Ordering::Relaxed);
                 }
