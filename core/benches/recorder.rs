@@ -58,7 +58,12 @@ fn one_second() -> Second {
         if tick % 5 < 2 {
             let c = TeleopCommand::idle(SessionId(1), tick, RemoteTime(at.as_nanos() as i64), true);
             let input = Input::Command { at, command: c };
-            let output = apply(&mut gate, &mut sup, &input);
+            let output = apply(
+                &mut gate,
+                &mut sup,
+                &mut gateway_core::panel::Alarms::new(),
+                &input,
+            );
             messages.push((
                 topics::SITE_COMMAND,
                 at.as_nanos(),
@@ -75,7 +80,12 @@ fn one_second() -> Second {
                 driver_fault: false,
             },
         };
-        let output = apply(&mut gate, &mut sup, &input);
+        let output = apply(
+            &mut gate,
+            &mut sup,
+            &mut gateway_core::panel::Alarms::new(),
+            &input,
+        );
         messages.push((
             topics::SITE_TICK,
             at.as_nanos(),

@@ -33,7 +33,12 @@ struct Run {
 
 impl Run {
     fn call(&mut self, input: Input) -> Output {
-        let output = apply(&mut self.gate, &mut self.sup, &input);
+        let output = apply(
+            &mut self.gate,
+            &mut self.sup,
+            &mut gateway_core::panel::Alarms::new(),
+            &input,
+        );
         let entry = Entry {
             input,
             output: output.clone(),

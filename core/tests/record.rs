@@ -274,7 +274,12 @@ fn session_journal() -> (Vec<String>, Vec<serde_json::Value>) {
     let mut events = Vec::new();
     let mut gate = gateway_core::gate::Gate::new();
     let mut run = |sup: &mut Supervisor, input: Input| -> Output {
-        let output = apply(&mut gate, sup, &input);
+        let output = apply(
+            &mut gate,
+            sup,
+            &mut gateway_core::panel::Alarms::new(),
+            &input,
+        );
         journal.push(
             serde_json::to_string(&Entry {
                 input,

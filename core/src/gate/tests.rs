@@ -645,6 +645,7 @@ fn proctor_messages_travel_on_their_own_key_within_limits_and_never_reach_the_su
     let out = apply(
         &mut g,
         &mut sup,
+        &mut crate::panel::Alarms::new(),
         &Input::Envelope {
             at: t,
             bytes: Bytes(envelope(op, chat("on the command key"), &key(1))),

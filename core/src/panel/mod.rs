@@ -210,6 +210,34 @@ impl AlarmKind {
     }
 }
 
+/// The site's own facts behind the alarms, as journaled
+/// ([`crate::record::journal::Input::Alarms`]): with the tick's authority and reasons they are
+/// the [`Conditions`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlarmFacts {
+    /// The recording stopped, and why.
+    pub recording_stopped: Option<String>,
+    /// Seconds left on the site's certificate or its CA, whichever ends first (None: unknown).
+    pub certificate_left_s: Option<u64>,
+    /// Who held authority at the tick.
+    pub authority: Authority,
+    /// The tick's reasons.
+    pub reasons: Reason,
+}
+
+impl AlarmFacts {
+    /// The conditions they stand for.
+    pub fn conditions(&self) -> Conditions {
+        Conditions {
+            recording_stopped: self.recording_stopped.clone(),
+            certificate_left: self.certificate_left_s.map(Duration::from_secs),
+            authority: Some(self.authority),
+            reasons: self.reasons,
+        }
+    }
+}
+
 /// The conditions behind the alarms, as the site sees them this tick.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Conditions {
@@ -258,7 +286,8 @@ pub struct Alarm {
 }
 
 /// A change the log and the recording are told of.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum AlarmChange {
     /// Raised.
     Raised(AlarmKind),

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::gate::{Bytes, CertRole, Gate, HelloStamp, Refusal, SessionKey};
 use crate::latency::{LinkSample, Probe, ProbeReply, ReplyError};
+use crate::panel::{AlarmChange, AlarmFacts, AlarmKind, Alarms};
 use crate::protocol::remote_to_site::TeleopCommand;
 use crate::protocol::wire::RemoteBody;
 use crate::protocol::SessionId;
@@ -114,6 +115,31 @@ pub enum Input {
         /// Frame id.
         id: u64,
     },
+    /// The staff panel's alarms judged after a tick, at the panel's rate (`Alarms::update`):
+    /// the site's own facts (the recording, the certificate) with the tick's authority and
+    /// reasons, which a replay checks against the tick it replayed (issue #15).
+    Alarms {
+        /// When.
+        at: Time,
+        /// The facts.
+        facts: AlarmFacts,
+    },
+    /// Staff acknowledged an alarm on the panel page (`Alarms::acknowledge`).
+    Acknowledge {
+        /// When.
+        at: Time,
+        /// Which alarm.
+        kind: AlarmKind,
+    },
+    /// Staff paused or resumed the x-ray on the panel page. Nothing in the gate or the
+    /// supervisor takes it (the relay stops capturing, and the stale view follows from the
+    /// frames): journaled so that the recording holds every staff input in order.
+    XRay {
+        /// When.
+        at: Time,
+        /// X-ray on.
+        on: bool,
+    },
     /// One control tick: the e-stop input, the tick itself and the probe poll, in that order.
     Tick {
         /// Tick time.
@@ -150,6 +176,9 @@ pub enum Output {
     Action(Result<(), ActionError>),
     /// The outcome of a probe reply.
     Sample(Result<LinkSample, ReplyError>),
+    /// What became of the alarms: raised, acknowledged, cleared. None: an acknowledgement of
+    /// an alarm that is not shown (or already acknowledged).
+    Alarms(Option<Vec<AlarmChange>>),
     /// The tick's setpoint and status, and the probe to send, if any.
     Tick {
         /// Setpoint and status.
@@ -222,6 +251,9 @@ impl Input {
             | Input::ProbeReply { at, .. }
             | Input::Staff { at, .. }
             | Input::Frame { at, .. }
+            | Input::Alarms { at, .. }
+            | Input::Acknowledge { at, .. }
+            | Input::XRay { at, .. }
             | Input::Tick { at, .. } => *at,
         }
     }
@@ -239,7 +271,10 @@ impl Input {
             | Input::RequestAuthority { .. } => topics::SITE_SESSION,
             Input::Command { .. } => topics::SITE_COMMAND,
             Input::ProbeReply { .. } => topics::SITE_LATENCY,
-            Input::Staff { .. } => topics::SITE_STAFF,
+            Input::Staff { .. }
+            | Input::Alarms { .. }
+            | Input::Acknowledge { .. }
+            | Input::XRay { .. } => topics::SITE_STAFF,
             Input::Frame { .. } => topics::SITE_FRAME,
             Input::Tick { .. } => topics::SITE_TICK,
         }
@@ -275,9 +310,15 @@ impl Entry {
     }
 }
 
-/// Make the call `input` describes, through the gate and the supervisor.
-pub fn apply(gate: &mut Gate, sup: &mut Supervisor, input: &Input) -> Output {
+/// Make the call `input` describes, through the gate, the supervisor and the staff panel's
+/// alarms.
+pub fn apply(gate: &mut Gate, sup: &mut Supervisor, alarms: &mut Alarms, input: &Input) -> Output {
     match input {
+        Input::Alarms { at, facts } => {
+            Output::Alarms(Some(alarms.update(*at, &facts.conditions())))
+        }
+        Input::Acknowledge { kind, .. } => Output::Alarms(alarms.acknowledge(*kind)),
+        Input::XRay { .. } => Output::Done,
         Input::Admit {
             at,
             session,
@@ -435,6 +476,9 @@ pub struct Divergence {
 pub struct Replay {
     gate: Gate,
     sup: Supervisor,
+    alarms: Alarms,
+    /// The authority and reasons of the last tick replayed (what alarm facts must say).
+    last_tick: Option<(crate::supervisor::Authority, crate::supervisor::Reason)>,
     entries: u64,
     events: u64,
     pending_events: std::collections::VecDeque<serde_json::Value>,
@@ -456,6 +500,8 @@ impl Replay {
         Self {
             gate,
             sup,
+            alarms: Alarms::new(),
+            last_tick: None,
             entries: 0,
             events: 0,
             pending_events: Default::default(),
@@ -476,7 +522,28 @@ impl Replay {
     pub fn entry(&mut self, entry: &Entry) {
         let index = self.entries;
         self.entries += 1;
-        let replayed = apply(&mut self.gate, &mut self.sup, &entry.input);
+        // The alarms are judged with the tick's authority and reasons: the recorded facts must
+        // say what the replayed tick said.
+        if let (Input::Alarms { facts, .. }, Some(last)) = (&entry.input, self.last_tick) {
+            if (facts.authority, facts.reasons) != last {
+                self.diverge(Divergence {
+                    index,
+                    at_ns: entry.input.at().as_nanos(),
+                    what: "alarm facts against the replayed tick".into(),
+                    recorded: to_value(&(facts.authority, facts.reasons)),
+                    replayed: to_value(&last),
+                });
+            }
+        }
+        let replayed = apply(
+            &mut self.gate,
+            &mut self.sup,
+            &mut self.alarms,
+            &entry.input,
+        );
+        if let Output::Tick { output, .. } = &replayed {
+            self.last_tick = Some((output.status.authority, output.status.reasons));
+        }
         while let Some(ev) = self.sup.poll_event() {
             self.pending_events.push_back(to_value(&ev));
         }

@@ -103,7 +103,7 @@ pub const SITE_SESSION: ChannelSpec = entry!(
 pub const SITE_STAFF: ChannelSpec = entry!(
     topics::SITE_STAFF,
     "tsg.StaffEntry",
-    "a staff action and its outcome"
+    "a staff action and its outcome; the panel's alarms judged, acknowledged; an x-ray pause"
 );
 
 /// Site [`topics::SITE_LATENCY`].

@@ -95,6 +95,8 @@ struct RelayLink {
 pub struct ControlLoop {
     gate: Gate,
     sup: Supervisor,
+    /// The staff panel's alarms, judged through the journal (`Input::Alarms`).
+    alarms: gateway_core::panel::Alarms,
     arm: ArmModel,
     drivers: Drivers,
     staff: Receiver<StaffAction>,
@@ -235,6 +237,7 @@ impl ControlLoop {
         let mut control = ControlLoop {
             gate: Gate::with_policy(config.policy()),
             sup,
+            alarms: gateway_core::panel::Alarms::new(),
             arm: config.arm.clone(),
             drivers,
             staff,
@@ -507,10 +510,25 @@ impl ControlLoop {
         while let Ok(action) = self.staff.try_recv() {
             taps.push((action, "terminal", None));
         }
-        if let Some(panel) = &mut self.panel {
-            let rec = self.wiring.recorder.as_ref();
-            for t in panel.drain(now, rec) {
-                taps.push((t.action, "panel", t.tapped_unix_ms));
+        let panel_taps = self.panel.as_mut().map(|p| p.drain()).unwrap_or_default();
+        for tap in panel_taps {
+            match tap {
+                super::staff::Tap::Staff(action, tapped) => taps.push((action, "panel", tapped)),
+                super::staff::Tap::XRay(on) => {
+                    self.call(Input::XRay { at: now, on });
+                }
+                super::staff::Tap::Acknowledge(kind) => {
+                    let out = self.call(Input::Acknowledge { at: now, kind });
+                    let rec = self.wiring.recorder.as_ref();
+                    if let Some(panel) = &mut self.panel {
+                        match out {
+                            Output::Alarms(Some(changes)) => {
+                                panel.alarm_changes(now, &changes, rec)
+                            }
+                            _ => panel.nothing_to_acknowledge(now, kind),
+                        }
+                    }
+                }
             }
         }
         for (action, source, tapped_unix_ms) in taps {
@@ -793,29 +811,41 @@ impl ControlLoop {
     }
 
     /// The panel page's alarms and state, after the tick.
+    /// At the panel page's rate: the alarms judged through the journal from this tick, then
+    /// the page's state.
     fn update_panel(&mut self, now: Time, out: &TickOutput) {
-        let Some(panel) = &mut self.panel else {
+        let Some(panel) = &self.panel else {
             return;
         };
+        if !panel.due(self.report.ticks) {
+            return;
+        }
         let stopped = self
             .recorder_failed
             .then(|| self.recorder_error.clone().unwrap_or_default());
-        panel.after_tick(
-            now,
-            self.report.ticks,
-            &out.status,
-            &self.roster,
-            self.estop_input,
-            stopped,
-            self.wiring.recorder.as_ref(),
-        );
+        let facts = panel.facts(&out.status, stopped);
+        let changes = match self.call(Input::Alarms { at: now, facts }) {
+            Output::Alarms(Some(changes)) => changes,
+            _ => Vec::new(),
+        };
+        let rec = self.wiring.recorder.as_ref();
+        if let Some(panel) = &mut self.panel {
+            panel.alarm_changes(now, &changes, rec);
+            panel.publish(
+                now,
+                &out.status,
+                &self.roster,
+                self.estop_input,
+                &self.alarms,
+                rec,
+            );
+        }
     }
 
     /// One call through the journal.
     fn call(&mut self, input: Input) -> Output {
         records::call(
-            &mut self.gate,
-            &mut self.sup,
+            (&mut self.gate, &mut self.sup, &mut self.alarms),
             self.wiring.recorder.as_ref(),
             input,
         )

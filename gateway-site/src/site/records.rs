@@ -4,6 +4,7 @@
 use gateway_core::gate::budget::Budget;
 use gateway_core::gate::Gate;
 use gateway_core::kinematics::{ArmModel, JointVector};
+use gateway_core::panel::Alarms;
 use gateway_core::record::journal::{self, Entry, Input, Output};
 use gateway_core::record::{foxglove_log, foxglove_time, topics};
 use gateway_core::supervisor::{Event, EventKind, State, Supervisor};
@@ -13,12 +14,11 @@ use gateway_link::recorder::RecordHandle;
 /// Make one call through the gate and the supervisor and record it with its result (the
 /// journal replay reads it back).
 pub fn call(
-    gate: &mut Gate,
-    sup: &mut Supervisor,
+    (gate, sup, alarms): (&mut Gate, &mut Supervisor, &mut Alarms),
     rec: Option<&RecordHandle>,
     input: Input,
 ) -> Output {
-    let output = journal::apply(gate, sup, &input);
+    let output = journal::apply(gate, sup, alarms, &input);
     if let Some(rec) = rec {
         let at = input.at();
         let entry = Entry {

@@ -1,10 +1,12 @@
 //! The control loop's side of the staff panel page (issue #15): taps in, the panel's state out.
 //!
-//! The loop drains the taps each tick (staff actions go through the journal like the terminal
-//! panel's keys; x-ray and alarm acknowledgements are handled here and logged), feeds core's
-//! [`Alarms`] and [`EventLog`], and at [`STATE_RATE_HZ`] hands the page a fresh
-//! [`PanelState`]. Alarms and acknowledgements are also written to the recording, on the panel's
-//! own channel (`/site/panel`).
+//! The loop drains the taps each tick. Staff actions, x-ray pauses and alarm acknowledgements
+//! all go through the journal (`Input::Staff`, `Input::XRay`, `Input::Acknowledge`), and so do
+//! the alarms themselves, judged at [`STATE_RATE_HZ`] from the facts this side gathers
+//! (`Input::Alarms`: the recording, the certificate, the tick's authority and reasons), so that
+//! `record replay` re-derives every alarm and acknowledgement (issue #15). This side keeps the
+//! [`EventLog`], hands the page a fresh [`PanelState`], and writes each alarm change in words on
+//! the panel's own channel (`/site/panel`).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::Receiver;
@@ -12,7 +14,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use gateway_core::panel::{
-    event_words, AlarmChange, Alarms, Conditions, EventLog, PanelCommand, PanelInputs, PanelState,
+    event_words, AlarmChange, AlarmFacts, AlarmKind, Alarms, EventLog, PanelCommand, PanelInputs,
+    PanelState,
 };
 use gateway_core::record::{foxglove_log, topics};
 use gateway_core::supervisor::{Event, StaffAction, Status};
@@ -32,17 +35,18 @@ pub struct StaffPanel {
     xray_seen: bool,
     /// The earliest end of the site's certificate and its CA, Unix s.
     certificate_end_unix: Option<i64>,
-    alarms: Alarms,
     log: EventLog,
     every: u64,
 }
 
-/// A staff action a tap asked for, with when it was tapped.
-pub struct Tap {
-    /// The action.
-    pub action: StaffAction,
-    /// The page's time of the tap, Unix ms.
-    pub tapped_unix_ms: Option<f64>,
+/// What a tap asked for, for the journal.
+pub enum Tap {
+    /// A staff action, with the page's time of the tap (Unix ms).
+    Staff(StaffAction, Option<f64>),
+    /// X-ray paused (false) or resumed (true): already passed to the relay.
+    XRay(bool),
+    /// An alarm acknowledged.
+    Acknowledge(AlarmKind),
 }
 
 impl StaffPanel {
@@ -61,33 +65,31 @@ impl StaffPanel {
             xray_on,
             xray_seen,
             certificate_end_unix,
-            alarms: Alarms::new(),
             log: EventLog::new(),
             every: ((1.0 / STATE_RATE_HZ) / dt.as_secs_f64()).round().max(1.0) as u64,
         }
     }
 
-    /// This tick's taps: staff actions for the supervisor; x-ray and acknowledgements done here.
-    pub fn drain(&mut self, now: Time, rec: Option<&RecordHandle>) -> Vec<Tap> {
+    /// This tick's taps, for the journal (the x-ray is switched here, at once).
+    pub fn drain(&mut self) -> Vec<Tap> {
         let mut out = Vec::new();
         while let Ok(tap) = self.taps.try_recv() {
-            match tap.command {
-                PanelCommand::Staff(action) => out.push(Tap {
-                    action,
-                    tapped_unix_ms: tap.tapped_unix_ms,
-                }),
+            out.push(match tap.command {
+                PanelCommand::Staff(action) => Tap::Staff(action, tap.tapped_unix_ms),
                 PanelCommand::XRay(on) => {
                     self.xray_on.store(on, Ordering::Relaxed);
+                    Tap::XRay(on)
                 }
-                PanelCommand::Acknowledge(kind) => match self.alarms.acknowledge(kind) {
-                    Some(changes) => self.alarm_changes(now, &changes, rec),
-                    None => self
-                        .log
-                        .push(now, format!("no alarm to acknowledge: {kind:?}")),
-                },
-            }
+                PanelCommand::Acknowledge(kind) => Tap::Acknowledge(kind),
+            });
         }
         out
+    }
+
+    /// An acknowledgement of an alarm that was not shown, to the log.
+    pub fn nothing_to_acknowledge(&mut self, now: Time, kind: AlarmKind) {
+        self.log
+            .push(now, format!("no alarm to acknowledge: {kind:?}"));
     }
 
     /// A supervisor event, to the log.
@@ -102,21 +104,33 @@ impl StaffPanel {
         self.log.push(at, text);
     }
 
-    /// After the tick: the alarms from this tick's conditions, and at its rate the page's state.
-    #[allow(clippy::too_many_arguments)]
-    pub fn after_tick(
+    /// Whether this tick is one at the page's rate (the alarms are judged and the page sent).
+    pub fn due(&self, tick: u64) -> bool {
+        tick.is_multiple_of(self.every)
+    }
+
+    /// The facts the alarms are judged by after this tick.
+    pub fn facts(&self, status: &Status, recording_stopped: Option<String>) -> AlarmFacts {
+        AlarmFacts {
+            recording_stopped,
+            certificate_left_s: self
+                .certificate_end_unix
+                .map(|end| (end - certs::identity::unix_now()).max(0) as u64),
+            authority: status.authority,
+            reasons: status.reasons,
+        }
+    }
+
+    /// After a tick at the page's rate: the x-ray's change to the log, and the page's state.
+    pub fn publish(
         &mut self,
         now: Time,
-        tick: u64,
         status: &Status,
         participants: &[gateway_core::gate::Participant],
         estop_input: bool,
-        recording_stopped: Option<String>,
+        alarms: &Alarms,
         rec: Option<&RecordHandle>,
     ) {
-        if !tick.is_multiple_of(self.every) {
-            return;
-        }
         let xray = self.xray_on.load(Ordering::Relaxed);
         if xray != self.xray_seen {
             self.xray_seen = xray;
@@ -128,17 +142,6 @@ impl StaffPanel {
             self.log.push(now, text);
             record(rec, now, 2, text);
         }
-        let certificate_left = self
-            .certificate_end_unix
-            .map(|end| Duration::from_secs((end - certs::identity::unix_now()).max(0) as u64));
-        let conditions = Conditions {
-            recording_stopped,
-            certificate_left,
-            authority: Some(status.authority),
-            reasons: status.reasons,
-        };
-        let changes = self.alarms.update(now, &conditions);
-        self.alarm_changes(now, &changes, rec);
         let state = PanelState::build(PanelInputs {
             at: now,
             state: status.state,
@@ -147,7 +150,7 @@ impl StaffPanel {
             participants,
             xray_on: xray,
             estop_input,
-            alarms: &self.alarms,
+            alarms,
             log: &self.log,
             log_lines: PAGE_LOG_LINES,
         });
@@ -156,7 +159,13 @@ impl StaffPanel {
         }
     }
 
-    fn alarm_changes(&mut self, now: Time, changes: &[AlarmChange], rec: Option<&RecordHandle>) {
+    /// Alarm changes the journal returned, to the log and the panel's channel.
+    pub fn alarm_changes(
+        &mut self,
+        now: Time,
+        changes: &[AlarmChange],
+        rec: Option<&RecordHandle>,
+    ) {
         for c in changes {
             let (level, text) = match c {
                 AlarmChange::Raised(k) => (4, format!("ALARM: {}", k.words())),

@@ -347,6 +347,35 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
                 .any(|l| l.contains("staff acknowledged the alarm")),
         "{panel_lines:?}"
     );
+    // The alarm and its acknowledgement are journal entries too (issue #15): the replay below
+    // re-derives them from the recorded facts and the replayed ticks.
+    let staff_entries: Vec<serde_json::Value> = gateway_core::record::scan(&buf)
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/site/staff")
+        .filter_map(|m| serde_json::from_slice(&m.data).ok())
+        .collect();
+    let raised = staff_entries.iter().any(|e| {
+        e["input"]["alarms"].is_object()
+            && e["output"]["alarms"]
+                .as_array()
+                .is_some_and(|c| c.contains(&serde_json::json!({"raised": "certificate_expiring"})))
+    });
+    let acknowledged = staff_entries.iter().any(|e| {
+        e["input"]["acknowledge"]["kind"] == "certificate_expiring"
+            && e["output"]["alarms"].as_array().is_some_and(|c| {
+                c.contains(&serde_json::json!({"acknowledged": "certificate_expiring"}))
+            })
+    });
+    assert!(
+        raised && acknowledged,
+        "no journaled alarm or acknowledgement: {:?}",
+        staff_entries
+            .iter()
+            .filter(|e| e["input"].get("tick").is_none())
+            .take(8)
+            .collect::<Vec<_>>()
+    );
     let (code, v) = record_tool(&["replay"], &file);
     assert_eq!(code, 0, "{v}");
     assert_eq!(v["diverged"], 0, "{v}");
