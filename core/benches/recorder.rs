@@ -53,21 +53,24 @@ fn one_second() -> Second {
             .collect()
     };
     let mut gate = gateway_core::gate::Gate::new();
+    let mut alarms = gateway_core::panel::Alarms::new();
+    // One call through the journal, recorded as the site records it.
+    let mut journal = |topic: &'static str, input: Input| {
+        let output = apply(&mut gate, &mut sup, &mut alarms, &input);
+        let at = input.at().as_nanos();
+        (
+            topic,
+            at,
+            serde_json::to_value(Entry { input, output }).unwrap(),
+        )
+    };
     for tick in 0..500u64 {
         let at = Time::from_millis(2 * tick + 1);
         if tick % 5 < 2 {
             let c = TeleopCommand::idle(SessionId(1), tick, RemoteTime(at.as_nanos() as i64), true);
-            let input = Input::Command { at, command: c };
-            let output = apply(
-                &mut gate,
-                &mut sup,
-                &mut gateway_core::panel::Alarms::new(),
-                &input,
-            );
-            messages.push((
+            messages.push(journal(
                 topics::SITE_COMMAND,
-                at.as_nanos(),
-                serde_json::to_value(Entry { input, output }).unwrap(),
+                Input::Command { at, command: c },
             ));
         }
         let input = Input::Tick {
@@ -80,17 +83,7 @@ fn one_second() -> Second {
                 driver_fault: false,
             },
         };
-        let output = apply(
-            &mut gate,
-            &mut sup,
-            &mut gateway_core::panel::Alarms::new(),
-            &input,
-        );
-        messages.push((
-            topics::SITE_TICK,
-            at.as_nanos(),
-            serde_json::to_value(Entry { input, output }).unwrap(),
-        ));
+        messages.push(journal(topics::SITE_TICK, input));
         if tick % 10 == 0 {
             let tf = serde_json::json!({"transforms": [{"timestamp": {"sec": 0, "nsec": 0}, "parent_frame_id": "robot_base", "child_frame_id": "magnet", "translation": {"x": 0.6, "y": 0.0, "z": 0.4}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}]});
             messages.push((topics::TF, at.as_nanos(), tf));

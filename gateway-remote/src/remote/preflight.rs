@@ -24,7 +24,9 @@ use gateway_link::EpochClock;
 
 use super::downlink::Downlink;
 use super::run::site_views;
-use super::session::{alive_token, connect, Connected, ConsoleIdentity, Current};
+use super::session::{
+    alive_token, connect, proctor_publisher, Connected, ConsoleIdentity, Current,
+};
 use super::RemoteConfig;
 
 /// Beats a second while measuring: 50 (one each 20 ms, so the site's one-second window of how
@@ -159,12 +161,7 @@ pub fn measure(
     let (roster, scene) = (&views.roster, &views.scene);
     let video =
         gateway_link::video::VideoClient::start(video_addr, &files, Arc::new(Frames(w.clone())))?;
-    let beat_up = z
-        .declare_publisher(space.proctor_up())
-        .priority(zenoh::qos::Priority::InteractiveLow)
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let beat_up = proctor_publisher(&z, &space)?;
     let key = est.key.hmac();
     let seal = |body: RemoteBody| {
         wire::encode_remote_to_site(

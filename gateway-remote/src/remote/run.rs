@@ -28,7 +28,9 @@ use gateway_link::rt::{set_realtime_priority, RealtimeGuard, ZenohPriority, ZENO
 use gateway_link::EpochClock;
 
 use super::downlink::Downlink;
-use super::session::{alive_token, connect, handshake, Connected, ConsoleIdentity, Current};
+use super::session::{
+    alive_token, connect, handshake, proctor_publisher, Connected, ConsoleIdentity, Current,
+};
 use super::{RemoteConfig, RemoteReport};
 use crate::input::InputSource;
 
@@ -596,12 +598,7 @@ pub fn run(
     }
     // Chat and telestration (issue #15): the page's messages sealed with this session's key on
     // the proctor key (never the command key), and what the site relays to the page.
-    let proctor_up = z
-        .declare_publisher(space.proctor_up())
-        .priority(zenoh::qos::Priority::InteractiveLow)
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let proctor_up = proctor_publisher(&z, &space)?;
     if let Some(messages) = console.as_ref().and_then(|c| c.take_proctor_messages()) {
         let current = current.clone();
         std::thread::Builder::new()
@@ -661,12 +658,7 @@ pub fn run(
     }
     // An observer's beats (it may not put on the command key, whose commands are every other
     // console's heartbeat): the site's participants list tells how well it hears each console.
-    let beat_up = z
-        .declare_publisher(space.proctor_up())
-        .priority(zenoh::qos::Priority::InteractiveLow)
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let beat_up = proctor_publisher(&z, &space)?;
     let mut beat_seq = 0u64;
     let mut next_beat = Instant::now();
     let mut next_idle_command = Instant::now();

@@ -256,3 +256,16 @@ pub(crate) fn alive_token(
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness: {e}"))
 }
+
+/// A publisher on the proctor key (chat, drawings, an observer's beats): below the commands'
+/// priority, dropped rather than queued when the link is congested, never on the command key.
+pub(crate) fn proctor_publisher(
+    z: &zenoh::Session,
+    space: &SiteKeys,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    z.declare_publisher(space.proctor_up())
+        .priority(zenoh::qos::Priority::InteractiveLow)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))
+}

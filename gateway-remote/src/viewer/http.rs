@@ -233,10 +233,10 @@ fn respond<B>(sink: &FrameSink, console: Option<&Console>, port: u16, req: &Requ
     }
 }
 
-/// three.js, vendored from the npm registry (gateway-remote/assets/three/README.md: version,
+/// three.js, vendored from the npm registry (gateway-remote/assets/vendor/three/README.md: version,
 /// licence), for the console's 3D view; served from the binary, nothing fetched at run time.
-const THREE_MODULE_JS: &[u8] = include_bytes!("../../assets/three/three.module.js");
-const THREE_CORE_JS: &[u8] = include_bytes!("../../assets/three/three.core.js");
+const THREE_MODULE_JS: &[u8] = include_bytes!("../../assets/vendor/three/three.module.js");
+const THREE_CORE_JS: &[u8] = include_bytes!("../../assets/vendor/three/three.core.js");
 
 /// The 3D view's worker (it renders off the page's main thread).
 const VIEW3D_JS: &str = include_str!("view3d.js");

@@ -1,6 +1,6 @@
 
 // The console's 3D view, in a worker on the page's OffscreenCanvas (three.js 0.187.0, vendored:
-// gateway-remote/assets/three/README.md). Drawn from the site's own scene message (its arm,
+// gateway-remote/assets/vendor/three/README.md). Drawn from the site's own scene message (its arm,
 // magnet, keep-out volumes and twin) as the page hands it over; at most one render at a time,
 // the newest scene wins.
 import * as THREE from '/three.module.js';

@@ -10,20 +10,8 @@ use serde_json::json;
 use crate::browser::Browser;
 use crate::common::*;
 
-/// A remote whose input is the console page, served on `viewer_port`.
+/// A remote whose input is the console page, served on `viewer_port`, with `extra` arguments.
 pub(crate) fn console_remote(
-    port: u16,
-    pki: &Path,
-    identity: &str,
-    viewer_port: u16,
-    duration_s: f64,
-    report: &Path,
-) -> Child {
-    console_remote_with(port, pki, identity, viewer_port, duration_s, report, &[])
-}
-
-/// [`console_remote`] with more arguments.
-pub(crate) fn console_remote_with(
     port: u16,
     pki: &Path,
     identity: &str,
@@ -73,7 +61,7 @@ impl PageConsole {
     ) -> PageConsole {
         let viewer = free_tcp_port();
         let report = dir.0.join(report);
-        let child = console_remote(port, pki, identity, viewer, duration_s, &report);
+        let child = console_remote(port, pki, identity, viewer, duration_s, &report, &[]);
         PageConsole {
             reap: Reap(child.id()),
             child,
@@ -94,6 +82,44 @@ impl PageConsole {
         self.reap.done();
         read(&self.report)
     }
+}
+
+/// What a [`page_run`] holds until the test ends: the test lock and Chromium's profile.
+pub(crate) struct Held {
+    _serial: std::sync::MutexGuard<'static, ()>,
+    _profile: TempDir,
+}
+
+/// A site (with `site_extra` in its file) and a console page of `identity` open in Chromium,
+/// once the page says `ready` (a JavaScript expression), within 30 s.
+pub(crate) fn page_run(
+    name: &str,
+    site_extra: &str,
+    identity: &str,
+    ready: &str,
+) -> (Held, TempDir, Site, PageConsole, Browser) {
+    let (serial, dir, pki, port) = setup(name);
+    let site = Site::in_dir(&dir, port, site_extra, 40.0);
+    let console = PageConsole::start(
+        &dir,
+        &pki,
+        port,
+        identity,
+        &format!("{identity}.json"),
+        25.0,
+    );
+    let profile = TempDir::new(&format!("{name}-chromium"));
+    let mut b = Browser::open(&profile.0, &console.url());
+    assert!(
+        b.wait_for(ready, Duration::from_secs(30)),
+        "{name}: the page never got to `{ready}`: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    let held = Held {
+        _serial: serial,
+        _profile: profile,
+    };
+    (held, dir, site, console, b)
 }
 
 /// The site's state-change lines ("site: A → B (reasons)") after line `from`, with their
@@ -461,18 +487,11 @@ fn the_console_page_drives_the_arm_and_a_hidden_or_frozen_page_stops_it_within_t
 
 #[test]
 fn an_observers_console_page_has_no_controls_and_its_keys_move_nothing() {
-    let (_serial, dir, pki, port) = setup("console-observer");
-    let site = Site::in_dir(&dir, port, "", 40.0);
-    let observer = PageConsole::start(&dir, &pki, port, "observer", "observer.json", 25.0);
-    let profile = TempDir::new("observer-chromium");
-    let mut b = Browser::open(&profile.0, &observer.url());
-    assert!(
-        b.wait_for(
-            "consoleState.open && consoleState.status && consoleState.status.site && consoleState.painted[0] !== null",
-            Duration::from_secs(20)
-        ),
-        "the observer's page never showed the view: {}",
-        b.eval("JSON.stringify(consoleState.status)")
+    let (_held, dir, site, observer, mut b) = page_run(
+        "console-observer",
+        "",
+        "observer",
+        "consoleState.open && consoleState.status && consoleState.status.site && consoleState.painted[0] !== null",
     );
     assert_eq!(
         b.eval("getComputedStyle(document.getElementById('controls')).display"),
@@ -558,18 +577,11 @@ fn from_pose(b: &mut Browser, i: usize) -> (f64, f64) {
 
 #[test]
 fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_plan_while_held() {
-    let (_serial, dir, pki, port) = setup("console-3d");
-    let site = Site::in_dir(&dir, port, "", 40.0);
-    let remote = PageConsole::start(&dir, &pki, port, "operator", "remote.json", 25.0);
-    let profile = TempDir::new("console-3d-chromium");
-    let mut b = Browser::open(&profile.0, &remote.url());
-    assert!(
-        b.wait_for(
-            "consoleState.status && consoleState.status.scene",
-            Duration::from_secs(20)
-        ),
-        "no scene from the site: {}",
-        b.eval("JSON.stringify(consoleState.status)")
+    let (_held, dir, site, remote, mut b) = page_run(
+        "console-3d",
+        "",
+        "operator",
+        "consoleState.status && consoleState.status.scene",
     );
     // Off until turned on: nothing rendered.
     assert_eq!(b.eval("view3d.renders"), json!(0));
@@ -748,23 +760,13 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
 /// the frames are measured (it is not NO-GO for having nothing); the row is coloured as a stop.
 #[test]
 fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy() {
-    let (_serial, dir, pki, port) = setup("console-verdict");
-    let site = Site::in_dir(
-        &dir,
-        port,
+    let (_held, dir, site, remote, mut b) = page_run(
+        "console-verdict",
         "[supervisor.view]\nfull_speed_age_ms = 10.0\nstale_age_ms = 20.0\n",
-        40.0,
-    );
-    let remote = PageConsole::start(&dir, &pki, port, "operator", "remote.json", 25.0);
-    let profile = TempDir::new("console-verdict-chromium");
-    let mut b = Browser::open(&profile.0, &remote.url());
-    let warm = "consoleState.status && consoleState.status.verdict && \
-                consoleState.status.verdict.measured && \
-                consoleState.status.verdict.measured.window_s >= 4";
-    assert!(
-        b.wait_for(warm, Duration::from_secs(30)),
-        "no verdict on the page: {}",
-        b.eval("JSON.stringify(consoleState.status)")
+        "operator",
+        "consoleState.status && consoleState.status.verdict && \
+         consoleState.status.verdict.measured && \
+         consoleState.status.verdict.measured.window_s >= 4",
     );
     let v = b.eval("consoleState.status.verdict");
     println!("the page's verdict: {v}");

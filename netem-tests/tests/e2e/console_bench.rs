@@ -210,7 +210,7 @@ fn console_bench_input_paths_glass_to_glass_and_the_pages_cost() {
     // The page path: the console remote, the page in the warm browser.
     let viewer = free_tcp_port();
     let report = dir.0.join("remote.json");
-    let remote = console_remote(port, &pki, "operator", viewer, 150.0, &report);
+    let remote = console_remote(port, &pki, "operator", viewer, 150.0, &report, &[]);
     let reap = Reap(remote.id());
     b.navigate(&format!("http://127.0.0.1:{viewer}/"));
     assert!(

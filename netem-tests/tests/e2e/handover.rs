@@ -13,7 +13,7 @@ use gateway_core::supervisor::ActionError;
 
 use crate::browser::Browser;
 use crate::common::*;
-use crate::console::{console_remote_with, drive, history, mark, wait_line};
+use crate::console::{console_remote, drive, history, mark, wait_line};
 
 /// The page's participants list as shown: (session, role, authority, health) per row.
 fn shown_people(b: &mut Browser) -> Vec<[String; 4]> {
@@ -41,7 +41,7 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
     for (name, args) in consoles {
         let viewer = free_tcp_port();
         let report = dir.0.join(format!("{name}.json"));
-        let r = console_remote_with(port, &pki, name, viewer, 140.0, &report, args);
+        let r = console_remote(port, &pki, name, viewer, 140.0, &report, args);
         remotes.push((Reap(r.id()), r));
         urls.push(format!("http://127.0.0.1:{viewer}/"));
     }

@@ -159,6 +159,7 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
             viewer,
             140.0,
             &dir.0.join(format!("{n}.json")),
+            &[],
         );
         remotes.push((Reap(r.id()), r));
         urls.push(format!("http://127.0.0.1:{viewer}/"));
@@ -432,7 +433,7 @@ fn through_the_harness_at_continental_delay_a_drawing_reaches_the_other_proctor_
         .unwrap();
         let viewer = free_tcp_port();
         let video = relay.video_addr.to_string();
-        let r = crate::console::console_remote_with(
+        let r = crate::console::console_remote(
             relay.addr.port(),
             &pki,
             n,
@@ -491,7 +492,7 @@ fn through_a_stock_router_proctors_see_the_signed_fluoroscopy_and_a_drawing_reac
     for n in names {
         issue_as(&pki, certs::Role::Observer, n);
         let viewer = free_tcp_port();
-        let r = crate::console::console_remote_with(
+        let r = crate::console::console_remote(
             router_port,
             &pki,
             n,
