@@ -27,7 +27,7 @@ use gateway_link::stats::Distribution;
 use gateway_link::video::{ServerStats, VideoServer};
 use gateway_link::EpochClock;
 
-use crate::config::{FluoroConfig, PlaneConfig};
+use crate::config::FluoroConfig;
 use crate::imaging::{FluoroSource, SourceFrame, TwinInput, WireView};
 
 /// What the relay thread shares with the control loop.
@@ -213,6 +213,9 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
     );
     let stream = io.stream;
     let planes = io.source.planes().clamp(1, 2);
+    // Where each plane's frames lie, for the OpenIGTLink server: the same geometry the scene
+    // gives the consoles, so both gateways' servers place a frame alike.
+    let geometry = scene_planes(&config, io.patient_origin_mm);
     let mut pulse = 0u64;
     let mut encode_ms = Distribution::millis();
     let mut frame_bytes = 0u64;
@@ -345,9 +348,8 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             (io.on_capture)(f.plane, id, captured);
             if let (Some(feed), Some(plane)) = (
                 io.igtl.as_ref().filter(|feed| feed.wanted()),
-                config.planes.get(usize::from(f.plane)),
+                geometry.get(usize::from(f.plane)),
             ) {
-                let carm = carm_of(&config, plane);
                 let unix_ns = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.as_nanos() as u64)
@@ -357,13 +359,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
                     gateway_link::igtl::PlaneFrame {
                         id,
                         unix_ns,
-                        geometry: carm.image_geometry(
-                            std::array::from_fn(|k| {
-                                io.patient_origin_mm[k] + config.isocentre_mm[k]
-                            }),
-                            f.width,
-                            f.height,
-                        ),
+                        geometry: plane.geometry(f.width, f.height),
                         pixels: gateway_link::igtl::FramePixels::U16(f.pixels.clone()),
                     },
                 );
@@ -408,18 +404,8 @@ fn record_image(
     rec.record_bulk(topic, at, value);
 }
 
-/// A plane's C-arm as the fluoroscopy configuration sets it.
-fn carm_of(config: &FluoroConfig, plane: &PlaneConfig) -> crate::imaging::xray::CArm {
-    crate::imaging::xray::CArm {
-        lao_deg: plane.lao_deg,
-        cranial_deg: plane.cranial_deg,
-        pixels: config.pixels,
-        ..Default::default()
-    }
-}
-
-/// Each plane's full-size geometry for the consoles' scene (issue #16: a console's OpenIGTLink
-/// server places its frames as this site's server does, [`ScenePlane::geometry`]):
+/// Each plane's full-size geometry, for the consoles' scene and this site's own OpenIGTLink
+/// server alike (issue #16: both place a frame with [`ScenePlane::geometry`](gateway_core::protocol::site_to_remote::ScenePlane::geometry)):
 /// `patient_origin_mm` is the field target, the planes' isocentre is offset from it.
 pub fn scene_planes(
     config: &FluoroConfig,
@@ -432,7 +418,13 @@ pub fn scene_planes(
         .iter()
         .take(2)
         .map(|plane| {
-            let g = carm_of(config, plane).image_geometry(iso, full, full);
+            let carm = crate::imaging::xray::CArm {
+                lao_deg: plane.lao_deg,
+                cranial_deg: plane.cranial_deg,
+                pixels: config.pixels,
+                ..Default::default()
+            };
+            let g = carm.image_geometry(iso, full, full);
             gateway_core::protocol::site_to_remote::ScenePlane {
                 detector_px: full,
                 spacing_mm: g.spacing[0],
