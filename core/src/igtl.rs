@@ -270,6 +270,23 @@ impl Pixels<'_> {
     }
 }
 
+/// The STATUS a console's OpenIGTLink server sends for the site's state it last received,
+/// `since_state` ago: the site's own mapping ([`status_of`]) while states keep coming; once the
+/// newest is older than [`crate::console::SITE_STATE_STALE_AFTER`], time out (7) named
+/// `NoSiteState`: the console no longer knows what the site does, and a Slicer beside it must
+/// not keep showing the last state as current.
+pub fn console_status_of(
+    state: crate::supervisor::State,
+    reasons: crate::supervisor::Reason,
+    since_state: std::time::Duration,
+) -> (StatusCode, &'static str) {
+    if since_state > crate::console::SITE_STATE_STALE_AFTER {
+        (StatusCode::TimeOut, "NoSiteState")
+    } else {
+        status_of(state, reasons)
+    }
+}
+
 /// An IMAGE of grey pixels in the RAS frame: the 72-byte image header (version 1, one
 /// component, the scalar type, endian 1 = big, coordinate 1 = RAS, the size, the matrix
 /// (direction × spacing for i, j, k, then the centre), the whole image as the subvolume) and

@@ -34,6 +34,13 @@ use crate::time::Time;
 /// 60 Hz, so this is three frames missed; a hidden tab gets no animation frames at all.
 pub const PAGE_SILENCE_LIMIT: Duration = Duration::from_millis(50);
 
+/// The site's newest state older than this makes the console's view of the site stale: 500 ms.
+/// The site sends its state at 50 Hz or more, so this is 25 states missed; it is the site's own
+/// limit for a console it no longer hears (`gate::heard::SILENT_AFTER`). The status line and
+/// the page then say `STALE`, and the console's OpenIGTLink server stops reporting the last
+/// state as current ([`crate::igtl::console_status_of`]).
+pub const SITE_STATE_STALE_AFTER: Duration = crate::gate::heard::SILENT_AFTER;
+
 /// The largest page message read: 1 KiB (a beat is about 200 bytes of JSON).
 pub const MAX_PAGE_MESSAGE: usize = 1024;
 

@@ -181,3 +181,26 @@ fn the_supervisors_state_is_shown_with_the_specifications_status_codes() {
         .iter()
         .all(|s| status_of(*s, Reason::empty()).1.len() <= 20));
 }
+
+#[test]
+fn a_console_whose_site_state_is_stale_reports_a_time_out_not_the_last_state() {
+    use crate::supervisor::{Reason, State};
+    use std::time::Duration;
+    let limit = crate::console::SITE_STATE_STALE_AFTER;
+    assert_eq!(
+        console_status_of(State::Teleop, Reason::empty(), limit),
+        (StatusCode::Ok, "Teleop")
+    );
+    assert_eq!(
+        console_status_of(
+            State::Teleop,
+            Reason::empty(),
+            limit + Duration::from_millis(1)
+        ),
+        (StatusCode::TimeOut, "NoSiteState")
+    );
+    assert_eq!(
+        console_status_of(State::EStop, Reason::ESTOP, Duration::from_secs(60)).0,
+        StatusCode::TimeOut
+    );
+}

@@ -51,7 +51,10 @@ fn state_name(code: u8) -> &'static str {
 /// The link as the status line shows it: up only while authenticated state keeps coming;
 /// forged messages arriving are a fault of their own, never a healthy link.
 fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
-    match (since_authentic < Duration::from_millis(500), forged_now) {
+    match (
+        since_authentic <= gateway_core::console::SITE_STATE_STALE_AFTER,
+        forged_now,
+    ) {
         (true, false) => "up",
         (true, true) => "up+FORGED",
         (false, true) => "UNAUTHENTICATED",
@@ -293,9 +296,14 @@ fn igtl_frame(
     );
 }
 
-/// The magnet's and the tip's poses from the site's newest scene, and its state, for this
+/// The magnet's and the tip's poses from the site's newest scene, and its state (received
+/// `since_state` ago: a stale one is reported as a time-out, never as current), for this
 /// console's OpenIGTLink clients (the site's own server sends the same from its loop).
-fn igtl_pose(scene: &SiteScene, state: &SiteState) -> Option<gateway_link::igtl::Pose> {
+fn igtl_pose(
+    scene: &SiteScene,
+    state: &SiteState,
+    since_state: Duration,
+) -> Option<gateway_link::igtl::Pose> {
     use nalgebra::{Quaternion, UnitQuaternion, Vector3};
     let [x, y, z, w] = scene.magnet_rotation?;
     let rotation =
@@ -304,7 +312,17 @@ fn igtl_pose(scene: &SiteScene, state: &SiteState) -> Option<gateway_link::igtl:
     let q = rotation.coords;
     let st = State::from_code(state.state)?;
     let reasons = Reason::from_bits_truncate(state.reasons);
-    let (status, state_name) = gateway_core::igtl::status_of(st, reasons);
+    let (status, state_name) = gateway_core::igtl::console_status_of(st, reasons, since_state);
+    let words = if state_name == "NoSiteState" {
+        format!(
+            "no state from the site for {} ms (the last said {}: {})",
+            since_state.as_millis(),
+            st.name(),
+            gateway_core::panel::reason_words(reasons).join("; ")
+        )
+    } else {
+        gateway_core::panel::reason_words(reasons).join("; ")
+    };
     Some(gateway_link::igtl::Pose {
         unix_ns: gateway_link::clock::unix_nanos(),
         magnet: gateway_core::igtl::pose_rows(&rotation, v(scene.magnet_center)),
@@ -314,7 +332,7 @@ fn igtl_pose(scene: &SiteScene, state: &SiteState) -> Option<gateway_link::igtl:
             .map(|[base, end]| gateway_core::igtl::tip_rows(v(base), v(end))),
         status,
         state: state_name,
-        reasons: gateway_core::panel::reason_words(reasons).join("; "),
+        reasons: words,
     })
 }
 
@@ -900,11 +918,12 @@ pub fn run(
                 .put(send(RemoteBody::Beat { seq: beat_seq })?)
                 .wait();
         }
-        if let (Some((feed, _)), Some((state, _))) = (&igtl, &latest) {
+        if let (Some((feed, _)), Some((state, received))) = (&igtl, &latest) {
             if feed.wanted() && Instant::now() >= next_igtl_pose {
                 next_igtl_pose = Instant::now() + Duration::from_secs_f64(1.0 / IGTL_RATE_HZ);
                 let scene = latest_scene.lock().ok().and_then(|s| s.clone());
-                if let Some(pose) = scene.and_then(|(scene, _)| igtl_pose(&scene, state)) {
+                let since = received.elapsed();
+                if let Some(pose) = scene.and_then(|(scene, _)| igtl_pose(&scene, state, since)) {
                     feed.on_pose(pose);
                 }
             }

@@ -327,6 +327,24 @@ fn the_consoles_server_gives_slicer_the_frames_it_shows_placed_and_posed_as_the_
     assert_eq!(at_console["garbage_closed"], true);
     assert_eq!(at_console["well_formed_served"], true);
 
+    // The site goes away: the console's server must not keep reporting its last state as
+    // current. Past the console's stale limit, STATUS is a time-out named NoSiteState.
+    interrupt(&site.child);
+    let s = site.finish(&dir.0.join("site.json"));
+    // The console drove nothing (its deadman never held), and nothing its clients sent did.
+    assert!(s["max_magnet_travel_m"].as_f64().unwrap() < 1e-9, "{s}");
+    std::thread::sleep(Duration::from_secs(1));
+    let after = pyigtl_client(remote_igtl, &[]);
+    let status = &after["raw"]["status"];
+    assert_eq!(status["code"], 7, "{status}");
+    assert_eq!(status["name"], "NoSiteState", "{status}");
+    assert!(
+        status["text"]
+            .as_str()
+            .is_some_and(|t| t.starts_with("no state from the site for")),
+        "{status}"
+    );
+
     interrupt(&console);
     wait_ok(console);
     reap.done();
@@ -334,10 +352,7 @@ fn the_consoles_server_gives_slicer_the_frames_it_shows_placed_and_posed_as_the_
     let igtl = &r["igtl"];
     eprintln!("igtl: console {igtl}, at {}", r["igtl_url"]);
     assert_eq!(r["igtl_url"], format!("igtl://{listen}"));
-    assert_eq!(num(&r, &["igtl", "closed_bad"]), 1.0, "{igtl}");
+    // One garbage client per reading: each closed, only it.
+    assert_eq!(num(&r, &["igtl", "closed_bad"]), 2.0, "{igtl}");
     assert!(num(&r, &["igtl", "images_sent"]) >= 2.0, "{igtl}");
-    interrupt(&site.child);
-    let s = site.finish(&dir.0.join("site.json"));
-    // The console drove nothing (its deadman never held), and nothing its clients sent did.
-    assert!(s["max_magnet_travel_m"].as_f64().unwrap() < 1e-9, "{s}");
 }
