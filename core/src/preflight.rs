@@ -226,13 +226,64 @@ pub fn judge(m: &Measured, s: &Settings) -> Verdict {
     }
 }
 
+/// The policy a link is judged by, and where it came from, in words.
+#[derive(Debug, Clone)]
+pub struct JudgedBy {
+    /// The settings.
+    pub settings: Settings,
+    /// Where they came from ("the site's published policy", or the fallback's name, with why
+    /// the published one was not taken).
+    pub from: String,
+}
+
+/// Judge by the policy the site publishes (issue #17), if the site could have run it
+/// ([`crate::supervisor::LinkPolicy::settings`] accepts it as the site itself would); else by
+/// `fallback`, named `fallback_from` (a site file given to the pre-flight, or the defaults),
+/// saying why. The pre-flight and the console's live verdict both choose this way.
+pub fn judged_by(
+    published: Option<&crate::supervisor::LinkPolicy>,
+    fallback: impl FnOnce() -> Settings,
+    fallback_from: &str,
+) -> JudgedBy {
+    match published.map(|p| p.settings()) {
+        Some(Ok(settings)) => JudgedBy {
+            settings,
+            from: "the site's published policy".into(),
+        },
+        Some(Err(e)) => JudgedBy {
+            settings: fallback(),
+            from: format!("{fallback_from} (the site's published policy is not valid: {e})"),
+        },
+        None => JudgedBy {
+            settings: fallback(),
+            from: format!("{fallback_from} (the site publishes no policy)"),
+        },
+    }
+}
+
+/// Where a live verdict's round-trip time comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum RttFrom {
+    /// The site's clock probes: the RTT its supervisor scales and holds this console by, which
+    /// it measures only while the console holds authority.
+    #[serde(rename = "the site's probes")]
+    SiteProbes,
+    /// The video link's QUIC estimate (a console not driving; the connection also carries the
+    /// frames, so its own queue can inflate it under loss).
+    #[serde(rename = "the video link")]
+    VideoLink,
+    /// Neither has one.
+    #[serde(rename = "none")]
+    None,
+}
+
 /// What a console sees of its link at one moment, for [`LiveJudge`].
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LiveSample {
-    /// Round-trip time now, ms: the site's probe RTT while this console holds authority (the
-    /// one the site's supervisor scales and holds by), else the video link's (QUIC's estimate);
-    /// None when neither has one.
-    pub rtt_ms: Option<f64>,
+    /// The site's probe RTT for this console, ms, while it holds authority (None otherwise).
+    pub probe_rtt_ms: Option<f64>,
+    /// The video link's RTT (QUIC's estimate), ms, if there is a video link.
+    pub video_rtt_ms: Option<f64>,
     /// The newest site state: its sequence number and its one-way delay as seen here (local
     /// arrival − the site's stamp, ns; the clocks' offset is in it, and the spread removes it).
     pub newest_state: Option<(u64, i64)>,
@@ -262,6 +313,7 @@ pub struct LiveJudge {
     ages: VecDeque<(Time, f64)>,
     last_state: Option<u64>,
     last_frames: [Option<u64>; 2],
+    rtt_from: RttFrom,
 }
 
 impl LiveJudge {
@@ -282,13 +334,34 @@ impl LiveJudge {
             ages: VecDeque::new(),
             last_state: None,
             last_frames: [None; 2],
+            rtt_from: RttFrom::None,
         }
+    }
+
+    /// Where the RTT in the window comes from: the site's probes whenever it has them (the
+    /// figure the site's supervisor acts on), else the video link. A change of source starts
+    /// the RTT window over: the two are not the same path's figure.
+    pub fn rtt_from(&self) -> RttFrom {
+        self.rtt_from
     }
 
     /// Take `sample` at `now` and return the figures over the window that ends there.
     pub fn observe(&mut self, now: Time, sample: &LiveSample) -> Measured {
         push(&mut self.counts, (now, sample.shown, sample.video_bytes));
-        if let Some(rtt) = sample.rtt_ms.filter(|r| r.is_finite() && *r >= 0.0) {
+        let finite = |r: &f64| r.is_finite() && *r >= 0.0;
+        let (rtt, from) = match (
+            sample.probe_rtt_ms.filter(finite),
+            sample.video_rtt_ms.filter(finite),
+        ) {
+            (Some(r), _) => (Some(r), RttFrom::SiteProbes),
+            (None, Some(r)) => (Some(r), RttFrom::VideoLink),
+            (None, None) => (None, self.rtt_from),
+        };
+        if from != self.rtt_from {
+            self.rtt_from = from;
+            self.rtts.clear();
+        }
+        if let Some(rtt) = rtt {
             push(&mut self.rtts, (now, rtt));
         }
         if let Some((seq, delay)) = sample.newest_state {
@@ -533,7 +606,8 @@ mod tests {
     /// a state every 2 ms (the newest one sampled), nothing lost.
     fn clean(i: u64) -> LiveSample {
         LiveSample {
-            rtt_ms: Some(1.6),
+            probe_rtt_ms: Some(1.6),
+            video_rtt_ms: Some(2.5),
             newest_state: Some((i * 50, 400_000 + (i % 3) as i64 * 100_000)),
             shown: [i * 3 / 2, i * 3 / 2],
             newest_frame: [Some((i * 3 / 2, 90.0)), Some((i * 3 / 2, 92.0))],
@@ -576,6 +650,48 @@ mod tests {
             live.counts.len() <= 102 && live.ages.len() <= 202,
             "{live:?}"
         );
+        // The site's probes while this console holds authority; when it hands over, the video
+        // link's figure, and only it (the window of the other path is not mixed in).
+        assert_eq!(live.rtt_from(), RttFrom::SiteProbes);
+        let handed_over = LiveSample {
+            probe_rtt_ms: None,
+            ..clean(300)
+        };
+        let m = live.observe(at(300), &handed_over);
+        assert_eq!(live.rtt_from(), RttFrom::VideoLink);
+        assert_eq!(m.rtt_ms, Some([2.5, 2.5]));
+    }
+
+    #[test]
+    fn the_published_policy_is_judged_by_when_the_site_could_run_it() {
+        let defaults = settings;
+        let strict = crate::supervisor::LinkPolicy {
+            view: crate::supervisor::config::ViewConfig {
+                full_speed_age_ms: 10.0,
+                stale_age_ms: 20.0,
+                ..settings().link_policy().view
+            },
+            ..settings().link_policy()
+        };
+        let by = judged_by(Some(&strict), defaults, "the supervisor's defaults");
+        assert_eq!(by.from, "the site's published policy");
+        assert!((by.settings.view_stale - 0.02).abs() < 1e-12);
+        // One the site could not have run (a stale limit below its full-speed age).
+        let mut broken = strict.clone();
+        broken.view.stale_age_ms = 5.0;
+        let by = judged_by(Some(&broken), defaults, "the supervisor's defaults");
+        assert!(
+            by.from
+                .starts_with("the supervisor's defaults (the site's published policy is not valid"),
+            "{}",
+            by.from
+        );
+        assert_eq!(by.settings.view_stale, settings().view_stale);
+        let by = judged_by(None, defaults, "the site's file (--site-config)");
+        assert_eq!(
+            by.from,
+            "the site's file (--site-config) (the site publishes no policy)"
+        );
     }
 
     #[test]
@@ -609,7 +725,7 @@ mod tests {
         // Then the RTT climbs past the latency hold, with the frames back.
         for i in 206..=320 {
             let sample = LiveSample {
-                rtt_ms: Some(480.0),
+                probe_rtt_ms: Some(480.0),
                 ..clean(i)
             };
             v = judge(&live.observe(at(i), &sample), &s);
@@ -634,7 +750,7 @@ mod tests {
             live.observe(
                 t,
                 &LiveSample {
-                    rtt_ms: Some(f64::NAN),
+                    probe_rtt_ms: Some(f64::NAN),
                     newest_state: Some((i, 0)),
                     newest_frame: [Some((i, 1.0)), Some((i, f64::INFINITY))],
                     ..LiveSample::default()

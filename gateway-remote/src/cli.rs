@@ -390,35 +390,27 @@ pub fn run_preflight(a: PreflightArgs) -> ExitCode {
     } else {
         "the supervisor's defaults"
     };
-    let (verdict, measured, judged_by) = match remote::preflight::measure(
-        config,
-        Duration::from_secs_f64(a.seconds),
-    ) {
-        Ok((m, published)) => {
-            // The site's own policy when it published one the site could have run; the
-            // file or the defaults otherwise (a site that does not publish it).
-            let (policy, by) = match published.map(|p| p.settings()) {
-                Some(Ok(p)) => (p, "the site's published policy"),
-                Some(Err(e)) => {
-                    eprintln!("preflight: the site's published policy is not valid ({e}); judged by {from_file}");
-                    (policy, from_file)
-                }
-                None => (policy, from_file),
-            };
-            (
-                judge(&m, &policy),
-                Some(m),
-                Some((by, policy.link_policy())),
-            )
-        }
-        Err(e) if e.downcast_ref::<remote::NoSession>().is_some() => {
-            (Verdict::no_session(format!("{e:#}")), None, None)
-        }
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            return ExitCode::from(1);
-        }
-    };
+    let (verdict, measured, judged_by) =
+        match remote::preflight::measure(config, Duration::from_secs_f64(a.seconds)) {
+            Ok((m, published)) => {
+                // The site's own policy when it published one the site could have run; the
+                // file or the defaults otherwise (core's choice, the console page's too).
+                let by =
+                    gateway_core::preflight::judged_by(published.as_ref(), || policy, from_file);
+                (
+                    judge(&m, &by.settings),
+                    Some(m),
+                    Some((by.from, by.settings.link_policy())),
+                )
+            }
+            Err(e) if e.downcast_ref::<remote::NoSession>().is_some() => {
+                (Verdict::no_session(format!("{e:#}")), None, None)
+            }
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                return ExitCode::from(1);
+            }
+        };
     if a.json {
         let policy = judged_by
             .as_ref()

@@ -72,11 +72,11 @@ struct LinkNow {
 
 /// The pre-flight's verdict kept up on the console page (issue #17): [`LiveJudge`]'s figures
 /// over the link window, judged by the policy the site publishes in its scene (else the
-/// supervisor's defaults, and the page says so).
+/// supervisor's defaults, and the page says so: [`preflight::judged_by`]).
 struct LiveVerdict {
     judge: LiveJudge,
-    /// The policy last judged by, its settings and where it came from.
-    by: Option<(Option<LinkPolicy>, Settings, String)>,
+    /// The policy last judged by, and what core chose for it.
+    by: Option<(Option<LinkPolicy>, preflight::JudgedBy)>,
 }
 
 impl LiveVerdict {
@@ -91,43 +91,29 @@ impl LiveVerdict {
         &mut self,
         now: gateway_core::time::Time,
         sample: &LiveSample,
-        rtt_from: &'static str,
         published: Option<&LinkPolicy>,
     ) -> serde_json::Value {
         let measured = self.judge.observe(now, sample);
-        if self
-            .by
-            .as_ref()
-            .is_none_or(|(p, _, _)| p.as_ref() != published)
-        {
-            let defaults = || Settings::default_for(&gateway_core::kinematics::ArmModel::default());
-            let (settings, from) = match published.map(|p| p.settings()) {
-                Some(Ok(s)) => (s, "the site's published policy".to_string()),
-                Some(Err(e)) => (
-                    defaults(),
-                    format!(
-                        "the supervisor's defaults (the site's published policy is not valid: {e})"
-                    ),
-                ),
-                None => (
-                    defaults(),
-                    "the supervisor's defaults (the site publishes no policy)".to_string(),
-                ),
-            };
-            self.by = Some((published.cloned(), settings, from));
-        }
-        let Some((_, settings, from)) = &self.by else {
-            return serde_json::Value::Null;
+        let by = match self.by.take() {
+            Some((p, by)) if p.as_ref() == published => (p, by),
+            _ => {
+                let defaults =
+                    || Settings::default_for(&gateway_core::kinematics::ArmModel::default());
+                let by = preflight::judged_by(published, defaults, "the supervisor's defaults");
+                (published.cloned(), by)
+            }
         };
-        let verdict = preflight::judge(&measured, settings);
-        serde_json::json!({
+        let verdict = preflight::judge(&measured, &by.1.settings);
+        let value = serde_json::json!({
             "verdict": verdict.verdict,
             "reasons": verdict.reasons,
             "expected_speed_scale": verdict.expected_speed_scale,
-            "judged_by": from,
-            "rtt_from": rtt_from,
+            "judged_by": by.1.from,
+            "rtt_from": self.judge.rtt_from(),
             "measured": measured,
-        })
+        });
+        self.by = Some(by);
+        value
     }
 }
 
@@ -778,6 +764,10 @@ pub fn run(
                     }
                     session = est.session;
                     watch = SessionWatch::opened(clock.at(Instant::now()));
+                    // A new session's verdict starts over: the site may have restarted (its
+                    // states' numbering and clock with it), and the old window is another
+                    // session's.
+                    live_verdict = LiveVerdict::new(handshake_time);
                     if let Ok(mut c) = current.write() {
                         *c = Current::of(&est);
                     }
@@ -950,20 +940,17 @@ pub fn run(
                     health,
                     forged_now: downlink.counts().unauthenticated > unauthenticated_seen,
                 };
-                // The RTT the site's supervisor judges this console by while it holds
-                // authority (its probes), else the video link's (QUIC's estimate).
-                let holder_rtt = latest
-                    .as_ref()
-                    .filter(|(s, _)| s.authority == Some(session))
-                    .and_then(|(s, _)| s.rtt_ns);
-                let video_rtt = video.as_ref().and_then(|v| v.rtt());
-                let (rtt_ms, rtt_from) = match (holder_rtt, video_rtt) {
-                    (Some(ns), _) => (Some(ns as f64 * 1e-6), "the site's probes"),
-                    (None, Some(d)) => (Some(d.as_secs_f64() * 1e3), "the video link"),
-                    (None, None) => (None, "none"),
-                };
                 let seen = LiveSample {
-                    rtt_ms,
+                    // The site measures it only for the holder (its clock probes).
+                    probe_rtt_ms: latest
+                        .as_ref()
+                        .filter(|(s, _)| s.authority == Some(session))
+                        .and_then(|(s, _)| s.rtt_ns)
+                        .map(|ns| ns as f64 * 1e-6),
+                    video_rtt_ms: video
+                        .as_ref()
+                        .and_then(|v| v.rtt())
+                        .map(|d| d.as_secs_f64() * 1e3),
                     newest_state: latest.as_ref().map(|(s, received)| {
                         let here = clock.at(*received).as_nanos() as i64;
                         (s.seq, here - s.site_time_ns as i64)
@@ -983,7 +970,7 @@ pub fn run(
                         .and_then(|(r, _)| super::up_loss(r, session)),
                 };
                 let published = scene.as_ref().and_then(|(s, _)| s.policy.as_ref());
-                let verdict = live_verdict.update(clock.now(), &seen, rtt_from, published);
+                let verdict = live_verdict.update(clock.now(), &seen, published);
                 c.set_status(console_status(
                     role,
                     session,
