@@ -3,8 +3,9 @@
 //! read-only.
 //!
 //! The server offers the recording's own channels ([`crate::record::ChannelSpec`]: the same
-//! topics, JSON encoding and JSON Schemas), so a panel laid out on a recording in Foxglove works
-//! on the live site and back. What this module decides, per client:
+//! topics, encodings and schemas: JSON with JSON Schemas, and the images in protobuf with their
+//! `FileDescriptorSet` in base64 as the spec's Advertise example has it), so a panel laid out on a
+//! recording in Foxglove works on the live site and back. What this module decides, per client:
 //! - what the server says first ([`server_info`], [`advertise`]);
 //! - what a client's text message asks ([`Subscriptions::handle`]): `subscribe` and
 //!   `unsubscribe` only. Anything else (client publishing, parameters, services) is refused with a
@@ -22,7 +23,7 @@ use std::collections::HashMap;
 use serde::Deserialize;
 use serde_json::json;
 
-use crate::record::ChannelSpec;
+use crate::record::{ChannelSpec, Schema};
 
 /// The WebSocket subprotocol a Foxglove client asks for, and the server answers with.
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
@@ -53,19 +54,26 @@ pub fn server_info(name: &str, session_id: &str) -> String {
     .to_string()
 }
 
-/// The second: every channel, JSON-encoded with its JSON Schema.
+/// The second: every channel, with its encoding and schema (a binary schema in base64).
 pub fn advertise(channels: &[ChannelSpec]) -> String {
     let channels: Vec<_> = channels
         .iter()
         .enumerate()
         .map(|(i, c)| {
+            let schema = match c.schema {
+                Schema::Json(text) => text.to_string(),
+                Schema::Protobuf(set) => {
+                    use base64::Engine;
+                    base64::engine::general_purpose::STANDARD.encode(set)
+                }
+            };
             json!({
                 "id": channel_id(i),
                 "topic": c.topic,
-                "encoding": "json",
+                "encoding": c.schema.message_encoding(),
                 "schemaName": c.schema_name,
-                "schema": c.schema,
-                "schemaEncoding": "jsonschema",
+                "schema": schema,
+                "schemaEncoding": c.schema.encoding(),
             })
         })
         .collect();
@@ -229,11 +237,27 @@ mod tests {
         for (i, (c, spec)) in ch.iter().zip(SITE_CHANNELS.iter()).enumerate() {
             assert_eq!(c["id"], json!(i + 1));
             assert_eq!(c["topic"], spec.topic);
-            assert_eq!(c["encoding"], "json");
             assert_eq!(c["schemaName"], spec.schema_name);
-            assert_eq!(c["schemaEncoding"], "jsonschema");
-            // The schema is a JSON Schema as a string, as the spec wants.
-            let _: serde_json::Value = serde_json::from_str(c["schema"].as_str().unwrap()).unwrap();
+            let schema = c["schema"].as_str().unwrap();
+            if spec.schema_name == "foxglove.CompressedImage" {
+                // The images in protobuf, the descriptor set in base64.
+                use base64::Engine;
+                assert_eq!(
+                    (&c["encoding"], &c["schemaEncoding"]),
+                    (&json!("protobuf"), &json!("protobuf"))
+                );
+                let set = base64::engine::general_purpose::STANDARD
+                    .decode(schema)
+                    .unwrap();
+                assert_eq!(set, crate::record::proto::COMPRESSED_IMAGE_SCHEMA);
+            } else {
+                assert_eq!(
+                    (&c["encoding"], &c["schemaEncoding"]),
+                    (&json!("json"), &json!("jsonschema"))
+                );
+                // The schema is a JSON Schema as a string, as the spec wants.
+                let _: serde_json::Value = serde_json::from_str(schema).unwrap();
+            }
         }
     }
 

@@ -202,25 +202,54 @@ fn recover(buf: &[u8], out: &Path) -> ExitCode {
 }
 
 fn export(buf: &[u8], only: &[String]) -> ExitCode {
-    use std::io::Write;
-    let scan = record::scan(buf);
     let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    match export_to(buf, only, &mut out) {
+        Ok(None) => ExitCode::SUCCESS,
+        Ok(Some(e)) => {
+            eprintln!("warning: reading stopped early: {e}");
+            ExitCode::SUCCESS
+        }
+        Err(_) => ExitCode::from(2),
+    }
+}
+
+/// `record export`'s JSON lines into `out`; says why reading stopped early, if it did.
+fn export_to(
+    buf: &[u8],
+    only: &[String],
+    out: &mut impl std::io::Write,
+) -> std::io::Result<Option<String>> {
+    let scan = record::scan(buf);
+    // The images are protobuf (`foxglove.CompressedImage`): printed in the schema's JSON form.
+    let images: Vec<&str> = scan
+        .channels
+        .iter()
+        .filter(|c| {
+            c.message_encoding == "protobuf"
+                && c.schema
+                    .as_ref()
+                    .is_some_and(|s| s.0 == "foxglove.CompressedImage")
+        })
+        .map(|c| c.topic.as_str())
+        .collect();
     for m in &scan.messages {
         if !only.is_empty() && !only.contains(&m.topic) {
             continue;
         }
-        let message: serde_json::Value = serde_json::from_slice(&m.data)
-            .unwrap_or_else(|_| serde_json::Value::String(record::hex(&m.data)));
+        let image = images
+            .contains(&m.topic.as_str())
+            .then(|| record::proto::CompressedImage::decode(&m.data).ok())
+            .flatten();
+        let message: serde_json::Value = match image {
+            Some(image) => image.to_json(),
+            None => serde_json::from_slice(&m.data)
+                .unwrap_or_else(|_| serde_json::Value::String(record::hex(&m.data))),
+        };
         let line =
             serde_json::json!({ "topic": m.topic, "log_time_ns": m.log_time, "message": message });
-        if writeln!(out, "{line}").is_err() {
-            return ExitCode::from(2);
-        }
+        writeln!(out, "{line}")?;
     }
-    if let Some(e) = scan.error {
-        eprintln!("warning: reading stopped early: {e}");
-    }
-    ExitCode::SUCCESS
+    Ok(scan.error)
 }
 
 /// Replay a site recording (also used by the tests and the harness).
@@ -339,6 +368,77 @@ mod tests {
         assert!(check("remote", "site").is_err());
         assert!(check("remote", "staff").is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn export_prints_an_image_in_the_schemas_json_form_and_json_as_it_is() {
+        use base64::Engine;
+        let header = record::Header {
+            format: record::FORMAT.into(),
+            file_id: record::hex(&[7; 16]),
+            gateway: "site".into(),
+            epoch_unix_ns: 0,
+            public_key: String::new(),
+            certificate: String::new(),
+            extra: serde_json::json!({}),
+        };
+        let channels = [record::schema::SITE_FLUORO_A, record::schema::SITE_EVENT];
+        let mut w = record::RecordWriter::create(
+            std::io::Cursor::new(Vec::new()),
+            [7; 16],
+            &channels,
+            &header,
+            0,
+        )
+        .unwrap();
+        let jpeg = [0xff, 0xd8, 0xff, 0xe0, 1, 2, 3];
+        let image =
+            record::proto::CompressedImage::encode_parts(1_500_000_000, "plane_A", &jpeg, "jpeg");
+        w.write(topics::SITE_FLUORO_A, 1_500_000_000, &image)
+            .unwrap();
+        w.write(topics::SITE_EVENT, 1_600_000_000, br#"{"message":"x"}"#)
+            .unwrap();
+        // A damaged image is printed as its bytes in hex, not dropped.
+        w.write(topics::SITE_FLUORO_A, 1_700_000_000, &[0x0b])
+            .unwrap();
+        let buf = w
+            .finish(2_000_000_000, &|_| vec![0; 8])
+            .unwrap()
+            .into_inner();
+        let mut out = Vec::new();
+        assert_eq!(export_to(&buf, &[], &mut out).unwrap(), None);
+        let lines: Vec<serde_json::Value> = String::from_utf8(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let of = |topic: &str| -> Vec<&serde_json::Value> {
+            lines
+                .iter()
+                .filter(|l| l["topic"] == topic)
+                .map(|l| &l["message"])
+                .collect()
+        };
+        let images = of(topics::SITE_FLUORO_A);
+        assert_eq!(images.len(), 2);
+        assert_eq!(
+            images[0],
+            &serde_json::json!({
+                "timestamp": {"sec": 1, "nsec": 500_000_000},
+                "frame_id": "plane_A",
+                "format": "jpeg",
+                "data": base64::engine::general_purpose::STANDARD.encode(jpeg),
+            })
+        );
+        assert_eq!(images[1], &serde_json::json!("0b"));
+        assert_eq!(
+            of(topics::SITE_EVENT),
+            [&serde_json::json!({"message": "x"})]
+        );
+        // --topic keeps only that channel.
+        let mut out = Vec::new();
+        export_to(&buf, &[topics::SITE_EVENT.to_string()], &mut out).unwrap();
+        assert_eq!(String::from_utf8(out).unwrap().lines().count(), 1);
     }
 
     #[test]

@@ -10,7 +10,8 @@
 //! the frame is published. Quality, image size and rate follow [`Adapter`] (the decisions are
 //! the core's), fed with the pulses the operator's accepted commands report shown, the commands
 //! accepted and the site's RTT, all counted by the control loop. Every frame sent is recorded as
-//! a `foxglove.CompressedImage` (bulk: dropped first if the disk is slow).
+//! a `foxglove.CompressedImage` in protobuf, its bytes as sent (bulk: dropped first if the disk is
+//! slow).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -20,7 +21,8 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use gateway_core::fluoro::{self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind};
-use gateway_core::record::{foxglove_time, topics};
+use gateway_core::record::proto::CompressedImage;
+use gateway_core::record::topics;
 use gateway_core::time::Time;
 use gateway_link::recorder::RecordHandle;
 use gateway_link::stats::Distribution;
@@ -153,22 +155,6 @@ pub struct RelayStats {
     pub link: ServerStats,
     /// The fan-out through the routers (zero when off).
     pub fanout: FanoutStats,
-}
-
-/// `foxglove.CompressedImage`, the image bytes base64-encoded when the recorder serializes it
-/// (on its own thread).
-#[derive(Serialize)]
-struct CompressedImage {
-    timestamp: serde_json::Value,
-    frame_id: &'static str,
-    #[serde(serialize_with = "base64_bytes")]
-    data: Vec<u8>,
-    format: &'static str,
-}
-
-fn base64_bytes<S: serde::Serializer>(b: &[u8], s: S) -> Result<S::Ok, S::Error> {
-    use base64::Engine;
-    s.serialize_str(&base64::engine::general_purpose::STANDARD.encode(b))
 }
 
 /// A stream id for this run of the relay.
@@ -395,13 +381,11 @@ fn record_image(
     data: Vec<u8>,
     codec: Codec,
 ) {
-    let value = CompressedImage {
-        timestamp: foxglove_time(rec.log_time(at)),
-        frame_id: ["plane_A", "plane_B"][usize::from(plane.min(1))],
-        data,
-        format: codec.format(),
-    };
-    rec.record_bulk(topic, at, value);
+    let unix_ns = rec.log_time(at);
+    let frame_id = ["plane_A", "plane_B"][usize::from(plane.min(1))];
+    rec.record_bulk_encoded(topic, at, move || {
+        CompressedImage::encode_parts(unix_ns, frame_id, &data, codec.format())
+    });
 }
 
 /// Each plane's full-size geometry, for the consoles' scene and this site's own OpenIGTLink

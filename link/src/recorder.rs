@@ -144,11 +144,29 @@ impl RecordHandle {
         at: Time,
         value: T,
     ) {
-        let item = Item {
+        self.bulk(Item {
             topic,
             at,
             body: Box::new(move || serde_json::to_vec(&value)),
-        };
+        });
+    }
+
+    /// Record a bulk message of a channel that is not JSON (the images in protobuf), `encode`d
+    /// on the writer thread. Never blocks.
+    pub fn record_bulk_encoded(
+        &self,
+        topic: &'static str,
+        at: Time,
+        encode: impl FnOnce() -> Vec<u8> + Send + 'static,
+    ) {
+        self.bulk(Item {
+            topic,
+            at,
+            body: Box::new(move || Ok(encode())),
+        });
+    }
+
+    fn bulk(&self, item: Item) {
         if self.bulk.try_send(item).is_err() {
             self.health.dropped_bulk.fetch_add(1, Ordering::Relaxed);
         }

@@ -1,7 +1,8 @@
 //! The black box: what a gateway records, how, and how a recording is checked.
 //!
 //! A recording is one MCAP file (<https://mcap.dev/spec>) per gateway run, with JSON messages and
-//! JSON Schemas so that Foxglove and the `mcap` libraries read it. This module is still sans-IO:
+//! JSON Schemas, and the fluoroscopy images in Foxglove's protobuf `CompressedImage` ([`proto`]),
+//! so that Foxglove and the `mcap` libraries read it. This module is still sans-IO:
 //! [`RecordWriter`] writes into a `Write + Seek` sink the caller hands in (a file the shell opened,
 //! or a `Vec` in tests), the readers take byte slices, and signing is a callback — the shells own
 //! files, threads, clocks and keys (see `gateway_link::recorder`).
@@ -18,6 +19,7 @@
 //! short (a crash) verifies up to its last checkpoint and is reported as truncated.
 
 pub mod journal;
+pub mod proto;
 mod read;
 pub mod schema;
 mod write;

@@ -295,10 +295,7 @@ pub struct Recovery {
 /// the chain up to the last checkpoint the original had; no new checkpoint is signed.
 pub fn recover<W: Write + Seek>(buf: &[u8], sink: W) -> Result<(W, Recovery), RecordError> {
     let scan = scan(buf);
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .profile("")
-        .create(sink)?;
+    let mut w = write_options().create(sink)?;
     let mut ids: HashMap<&str, u16> = HashMap::new();
     for c in &scan.channels {
         let schema_id = match &c.schema {

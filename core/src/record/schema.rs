@@ -1,13 +1,15 @@
-//! Channel declarations and their JSON Schemas.
+//! Channel declarations and their schemas.
 //!
-//! Foxglove decodes `json` messages whose channel has a `jsonschema` schema; its own schemas
-//! (`foxglove.FrameTransforms`, `foxglove.Log`, `foxglove.CompressedImage`) are matched by name,
-//! so the 3D, Log and Image panels work on a recording directly
+//! Foxglove decodes `json` messages whose channel has a `jsonschema` schema, and `protobuf` ones
+//! from the `FileDescriptorSet` the schema holds; its own schemas (`foxglove.FrameTransforms`,
+//! `foxglove.Log` in JSON, `foxglove.CompressedImage` in protobuf so that images are stored as
+//! bytes: [`proto`]) are matched by name, so the 3D, Log and Image panels work on a recording
+//! directly
 //! (<https://docs.foxglove.dev/docs/visualization/message-schemas/introduction>). Our own channels
 //! use descriptive schemas of the serde form of the core types (documented in
 //! `docs/recording.md`).
 
-use super::{topics, ChannelSpec};
+use super::{proto, topics, ChannelSpec, Schema};
 
 macro_rules! time {
     () => {
@@ -21,13 +23,13 @@ macro_rules! entry {
         ChannelSpec {
             topic: $topic,
             schema_name: $title,
-            schema: concat!(
+            schema: Schema::Json(concat!(
                 r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":""#,
                 $title,
                 r#"","description":""#,
                 $desc,
                 r#"","type":"object","required":["input","output"],"properties":{"input":{"type":"object","description":"the supervisor call (gateway_core::record::journal::Input)"},"output":{"description":"what it returned (gateway_core::record::journal::Output)"}}}"#
-            ),
+            )),
         }
     };
 }
@@ -37,16 +39,17 @@ const fn log(topic: &'static str) -> ChannelSpec {
     ChannelSpec {
         topic,
         schema_name: "foxglove.Log",
-        schema: LOG_SCHEMA,
+        schema: Schema::Json(LOG_SCHEMA),
     }
 }
 
-/// A `foxglove.CompressedImage` channel (fluoroscopy images).
+/// A `foxglove.CompressedImage` channel (fluoroscopy images), in protobuf: the image bytes as
+/// they are ([`proto`]).
 const fn image(topic: &'static str) -> ChannelSpec {
     ChannelSpec {
         topic,
         schema_name: "foxglove.CompressedImage",
-        schema: COMPRESSED_IMAGE,
+        schema: Schema::Protobuf(proto::COMPRESSED_IMAGE_SCHEMA),
     }
 }
 
@@ -54,21 +57,27 @@ const fn image(topic: &'static str) -> ChannelSpec {
 pub const SESSION: ChannelSpec = ChannelSpec {
     topic: topics::SESSION,
     schema_name: "tsg.RecordHeader",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordHeader","type":"object","required":["format","file_id","gateway","epoch_unix_ns","public_key","certificate","extra"],"properties":{"format":{"type":"string"},"file_id":{"type":"string"},"gateway":{"type":"string"},"epoch_unix_ns":{"type":"integer"},"public_key":{"type":"string"},"certificate":{"type":"string"},"extra":{"type":"object"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordHeader","type":"object","required":["format","file_id","gateway","epoch_unix_ns","public_key","certificate","extra"],"properties":{"format":{"type":"string"},"file_id":{"type":"string"},"gateway":{"type":"string"},"epoch_unix_ns":{"type":"integer"},"public_key":{"type":"string"},"certificate":{"type":"string"},"extra":{"type":"object"}}}"#,
+    ),
 };
 
 /// [`topics::CHAIN`].
 pub const CHAIN: ChannelSpec = ChannelSpec {
     topic: topics::CHAIN,
     schema_name: "tsg.Checkpoint",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.Checkpoint","type":"object","required":["count","head","final","signature"],"properties":{"count":{"type":"integer"},"head":{"type":"string"},"final":{"type":"boolean"},"signature":{"type":"string"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.Checkpoint","type":"object","required":["count","head","final","signature"],"properties":{"count":{"type":"integer"},"head":{"type":"string"},"final":{"type":"boolean"},"signature":{"type":"string"}}}"#,
+    ),
 };
 
 /// [`topics::GAP`].
 pub const GAP: ChannelSpec = ChannelSpec {
     topic: topics::GAP,
     schema_name: "tsg.RecordGap",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordGap","type":"object","properties":{"dropped_bulk":{"type":"integer","description":"frames and poses dropped (disk slow) since the last gap record"},"lost_critical":{"type":"integer","description":"commands, decisions, state or events lost (queue overflow) since the last gap record"},"unserializable":{"type":"integer","description":"records that could not be serialized since the last gap record"},"reason":{"type":"string"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RecordGap","type":"object","properties":{"dropped_bulk":{"type":"integer","description":"frames and poses dropped (disk slow) since the last gap record"},"lost_critical":{"type":"integer","description":"commands, decisions, state or events lost (queue overflow) since the last gap record"},"unserializable":{"type":"integer","description":"records that could not be serialized since the last gap record"},"reason":{"type":"string"}}}"#,
+    ),
 };
 
 /// Site [`topics::SITE_COMMAND`].
@@ -136,39 +145,38 @@ pub const SITE_SECURITY: ChannelSpec = log(topics::SITE_SECURITY);
 pub const TF: ChannelSpec = ChannelSpec {
     topic: topics::TF,
     schema_name: "foxglove.FrameTransforms",
-    schema: concat!(
+    schema: Schema::Json(concat!(
         r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.FrameTransforms","type":"object","properties":{"transforms":{"type":"array","items":{"title":"foxglove.FrameTransform","type":"object","properties":{"timestamp":"#,
         time!(),
         r#","parent_frame_id":{"type":"string"},"child_frame_id":{"type":"string"},"translation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"rotation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}}"#
-    ),
+    )),
 };
-
-/// `foxglove.CompressedImage` (fluoroscopy images; `data` base64 in JSON).
-pub const COMPRESSED_IMAGE: &str = concat!(
-    r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":"#,
-    time!(),
-    r#","frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#
-);
 
 /// Remote [`topics::REMOTE_COMMAND`].
 pub const REMOTE_COMMAND: ChannelSpec = ChannelSpec {
     topic: topics::REMOTE_COMMAND,
     schema_name: "tsg.SentCommand",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SentCommand","type":"object","properties":{"command":{"type":"object","description":"gateway_core::protocol::remote_to_site::TeleopCommand"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SentCommand","type":"object","properties":{"command":{"type":"object","description":"gateway_core::protocol::remote_to_site::TeleopCommand"}}}"#,
+    ),
 };
 
 /// Remote [`topics::REMOTE_SITE_STATE`].
 pub const REMOTE_SITE_STATE: ChannelSpec = ChannelSpec {
     topic: topics::REMOTE_SITE_STATE,
     schema_name: "tsg.SiteState",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SiteState","type":"object","description":"gateway_core::protocol::wire::SiteState as received"}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.SiteState","type":"object","description":"gateway_core::protocol::wire::SiteState as received"}"#,
+    ),
 };
 
 /// Remote [`topics::REMOTE_LATENCY`].
 pub const REMOTE_LATENCY: ChannelSpec = ChannelSpec {
     topic: topics::REMOTE_LATENCY,
     schema_name: "tsg.RemoteLatency",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RemoteLatency","type":"object","properties":{"probe_id":{"type":"integer"},"control_rtt_ms":{"type":"number"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.RemoteLatency","type":"object","properties":{"probe_id":{"type":"integer"},"control_rtt_ms":{"type":"number"}}}"#,
+    ),
 };
 
 /// Remote [`topics::REMOTE_EVENT`].
@@ -178,7 +186,9 @@ pub const REMOTE_EVENT: ChannelSpec = log(topics::REMOTE_EVENT);
 pub const REMOTE_FRAME: ChannelSpec = ChannelSpec {
     topic: topics::REMOTE_FRAME,
     schema_name: "tsg.ShownFrame",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.ShownFrame","type":"object","properties":{"plane":{"type":"integer"},"id":{"type":"integer"},"bytes":{"type":"integer"},"age_ms":{"type":"number","description":"capture to shown, on the remote's estimate of site time"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tsg.ShownFrame","type":"object","properties":{"plane":{"type":"integer"},"id":{"type":"integer"},"bytes":{"type":"integer"},"age_ms":{"type":"number","description":"capture to shown, on the remote's estimate of site time"}}}"#,
+    ),
 };
 
 /// Site [`topics::SITE_FLUORO_A`].
@@ -208,7 +218,7 @@ const fn annotations(topic: &'static str) -> ChannelSpec {
     ChannelSpec {
         topic,
         schema_name: "foxglove.ImageAnnotations",
-        schema: IMAGE_ANNOTATIONS,
+        schema: Schema::Json(IMAGE_ANNOTATIONS),
     }
 }
 
@@ -232,7 +242,9 @@ pub const PROCTOR_ANNOTATIONS_B: ChannelSpec = annotations(topics::PROCTOR_ANNOT
 pub const ROBOT_DESCRIPTION: ChannelSpec = ChannelSpec {
     topic: topics::ROBOT_DESCRIPTION,
     schema_name: "std_msgs/String",
-    schema: r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"std_msgs/String","type":"object","properties":{"data":{"type":"string","description":"the arm's URDF (gateway_core::kinematics::urdf)"}}}"#,
+    schema: Schema::Json(
+        r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"std_msgs/String","type":"object","properties":{"data":{"type":"string","description":"the arm's URDF (gateway_core::kinematics::urdf)"}}}"#,
+    ),
 };
 
 /// Everything the site records: its channels are declared when the recording starts, the
@@ -273,15 +285,33 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_schema_is_json() {
+    fn every_schema_is_json_but_the_images_protobuf() {
         let all = SITE_CHANNELS
             .iter()
             .chain(&REMOTE_CHANNELS)
             .chain(&[SESSION, CHAIN, GAP]);
+        let mut images = Vec::new();
         for c in all {
-            let v: serde_json::Value =
-                serde_json::from_str(c.schema).unwrap_or_else(|e| panic!("{}: {e}", c.topic));
-            assert_eq!(v["title"], c.schema_name, "{}", c.topic);
+            match c.schema {
+                Schema::Json(text) => {
+                    let v: serde_json::Value =
+                        serde_json::from_str(text).unwrap_or_else(|e| panic!("{}: {e}", c.topic));
+                    assert_eq!(v["title"], c.schema_name, "{}", c.topic);
+                }
+                Schema::Protobuf(set) => {
+                    assert_eq!(c.schema_name, "foxglove.CompressedImage");
+                    assert_eq!(set, proto::COMPRESSED_IMAGE_SCHEMA);
+                    images.push(c.topic);
+                }
+            }
         }
+        assert_eq!(
+            images,
+            [
+                topics::SITE_FLUORO_A,
+                topics::SITE_FLUORO_B,
+                topics::SITE_ROADMAP
+            ]
+        );
     }
 }

@@ -110,9 +110,61 @@ pub struct ChannelSpec {
     pub topic: &'static str,
     /// Schema name (`foxglove.*` for Foxglove's own schemas).
     pub schema_name: &'static str,
-    /// JSON Schema text.
-    pub schema: &'static str,
+    /// The schema, which also says how the channel's messages are encoded.
+    pub schema: Schema,
 }
+
+/// A channel's schema and so its message encoding (<https://mcap.dev/spec/registry>).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Schema {
+    /// JSON messages described by this JSON Schema text.
+    Json(&'static str),
+    /// Protobuf messages of the named type in this `FileDescriptorSet` (the image channels:
+    /// [`super::proto`]).
+    Protobuf(&'static [u8]),
+}
+
+impl Schema {
+    /// The MCAP schema encoding.
+    pub fn encoding(&self) -> &'static str {
+        match self {
+            Schema::Json(_) => "jsonschema",
+            Schema::Protobuf(_) => "protobuf",
+        }
+    }
+
+    /// The MCAP message encoding of the channel.
+    pub fn message_encoding(&self) -> &'static str {
+        match self {
+            Schema::Json(_) => "json",
+            Schema::Protobuf(_) => "protobuf",
+        }
+    }
+
+    /// The schema's bytes as MCAP stores them.
+    pub fn data(&self) -> &'static [u8] {
+        match self {
+            Schema::Json(text) => text.as_bytes(),
+            Schema::Protobuf(set) => set,
+        }
+    }
+}
+
+/// How a recording's chunks are written (also by [`recover`](super::recover)): zstd at
+/// [`ZSTD_LEVEL`] on the writer's own thread.
+pub fn write_options() -> mcap::WriteOptions {
+    mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(ZSTD_LEVEL)
+        .compression_threads(0)
+        .profile("")
+}
+
+/// zstd's level for the chunks. Most of a site's bytes are PNG and JPEG images, which no level
+/// shrinks; the JSON around them (ticks, commands, poses) compresses about as well at level 1
+/// as at zstd's default 3. `core/benches/recorder.rs` measures both on one simulated second
+/// (results in `docs/recording.md`).
+pub const ZSTD_LEVEL: u32 = 1;
 
 /// Writes a recording into a sink.
 pub struct RecordWriter<W: Write + Seek> {
@@ -125,8 +177,9 @@ pub struct RecordWriter<W: Write + Seek> {
 }
 
 impl<W: Write + Seek> RecordWriter<W> {
-    /// Start a recording: declare `channels`, write the header. Chunks are zstd-compressed; the
-    /// caller decides when a chunk ends by calling [`checkpoint`](Self::checkpoint).
+    /// Start a recording: declare `channels`, write the header. Chunks are compressed as
+    /// [`write_options`] says; the caller decides when a chunk ends by calling
+    /// [`checkpoint`](Self::checkpoint).
     pub fn create(
         sink: W,
         file_id: [u8; 16],
@@ -134,9 +187,19 @@ impl<W: Write + Seek> RecordWriter<W> {
         header: &Header,
         log_time: u64,
     ) -> Result<Self, RecordError> {
-        let mcap = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .profile("")
+        Self::create_with(write_options(), sink, file_id, channels, header, log_time)
+    }
+
+    /// [`create`](Self::create) with other MCAP options (the recorder benchmark compares them).
+    pub fn create_with(
+        options: mcap::WriteOptions,
+        sink: W,
+        file_id: [u8; 16],
+        channels: &[ChannelSpec],
+        header: &Header,
+        log_time: u64,
+    ) -> Result<Self, RecordError> {
+        let mcap = options
             .library(concat!("tsg-gateway-core ", env!("CARGO_PKG_VERSION")))
             // The caller closes chunks at checkpoints; this only caps a chunk's size in between.
             .chunk_size(Some(8 << 20))
@@ -156,10 +219,13 @@ impl<W: Write + Seek> RecordWriter<W> {
             }
             let schema_id =
                 w.mcap
-                    .add_schema(spec.schema_name, "jsonschema", spec.schema.as_bytes())?;
-            let id = w
-                .mcap
-                .add_channel(schema_id, spec.topic, "json", &BTreeMap::new())?;
+                    .add_schema(spec.schema_name, spec.schema.encoding(), spec.schema.data())?;
+            let id = w.mcap.add_channel(
+                schema_id,
+                spec.topic,
+                spec.schema.message_encoding(),
+                &BTreeMap::new(),
+            )?;
             w.ids.insert(spec.topic, id);
         }
         let mut meta = BTreeMap::new();

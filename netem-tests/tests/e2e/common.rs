@@ -376,8 +376,15 @@ pub fn topic_counts(buf: &[u8]) -> std::collections::BTreeMap<String, u64> {
 /// into this build's target folder (no system-wide install; `.ci/run` does the same).
 pub fn python_mcap() -> Command {
     python_with(
-        "import mcap.reader, zstandard",
-        &["mcap==1.6.0", "zstandard", "lz4"],
+        "import mcap.reader, zstandard, mcap_protobuf.decoder, foxglove_schemas_protobuf",
+        &[
+            "mcap==1.6.0",
+            "zstandard",
+            "lz4",
+            "mcap-protobuf-support==0.6.0",
+            "foxglove-schemas-protobuf==0.4.0",
+            "protobuf==7.37.1",
+        ],
     )
 }
 

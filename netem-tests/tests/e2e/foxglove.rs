@@ -15,7 +15,9 @@ use tungstenite::http::HeaderValue;
 use tungstenite::stream::MaybeTlsStream;
 use tungstenite::{Message, WebSocket};
 
+use gateway_core::record::proto::CompressedImage;
 use gateway_core::record::schema::SITE_CHANNELS;
+use gateway_core::record::Schema;
 
 use crate::common::*;
 
@@ -67,8 +69,8 @@ fn foxglove(port: u16) -> Socket {
 #[derive(Debug)]
 enum Got {
     Text(Value),
-    /// Message Data: subscription id, log time (Unix ns), payload (JSON), when received (Unix ns).
-    Data(u32, u64, Value, u64),
+    /// Message Data: subscription id, log time (Unix ns), payload, when received (Unix ns).
+    Data(u32, u64, Vec<u8>, u64),
     Closed,
 }
 
@@ -82,9 +84,7 @@ fn next(ws: &mut Socket) -> Option<Got> {
             assert_eq!(b[0], 0x01, "Message Data's opcode");
             let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
             let t = u64::from_le_bytes(b[5..13].try_into().unwrap());
-            let payload: Value = serde_json::from_slice(&b[13..])
-                .unwrap_or_else(|e| panic!("payload is not JSON: {e}"));
-            Some(Got::Data(sub, t, payload, got))
+            Some(Got::Data(sub, t, b[13..].to_vec(), got))
         }
         Ok(_) => None,
         Err(tungstenite::Error::Io(e))
@@ -129,13 +129,33 @@ fn statuses(all: &[Got]) -> Vec<&Value> {
         .collect()
 }
 
-fn data_of(all: &[Got], sub: u32) -> Vec<(u64, &Value, u64)> {
-    all.iter()
-        .filter_map(|g| match g {
-            Got::Data(s, t, v, at) if *s == sub => Some((*t, v, *at)),
-            _ => None,
+/// The messages of a JSON channel's subscription: log time, message, when received.
+fn data_of(all: &[Got], sub: u32) -> Vec<(u64, Value, u64)> {
+    payloads_of(all, sub)
+        .map(|(t, b, at)| {
+            let v =
+                serde_json::from_slice(b).unwrap_or_else(|e| panic!("payload is not JSON: {e}"));
+            (t, v, at)
         })
         .collect()
+}
+
+/// The messages of an image channel's subscription, decoded from protobuf.
+fn images_of(all: &[Got], sub: u32) -> Vec<(u64, CompressedImage, u64)> {
+    payloads_of(all, sub)
+        .map(|(t, b, at)| {
+            let image = CompressedImage::decode(b)
+                .unwrap_or_else(|e| panic!("not a foxglove.CompressedImage: {e}"));
+            (t, image, at)
+        })
+        .collect()
+}
+
+fn payloads_of(all: &[Got], sub: u32) -> impl Iterator<Item = (u64, &[u8], u64)> {
+    all.iter().filter_map(move |g| match g {
+        Got::Data(s, t, b, at) if *s == sub => Some((*t, &b[..], *at)),
+        _ => None,
+    })
 }
 
 /// Foxglove, live: the server's info and the recording's channels (topics, schemas), then what
@@ -199,9 +219,21 @@ fn foxglove_gets_the_recordings_channels_live_and_nothing_it_sends_reaches_the_s
             .iter()
             .find(|c| c["topic"] == spec.topic)
             .unwrap_or_else(|| panic!("{} not advertised", spec.topic));
-        assert_eq!(c["encoding"], "json");
+        assert_eq!(c["encoding"], spec.schema.message_encoding());
+        assert_eq!(c["schemaEncoding"], spec.schema.encoding());
         assert_eq!(c["schemaName"], spec.schema_name);
-        assert_eq!(c["schema"], spec.schema);
+        // A JSON Schema as its text; the images' protobuf descriptor set in base64 (the spec's
+        // Advertise example).
+        let schema = c["schema"].as_str().unwrap();
+        match spec.schema {
+            Schema::Json(text) => assert_eq!(schema, text),
+            Schema::Protobuf(set) => assert_eq!(
+                base64::engine::general_purpose::STANDARD
+                    .decode(schema)
+                    .unwrap(),
+                set
+            ),
+        }
         id.insert(spec.topic, c["id"].as_u64().unwrap() as u32);
     }
     let wanted = [
@@ -237,24 +269,23 @@ fn foxglove_gets_the_recordings_channels_live_and_nothing_it_sends_reaches_the_s
     let now = unix_ns();
     let mut lag_ms = Vec::new();
     for (plane, sub) in [("A", 11), ("B", 12)] {
-        let frames = data_of(&all, sub);
+        let frames = images_of(&all, sub);
         // 15 pulses a second per plane, over 4 s.
         assert!(frames.len() >= 30, "plane {plane}: {} frames", frames.len());
         for (t, img, got) in &frames {
-            assert_eq!(img["frame_id"], format!("plane_{plane}"));
-            let bytes = base64::engine::general_purpose::STANDARD
-                .decode(img["data"].as_str().unwrap())
-                .unwrap();
-            let magic: &[u8] = match img["format"].as_str().unwrap() {
+            assert_eq!(img.frame_id, format!("plane_{plane}"));
+            let magic: &[u8] = match img.format.as_str() {
                 "jpeg" => &[0xff, 0xd8, 0xff],
                 "png" => b"\x89PNG",
                 f => panic!("format {f}"),
             };
             assert!(
-                bytes.starts_with(magic),
+                img.data.starts_with(magic),
                 "plane {plane}: not a {}",
-                img["format"]
+                img.format
             );
+            // The image's own time is its capture, the message's log time.
+            assert_eq!(img.unix_ns, *t);
             assert!(
                 *t <= now && now - t < 10_000_000_000,
                 "log time {t}, now {now}"
@@ -302,7 +333,7 @@ fn foxglove_gets_the_recordings_channels_live_and_nothing_it_sends_reaches_the_s
     assert_eq!(said.len(), 5, "{said:?}");
     assert!(said.iter().all(|s| s["level"] == 2), "{said:?}");
     assert!(
-        data_of(&after, 11).len() >= 5,
+        images_of(&after, 11).len() >= 5,
         "frames go on after the bad requests"
     );
     let late = collect(&mut ws, 1.0);
@@ -331,9 +362,9 @@ fn foxglove_gets_the_recordings_channels_live_and_nothing_it_sends_reaches_the_s
     );
     let meanwhile = collect(&mut ws, 10.0);
     assert!(
-        data_of(&meanwhile, 11).len() >= 100,
+        images_of(&meanwhile, 11).len() >= 100,
         "{} frames to the reading client while another stalled",
-        data_of(&meanwhile, 11).len()
+        images_of(&meanwhile, 11).len()
     );
     let stalled_end = collect(&mut stalled, 20.0);
     assert!(

@@ -5,7 +5,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use serde_json::Value;
+use serde_json::{json, Value};
 
 use crate::common::*;
 
@@ -124,6 +124,43 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
         );
         assert_eq!(py["json_errors"], 0);
     }
+    // The images in protobuf (issue #16: compact recordings), decoded by Google's protobuf
+    // runtime from the descriptor set in the file alone, the message type Foxglove's: every one
+    // of the right plane, a PNG or JPEG as its format says, stamped with its log time.
+    let py = python_read(&site_file);
+    for (topic, frames) in [
+        ("/site/fluoro/A", json!(["plane_A"])),
+        ("/site/fluoro/B", json!(["plane_B"])),
+        ("/site/fluoro/roadmap", json!(["plane_A", "plane_B"])),
+    ] {
+        let seen = &py["images"][topic];
+        assert_eq!(
+            seen["count"].as_u64(),
+            Some(counts[topic]),
+            "{topic}: {seen}"
+        );
+        assert_eq!(seen["errors"], 0, "{topic}: {seen}");
+        let mut ids: Vec<Value> = seen["frame_ids"].as_array().unwrap().clone();
+        ids.sort_by_key(|v| v.to_string());
+        assert_eq!(Value::Array(ids), frames, "{topic}: {seen}");
+        // One codec per run (the site's `fluoro.codec`).
+        let formats = seen["formats"].as_array().unwrap();
+        assert!(
+            formats.len() == 1 && ["jpeg", "png"].contains(&formats[0].as_str().unwrap()),
+            "{topic}: {seen}"
+        );
+        // Stored as the bytes: no more than the payload and a few bytes a message.
+        assert!(
+            num(seen, &["bytes"]) > 1000.0 * counts[topic] as f64,
+            "{seen}"
+        );
+    }
+    assert_eq!(
+        py["images"].as_object().unwrap().len(),
+        3,
+        "{}",
+        py["images"]
+    );
 
     // Both verify, signed by certificates of the right roles from this CA.
     let ca_arg = ca.to_str().unwrap();
