@@ -9,7 +9,8 @@
 //! - `json_base64_images_zstd3`: the images as JSON with base64, zstd's default level 3 with
 //!   mcap's default worker threads (the recordings before issue #16);
 //! - `protobuf_images_zstd3`: the images in protobuf, the same compression;
-//! - `protobuf_images_zstd1`: the recorder's chunks now ([`record::write_options`]).
+//! - `protobuf_images_zstd1`: the recorder's chunks now ([`record::write_options`]);
+//! - `protobuf_images_uncompressed`: no compression, so the difference is zstd's own cost.
 
 use std::io::Cursor;
 
@@ -162,19 +163,29 @@ fn zstd_default() -> mcap::WriteOptions {
         .profile("")
 }
 
+/// No compression: what zstd itself costs at level 1 is the difference.
+fn uncompressed() -> mcap::WriteOptions {
+    mcap::WriteOptions::new().compression(None).profile("")
+}
+
 /// A variant's name, its images, its MCAP options.
 type Variant = (&'static str, Images, fn() -> mcap::WriteOptions);
 
 fn bench(c: &mut Criterion) {
     let second = one_second();
     let n = second.messages.len() as u64;
-    let variants: [Variant; 3] = [
+    let variants: [Variant; 4] = [
         ("json_base64_images_zstd3", Images::JsonBase64, zstd_default),
         ("protobuf_images_zstd3", Images::Protobuf, zstd_default),
         (
             "protobuf_images_zstd1",
             Images::Protobuf,
             record::write_options,
+        ),
+        (
+            "protobuf_images_uncompressed",
+            Images::Protobuf,
+            uncompressed,
         ),
     ];
     for (name, images, options) in variants {
