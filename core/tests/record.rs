@@ -419,3 +419,73 @@ fn replay_reports_an_altered_decision_and_a_missing_event() {
     assert!(report.diverged >= 2, "{report:#?}");
     assert_eq!(report.divergences[0].index as usize, i);
 }
+
+/// The allocator of this test binary, which can say the largest single allocation a closure
+/// made on its own thread.
+struct Watching;
+
+thread_local! {
+    static WATCH: std::cell::Cell<(bool, usize)> = const { std::cell::Cell::new((false, 0)) };
+}
+
+unsafe impl std::alloc::GlobalAlloc for Watching {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let _ = WATCH.try_with(|w| {
+            let (on, largest) = w.get();
+            if on {
+                w.set((on, largest.max(layout.size())));
+            }
+        });
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Watching = Watching;
+
+fn largest_allocation(f: impl FnOnce()) -> usize {
+    WATCH.with(|w| w.set((true, 0)));
+    f();
+    WATCH.with(|w| {
+        let (_, largest) = w.get();
+        w.set((false, 0));
+        largest
+    })
+}
+
+/// What the fuzzer found (`core/fuzz`, target `recording`): a file with an uncompressed chunk
+/// whose record runs past the chunk's end made mcap 0.26's reader overflow a subtraction; a
+/// record whose string's length said 3.6 GB made its parser allocate that. Each input in
+/// `fuzz/regressions/recording` is now a damaged file with a reason, for every reader.
+#[test]
+fn the_fuzzers_findings_are_damaged_files_with_a_reason_not_a_panic() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/recording");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let buf = std::fs::read(&path).unwrap();
+        let scan = record::scan(&buf);
+        let error = scan.error.clone();
+        assert!(error.is_some(), "{}: read as a sound file", path.display());
+        // A string whose length claimed 3.6 GB in a record of 200 bytes: never allocated (mcap's
+        // parser allocated it, then failed). No reader asks for more than a record's limit.
+        let largest = largest_allocation(|| {
+            let _ = record::scan(&buf);
+            let _ = record::verify(&buf);
+        });
+        assert!(
+            largest <= record::RECORD_LENGTH_LIMIT,
+            "{}: an allocation of {largest} bytes",
+            path.display()
+        );
+        let v = record::verify(&buf);
+        assert_ne!(v.integrity, Integrity::Intact, "{}", path.display());
+        assert!(record::recover(&buf, Cursor::new(Vec::new())).is_ok() || scan.messages.is_empty());
+        n += 1;
+    }
+    assert!(n >= 1, "no regression inputs in {}", dir.display());
+}

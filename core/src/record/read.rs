@@ -51,14 +51,28 @@ pub const RECORD_LENGTH_LIMIT: usize = 64 << 20;
 /// Read every message that can be read, in file order, stopping at the first damaged or missing
 /// record. Chunk CRCs are checked before any of a chunk's messages is used, and the data- and
 /// summary-section CRCs of a closed file are checked too.
+///
+/// A file the `mcap` reader itself fails on stops the scan there like any damage, with what was
+/// read before it kept: fuzzing found that mcap 0.26's reader overflows a subtraction on an
+/// uncompressed chunk whose record runs past the chunk's end (`core/fuzz`, target `recording`;
+/// a panic with overflow checks, a wrapped length without them, which the workspace's profiles
+/// turn into the same panic), so the reader runs behind `catch_unwind`.
 pub fn scan(buf: &[u8]) -> Scan {
-    use mcap::records::Record;
-    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-
     let mut out = Scan {
         closed: buf.ends_with(mcap::MAGIC) && mcap::read::footer(buf).is_ok(),
         ..Default::default()
     };
+    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| scan_into(buf, &mut out)));
+    if read.is_err() {
+        out.error = Some("the MCAP reader failed on a malformed record (not a recording this gateway wrote intact)".into());
+    }
+    out
+}
+
+fn scan_into(buf: &[u8], out: &mut Scan) {
+    use mcap::records::Record;
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
     let options = LinearReaderOptions::default()
         .with_skip_end_magic(true)
         .with_prevalidate_chunk_crcs(true)
@@ -78,7 +92,19 @@ pub fn scan(buf: &[u8]) -> Scan {
                 rest = &rest[n..];
                 continue;
             }
-            Ok(LinearReadEvent::Record { data, opcode }) => mcap::read::parse_record(opcode, data),
+            Ok(LinearReadEvent::Record { data, opcode }) => {
+                use mcap::records::op;
+                if ![op::SCHEMA, op::CHANNEL, op::MESSAGE].contains(&opcode) {
+                    continue; // nothing a scan uses, and nothing to trust a length in
+                }
+                if !lengths_fit(opcode, data) {
+                    out.error = Some(format!(
+                        "a length inside record 0x{opcode:02x} runs past the record's end"
+                    ));
+                    break;
+                }
+                mcap::read::parse_record(opcode, data)
+            }
             Err(e) => Err(e),
         };
         match record {
@@ -116,7 +142,60 @@ pub fn scan(buf: &[u8]) -> Scan {
             }
         }
     }
-    out
+}
+
+/// Whether every length-prefixed field of a Schema, Channel or Message record
+/// (<https://mcap.dev/spec#records>) stays inside the record. mcap's parser allocates what a
+/// string's length says before it reads it: fuzzing found a record of a few hundred bytes whose
+/// string claimed 3.6 GB (`core/fuzz`, target `recording`).
+fn lengths_fit(opcode: u8, data: &[u8]) -> bool {
+    struct Fields<'a> {
+        data: &'a [u8],
+        at: usize,
+    }
+    impl Fields<'_> {
+        fn skip(&mut self, n: usize, end: usize) -> Option<()> {
+            self.at = self.at.checked_add(n).filter(|&e| e <= end)?;
+            Some(())
+        }
+        fn len(&mut self, end: usize) -> Option<usize> {
+            let b = self.data.get(self.at..self.at.checked_add(4)?)?;
+            let n = u32::from_le_bytes(b.try_into().ok()?) as usize;
+            self.skip(4, end)?;
+            Some(n)
+        }
+        /// A uint32-length-prefixed string or byte array ending by `end`.
+        fn prefixed(&mut self, end: usize) -> Option<()> {
+            let n = self.len(end)?;
+            self.skip(n, end)
+        }
+    }
+    let end = data.len();
+    let mut f = Fields { data, at: 0 };
+    let mut fit = || -> Option<()> {
+        match opcode {
+            mcap::records::op::SCHEMA => {
+                f.skip(2, end)?; // id
+                f.prefixed(end)?; // name
+                f.prefixed(end)?; // encoding
+                f.prefixed(end) // data
+            }
+            mcap::records::op::CHANNEL => {
+                f.skip(4, end)?; // id, schema id
+                f.prefixed(end)?; // topic
+                f.prefixed(end)?; // message encoding
+                let map = f.len(end)?; // metadata: its byte length, then key and value strings
+                let map_end = f.at.checked_add(map).filter(|&e| e <= end)?;
+                while f.at < map_end {
+                    f.prefixed(map_end)?;
+                    f.prefixed(map_end)?;
+                }
+                Some(())
+            }
+            _ => f.skip(22, end), // channel id, sequence, log and publish time; then the data
+        }
+    };
+    fit().is_some()
 }
 
 /// What [`verify`] concluded.
@@ -399,5 +478,56 @@ pub fn info(buf: &[u8]) -> Info {
         error: scan.error,
         duration_s: (last - first) as f64 * 1e-9,
         topics,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mcap::records::op;
+
+    fn prefixed(out: &mut Vec<u8>, b: &[u8]) {
+        out.extend_from_slice(&(b.len() as u32).to_le_bytes());
+        out.extend_from_slice(b);
+    }
+
+    #[test]
+    fn a_length_past_its_record_is_caught_before_mcap_parses_it() {
+        let mut schema = vec![1, 0];
+        prefixed(&mut schema, b"foxglove.Log");
+        prefixed(&mut schema, b"jsonschema");
+        prefixed(&mut schema, b"{}");
+        assert!(lengths_fit(op::SCHEMA, &schema));
+        for cut in 0..schema.len() {
+            assert!(!lengths_fit(op::SCHEMA, &schema[..cut]), "cut at {cut}");
+        }
+        let mut huge = vec![1, 0];
+        huge.extend_from_slice(&u32::MAX.to_le_bytes());
+        huge.extend_from_slice(b"name");
+        assert!(!lengths_fit(op::SCHEMA, &huge));
+
+        let mut map = Vec::new();
+        prefixed(&mut map, b"key");
+        prefixed(&mut map, b"value");
+        let mut channel = vec![2, 0, 1, 0];
+        prefixed(&mut channel, b"/tf");
+        prefixed(&mut channel, b"json");
+        let good = {
+            let mut c = channel.clone();
+            prefixed(&mut c, &map);
+            c
+        };
+        assert!(lengths_fit(op::CHANNEL, &good));
+        // A value that runs past the map (though not past the record).
+        let mut bad_map = Vec::new();
+        prefixed(&mut bad_map, b"key");
+        bad_map.extend_from_slice(&100u32.to_le_bytes());
+        let mut bad = channel.clone();
+        prefixed(&mut bad, &bad_map);
+        bad.extend_from_slice(&[0; 200]);
+        assert!(!lengths_fit(op::CHANNEL, &bad));
+
+        assert!(lengths_fit(op::MESSAGE, &[0; 22]));
+        assert!(!lengths_fit(op::MESSAGE, &[0; 21]));
     }
 }
