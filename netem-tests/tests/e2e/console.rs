@@ -88,6 +88,8 @@ impl PageConsole {
 pub(crate) struct Held {
     _serial: std::sync::MutexGuard<'static, ()>,
     _profile: TempDir,
+    /// The site's zenoh port (a test that restarts the site starts the new one there).
+    port: u16,
 }
 
 /// A site (with `site_extra` in its file) and a console page of `identity` open in Chromium,
@@ -118,6 +120,7 @@ pub(crate) fn page_run(
     let held = Held {
         _serial: serial,
         _profile: profile,
+        port,
     };
     (held, dir, site, console, b)
 }
@@ -758,9 +761,10 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
 /// session, by the policy the site publishes. A site whose stale-view limit is 20 ms (frames
 /// here are ~90 ms old on loopback) makes the page say NO-GO with that reason, while the RTT and
 /// the frames are measured (it is not NO-GO for having nothing); the row is coloured as a stop.
+/// When the site restarts, the new session's verdict starts over, by the new site's policy.
 #[test]
 fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy() {
-    let (_held, dir, site, remote, mut b) = page_run(
+    let (held, dir, site, remote, mut b) = page_run(
         "console-verdict",
         "[supervisor.view]\nfull_speed_age_ms = 10.0\nstale_age_ms = 20.0\n",
         "operator",
@@ -829,6 +833,44 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
             Path::new(&out).join("console-verdict.jpg"),
         );
     }
+
+    // The site restarts, with the supervisor's default policy: the console opens a new session
+    // and its verdict starts over (the old window is another session's, its RTTs and frames
+    // another site's), so the first verdict of the new session covers only the new session.
+    let old_session = b.eval("consoleState.status.session");
+    let mut site = site;
+    let _ = site.child.kill();
+    let _ = site.child.wait();
+    let killed = Instant::now();
+    let site = Site::in_dir(&dir, held.port, "", 30.0);
+    let new_session = format!(
+        "consoleState.status && consoleState.status.session !== {old_session} && \
+         consoleState.status.link === 'up' && consoleState.status.verdict && \
+         consoleState.status.verdict.measured"
+    );
+    assert!(
+        b.wait_for(&new_session, Duration::from_secs(15)),
+        "no new session after the site restarted: {}",
+        b.eval("JSON.stringify(consoleState.status)")
+    );
+    let v = b.eval("consoleState.status.verdict");
+    let window = v["measured"]["window_s"].as_f64().unwrap();
+    let since_kill = killed.elapsed().as_secs_f64();
+    println!("after the restart ({since_kill:.1} s after the kill): {v}");
+    assert!(
+        window < since_kill - 0.5 && window < 4.0,
+        "the verdict's window ({window:.1} s) reaches back before the new session ({since_kill:.1} s since the old site was killed): {v}"
+    );
+    // And once its frames are in, it is judged by the new site's policy alone.
+    assert!(
+        b.wait_for(
+            "consoleState.status.verdict.measured.window_s >= 2 && \
+             !consoleState.status.verdict.reasons.some(r => r.includes('20 ms stale-view'))",
+            Duration::from_secs(8)
+        ),
+        "{}",
+        b.eval("JSON.stringify(consoleState.status.verdict)")
+    );
     drop(b);
     remote.finish();
     interrupt(&site.child);
