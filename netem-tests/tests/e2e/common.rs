@@ -445,6 +445,46 @@ pub fn python_read(path: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// Read a recording with Foxglove's own MCAP library and protobufjs (`foxglove_reader/`, Node.js):
+/// the packages pinned by its `package-lock.json` are installed with `npm ci` into this build's
+/// target folder the first time.
+pub fn foxglove_read(path: &Path) -> Value {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/e2e/foxglove_reader");
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("foxglove-reader");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut fresh = false;
+    for f in ["package.json", "package-lock.json", "read_mcap.mjs"] {
+        let want = std::fs::read(src.join(f)).unwrap();
+        if std::fs::read(dir.join(f)).ok().as_ref() != Some(&want) {
+            std::fs::write(dir.join(f), want).unwrap();
+            fresh = true;
+        }
+    }
+    let node = |args: &[&str]| {
+        Command::new(args[0])
+            .args(&args[1..])
+            .current_dir(&dir)
+            .output()
+    };
+    let missing = "Node.js and npm are needed for the Foxglove reader of the recording tests: apt-get install nodejs npm";
+    if fresh || !dir.join("node_modules/@mcap/core").exists() {
+        let out = node(&["npm", "ci", "--no-audit", "--no-fund", "--silent"]).expect(missing);
+        assert!(
+            out.status.success(),
+            "npm ci failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let out = node(&["node", "read_mcap.mjs", path.to_str().unwrap()]).expect(missing);
+    assert!(
+        out.status.success(),
+        "Foxglove's reader could not read {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 pub fn record_tool(args: &[&str], file: &Path) -> (i32, Value) {
     let out = Command::new(exe())
         .arg("record")

@@ -161,6 +161,24 @@ fn a_session_is_recorded_verified_read_by_python_and_replays_without_divergence(
         "{}",
         py["images"]
     );
+    // And as Foxglove reads it: its MCAP library and protobufjs from the file's descriptor set
+    // decode every message of both files, every image as the Python reader saw it.
+    for (file, counts) in [(&site_file, &counts), (&remote_file, &rcounts)] {
+        let fox = foxglove_read(file);
+        assert_eq!(fox["errors"], 0, "{fox}");
+        assert_eq!(fox["done"], true, "{fox}");
+        for (topic, n) in counts {
+            assert_eq!(fox["topics"][topic].as_u64(), Some(*n), "{topic} in {fox}");
+        }
+    }
+    let fox = foxglove_read(&site_file);
+    for topic in ["/site/fluoro/A", "/site/fluoro/B", "/site/fluoro/roadmap"] {
+        let (seen, by_python) = (&fox["images"][topic], &py["images"][topic]);
+        assert_eq!(seen["errors"], 0, "{topic}: {seen}");
+        assert_eq!(seen["count"], by_python["count"], "{topic}: {seen}");
+        assert_eq!(seen["bytes"], by_python["bytes"], "{topic}: {seen}");
+        assert_eq!(seen["formats"], by_python["formats"], "{topic}: {seen}");
+    }
 
     // Both verify, signed by certificates of the right roles from this CA.
     let ca_arg = ca.to_str().unwrap();
