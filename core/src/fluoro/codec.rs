@@ -56,10 +56,7 @@ pub fn encode(
             Ok(out)
         }
         Codec::Jpeg => {
-            let gray: Vec<u8> = pixels
-                .iter()
-                .map(|v| super::window(*v, window.0, window.1))
-                .collect();
+            let gray = super::window_all(pixels, window.0, window.1);
             let mut out = Vec::with_capacity(n / 4);
             let e = jpeg_encoder::Encoder::new(&mut out, quality.clamp(1, 100));
             e.encode(&gray, width, height, jpeg_encoder::ColorType::Luma)
@@ -82,7 +79,7 @@ impl Pixels {
     /// Display levels through the header's window.
     pub fn to_display(&self, h: &FrameHeader) -> Vec<u8> {
         match self {
-            Pixels::Source(v) => v.iter().map(|x| h.display(*x)).collect(),
+            Pixels::Source(v) => super::window_all(v, h.window_lo, h.window_hi),
             Pixels::Display(v) => v.clone(),
         }
     }

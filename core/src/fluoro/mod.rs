@@ -323,6 +323,27 @@ pub fn window(v: u16, lo: u16, hi: u16) -> u8 {
     }
 }
 
+/// [`window`] over a whole image, through a table of the levels inside the window: one lookup
+/// per pixel instead of an integer division, which does not vectorize and was about a third of
+/// encoding a 1024² JPEG frame (the `fluoro` benchmark). Same levels as [`window`], pixel for
+/// pixel.
+pub fn window_all(pixels: &[u16], lo: u16, hi: u16) -> Vec<u8> {
+    if hi <= lo {
+        return pixels.iter().map(|v| window(*v, lo, hi)).collect();
+    }
+    let table: Vec<u8> = (lo..hi).map(|v| window(v, lo, hi)).collect();
+    pixels
+        .iter()
+        // At or below `lo` the index is 0 (level 0); from `hi` up it is past the table (255).
+        .map(|&v| {
+            table
+                .get(usize::from(v.saturating_sub(lo)))
+                .copied()
+                .unwrap_or(255)
+        })
+        .collect()
+}
+
 /// The remote's latest-frame-wins rule, per plane and kind: a frame is shown only if it is newer
 /// than every frame already accepted from its stream; a new stream (the site or its source
 /// restarted) starts over.
@@ -513,6 +534,24 @@ mod tests {
         assert_eq!(window(3600, 100, 3600), 255);
         assert_eq!(window(4095, 100, 3600), 255);
         assert_eq!(window(1850, 100, 3600), 128);
+    }
+
+    #[test]
+    fn windowing_a_whole_image_gives_each_pixels_level() {
+        let every: Vec<u16> = (0..=u16::MAX).collect();
+        for (lo, hi) in [
+            (100, 3600),
+            (0, 4095),
+            (0, 1),
+            (7, 7),
+            (9, 3),
+            (0, u16::MAX),
+            (65534, 65535),
+        ] {
+            let one_by_one: Vec<u8> = every.iter().map(|v| window(*v, lo, hi)).collect();
+            assert_eq!(window_all(&every, lo, hi), one_by_one, "window {lo}–{hi}");
+        }
+        assert!(window_all(&[], 0, 10).is_empty());
     }
 
     #[test]

@@ -294,7 +294,7 @@ impl Renderer {
                 // approximation): σ = level / √(photons·t).
                 let level = bg * t;
                 let sigma = level / (photons * t).max(1.0).sqrt();
-                (level + sigma * z).round().clamp(0.0, 4095.0) as u16
+                to_level(level + sigma * z)
             })
             .collect()
     }
@@ -313,10 +313,18 @@ impl Renderer {
                 } else {
                     1.0
                 };
-                (bg * contrast.max(0.0)).round().clamp(0.0, 4095.0) as u16
+                to_level(bg * contrast.max(0.0))
             })
             .collect()
     }
+}
+
+/// A 12-bit level, rounded to the nearest (halves up), clamped to 0–4095. Clamped first, so
+/// `+ 0.5` and truncation round as `f32::round` does for every value but the few just under a
+/// half; `round` itself is a library call on baseline x86-64 (no SSE4.1), which kept the
+/// per-pixel noise loop from vectorizing: it was a quarter of the render's time.
+fn to_level(x: f32) -> u16 {
+    (x.clamp(0.0, 4095.0) + 0.5) as u16
 }
 
 /// Render one frame from scratch (vessels included), as [`Renderer`] does: for tests and tools.
