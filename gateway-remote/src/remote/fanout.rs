@@ -26,8 +26,8 @@ use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::wire::SiteScene;
 use gateway_link::video::FrameIngest;
 
-use super::run::Latest;
 use super::session::Current;
+use super::views::Latest;
 
 /// Messages waiting for their check: two frames per plane (a pulse of both planes, and the
 /// next); more would only be older frames that latest-wins drops anyway.

@@ -7,15 +7,21 @@
 //! | [`session`] | the session handshake with the site and the presence token |
 //! | [`downlink`] | the site's state and probes, believed only when sealed for this session |
 //! | [`fanout`] | fluoroscopy through the routers, believed only when signed by the site |
-//! | [`run`](mod@run) | the connection and the fixed-rate command loop |
+//! | [`run`](mod@run) | the connection and the fixed-rate command loop, step by named step |
+//! | `views` | the site's newest scene and participants list, as they come |
+//! | `status` | what the console page and the status line are told, with the live verdict |
+//! | `igtl` | this console's OpenIGTLink server's frames and poses |
 //! | [`preflight`] | `gateway-remote preflight`: the link measured to the site, for core's GO / DEGRADED / NO-GO |
 
 pub mod config;
 pub mod downlink;
 pub mod fanout;
+mod igtl;
 pub mod preflight;
 pub mod run;
 pub mod session;
+mod status;
+mod views;
 
 use serde::Serialize;
 

@@ -23,10 +23,10 @@ use gateway_link::stats::Distribution;
 use gateway_link::EpochClock;
 
 use super::downlink::Downlink;
-use super::run::site_views;
 use super::session::{
     alive_token, connect, proctor_publisher, Connected, ConsoleIdentity, Current,
 };
+use super::views::site_views;
 use super::RemoteConfig;
 
 /// Beats a second while measuring: 50 (one each 20 ms, so the site's one-second window of how

@@ -1,0 +1,175 @@
+//! What the command loop tells: the console page (with the live verdict), this console's
+//! OpenIGTLink clients, the recording (forgeries refused) and the terminal's status line.
+
+use std::time::{Duration, Instant};
+
+use gateway_core::preflight::LiveSample;
+use gateway_core::protocol::wire::SiteState;
+use gateway_core::supervisor::Reason;
+
+use super::CommandLoop;
+use crate::input::OperatorInput;
+use crate::remote::igtl::{igtl_pose, IGTL_RATE_HZ};
+use crate::remote::status::{console_status, link_word, state_name, FromSite, LinkNow};
+
+impl CommandLoop {
+    /// The poses and state for this console's OpenIGTLink clients, at their rate.
+    pub(super) fn tell_igtl(&mut self, latest: Option<&(SiteState, Instant)>) {
+        let (Some((feed, _)), Some((state, received))) = (&self.igtl, latest) else {
+            return;
+        };
+        if !feed.wanted() || Instant::now() < self.next_igtl_pose {
+            return;
+        }
+        self.next_igtl_pose = Instant::now() + Duration::from_secs_f64(1.0 / IGTL_RATE_HZ);
+        let scene = self.site.views.scene.lock().ok().and_then(|s| s.clone());
+        let since = received.elapsed();
+        if let Some(pose) = scene.and_then(|(scene, _)| igtl_pose(&scene, state, since)) {
+            feed.on_pose(pose);
+        }
+    }
+
+    /// What the console page is told every
+    /// [`STATUS_EVERY`](crate::viewer::console::STATUS_EVERY), with the live verdict.
+    pub(super) fn tell_page(
+        &mut self,
+        sample: &OperatorInput,
+        latest: Option<&(SiteState, Instant)>,
+    ) {
+        let Some(c) = self.console.clone() else {
+            return;
+        };
+        if Instant::now() < self.next_console_status {
+            return;
+        }
+        self.next_console_status = Instant::now() + crate::viewer::console::STATUS_EVERY;
+        let session = self.session;
+        let scene = self.site.views.scene.lock().ok().and_then(|s| s.clone());
+        let roster = self.site.views.roster.lock().ok().and_then(|r| r.clone());
+        if let Some((r, _)) = &roster {
+            self.report.participants = r.participants.clone();
+        }
+        let holding = latest.is_some_and(|(s, _)| s.authority == Some(session));
+        let stream = self
+            .site
+            .stream
+            .lock()
+            .map(|c| c.clone())
+            .unwrap_or_default();
+        let health = self.link_window.update(
+            self.clocks.local(),
+            &stream,
+            holding,
+            self.report.commands_sent,
+            latest.map_or(0, |(s, _)| s.accepted),
+        );
+        let link = LinkNow {
+            health,
+            forged_now: self.downlink.counts().unauthenticated > self.unauthenticated_seen,
+        };
+        let clock = self.clocks.clock;
+        let seen = LiveSample {
+            // The site measures it only for the holder (its clock probes).
+            probe_rtt_ms: latest
+                .filter(|_| holding)
+                .and_then(|(s, _)| s.rtt_ns)
+                .map(|ns| ns as f64 * 1e-6),
+            video_rtt_ms: self
+                .video
+                .as_ref()
+                .and_then(|v| v.rtt())
+                .map(|d| d.as_secs_f64() * 1e3),
+            newest_state: latest.map(|(s, received)| {
+                let here = clock.at(*received).as_nanos() as i64;
+                (s.seq, here - s.site_time_ns as i64)
+            }),
+            shown: self.sink.stats().shown,
+            newest_frame: [0, 1].map(|p| {
+                let f = self.sink.live(p)?;
+                Some((f.header.id, f.age_ms?))
+            }),
+            video_bytes: self
+                .video
+                .as_ref()
+                .map(|v| v.bytes())
+                .or_else(|| self.video_routers.as_ref().map(|r| r.stats().bytes)),
+            health: Some(health),
+            up_loss: roster
+                .as_ref()
+                .and_then(|(r, _)| crate::remote::up_loss(r, session)),
+        };
+        let published = scene.as_ref().and_then(|(s, _)| s.policy.as_ref());
+        let verdict = self
+            .live_verdict
+            .update(self.clocks.local(), &seen, published);
+        c.set_status(console_status(
+            self.identity.role,
+            session,
+            link,
+            FromSite {
+                latest,
+                scene: scene.as_ref().map(|(s, at)| (&**s, at.elapsed())),
+                roster: roster.as_ref().map(|(r, at)| (&**r, at.elapsed())),
+            },
+            sample,
+            &c,
+            verdict,
+        ));
+    }
+
+    /// Forged or altered site messages are a fault the operator must see, and recorded. Whether
+    /// any arrived since the last note.
+    pub(super) fn note_forgeries(&mut self) -> bool {
+        let refused = self.downlink.counts().unauthenticated;
+        let forged_now = refused > self.unauthenticated_seen;
+        if forged_now && Instant::now() >= self.next_forgery_note {
+            self.next_forgery_note = Instant::now() + Duration::from_secs(1);
+            let text = format!(
+                "UNAUTHENTICATED site messages refused: {} so far (not sealed for this session by the site: forged or altered on the way; not shown)",
+                refused
+            );
+            self.log(4, text.clone());
+            if self.config.status_every.is_some() {
+                eprintln!("remote: {text}");
+            }
+            self.unauthenticated_seen = refused;
+        }
+        forged_now
+    }
+
+    /// The terminal's status line, every `status_every`.
+    pub(super) fn print_status(
+        &mut self,
+        sample: &OperatorInput,
+        latest: Option<&(SiteState, Instant)>,
+        forged_now: bool,
+    ) {
+        let Some(every) = self.config.status_every else {
+            return;
+        };
+        if Instant::now() < self.next_status {
+            return;
+        }
+        self.next_status += every;
+        let name = self.input.name();
+        match latest {
+            Some((s, received)) => eprintln!(
+                "remote[{}]: site {:<12} scale {:.2} rtt {} one-way ~{} view {} link {} deadman {} [{}]",
+                name,
+                state_name(s.state),
+                s.speed_scale,
+                s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 1e-6)),
+                s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 0.5e-6)),
+                s.view_age_ns.map_or("-".into(), |n| format!("{:.0}ms", n as f64 * 1e-6)),
+                link_word(received.elapsed(), forged_now),
+                if sample.deadman { "held" } else { "released" },
+                Reason::from_bits_truncate(s.reasons).names().join(",")
+            ),
+            None if forged_now => eprintln!(
+                "remote[{}]: NO AUTHENTICATED SITE STATE (unauthenticated messages refused)",
+                name
+            ),
+            None => eprintln!("remote[{}]: waiting for site state", name),
+        }
+    }
+}
