@@ -74,7 +74,7 @@ impl std::fmt::Display for Digest {
     }
 }
 
-super::hex32_serde!(Digest, "a SHA-256 digest");
+super::types::hex32_serde!(Digest, "a SHA-256 digest");
 
 /// The Hellos seen within the window.
 #[derive(Debug, Default)]
