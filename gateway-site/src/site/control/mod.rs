@@ -8,9 +8,14 @@
 //! and checks envelopes, the supervisor decides on commands, staff actions and the tick. The
 //! loop moves bytes in (from the bounded inbound queue), setpoints out (to the drivers) and
 //! state out (to the publisher), and never waits on zenoh.
+//!
+//! Here: the loop's wiring, the tick's order, staff input, the tick and its setpoints, the
+//! report. The inbound step is in `inbound` (zenoh's samples and the proctors' messages, each
+//! through the journal), the outward steps in `outputs` (observe, record, publish, OpenIGTLink,
+//! the panel).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
+use std::sync::mpsc::{Receiver, SyncSender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -19,14 +24,12 @@ use anyhow::Context;
 use nalgebra::Vector3;
 
 use certs::TlsFiles;
-use gateway_core::gate::{Bytes, Gate};
+use gateway_core::gate::Gate;
 use gateway_core::kinematics::ArmModel;
-use gateway_core::protocol::wire::{ProbeMsg, Roster, SiteState, SiteToRemote};
-use gateway_core::record::journal::{self, Delivered, Entry, Input, Output};
+use gateway_core::protocol::wire::{ProbeMsg, SiteToRemote};
+use gateway_core::record::journal::{self, Entry, Input, Output};
 use gateway_core::record::topics;
-use gateway_core::supervisor::{
-    Decision, EventKind, Measured, Rejection, StaffAction, State, Supervisor, TickOutput,
-};
+use gateway_core::supervisor::{Measured, Rejection, StaffAction, State, Supervisor, TickOutput};
 use gateway_core::time::Time;
 use gateway_link::recorder::RecordHandle;
 use gateway_link::rt::{set_realtime_priority, ZenohPriority, ZENOH_PRIORITY};
@@ -35,11 +38,14 @@ use gateway_link::EpochClock;
 
 use super::publish::{Outbound, Publisher};
 use super::records::{self, SecurityLog};
-use super::{Inbound, PeriodStats, SiteIo, SiteReport, StopRecord};
+use super::{Inbound, PeriodStats, SiteIo, SiteReport};
 use crate::config::SiteConfig;
 use crate::drivers::Drivers;
 use crate::imaging::TwinInput;
 use crate::relay::RelayStats;
+
+mod inbound;
+mod outputs;
 
 /// Participants lists a second for the consoles and the panel: 4 (a console going silent
 /// shows within 250 ms; the list is a few hundred bytes per console). A change of who holds or
@@ -347,161 +353,6 @@ impl ControlLoop {
         }
     }
 
-    /// Everything that arrived since the last tick, in arrival order, through the journal.
-    fn drain_inbound(&mut self) {
-        loop {
-            let item = match self.wiring.inbound.try_recv() {
-                Ok(item) => item,
-                Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => return,
-            };
-            match item {
-                Inbound::Up(bytes, at) => {
-                    let at = self.wiring.clock.at(at);
-                    self.envelope(at, bytes);
-                }
-                Inbound::Hello {
-                    session,
-                    role,
-                    key,
-                    down_key,
-                    hello,
-                    reply,
-                } => {
-                    let at = self.wiring.clock.now();
-                    let input = Input::Admit {
-                        at,
-                        session,
-                        role,
-                        key,
-                        down_key,
-                        hello,
-                    };
-                    let evicted_before = self.gate.counts().evicted;
-                    let out = self.call(input);
-                    let answer = match out {
-                        Output::Admission(Ok(_)) => {
-                            *self.report.sessions.entry(role.common_name()).or_default() += 1;
-                            if self.gate.counts().evicted > evicted_before {
-                                let detail = format!(
-                                    "the session table was full: a session of the certificate with the most open was closed for session {:016x}",
-                                    session.0
-                                );
-                                self.security(at, "session_evicted", detail);
-                            }
-                            Ok(())
-                        }
-                        Output::Admission(Err(refusal)) => {
-                            let detail = format!("{refusal} (session {:016x})", session.0);
-                            self.security(at, refusal.name(), detail);
-                            Err(refusal)
-                        }
-                        _ => Err(gateway_core::gate::Refusal::Malformed),
-                    };
-                    let _ = reply.try_send(answer);
-                }
-                Inbound::Alive(session, false) => {
-                    let at = self.wiring.clock.now();
-                    if let Output::PresenceDeferred = self.call(Input::Close { at, session }) {
-                        // Presence is not authenticated: a holder whose commands keep coming
-                        // is alive whatever its token says (closed when they stop).
-                        let detail = format!("session {:016x} still commanding", session.0);
-                        self.security(at, "presence_lost_while_commanding", detail);
-                    }
-                }
-                Inbound::Alive(_, true) => {}
-                Inbound::Frame { plane, id, at } => {
-                    let at = self.wiring.clock.at(at);
-                    self.telestration.frame(plane, id, at);
-                    self.call(Input::Frame { at, plane, id });
-                }
-            }
-        }
-    }
-
-    /// Proctor envelopes, at most [`super::proctor::PER_TICK`] a tick, through the journal (the
-    /// gate alone): relayed ones sealed for every console, recorded, and shown in the panel's
-    /// log when they are chat.
-    fn drain_proctor(&mut self) {
-        for _ in 0..super::proctor::PER_TICK {
-            let Ok((bytes, at)) = self.wiring.proctor.try_recv() else {
-                return;
-            };
-            let at = self.wiring.clock.at(at);
-            let out = self.call(Input::Proctor {
-                at,
-                bytes: Bytes(bytes),
-            });
-            let Output::Proctor(result) = out else {
-                continue;
-            };
-            match result {
-                Ok(None) => self.report.proctor.beats += 1,
-                Ok(Some(relayed)) => {
-                    self.report.proctor.relayed += 1;
-                    if let (Some(panel), gateway_core::proctor::ProctorMsg::Chat { text }) =
-                        (&mut self.panel, &relayed.msg)
-                    {
-                        panel.note(
-                            at,
-                            format!(
-                                "chat from {} {}: {text}",
-                                relayed.role.common_name(),
-                                relayed.author
-                            ),
-                        );
-                    }
-                    if let Some(rec) = &self.wiring.recorder {
-                        self.telestration.record(rec, at, &relayed);
-                    }
-                    let sealed = self
-                        .gate
-                        .seal_for_all(&SiteToRemote::Proctor(Box::new(relayed)));
-                    self.wiring.publisher.send(Outbound::Proctor, sealed);
-                }
-                Err(e) => {
-                    *self.report.proctor.refused.entry(e.name()).or_default() += 1;
-                }
-            }
-        }
-    }
-
-    /// One envelope through the gate and, if delivered, the supervisor.
-    fn envelope(&mut self, at: Time, bytes: Vec<u8>) {
-        let len = bytes.len();
-        let out = self.call(Input::Envelope {
-            at,
-            bytes: Bytes(bytes),
-        });
-        match out {
-            Output::Envelope(Ok(Delivered::Command {
-                command,
-                decision: Decision::Accepted { .. },
-            })) => {
-                self.last_accept = Some(at);
-                self.last_accepted_seq = command.seq;
-                self.relay.commands_accepted.fetch_add(1, Ordering::Relaxed);
-                let pulse = command
-                    .shown_frame
-                    .map(|f| gateway_core::fluoro::pulse_of(f.id));
-                if let Some(p) = pulse.filter(|p| *p > self.relay.newest_shown_pulse) {
-                    self.relay.newest_shown_pulse = p;
-                    self.relay.shown_pulses.fetch_add(1, Ordering::Relaxed);
-                }
-                if self.apply_latency_ms.is_some() {
-                    self.pending_sent.push(command.sent_at.0);
-                }
-            }
-            Output::Envelope(Ok(Delivered::ProbeReply { sample: Ok(_), .. })) => {
-                self.report.probe_replies.used += 1;
-            }
-            Output::Envelope(Err(refusal)) => {
-                let detail = format!("{len} bytes");
-                self.security(at, refusal.name(), detail);
-            }
-            _ => {}
-        }
-    }
-
     /// Staff actions from the terminal panel and the panel page; refused ones are told on
     /// stderr (and in the page's log). TLS refusals the transport counted since the last tick
     /// become a security record.
@@ -634,212 +485,6 @@ impl ControlLoop {
             out.status.rtt.map_or(0, |d| d.as_nanos().max(1) as u64),
             Ordering::Relaxed,
         );
-    }
-
-    /// State changes, stops and the supervisor's events: into the report, the log and the
-    /// recording.
-    fn observe(&mut self, now: Time, out: &TickOutput) {
-        let prev_tick_time = std::mem::replace(&mut self.last_tick_time, now);
-        let state = out.status.state;
-        if state != self.prev_state {
-            if self.report.states.last() != Some(&state.name()) {
-                self.report.states.push(state.name());
-            }
-            if self.prev_state == State::Teleop && matches!(state, State::Stopping | State::Hold) {
-                let since = self
-                    .last_accept
-                    .map_or(f64::NAN, |t| now.saturating_since(t).as_secs_f64() * 1e3);
-                let tick_ms = now.saturating_since(prev_tick_time).as_secs_f64() * 1e3;
-                self.wiring.publisher.log(format!(
-                    "site: stop after last command {since:.2} ms (this tick came {tick_ms:.2} ms after the previous)"
-                ));
-                self.report.stops.push(StopRecord {
-                    at_s: now.as_secs_f64(),
-                    cause: out.status.reasons.names(),
-                    since_last_command_ms: since,
-                });
-            }
-            self.prev_state = state;
-        }
-        while let Some(ev) = self.sup.poll_event() {
-            if let Some(rec) = &self.wiring.recorder {
-                records::event(rec, &ev);
-            }
-            if let Some(panel) = &mut self.panel {
-                panel.event(&ev);
-            }
-            if let EventKind::StateChanged { from, to, reason } = ev.kind {
-                self.wiring.publisher.log(format!(
-                    "site: {} → {} ({})",
-                    from.name(),
-                    to.name(),
-                    reason.names().join(",")
-                ));
-            }
-        }
-    }
-
-    /// Poses at their rate; the recorder's health (a stopped recording is told at once).
-    fn record_extras(&mut self, now: Time, q: &gateway_core::kinematics::JointVector) {
-        let Some(rec) = &self.wiring.recorder else {
-            return;
-        };
-        if Instant::now() >= self.next_pose {
-            self.next_pose += self.pose_every;
-            rec.record_bulk(
-                topics::TF,
-                now,
-                records::poses(rec.log_time(now), &self.arm, q),
-            );
-        }
-        if !self.recorder_failed && rec.health().failed.load(Ordering::Relaxed) {
-            self.recorder_failed = true;
-            let why: String = rec
-                .health()
-                .error
-                .lock()
-                .ok()
-                .and_then(|e| e.clone())
-                .unwrap_or_default();
-            self.wiring.publisher.log(format!(
-                "site: RECORDING STOPPED ({why}); control continues, tell staff"
-            ));
-            self.recorder_error = Some(why);
-        }
-    }
-
-    /// The state for the consoles at its rate; the status line at its.
-    fn publish(
-        &mut self,
-        now: Time,
-        out: &TickOutput,
-        fk: &gateway_core::kinematics::ForwardKinematics,
-    ) {
-        if self.report.ticks.is_multiple_of(self.state_every) {
-            self.state_seq += 1;
-            let state = SiteState::from_status(
-                self.state_seq,
-                now.as_nanos(),
-                &out.status,
-                fk,
-                self.last_accepted_seq,
-            );
-            let msg = SiteToRemote::State(Box::new(state));
-            // Sealed for every open session: each console checks it came from this site.
-            let sealed = self.gate.seal_for_all(&msg);
-            self.wiring.publisher.send(Outbound::State, sealed);
-        }
-        if self.report.ticks.is_multiple_of(self.scene_every) {
-            let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
-            let field = (out.status.target_field_t, out.status.clearance_m);
-            let scene = super::scene::build(
-                now,
-                field,
-                fk,
-                self.sup.settings(),
-                wire,
-                (self.relay.stream, &self.relay.planes),
-            );
-            let sealed = self
-                .gate
-                .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
-            self.wiring.publisher.send(Outbound::Scene, sealed);
-        }
-        if self.roster_cadence.due(
-            self.report.ticks,
-            out.status.authority,
-            self.sup.pending_request(),
-            self.gate.len(),
-        ) {
-            self.roster = self.gate.roster(
-                now,
-                out.status.authority,
-                self.sup.pending_request(),
-                out.status.rtt,
-            );
-            let roster = Roster {
-                site_time_ns: now.as_nanos(),
-                participants: self.roster.clone(),
-            };
-            let sealed = self
-                .gate
-                .seal_for_all(&SiteToRemote::Roster(Box::new(roster)));
-            self.wiring.publisher.send(Outbound::Roster, sealed);
-        }
-        let Some(every) = self.status_every else {
-            return;
-        };
-        if Instant::now() < self.next_status {
-            return;
-        }
-        self.next_status += every;
-        self.wiring
-            .publisher
-            .log(super::report::status_line(&out.status));
-    }
-
-    /// The magnet's pose, the predicted tip and the state for the OpenIGTLink server, at its
-    /// rate (millimetres, robot base frame).
-    fn feed_igtl(&mut self, out: &TickOutput, fk: &gateway_core::kinematics::ForwardKinematics) {
-        let Some(feed) = &self.wiring.igtl else {
-            return;
-        };
-        if !self.report.ticks.is_multiple_of(self.igtl_every) {
-            return;
-        }
-        let q = fk.magnet.rotation.coords;
-        let tip = self
-            .relay
-            .wire
-            .try_lock()
-            .ok()
-            .and_then(|w| w.as_ref().and_then(|w| w.tip))
-            .map(|[base, end]| gateway_core::igtl::tip_rows(base.coords * 1e3, end.coords * 1e3));
-        let (status, state) = gateway_core::igtl::status_of(out.status.state, out.status.reasons);
-        feed.on_pose(gateway_link::igtl::Pose {
-            unix_ns: certs::identity::unix_now_ms().max(0) as u64 * 1_000_000,
-            magnet: gateway_core::igtl::pose_rows(
-                &fk.magnet.rotation,
-                fk.magnet.translation.vector * 1e3,
-            ),
-            magnet_quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
-            tip,
-            status,
-            state,
-            reasons: gateway_core::panel::reason_words(out.status.reasons).join("; "),
-        });
-    }
-
-    /// The panel page's alarms and state, after the tick.
-    /// At the panel page's rate: the alarms judged through the journal from this tick, then
-    /// the page's state.
-    fn update_panel(&mut self, now: Time, out: &TickOutput) {
-        let Some(panel) = &self.panel else {
-            return;
-        };
-        if !panel.due(self.report.ticks) {
-            return;
-        }
-        let stopped = self
-            .recorder_failed
-            .then(|| self.recorder_error.clone().unwrap_or_default());
-        let facts = panel.facts(&out.status, stopped);
-        let changes = match self.call(Input::Alarms { at: now, facts }) {
-            Output::Alarms(Some(changes)) => changes,
-            _ => Vec::new(),
-        };
-        let rec = self.wiring.recorder.as_ref();
-        if let Some(panel) = &mut self.panel {
-            panel.alarm_changes(now, &changes, rec);
-            panel.publish(
-                now,
-                &out.status,
-                &self.roster,
-                self.estop_input,
-                &self.alarms,
-                rec,
-            );
-        }
     }
 
     /// One call through the journal.
