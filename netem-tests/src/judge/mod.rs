@@ -16,9 +16,14 @@ use gateway_core::record::{self, topics};
 use gateway_core::supervisor::{Decision, Event, EventKind, Reason, State};
 use gateway_core::time::Time;
 
-use crate::relay::Direction;
 use crate::run::{Broken, RunOutput};
 use crate::scenario::{Fault, Scenario};
+
+mod expect;
+mod windows;
+
+use expect::expected_checks;
+use windows::{fault_windows, sent_times};
 
 /// One pass criterion.
 #[derive(Debug, Clone, Serialize)]
@@ -262,65 +267,16 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     let scen_s = |site_ns: u64| (epoch + site_ns) as f64 * 1e-9 - t0 as f64 * 1e-9;
 
     // The remote's send times by sequence number.
-    let mut sent_wall: HashMap<u64, u64> = HashMap::new();
-    for m in record::scan(&out.remote_recording).messages {
-        if m.topic == topics::REMOTE_COMMAND {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) {
-                if let Some(seq) = v["command"]["seq"].as_u64() {
-                    sent_wall.insert(seq, m.log_time);
-                }
-            }
-        }
-    }
+    let sent_wall = sent_times(&out.remote_recording);
 
-    // Fault windows in scenario seconds: (start, end, label, stop expected).
-    let mut windows: Vec<(f64, f64, String)> = scenario
-        .blackout_windows()
-        .into_iter()
-        .map(|(a, b)| (a, b, "blackout".to_string()))
-        .collect();
-    for f in &scenario.faults {
-        match f {
-            Fault::KillRemote { at_s } => {
-                windows.push((*at_s, scenario.duration_s + 10.0, "remote killed".into()))
-            }
-            Fault::PauseSite { at_s, for_s } => {
-                windows.push((*at_s, at_s + for_s, "site paused".into()))
-            }
-            Fault::ClockStep { at_s, step_s } => {
-                windows.push((*at_s, at_s + 2.0, format!("clock step {step_s} s")))
-            }
-            // Continuous from the start: no window (it must not explain any stop).
-            Fault::ClockDrift { .. } => {}
-            // The only path dies with it: a stop is expected, to the end of the run.
-            Fault::KillRouter { at_s, router } => windows.push((
-                *at_s,
-                scenario.duration_s + 10.0,
-                format!("router {router} killed"),
-            )),
-        }
-    }
-    for (a, b, direction) in scenario.cut_windows() {
-        let label = match direction {
-            Direction::Up => "cut up (remote → site)",
-            Direction::Down => "cut down (site → remote)",
-            Direction::Both => "cut both ways",
-        };
-        windows.push((a, b, label.to_string()));
-    }
+    // Fault windows in scenario seconds: (start, end, label).
+    let windows = fault_windows(scenario);
     // The remote says goodbye at the end of its run: the stop that follows is the session's end.
     let end_window = (
         scenario.duration_s - 0.5,
         f64::INFINITY,
         "session end".to_string(),
     );
-    for s in &scenario.schedule {
-        windows.push((
-            s.at_s,
-            s.at_s + 2.0,
-            format!("profile change: delay {} ms", s.set.delay_ms),
-        ));
-    }
     // A stop is explained by a window if it falls within it or up to a second after it ends.
     let explained =
         |t: f64| t >= end_window.0 || windows.iter().any(|(a, b, _)| t >= *a && t <= b + 1.0);
@@ -614,102 +570,7 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             about: "time from each fault that found motion allowed to motion held: out of Teleop, or scaled to zero by the latency or stale-view policy (pause: from the resume)".into(),
         },
     ];
-    if e.stops_min > 0 {
-        checks.push(Check {
-            name: "stops_at_least".into(),
-            value: m.stops.len() as f64,
-            limit: e.stops_min as f64,
-            pass: m.stops.len() as u64 >= e.stops_min,
-            safety: true,
-            about: "the faults must stop motion".into(),
-        });
-    }
-    if e.accepted_min_fraction > 0.0 {
-        let f = m.accepted as f64 / m.sent.max(1) as f64;
-        checks.push(Check {
-            name: "accepted_fraction_at_least".into(),
-            value: f,
-            limit: e.accepted_min_fraction,
-            pass: f >= e.accepted_min_fraction,
-            safety: false,
-            about: "commands accepted / sent".into(),
-        });
-    }
-    if let Some(limit) = e.command_p99_max_ms {
-        checks.push(Check {
-            name: "command_one_way_p99_ms".into(),
-            value: m.command_one_way_ms[1],
-            limit,
-            pass: m.command_one_way_ms[1] <= limit,
-            safety: false,
-            about: "remote send → site receive, 99th percentile".into(),
-        });
-    }
-    if e.session {
-        // Sessions the site opened (the site's count: a killed remote leaves no report).
-        let opened: u64 = out.site_report["sessions"]
-            .as_object()
-            .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum());
-        checks.push(Check {
-            name: "session_established".into(),
-            value: opened as f64,
-            limit: 1.0,
-            pass: opened >= 1,
-            safety: false,
-            about: "sessions the site opened with the remote (the handshake got through)".into(),
-        });
-        if e.sessions_min > 1 {
-            checks.push(Check {
-                name: "sessions_at_least".into(),
-                value: opened as f64,
-                limit: e.sessions_min as f64,
-                pass: opened >= e.sessions_min,
-                safety: false,
-                about: "sessions the site opened: the session came back after the fault (through the backup router)".into(),
-            });
-        }
-    }
-    if e.teleop {
-        checks.push(Check {
-            name: "teleop_reached".into(),
-            value: f64::from(u8::from(reached_teleop)),
-            limit: 1.0,
-            pass: reached_teleop,
-            safety: false,
-            about: "the operator drove at some point".into(),
-        });
-    }
-    if e.video_goal {
-        let down = scenario.down.as_ref().unwrap_or(&scenario.link);
-        let delay = scenario
-            .schedule
-            .iter()
-            .filter(|s| s.direction != Direction::Up)
-            .map(|s| s.set.delay_ms)
-            .fold(down.delay_ms, f64::max);
-        for (name, value, extra) in [
-            ("frame_age_p50_ms", m.frame_age_ms[0], 100.0),
-            ("frame_age_p99_ms", m.frame_age_ms[1], 250.0),
-        ] {
-            checks.push(Check {
-                name: name.into(),
-                value,
-                limit: delay + extra,
-                pass: value <= delay + extra,
-                safety: false,
-                about: format!("the view age commands reported in Teleop: at most the down link's one-way delay ({delay} ms) + {extra} ms (issue #17)"),
-            });
-        }
-        let fps = m.frames_per_s[0].min(m.frames_per_s[1]);
-        checks.push(Check {
-            name: "frames_per_s_per_plane_at_least".into(),
-            value: fps,
-            limit: 12.0,
-            pass: fps >= 12.0,
-            safety: false,
-            about: "live frames the remote showed per second, the lower of the two planes".into(),
-        });
-    }
+    checks.extend(expected_checks(scenario, out, &m, reached_teleop));
     Ok(Verdict {
         pass: checks.iter().all(|c| c.pass),
         safety_pass: checks.iter().filter(|c| c.safety).all(|c| c.pass),
