@@ -153,14 +153,20 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
 
 /// A site that runs a stricter stale-view policy than the defaults publishes it, and the
 /// pre-flight judges by it without being given the site's file: on the same clean LAN that is GO
-/// by the defaults, frames older than this site's 20 ms limit make it NO-GO, and the verdict says
+/// by the defaults, frames older than this site's 2 ms limit make it NO-GO, and the verdict says
 /// which policy it used.
+///
+/// The limit sits far below any frame age the simulator can give: a 1024² pulse is rendered and
+/// JPEG-encoded before it is sent (34 ms a pulse in the test profile, 10.5 ms for one plane's
+/// JPEG encode in release: docs/fluoroscopy.md). It was 20 ms until the cheaper render and
+/// encode (032daaa) brought the lan's frames to 18 ms at p50 and 22 ms at p99, where the verdict
+/// is DEGRADED, not NO-GO (a CI run, 2026-12-24).
 #[test]
 fn the_preflight_judges_by_the_policy_the_site_publishes() {
     let _serial = serial();
     let strict = through_with(
         "lan",
-        "[supervisor.view]\nfull_speed_age_ms = 10.0\nstale_age_ms = 20.0\n",
+        "[supervisor.view]\nfull_speed_age_ms = 1.0\nstale_age_ms = 2.0\n",
     );
     assert_eq!(
         (strict.code, strict.verdict()),
@@ -171,12 +177,12 @@ fn the_preflight_judges_by_the_policy_the_site_publishes() {
     assert!(
         reasons(&strict)
             .iter()
-            .any(|r| r.contains("past the site's 20 ms stale-view limit")),
+            .any(|r| r.contains("past the site's 2 ms stale-view limit")),
         "{:?}",
         reasons(&strict)
     );
     let by = &strict.output["judged_by"];
     assert_eq!(by["from"], "the site's published policy", "{by}");
-    assert_eq!(by["policy"]["view"]["stale_age_ms"], 20.0, "{by}");
+    assert_eq!(by["policy"]["view"]["stale_age_ms"], 2.0, "{by}");
     assert_eq!(by["policy"]["latency"]["hold_rtt_ms"], 400.0, "{by}");
 }
