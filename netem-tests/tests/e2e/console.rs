@@ -758,15 +758,19 @@ fn the_3d_view_draws_the_sites_scene_and_its_plans_and_the_arm_goes_to_a_branch_
 }
 
 /// The pre-flight's verdict kept up on the console page (issue #17): over the last 10 s of the
-/// session, by the policy the site publishes. A site whose stale-view limit is 20 ms (frames
-/// here are ~90 ms old on loopback) makes the page say NO-GO with that reason, while the RTT and
-/// the frames are measured (it is not NO-GO for having nothing); the row is coloured as a stop.
-/// When the site restarts, the new session's verdict starts over, by the new site's policy.
+/// session, by the policy the site publishes. A site whose stale-view limit is 2 ms makes the
+/// page say NO-GO with that reason, while the RTT and the frames are measured (it is not NO-GO
+/// for having nothing); the row is coloured as a stop. When the site restarts, the new
+/// session's verdict starts over, by the new site's policy.
+///
+/// The limit is below any age a rendered and encoded 1024² frame can have (a JPEG encode alone
+/// is 10.5 ms in release, docs/fluoroscopy.md). It was 20 ms, which a run on 2026-12-24 passed
+/// with frames 20.3 ms old at p50, once the site's render and encode had got cheaper (032daaa).
 #[test]
 fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy() {
     let (held, dir, site, remote, mut b) = page_run(
         "console-verdict",
-        "[supervisor.view]\nfull_speed_age_ms = 10.0\nstale_age_ms = 20.0\n",
+        "[supervisor.view]\nfull_speed_age_ms = 1.0\nstale_age_ms = 2.0\n",
         "operator",
         "consoleState.status && consoleState.status.verdict && \
          consoleState.status.verdict.measured && \
@@ -785,7 +789,7 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
     assert!(
         reasons
             .iter()
-            .any(|r| r.contains("past the site's 20 ms stale-view limit")),
+            .any(|r| r.contains("past the site's 2 ms stale-view limit")),
         "{v}"
     );
     // Measured, not missing: an RTT, both planes' frames, their ages.
@@ -797,7 +801,7 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
     );
     assert!(m["frames_per_s"][0].as_f64().unwrap() > 3.0, "{v}");
     assert!(m["frames_per_s"][1].as_f64().unwrap() > 3.0, "{v}");
-    assert!(m["frame_age_ms"][0].as_f64().unwrap() > 20.0, "{v}");
+    assert!(m["frame_age_ms"][0].as_f64().unwrap() > 2.0, "{v}");
     assert!(
         !reasons
             .iter()
@@ -821,7 +825,7 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
         table
             .as_str()
             .unwrap()
-            .contains("past the site's 20 ms stale-view limit"),
+            .contains("past the site's 2 ms stale-view limit"),
         "{table}"
     );
     b.eval("document.getElementById('status').scrollIntoView({block: 'center'}); true");
@@ -865,7 +869,7 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
     assert!(
         b.wait_for(
             "consoleState.status.verdict.measured.window_s >= 2 && \
-             !consoleState.status.verdict.reasons.some(r => r.includes('20 ms stale-view'))",
+             !consoleState.status.verdict.reasons.some(r => r.includes(\"site's 2 ms stale-view\"))",
             Duration::from_secs(8)
         ),
         "{}",
