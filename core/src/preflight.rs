@@ -256,7 +256,9 @@ pub fn judged_by(
         },
         None => JudgedBy {
             settings: fallback(),
-            from: format!("{fallback_from} (the site publishes no policy)"),
+            from: format!(
+                "{fallback_from} (no policy from the site: none published, or none received yet)"
+            ),
         },
     }
 }
@@ -690,7 +692,7 @@ mod tests {
         let by = judged_by(None, defaults, "the site's file (--site-config)");
         assert_eq!(
             by.from,
-            "the site's file (--site-config) (the site publishes no policy)"
+            "the site's file (--site-config) (no policy from the site: none published, or none received yet)"
         );
     }
 

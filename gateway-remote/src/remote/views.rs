@@ -50,6 +50,22 @@ pub(crate) struct SiteViews {
     _subscribers: [zenoh::pubsub::Subscriber<()>; 2],
 }
 
+impl SiteViews {
+    /// Forget what the site sealed for the previous session: after a re-handshake the site may
+    /// be another process with another configuration (its arm, keep-out volumes and link
+    /// policy), so nothing of the old session's scene or participants list may stand for the
+    /// new one. The subscribers open only the new session's from here on, since the downlink
+    /// follows the session in use.
+    pub(crate) fn forget(&self) {
+        if let Ok(mut s) = self.scene.lock() {
+            *s = None;
+        }
+        if let Ok(mut r) = self.roster.lock() {
+            *r = None;
+        }
+    }
+}
+
 /// Subscribe to the site's scene and participants list ([`SiteViews`]).
 pub(crate) fn site_views(
     z: &zenoh::Session,

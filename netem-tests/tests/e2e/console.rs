@@ -865,6 +865,14 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
         window < since_kill - 0.5 && window < 4.0,
         "the verdict's window ({window:.1} s) reaches back before the new session ({since_kill:.1} s since the old site was killed): {v}"
     );
+    // Nor is it judged by the old site's policy: the old session's scene is forgotten with it
+    // (before, the first verdicts after the restart still said "past the site's 2 ms").
+    assert!(
+        !v["reasons"].as_array().unwrap().iter().any(|r| r
+            .as_str()
+            .is_some_and(|r| r.contains("site's 2 ms stale-view"))),
+        "the new session's first verdict is judged by the old site's policy: {v}"
+    );
     // And once its frames are in, it is judged by the new site's policy alone.
     assert!(
         b.wait_for(

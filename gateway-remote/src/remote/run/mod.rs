@@ -268,6 +268,9 @@ impl CommandLoop {
         if let Ok(mut c) = self.current.write() {
             *c = Current::of(est);
         }
+        // Nor may the old session's scene judge the new verdict or draw the new site: a
+        // restarted site may publish another policy, arm and keep-out volumes.
+        self.site.views.forget();
         self.last_acked = 0;
         self.report.sessions_established += 1;
         self.log(
