@@ -250,10 +250,14 @@ mod tests {
             assert!(site_names.iter().any(|s| s == n), "{site_names:?}");
         }
         assert!(verify_peer(&site_der, &ca, unix_now(), Usage::Server).is_ok());
-        assert!(matches!(
-            verify_peer(&site_der, &ca, unix_now(), Usage::Client),
-            Err(CertError::Usage("ClientAuth"))
-        ));
+        // The site dials its router when it is behind a firewall (`network.connect`): a
+        // client too, and still of the site's role.
+        assert_eq!(
+            verify_peer(&site_der, &ca, unix_now(), Usage::Client)
+                .unwrap()
+                .role,
+            Role::Site
+        );
         for role in [Role::Operator, Role::Observer, Role::Staff] {
             let der = pki.issue(role, 10, &[]).unwrap().cert_der().unwrap();
             // A client only: no names a console's TLS could match, no ServerAuth.

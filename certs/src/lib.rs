@@ -13,8 +13,9 @@
 //! The role is the certificate's subject common name: `site`, `operator` (the off-site expert),
 //! `staff` (on-site), `observer` (proctor). Zenoh's access control matches on the same common
 //! name, and the site re-verifies the certificate presented in the session handshake, so a
-//! router between the gateways cannot change who a peer is. Every leaf carries both the
-//! ServerAuth and ClientAuth usages (zenoh peers may listen and connect).
+//! router between the gateways cannot change who a peer is. Every leaf is a client
+//! (ClientAuth); only the site's and the routers' are servers too (ServerAuth and network
+//! names): they listen, and dial each other (`pki::Pki::issue`).
 
 pub mod identity;
 pub mod pki;

@@ -8,9 +8,10 @@
 //! ```
 //!
 //! Private keys are PKCS#8 PEM written with mode 0600. Leaves are ECDSA P-256 (rcgen's default,
-//! which rustls and zenoh accept), valid for `days` from now, with the role as common name,
-//! ServerAuth + ClientAuth usages, and the subject alternative names `localhost`, `127.0.0.1`
-//! and `::1` (plus any given), so zenoh's name verification works on loopback.
+//! which rustls and zenoh accept), valid for `days` from now, with the role as common name. The
+//! site's and the routers' are servers and clients (ServerAuth + ClientAuth) with the subject
+//! alternative names `localhost`, `127.0.0.1` and `::1` (plus any given), so zenoh's name
+//! verification works on loopback; every console role's is a client only (ClientAuth, no names).
 
 use std::fs;
 use std::io::Write;
@@ -171,9 +172,11 @@ impl Pki {
         // names). A router listens for consoles and connects to the site and to other routers
         // (issue #18), so it has both usages; it can still not pose as the site, whose role
         // the session handshake and the video link check (`certs::session`,
-        // `gateway_link::video`).
+        // `gateway_link::video`). A site behind a hospital firewall that admits no inbound
+        // connection dials its router (`network.connect`), so the site's has both usages too;
+        // as a client it can open nothing: no session (the gate refuses its role), no video
+        // link (it may not watch), nothing at another site (no rule of any list names it).
         let server = matches!(role, Role::Site | Role::Router);
-        let client = role != Role::Site;
         if !server && !extra_names.is_empty() {
             return Err(CertError::NamesForSiteOnly(role.common_name()));
         }
@@ -199,13 +202,11 @@ impl Pki {
         dn.push(DnType::OrganizationName, "Telesurgery gateway");
         p.distinguished_name = dn;
         p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-        p.extended_key_usages = [
-            (server, ExtendedKeyUsagePurpose::ServerAuth),
-            (client, ExtendedKeyUsagePurpose::ClientAuth),
-        ]
-        .into_iter()
-        .filter_map(|(has, usage)| has.then_some(usage))
-        .collect();
+        p.extended_key_usages = server
+            .then_some(ExtendedKeyUsagePurpose::ServerAuth)
+            .into_iter()
+            .chain([ExtendedKeyUsagePurpose::ClientAuth])
+            .collect();
         p.use_authority_key_identifier_extension = true;
         let now = time_now();
         p.not_before = now + rcgen_duration_days(not_before_days);

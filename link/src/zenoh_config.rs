@@ -256,7 +256,7 @@ pub fn router_access_control(sites: &[String]) -> Value {
 /// mutual TLS (its certificate of the `router` role), listening for consoles and other routers
 /// on `listen`, dialling the site and other routers on `connect` (retried for ever, and again
 /// when a link drops: zenoh 1.10's defaults for a router's `connect`), scouting off, and
-/// [`router_access_control`]. The site itself only listens: the router dials it.
+/// [`router_access_control`]. A site that dials out (`site`'s `connect`) is not in its `connect`.
 pub fn router(
     files: &TlsFiles,
     listen: &[String],
@@ -273,15 +273,40 @@ pub fn router(
     c
 }
 
-/// The site: listen on `endpoints` (e.g. `quic/127.0.0.1:7447`), with the access-control list.
+/// How often the site re-dials a router it lost (`network.connect`), ms: first after 250,
+/// then doubling up to 1000. Zenoh 1.10's default (1000 doubling to 4000) would leave a router
+/// that came back unused by the site for up to 4 s, and so every console behind it; an attempt
+/// a second costs a dead router's address one QUIC Initial a second.
+pub const SITE_REDIAL_MS: (u64, u64) = (250, 1000);
+
+/// How long one of the site's dials may take (QUIC, TLS and zenoh's open), ms: 2 s, twice the
+/// site's default lease; zenoh's default of 10 s would keep a half-open attempt from being
+/// retried for that long.
+pub const SITE_DIAL_TIMEOUT_MS: u64 = 2000;
+
+/// The site: listen on `listen` (e.g. `quic/127.0.0.1:7447`) and dial the routers in `connect`
+/// (issue #18: a site behind a firewall that admits no inbound connection), with the
+/// access-control list. A dial that fails or a link that drops is retried in the background
+/// for ever ([`SITE_REDIAL_MS`]): opening the session never waits for a router, and the site
+/// runs (safely still) while none is reachable.
 pub fn site(
     files: &TlsFiles,
-    endpoints: &[String],
+    listen: &[String],
+    connect: &[String],
     lease_ms: u64,
     space: &keys::SiteKeys,
 ) -> Value {
     let mut c = base(files);
-    c["listen"] = json!({ "endpoints": endpoints });
+    c["listen"] = json!({ "endpoints": listen });
+    if !connect.is_empty() {
+        let (init, max) = SITE_REDIAL_MS;
+        c["connect"] = json!({
+            "endpoints": connect,
+            "exit_on_failure": false,
+            "retry": { "period_init_ms": init, "period_max_ms": max, "period_increase_factor": 2.0 },
+        });
+        c["transport"]["unicast"] = json!({ "open_timeout": SITE_DIAL_TIMEOUT_MS });
+    }
     c["access_control"] = site_access_control(space);
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
@@ -403,14 +428,24 @@ mod config_tests {
         let parsed = zenoh::Config::from_json5(&router.to_string()).unwrap();
         assert_eq!(parsed.get_json("mode").unwrap(), "\"router\"");
         check_acl(&router["access_control"]);
-        let site = site(
-            &files(),
-            &endpoints,
-            1000,
-            &keys::SiteKeys::new("localhost").unwrap(),
+        let space = keys::SiteKeys::new("localhost").unwrap();
+        let site_only_listening = site(&files(), &endpoints, &[], 1000, &space);
+        zenoh::Config::from_json5(&site_only_listening.to_string()).unwrap();
+        check_acl(&site_only_listening["access_control"]);
+        // A site that dials its router: retried for ever, its retry and dial bounds as said.
+        let dialling = site(&files(), &[], &endpoints, 1000, &space);
+        let parsed = zenoh::Config::from_json5(&dialling.to_string()).unwrap();
+        assert_eq!(parsed.get_json("connect/exit_on_failure").unwrap(), "false");
+        let retry = parsed.get_json("connect/retry").unwrap();
+        assert!(
+            retry.contains("\"period_init_ms\":250") && retry.contains("\"period_max_ms\":1000"),
+            "{retry}"
         );
-        zenoh::Config::from_json5(&site.to_string()).unwrap();
-        check_acl(&site["access_control"]);
+        assert_eq!(
+            parsed.get_json("transport/unicast/open_timeout").unwrap(),
+            "2000"
+        );
+        check_acl(&dialling["access_control"]);
     }
 
     #[test]

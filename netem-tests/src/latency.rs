@@ -464,6 +464,7 @@ pub fn run(seconds: f64, pings: usize) -> anyhow::Result<LatencyResult> {
     let mut listen = gateway_link::zenoh_config::site(
         &TlsFiles::in_dir(&pki, "site"),
         &endpoint,
+        &[],
         1000,
         &gateway_core::protocol::keys::SiteKeys::new("localhost")?,
     );

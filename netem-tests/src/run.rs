@@ -149,8 +149,29 @@ impl Rig {
         certs::Pki::create_dir(&pki, 2)?;
         let site_port = free_port()?;
         let video_port = free_port()?;
+        // The routers next to the site (issue #18): the first, and in the redundant shape the
+        // backup. They dial the site, or with `site_dials` the site dials them.
+        let topology = scenario.topology;
+        let site_router_ports = match (topology.routers, topology.redundant) {
+            (0, _) => vec![],
+            (_, true) => vec![free_port()?, free_port()?],
+            _ => vec![free_port()?],
+        };
+        let dialled_by_site: &[u16] = if topology.site_dials {
+            &site_router_ports
+        } else {
+            &[]
+        };
         let config = dir.join("site.toml");
-        std::fs::write(&config, scenario.site_config_text(site_port, video_port))?;
+        std::fs::write(
+            &config,
+            scenario.site_config_dialling(site_port, dialled_by_site, video_port),
+        )?;
+        let dial_site = if topology.site_dials {
+            vec![]
+        } else {
+            vec![format!("quic/127.0.0.1:{site_port}")]
+        };
         let backend = match relay::kernel_netem_available() {
             Ok(()) => Backend {
                 name: "userspace-udp-relay".into(),
@@ -168,18 +189,17 @@ impl Rig {
             .spawn()
             .context("spawning the site")?;
         std::thread::sleep(Duration::from_millis(700));
-        // The topology (issue #18): the site's router dials the site, the relay carries the
-        // link in front of it, and a hub router, if any, dials the relay.
+        // The topology (issue #18): the site's router dials the site (or the site it), the
+        // relay carries the link in front of it, and a hub router, if any, dials the relay.
         let mut routers = Vec::new();
         let mut zenoh_target = site_port;
-        if scenario.topology.routers >= 1 {
-            let port = free_port()?;
+        if let Some(&port) = site_router_ports.first() {
             routers.push(crate::router::Router::start(
                 &pki,
                 dir,
                 "router-site",
                 port,
-                &[format!("quic/127.0.0.1:{site_port}")],
+                &dial_site,
             )?);
             zenoh_target = port;
         }
@@ -192,19 +212,19 @@ impl Rig {
             plan.changes,
         )?;
         let mut console_endpoints = vec![format!("quic/{}", relay.addr)];
-        if scenario.topology.redundant {
-            // A second router beside the first, dialling the site too; the console knows it
-            // after the impaired one.
+        if topology.redundant {
+            // A second router beside the first, dialling the site too (or dialled by it); the
+            // console knows it after the impaired one.
             let backup = crate::router::Router::start(
                 &pki,
                 dir,
                 "router-backup",
-                free_port()?,
-                &[format!("quic/127.0.0.1:{site_port}")],
+                site_router_ports[1],
+                &dial_site,
             )?;
             console_endpoints.push(backup.endpoint.clone());
             routers.push(backup);
-        } else if scenario.topology.routers >= 2 {
+        } else if topology.routers >= 2 {
             let hub = crate::router::Router::start(
                 &pki,
                 dir,

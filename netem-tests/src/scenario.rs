@@ -242,7 +242,9 @@ impl Fault {
 /// | 2 | hub and spoke: console → hub router → impairment (the WAN hop) → spoke router → site |
 /// | 2, `redundant` | two routers that both dial the site: console → impairment → router 0 → site, and router 1 → site, which the console also knows (a backup path, unimpaired) |
 ///
-/// The fluoroscopy link stays direct through the impairment in every shape.
+/// The fluoroscopy link stays direct through the impairment in every shape. With
+/// `site_dials`, the site's routers do not dial the site: the site dials them (a site behind a
+/// hospital firewall, `network.connect`) and listens for nothing on zenoh.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Topology {
@@ -251,16 +253,23 @@ pub struct Topology {
     /// With 2 routers: side by side (each dials the site, the console knows both) instead of
     /// hub and spoke.
     pub redundant: bool,
+    /// With routers: the site dials the router(s) next to it instead of being dialled.
+    pub site_dials: bool,
 }
 
 impl Topology {
     /// The shape in words, for reports.
-    pub fn name(&self) -> &'static str {
-        match (self.routers, self.redundant) {
+    pub fn name(&self) -> String {
+        let shape = match (self.routers, self.redundant) {
             (0, _) => "direct",
             (1, _) => "one zenoh router (the impairment on the console's link)",
             (_, true) => "two redundant zenoh routers: the console's link to the first through the impairment, the second a backup",
             _ => "hub and spoke: two zenoh routers, the impairment on the WAN hop between them",
+        };
+        if self.site_dials {
+            format!("{shape}; the site dials its router(s), listening for nothing")
+        } else {
+            shape.to_string()
         }
     }
 }
@@ -439,8 +448,23 @@ impl Scenario {
 
     /// The site's configuration as the harness writes it (the ports are the run's).
     pub fn site_config_text(&self, site_port: u16, video_port: u16) -> String {
+        self.site_config_dialling(site_port, &[], video_port)
+    }
+
+    /// As [`Scenario::site_config_text`]; with `dial` not empty, the site listens for nothing
+    /// on zenoh and dials the routers on those loopback ports (`topology.site_dials`).
+    pub fn site_config_dialling(&self, site_port: u16, dial: &[u16], video_port: u16) -> String {
+        let network = if dial.is_empty() {
+            format!("listen = [\"quic/127.0.0.1:{site_port}\"]")
+        } else {
+            let endpoints: Vec<String> = dial
+                .iter()
+                .map(|p| format!("\"quic/127.0.0.1:{p}\""))
+                .collect();
+            format!("listen = []\nconnect = [{}]", endpoints.join(", "))
+        };
         format!(
-            "[network]\nlisten = [\"quic/127.0.0.1:{site_port}\"]\npki_dir = \"pki\"\n[panel]\nlisten = \"127.0.0.1:0\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",
+            "[network]\n{network}\npki_dir = \"pki\"\n[panel]\nlisten = \"127.0.0.1:0\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",
             self.site_config
         )
     }
@@ -552,6 +576,9 @@ impl Scenario {
         }
         if self.topology.redundant && self.topology.routers != 2 {
             return Err("topology.redundant: needs routers = 2".into());
+        }
+        if self.topology.site_dials && self.topology.routers == 0 {
+            return Err("topology.site_dials: needs a router to dial (routers = 1 or 2)".into());
         }
         for f in &self.faults {
             if let Fault::KillRouter { router, .. } = f {

@@ -82,16 +82,16 @@ fn the_quick_suite_passes_and_reports_its_fields() {
                 .unwrap();
             assert_eq!(stops["pass"], true, "{stops}");
             assert!(report["faults"].to_string().contains("router 1 killed"));
-        } else if name == "router-redundant" {
+        } else if name.starts_with("router-redundant") {
             // Two routers side by side: the console's first dies, the site stops, the session
-            // comes back through the second (the site opened a second session).
-            assert!(
-                report["topology"]
-                    .as_str()
-                    .unwrap()
-                    .starts_with("two redundant"),
-                "{}",
-                report["topology"]
+            // comes back through the second (the site opened a second session). In the
+            // `site-dials` run the site dialled both routers, which dialled nobody.
+            let topology = report["topology"].as_str().unwrap();
+            assert!(topology.starts_with("two redundant"), "{topology}");
+            assert_eq!(
+                topology.ends_with("the site dials its router(s), listening for nothing"),
+                name.ends_with("site-dials"),
+                "{name}: {topology}"
             );
             for must in [
                 "stops_at_least",
@@ -107,9 +107,14 @@ fn the_quick_suite_passes_and_reports_its_fields() {
         }
     }
     assert!(
-        runs.iter().any(|r| r["scenario"] == "router-killed")
-            && runs.iter().any(|r| r["scenario"] == "router-redundant"),
-        "the quick suite runs the hub-and-spoke and the redundant routers"
+        [
+            "router-killed",
+            "router-redundant",
+            "router-redundant-site-dials"
+        ]
+        .iter()
+        .all(|n| runs.iter().any(|r| r["scenario"] == *n)),
+        "the quick suite runs the hub-and-spoke and the redundant routers, dialled and dialling"
     );
 }
 
@@ -137,6 +142,7 @@ fn a_bad_scenario_is_refused_with_the_field() {
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 1\n[[faults]]\nkind = \"kill_router\"\nat_s = 3.0\nrouter = 1\n", "the topology has 1 router"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nhops = 1\n", "unknown field"),
         ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nrouters = 1\nredundant = true\n", "topology.redundant"),
+        ("name = \"x\"\ndescription = \"\"\nduration_s = 10.0\n[topology]\nsite_dials = true\n", "topology.site_dials"),
     ] {
         let p = dir.join("bad.toml");
         std::fs::write(&p, text).unwrap();

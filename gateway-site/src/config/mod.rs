@@ -249,14 +249,21 @@ impl SiteConfig {
         if !file.network.pki_dir.is_absolute() {
             file.network.pki_dir = base.join(&file.network.pki_dir);
         }
-        if file.network.listen.is_empty() {
+        if file.network.listen.is_empty() && file.network.connect.is_empty() {
             return Err(ConfigError(
-                "network.listen: at least one endpoint is needed".into(),
+                "network.listen: at least one endpoint is needed (or a router to dial in \
+                 network.connect)"
+                    .into(),
             ));
         }
-        for e in &file.network.listen {
-            gateway_link::zenoh_config::check_endpoint(e)
-                .map_err(|why| ConfigError(format!("network.listen: {why}")))?;
+        for (key, endpoints) in [
+            ("listen", &file.network.listen),
+            ("connect", &file.network.connect),
+        ] {
+            for e in endpoints {
+                gateway_link::zenoh_config::check_endpoint(e)
+                    .map_err(|why| ConfigError(format!("network.{key}: {why}")))?;
+            }
         }
         if !(100..=60_000).contains(&file.network.lease_ms) {
             return Err(ConfigError(
@@ -483,6 +490,15 @@ mod tests {
                 "network.listen",
             ),
             ("[network]\nlease = 5\n", "unknown field"),
+            ("[network]\nlisten = []\n", "network.connect"),
+            (
+                "[network]\nconnect = [\"udp/10.0.0.1:7447\"]\n",
+                "network.connect",
+            ),
+            (
+                "[network]\nlisten = []\nconnect = [\"quic/127.0.0.1:7447\"]\n",
+                "network.listen has no endpoint",
+            ),
             (
                 "[network]\nrevoked_certificates = [\"abc\"]\n",
                 "network.revoked_certificates[0]",

@@ -14,6 +14,16 @@ pub struct NetworkConfig {
     /// Zenoh endpoints the site listens on. Only QUIC is built in. Default
     /// `quic/127.0.0.1:7447` (loopback; a hospital deployment sets its own address).
     pub listen: Vec<String>,
+    /// Zenoh endpoints of routers the site dials itself (issue #18), e.g.
+    /// `["quic/router.hospital.example:7447"]`: for a site behind a hospital firewall that
+    /// admits no inbound connection, which then sets `listen = []`. The site re-dials a router
+    /// whose link drops, every 250 ms at first and then every second at most (zenoh 1.10's
+    /// connect retry; its default backs off to 4 s, which would keep a router that came back
+    /// unused for seconds), and bounds each attempt by 2 s. The router's certificate must carry
+    /// the address's name (zenoh verifies it); the site's certificate must be a client's too
+    /// (ClientAuth: `certs` issues it so since issue #18's site dialling; an older one is
+    /// refused at start with what to do). Default none: routers dial the site.
+    pub connect: Vec<String>,
     /// Folder with `ca.pem`, `site.pem`, `site.key`. Default `dev-certs` (created by the demo).
     pub pki_dir: PathBuf,
     /// Zenoh lease the site announces, ms. Default 1000 ms: the transport notices a dead site
@@ -39,6 +49,7 @@ impl Default for NetworkConfig {
     fn default() -> Self {
         Self {
             listen: vec!["quic/127.0.0.1:7447".into()],
+            connect: Vec::new(),
             pki_dir: PathBuf::from("dev-certs"),
             lease_ms: 1000,
             revoked_certificates: Vec::new(),
@@ -169,16 +180,19 @@ impl FluoroConfig {
     pub fn video_addr(&self, listen: &[String]) -> Result<std::net::SocketAddr, ConfigError> {
         match self.video_listen {
             Some(a) => Ok(a),
-            None => listen
-                .first()
-                .and_then(|e| gateway_link::video::default_addr(e))
-                .ok_or_else(|| {
+            None => match listen.first() {
+                None => Err(ConfigError(
+                    "fluoro.video_listen: none given, and network.listen has no endpoint to \
+                     derive one from (set it, e.g. \"127.0.0.1:7448\")"
+                        .into(),
+                )),
+                Some(first) => gateway_link::video::default_addr(first).ok_or_else(|| {
                     ConfigError(format!(
-                        "fluoro.video_listen: none given, and {:?} is not an IP address and port \
-                         to derive one from (set it, e.g. \"127.0.0.1:7448\")",
-                        listen.first().map_or("", |s| s.as_str())
+                        "fluoro.video_listen: none given, and {first:?} is not an IP address and \
+                         port to derive one from (set it, e.g. \"127.0.0.1:7448\")"
                     ))
                 }),
+            },
         }
     }
 }

@@ -135,10 +135,32 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         space.handshake().trim_end_matches("/handshake"),
         signer.names().join(", ")
     );
+    let network = &config.file.network;
+    if !network.connect.is_empty() {
+        // The site dials its routers (issue #18) with its own certificate: a router's TLS
+        // refuses a client certificate without the ClientAuth usage, and would refuse it on
+        // every retry, silently, for the whole run.
+        certs::verify_peer(
+            signer.cert_der(),
+            &ca_der,
+            certs::identity::unix_now(),
+            certs::identity::Usage::Client,
+        )
+        .context(
+            "network.connect: the site dials routers, so its certificate must be a client's too \
+             (ClientAuth); issue it again with `certs issue --role site` (site certificates \
+             issued before the site could dial out are servers only)",
+        )?;
+        eprintln!(
+            "site: dialling {} (and again whenever a link drops)",
+            network.connect.join(", ")
+        );
+    }
     let zconfig = gateway_link::zenoh_config::site(
         &files,
-        &config.file.network.listen,
-        config.file.network.lease_ms,
+        &network.listen,
+        &network.connect,
+        network.lease_ms,
         &space,
     );
     let zconfig = zenoh::Config::from_json5(&zconfig.to_string())

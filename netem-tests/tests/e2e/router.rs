@@ -240,55 +240,20 @@ fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a
     };
     let operator = console(&dir, &route, "operator", &script, 26.0);
     let reap = Reap(operator.id());
-    let teleop = |site: &Site, from: usize, within: Duration| {
-        let t = Instant::now();
-        while t.elapsed() < within {
-            if site.lines.lock().unwrap()[from..]
-                .iter()
-                .any(|(_, l)| l.ends_with("→ Teleop ()"))
-            {
-                return true;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        false
-    };
     assert!(
-        teleop(&site, 0, Duration::from_secs(10)),
+        teleop_after(&site, 0, Duration::from_secs(10)),
         "no teleop through the first router: {:#?}",
         site.lines.lock().unwrap()
     );
-    // Kill the first router during a stretch of motion (the script drives from 0.3 s to 3 s of
-    // every 3 s).
-    let t0 = Instant::now();
-    while !site.last_state().ends_with("→ Teleop ()") && t0.elapsed() < Duration::from_secs(6) {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    std::thread::sleep(Duration::from_millis(500));
-    assert!(
-        site.last_state().ends_with("→ Teleop ()"),
-        "{}",
-        site.last_state()
-    );
-    let mark = site.lines.lock().unwrap().len();
-    first.kill();
-    let killed = Instant::now();
-    let (after_ms, tick_ms) = site.stop_after(mark).unwrap_or_else(|| {
-        panic!(
-            "no stop after the first router was killed: {:#?}",
-            &site.lines.lock().unwrap()[mark..]
-        )
+    let killed = std::cell::Cell::new(Instant::now());
+    let (mark, after_ms, tick_ms) = kill_in_motion(&site, || {
+        first.kill();
+        killed.set(Instant::now());
     });
-    let back = teleop(&site, mark, Duration::from_secs(15));
+    let killed = killed.get();
+    let back = teleop_after(&site, mark, Duration::from_secs(15));
     let back_after = killed.elapsed();
-    let lines: Vec<String> = site.lines.lock().unwrap()[mark..]
-        .iter()
-        .map(|(_, l)| l.clone())
-        .collect();
-    interrupt(&operator);
-    let out = wait_any(operator);
-    reap.done();
-    let report = site.finish(&dir.0.join("site.json"));
+    let (lines, out, report) = wind_up(site, mark, operator, reap, &dir);
     drop(second);
     let op = read(&dir.0.join("operator.json"));
     println!(
@@ -300,16 +265,65 @@ fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a
         report["sessions"],
     );
     assert!(
-        after_ms <= 100.0 + tick_ms + 0.05,
-        "stop {after_ms} ms with a {tick_ms} ms tick: not the first tick after the TTL"
-    );
-    assert!(
         back,
         "teleop did not come back through the second router within 15 s: {lines:#?}\nconsole: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    // It came back in a new session, after the stop and a hold: the re-arm.
-    assert_eq!(num(&op, &["sessions_established"]), 2.0, "{op}");
+    came_back_after_a_re_arm(&lines, &op);
+}
+
+/// In a stretch of motion (the rearming script drives from 0.3 s to 3 s of every 3 s), run
+/// `kill` (a router dies): returns the site's line count before it, and when the stop came
+/// after the last command and the tick before it, ms.
+fn kill_in_motion(site: &Site, kill: impl FnOnce()) -> (usize, f64, f64) {
+    let t0 = Instant::now();
+    while !site.last_state().ends_with("→ Teleop ()") && t0.elapsed() < Duration::from_secs(6) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        site.last_state().ends_with("→ Teleop ()"),
+        "{}",
+        site.last_state()
+    );
+    let mark = site.lines.lock().unwrap().len();
+    kill();
+    let (after_ms, tick_ms) = site.stop_after(mark).unwrap_or_else(|| {
+        panic!(
+            "no stop after the router was killed: {:#?}",
+            &site.lines.lock().unwrap()[mark..]
+        )
+    });
+    assert!(
+        after_ms <= 100.0 + tick_ms + 0.05,
+        "stop {after_ms} ms with a {tick_ms} ms tick: not the first tick after the TTL"
+    );
+    (mark, after_ms, tick_ms)
+}
+
+/// End the run: the site's lines since `mark`, the interrupted operator's output, the site's
+/// report.
+fn wind_up(
+    site: Site,
+    mark: usize,
+    operator: Child,
+    reap: Reap,
+    dir: &TempDir,
+) -> (Vec<String>, std::process::Output, serde_json::Value) {
+    let lines: Vec<String> = site.lines.lock().unwrap()[mark..]
+        .iter()
+        .map(|(_, l)| l.clone())
+        .collect();
+    interrupt(&operator);
+    let out = wait_any(operator);
+    reap.done();
+    (lines, out, site.finish(&dir.0.join("site.json")))
+}
+
+/// Teleop came back in a new session (the console's second), after the stop and a hold: the
+/// operator re-armed. `lines` are the site's since the kill.
+fn came_back_after_a_re_arm(lines: &[String], op: &serde_json::Value) {
+    assert_eq!(num(op, &["sessions_established"]), 2.0, "{op}");
     let hold = lines
         .iter()
         .position(|l| l.contains("→ Hold"))
@@ -319,6 +333,100 @@ fn with_two_routers_the_session_comes_back_through_the_second_and_teleop_needs_a
         .position(|l| l.ends_with("→ Teleop ()"))
         .unwrap();
     assert!(hold < again, "{lines:#?}");
+}
+
+/// Whether the site printed a line entering Teleop after its line `from`, waiting `within`.
+fn teleop_after(site: &Site, from: usize, within: Duration) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < within {
+        if site.lines.lock().unwrap()[from..]
+            .iter()
+            .any(|(_, l)| l.ends_with("→ Teleop ()"))
+        {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    false
+}
+
+/// A site behind a hospital firewall admits no inbound connection: it listens for nothing on
+/// zenoh and dials its router itself (`network.connect`); the router dials nobody. The site
+/// starts before the router is up and keeps dialling; teleop runs through the router; the
+/// router dies (the site stops within the TTL) and comes back on the same address; the site
+/// dials it again by itself, and teleop comes back in a new session after a re-arm.
+#[test]
+fn a_site_behind_a_firewall_dials_its_router_and_again_when_the_router_comes_back() {
+    let (_serial, dir, pki, port) = setup("site-dials");
+    let router_port = free_port();
+    let router_endpoint = format!("quic/127.0.0.1:{router_port}");
+    let config = dir.0.join("site.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[network]\nlisten = []\nconnect = [\"{router_endpoint}\"]\npki_dir = \"pki\"\n\
+             [fluoro]\nvideo_listen = \"127.0.0.1:{}\"\n[panel]\nlisten = \"127.0.0.1:0\"\n",
+            port + 1
+        ),
+    )
+    .unwrap();
+    let site = Site::start(&config, &dir.0.join("site.json"), 40.0);
+    assert!(
+        site.said(&format!("dialling {router_endpoint}")),
+        "{:#?}",
+        site.lines.lock().unwrap()
+    );
+    // Nobody to dial for a while: the site runs, and retries.
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut router =
+        Router::start(&pki, &dir.0, "router", router_port, &[]).unwrap_or_else(|e| panic!("{e:#}"));
+    let script = rearming_script(&dir.0);
+    let route = Route {
+        connect: &[&router_endpoint],
+        video_port: port + 1,
+        site_name: "localhost",
+    };
+    let operator = console(&dir, &route, "operator", &script, 34.0);
+    let reap = Reap(operator.id());
+    assert!(
+        teleop_after(&site, 0, Duration::from_secs(12)),
+        "no teleop through the router the site dialled: {:#?}\nrouter log: {}",
+        site.lines.lock().unwrap(),
+        std::fs::read_to_string(&router.log).unwrap_or_default(),
+    );
+    let (mark, after_ms, tick_ms) = kill_in_motion(&site, || router.kill());
+    // Down for 2 s (the site's re-dial backs off to once a second), then back on its address.
+    std::thread::sleep(Duration::from_millis(2000));
+    assert!(
+        !site.lines.lock().unwrap()[mark..]
+            .iter()
+            .any(|(_, l)| l.ends_with("→ Teleop ()")),
+        "teleop with the only router dead"
+    );
+    let router_again = Router::start(&pki, &dir.0, "router-again", router_port, &[])
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    let restarted = Instant::now();
+    let back = teleop_after(&site, mark, Duration::from_secs(15));
+    let back_after = restarted.elapsed();
+    let (lines, out, report) = wind_up(site, mark, operator, reap, &dir);
+    let op = read(&dir.0.join("operator.json"));
+    println!(
+        "a site that dials its router: router killed in teleop → stop {after_ms} ms after the \
+         last command ({tick_ms} ms tick); router back after 2 s → teleop again {:.1} s later; \
+         sessions at the console {}, at the site {}; states after the kill {lines:?}",
+        back_after.as_secs_f64(),
+        op["sessions_established"],
+        report["sessions"],
+    );
+    assert!(
+        back,
+        "teleop did not come back through the router the site dialled again within 15 s: \
+         {lines:#?}\nconsole: {}\nrouter log: {}",
+        String::from_utf8_lossy(&out.stderr),
+        std::fs::read_to_string(&router_again.log).unwrap_or_default(),
+    );
+    came_back_after_a_re_arm(&lines, &op);
+    assert_eq!(num(&report, &["bad_tags"]), 0.0, "{report}");
 }
 
 /// A site of the test's CA in `dir/<name>`, its certificate naming `<name>.example`.
