@@ -61,6 +61,10 @@ pub struct SiteLink {
     /// How long to try to connect and hand-shake, ms.
     #[arg(long, default_value_t = 5000)]
     pub connect_timeout_ms: u64,
+    /// Offer QUIC datagrams for the command stream (zenoh `mixed_rel`), used if the site or
+    /// router offers them too (its `[network] datagrams`); docs/netem.md.
+    #[arg(long)]
+    pub datagrams: bool,
     /// The site's video link, UDP (default: the first --connect endpoint's port + 1).
     #[arg(long)]
     pub video_connect: Option<std::net::SocketAddr>,
@@ -80,6 +84,7 @@ impl SiteLink {
             identity: self.identity,
             lease_ms: self.lease_ms,
             connect_timeout_ms: self.connect_timeout_ms,
+            datagrams: self.datagrams,
             video_connect: self.video_connect,
             video: self.video,
             site_name: self.site_name,

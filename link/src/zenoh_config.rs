@@ -21,14 +21,48 @@ pub fn control_publisher(
     z: &zenoh::Session,
     key: String,
 ) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    publisher(z, key, zenoh::qos::Reliability::Reliable)
+}
+
+/// The command stream's publisher (issue #17): [`control_publisher`]'s QoS, and best effort.
+/// Commands are latest-wins, each superseded one command period later, so one that is lost is
+/// worth less than the next one on time. On a link that offers QUIC datagrams
+/// ([`with_datagrams`]) zenoh sends best-effort messages as datagrams, which a lost packet
+/// before them does not hold back; on any other link it sends them on its reliable stream, as
+/// before. Only commands: a request for authority, a handover or a goodbye goes reliably.
+pub fn command_publisher(
+    z: &zenoh::Session,
+    key: String,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    publisher(z, key, zenoh::qos::Reliability::BestEffort)
+}
+
+fn publisher(
+    z: &zenoh::Session,
+    key: String,
+    reliability: zenoh::qos::Reliability,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
     use zenoh::qos::{CongestionControl, Priority};
     use zenoh::Wait;
     z.declare_publisher(key.clone())
         .priority(Priority::RealTime)
         .express(true)
         .congestion_control(CongestionControl::Drop)
+        .reliability(reliability)
         .wait()
         .map_err(|e| anyhow::anyhow!("publisher on {key}: {e}"))
+}
+
+/// `endpoints` (checked by [`check_endpoint`]) offering QUIC datagrams beside the streams:
+/// zenoh 1.10's `mixed_rel=auto` endpoint metadata (zenoh PR #2476), which puts best-effort
+/// messages ([`command_publisher`]) in QUIC datagrams on the same connection. `auto` offers
+/// the mixed protocol first and the plain one after (QUIC's ALPN), so either end may have it
+/// off: the link then carries everything on its streams, as without it.
+pub fn with_datagrams(endpoints: &[String]) -> Vec<String> {
+    endpoints
+        .iter()
+        .map(|e| format!("{e}?mixed_rel=auto"))
+        .collect()
 }
 
 /// Check an endpoint given by configuration: QUIC only, and nothing that zenoh would read as

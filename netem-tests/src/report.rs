@@ -51,7 +51,11 @@ impl Report {
         Report {
             backend: backend.name.clone(),
             backend_note: backend.note.clone(),
-            topology: scenario.topology.name().to_string(),
+            topology: if scenario.datagrams {
+                format!("{}; commands in QUIC datagrams", scenario.topology.name())
+            } else {
+                scenario.topology.name()
+            },
             scenario: scenario.name.clone(),
             description: scenario.description.clone(),
             pass: verdict.pass,

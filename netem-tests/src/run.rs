@@ -270,6 +270,9 @@ pub fn run(scenario: &Scenario, exe: &Path, dir: &Path) -> anyhow::Result<RunOut
     let t0_unix_ns = wall_ns();
     let mut remote_cmd = Command::new(exe);
     remote_cmd.args(["remote", "--quiet", "--no-viewer"]);
+    if scenario.datagrams {
+        remote_cmd.arg("--datagrams");
+    }
     for e in &console_endpoints {
         remote_cmd.args(["--connect", e]);
     }

@@ -391,6 +391,10 @@ pub struct Scenario {
     /// Routers between the console and the site.
     #[serde(default)]
     pub topology: Topology,
+    /// The command stream in QUIC datagrams (issue #17): the site offers them
+    /// (`[network] datagrams`) and the console too (`--datagrams`). Default off.
+    #[serde(default)]
+    pub datagrams: bool,
     /// The operator.
     #[serde(default)]
     pub operator: Operator,
@@ -462,6 +466,11 @@ impl Scenario {
                 .map(|p| format!("\"quic/127.0.0.1:{p}\""))
                 .collect();
             format!("listen = []\nconnect = [{}]", endpoints.join(", "))
+        };
+        let network = if self.datagrams {
+            format!("{network}\ndatagrams = true")
+        } else {
+            network
         };
         format!(
             "[network]\n{network}\npki_dir = \"pki\"\n[panel]\nlisten = \"127.0.0.1:0\"\n[record]\ndir = \"site-rec\"\nfsync = false\n[fluoro]\nvideo_listen = \"127.0.0.1:{video_port}\"\n{}\n",

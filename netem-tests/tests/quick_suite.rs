@@ -102,6 +102,12 @@ fn the_quick_suite_passes_and_reports_its_fields() {
                 assert_eq!(c["pass"], true, "{name}: {c}");
             }
             assert!(report["faults"].to_string().contains("router 0 killed"));
+        } else if name.ends_with("-datagrams") {
+            // The command stream in QUIC datagrams (issue #17): the run says so.
+            assert_eq!(
+                report["topology"], "direct; commands in QUIC datagrams",
+                "{name}"
+            );
         } else {
             assert_eq!(report["topology"], "direct", "{name}");
         }
@@ -110,11 +116,13 @@ fn the_quick_suite_passes_and_reports_its_fields() {
         [
             "router-killed",
             "router-redundant",
-            "router-redundant-site-dials"
+            "router-redundant-site-dials",
+            "flapping-below-ttl-datagrams",
         ]
         .iter()
         .all(|n| runs.iter().any(|r| r["scenario"] == *n)),
-        "the quick suite runs the hub-and-spoke and the redundant routers, dialled and dialling"
+        "the quick suite runs the hub-and-spoke and the redundant routers, dialled and dialling, \
+         and commands in datagrams"
     );
 }
 

@@ -58,6 +58,10 @@ pub struct RemoteSettings {
     pub lease_ms: u64,
     /// How long to try to connect, ms. Default 5000.
     pub connect_timeout_ms: u64,
+    /// Offer QUIC datagrams for the command stream (`zenoh_config::with_datagrams`; used
+    /// when the site or router offers them too). Default off: measured in issue #17
+    /// (`docs/netem.md`) before it is anybody's default.
+    pub datagrams: bool,
     /// Status line period (None: quiet).
     pub status_every: Option<Duration>,
     /// Stop after this long (None: until shutdown).
@@ -105,6 +109,7 @@ impl Default for RemoteSettings {
             rate_hz: 200.0,
             lease_ms: 2000,
             connect_timeout_ms: 5000,
+            datagrams: false,
             status_every: Some(Duration::from_millis(250)),
             duration: None,
             report: None,

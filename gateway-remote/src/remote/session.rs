@@ -67,9 +67,14 @@ pub(crate) fn open_zenoh(
     files: &TlsFiles,
     config: &super::RemoteSettings,
 ) -> anyhow::Result<zenoh::Session> {
+    let endpoints = if config.datagrams {
+        gateway_link::zenoh_config::with_datagrams(&config.connect)
+    } else {
+        config.connect.clone()
+    };
     let zc = gateway_link::zenoh_config::remote(
         files,
-        &config.connect,
+        &endpoints,
         config.connect_timeout_ms,
         config.lease_ms,
     );

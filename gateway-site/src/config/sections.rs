@@ -24,6 +24,13 @@ pub struct NetworkConfig {
     /// (ClientAuth: `certs` issues it so since issue #18's site dialling; an older one is
     /// refused at start with what to do). Default none: routers dial the site.
     pub connect: Vec<String>,
+    /// Offer QUIC datagrams on every endpoint in `listen` and `connect` (zenoh 1.10's
+    /// `mixed_rel=auto`, `gateway_link::zenoh_config::with_datagrams`): a console that offers
+    /// them too (`gateway-remote --datagrams`) sends its commands as datagrams, which a lost
+    /// packet before them does not hold back (issue #17); any other console, and a router,
+    /// gets the plain link. Default off: measured in `docs/netem.md` before it is anybody's
+    /// default.
+    pub datagrams: bool,
     /// Folder with `ca.pem`, `site.pem`, `site.key`. Default `dev-certs` (created by the demo).
     pub pki_dir: PathBuf,
     /// Zenoh lease the site announces, ms. Default 1000 ms: the transport notices a dead site
@@ -50,6 +57,7 @@ impl Default for NetworkConfig {
         Self {
             listen: vec!["quic/127.0.0.1:7447".into()],
             connect: Vec::new(),
+            datagrams: false,
             pki_dir: PathBuf::from("dev-certs"),
             lease_ms: 1000,
             revoked_certificates: Vec::new(),

@@ -156,13 +156,17 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             network.connect.join(", ")
         );
     }
-    let zconfig = gateway_link::zenoh_config::site(
-        &files,
-        &network.listen,
-        &network.connect,
-        network.lease_ms,
-        &space,
-    );
+    let (listen, connect) = if network.datagrams {
+        use gateway_link::zenoh_config::with_datagrams;
+        (
+            with_datagrams(&network.listen),
+            with_datagrams(&network.connect),
+        )
+    } else {
+        (network.listen.clone(), network.connect.clone())
+    };
+    let zconfig =
+        gateway_link::zenoh_config::site(&files, &listen, &connect, network.lease_ms, &space);
     let zconfig = zenoh::Config::from_json5(&zconfig.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
     let z = zenoh::open(zconfig)

@@ -243,7 +243,13 @@ impl Site {
     }
 
     pub fn start(config: &Path, report: &Path, duration_s: f64) -> Site {
+        Self::start_env(config, report, duration_s, &[])
+    }
+
+    /// As [`Site::start`], with more environment (e.g. a zenoh log filter in `RUST_LOG`).
+    pub fn start_env(config: &Path, report: &Path, duration_s: f64, env: &[(&str, &str)]) -> Site {
         let mut child = Command::new(exe())
+            .envs(env.iter().copied())
             .args(["site", "--arm", "--quiet", "--config"])
             .arg(config)
             .arg("--report")

@@ -470,3 +470,80 @@ fn a_console_is_what_its_certificate_says_not_what_its_file_is_called() {
     // It watched.
     assert!(num(&rm, &["states_received"]) > 100.0, "{rm}");
 }
+
+/// The command stream in QUIC datagrams (issue #17, `zenoh_config::with_datagrams`): a site
+/// that offers them (`[network] datagrams`) and a console that does (`--datagrams`) open a
+/// link with a best-effort companion (zenoh's `mixed_rel`), and the commands flow; a console
+/// that does not offer them gets the plain link from the same site; a console that offers them
+/// to a site that does not gets the plain link too. Read from the site's zenoh log of the links
+/// it accepted.
+#[test]
+fn commands_go_in_datagrams_where_both_ends_offer_them_and_on_the_stream_otherwise() {
+    let (_serial, dir, pki, port) = setup("datagrams");
+    let accepted_links = [(
+        "RUST_LOG",
+        "warn,zenoh_transport::unicast::establishment::accept=debug",
+    )];
+    let links = |site: &Site| -> Vec<bool> {
+        site.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(_, l)| l.contains("New transport link accepted"))
+            .map(|(_, l)| l.contains("with associated link") && l.contains("is_reliable: false"))
+            .collect()
+    };
+    let script = script(&dir.0, 0.5);
+    let drive = |port: u16, name: &str, extra: &[&str]| {
+        let report = dir.0.join(format!("{name}.json"));
+        wait_ok(remote(port, &pki, "operator", &script, 3.0, &report, extra));
+        read(&report)
+    };
+    let site = Site::start_env(
+        &site_config(&dir.0, port, "datagrams = true\n"),
+        &dir.0.join("site.json"),
+        12.0,
+        &accepted_links,
+    );
+    let with = drive(port, "with", &["--datagrams"]);
+    let after_first = links(&site);
+    let without = drive(port, "without", &[]);
+    let after_both = links(&site);
+    let s = site.finish(&dir.0.join("site.json"));
+
+    // A site that does not offer them (the first has finished: its configuration is replaced).
+    let plain_port = free_port();
+    let plain = Site::start_env(
+        &site_config(&dir.0, plain_port, ""),
+        &dir.0.join("plain-site.json"),
+        7.0,
+        &accepted_links,
+    );
+    let offered = drive(plain_port, "offered", &["--datagrams"]);
+    let plain_links = links(&plain);
+    let p = plain.finish(&dir.0.join("plain-site.json"));
+    println!(
+        "datagrams: links with a datagram companion at the offering site {after_both:?}, at the \
+         plain site {plain_links:?}; commands sent {} (both offer) / {} (console plain) / \
+         {} (site plain); site accepted {} and {}",
+        with["commands_sent"],
+        without["commands_sent"],
+        offered["commands_sent"],
+        s["accepted"],
+        p["accepted"]
+    );
+    assert_eq!(after_first, [true], "both offer: a datagram companion");
+    assert_eq!(
+        after_both,
+        [true, false],
+        "the console does not offer: plain"
+    );
+    assert_eq!(plain_links, [false], "the site does not offer: plain");
+    // Each drove: released for 0.5 s, then 2.5 s at 200 commands/s.
+    for r in [&with, &without, &offered] {
+        assert_eq!(r["had_authority"], true, "{r}");
+    }
+    assert!(num(&s, &["accepted"]) > 2.0 * 400.0, "{s}");
+    assert!(num(&p, &["accepted"]) > 400.0, "{p}");
+    assert_eq!(num(&s, &["bad_tags"]) + num(&p, &["bad_tags"]), 0.0);
+}

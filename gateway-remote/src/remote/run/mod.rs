@@ -86,6 +86,9 @@ struct CommandLoop {
     downlink: Downlink,
     token: Option<zenoh::liveliness::LivelinessToken>,
     up: Arc<zenoh::pubsub::Publisher<'static>>,
+    /// The commands, on the same key as `up` but best effort: as QUIC datagrams where the link
+    /// offers them (`zenoh_config::command_publisher`).
+    commands: zenoh::pubsub::Publisher<'static>,
     /// An observer's beats (it may not put on the command key, whose commands are every other
     /// console's heartbeat): the site's participants list tells how well it hears each console.
     beat_up: zenoh::pubsub::Publisher<'static>,
@@ -337,7 +340,7 @@ impl CommandLoop {
                     .push_back((Instant::now() + Duration::from_millis(300), bytes.clone()));
             }
         }
-        let _ = self.up.put(bytes).wait();
+        let _ = self.commands.put(bytes).wait();
         #[cfg(feature = "fault-injection")]
         while self
             .replay

@@ -140,6 +140,7 @@ impl CommandLoop {
             &z,
             space.up(),
         )?);
+        let commands = gateway_link::zenoh_config::command_publisher(&z, space.up())?;
         let start = Instant::now();
         let epoch = config.epoch.unwrap_or(start);
         let clocks = Clocks::new(epoch, &config);
@@ -276,6 +277,7 @@ impl CommandLoop {
             downlink,
             token,
             up,
+            commands,
             beat_up,
             watch: SessionWatch::opened(clocks.clock.at(now)),
             not_for_session_seen: 0,
