@@ -289,7 +289,8 @@ pub fn router_access_control(sites: &[String]) -> Value {
 /// A stock zenoh router (`zenohd -c FILE`, issue #18) of this PKI: router mode, only QUIC with
 /// mutual TLS (its certificate of the `router` role), listening for consoles and other routers
 /// on `listen`, dialling the site and other routers on `connect` (retried for ever, and again
-/// when a link drops: zenoh 1.10's defaults for a router's `connect`), scouting off, and
+/// when a link drops: zenoh 1.10's defaults for a router's `connect`), QUIC datagrams offered
+/// on each ([`with_datagrams`]), scouting off, and
 /// [`router_access_control`]. A site that dials out (`site`'s `connect`) is not in its `connect`.
 pub fn router(
     files: &TlsFiles,
@@ -300,8 +301,11 @@ pub fn router(
 ) -> Value {
     let mut c = base(files);
     c["mode"] = json!("router");
-    c["listen"] = json!({ "endpoints": listen });
-    c["connect"] = json!({ "endpoints": connect });
+    // Datagrams offered on every hop ([`with_datagrams`]): a console or a site that offers
+    // them too gets its commands carried as datagrams through this router; any other gets
+    // the plain link.
+    c["listen"] = json!({ "endpoints": with_datagrams(listen) });
+    c["connect"] = json!({ "endpoints": with_datagrams(connect) });
     c["access_control"] = router_access_control(sites);
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
