@@ -59,8 +59,8 @@ pub struct RemoteSettings {
     /// How long to try to connect, ms. Default 5000.
     pub connect_timeout_ms: u64,
     /// Offer QUIC datagrams for the command stream (`zenoh_config::with_datagrams`; used
-    /// when the site or router offers them too). Default off: measured in issue #17
-    /// (`docs/netem.md`) before it is anybody's default.
+    /// when the site or router offers them too). Default off, as at the site (its
+    /// `[network] datagrams`; `docs/netem.md`, "Why it is not the default").
     pub datagrams: bool,
     /// Status line period (None: quiet).
     pub status_every: Option<Duration>,

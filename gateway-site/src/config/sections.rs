@@ -28,8 +28,9 @@ pub struct NetworkConfig {
     /// `mixed_rel=auto`, `gateway_link::zenoh_config::with_datagrams`): a console that offers
     /// them too (`gateway-remote --datagrams`) sends its commands as datagrams, which a lost
     /// packet before them does not hold back (issue #17); any other console, and a router,
-    /// gets the plain link. Default off: measured in `docs/netem.md` before it is anybody's
-    /// default.
+    /// gets the plain link. Default off: it helps under loss and cuts shorter than the TTL, and
+    /// under 0.5 s cuts every 3 s it lost the session twice a run (`docs/netem.md`, "Why it is
+    /// not the default").
     pub datagrams: bool,
     /// Folder with `ca.pem`, `site.pem`, `site.key`. Default `dev-certs` (created by the demo).
     pub pki_dir: PathBuf,
