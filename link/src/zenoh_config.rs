@@ -289,30 +289,40 @@ pub fn router_access_control(sites: &[String]) -> Value {
 /// A stock zenoh router (`zenohd -c FILE`, issue #18) of this PKI: router mode, only QUIC with
 /// mutual TLS (its certificate of the `router` role), listening for consoles and other routers
 /// on `listen`, dialling the site and other routers on `connect` (retried for ever, and again
-/// when a link drops: zenoh 1.10's defaults for a router's `connect`), QUIC datagrams offered
-/// on each ([`with_datagrams`]), scouting off, and
+/// when a link drops: zenoh 1.10's defaults for a router's `connect`), scouting off, and
 /// [`router_access_control`]. A site that dials out (`site`'s `connect`) is not in its `connect`.
+///
+/// With `datagrams`, QUIC datagrams are offered on every endpoint, listening and dialling
+/// ([`with_datagrams`]): a console or a site that offers them too gets its commands carried as
+/// datagrams through this router, and two such routers carry them as datagrams between each
+/// other (commands are best effort whatever their sender's link: [`command_publisher`]). Off
+/// by default, as at the gateways (`docs/netem.md`, "Why it is not the default"): offered on a
+/// dialled hop it would put every console's commands in datagrams there.
 pub fn router(
     files: &TlsFiles,
     listen: &[String],
     connect: &[String],
     lease_ms: u64,
     sites: &[String],
+    datagrams: bool,
 ) -> Value {
     let mut c = base(files);
     c["mode"] = json!("router");
-    // Datagrams offered on every hop ([`with_datagrams`]): a console or a site that offers
-    // them too gets its commands carried as datagrams through this router; any other gets
-    // the plain link.
-    c["listen"] = json!({ "endpoints": with_datagrams(listen) });
-    c["connect"] = json!({ "endpoints": with_datagrams(connect) });
+    let (listen, connect) = if datagrams {
+        (with_datagrams(listen), with_datagrams(connect))
+    } else {
+        (listen.to_vec(), connect.to_vec())
+    };
+    c["listen"] = json!({ "endpoints": listen });
+    c["connect"] = json!({ "endpoints": connect });
     c["access_control"] = router_access_control(sites);
     c["transport"]["link"]["tx"] = json!({ "lease": lease_ms });
     c
 }
 
-/// How often the site re-dials a router it lost (`network.connect`), ms: first after 250,
-/// then doubling up to 1000. Zenoh 1.10's default (1000 doubling to 4000) would leave a router
+/// How long the site waits after a failed dial of a router (`network.connect`) before the next,
+/// ms: 250, doubling up to 1000 (the first dial after a link drops is at once; zenoh's log
+/// showed the waits 250, 500, 1000 ms). Zenoh 1.10's default (1000 doubling to 4000) would leave a router
 /// that came back unused by the site for up to 4 s, and so every console behind it; an attempt
 /// a second costs a dead router's address one QUIC Initial a second.
 pub const SITE_REDIAL_MS: (u64, u64) = (250, 1000);
@@ -325,8 +335,9 @@ pub const SITE_DIAL_TIMEOUT_MS: u64 = 2000;
 /// The site: listen on `listen` (e.g. `quic/127.0.0.1:7447`) and dial the routers in `connect`
 /// (issue #18: a site behind a firewall that admits no inbound connection), with the
 /// access-control list. A dial that fails or a link that drops is retried in the background
-/// for ever ([`SITE_REDIAL_MS`]): opening the session never waits for a router, and the site
-/// runs (safely still) while none is reachable.
+/// for ever ([`SITE_REDIAL_MS`]): opening the session waits for a router at most zenoh's
+/// scouting delay (500 ms by default), and the site runs (safely still) while none is
+/// reachable.
 pub fn site(
     files: &TlsFiles,
     listen: &[String],
@@ -462,9 +473,18 @@ mod config_tests {
             &endpoints,
             1000,
             &["localhost".into(), "st-mary.example".into()],
+            true,
         );
         let parsed = zenoh::Config::from_json5(&router.to_string()).unwrap();
         assert_eq!(parsed.get_json("mode").unwrap(), "\"router\"");
+        assert_eq!(
+            router["connect"]["endpoints"][0],
+            "quic/127.0.0.1:7447?mixed_rel=auto"
+        );
+        // Without datagrams (the default everywhere) no endpoint offers them.
+        let plain = super::router(&files(), &endpoints, &endpoints, 1000, &[], false);
+        assert_eq!(plain["listen"]["endpoints"][0], endpoints[0].as_str());
+        assert_eq!(plain["connect"]["endpoints"][0], endpoints[0].as_str());
         check_acl(&router["access_control"]);
         let space = keys::SiteKeys::new("localhost").unwrap();
         let site_only_listening = site(&files(), &endpoints, &[], 1000, &space);

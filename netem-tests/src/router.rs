@@ -204,6 +204,28 @@ impl Router {
         Self::start_for(pki, dir, name, port, connect, &[DEV_SITE], priority)
     }
 
+    /// As [`Router::start`], offering QUIC datagrams on every hop
+    /// (`zenoh_config::router`'s `datagrams`): for a scenario whose gateways offer them too.
+    pub fn start_offering_datagrams(
+        pki: &Path,
+        dir: &Path,
+        name: &str,
+        port: u16,
+        connect: &[String],
+    ) -> anyhow::Result<Router> {
+        let sites = [DEV_SITE.to_string()];
+        Self::start_inner(
+            pki,
+            dir,
+            name,
+            port,
+            connect,
+            &sites,
+            Priority::Normal,
+            true,
+        )
+    }
+
     /// As [`Router::start`], for the sites whose key names are `sites` (its access-control
     /// list gives each site certificate its own space only: `router_access_control`).
     pub fn start_for(
@@ -215,15 +237,30 @@ impl Router {
         sites: &[&str],
         priority: Priority,
     ) -> anyhow::Result<Router> {
+        let sites: Vec<String> = sites.iter().map(|s| s.to_string()).collect();
+        Self::start_inner(pki, dir, name, port, connect, &sites, priority, false)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn start_inner(
+        pki: &Path,
+        dir: &Path,
+        name: &str,
+        port: u16,
+        connect: &[String],
+        sites: &[String],
+        priority: Priority,
+        datagrams: bool,
+    ) -> anyhow::Result<Router> {
         let bin = zenohd()?;
         let endpoint = format!("quic/127.0.0.1:{port}");
-        let sites: Vec<String> = sites.iter().map(|s| s.to_string()).collect();
         let config = zenoh_config::router(
             &TlsFiles::in_dir(pki, "router"),
             std::slice::from_ref(&endpoint),
             connect,
             1000,
-            &sites,
+            sites,
+            datagrams,
         );
         let config_path = dir.join(format!("{name}.json5"));
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;

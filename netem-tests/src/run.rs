@@ -167,6 +167,14 @@ impl Rig {
             &config,
             scenario.site_config_dialling(site_port, dialled_by_site, video_port),
         )?;
+        // Routers offer QUIC datagrams only where the scenario's gateways do.
+        let start_router = |pki: &Path, dir: &Path, name: &str, port: u16, connect: &[String]| {
+            if scenario.datagrams {
+                crate::router::Router::start_offering_datagrams(pki, dir, name, port, connect)
+            } else {
+                crate::router::Router::start(pki, dir, name, port, connect)
+            }
+        };
         let dial_site = if topology.site_dials {
             vec![]
         } else {
@@ -194,13 +202,7 @@ impl Rig {
         let mut routers = Vec::new();
         let mut zenoh_target = site_port;
         if let Some(&port) = site_router_ports.first() {
-            routers.push(crate::router::Router::start(
-                &pki,
-                dir,
-                "router-site",
-                port,
-                &dial_site,
-            )?);
+            routers.push(start_router(&pki, dir, "router-site", port, &dial_site)?);
             zenoh_target = port;
         }
         let relay = Relay::start(
@@ -215,23 +217,12 @@ impl Rig {
         if topology.redundant {
             // A second router beside the first, dialling the site too (or dialled by it); the
             // console knows it after the impaired one.
-            let backup = crate::router::Router::start(
-                &pki,
-                dir,
-                "router-backup",
-                site_router_ports[1],
-                &dial_site,
-            )?;
+            let backup =
+                start_router(&pki, dir, "router-backup", site_router_ports[1], &dial_site)?;
             console_endpoints.push(backup.endpoint.clone());
             routers.push(backup);
         } else if topology.routers >= 2 {
-            let hub = crate::router::Router::start(
-                &pki,
-                dir,
-                "router-hub",
-                free_port()?,
-                &console_endpoints,
-            )?;
+            let hub = start_router(&pki, dir, "router-hub", free_port()?, &console_endpoints)?;
             console_endpoints = vec![hub.endpoint.clone()];
             routers.push(hub);
         }

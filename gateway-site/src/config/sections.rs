@@ -17,7 +17,7 @@ pub struct NetworkConfig {
     /// Zenoh endpoints of routers the site dials itself (issue #18), e.g.
     /// `["quic/router.hospital.example:7447"]`: for a site behind a hospital firewall that
     /// admits no inbound connection, which then sets `listen = []`. The site re-dials a router
-    /// whose link drops, every 250 ms at first and then every second at most (zenoh 1.10's
+    /// whose link drops at once, then 250 ms after a failed attempt, doubling to a second (zenoh 1.10's
     /// connect retry; its default backs off to 4 s, which would keep a router that came back
     /// unused for seconds), and bounds each attempt by 2 s. The router's certificate must carry
     /// the address's name (zenoh verifies it); the site's certificate must be a client's too
