@@ -82,6 +82,35 @@ pub struct ArmPlan {
     pub passed_over: (usize, usize),
 }
 
+/// A branch to steer into: the tip at the end of `parent` enters `child`, with a field of
+/// `field_t` at the branch's entry, the magnet on the `toward` side of it.
+#[derive(Debug, Clone, Copy)]
+pub struct Branch<'a> {
+    /// The vessel tree, phantom frame.
+    pub tree: &'a VesselTree,
+    /// The segment the tip is in.
+    pub parent: usize,
+    /// The branch of `parent` to enter.
+    pub child: usize,
+    /// The field's strength at the branch's entry, T.
+    pub field_t: f64,
+    /// The side the magnet goes on.
+    pub toward: Vector3<f64>,
+}
+
+impl Branch<'_> {
+    fn name(&self) -> String {
+        self.tree.segments()[self.child].name.clone()
+    }
+
+    fn unsteerable(&self) -> SteerError {
+        SteerError::Unsteerable {
+            branch: self.name(),
+            field_mt: self.field_t * 1e3,
+        }
+    }
+}
+
 impl ArmPlan {
     /// The plan as a pose the supervisor's go-to-pose mode can be sent to.
     pub fn planned_pose(&self, name: String) -> PlannedPose {
@@ -97,22 +126,17 @@ impl ArmPlan {
 /// supervisor's stop distance from every keep-out volume (so the supervisor would let the magnet
 /// get there) and that the arm reaches from `q0` ([`ArmModel::reach_magnet`]). The phantom sits
 /// with its origin at `settings.field_target`, as in the site's twin.
-#[allow(clippy::too_many_arguments)]
 pub fn plan_for_arm(
     arm: &ArmModel,
     settings: &Settings,
     q0: &JointVector,
     wire: &Guidewire,
-    tree: &VesselTree,
-    parent: usize,
-    child: usize,
-    b_t: f64,
-    toward: &Vector3<f64>,
+    branch: &Branch,
 ) -> Result<ArmPlan, SteerError> {
     let magnet = &settings.magnet;
     let radius = magnet_bounding_radius(settings);
     let (mut keep_out, mut unreachable) = (0, 0);
-    for plan in branch_candidates(magnet, wire, tree, parent, child, b_t, toward)? {
+    for plan in branch_candidates(magnet, wire, branch)? {
         let mut pose = plan.magnet_pose;
         pose.translation.vector += settings.field_target.coords;
         let centre = nalgebra::Point3::from(pose.translation.vector);
@@ -137,7 +161,7 @@ pub fn plan_for_arm(
         }
     }
     Err(SteerError::NoReachablePose {
-        branch: tree.segments()[child].name.clone(),
+        branch: branch.name(),
         keep_out,
         unreachable,
     })
@@ -160,61 +184,49 @@ pub fn plan_every_branch(
     (0..segments.len())
         .filter_map(|child| {
             let parent = tree.parent(child)?;
-            let plan = plan_for_arm(
-                arm,
-                settings,
-                q0,
-                wire,
+            let branch = Branch {
                 tree,
                 parent,
                 child,
-                b_t,
-                &Vector3::z(),
-            );
+                field_t: b_t,
+                toward: Vector3::z(),
+            };
+            let plan = plan_for_arm(arm, settings, q0, wire, &branch);
             Some((segments[child].name.clone(), plan))
         })
         .collect()
 }
 
-/// Every plan that steers the tip at the end of `parent` into `child` with a field of `b_t` at
-/// the branch's entry: each field turn that does (smallest first), the magnet on the `toward`
-/// side of the branch's entry and then on the other. The caller keeps the first its arm can
+/// Every plan that steers the tip into `branch`: each field turn that does (smallest first), the
+/// magnet on the branch's `toward` side of its entry and then on the other. The caller keeps the first its arm can
 /// reach clear of the keep-out volumes.
 pub fn branch_candidates(
     magnet: &CylinderMagnet,
     wire: &Guidewire,
-    tree: &VesselTree,
-    parent: usize,
-    child: usize,
-    b_t: f64,
-    toward: &Vector3<f64>,
+    branch: &Branch,
 ) -> Result<Vec<SteerPlan>, SteerError> {
     let mut plans = Vec::new();
-    let sides = [*toward, -*toward];
-    search(magnet, wire, tree, (parent, child), b_t, &sides, |p| {
+    let sides = [branch.toward, -branch.toward];
+    search(magnet, wire, branch, &sides, |p| {
         plans.push(p);
         true
     })?;
     Ok(plans)
 }
 
-/// Plan the magnet so the tip at the end of `parent` enters `child`, with a field of `b_t` at
-/// the branch's entry, the magnet on the `toward` side: the smallest field turn that does.
+/// Plan the magnet so the tip enters `branch`, the magnet on its `toward` side: the smallest
+/// field turn that does.
 pub fn plan_branch(
     magnet: &CylinderMagnet,
     wire: &Guidewire,
-    tree: &VesselTree,
-    parent: usize,
-    child: usize,
-    b_t: f64,
-    toward: &Vector3<f64>,
+    branch: &Branch,
 ) -> Result<SteerPlan, SteerError> {
     let mut first = None;
-    search(magnet, wire, tree, (parent, child), b_t, &[*toward], |p| {
+    search(magnet, wire, branch, &[branch.toward], |p| {
         first = Some(p);
         false
     })?;
-    first.ok_or_else(|| unsteerable(tree, child, b_t))
+    first.ok_or_else(|| branch.unsteerable())
 }
 
 /// Hand `keep` every plan that steers into the branch, turn by turn and side by side, until it
@@ -222,9 +234,7 @@ pub fn plan_branch(
 fn search(
     magnet: &CylinderMagnet,
     wire: &Guidewire,
-    tree: &VesselTree,
-    (parent, child): (usize, usize),
-    b_t: f64,
+    branch: &Branch,
     sides: &[Vector3<f64>],
     mut keep: impl FnMut(SteerPlan) -> bool,
 ) -> Result<(), SteerError> {
@@ -232,7 +242,7 @@ fn search(
     let mut found = false;
     for step in 0..=steps {
         for side in sides {
-            if let Some(plan) = plan_at_turn(magnet, wire, tree, parent, child, b_t, side, step)? {
+            if let Some(plan) = plan_at_turn(magnet, wire, branch, side, step)? {
                 found = true;
                 if !keep(plan) {
                     return Ok(());
@@ -243,30 +253,21 @@ fn search(
     if found {
         Ok(())
     } else {
-        Err(unsteerable(tree, child, b_t))
+        Err(branch.unsteerable())
     }
 }
 
-fn unsteerable(tree: &VesselTree, child: usize, b_t: f64) -> SteerError {
-    SteerError::Unsteerable {
-        branch: tree.segments()[child].name.clone(),
-        field_mt: b_t * 1e3,
-    }
-}
-
-/// The plan at field turn `step` × [`TURN_STEP_DEG`], if it steers into `child`.
-#[allow(clippy::too_many_arguments)]
+/// The plan at field turn `step` × [`TURN_STEP_DEG`], the magnet on the `toward` side, if it
+/// steers into the branch.
 fn plan_at_turn(
     magnet: &CylinderMagnet,
     wire: &Guidewire,
-    tree: &VesselTree,
-    parent: usize,
-    child: usize,
-    b_t: f64,
+    branch: &Branch,
     toward: &Vector3<f64>,
     step: usize,
 ) -> Result<Option<SteerPlan>, SteerError> {
-    let segments = tree.segments();
+    let (parent, child) = (branch.parent, branch.child);
+    let segments = branch.tree.segments();
     let not_a_branch = SteerError::NotABranch { parent, child };
     let seg = segments.get(parent).ok_or(not_a_branch.clone())?;
     if !seg.children.contains(&child) {
@@ -292,7 +293,7 @@ fn plan_at_turn(
     };
     let turn = (step as f64 * TURN_STEP_DEG).to_radians();
     let field = t * turn.cos() + across * turn.sin();
-    let pose = magnet.pose_for_field(&at, &field, b_t, toward)?;
+    let pose = magnet.pose_for_field(&at, &field, branch.field_t, toward)?;
     let tip = predict_tip(magnet, &pose, wire, &tip_base)?;
     Ok(
         (nearest(&tip.tip_direction) == Some(child)).then_some(SteerPlan {

@@ -9,7 +9,7 @@ use gateway_core::kinematics::{
     ArmModel, JointVector, REACH_AXIS_TOLERANCE_RAD, REACH_POSITION_TOLERANCE_M,
 };
 use gateway_core::magnet::CylinderMagnet;
-use gateway_core::steer::{plan_branch, plan_every_branch, plan_for_arm, SteerError};
+use gateway_core::steer::{plan_branch, plan_every_branch, plan_for_arm, Branch, SteerError};
 use gateway_core::supervisor::Settings;
 use gateway_core::vessel::{VesselTree, Wire};
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -18,24 +18,23 @@ use nalgebra::{Isometry3, Point3, Vector3};
 /// deflects strongly well below it; section 2.4).
 const B_T: f64 = 0.030;
 
-/// The magnet above the head (+z is cranial in the phantom frame).
-fn above() -> Vector3<f64> {
-    Vector3::z()
+/// Branch `child` of `parent` with a field of [`B_T`], the magnet above the head (+z is cranial
+/// in the phantom frame).
+fn branch(tree: &VesselTree, parent: usize, child: usize) -> Branch<'_> {
+    Branch {
+        tree,
+        parent,
+        child,
+        field_t: B_T,
+        toward: Vector3::z(),
+    }
 }
 
 /// The pose core plans for `child` of `parent` (`core::steer::plan_branch`).
 fn plan(magnet: &CylinderMagnet, tree: &VesselTree, parent: usize, child: usize) -> Isometry3<f64> {
-    plan_branch(
-        magnet,
-        &Guidewire::default(),
-        tree,
-        parent,
-        child,
-        B_T,
-        &above(),
-    )
-    .unwrap_or_else(|e| panic!("{e}"))
-    .magnet_pose
+    plan_branch(magnet, &Guidewire::default(), &branch(tree, parent, child))
+        .unwrap_or_else(|e| panic!("{e}"))
+        .magnet_pose
 }
 
 /// Advance `wire` to `inserted_m` with the magnet at `pose`; returns the route.
@@ -127,10 +126,10 @@ fn an_unreachable_field_is_an_error_not_a_pose() {
     let magnet = CylinderMagnet::default();
     let at = nalgebra::Point3::origin();
     assert!(magnet
-        .pose_for_field(&at, &Vector3::x(), 10.0, &above())
+        .pose_for_field(&at, &Vector3::x(), 10.0, &Vector3::z())
         .is_err());
     assert!(magnet
-        .pose_for_field(&at, &Vector3::zeros(), B_T, &above())
+        .pose_for_field(&at, &Vector3::zeros(), B_T, &Vector3::z())
         .is_err());
     // The magnet ends up on the requested side, at the working distance.
     let pose = magnet
@@ -155,18 +154,8 @@ fn the_arm_reaches_a_planned_pose_clear_of_the_keep_out_volumes_and_it_steers_th
     let ica = tree.segments()[0].length_m();
     for child in [1, 2, 3] {
         let name = &tree.segments()[child].name;
-        let p = plan_for_arm(
-            &arm,
-            &settings,
-            &start,
-            &model,
-            &tree,
-            0,
-            child,
-            B_T,
-            &above(),
-        )
-        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let p = plan_for_arm(&arm, &settings, &start, &model, &branch(&tree, 0, child))
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert!(p.reach.position_error_m < REACH_POSITION_TOLERANCE_M);
         assert!(p.reach.axis_error_rad < REACH_AXIS_TOLERANCE_RAD);
         assert!(
@@ -208,7 +197,7 @@ fn the_arm_reaches_a_planned_pose_clear_of_the_keep_out_volumes_and_it_steers_th
     }
     // Not a branch, and out of reach: errors, not poses.
     assert!(matches!(
-        plan_branch(&magnet, &model, &tree, 0, 4, B_T, &above()),
+        plan_branch(&magnet, &model, &branch(&tree, 0, 4)),
         Err(SteerError::NotABranch { .. })
     ));
     let far = Point3::new(3.0, 0.0, 0.0);
@@ -240,11 +229,7 @@ fn the_site_plans_every_branch_it_can_and_says_why_not_for_the_others() {
             &settings,
             &start,
             &model,
-            &tree,
-            parent,
-            child,
-            B_T,
-            &above(),
+            &branch(&tree, parent, child),
         );
         assert_eq!(plan, &alone, "{name}");
         if let Ok(p) = plan {

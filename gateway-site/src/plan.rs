@@ -300,7 +300,7 @@ pub fn run(command: &PlanCommand) -> Result<Value, PlanError> {
 }
 
 fn steer(args: &SteerArgs) -> Result<Value, PlanError> {
-    use gateway_core::steer::plan_for_arm;
+    use gateway_core::steer::{plan_for_arm, Branch};
     use gateway_core::vessel::VesselTree;
     if !(args.field_mt.is_finite() && args.field_mt > 0.0) {
         return Err(PlanError::OutOfRange(format!(
@@ -333,18 +333,15 @@ fn steer(args: &SteerArgs) -> Result<Value, PlanError> {
         ))
     })?;
     let wire = Guidewire::default();
-    let plan = plan_for_arm(
-        &config.arm,
-        &config.settings,
-        &q0,
-        &wire,
-        &tree,
+    let branch = Branch {
+        tree: &tree,
         parent,
         child,
-        args.field_mt * 1e-3,
-        &Vector3::z(),
-    )
-    .map_err(|e| PlanError::OutOfRange(e.to_string()))?;
+        field_t: args.field_mt * 1e-3,
+        toward: Vector3::z(),
+    };
+    let plan = plan_for_arm(&config.arm, &config.settings, &q0, &wire, &branch)
+        .map_err(|e| PlanError::OutOfRange(e.to_string()))?;
     let axis = plan.magnet_pose.rotation * Vector3::z();
     let tip = &plan.plan.tip;
     Ok(json!({

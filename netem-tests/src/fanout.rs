@@ -328,14 +328,13 @@ fn point(
     .context("the site in its namespace")?;
     let router = if via_router {
         // The site's certificate names it by its address: that is its key name.
-        let r = Router::start_for(
+        let r = Router::start_with(
             pki,
             dir,
             "router",
             crate::run::free_port()?,
             &[format!("quic/{SITE_IP}:{SITE_PORT}")],
-            &[SITE_IP],
-            crate::router::Priority::Normal,
+            &crate::router::RouterOptions::for_sites(&[SITE_IP]),
         )?;
         r.wait_for_sites(&asker, &[SITE_IP], Duration::from_secs(30))?;
         Some(r)

@@ -164,7 +164,10 @@ fn teleop_session(
             &format!("router-{i}"),
             free_port()?,
             std::slice::from_ref(&remote_endpoint),
-            priority,
+            &crate::router::RouterOptions {
+                priority,
+                ..Default::default()
+            },
         )?;
         remote_endpoint = router.endpoint.clone();
         chain.push(router);
@@ -259,13 +262,12 @@ impl Watchers {
         }
         let mut connect = site.to_string();
         if self.through_router {
-            let r = crate::router::Router::start_with(
+            let r = crate::router::Router::start(
                 pki,
                 dir,
                 "watchers-router",
                 free_port()?,
                 &[site.to_string()],
-                crate::router::Priority::Normal,
             )?;
             r.wait_for_sites(
                 &TlsFiles::in_dir(pki, "observer"),

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::router::{Priority, Router};
+use crate::router::{Router, RouterOptions};
 use crate::run::free_port;
 
 /// One check of one site.
@@ -219,23 +219,21 @@ pub fn run(
             dir,
         ));
     }
-    let spoke = Router::start_for(
+    let spoke = Router::start_with(
         &pki,
         &root,
         "spoke",
         free_port()?,
         &endpoints,
-        &name_refs,
-        Priority::Normal,
+        &RouterOptions::for_sites(&name_refs),
     )?;
-    let hub = Router::start_for(
+    let hub = Router::start_with(
         &pki,
         &root,
         "hub",
         free_port()?,
         std::slice::from_ref(&spoke.endpoint),
-        &name_refs,
-        Priority::Normal,
+        &RouterOptions::for_sites(&name_refs),
     )?;
     let asker = certs::pki::TlsFiles::in_dir(&pki, "observer");
     hub.wait_for_sites(&asker, &name_refs, Duration::from_secs(120))

@@ -169,6 +169,40 @@ pub fn wait_for_sites(
     Ok(())
 }
 
+/// How a router starts, beyond its name, its port and whom it dials.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RouterOptions {
+    /// The key names of the sites it carries: its access-control list gives each site
+    /// certificate its own space only (`router_access_control`). Default: the development PKI's
+    /// one site, [`DEV_SITE`].
+    pub sites: Vec<String>,
+    /// Its scheduling. Default: [`Priority::Normal`], as `zenohd` starts.
+    pub priority: Priority,
+    /// Offer QUIC datagrams on every hop (`zenoh_config::router`'s `datagrams`), for a scenario
+    /// whose gateways offer them too. Default off, as the gateways (docs/netem.md).
+    pub datagrams: bool,
+}
+
+impl Default for RouterOptions {
+    fn default() -> Self {
+        RouterOptions {
+            sites: vec![DEV_SITE.to_string()],
+            priority: Priority::Normal,
+            datagrams: false,
+        }
+    }
+}
+
+impl RouterOptions {
+    /// For the sites whose key names are `sites`, otherwise the default.
+    pub fn for_sites(sites: &[&str]) -> Self {
+        RouterOptions {
+            sites: sites.iter().map(|s| s.to_string()).collect(),
+            ..Self::default()
+        }
+    }
+}
+
 /// A running zenohd, killed when dropped.
 pub struct Router {
     child: Option<Child>,
@@ -189,68 +223,17 @@ impl Router {
         port: u16,
         connect: &[String],
     ) -> anyhow::Result<Router> {
-        Self::start_for(pki, dir, name, port, connect, &[DEV_SITE], Priority::Normal)
+        Self::start_with(pki, dir, name, port, connect, &RouterOptions::default())
     }
 
-    /// As [`Router::start`], with `priority`.
+    /// As [`Router::start`], with `options`.
     pub fn start_with(
         pki: &Path,
         dir: &Path,
         name: &str,
         port: u16,
         connect: &[String],
-        priority: Priority,
-    ) -> anyhow::Result<Router> {
-        Self::start_for(pki, dir, name, port, connect, &[DEV_SITE], priority)
-    }
-
-    /// As [`Router::start`], offering QUIC datagrams on every hop
-    /// (`zenoh_config::router`'s `datagrams`): for a scenario whose gateways offer them too.
-    pub fn start_offering_datagrams(
-        pki: &Path,
-        dir: &Path,
-        name: &str,
-        port: u16,
-        connect: &[String],
-    ) -> anyhow::Result<Router> {
-        let sites = [DEV_SITE.to_string()];
-        Self::start_inner(
-            pki,
-            dir,
-            name,
-            port,
-            connect,
-            &sites,
-            Priority::Normal,
-            true,
-        )
-    }
-
-    /// As [`Router::start`], for the sites whose key names are `sites` (its access-control
-    /// list gives each site certificate its own space only: `router_access_control`).
-    pub fn start_for(
-        pki: &Path,
-        dir: &Path,
-        name: &str,
-        port: u16,
-        connect: &[String],
-        sites: &[&str],
-        priority: Priority,
-    ) -> anyhow::Result<Router> {
-        let sites: Vec<String> = sites.iter().map(|s| s.to_string()).collect();
-        Self::start_inner(pki, dir, name, port, connect, &sites, priority, false)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn start_inner(
-        pki: &Path,
-        dir: &Path,
-        name: &str,
-        port: u16,
-        connect: &[String],
-        sites: &[String],
-        priority: Priority,
-        datagrams: bool,
+        options: &RouterOptions,
     ) -> anyhow::Result<Router> {
         let bin = zenohd()?;
         let endpoint = format!("quic/127.0.0.1:{port}");
@@ -259,14 +242,14 @@ impl Router {
             std::slice::from_ref(&endpoint),
             connect,
             1000,
-            sites,
-            datagrams,
+            &options.sites,
+            options.datagrams,
         );
         let config_path = dir.join(format!("{name}.json5"));
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
         let log = dir.join(format!("{name}.log"));
         let log_file = std::fs::File::create(&log)?;
-        let mut command = match priority {
+        let mut command = match options.priority {
             Priority::Normal => Command::new(&bin),
             Priority::Realtime => {
                 let mut c = Command::new("chrt");

@@ -168,12 +168,12 @@ impl Rig {
             scenario.site_config_dialling(site_port, dialled_by_site, video_port),
         )?;
         // Routers offer QUIC datagrams only where the scenario's gateways do.
+        let router_options = crate::router::RouterOptions {
+            datagrams: scenario.datagrams,
+            ..Default::default()
+        };
         let start_router = |pki: &Path, dir: &Path, name: &str, port: u16, connect: &[String]| {
-            if scenario.datagrams {
-                crate::router::Router::start_offering_datagrams(pki, dir, name, port, connect)
-            } else {
-                crate::router::Router::start(pki, dir, name, port, connect)
-            }
+            crate::router::Router::start_with(pki, dir, name, port, connect, &router_options)
         };
         let dial_site = if topology.site_dials {
             vec![]

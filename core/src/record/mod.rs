@@ -21,6 +21,7 @@
 pub mod journal;
 pub mod proto;
 mod read;
+mod replay;
 pub mod schema;
 mod write;
 

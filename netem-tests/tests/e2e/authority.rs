@@ -101,12 +101,7 @@ fn a_second_operator_console_leaves_the_first_ones_clock_rtt_and_acceptance_unch
     // A's RTT is measured to the end, and the only stop is A leaving.
     assert!(ra["site_rtt_ms"].as_f64().is_some(), "A has an RTT: {ra}");
     for stop in s["stops"].as_array().unwrap() {
-        let causes: Vec<&str> = stop["cause"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter_map(|c| c.as_str())
-            .collect();
+        let causes: Vec<&str> = strings(stop, "cause");
         assert!(
             causes.contains(&"AUTHORITY_LOST"),
             "a stop while A drove: {stop}"

@@ -356,6 +356,16 @@ pub fn num(v: &Value, path: &[&str]) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("{path:?} in {v}"))
 }
 
+/// The strings of the array `v[key]` (a report's states, a stop's causes, a verdict's reasons).
+pub fn strings<'a>(v: &'a Value, key: &str) -> Vec<&'a str> {
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("{key:?} is not an array in {v}"))
+        .iter()
+        .filter_map(|s| s.as_str())
+        .collect()
+}
+
 pub fn pty() -> (std::fs::File, PathBuf) {
     gateway_site::drivers::pseudo_terminal().expect("openpty")
 }

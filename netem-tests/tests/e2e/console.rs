@@ -780,12 +780,7 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
     println!("the page's verdict: {v}");
     assert_eq!(v["verdict"], "NO-GO", "{v}");
     assert_eq!(v["judged_by"], "the site's published policy", "{v}");
-    let reasons: Vec<&str> = v["reasons"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|r| r.as_str())
-        .collect();
+    let reasons: Vec<&str> = strings(&v, "reasons");
     assert!(
         reasons
             .iter()

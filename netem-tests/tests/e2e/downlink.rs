@@ -184,12 +184,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         "refused {refused} of {forged}: {op}"
     );
     assert!(refused <= forged, "genuine messages refused too: {op}");
-    let states: Vec<&str> = op["states"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|v| v.as_str())
-        .collect();
+    let states: Vec<&str> = strings(&op, "states");
     assert!(
         !states.contains(&"Fault"),
         "a forged state was believed: {states:?}"

@@ -234,10 +234,7 @@ fn hellos_beyond_the_sites_queue_are_told_it_is_busy_and_counted_never_lost_sile
 fn a_revoked_operator_certificate_opens_nothing_and_another_operators_still_drives() {
     let (_serial, dir, pki, port) = setup("revoked");
     // One certificate per person: two operators, Bob's revoked in the site's configuration.
-    let issue = |name: &str| {
-        let id = issue_as(&pki, certs::Role::Operator, name);
-        certs::identity::fingerprint(&id.cert_der().unwrap())
-    };
+    let issue = |name: &str| operator_fingerprint(&pki, name);
     let _alice = issue("alice");
     let bob = issue("bob");
     let site = Site::in_dir(
@@ -266,10 +263,7 @@ fn an_operator_credentialed_at_another_hospital_is_refused_here_and_this_sites_o
     // One CA for the stroke network; this site credentials Alice only. Bob's certificate is
     // as valid as hers (another hospital credentialed him there), and an observer's needs no
     // listing.
-    let issue = |name: &str| {
-        let id = issue_as(&pki, certs::Role::Operator, name);
-        certs::identity::fingerprint(&id.cert_der().unwrap())
-    };
+    let issue = |name: &str| operator_fingerprint(&pki, name);
     let alice = issue("alice");
     let _bob = issue("bob");
     let site = Site::in_dir(
@@ -373,4 +367,11 @@ fn a_hello_for_another_site_is_refused_and_the_right_name_opens() {
     // reached it.
     assert_eq!(num(&s, &["handshakes_refused"]), 1.0, "{s}");
     assert_eq!(num(&s, &["sessions", "operator"]), 1.0, "{s}");
+}
+
+/// Issue an operator certificate for `name` in `pki`; its fingerprint, as a site's configuration
+/// names it.
+fn operator_fingerprint(pki: &std::path::Path, name: &str) -> gateway_core::gate::Digest {
+    let id = issue_as(pki, certs::Role::Operator, name);
+    certs::identity::fingerprint(&id.cert_der().unwrap())
 }

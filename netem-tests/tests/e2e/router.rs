@@ -22,6 +22,29 @@ struct Route<'a> {
     site_name: &'a str,
 }
 
+/// Sites A and B's reports, each with its operator's (`operator`, `operator-b`), once the two
+/// consoles whose outputs are `outs` have ended, which they must have done without failing.
+fn finish_both(
+    dir: &TempDir,
+    sites: [Site; 2],
+    outs: [&std::process::Output; 2],
+) -> [(serde_json::Value, serde_json::Value); 2] {
+    let [site_a, site_b] = sites;
+    let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
+    let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
+    for (who, out) in [("A", outs[0]), ("B", outs[1])] {
+        assert!(
+            out.status.success(),
+            "operator {who}'s console failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    [
+        (report_a, read(&dir.0.join("operator.json"))),
+        (report_b, read(&dir.0.join("operator-b.json"))),
+    ]
+}
+
 /// A console of `identity` on `route`, running `script` for `duration_s`, reporting to
 /// `dir/<identity>.json`.
 fn console(
@@ -65,14 +88,13 @@ fn two_site_router(
     sites: &[String],
     within: Duration,
 ) -> Router {
-    let router = Router::start_for(
+    let router = Router::start_with(
         pki,
         &dir.0,
         "router",
         free_port(),
         sites,
-        &["site-a.example", "site-b.example"],
-        netem_tests::router::Priority::Normal,
+        &netem_tests::router::RouterOptions::for_sites(&["site-a.example", "site-b.example"]),
     )
     .unwrap_or_else(|e| panic!("{e:#}"));
     issue_as(pki, certs::Role::Observer, "probe");
@@ -519,18 +541,9 @@ fn two_sites_on_one_router_each_operator_drives_its_own_and_nothing_crosses() {
             .collect()
     };
     let (lines_a, lines_b) = (lines(&site_a), lines(&site_b));
-    let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
-    let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
+    let [(report_a, op_a), (report_b, op_b)] =
+        finish_both(&dir, [site_a, site_b], [&a_out, &b_out]);
     drop(router);
-    for (who, out) in [("A", &a_out), ("B", &b_out)] {
-        assert!(
-            out.status.success(),
-            "operator {who}'s console failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let op_a = read(&dir.0.join("operator.json"));
-    let op_b = read(&dir.0.join("operator-b.json"));
     println!(
         "two sites on one zenohd: A accepted {} of operator A's {} (unknown sessions {}, \
          handshakes refused {}); B accepted {} of operator B's {} (unknown sessions {}, \
@@ -658,19 +671,10 @@ fn a_router_that_delays_and_drops_one_sites_traffic_leaves_the_other_site_alone(
     );
     let _reap_b = Reap(b.id());
     let (a_out, b_out) = (wait_any(a), wait_any(b));
-    let report_a = site_a.finish(&dir.0.join("site-a/site.json"));
-    let report_b = site_b.finish(&dir.0.join("site-b/site.json"));
+    let [(report_a, op_a), (report_b, op_b)] =
+        finish_both(&dir, [site_a, site_b], [&a_out, &b_out]);
     drop(router);
     let relayed = relay.finish();
-    for (who, out) in [("A", &a_out), ("B", &b_out)] {
-        assert!(
-            out.status.success(),
-            "operator {who}'s console failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let op_a = read(&dir.0.join("operator.json"));
-    let op_b = read(&dir.0.join("operator-b.json"));
     let rtt = |op: &serde_json::Value, i: usize| op["control_rtt_ms"][i].as_f64().unwrap();
     let (sent_a, accepted_a) = (
         num(&op_a, &["commands_sent"]),

@@ -317,12 +317,7 @@ fn the_staff_panel_stops_the_site_and_only_staff_clear_it() {
     assert!(p50 <= tick_ms + 20.0, "panel tap → stop p50 {p50:.1} ms");
     // The first stop was taken from teleoperation (or the controlled stop of a deadman
     // release the operator's script makes every 3 s).
-    let states: Vec<&str> = report["states"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|s| s.as_str())
-        .collect();
+    let states: Vec<&str> = strings(&report, "states");
     let teleop_then_estop = states
         .windows(2)
         .any(|w| matches!(w[0], "Teleop" | "Stopping") && w[1] == "EStop");
