@@ -22,6 +22,12 @@ use crate::time::Time;
 /// 15 frames/s the minimum).
 pub const MIN_FRAMES_PER_S: f64 = 12.0;
 
+/// The shortest window a frame rate is judged over: 1 s, 15 frames at the C-arm's rate, enough
+/// to tell it from [`MIN_FRAMES_PER_S`] at the console's 10 Hz status (a count off by one is
+/// 1 frame/s). Over a shorter one (a console that has just started or re-connected) frames
+/// that arrived are said to have arrived, with their rate still to measure.
+pub const MIN_RATE_WINDOW_S: f64 = 1.0;
+
 /// What a pre-flight run measured.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Measured {
@@ -44,6 +50,10 @@ pub struct Measured {
     /// Live frames received whole per second, per plane (what the link delivers; decoding is
     /// the console machine's cost, not the link's).
     pub frames_per_s: [f64; 2],
+    /// Live frames received in the window, per plane (the live judge, sampling at the status
+    /// rate, counts at least the newest frame of each sample: a window too short for a rate
+    /// still knows whether frames came).
+    pub frames: [u64; 2],
     /// Capture → received whole, ms, both planes: p50, p99 (None: no frame).
     pub frame_age_ms: Option<[f64; 2]>,
     /// Video bytes received, Mbit/s (the bandwidth the frame bursts got).
@@ -141,10 +151,15 @@ pub fn judge(m: &Measured, s: &Settings) -> Verdict {
         }
     };
     // The stale-view policy (MISSION.md rule 5) and the video goal.
-    for (plane, fps) in ["A", "B"].iter().zip(m.frames_per_s) {
-        if fps <= 0.0 {
+    for ((plane, fps), frames) in ["A", "B"].iter().zip(m.frames_per_s).zip(m.frames) {
+        if frames == 0 && fps <= 0.0 {
             no_go.push(format!(
                 "no live frame of plane {plane} arrived: no picture to steer by"
+            ));
+        } else if m.window_s < MIN_RATE_WINDOW_S {
+            degraded.push(format!(
+                "plane {plane}: {frames} frame(s) in the first {:.1} s, too short to tell its rate against the {MIN_FRAMES_PER_S} frames/s the video needs",
+                m.window_s
             ));
         } else if fps < MIN_FRAMES_PER_S {
             degraded.push(format!(
@@ -312,7 +327,8 @@ pub struct LiveJudge {
     counts: VecDeque<(Time, [u64; 2], Option<u64>)>,
     rtts: VecDeque<(Time, f64)>,
     delays: VecDeque<(Time, i64)>,
-    ages: VecDeque<(Time, f64)>,
+    /// New frames seen: when, which plane, their age (ms).
+    ages: VecDeque<(Time, usize, f64)>,
     last_state: Option<u64>,
     last_frames: [Option<u64>; 2],
     rtt_from: RttFrom,
@@ -372,19 +388,25 @@ impl LiveJudge {
                 push(&mut self.delays, (now, delay));
             }
         }
-        for (last, newest) in self.last_frames.iter_mut().zip(sample.newest_frame) {
+        for (plane, (last, newest)) in self
+            .last_frames
+            .iter_mut()
+            .zip(sample.newest_frame)
+            .enumerate()
+        {
             if let Some((id, age)) = newest {
                 if *last != Some(id) && age.is_finite() {
                     *last = Some(id);
-                    push(&mut self.ages, (now, age));
+                    push(&mut self.ages, (now, plane, age));
                 }
             }
         }
         let gone = |t: &Time| now.saturating_since(*t) > Self::WINDOW;
-        for q in [&mut self.rtts, &mut self.ages] {
-            while q.front().is_some_and(|(t, _)| gone(t)) {
-                q.pop_front();
-            }
+        while self.rtts.front().is_some_and(|(t, _)| gone(t)) {
+            self.rtts.pop_front();
+        }
+        while self.ages.front().is_some_and(|(t, _, _)| gone(t)) {
+            self.ages.pop_front();
         }
         while self.delays.front().is_some_and(|(t, _)| gone(t)) {
             self.delays.pop_front();
@@ -405,7 +427,12 @@ impl LiveJudge {
                 0.0
             }
         };
-        let frames_per_s = [0, 1].map(|p| per_s(sample.shown[p].saturating_sub(shown0[p])));
+        let shown_in_window = [0, 1].map(|p| sample.shown[p].saturating_sub(shown0[p]));
+        let frames_per_s = shown_in_window.map(per_s);
+        let frames = [0, 1].map(|p| {
+            let seen = self.ages.iter().filter(|(_, plane, _)| *plane == p).count();
+            shown_in_window[p].max(seen as u64)
+        });
         let video_mbit_s = match (bytes0, sample.video_bytes) {
             (Some(a), Some(b)) => per_s(b.saturating_sub(a)) * 8.0 / 1e6,
             _ => 0.0,
@@ -427,7 +454,8 @@ impl LiveJudge {
             down_loss: health.map_or(0.0, |h| h.down_loss),
             up_loss: sample.up_loss,
             frames_per_s,
-            frame_age_ms: p50_p99(self.ages.iter().map(|(_, a)| *a)),
+            frames,
+            frame_age_ms: p50_p99(self.ages.iter().map(|(_, _, a)| *a)),
             video_mbit_s,
             // The console's clock sync is the site's business (it probes the authority
             // holder); the live panel does not estimate it again.
@@ -475,6 +503,7 @@ mod tests {
             down_loss: 0.0,
             up_loss: Some(0.0),
             frames_per_s: [15.0, 15.0],
+            frames: [75, 75],
             frame_age_ms: Some([89.0, 137.0]),
             video_mbit_s: 20.0,
             clock_offset_ms: Some(0.1),
@@ -567,6 +596,7 @@ mod tests {
         };
         let blind = Measured {
             frames_per_s: [0.0, 14.0],
+            frames: [0, 70],
             ..lan()
         };
         let nothing_back = Measured {
@@ -719,13 +749,14 @@ mod tests {
         }
         assert_eq!(v.verdict, Level::Degraded, "{v:?}");
         assert!(v.reasons[0].contains("plane B at 11.3"), "{v:?}");
-        for i in 126..=205 {
+        // Its last frame (id 150, first seen at 10.5 s) leaves the window after 20.5 s.
+        for i in 126..=206 {
             v = judge(&live.observe(at(i), &frozen(i, 150)), &s);
         }
         assert_eq!(v.verdict, Level::NoGo, "{v:?}");
         assert!(v.reasons[0].contains("no live frame of plane B"), "{v:?}");
         // Then the RTT climbs past the latency hold, with the frames back.
-        for i in 206..=320 {
+        for i in 207..=320 {
             let sample = LiveSample {
                 probe_rtt_ms: Some(480.0),
                 ..clean(i)
@@ -742,6 +773,42 @@ mod tests {
             v = judge(&live.observe(at(i), &clean(i)), &s);
         }
         assert_eq!(v.verdict, Level::Go, "{v:?}");
+    }
+
+    #[test]
+    fn the_first_verdict_after_a_start_says_frames_came_and_their_rate_is_still_to_measure() {
+        // A console that has just (re)started: its first sample already has frames of both
+        // planes, but a window of no length has no rate.
+        let s = settings();
+        let mut live = LiveJudge::new(12.0);
+        let m = live.observe(at(0), &clean(30));
+        assert_eq!(m.window_s, 0.0);
+        assert_eq!(m.frames, [1, 1], "{m:?}");
+        let v = judge(&m, &s);
+        assert!(
+            !v.reasons.iter().any(|r| r.contains("no live frame")),
+            "frames came: {v:?}"
+        );
+        assert!(
+            v.reasons[0].contains("plane A: 1 frame(s) in the first 0.0 s, too short"),
+            "{v:?}"
+        );
+        assert_eq!(v.verdict, Level::Degraded, "{v:?}");
+        // Once the window spans a second, the rate is judged as ever: GO on a clean link.
+        let mut v = v;
+        for i in 1..=10 {
+            v = judge(&live.observe(at(i), &clean(30 + i)), &s);
+        }
+        assert_eq!(v.verdict, Level::Go, "{v:?}");
+        // A console that starts with no frame at all still says so at once.
+        let blind = LiveSample {
+            shown: [0, 0],
+            newest_frame: [None, None],
+            ..clean(0)
+        };
+        let v = judge(&LiveJudge::new(12.0).observe(at(0), &blind), &s);
+        assert_eq!(v.verdict, Level::NoGo, "{v:?}");
+        assert!(v.reasons[0].contains("no live frame of plane A"), "{v:?}");
     }
 
     #[test]

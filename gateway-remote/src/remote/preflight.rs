@@ -248,6 +248,7 @@ pub fn measure(
         down_loss: states.loss_fraction(),
         up_loss,
         frames_per_s: shown.map(|n| n as f64 / window_s),
+        frames: shown,
         frame_age_ms: (!ages.is_empty()).then(|| {
             let [p50, p99, _] = ages.p50_p99_max();
             [p50, p99]
