@@ -253,11 +253,16 @@ fn proctors_chat_and_draw_on_every_console_and_nothing_they_send_moves_anything(
         );
     }
     mouse(&mut b, "mouseReleased", 0.6, 0.4);
+    // The stroke is anchored to the frame shown when it began: one shown between the reads
+    // before the press and after the release (on a loaded machine the events can take a few
+    // frames' time to dispatch: an e2e run here with a build beside it saw frame 730 outside
+    // shown + 2).
+    let shown_after = b.eval("consoleState.planes[0].drawn.id").as_u64().unwrap();
     for p in &pages[1..] {
         b.use_page(p);
         assert!(
             b.wait_for(
-                &format!("proctorState.ann.some(a => a.msg.kind === 'stroke' && a.msg.plane === 0 && a.msg.points.length > 5 && a.msg.frame >= {shown} && a.msg.frame <= {shown} + 2 && a.msg.points[0][0] > 0.15 && a.msg.points[0][0] < 0.25)"),
+                &format!("proctorState.ann.some(a => a.msg.kind === 'stroke' && a.msg.plane === 0 && a.msg.points.length > 5 && a.msg.frame >= {shown} && a.msg.frame <= {shown_after} && a.msg.points[0][0] > 0.15 && a.msg.points[0][0] < 0.25)"),
                 Duration::from_secs(3)
             ),
             "the stroke did not reach this console: {}",
