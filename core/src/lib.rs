@@ -44,6 +44,7 @@
 //! | [`sim`] | a seeded, deterministic simulated link for driving the core in simulated time (tests, replay) |
 
 pub mod console;
+pub mod echo;
 pub mod elliptic;
 pub mod estop;
 pub mod fluoro;

@@ -289,7 +289,11 @@ pub enum RttFrom {
     /// frames, so its own queue can inflate it under loss).
     #[serde(rename = "the video link")]
     VideoLink,
-    /// Neither has one.
+    /// The participants list's echo of this console's newest numbered message
+    /// ([`crate::echo`]): an observer through routers, with neither of the others.
+    #[serde(rename = "the participants list's echo")]
+    Echo,
+    /// None of them has one.
     #[serde(rename = "none")]
     None,
 }
@@ -301,6 +305,9 @@ pub struct LiveSample {
     pub probe_rtt_ms: Option<f64>,
     /// The video link's RTT (QUIC's estimate), ms, if there is a video link.
     pub video_rtt_ms: Option<f64>,
+    /// A round trip timed by the participants list's echo, ms, if a list not timed before
+    /// came since the last sample ([`crate::echo::EchoRtt`]).
+    pub echo_rtt_ms: Option<f64>,
     /// The newest site state: its sequence number and its one-way delay as seen here (local
     /// arrival − the site's stamp, ns; the clocks' offset is in it, and the spread removes it).
     pub newest_state: Option<(u64, i64)>,
@@ -357,8 +364,9 @@ impl LiveJudge {
     }
 
     /// Where the RTT in the window comes from: the site's probes whenever it has them (the
-    /// figure the site's supervisor acts on), else the video link. A change of source starts
-    /// the RTT window over: the two are not the same path's figure.
+    /// figure the site's supervisor acts on), else the video link, else the participants
+    /// list's echo. A change of source starts the RTT window over: they are not the same
+    /// path's figure.
     pub fn rtt_from(&self) -> RttFrom {
         self.rtt_from
     }
@@ -370,10 +378,14 @@ impl LiveJudge {
         let (rtt, from) = match (
             sample.probe_rtt_ms.filter(finite),
             sample.video_rtt_ms.filter(finite),
+            sample.echo_rtt_ms.filter(finite),
         ) {
-            (Some(r), _) => (Some(r), RttFrom::SiteProbes),
-            (None, Some(r)) => (Some(r), RttFrom::VideoLink),
-            (None, None) => (None, self.rtt_from),
+            (Some(r), _, _) => (Some(r), RttFrom::SiteProbes),
+            (None, Some(r), _) => (Some(r), RttFrom::VideoLink),
+            (None, None, Some(r)) => (Some(r), RttFrom::Echo),
+            // Nothing new (the echo comes four times a second, the samples ten): the source
+            // stays what it was.
+            (None, None, None) => (None, self.rtt_from),
         };
         if from != self.rtt_from {
             self.rtt_from = from;
@@ -640,6 +652,7 @@ mod tests {
         LiveSample {
             probe_rtt_ms: Some(1.6),
             video_rtt_ms: Some(2.5),
+            echo_rtt_ms: Some(3.5),
             newest_state: Some((i * 50, 400_000 + (i % 3) as i64 * 100_000)),
             shown: [i * 3 / 2, i * 3 / 2],
             newest_frame: [Some((i * 3 / 2, 90.0)), Some((i * 3 / 2, 92.0))],
@@ -692,6 +705,23 @@ mod tests {
         let m = live.observe(at(300), &handed_over);
         assert_eq!(live.rtt_from(), RttFrom::VideoLink);
         assert_eq!(m.rtt_ms, Some([2.5, 2.5]));
+        // An observer through routers: no probes, no video link of its own; the participants
+        // list's echo, which comes less often than the samples. A sample without a new echo
+        // keeps the source and adds nothing.
+        let through_routers = |i: u64, echo: Option<f64>| LiveSample {
+            probe_rtt_ms: None,
+            video_rtt_ms: None,
+            echo_rtt_ms: echo,
+            ..clean(i)
+        };
+        let m = live.observe(at(301), &through_routers(301, Some(4.0)));
+        assert_eq!(live.rtt_from(), RttFrom::Echo);
+        assert_eq!(m.rtt_ms, Some([4.0, 4.0]));
+        let m = live.observe(at(302), &through_routers(302, None));
+        assert_eq!(live.rtt_from(), RttFrom::Echo);
+        assert_eq!(m.rtt_ms, Some([4.0, 4.0]));
+        let m = live.observe(at(303), &through_routers(303, Some(6.0)));
+        assert_eq!(m.rtt_ms, Some([4.0, 6.0]));
     }
 
     #[test]

@@ -35,6 +35,8 @@ pub const LOSSY_ABOVE: f64 = 0.02;
 #[derive(Debug, Clone, Default)]
 pub struct Heard {
     last: Option<Time>,
+    /// The highest sequence number heard, and when it first came.
+    newest: Option<(u64, Time)>,
     window: Option<Window>,
     done: Option<Counted>,
 }
@@ -70,6 +72,23 @@ pub struct LinkHealth {
     pub loss_pct: Option<f32>,
     /// In a word.
     pub word: Health,
+    /// The newest numbered message heard, for the console to time its round trip by.
+    pub echo: Option<Echo>,
+}
+
+/// The highest sequence number a console sent that the site has heard (a command's or an
+/// observer's beat), and how long before the list was built it arrived. The console knows when
+/// it sent that number: the round trip is the list's arrival less that send time less
+/// `held_us` (`crate::echo::EchoRtt`). Through routers it is the only round trip an observer
+/// has (no probes, no video link of its own; issue #18). It counts from when the site's loop
+/// took the message, up to one tick after it arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Echo {
+    /// The sequence number.
+    pub seq: u64,
+    /// Time from its arrival to the list, µs (saturating at `u32::MAX`, 71 minutes).
+    pub held_us: u32,
 }
 
 /// A console's link health in a word.
@@ -113,6 +132,9 @@ impl Heard {
         if let Some(seq) = seq {
             w.first.get_or_insert(seq);
             w.highest = Some(w.highest.map_or(seq, |h| h.max(seq)));
+            if self.newest.is_none_or(|(n, _)| seq > n) {
+                self.newest = Some((seq, at));
+            }
         }
     }
 
@@ -169,6 +191,10 @@ impl Heard {
             per_s,
             loss_pct: loss.map(|l| (l * 100.0) as f32),
             word,
+            echo: self.newest.map(|(seq, at)| Echo {
+                seq,
+                held_us: u32::try_from(now.saturating_since(at).as_micros()).unwrap_or(u32::MAX),
+            }),
         }
     }
 }
@@ -224,6 +250,25 @@ mod tests {
         assert_eq!(later.word, Health::Silent);
         assert_eq!(later.per_s, 0);
         assert_eq!(later.heard_ms_ago, Some(4005));
+    }
+
+    #[test]
+    fn the_echo_is_the_highest_number_heard_and_how_long_ago_it_came() {
+        let mut h = Heard::default();
+        h.on_message(ms(10), Some(7));
+        // Reordered: an older number after a newer one does not move the echo back.
+        h.on_message(ms(12), Some(5));
+        h.on_message(ms(14), None);
+        assert_eq!(
+            h.health(ms(40)).echo,
+            Some(Echo {
+                seq: 7,
+                held_us: 30_000
+            })
+        );
+        h.on_message(ms(50), Some(8));
+        assert_eq!(h.health(ms(50)).echo, Some(Echo { seq: 8, held_us: 0 }));
+        assert_eq!(Heard::default().health(ms(1)).echo, None);
     }
 
     #[test]

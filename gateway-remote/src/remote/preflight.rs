@@ -7,6 +7,12 @@
 //!
 //! Nothing it sends can move anything: no command, no authority request; beats only count the
 //! console as heard (`core::gate`).
+//!
+//! With the site's video link (`--video link`) the RTT is QUIC's estimate on that connection
+//! and the frames are as it delivers them. Through the routers (`--video zenoh`, issue #18) the
+//! frames are the site's signed ones from its fluoro key, and the RTT is timed by the beats'
+//! echo in the site's participants list ([`gateway_core::echo`]): an observer behind routers
+//! has neither a video connection nor the site's clock probes.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -23,6 +29,7 @@ use gateway_link::stats::Distribution;
 use gateway_link::EpochClock;
 
 use super::downlink::Downlink;
+use super::fanout::RouterVideo;
 use super::session::{
     alive_token, connect, proctor_publisher, Connected, ConsoleIdentity, Current,
 };
@@ -97,13 +104,7 @@ pub fn measure(
     config: RemoteConfig,
     window: Duration,
 ) -> anyhow::Result<(Measured, Option<LinkPolicy>)> {
-    // The pre-flight measures the path RTT on the video link (quinn's estimate) and the frames
-    // as that link delivers them; through the routers it has neither yet.
-    let Some(video_addr) = config.video_addr else {
-        anyhow::bail!(
-            "the pre-flight measures the site's video link: run it without --video zenoh"
-        );
-    };
+    let video_addr = config.video_addr;
     let site_name = config.site_name.clone();
     let config = config.settings;
     let Connected {
@@ -159,8 +160,22 @@ pub fn measure(
     // its link is judged by, issue #17).
     let views = site_views(&z, &space, &downlink)?;
     let (roster, scene) = (&views.roster, &views.scene);
-    let video =
-        gateway_link::video::VideoClient::start(video_addr, &files, Arc::new(Frames(w.clone())))?;
+    let frames = Arc::new(Frames(w.clone()));
+    let video = match video_addr {
+        Some(addr) => Video::Link(gateway_link::video::VideoClient::start(
+            addr, &files, frames,
+        )?),
+        None => Video::Routers(RouterVideo::start(
+            &z,
+            &space,
+            current.clone(),
+            views.scene.clone(),
+            frames,
+        )?),
+    };
+    let me = gateway_core::panel::short(session);
+    let mut echo = gateway_core::echo::EchoRtt::new();
+    let mut roster_seen: Option<Instant> = None;
     let beat_up = proctor_publisher(&z, &space)?;
     let key = est.key.hmac();
     let seal = |body: RemoteBody| {
@@ -174,7 +189,21 @@ pub fn measure(
     let mut tick = |measuring: bool, rtts: &mut Distribution| -> anyhow::Result<()> {
         beat += 1;
         let _ = beat_up.put(seal(RemoteBody::Beat { seq: beat })?).wait();
-        if let Some(r) = video.rtt() {
+        echo.on_sent(beat, clock.at(Instant::now()));
+        let rtt = match &video {
+            Video::Link(v) => v.rtt(),
+            // The newest participants list, once: this console's echo in it.
+            Video::Routers(_) => roster.lock().ok().and_then(|r| {
+                let (list, came) = r.as_ref()?;
+                if roster_seen == Some(*came) {
+                    return None;
+                }
+                roster_seen = Some(*came);
+                let mine = list.participants.iter().find(|p| p.session == me)?;
+                echo.on_echo(clock.at(*came), mine.health.echo.as_ref()?)
+            }),
+        };
+        if let Some(r) = rtt {
             rtt_ns.store(r.as_nanos() as u64, Ordering::Relaxed);
             if measuring {
                 rtts.record_us(r.as_secs_f64() * 1e6);
@@ -198,7 +227,7 @@ pub fn measure(
     }
     w.on.store(false, Ordering::Relaxed);
     let window_s = started.elapsed().as_secs_f64();
-    let bytes = video.bytes() - bytes_before;
+    let bytes = video.bytes().saturating_sub(bytes_before);
     // How well the site heard this console, as its participants list says.
     let up_loss = roster
         .lock()
@@ -210,7 +239,7 @@ pub fn measure(
         let _ = up.put(seal(RemoteBody::Goodbye)?).wait();
     }
     drop(token);
-    let _ = video.finish();
+    video.finish();
     let _ = z.close().wait();
 
     let states = w.states.lock().map(|c| c.clone()).unwrap_or_default();
@@ -260,4 +289,33 @@ pub fn measure(
         clock_error_ms: half_rtt_ms,
     };
     Ok((measured, policy))
+}
+
+/// Where the pre-flight's frames come from.
+enum Video {
+    /// The site's video link.
+    Link(gateway_link::video::VideoClient),
+    /// The site's signed frames through the routers.
+    Routers(RouterVideo),
+}
+
+impl Video {
+    /// Video bytes received so far.
+    fn bytes(&self) -> u64 {
+        match self {
+            Video::Link(v) => v.bytes(),
+            Video::Routers(v) => v.stats().bytes,
+        }
+    }
+
+    fn finish(self) {
+        match self {
+            Video::Link(v) => {
+                let _ = v.finish();
+            }
+            Video::Routers(v) => {
+                v.finish();
+            }
+        }
+    }
 }

@@ -668,6 +668,31 @@ pub fn zenoh_listening_peer(files: &certs::pki::TlsFiles, port: u16) -> zenoh::S
         .unwrap()
 }
 
+/// A stock zenohd on a free port that dials the development site on `site_port`, once the site
+/// answers through it (an observer's query, within 20 s).
+pub fn router_to_dev_site(
+    pki: &Path,
+    dir: &TempDir,
+    site_port: u16,
+) -> netem_tests::router::Router {
+    let router = netem_tests::router::Router::start(
+        pki,
+        &dir.0,
+        "router",
+        free_port(),
+        &[format!("quic/127.0.0.1:{site_port}")],
+    )
+    .unwrap_or_else(|e| panic!("{e:#}"));
+    router
+        .wait_for_sites(
+            &certs::pki::TlsFiles::in_dir(pki, "observer"),
+            &["localhost"],
+            Duration::from_secs(20),
+        )
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    router
+}
+
 /// A compromised router in the path (issue #18): a peer holding a router certificate of the
 /// CA, listening, which a stock zenohd dials as it would another router and relays everything
 /// under `tsg/**` to; the zenohd also dials the site started here with `extra` configuration

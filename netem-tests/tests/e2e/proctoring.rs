@@ -45,7 +45,9 @@ fn operator_phase(dir: &TempDir, pki: &Path, port: u16, seconds: f64, name: &str
 /// Two proctors' pages (`urls`, of the consoles `names`), each showing both participants; the
 /// first draws for 8 s: the pointer latency to the second, ms, p50 and p99, and how many
 /// pointer messages arrived.
-fn drawing_latency(profile: &Path, urls: &[String], names: &[&str]) -> (f64, f64, usize) {
+/// The pointer latency from the first page to the second, p50 and p99 (ms), how many arrived,
+/// and the second page's live link verdict at the end.
+fn drawing_latency(profile: &Path, urls: &[String], names: &[&str]) -> (f64, f64, usize, Value) {
     let mut b = Browser::open(profile, &urls[0]);
     let pages = [b.current_page(), b.add_page(&urls[1])];
     for (i, p) in pages.iter().enumerate() {
@@ -66,11 +68,27 @@ fn drawing_latency(profile: &Path, urls: &[String], names: &[&str]) -> (f64, f64
     b.eval("clearInterval(window.drawing), true");
     std::thread::sleep(Duration::from_millis(500));
     let mut latency = pointer_latency(&mut b, &pages[0], &pages[1..]);
+    b.use_page(&pages[1]);
+    let verdict = b.eval("consoleState.status.verdict");
     (
         percentile(&mut latency, 0.5),
         percentile(&mut latency, 0.99),
         latency.len(),
+        verdict,
     )
+}
+
+/// A proctor's live verdict has a round trip, from `from`.
+fn assert_rtt_from(verdict: &Value, from: &str) {
+    assert_eq!(verdict["rtt_from"], from, "{verdict}");
+    let p50 = verdict["measured"]["rtt_ms"][0].as_f64();
+    assert!(p50.is_some_and(|r| r > 0.0), "{verdict}");
+    assert!(
+        !strings(verdict, "reasons")
+            .iter()
+            .any(|r| r.contains("no round-trip time")),
+        "{verdict}"
+    );
 }
 
 /// Pointer latency (ms) from the page `from` to each of `to`: its pointer messages as the
@@ -451,9 +469,11 @@ fn through_the_harness_at_continental_delay_a_drawing_reaches_the_other_proctor_
         relays.push(relay);
         urls.push(format!("http://127.0.0.1:{viewer}/"));
     }
-    let (a50, a99, arrived) = drawing_latency(&dir.0.join("chromium"), &urls, &names);
+    let (a50, a99, arrived, verdict) = drawing_latency(&dir.0.join("chromium"), &urls, &names);
     stop_all(remotes);
     let relayed: Vec<_> = relays.into_iter().map(|r| r.finish()).collect();
+    // An observer with its own video link: QUIC's estimate on it.
+    assert_rtt_from(&verdict, "the video link");
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
     eprintln!(
@@ -475,21 +495,7 @@ fn through_a_stock_router_proctors_see_the_signed_fluoroscopy_and_a_drawing_reac
     // state and fluoroscopy (`--video zenoh`, the site's signed frames) all come through it.
     let (_serial, dir, pki, port) = setup("proctoring-router");
     let site = Site::in_dir(&dir, port, "[fluoro]\npixels = 256\n", 120.0);
-    let router = netem_tests::router::Router::start(
-        &pki,
-        &dir.0,
-        "router",
-        free_port(),
-        &[format!("quic/127.0.0.1:{port}")],
-    )
-    .unwrap_or_else(|e| panic!("{e:#}"));
-    router
-        .wait_for_sites(
-            &certs::pki::TlsFiles::in_dir(&pki, "observer"),
-            &["localhost"],
-            Duration::from_secs(20),
-        )
-        .unwrap_or_else(|e| panic!("{e:#}"));
+    let router = router_to_dev_site(&pki, &dir, port);
     let router_port: u16 = router.endpoint.rsplit(':').next().unwrap().parse().unwrap();
     let names = ["proctor1", "proctor2"];
     let mut remotes = Vec::new();
@@ -509,8 +515,12 @@ fn through_a_stock_router_proctors_see_the_signed_fluoroscopy_and_a_drawing_reac
         remotes.push((Reap(r.id()), r));
         urls.push(format!("http://127.0.0.1:{viewer}/"));
     }
-    let (a50, a99, arrived) = drawing_latency(&dir.0.join("chromium"), &urls, &names);
+    let (a50, a99, arrived, verdict) = drawing_latency(&dir.0.join("chromium"), &urls, &names);
     stop_all(remotes);
+    // Through the router it has neither the site's probes nor a video link: the participants
+    // list's echo of its beats times its round trip.
+    println!("a proctor's live verdict through one zenohd: {verdict}");
+    assert_rtt_from(&verdict, "the participants list's echo");
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
     drop(router);

@@ -719,3 +719,95 @@ fn a_router_that_delays_and_drops_one_sites_traffic_leaves_the_other_site_alone(
         .collect();
     assert!(early_stops.is_empty(), "A stopped: {early_stops:?}");
 }
+
+/// `remote-preflight` as an observer: `--json` output and exit code, `args` added.
+fn preflight_as_observer(pki: &std::path::Path, args: &[&str]) -> (Option<i32>, serde_json::Value) {
+    let out = std::process::Command::new(exe())
+        .args([
+            "remote-preflight",
+            "--json",
+            "--identity",
+            "observer",
+            "--seconds",
+            "4",
+        ])
+        .arg("--pki-dir")
+        .arg(pki)
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let json = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "pre-flight printed no JSON ({e}): {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    (out.status.code(), json)
+}
+
+#[test]
+fn a_preflight_through_a_router_times_its_round_trip_by_the_echo_and_counts_the_signed_frames() {
+    // An observer behind a router has no video link of its own and no clock probes: its
+    // pre-flight times the round trip by its beats' echo in the site's participants list, and
+    // takes the site's signed frames through the router (issue #18).
+    let (_serial, dir, pki, port) = setup("router-preflight");
+    let site = Site::in_dir(&dir, port, "[fluoro]\npixels = 256\n", 60.0);
+    let router = router_to_dev_site(&pki, &dir, port);
+    let (routed_code, routed) = preflight_as_observer(
+        &pki,
+        &[
+            "--connect",
+            &router.endpoint,
+            "--site-name",
+            "localhost",
+            "--video",
+            "zenoh",
+        ],
+    );
+    // The same observer, direct, in the same run: QUIC's estimate on the video link.
+    let direct_endpoint = format!("quic/127.0.0.1:{port}");
+    let (direct_code, direct) = preflight_as_observer(&pki, &["--connect", &direct_endpoint]);
+    drop(router);
+    interrupt(&site.child);
+    let _ = site.finish(&dir.0.join("site.json"));
+    let figure = |v: &serde_json::Value, key: &str, i: usize| v["measured"][key][i].as_f64();
+    println!(
+        "pre-flight through a router (echo RTT) vs direct (video link RTT): RTT p50/p99 \
+         {:?}/{:?} vs {:?}/{:?} ms; frames/s A {:?} vs {:?}; frame age p50 {:?} vs {:?} ms; \
+         verdicts {} ({routed_code:?}) vs {} ({direct_code:?})",
+        figure(&routed, "rtt_ms", 0),
+        figure(&routed, "rtt_ms", 1),
+        figure(&direct, "rtt_ms", 0),
+        figure(&direct, "rtt_ms", 1),
+        figure(&routed, "frames_per_s", 0),
+        figure(&direct, "frames_per_s", 0),
+        figure(&routed, "frame_age_ms", 0),
+        figure(&direct, "frame_age_ms", 0),
+        routed["verdict"]["verdict"],
+        direct["verdict"]["verdict"],
+    );
+    let reasons = strings(&routed["verdict"], "reasons");
+    assert!(
+        !reasons.iter().any(|r| r.contains("no round-trip time")),
+        "the echo gave no RTT: {routed}"
+    );
+    // On loopback through one router: a round trip of a few ms (the site's 2 ms tick in it),
+    // never zero, never the hundreds a queue would add.
+    let (p50, p99) = (
+        figure(&routed, "rtt_ms", 0).unwrap(),
+        figure(&routed, "rtt_ms", 1).unwrap(),
+    );
+    assert!(p50 > 0.0 && p99 < 100.0, "{routed}");
+    // Both planes' signed frames came through the router and were timed.
+    for plane in 0..2 {
+        assert!(
+            figure(&routed, "frames_per_s", plane).unwrap() > 3.0,
+            "plane {plane}: {routed}"
+        );
+    }
+    assert!(figure(&routed, "frame_age_ms", 0).is_some(), "{routed}");
+    assert_ne!(routed["verdict"]["verdict"], "NO-GO", "{routed}");
+    assert!(figure(&direct, "rtt_ms", 0).is_some(), "{direct}");
+}

@@ -322,6 +322,8 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
                 w.opt_u64(h.loss_pct.map(|l| u64::from(l.to_bits())));
                 w.u8(Health::ALL.iter().position(|c| *c == h.word).unwrap_or(3) as u8);
                 w.opt_u64(p.rtt_ms.map(|v| u64::from(v.to_bits())));
+                w.opt_u64(h.echo.map(|e| e.seq));
+                w.u32(h.echo.map_or(0, |e| e.held_us));
             }
             w.0
         }
@@ -469,6 +471,9 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
                     .get(usize::from(r.u8()?))
                     .ok_or(WireError::InvalidField("participant health"))?;
                 let rtt_ms = f32_of(r.opt_u64("rtt")?)?;
+                let echo_seq = r.opt_u64("echo")?;
+                let held_us = r.u32()?;
+                let echo = echo_seq.map(|seq| crate::gate::heard::Echo { seq, held_us });
                 participants.push(crate::gate::Participant {
                     session,
                     role,
@@ -479,6 +484,7 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
                         per_s,
                         loss_pct,
                         word,
+                        echo,
                     },
                     rtt_ms,
                 });
@@ -842,6 +848,10 @@ mod tests {
                 per_s: 200,
                 loss_pct: i.is_multiple_of(2).then_some(12.5),
                 word: Health::ALL[i as usize % 4],
+                echo: (i != 3).then_some(crate::gate::heard::Echo {
+                    seq: u64::MAX - i,
+                    held_us: u32::MAX,
+                }),
             },
             rtt_ms: (i == 0).then_some(41.75),
         };

@@ -19,6 +19,7 @@ use zenoh::Wait;
 use certs::session::Established;
 use certs::Role;
 use gateway_core::console::AuthorityIntent;
+use gateway_core::echo::EchoRtt;
 use gateway_core::latency::LinkWindow;
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
@@ -138,6 +139,11 @@ struct CommandLoop {
     last_frame: Option<ShownFrame>,
     beat_seq: u64,
     next_beat: Instant,
+    /// When the numbered messages went out, for the round trip the participants list's echo
+    /// gives (an observer through routers has no other: `core::echo`).
+    echo: EchoRtt,
+    /// The arrival of the participants list last timed by it.
+    roster_timed: Option<Instant>,
     #[cfg(feature = "fault-injection")]
     replay: VecDeque<(Instant, Vec<u8>)>,
 }
@@ -268,6 +274,8 @@ impl CommandLoop {
         // A new session's verdict starts over: the site may have restarted (its states'
         // numbering and clock with it), and the old window is another session's.
         self.live_verdict = LiveVerdict::new(self.handshake_time);
+        self.echo = EchoRtt::new();
+        self.roster_timed = None;
         if let Ok(mut c) = self.current.write() {
             *c = Current::of(est);
         }
@@ -356,6 +364,8 @@ impl CommandLoop {
             let value = serde_json::json!({ "command": command });
             rec.record(topics::REMOTE_COMMAND, self.clocks.local(), value);
         }
+        self.echo
+            .on_sent(self.seq, self.clocks.clock.at(Instant::now()));
         self.sent_at.push_back((self.seq, Instant::now()));
         while self.sent_at.len() > 4000 {
             self.sent_at.pop_front();
@@ -440,6 +450,8 @@ impl CommandLoop {
         self.beat_seq += 1;
         let beat = self.seal(RemoteBody::Beat { seq: self.beat_seq })?;
         let _ = self.beat_up.put(beat).wait();
+        self.echo
+            .on_sent(self.beat_seq, self.clocks.clock.at(Instant::now()));
         Ok(())
     }
 

@@ -317,6 +317,8 @@ impl CommandLoop {
             last_frame: None,
             beat_seq: 0,
             next_beat: now,
+            echo: gateway_core::echo::EchoRtt::new(),
+            roster_timed: None,
             #[cfg(feature = "fault-injection")]
             replay: VecDeque::new(),
             z,

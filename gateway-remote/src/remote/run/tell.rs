@@ -68,6 +68,22 @@ impl CommandLoop {
             forged_now: self.downlink.counts().unauthenticated > self.unauthenticated_seen,
         };
         let clock = self.clocks.clock;
+        // A participants list not timed before: this console's round trip by its echo.
+        let echo_rtt_ms = roster.as_ref().and_then(|(r, came)| {
+            if self.roster_timed == Some(*came) {
+                return None;
+            }
+            self.roster_timed = Some(*came);
+            let me = gateway_core::panel::short(session);
+            let echo = r
+                .participants
+                .iter()
+                .find(|p| p.session == me)?
+                .health
+                .echo?;
+            let rtt = self.echo.on_echo(clock.at(*came), &echo)?;
+            Some(rtt.as_secs_f64() * 1e3)
+        });
         let seen = LiveSample {
             // The site measures it only for the holder (its clock probes).
             probe_rtt_ms: latest
@@ -79,6 +95,7 @@ impl CommandLoop {
                 .as_ref()
                 .and_then(|v| v.rtt())
                 .map(|d| d.as_secs_f64() * 1e3),
+            echo_rtt_ms,
             newest_state: latest.map(|(s, received)| {
                 let here = clock.at(*received).as_nanos() as i64;
                 (s.seq, here - s.site_time_ns as i64)
