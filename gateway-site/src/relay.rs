@@ -86,13 +86,7 @@ impl Fanout {
     /// signed or sent otherwise).
     fn publish(&self, msg: &[u8], stats: &mut FanoutStats) {
         use zenoh::Wait;
-        let matching = self
-            .publisher
-            .matching_status()
-            .wait()
-            .map(|m| m.matching())
-            .unwrap_or(false);
-        if !matching {
+        if !crate::site::publish::subscribed(&self.publisher) {
             return;
         }
         let digest = fluoro::sealed::digest(&self.key_name, msg);

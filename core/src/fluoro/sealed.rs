@@ -37,8 +37,14 @@ pub const MAX_SIGNATURE_LEN: usize = 72;
 /// What the site signs: SHA-256 over the label, the key name (length-prefixed) and the frame
 /// message.
 pub fn digest(site: &str, msg: &[u8]) -> [u8; 32] {
+    digest_with(LABEL, site, msg)
+}
+
+/// SHA-256 over `label`, the key name (length-prefixed) and `msg`: a signature over it is good
+/// for one kind of message (the label) of one site.
+pub fn digest_with(label: &[u8], site: &str, msg: &[u8]) -> [u8; 32] {
     let mut c = Context::new(&SHA256);
-    c.update(LABEL);
+    c.update(label);
     c.update(&(site.len() as u32).to_le_bytes());
     c.update(site.as_bytes());
     c.update(msg);
@@ -49,11 +55,17 @@ pub fn digest(site: &str, msg: &[u8]) -> [u8; 32] {
 
 /// The sealed message: prefix, signature, then the frame message.
 pub fn seal(signature: &[u8], msg: &[u8]) -> Result<Vec<u8>, FrameError> {
+    seal_with(MAGIC, signature, msg)
+}
+
+/// [`seal`] with another magic: the same layout for another kind of signed message
+/// (`protocol::signed_state`).
+pub fn seal_with(magic: [u8; 4], signature: &[u8], msg: &[u8]) -> Result<Vec<u8>, FrameError> {
     if signature.is_empty() || signature.len() > MAX_SIGNATURE_LEN {
         return Err(FrameError::Seal);
     }
     let mut b = Vec::with_capacity(6 + signature.len() + msg.len());
-    b.extend_from_slice(&MAGIC);
+    b.extend_from_slice(&magic);
     b.push(VERSION);
     b.push(signature.len() as u8);
     b.extend_from_slice(signature);
@@ -64,7 +76,19 @@ pub fn seal(signature: &[u8], msg: &[u8]) -> Result<Vec<u8>, FrameError> {
 /// Check a sealed message from the site named `site` whose certificate's public key is
 /// `public_key` (uncompressed point); the frame message inside if the signature holds.
 pub fn open<'a>(bytes: &'a [u8], site: &str, public_key: &[u8]) -> Result<&'a [u8], FrameError> {
-    if bytes.len() < 6 || bytes[0..4] != MAGIC {
+    open_with(MAGIC, LABEL, bytes, site, public_key)
+}
+
+/// [`open`] for a message sealed with [`seal_with`] under `magic`, signed over
+/// [`digest_with`]`(label, …)`.
+pub fn open_with<'a>(
+    magic: [u8; 4],
+    label: &[u8],
+    bytes: &'a [u8],
+    site: &str,
+    public_key: &[u8],
+) -> Result<&'a [u8], FrameError> {
+    if bytes.len() < 6 || bytes[0..4] != magic {
         return Err(FrameError::Seal);
     }
     if bytes[4] != VERSION {
@@ -76,7 +100,7 @@ pub fn open<'a>(bytes: &'a [u8], site: &str, public_key: &[u8]) -> Result<&'a [u
     }
     let (signature, msg) = bytes[6..].split_at(n);
     UnparsedPublicKey::new(&ECDSA_P256_SHA256_ASN1, public_key)
-        .verify(&digest(site, msg), signature)
+        .verify(&digest_with(label, site, msg), signature)
         .map_err(|_| FrameError::Signature)?;
     Ok(msg)
 }
@@ -104,12 +128,13 @@ impl Binding {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use ring::rand::SystemRandom;
     use ring::signature::{EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1_SIGNING};
 
-    fn key() -> EcdsaKeyPair {
+    /// A fresh P-256 key (for this module's tests and `protocol::signed_state`'s).
+    pub(crate) fn key() -> EcdsaKeyPair {
         let rng = SystemRandom::new();
         let pkcs8 = EcdsaKeyPair::generate_pkcs8(&ECDSA_P256_SHA256_ASN1_SIGNING, &rng).unwrap();
         EcdsaKeyPair::from_pkcs8(&ECDSA_P256_SHA256_ASN1_SIGNING, pkcs8.as_ref(), &rng).unwrap()

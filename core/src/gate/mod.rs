@@ -362,6 +362,19 @@ impl Gate {
         wire::seal(msg, self.sessions.iter().map(|(s, e)| (*s, &e.down)))
     }
 
+    /// `msg` sealed for every open session but the observers' (the state: observers take it
+    /// signed once for all of them, `protocol::signed_state`, so that their number does not
+    /// grow every state by a tag each).
+    pub fn seal_for_all_but_observers(&self, msg: &SiteToRemote) -> Vec<u8> {
+        wire::seal(
+            msg,
+            self.sessions
+                .iter()
+                .filter(|(_, e)| e.role != CertRole::Observer)
+                .map(|(s, e)| (*s, &e.down)),
+        )
+    }
+
     /// `msg` sealed for `session` alone (its clock probe), if that session is open.
     pub fn seal_for(&self, session: SessionId, msg: &SiteToRemote) -> Option<Vec<u8>> {
         let entry = self.sessions.get(&session)?;

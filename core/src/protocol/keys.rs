@@ -150,6 +150,12 @@ impl SiteKeys {
         format!("{}/down/state", self.space)
     }
 
+    /// Site → observers: the state signed once for all of them
+    /// (`protocol::signed_state`), published only while some console subscribes.
+    pub fn signed_state(&self) -> String {
+        format!("{}/down/state/signed", self.space)
+    }
+
     /// Site → remotes: the 3D scene for the consoles: arm, magnet, keep-out volumes, wire and
     /// predicted tip, a few times a second (InteractiveLow, drop).
     pub fn scene(&self) -> String {

@@ -3,11 +3,15 @@
 //! counted: the console shows it as a fault, never as a healthy link.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 
 use serde::Serialize;
 
+use gateway_core::protocol::keys::SiteKeys;
+use gateway_core::protocol::signed_state::{StateBinding, StateRefusal};
+use gateway_core::protocol::site_to_remote::{SiteScene, SiteState};
 use gateway_core::protocol::wire::{self, SiteToRemote, WireError};
+use zenoh::Wait;
 
 use super::session::Current;
 
@@ -61,6 +65,30 @@ impl Downlink {
         }
     }
 
+    /// A state the site signed once for every observer (`protocol::signed_state`), if it holds
+    /// under the site's key of the session in use, is of the stream the site's latest sealed
+    /// `scene` names, and is newer than the newest (`binding`). A signature that does not hold
+    /// is counted as unauthenticated.
+    pub(crate) fn open_signed_state(
+        &self,
+        bytes: &[u8],
+        site: &str,
+        binding: &mut StateBinding,
+        scene: Option<&SiteScene>,
+    ) -> Option<SiteState> {
+        let key = self.current.read().ok()?.site_key.clone();
+        binding.on_scene(scene.and_then(|s| s.state_stream));
+        match binding.open(bytes, site, &key) {
+            Ok(s) => Some(s),
+            Err(StateRefusal::Seal(_) | StateRefusal::NotAState) => {
+                self.unauthenticated.fetch_add(1, Ordering::Relaxed);
+                None
+            }
+            // Before the first scene, or a state overtaken by a newer one: not forged.
+            Err(StateRefusal::Unbound | StateRefusal::Old) => None,
+        }
+    }
+
     /// What was refused so far.
     pub(crate) fn counts(&self) -> DownlinkCounts {
         DownlinkCounts {
@@ -68,4 +96,44 @@ impl Downlink {
             not_for_session: self.not_for_session.load(Ordering::Relaxed),
         }
     }
+}
+
+/// Subscribe to the site's states for a console of `role`, each believed one handed to
+/// `on_state`: an observer's signed once for all of them (on `state/signed`, checked against
+/// the stream its latest sealed `scene` names), any other's sealed for its session.
+pub(crate) fn subscribe_states(
+    z: &zenoh::Session,
+    space: &SiteKeys,
+    role: certs::Role,
+    downlink: &Downlink,
+    scene: Arc<Mutex<Option<super::views::Latest<SiteScene>>>>,
+    on_state: impl Fn(Box<SiteState>) + Send + Sync + 'static,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let downlink = downlink.clone();
+    let subscriber = if role == certs::Role::Observer {
+        let site = space.name().to_string();
+        let binding = Mutex::new(StateBinding::default());
+        z.declare_subscriber(space.signed_state())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                let state = {
+                    let scene = scene.lock().ok();
+                    let scene = scene.as_ref().and_then(|s| s.as_ref()).map(|(s, _)| &**s);
+                    let Ok(mut b) = binding.lock() else { return };
+                    downlink.open_signed_state(&bytes, &site, &mut b, scene)
+                };
+                if let Some(s) = state {
+                    on_state(Box::new(s));
+                }
+            })
+    } else {
+        z.declare_subscriber(space.state()).callback(move |sample| {
+            if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
+                on_state(s);
+            }
+        })
+    };
+    subscriber
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))
 }

@@ -23,7 +23,7 @@ use zenoh::Wait;
 use gateway_core::fluoro::{FrameHeader, Kind, SiteClock};
 use gateway_core::latency::ChannelStats;
 use gateway_core::preflight::Measured;
-use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite, SiteToRemote};
+use gateway_core::protocol::wire::{self, Authenticated, RemoteBody, RemoteToSite};
 use gateway_core::supervisor::LinkPolicy;
 use gateway_link::stats::Distribution;
 use gateway_link::EpochClock;
@@ -108,7 +108,7 @@ pub fn measure(
     let site_name = config.site_name.clone();
     let config = config.settings;
     let Connected {
-        identity: ConsoleIdentity { files, .. },
+        identity: ConsoleIdentity { files, role, .. },
         z,
         established: est,
         space,
@@ -131,34 +131,37 @@ pub fn measure(
         site_clock: Mutex::default(),
         local: clock,
     });
-    let _states = {
-        let (w, downlink, rtt_ns) = (w.clone(), downlink.clone(), rtt_ns.clone());
-        z.declare_subscriber(space.state())
-            .callback(move |sample| {
-                if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
-                    let now = clock.at(Instant::now()).as_nanos();
-                    let rtt = Some(rtt_ns.load(Ordering::Relaxed)).filter(|r| *r > 0);
-                    if let Ok(mut c) = w.site_clock.lock() {
-                        c.on_state(s.site_time_ns, now, rtt);
-                    }
-                    if w.on.load(Ordering::Relaxed) {
-                        if let Ok(mut c) = w.states.lock() {
-                            c.on_packet(s.seq, s.site_time_ns as i64, now as i64);
-                        }
-                        if let Ok(mut d) = w.delays.lock() {
-                            if d.len() < MAX_DELAYS {
-                                d.push(now as i64 - s.site_time_ns as i64);
-                            }
-                        }
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
-    };
     // The site's participants list (how well it hears this console) and its scene (the policy
     // its link is judged by, issue #17).
     let views = site_views(&z, &space, &downlink)?;
+    let _states = {
+        let (w, rtt_ns) = (w.clone(), rtt_ns.clone());
+        super::downlink::subscribe_states(
+            &z,
+            &space,
+            role,
+            &downlink,
+            views.scene.clone(),
+            move |s| {
+                let now = clock.at(Instant::now()).as_nanos();
+                let rtt = Some(rtt_ns.load(Ordering::Relaxed)).filter(|r| *r > 0);
+                if let Ok(mut c) = w.site_clock.lock() {
+                    c.on_state(s.site_time_ns, now, rtt);
+                }
+                if w.on.load(Ordering::Relaxed) {
+                    if let Ok(mut c) = w.states.lock() {
+                        c.on_packet(s.seq, s.site_time_ns as i64, now as i64);
+                    }
+                    if let Ok(mut d) = w.delays.lock() {
+                        if d.len() < MAX_DELAYS {
+                            d.push(now as i64 - s.site_time_ns as i64);
+                        }
+                    }
+                }
+            },
+        )?
+    };
+
     let (roster, scene) = (&views.roster, &views.scene);
     let frames = Arc::new(Frames(w.clone()));
     let video = match video_addr {

@@ -273,7 +273,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     let handshake_thread = handshake::spawn(
         &z,
         handshake::Handshakes {
-            signer,
+            signer: signer.clone(),
             ca_der,
             tx: tx.clone(),
             refused: handshakes_refused.clone(),
@@ -283,7 +283,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             shutdown: io.shutdown.clone(),
         },
     )?;
-    let (publisher, publisher_thread) = publish::spawn(&z, &space, io.shutdown.clone())?;
+    let (publisher, publisher_thread) =
+        publish::spawn(&z, &space, signer.clone(), io.shutdown.clone())?;
     let _token = z
         .liveliness()
         .declare_token(space.alive_site())

@@ -20,6 +20,10 @@ pub enum Outbound {
     Probe,
     /// The state for the consoles (InteractiveHigh, dropped under congestion).
     State,
+    /// The state's signed body for the observers ([`gateway_core::protocol::signed_state`]):
+    /// signed here, off the control thread, and published once on the site's `state/signed`
+    /// key while any console subscribes (InteractiveHigh, dropped under congestion).
+    SignedState,
     /// The 3D scene for the consoles (InteractiveLow, dropped under congestion).
     Scene,
     /// A relayed chat or telestration message (InteractiveLow, dropped under congestion).
@@ -62,10 +66,12 @@ impl Publisher {
     }
 }
 
-/// Start the publishing thread on `z`; it runs until `shutdown`.
+/// Start the publishing thread on `z`; it runs until `shutdown`. The observers' states are
+/// signed with `signer` (the site's certificate key).
 pub fn spawn(
     z: &zenoh::Session,
     space: &keys::SiteKeys,
+    signer: Arc<certs::session::Signer>,
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
     let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
@@ -79,6 +85,8 @@ pub fn spawn(
             .map_err(|e| anyhow::anyhow!("publisher: {e}"))
     };
     let state_pub = dropping(space.state(), Priority::InteractiveHigh)?;
+    let signed_state_pub = dropping(space.signed_state(), Priority::InteractiveHigh)?;
+    let key_name = space.name().to_string();
     let scene_pub = dropping(space.scene(), Priority::InteractiveLow)?;
     let roster_pub = dropping(space.roster(), Priority::InteractiveLow)?;
     let proctor_pub = dropping(space.proctor_down(), Priority::InteractiveLow)?;
@@ -105,6 +113,10 @@ pub fn spawn(
                 let publisher = match kind {
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
+                    Outbound::SignedState => {
+                        publish_signed_state(&signed_state_pub, &signer, &key_name, &bytes);
+                        continue;
+                    }
                     Outbound::Scene => &scene_pub,
                     Outbound::Roster => &roster_pub,
                     Outbound::Proctor => continue, // its own thread
@@ -125,4 +137,37 @@ pub fn spawn(
         },
         thread,
     ))
+}
+
+/// Sign the state's `body` and publish it, if any console subscribes (zenoh's matching
+/// status: nothing is signed or sent otherwise). ECDSA P-256 signing is tens of µs: it happens
+/// here, never on the control thread.
+fn publish_signed_state(
+    publisher: &zenoh::pubsub::Publisher<'static>,
+    signer: &certs::session::Signer,
+    key_name: &str,
+    body: &[u8],
+) {
+    use gateway_core::protocol::signed_state;
+    if !subscribed(publisher) {
+        return;
+    }
+    let digest = signed_state::digest(key_name, body);
+    if let Some(signed) = signer
+        .sign_digest(&digest)
+        .ok()
+        .and_then(|sig| signed_state::seal(&sig, body).ok())
+    {
+        let _ = publisher.put(signed).wait();
+    }
+}
+
+/// Whether any console subscribes to what `publisher` puts (zenoh's matching status; a failed
+/// query counts as none: nothing is signed for nobody).
+pub(crate) fn subscribed(publisher: &zenoh::pubsub::Publisher<'static>) -> bool {
+    publisher
+        .matching_status()
+        .wait()
+        .map(|m| m.matching())
+        .unwrap_or(false)
 }

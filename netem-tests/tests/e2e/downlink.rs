@@ -5,7 +5,9 @@
 //! what the site sealed for its session: the forgeries are refused and counted, no forged state
 //! reaches its view or its recording, no forged probe is answered, and teleop runs on. The same
 //! peer answers the handshake with a forged Reject and a forged Accept; the console still opens
-//! its session with the site.
+//! its session with the site. An observer console, which takes the state signed once for all
+//! observers (`protocol::signed_state`), refuses the states the peer signs with its own key of
+//! the CA, with the stream id of the site's run copied from the genuine ones.
 
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -101,7 +103,49 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         })
         .wait()
         .unwrap();
+    // The stream of the site's signed states, as the genuine ones say it in clear to anyone on
+    // the path. (The rogue, a peer, is not sent what the site, another peer, publishes: zenohd
+    // does not relay between two peers. A client of the router with an observer's certificate
+    // reads it for the rogue, as a compromised router would.)
+    let tap = zenoh_client(
+        &certs::pki::TlsFiles::in_dir(&pki, "observer"),
+        &router.endpoint,
+    );
+    let signed_stream = Arc::new(Mutex::new(None::<u64>));
+    let _signed = {
+        let seen = signed_stream.clone();
+        tap.declare_subscriber(space.signed_state())
+            .callback(move |s| {
+                let b = s.payload().to_bytes();
+                let n = b.get(5).map_or(0, |n| usize::from(*n));
+                if let Some(stream) = b.get(6 + n..14 + n) {
+                    *seen.lock().unwrap() = Some(u64::from_le_bytes(stream.try_into().unwrap()));
+                }
+            })
+            .wait()
+            .unwrap()
+    };
+    let rogue_signer =
+        certs::session::Signer::new(&certs::pki::load_identity(&pki, "rogue-router").unwrap())
+            .unwrap();
     let script = script(&dir.0, 0.5);
+    let observer = Command::new(exe())
+        .args(["remote", "--quiet", "--identity", "observer"])
+        .args(["--connect", &router.endpoint])
+        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
+        .args(["--site-name", "localhost", "--no-viewer"])
+        .arg("--pki-dir")
+        .arg(&pki)
+        .arg("--script")
+        .arg(&script)
+        .args(["--duration-s", "12", "--connect-timeout-ms", "3000"])
+        .arg("--report")
+        .arg(dir.0.join("observer.json"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let _reap_observer = Reap(observer.id());
     let operator = Command::new(exe())
         .args(["remote", "--quiet", "--identity", "operator"])
         .args(["--connect", &router.endpoint])
@@ -144,7 +188,21 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     };
     let made_up = gateway_core::gate::SessionKey([0x66; 32]).hmac();
     let forged = AtomicU64::new(0);
+    let forged_signed = AtomicU64::new(0);
     for i in 0..400u64 {
+        if let Some(stream) = *signed_stream.lock().unwrap() {
+            let SiteToRemote::State(state) = forged_state(1_000_000 + i) else {
+                unreachable!()
+            };
+            use gateway_core::protocol::signed_state;
+            let body = signed_state::body(stream, &state);
+            let sig = rogue_signer
+                .sign_digest(&signed_state::digest("localhost", &body))
+                .unwrap();
+            let signed = signed_state::seal(&sig, &body).unwrap();
+            rogue.put(space.signed_state(), signed).wait().unwrap();
+            forged_signed.fetch_add(1, Ordering::Relaxed);
+        }
         let state = forged_state(1_000_000 + i);
         let probe = SiteToRemote::Probe(ProbeMsg {
             session,
@@ -167,10 +225,25 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         std::thread::sleep(Duration::from_millis(10));
     }
     let out = wait_ok(operator);
+    wait_ok(observer);
     let s = site.finish(&dir.0.join("site.json"));
     drop(rogue);
     drop(router);
     let op = read(&dir.0.join("operator.json"));
+    let obs = read(&dir.0.join("observer.json"));
+    let forged_signed = forged_signed.load(Ordering::Relaxed) as f64;
+    let obs_refused = num(&obs, &["downlink_refused", "unauthenticated"]);
+    println!("forged signed states {forged_signed}, the observer refused {obs_refused}: {obs}");
+    // The observer got the site's signed states, refused every one the rogue signed (counted
+    // beside the 400 unsealed probes it refused too, as every console does), and believed none
+    // of them.
+    assert!(forged_signed > 300.0, "{forged_signed}");
+    assert!(obs_refused >= 0.9 * (forged_signed + 400.0), "{obs}");
+    assert!(obs_refused <= forged_signed + 400.0, "{obs}");
+    assert!(num(&obs, &["states_received"]) > 100.0, "{obs}");
+    let obs_states = strings(&obs, "states");
+    assert!(!obs_states.contains(&"Fault"), "{obs_states:?}");
+    assert!(obs_states.contains(&"Teleop"), "{obs_states:?}");
     let forged = forged.load(Ordering::Relaxed) as f64;
     let refused = num(&op, &["downlink_refused", "unauthenticated"]);
     println!("forged {forged}, refused {refused}; operator {op}");

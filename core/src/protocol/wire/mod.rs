@@ -700,6 +700,7 @@ mod tests {
                 axis: [0.5, 0.26, -0.83],
             }],
             fluoro_stream: Some(0x1234_5678_9abc_def0),
+            state_stream: Some(u64::MAX - 1),
             policy: Some(crate::supervisor::SupervisorConfig::default())
                 .and_then(|c| {
                     crate::supervisor::Settings::new(

@@ -150,7 +150,15 @@ impl CommandLoop {
         };
         let rec = recorder.as_ref().map(Recorder::handle);
         let sink = FrameSink::with_local_clock(clocks.clock);
-        let mut site = subscribe_to_site(&z, &space, &downlink, &sink, rec.clone(), clocks)?;
+        let mut site = subscribe_to_site(
+            &z,
+            &space,
+            identity.role,
+            &downlink,
+            &sink,
+            rec.clone(),
+            clocks,
+        )?;
         let probes = spawn_probe_replies(
             &z,
             &space,
@@ -375,6 +383,7 @@ fn start_recorder(
 fn subscribe_to_site(
     z: &zenoh::Session,
     space: &SiteKeys,
+    role: Role,
     downlink: &Downlink,
     sink: &FrameSink,
     rec: Option<RecordHandle>,
@@ -397,6 +406,7 @@ fn subscribe_to_site(
     let received = Arc::new(AtomicU64::new(0));
     let arrivals = Arc::new(Mutex::new(crate::remote::StateArrivals::default()));
     let stream = Arc::new(Mutex::new(ChannelStats::default()));
+    let views = site_views(z, space, downlink)?;
     let states = {
         let (latest, count, arrivals, stream) = (
             latest.clone(),
@@ -404,14 +414,15 @@ fn subscribe_to_site(
             arrivals.clone(),
             stream.clone(),
         );
-        let (sink, downlink) = (sink.clone(), downlink.clone());
+        let sink = sink.clone();
         let clock = clocks.clock;
-        z.declare_subscriber(space.state())
-            .callback(move |sample| {
-                let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes())
-                else {
-                    return;
-                };
+        crate::remote::downlink::subscribe_states(
+            z,
+            space,
+            role,
+            downlink,
+            views.scene.clone(),
+            move |s| {
                 count.fetch_add(1, Ordering::Relaxed);
                 if let Ok(mut a) = arrivals.lock() {
                     a.on_state(s.seq, gateway_link::clock::unix_nanos());
@@ -427,16 +438,15 @@ fn subscribe_to_site(
                 if let Ok(mut l) = latest.lock() {
                     *l = Some((*s, Instant::now()));
                 }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscriber: {e}"))?
+            },
+        )?
     };
     Ok(FromSiteFeeds {
         latest,
         received,
         arrivals,
         stream,
-        views: site_views(z, space, downlink)?,
+        views,
         probes_answered: Arc::new(AtomicU64::new(0)),
         site_lost,
         _subscribers: vec![site_alive, states],

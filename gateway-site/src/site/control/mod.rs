@@ -122,6 +122,8 @@ pub struct ControlLoop {
     work: Distribution,
     // Publishing and recording cadence.
     state_every: u64,
+    /// This run's stream of signed states (random per run), which the scene names.
+    state_stream: u64,
     /// Ticks between scenes for the consoles' 3D view ([`super::scene::SCENE_RATE_HZ`]).
     scene_every: u64,
     /// The participants list as last built (the consoles and the panel show it).
@@ -260,6 +262,7 @@ impl ControlLoop {
             periods: Distribution::micros(),
             work: Distribution::micros(),
             state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
+            state_stream: crate::relay::random_stream(),
             scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
             roster: Vec::new(),
             roster_cadence: gateway_core::gate::RosterCadence::new(

@@ -105,15 +105,18 @@ impl ControlLoop {
                 fk,
                 self.last_accepted_seq,
             );
+            // Signed once for every observer (the signing is the publishing thread's), and
+            // sealed for every other open session: each console checks it came from this site.
+            let body = gateway_core::protocol::signed_state::body(self.state_stream, &state);
+            self.wiring.publisher.send(Outbound::SignedState, body);
             let msg = SiteToRemote::State(Box::new(state));
-            // Sealed for every open session: each console checks it came from this site.
-            let sealed = self.gate.seal_for_all(&msg);
+            let sealed = self.gate.seal_for_all_but_observers(&msg);
             self.wiring.publisher.send(Outbound::State, sealed);
         }
         if self.report.ticks.is_multiple_of(self.scene_every) {
             let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
             let field = (out.status.target_field_t, out.status.clearance_m);
-            let scene = crate::site::scene::build(
+            let mut scene = crate::site::scene::build(
                 now,
                 field,
                 fk,
@@ -121,6 +124,7 @@ impl ControlLoop {
                 wire,
                 (self.relay.stream, &self.relay.planes),
             );
+            scene.state_stream = Some(self.state_stream);
             let sealed = self
                 .gate
                 .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
