@@ -66,18 +66,18 @@ impl Downlink {
     }
 
     /// A state the site signed once for every observer (`protocol::signed_state`), if it holds
-    /// under the site's key of the session in use, is of the stream the site's latest sealed
-    /// `scene` names, and is newer than the newest (`binding`). A signature that does not hold
+    /// under the site's key of the session in use, is of the `stream` the site's latest sealed
+    /// scene names, and is newer than the newest (`binding`). A signature that does not hold
     /// is counted as unauthenticated.
     pub(crate) fn open_signed_state(
         &self,
         bytes: &[u8],
         site: &str,
         binding: &mut StateBinding,
-        scene: Option<&SiteScene>,
+        stream: Option<u64>,
     ) -> Option<SiteState> {
         let key = self.current.read().ok()?.site_key.clone();
-        binding.on_scene(scene.and_then(|s| s.state_stream));
+        binding.on_scene(stream);
         match binding.open(bytes, site, &key) {
             Ok(s) => Some(s),
             Err(StateRefusal::Seal(_) | StateRefusal::NotAState) => {
@@ -116,11 +116,14 @@ pub(crate) fn subscribe_states(
         z.declare_subscriber(space.signed_state())
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
+                // The scene's lock is not held while the signature is checked (46 µs).
+                let stream = scene
+                    .lock()
+                    .ok()
+                    .and_then(|s| s.as_ref().and_then(|(s, _)| s.state_stream));
                 let state = {
-                    let scene = scene.lock().ok();
-                    let scene = scene.as_ref().and_then(|s| s.as_ref()).map(|(s, _)| &**s);
                     let Ok(mut b) = binding.lock() else { return };
-                    downlink.open_signed_state(&bytes, &site, &mut b, scene)
+                    downlink.open_signed_state(&bytes, &site, &mut b, stream)
                 };
                 if let Some(s) = state {
                     on_state(Box::new(s));
