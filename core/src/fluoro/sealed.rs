@@ -59,7 +59,7 @@ pub fn seal(signature: &[u8], msg: &[u8]) -> Result<Vec<u8>, FrameError> {
 }
 
 /// [`seal`] with another magic: the same layout for another kind of signed message
-/// (`protocol::signed_state`).
+/// (`protocol::signed`).
 pub fn seal_with(magic: [u8; 4], signature: &[u8], msg: &[u8]) -> Result<Vec<u8>, FrameError> {
     if signature.is_empty() || signature.len() > MAX_SIGNATURE_LEN {
         return Err(FrameError::Seal);
@@ -133,7 +133,7 @@ pub(crate) mod tests {
     use ring::rand::SystemRandom;
     use ring::signature::{EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1_SIGNING};
 
-    /// A fresh P-256 key (for this module's tests and `protocol::signed_state`'s).
+    /// A fresh P-256 key (for this module's tests and `protocol::signed`'s).
     pub(crate) fn key() -> EcdsaKeyPair {
         let rng = SystemRandom::new();
         let pkcs8 = EcdsaKeyPair::generate_pkcs8(&ECDSA_P256_SHA256_ASN1_SIGNING, &rng).unwrap();

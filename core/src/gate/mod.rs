@@ -362,9 +362,9 @@ impl Gate {
         wire::seal(msg, self.sessions.iter().map(|(s, e)| (*s, &e.down)))
     }
 
-    /// `msg` sealed for every open session but the observers' (the state: observers take it
-    /// signed once for all of them, `protocol::signed_state`, so that their number does not
-    /// grow every state by a tag each).
+    /// `msg` sealed for every open session but the observers' (the state, the participants
+    /// list, relayed proctor messages: observers take them signed once for all of them,
+    /// `protocol::signed`, so that their number does not grow every message by a tag each).
     pub fn seal_for_all_but_observers(&self, msg: &SiteToRemote) -> Vec<u8> {
         wire::seal(
             msg,

@@ -13,10 +13,13 @@
 //! tsg/<site>/up                remote → site, every authenticated envelope
 //! tsg/<site>/proctor/up        remote → site, chat and telestration
 //! tsg/<site>/down/probe        site → remotes, clock-sync probes
-//! tsg/<site>/down/state        site → remotes, state
+//! tsg/<site>/down/state        site → remotes, state (sealed per session)
+//! tsg/<site>/down/state/signed site → observers, state (signed once)
 //! tsg/<site>/down/scene        site → remotes, the 3D scene
 //! tsg/<site>/down/proctor      site → remotes, relayed chat and telestration
+//! tsg/<site>/down/proctor/signed   site → observers, the same signed once
 //! tsg/<site>/down/roster       site → remotes, the participants list
+//! tsg/<site>/down/roster/signed    site → observers, the same signed once
 //! tsg/<site>/alive/site        the site's liveliness token
 //! tsg/<site>/alive/remote/<h>  a console's liveliness token (its session id in hex)
 //! ```
@@ -150,10 +153,22 @@ impl SiteKeys {
         format!("{}/down/state", self.space)
     }
 
-    /// Site → observers: the state signed once for all of them
-    /// (`protocol::signed_state`), published only while some console subscribes.
+    /// Site → observers: the state signed once for all of them (`protocol::signed`),
+    /// published only while some console subscribes.
     pub fn signed_state(&self) -> String {
         format!("{}/down/state/signed", self.space)
+    }
+
+    /// Site → observers: the participants list signed once for all of them
+    /// (`protocol::signed`), published only while some console subscribes.
+    pub fn signed_roster(&self) -> String {
+        format!("{}/down/roster/signed", self.space)
+    }
+
+    /// Site → observers: relayed chat and telestration signed once for all of them
+    /// (`protocol::signed`), published only while some console subscribes.
+    pub fn signed_proctor(&self) -> String {
+        format!("{}/down/proctor/signed", self.space)
     }
 
     /// Site → remotes: the 3D scene for the consoles: arm, magnet, keep-out volumes, wire and

@@ -259,8 +259,9 @@ pub struct SiteScene {
     /// the site has no fluoroscopy.
     #[serde(default)]
     pub fluoro_stream: Option<u64>,
-    /// The stream of the states the site signs once for every observer (random per run): the
-    /// only one whose signed states an observer believes (`protocol::signed_state`).
+    /// The stream of what the site signs once for every observer (its states, participants
+    /// lists and relayed proctor messages; random per run): the only one whose signed messages
+    /// an observer believes (`protocol::signed`).
     #[serde(default)]
     pub state_stream: Option<u64>,
     /// The site's policy for a console's link, as in force (issue #17): a console's pre-flight

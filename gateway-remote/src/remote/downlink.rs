@@ -1,6 +1,8 @@
-//! What the site sends this console (state, probes), believed only once sealed for this
-//! session under its site → remote key (`wire::unseal`, issue #13). Anything else is refused and
-//! counted: the console shows it as a fault, never as a healthy link.
+//! What the site sends this console (state, probes, scene, participants list, relayed proctor
+//! messages), believed only once sealed for this session under its site → remote key
+//! (`wire::unseal`, issue #13) or, for an observer, signed once by the site for every observer
+//! and of the stream this session's scene names (`protocol::signed`, issue #18). Anything else
+//! is refused and counted: the console shows it as a fault, never as a healthy link.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -8,8 +10,8 @@ use std::sync::{Arc, Mutex, RwLock};
 use serde::Serialize;
 
 use gateway_core::protocol::keys::SiteKeys;
-use gateway_core::protocol::signed_state::{StateBinding, StateRefusal};
-use gateway_core::protocol::site_to_remote::{SiteScene, SiteState};
+use gateway_core::protocol::signed::{self, Binding};
+use gateway_core::protocol::site_to_remote::SiteState;
 use gateway_core::protocol::wire::{self, SiteToRemote, WireError};
 use zenoh::Wait;
 
@@ -19,7 +21,8 @@ use super::session::Current;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct DownlinkCounts {
     /// Messages on the site's keys that were not sealed, did not verify under this session's
-    /// key, or did not decode: forged or altered on the way.
+    /// key (or, signed, under the site's certificate key), or did not decode: forged or
+    /// altered on the way.
     pub unauthenticated: u64,
     /// Sealed messages without a tag for this session (the site does not count it open, e.g.
     /// just after it closed the session on a lost link).
@@ -32,6 +35,36 @@ pub(crate) struct Downlink {
     current: Arc<RwLock<Current>>,
     unauthenticated: Arc<AtomicU64>,
     not_for_session: Arc<AtomicU64>,
+    /// Which signed messages to believe: the stream the latest scene sealed for this session
+    /// named, and the newest of each kind.
+    binding: Arc<Mutex<Binding>>,
+}
+
+/// How a console takes one kind of the site's messages: sealed for its session, or (an
+/// observer's) signed once by the site named `site` for every observer.
+#[derive(Clone)]
+pub(crate) enum Taken {
+    /// Sealed for this session (`wire::seal`).
+    Sealed,
+    /// Signed by the site whose key name this is (`protocol::signed`).
+    Signed(Arc<str>),
+}
+
+impl Taken {
+    /// How a console of `role` takes the site's messages of one kind, and the key they come
+    /// on: `sealed` (every console but an observer) or `signed` (an observer).
+    pub(crate) fn for_role(
+        role: certs::Role,
+        space: &SiteKeys,
+        sealed: String,
+        signed: String,
+    ) -> (Taken, String) {
+        if role == certs::Role::Observer {
+            (Taken::Signed(space.name().into()), signed)
+        } else {
+            (Taken::Sealed, sealed)
+        }
+    }
 }
 
 impl Downlink {
@@ -40,10 +73,20 @@ impl Downlink {
             current,
             unauthenticated: Arc::default(),
             not_for_session: Arc::default(),
+            binding: Arc::default(),
         }
     }
 
-    /// The message in `bytes` if the site sealed it for this session; a state or a probe.
+    /// The message in `bytes` as `taken`.
+    pub(crate) fn take(&self, taken: &Taken, bytes: &[u8]) -> Option<SiteToRemote> {
+        match taken {
+            Taken::Sealed => self.open(bytes),
+            Taken::Signed(site) => self.open_signed(bytes, site),
+        }
+    }
+
+    /// The message in `bytes` if the site sealed it for this session. A scene names the
+    /// stream of the site's signed messages for this session.
     pub(crate) fn open(&self, bytes: &[u8]) -> Option<SiteToRemote> {
         let Ok((session, key)) = self.current.read().map(|c| (c.session, c.down.clone())) else {
             return None;
@@ -53,7 +96,12 @@ impl Downlink {
                 self.unauthenticated.fetch_add(1, Ordering::Relaxed);
                 None
             }
-            Ok(msg) => Some(msg),
+            Ok(msg) => {
+                if let (SiteToRemote::Scene(s), Ok(mut b)) = (&msg, self.binding.lock()) {
+                    b.on_scene(session, s.state_stream);
+                }
+                Some(msg)
+            }
             Err(WireError::NotForSession) => {
                 self.not_for_session.fetch_add(1, Ordering::Relaxed);
                 None
@@ -65,27 +113,29 @@ impl Downlink {
         }
     }
 
-    /// A state the site signed once for every observer (`protocol::signed_state`), if it holds
-    /// under the site's key of the session in use, is of the `stream` the site's latest sealed
-    /// scene names, and is newer than the newest (`binding`). A signature that does not hold
-    /// is counted as unauthenticated.
-    pub(crate) fn open_signed_state(
-        &self,
-        bytes: &[u8],
-        site: &str,
-        binding: &mut StateBinding,
-        stream: Option<u64>,
-    ) -> Option<SiteState> {
-        let key = self.current.read().ok()?.site_key.clone();
-        binding.on_scene(stream);
-        match binding.open(bytes, site, &key) {
-            Ok(s) => Some(s),
-            Err(StateRefusal::Seal(_) | StateRefusal::NotAState) => {
-                self.unauthenticated.fetch_add(1, Ordering::Relaxed);
+    /// A message the site signed once for every observer (`protocol::signed`), if it holds
+    /// under the site's key of the session in use, is of the stream the site's latest scene
+    /// sealed for this session names, and is the newest of its kind. A signature that does not
+    /// hold, or a signed body that is not such a message, is counted as unauthenticated; one of
+    /// another run, before the first scene or overtaken by a newer one is not forged.
+    pub(crate) fn open_signed(&self, bytes: &[u8], site: &str) -> Option<SiteToRemote> {
+        let (session, key) = {
+            let c = self.current.read().ok()?;
+            (c.session, c.site_key.clone())
+        };
+        // The signature is checked without a lock held (46 µs here).
+        let admitted = signed::open(bytes, site, &key).and_then(|(stream, msg)| {
+            let mut b = self.binding.lock().map_err(|_| signed::Refusal::Unbound)?;
+            b.admit(session, stream, &msg).map(|()| msg)
+        });
+        match admitted {
+            Ok(msg) => Some(msg),
+            Err(e) => {
+                if e.forged() {
+                    self.unauthenticated.fetch_add(1, Ordering::Relaxed);
+                }
                 None
             }
-            // Before the first scene, or a state overtaken by a newer one: not forged.
-            Err(StateRefusal::Unbound | StateRefusal::Old) => None,
         }
     }
 
@@ -98,45 +148,41 @@ impl Downlink {
     }
 }
 
-/// Subscribe to the site's states for a console of `role`, each believed one handed to
-/// `on_state`: an observer's signed once for all of them (on `state/signed`, checked against
-/// the stream its latest sealed `scene` names), any other's sealed for its session.
+/// Subscribe to one kind of the site's messages as a console of `role` takes them
+/// ([`Taken::for_role`]: on `sealed` or on `signed`), each believed one handed to `on_msg`.
+pub(crate) fn subscribe(
+    z: &zenoh::Session,
+    space: &SiteKeys,
+    role: certs::Role,
+    downlink: &Downlink,
+    (sealed, signed): (String, String),
+    on_msg: impl Fn(SiteToRemote) + Send + Sync + 'static,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let downlink = downlink.clone();
+    let (taken, key) = Taken::for_role(role, space, sealed, signed);
+    z.declare_subscriber(key)
+        .callback(move |sample| {
+            if let Some(msg) = downlink.take(&taken, &sample.payload().to_bytes()) {
+                on_msg(msg);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))
+}
+
+/// Subscribe to the site's states for a console of `role` ([`subscribe`]), each believed one
+/// handed to `on_state`.
 pub(crate) fn subscribe_states(
     z: &zenoh::Session,
     space: &SiteKeys,
     role: certs::Role,
     downlink: &Downlink,
-    scene: Arc<Mutex<Option<super::views::Latest<SiteScene>>>>,
     on_state: impl Fn(Box<SiteState>) + Send + Sync + 'static,
 ) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
-    let downlink = downlink.clone();
-    let subscriber = if role == certs::Role::Observer {
-        let site = space.name().to_string();
-        let binding = Mutex::new(StateBinding::default());
-        z.declare_subscriber(space.signed_state())
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                // The scene's lock is not held while the signature is checked (46 µs).
-                let stream = scene
-                    .lock()
-                    .ok()
-                    .and_then(|s| s.as_ref().and_then(|(s, _)| s.state_stream));
-                let state = {
-                    let Ok(mut b) = binding.lock() else { return };
-                    downlink.open_signed_state(&bytes, &site, &mut b, stream)
-                };
-                if let Some(s) = state {
-                    on_state(Box::new(s));
-                }
-            })
-    } else {
-        z.declare_subscriber(space.state()).callback(move |sample| {
-            if let Some(SiteToRemote::State(s)) = downlink.open(&sample.payload().to_bytes()) {
-                on_state(s);
-            }
-        })
-    };
-    subscriber
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))
+    let keys = (space.state(), space.signed_state());
+    subscribe(z, space, role, downlink, keys, move |m| {
+        if let SiteToRemote::State(s) = m {
+            on_state(s);
+        }
+    })
 }

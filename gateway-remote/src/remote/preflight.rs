@@ -133,33 +133,26 @@ pub fn measure(
     });
     // The site's participants list (how well it hears this console) and its scene (the policy
     // its link is judged by, issue #17).
-    let views = site_views(&z, &space, &downlink)?;
+    let views = site_views(&z, &space, role, &downlink)?;
     let _states = {
         let (w, rtt_ns) = (w.clone(), rtt_ns.clone());
-        super::downlink::subscribe_states(
-            &z,
-            &space,
-            role,
-            &downlink,
-            views.scene.clone(),
-            move |s| {
-                let now = clock.at(Instant::now()).as_nanos();
-                let rtt = Some(rtt_ns.load(Ordering::Relaxed)).filter(|r| *r > 0);
-                if let Ok(mut c) = w.site_clock.lock() {
-                    c.on_state(s.site_time_ns, now, rtt);
+        super::downlink::subscribe_states(&z, &space, role, &downlink, move |s| {
+            let now = clock.at(Instant::now()).as_nanos();
+            let rtt = Some(rtt_ns.load(Ordering::Relaxed)).filter(|r| *r > 0);
+            if let Ok(mut c) = w.site_clock.lock() {
+                c.on_state(s.site_time_ns, now, rtt);
+            }
+            if w.on.load(Ordering::Relaxed) {
+                if let Ok(mut c) = w.states.lock() {
+                    c.on_packet(s.seq, s.site_time_ns as i64, now as i64);
                 }
-                if w.on.load(Ordering::Relaxed) {
-                    if let Ok(mut c) = w.states.lock() {
-                        c.on_packet(s.seq, s.site_time_ns as i64, now as i64);
-                    }
-                    if let Ok(mut d) = w.delays.lock() {
-                        if d.len() < MAX_DELAYS {
-                            d.push(now as i64 - s.site_time_ns as i64);
-                        }
+                if let Ok(mut d) = w.delays.lock() {
+                    if d.len() < MAX_DELAYS {
+                        d.push(now as i64 - s.site_time_ns as i64);
                     }
                 }
-            },
-        )?
+            }
+        })?
     };
 
     let (roster, scene) = (&views.roster, &views.scene);

@@ -8,17 +8,17 @@ use zenoh::Wait;
 
 use gateway_core::protocol::wire::{Roster, SiteScene, SiteToRemote};
 
-use super::downlink::Downlink;
+use super::downlink::{Downlink, Taken};
 
 /// The newest of a site message, and when it came.
 pub(crate) type Latest<T> = (Box<T>, Instant);
 
-/// The newest message of one kind the site sealed for this session on `key` (and when it came),
-/// kept by a subscriber (returned: it lives as long as it is held).
+/// The newest message of one kind the site sent this session on `key` as `taken` (and when it
+/// came), kept by a subscriber (returned: it lives as long as it is held).
 #[allow(clippy::type_complexity)]
 fn keep_latest<T: Send + 'static>(
     z: &zenoh::Session,
-    key: String,
+    (taken, key): (Taken, String),
     downlink: &Downlink,
     pick: fn(SiteToRemote) -> Option<Box<T>>,
 ) -> anyhow::Result<(Arc<Mutex<Option<Latest<T>>>>, zenoh::pubsub::Subscriber<()>)> {
@@ -31,7 +31,7 @@ fn keep_latest<T: Send + 'static>(
                 keep(
                     &latest,
                     &downlink,
-                    &sample.payload().to_bytes(),
+                    (&taken, &sample.payload().to_bytes()),
                     pick,
                     Instant::now(),
                 )
@@ -42,7 +42,8 @@ fn keep_latest<T: Send + 'static>(
     Ok((latest, subscriber))
 }
 
-/// Keep `bytes` in `latest` if the site sealed it for the session in use. Opened and stored
+/// Keep `bytes` in `latest` if the site sent it for the session in use (sealed for it, or
+/// signed and bound to it by its scene: `Downlink::take`). Opened and stored
 /// under `latest`'s lock: a message opened with the previous session's key just before a
 /// re-handshake is stored before [`SiteViews::forget`] runs, which then clears it, never after
 /// it (where it would stand for the new session until the next one came, up to the scene's
@@ -51,17 +52,18 @@ fn keep_latest<T: Send + 'static>(
 fn keep<T>(
     latest: &Mutex<Option<Latest<T>>>,
     downlink: &Downlink,
-    bytes: &[u8],
+    (taken, bytes): (&Taken, &[u8]),
     pick: fn(SiteToRemote) -> Option<Box<T>>,
     now: Instant,
 ) {
     let Ok(mut l) = latest.lock() else { return };
-    if let Some(m) = downlink.open(bytes).and_then(pick) {
+    if let Some(m) = downlink.take(taken, bytes).and_then(pick) {
         *l = Some((m, now));
     }
 }
 
-/// The newest scene and participants list the site sealed for this console, as they come.
+/// The newest scene and participants list the site sent this console, as they come (the scene
+/// always sealed for its session; the list, for an observer, signed once for every observer).
 pub(crate) struct SiteViews {
     /// The site's 3D scene (its arm, magnet, keep-out volumes, twin, and the policy for this
     /// link, issue #17), for the console's 3D view.
@@ -88,17 +90,20 @@ impl SiteViews {
     }
 }
 
-/// Subscribe to the site's scene and participants list ([`SiteViews`]).
+/// Subscribe to the site's scene and participants list ([`SiteViews`]) as a console of `role`.
 pub(crate) fn site_views(
     z: &zenoh::Session,
     space: &gateway_core::protocol::keys::SiteKeys,
+    role: certs::Role,
     downlink: &Downlink,
 ) -> anyhow::Result<SiteViews> {
-    let (scene, scenes) = keep_latest(z, space.scene(), downlink, |m| match m {
+    let sealed = (Taken::Sealed, space.scene());
+    let (scene, scenes) = keep_latest(z, sealed, downlink, |m| match m {
         SiteToRemote::Scene(s) => Some(s),
         _ => None,
     })?;
-    let (roster, rosters) = keep_latest(z, space.roster(), downlink, |m| match m {
+    let rosters = Taken::for_role(role, space, space.roster(), space.signed_roster());
+    let (roster, rosters) = keep_latest(z, rosters, downlink, |m| match m {
         SiteToRemote::Roster(r) => Some(r),
         _ => None,
     })?;
@@ -148,7 +153,7 @@ mod tests {
         let downlink = Downlink::new(shared.clone());
         let latest = Mutex::new(None);
         let old = wire::seal(&roster(1), [(SessionId(1), &old_key)]);
-        keep(&latest, &downlink, &old, pick, now);
+        keep(&latest, &downlink, (&Taken::Sealed, &old), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 1);
         // The switch: the new session's key first, then forget (`switch_to`'s order).
         *shared.write().unwrap() = current(2, b"new");
@@ -156,19 +161,19 @@ mod tests {
             *l = None;
         }
         // An old-session message that arrives after the switch is not kept...
-        keep(&latest, &downlink, &old, pick, now);
+        keep(&latest, &downlink, (&Taken::Sealed, &old), pick, now);
         assert!(latest.lock().unwrap().is_none());
         assert_eq!(downlink.counts().not_for_session, 1);
         // ...and the new session's is.
         let new = wire::seal(&roster(2), [(SessionId(2), &new_key)]);
-        keep(&latest, &downlink, &new, pick, now);
+        keep(&latest, &downlink, (&Taken::Sealed, &new), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 2);
         // Something of another kind on the key is not a roster: the newest stays.
         let state_like = wire::seal(
             &SiteToRemote::Reject("x".into()),
             [(SessionId(2), &new_key)],
         );
-        keep(&latest, &downlink, &state_like, pick, now);
+        keep(&latest, &downlink, (&Taken::Sealed, &state_like), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 2);
     }
 
@@ -188,7 +193,15 @@ mod tests {
         let store = latest.lock().unwrap();
         let subscriber = {
             let (latest, downlink) = (latest.clone(), downlink.clone());
-            std::thread::spawn(move || keep(&latest, &downlink, &old, pick, Instant::now()))
+            std::thread::spawn(move || {
+                keep(
+                    &latest,
+                    &downlink,
+                    (&Taken::Sealed, &old),
+                    pick,
+                    Instant::now(),
+                )
+            })
         };
         // A pause to let the subscriber thread run up to where it waits (not a measurement).
         std::thread::sleep(std::time::Duration::from_millis(100));

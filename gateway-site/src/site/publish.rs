@@ -20,16 +20,22 @@ pub enum Outbound {
     Probe,
     /// The state for the consoles (InteractiveHigh, dropped under congestion).
     State,
-    /// The state's signed body for the observers ([`gateway_core::protocol::signed_state`]):
-    /// signed here, off the control thread, and published once on the site's `state/signed`
-    /// key while any console subscribes (InteractiveHigh, dropped under congestion).
+    /// The state's signed body for the observers ([`gateway_core::protocol::signed`]): signed
+    /// here, off the control thread, and published once on the site's `state/signed` key while
+    /// any console subscribes (InteractiveHigh, dropped under congestion).
     SignedState,
     /// The 3D scene for the consoles (InteractiveLow, dropped under congestion).
     Scene,
     /// A relayed chat or telestration message (InteractiveLow, dropped under congestion).
     Proctor,
+    /// A relayed message's signed body for the observers, signed and published once on
+    /// `proctor/signed` in the proctor thread (InteractiveLow, dropped under congestion).
+    SignedProctor,
     /// The participants list (InteractiveLow, dropped under congestion).
     Roster,
+    /// The participants list's signed body for the observers, published once on
+    /// `roster/signed` (InteractiveLow, dropped under congestion).
+    SignedRoster,
     /// A log line for stderr.
     Log,
 }
@@ -39,7 +45,7 @@ pub struct Publisher {
     tx: SyncSender<(Outbound, Vec<u8>)>,
     /// Relayed proctor messages: a queue and a thread of their own, so that however much the
     /// proctors draw, the state, probes and scene never wait behind it or are dropped for it.
-    proctor_tx: SyncSender<Vec<u8>>,
+    proctor_tx: SyncSender<(Outbound, Vec<u8>)>,
     /// Messages dropped because the queue was full.
     pub dropped: u64,
     /// Of those, relayed proctor messages.
@@ -49,8 +55,8 @@ pub struct Publisher {
 impl Publisher {
     /// Queue `bytes` for publication as `kind`.
     pub fn send(&mut self, kind: Outbound, bytes: Vec<u8>) {
-        if let Outbound::Proctor = kind {
-            if self.proctor_tx.try_send(bytes).is_err() {
+        if let Outbound::Proctor | Outbound::SignedProctor = kind {
+            if self.proctor_tx.try_send((kind, bytes)).is_err() {
                 self.proctor_dropped += 1;
             }
             return;
@@ -66,8 +72,8 @@ impl Publisher {
     }
 }
 
-/// Start the publishing thread on `z`; it runs until `shutdown`. The observers' states are
-/// signed with `signer` (the site's certificate key).
+/// Start the publishing thread on `z`; it runs until `shutdown`. What the observers take
+/// signed is signed with `signer` (the site's certificate key).
 pub fn spawn(
     z: &zenoh::Session,
     space: &keys::SiteKeys,
@@ -86,19 +92,31 @@ pub fn spawn(
     };
     let state_pub = dropping(space.state(), Priority::InteractiveHigh)?;
     let signed_state_pub = dropping(space.signed_state(), Priority::InteractiveHigh)?;
-    let key_name = space.name().to_string();
     let scene_pub = dropping(space.scene(), Priority::InteractiveLow)?;
     let roster_pub = dropping(space.roster(), Priority::InteractiveLow)?;
+    let signed_roster_pub = dropping(space.signed_roster(), Priority::InteractiveLow)?;
     let proctor_pub = dropping(space.proctor_down(), Priority::InteractiveLow)?;
-    let (proctor_tx, proctor_rx) = sync_channel::<Vec<u8>>(256);
+    let signed_proctor_pub = dropping(space.signed_proctor(), Priority::InteractiveLow)?;
+    let signing = Signing {
+        signer,
+        key_name: space.name().to_string(),
+    };
+    let (proctor_tx, proctor_rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
     {
         let shutdown = shutdown.clone();
+        let signing = signing.clone();
         std::thread::Builder::new()
             .name("publish-proctor".into())
             .spawn(move || {
                 while !shutdown.load(Ordering::Relaxed) {
-                    if let Ok(bytes) = proctor_rx.recv_timeout(Duration::from_millis(100)) {
-                        let _ = proctor_pub.put(bytes).wait();
+                    match proctor_rx.recv_timeout(Duration::from_millis(100)) {
+                        Ok((Outbound::SignedProctor, body)) => {
+                            signing.publish(&signed_proctor_pub, &body)
+                        }
+                        Ok((_, bytes)) => {
+                            let _ = proctor_pub.put(bytes).wait();
+                        }
+                        Err(_) => {}
                     }
                 }
             })?;
@@ -114,12 +132,16 @@ pub fn spawn(
                     Outbound::Probe => &probe_pub,
                     Outbound::State => &state_pub,
                     Outbound::SignedState => {
-                        publish_signed_state(&signed_state_pub, &signer, &key_name, &bytes);
+                        signing.publish(&signed_state_pub, &bytes);
                         continue;
                     }
                     Outbound::Scene => &scene_pub,
                     Outbound::Roster => &roster_pub,
-                    Outbound::Proctor => continue, // its own thread
+                    Outbound::SignedRoster => {
+                        signing.publish(&signed_roster_pub, &bytes);
+                        continue;
+                    }
+                    Outbound::Proctor | Outbound::SignedProctor => continue, // its own thread
                     Outbound::Log => {
                         eprintln!("{}", String::from_utf8_lossy(&bytes));
                         continue;
@@ -139,26 +161,31 @@ pub fn spawn(
     ))
 }
 
-/// Sign the state's `body` and publish it, if any console subscribes (zenoh's matching
-/// status: nothing is signed or sent otherwise). ECDSA P-256 signing is tens of µs: it happens
-/// here, never on the control thread.
-fn publish_signed_state(
-    publisher: &zenoh::pubsub::Publisher<'static>,
-    signer: &certs::session::Signer,
-    key_name: &str,
-    body: &[u8],
-) {
-    use gateway_core::protocol::signed_state;
-    if !subscribed(publisher) {
-        return;
-    }
-    let digest = signed_state::digest(key_name, body);
-    if let Some(signed) = signer
-        .sign_digest(&digest)
-        .ok()
-        .and_then(|sig| signed_state::seal(&sig, body).ok())
-    {
-        let _ = publisher.put(signed).wait();
+/// What signs the observers' messages: the site's certificate key and its key name.
+#[derive(Clone)]
+struct Signing {
+    signer: Arc<certs::session::Signer>,
+    key_name: String,
+}
+
+impl Signing {
+    /// Sign `body` ([`gateway_core::protocol::signed::body`]) and publish it, if any console
+    /// subscribes (zenoh's matching status: nothing is signed or sent otherwise). ECDSA P-256
+    /// signing is tens of µs: it happens here, never on the control thread.
+    fn publish(&self, publisher: &zenoh::pubsub::Publisher<'static>, body: &[u8]) {
+        use gateway_core::protocol::signed;
+        if !subscribed(publisher) {
+            return;
+        }
+        let digest = signed::digest(&self.key_name, body);
+        if let Some(bytes) = self
+            .signer
+            .sign_digest(&digest)
+            .ok()
+            .and_then(|sig| signed::seal(&sig, body).ok())
+        {
+            let _ = publisher.put(bytes).wait();
+        }
     }
 }
 

@@ -5,9 +5,10 @@
 //! what the site sealed for its session: the forgeries are refused and counted, no forged state
 //! reaches its view or its recording, no forged probe is answered, and teleop runs on. The same
 //! peer answers the handshake with a forged Reject and a forged Accept; the console still opens
-//! its session with the site. An observer console, which takes the state signed once for all
-//! observers (`protocol::signed_state`), refuses the states the peer signs with its own key of
-//! the CA, with the stream id of the site's run copied from the genuine ones.
+//! its session with the site. An observer console, which takes the state and the participants
+//! list signed once for all observers (`protocol::signed`), refuses the states and lists the
+//! peer signs with its own key of the CA, with the stream id of the site's run copied from the
+//! genuine ones.
 
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -191,17 +192,23 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     let forged_signed = AtomicU64::new(0);
     for i in 0..400u64 {
         if let Some(stream) = *signed_stream.lock().unwrap() {
-            let SiteToRemote::State(state) = forged_state(1_000_000 + i) else {
-                unreachable!()
-            };
-            use gateway_core::protocol::signed_state;
-            let body = signed_state::body(stream, &state);
-            let sig = rogue_signer
-                .sign_digest(&signed_state::digest("localhost", &body))
-                .unwrap();
-            let signed = signed_state::seal(&sig, &body).unwrap();
-            rogue.put(space.signed_state(), signed).wait().unwrap();
-            forged_signed.fetch_add(1, Ordering::Relaxed);
+            use gateway_core::protocol::signed;
+            let roster = SiteToRemote::Roster(Box::new(wire::Roster {
+                site_time_ns: u64::MAX - 400 + i,
+                participants: Vec::new(),
+            }));
+            for (msg, key) in [
+                (forged_state(1_000_000 + i), space.signed_state()),
+                (roster, space.signed_roster()),
+            ] {
+                let body = signed::body(stream, &msg);
+                let sig = rogue_signer
+                    .sign_digest(&signed::digest("localhost", &body))
+                    .unwrap();
+                let bytes = signed::seal(&sig, &body).unwrap();
+                rogue.put(key, bytes).wait().unwrap();
+                forged_signed.fetch_add(1, Ordering::Relaxed);
+            }
         }
         let state = forged_state(1_000_000 + i);
         let probe = SiteToRemote::Probe(ProbeMsg {
@@ -233,11 +240,14 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
     let obs = read(&dir.0.join("observer.json"));
     let forged_signed = forged_signed.load(Ordering::Relaxed) as f64;
     let obs_refused = num(&obs, &["downlink_refused", "unauthenticated"]);
-    println!("forged signed states {forged_signed}, the observer refused {obs_refused}: {obs}");
-    // The observer got the site's signed states, refused every one the rogue signed (counted
-    // beside the 400 unsealed probes it refused too, as every console does), and believed none
-    // of them.
-    assert!(forged_signed > 300.0, "{forged_signed}");
+    println!(
+        "forged signed states and lists {forged_signed}, the observer refused {obs_refused}: {obs}"
+    );
+    // The observer got the site's signed states, refused every state and list the rogue signed
+    // (counted beside the 400 unsealed probes it refused too, as every console does), and
+    // believed none of them: a forged list believed would have become the newest, and the
+    // site's genuine ones after it refused as older.
+    assert!(forged_signed > 600.0, "{forged_signed}");
     assert!(obs_refused >= 0.9 * (forged_signed + 400.0), "{obs}");
     assert!(obs_refused <= forged_signed + 400.0, "{obs}");
     assert!(num(&obs, &["states_received"]) > 100.0, "{obs}");

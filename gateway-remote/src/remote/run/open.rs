@@ -262,7 +262,14 @@ impl CommandLoop {
                 Err(e) => eprintln!("remote: no viewer on {addr}: {e}"),
             }
         }
-        let _relayed = relay_proctoring(&z, &space, &downlink, &current, console.as_ref())?;
+        let _relayed = relay_proctoring(
+            &z,
+            &space,
+            identity.role,
+            &downlink,
+            &current,
+            console.as_ref(),
+        )?;
         let beat_up = proctor_publisher(&z, &space)?;
         let realtime = set_realtime_priority(40);
         if !realtime && config.status_every.is_some() {
@@ -406,7 +413,7 @@ fn subscribe_to_site(
     let received = Arc::new(AtomicU64::new(0));
     let arrivals = Arc::new(Mutex::new(crate::remote::StateArrivals::default()));
     let stream = Arc::new(Mutex::new(ChannelStats::default()));
-    let views = site_views(z, space, downlink)?;
+    let views = site_views(z, space, role, downlink)?;
     let states = {
         let (latest, count, arrivals, stream) = (
             latest.clone(),
@@ -416,30 +423,23 @@ fn subscribe_to_site(
         );
         let sink = sink.clone();
         let clock = clocks.clock;
-        crate::remote::downlink::subscribe_states(
-            z,
-            space,
-            role,
-            downlink,
-            views.scene.clone(),
-            move |s| {
-                count.fetch_add(1, Ordering::Relaxed);
-                if let Ok(mut a) = arrivals.lock() {
-                    a.on_state(s.seq, gateway_link::clock::unix_nanos());
-                }
-                let now_ns = clock.at(Instant::now()).as_nanos();
-                if let Ok(mut c) = stream.lock() {
-                    c.on_packet(s.seq, s.site_time_ns as i64, now_ns as i64);
-                }
-                sink.on_state(s.site_time_ns, now_ns, s.rtt_ns);
-                if let Some(rec) = &rec {
-                    rec.record(topics::REMOTE_SITE_STATE, clock.now(), (*s).clone());
-                }
-                if let Ok(mut l) = latest.lock() {
-                    *l = Some((*s, Instant::now()));
-                }
-            },
-        )?
+        crate::remote::downlink::subscribe_states(z, space, role, downlink, move |s| {
+            count.fetch_add(1, Ordering::Relaxed);
+            if let Ok(mut a) = arrivals.lock() {
+                a.on_state(s.seq, gateway_link::clock::unix_nanos());
+            }
+            let now_ns = clock.at(Instant::now()).as_nanos();
+            if let Ok(mut c) = stream.lock() {
+                c.on_packet(s.seq, s.site_time_ns as i64, now_ns as i64);
+            }
+            sink.on_state(s.site_time_ns, now_ns, s.rtt_ns);
+            if let Some(rec) = &rec {
+                rec.record(topics::REMOTE_SITE_STATE, clock.now(), (*s).clone());
+            }
+            if let Ok(mut l) = latest.lock() {
+                *l = Some((*s, Instant::now()));
+            }
+        })?
     };
     Ok(FromSiteFeeds {
         latest,
@@ -506,11 +506,12 @@ fn spawn_probe_replies(
 }
 
 /// Chat and telestration (issue #15): the page's messages sealed with this session's key on
-/// the proctor key (never the command key), and what the site relays to the page (the
-/// subscriber returned lives as long as it is held).
+/// the proctor key (never the command key), and what the site relays to the page, as a console
+/// of `role` takes it (the subscriber returned lives as long as it is held).
 fn relay_proctoring(
     z: &zenoh::Session,
     space: &SiteKeys,
+    role: Role,
     downlink: &Downlink,
     current: &Arc<RwLock<Current>>,
     console: Option<&Arc<Console>>,
@@ -536,16 +537,11 @@ fn relay_proctoring(
                 }
             })?;
     }
-    let downlink = downlink.clone();
     let console = console.cloned();
-    z.declare_subscriber(space.proctor_down())
-        .callback(move |sample| {
-            if let (Some(SiteToRemote::Proctor(r)), Some(c)) =
-                (downlink.open(&sample.payload().to_bytes()), &console)
-            {
-                c.on_relayed(*r);
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscriber: {e}"))
+    let keys = (space.proctor_down(), space.signed_proctor());
+    crate::remote::downlink::subscribe(z, space, role, downlink, keys, move |m| {
+        if let (SiteToRemote::Proctor(r), Some(c)) = (m, &console) {
+            c.on_relayed(*r);
+        }
+    })
 }

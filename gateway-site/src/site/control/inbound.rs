@@ -123,10 +123,11 @@ impl ControlLoop {
                     if let Some(rec) = &self.wiring.recorder {
                         self.telestration.record(rec, at, &relayed);
                     }
-                    let sealed = self
-                        .gate
-                        .seal_for_all(&SiteToRemote::Proctor(Box::new(relayed)));
-                    self.wiring.publisher.send(Outbound::Proctor, sealed);
+                    self.publish_to_all(
+                        SiteToRemote::Proctor(Box::new(relayed)),
+                        Outbound::Proctor,
+                        Outbound::SignedProctor,
+                    );
                 }
                 Err(e) => {
                     *self.report.proctor.refused.entry(e.name()).or_default() += 1;

@@ -89,6 +89,16 @@ impl ControlLoop {
         }
     }
 
+    /// `msg` for every console: signed once for every observer (the signing is the publishing
+    /// thread's) as `signed`, and sealed for every other open session as `sealed`: each console
+    /// checks it came from this site (`protocol::signed`, `wire::seal`).
+    pub(super) fn publish_to_all(&mut self, msg: SiteToRemote, sealed: Outbound, signed: Outbound) {
+        let body = gateway_core::protocol::signed::body(self.state_stream, &msg);
+        self.wiring.publisher.send(signed, body);
+        let bytes = self.gate.seal_for_all_but_observers(&msg);
+        self.wiring.publisher.send(sealed, bytes);
+    }
+
     /// The state for the consoles at its rate; the status line at its.
     pub(super) fn publish(
         &mut self,
@@ -105,13 +115,11 @@ impl ControlLoop {
                 fk,
                 self.last_accepted_seq,
             );
-            // Signed once for every observer (the signing is the publishing thread's), and
-            // sealed for every other open session: each console checks it came from this site.
-            let body = gateway_core::protocol::signed_state::body(self.state_stream, &state);
-            self.wiring.publisher.send(Outbound::SignedState, body);
-            let msg = SiteToRemote::State(Box::new(state));
-            let sealed = self.gate.seal_for_all_but_observers(&msg);
-            self.wiring.publisher.send(Outbound::State, sealed);
+            self.publish_to_all(
+                SiteToRemote::State(Box::new(state)),
+                Outbound::State,
+                Outbound::SignedState,
+            );
         }
         if self.report.ticks.is_multiple_of(self.scene_every) {
             let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
@@ -146,10 +154,11 @@ impl ControlLoop {
                 site_time_ns: now.as_nanos(),
                 participants: self.roster.clone(),
             };
-            let sealed = self
-                .gate
-                .seal_for_all(&SiteToRemote::Roster(Box::new(roster)));
-            self.wiring.publisher.send(Outbound::Roster, sealed);
+            self.publish_to_all(
+                SiteToRemote::Roster(Box::new(roster)),
+                Outbound::Roster,
+                Outbound::SignedRoster,
+            );
         }
         let Some(every) = self.status_every else {
             return;

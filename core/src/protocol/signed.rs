@@ -1,0 +1,336 @@
+//! What the site publishes once for every observer console (issue #18), signed by the site:
+//! the state, the participants list and the relayed chat and telestration.
+//!
+//! Every console must believe only what the site sent. For the consoles that may act on it
+//! (operators, staff) a message is sealed per session ([`super::wire::seal`]): one HMAC tag for
+//! each, which also ties it to that session. For observers that tag costs the site's uplink 40
+//! bytes per observer on every message, and a router copies the whole list to each: 32
+//! observers were 207.8 kB/s of uplink through a router against 54.0 kB/s for one
+//! (docs/scale.md). Observers therefore take these messages signed once with the key of the
+//! site's certificate, as the frames through the routers are ([`crate::fluoro::sealed`], the
+//! same layout under the magic `TSGD`):
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 0–3 | magic `TSGD` |
+//! | 4 | version 1 |
+//! | 5 | signature length `n` |
+//! | 6 … 6+n | ECDSA P-256 SHA-256 signature, ASN.1 DER, over the label `TSG-DOWN-1`, the site's key name and the rest |
+//! | 6+n … 14+n | the stream, `u64` little-endian (random per run of the site) |
+//! | 14+n … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Roster` or `Proctor`) |
+//!
+//! A signature says who made a message, not when, nor for which run of the site or for which
+//! session: a router could replay the messages of an earlier run, whose numbers may be higher
+//! than the new run's. The site's scene, sealed per session, names the stream of this run
+//! ([`super::site_to_remote::SiteScene::state_stream`]); an observer believes only messages of
+//! the stream its own session's latest scene named ([`Binding`]), and of each kind only one
+//! newer than the newest it has (by the state's and the relayed message's sequence numbers and
+//! the participants list's site time, each counted up by the site).
+
+use super::wire::{self, SiteToRemote};
+use super::SessionId;
+use crate::fluoro::sealed::{self, MAX_SIGNATURE_LEN};
+use crate::fluoro::FrameError;
+
+const MAGIC: [u8; 4] = *b"TSGD";
+const LABEL: &[u8] = b"TSG-DOWN-1";
+
+/// Why a signed message is not believed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Refusal {
+    /// Not a signed message, a version this build does not read, or a signature that does not
+    /// hold for this site's key.
+    #[error("signed message: {0}")]
+    Seal(FrameError),
+    /// Signed, but of a stream this session's latest sealed scene does not name (another run
+    /// of the site, or no scene yet).
+    #[error("signed message of a stream the site's scene does not name")]
+    Unbound,
+    /// Signed, but not a message the site signs (a state, a participants list, a relayed
+    /// proctor message), or not one this build reads.
+    #[error("signed message is not a state, participants list or relayed message")]
+    NotSignable,
+    /// Not newer than the newest of its kind believed.
+    #[error("signed message not newer than the newest of its kind")]
+    Old,
+}
+
+impl Refusal {
+    /// A short name for counts.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Refusal::Seal(FrameError::Signature) => "signature",
+            Refusal::Seal(_) => "seal",
+            Refusal::Unbound => "unbound_stream",
+            Refusal::NotSignable => "not_signable",
+            Refusal::Old => "old",
+        }
+    }
+
+    /// Whether the message was forged or altered on the way (a signature that does not hold,
+    /// or a signed body that is not a message the site signs), not merely late or of another
+    /// run.
+    pub fn forged(&self) -> bool {
+        matches!(self, Refusal::Seal(_) | Refusal::NotSignable)
+    }
+}
+
+/// The kinds of message the site signs once, each numbered in its own order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// [`SiteToRemote::State`], by its `seq`.
+    State,
+    /// [`SiteToRemote::Roster`], by its `site_time_ns`.
+    Roster,
+    /// [`SiteToRemote::Proctor`], by the relay's `seq`.
+    Proctor,
+}
+
+impl Kind {
+    const ALL: usize = 3;
+
+    /// The kind of `msg` and its number in that kind's order, if the site signs it.
+    pub fn of(msg: &SiteToRemote) -> Option<(Kind, u64)> {
+        match msg {
+            SiteToRemote::State(s) => Some((Kind::State, s.seq)),
+            SiteToRemote::Roster(r) => Some((Kind::Roster, r.site_time_ns)),
+            SiteToRemote::Proctor(p) => Some((Kind::Proctor, p.seq)),
+            _ => None,
+        }
+    }
+}
+
+/// What the site signs for `stream`: the stream and the message.
+pub fn body(stream: u64, msg: &SiteToRemote) -> Vec<u8> {
+    let msg = wire::encode_site_to_remote(msg);
+    let mut b = Vec::with_capacity(8 + msg.len());
+    b.extend_from_slice(&stream.to_le_bytes());
+    b.extend_from_slice(&msg);
+    b
+}
+
+/// The digest the site's key signs for `body` at the site named `site`.
+pub fn digest(site: &str, body: &[u8]) -> [u8; 32] {
+    sealed::digest_with(LABEL, site, body)
+}
+
+/// The signed message: prefix, `signature` (over [`digest`]), then `body`.
+pub fn seal(signature: &[u8], body: &[u8]) -> Result<Vec<u8>, Refusal> {
+    if signature.len() > MAX_SIGNATURE_LEN {
+        return Err(Refusal::Seal(FrameError::Seal));
+    }
+    sealed::seal_with(MAGIC, signature, body).map_err(Refusal::Seal)
+}
+
+/// Check `bytes` from the site named `site`, whose certificate's public key is `public_key`:
+/// its stream and message if the site signed it (whether to believe it is [`Binding`]'s).
+/// Stateless, so that a console checks signatures without holding a lock.
+pub fn open(bytes: &[u8], site: &str, public_key: &[u8]) -> Result<(u64, SiteToRemote), Refusal> {
+    let body = sealed::open_with(MAGIC, LABEL, bytes, site, public_key).map_err(Refusal::Seal)?;
+    let (stream, msg) = body.split_first_chunk::<8>().ok_or(Refusal::NotSignable)?;
+    let msg = wire::decode_site_to_remote(msg).map_err(|_| Refusal::NotSignable)?;
+    if Kind::of(&msg).is_none() {
+        return Err(Refusal::NotSignable);
+    }
+    Ok((u64::from_le_bytes(*stream), msg))
+}
+
+/// Which signed messages an observer believes: of the stream its session's latest sealed scene
+/// named, and of each kind newer than the newest believed. Until a scene of the session in use
+/// has named one, none.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Binding {
+    /// The stream the latest sealed scene named, and the session it was sealed for.
+    bound: Option<(SessionId, u64)>,
+    /// The newest believed of each kind: its stream and number (kept across sessions, so that
+    /// the same run's older messages stay refused after a re-handshake).
+    newest: [Option<(u64, u64)>; Kind::ALL],
+}
+
+impl Binding {
+    /// A scene sealed for `session` named `stream` (None: an older site that names none).
+    pub fn on_scene(&mut self, session: SessionId, stream: Option<u64>) {
+        self.bound = stream.map(|s| (session, s));
+    }
+
+    /// Whether to believe `msg` of `stream`, opened ([`open`]) while `session` was in use; if
+    /// so it is now the newest of its kind.
+    pub fn admit(
+        &mut self,
+        session: SessionId,
+        stream: u64,
+        msg: &SiteToRemote,
+    ) -> Result<(), Refusal> {
+        if self.bound != Some((session, stream)) {
+            return Err(Refusal::Unbound);
+        }
+        let (kind, n) = Kind::of(msg).ok_or(Refusal::NotSignable)?;
+        let newest = &mut self.newest[kind as usize];
+        if newest.is_some_and(|(s, m)| s == stream && n <= m) {
+            return Err(Refusal::Old);
+        }
+        *newest = Some((stream, n));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fluoro::sealed::tests::key;
+    use crate::protocol::site_to_remote::{ProbeMsg, Roster, SiteState};
+    use ring::rand::SystemRandom;
+    use ring::signature::{EcdsaKeyPair, KeyPair};
+
+    fn state(seq: u64) -> SiteState {
+        SiteState {
+            seq,
+            site_time_ns: seq * 10_000_000,
+            state: 3,
+            authority: None,
+            reasons: 0,
+            limits: 0,
+            speed_scale: 1.0,
+            latency_scale: 1.0,
+            view_scale: 1.0,
+            rtt_ns: None,
+            view_age_ns: Some(80_000_000),
+            q: [0.1; 7],
+            magnet_position: [0.0, 0.0, 0.3],
+            magnet_axis: [0.0, 0.0, 1.0],
+            guidewire: [0.0; 2],
+            catheter: [0.0; 2],
+            target_field_t: 0.03,
+            clearance_m: 0.1,
+            condition_number: 4.0,
+            last_accepted_seq: 0,
+            accepted: 0,
+            rejected: [0; 8],
+        }
+    }
+
+    fn signed(k: &EcdsaKeyPair, site: &str, stream: u64, msg: &SiteToRemote) -> Vec<u8> {
+        let b = body(stream, msg);
+        let sig = k.sign(&SystemRandom::new(), &digest(site, &b)).unwrap();
+        seal(sig.as_ref(), &b).unwrap()
+    }
+
+    fn st(seq: u64) -> SiteToRemote {
+        SiteToRemote::State(Box::new(state(seq)))
+    }
+
+    fn roster(t: u64) -> SiteToRemote {
+        SiteToRemote::Roster(Box::new(Roster {
+            site_time_ns: t,
+            participants: Vec::new(),
+        }))
+    }
+
+    /// Open and admit, as a console does.
+    fn believe(
+        b: &mut Binding,
+        session: SessionId,
+        bytes: &[u8],
+        site: &str,
+        pk: &[u8],
+    ) -> Result<SiteToRemote, Refusal> {
+        let (stream, msg) = open(bytes, site, pk)?;
+        b.admit(session, stream, &msg)?;
+        Ok(msg)
+    }
+
+    #[test]
+    fn an_observer_believes_the_sites_messages_of_its_run_in_order_and_nothing_else() {
+        let (site, other) = (key(), key());
+        let pk = site.public_key().as_ref();
+        let (s1, s2) = (SessionId(1), SessionId(2));
+        let mut b = Binding::default();
+        let s5 = signed(&site, "a", 7, &st(5));
+        // No scene yet: no stream named, nothing believed.
+        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Err(Refusal::Unbound));
+        b.on_scene(s1, Some(7));
+        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Ok(st(5)));
+        // The same again, or an older one: not newer.
+        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Err(Refusal::Old));
+        let s4 = signed(&site, "a", 7, &st(4));
+        assert_eq!(believe(&mut b, s1, &s4, "a", pk), Err(Refusal::Old));
+        // Each kind in its own order: a participants list numbered below the newest state's is
+        // believed, then not again.
+        let r3 = signed(&site, "a", 7, &roster(3));
+        assert_eq!(believe(&mut b, s1, &r3, "a", pk), Ok(roster(3)));
+        assert_eq!(believe(&mut b, s1, &r3, "a", pk), Err(Refusal::Old));
+        // Another site's key; this site's state shown in another site's space; one bit off.
+        let s6 = signed(&site, "a", 7, &st(6));
+        let forged = signed(&other, "a", 7, &st(6));
+        let refused = |r: Result<SiteToRemote, Refusal>| r.map_err(|e| (e.name(), e.forged()));
+        assert_eq!(
+            refused(believe(&mut b, s1, &forged, "a", pk)),
+            Err(("signature", true))
+        );
+        assert_eq!(
+            refused(believe(&mut b, s1, &s6, "b", pk)),
+            Err(("signature", true))
+        );
+        let mut flipped = s6.clone();
+        let last = flipped.len() - 1;
+        flipped[last] ^= 1;
+        assert_eq!(
+            refused(believe(&mut b, s1, &flipped, "a", pk)),
+            Err(("signature", true))
+        );
+        assert_eq!(believe(&mut b, s1, &s6, "a", pk), Ok(st(6)));
+        // A re-handshake with the same run: the stream was named for the old session, so
+        // nothing is believed for the new one until its own scene names it; an older state of
+        // the run that a router holds back and replays stays refused after that.
+        let s7 = signed(&site, "a", 7, &st(7));
+        assert_eq!(believe(&mut b, s2, &s7, "a", pk), Err(Refusal::Unbound));
+        b.on_scene(s2, Some(7));
+        assert_eq!(believe(&mut b, s2, &s5, "a", pk), Err(Refusal::Old));
+        assert_eq!(believe(&mut b, s2, &s7, "a", pk), Ok(st(7)));
+        // The site restarted: its new run's scene names a new stream. A replayed state of the
+        // old run (numbered far higher) is refused; the new run's first state is believed.
+        let replayed = signed(&site, "a", 7, &st(90_000));
+        b.on_scene(s2, Some(8));
+        assert_eq!(
+            believe(&mut b, s2, &replayed, "a", pk),
+            Err(Refusal::Unbound)
+        );
+        assert!(!Refusal::Unbound.forged() && !Refusal::Old.forged());
+        assert_eq!(
+            believe(&mut b, s2, &signed(&site, "a", 8, &st(1)), "a", pk),
+            Ok(st(1))
+        );
+        // A scene that names no stream unbinds.
+        b.on_scene(s2, None);
+        let s2_ = signed(&site, "a", 8, &st(2));
+        assert_eq!(believe(&mut b, s2, &s2_, "a", pk), Err(Refusal::Unbound));
+    }
+
+    #[test]
+    fn malformed_signed_messages_are_refused_without_panicking() {
+        let site = key();
+        let pk = site.public_key().as_ref();
+        for bytes in [&b""[..], b"TSGD", b"TSGD\x01\x00", b"TSGS\x01\x01x"] {
+            assert!(matches!(open(bytes, "a", pk), Err(Refusal::Seal(_))));
+        }
+        // Signed by the site but not a message it signs: a body too short for a stream, junk,
+        // or a message it only ever seals per session (a probe).
+        let probe = wire::encode_site_to_remote(&SiteToRemote::Probe(ProbeMsg {
+            session: SessionId(1),
+            id: 1,
+            t1_ns: 1,
+        }));
+        for body in [
+            vec![1u8; 4],
+            [1u64.to_le_bytes().to_vec(), b"junk".to_vec()].concat(),
+            [1u64.to_le_bytes().to_vec(), probe].concat(),
+        ] {
+            let sig = site
+                .sign(&SystemRandom::new(), &digest("a", &body))
+                .unwrap();
+            let bytes = seal(sig.as_ref(), &body).unwrap();
+            assert_eq!(open(&bytes, "a", pk), Err(Refusal::NotSignable));
+        }
+        assert!(seal(&[1; 73], b"x").is_err());
+    }
+}
