@@ -162,6 +162,11 @@ pub struct Cli {
     /// operator certificate), not on start nor whenever it is free.
     #[arg(long)]
     pub ask_when_told: bool,
+    /// Send a live pointer on plane A every this many milliseconds without a page (at least
+    /// 25: the site relays 40 proctor messages a second from one console), for measuring how
+    /// annotations reach the other consoles (`netem-tests fanout --annotate`).
+    #[arg(long)]
+    pub point_every_ms: Option<u64>,
 }
 
 /// The exit code when the remote never had a session with the site (it could not connect, or
@@ -228,6 +233,7 @@ pub fn run_cli(cli: Cli) -> ExitCode {
         viewer: (!cli.no_viewer).then_some(cli.viewer),
         igtl: cli.igtl,
         ask_for_authority: !cli.ask_when_told,
+        point_every: cli.point_every_ms.map(Duration::from_millis),
         #[cfg(feature = "fault-injection")]
         faults: match faults(
             cli.inject,

@@ -44,28 +44,77 @@ pub struct FanoutPoint {
     pub observer_age_ms: [f64; 2],
     /// How much later than the quickest observer the first and the last observer to join got
     /// each site state (None with one observer).
-    pub state_lag: Option<StateLag>,
+    pub state_lag: Option<ObserverTimes>,
+    /// With `--annotate`: how much later than the quickest observer each got the same relayed
+    /// pointer (None with one observer, or without).
+    pub annotation_lag: Option<ObserverTimes>,
+    /// With `--annotate`: the pointer console's send → each observer's arrival
+    /// ([`annotation_delay`]).
+    pub annotation_delay: Option<ObserverTimes>,
 }
 
-/// How much later than the quickest of the observers each got the same site state, ms, over
-/// the states every observer got (their reports' `state_arrivals`, wall-clock times on this
-/// one machine): the site's fan-out to the 32nd observer against the first (issue #18).
+/// Times of the same messages at each observer, ms: the first and the last observer to join
+/// and all of them (the site's fan-out to the 32nd observer against the first, issue #18).
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct StateLag {
-    /// States every observer got.
-    pub states: usize,
+pub struct ObserverTimes {
+    /// Messages timed.
+    pub messages: usize,
     /// The first observer to join: p50, p99.
     pub first_ms: [f64; 2],
     /// The last observer to join: p50, p99.
     pub last_ms: [f64; 2],
-    /// Across every observer and state: p50, p99, max.
+    /// Across every observer and message: p50, p99, max.
     pub all_ms: [f64; 3],
 }
 
-/// [`StateLag`] from each observer's `[seq, unix ns]` arrivals, in the order they joined; None
-/// with fewer than two observers or no state that all of them got.
-pub fn state_lag(arrivals: &[Vec<[u64; 2]>]) -> Option<StateLag> {
-    use gateway_link::stats::Distribution;
+impl ObserverTimes {
+    /// From each observer's times in ms, in the order they joined; None without any.
+    fn of(per: &[Vec<f64>], messages: usize) -> Option<ObserverTimes> {
+        use gateway_link::stats::Distribution;
+        let dist = |v: &mut dyn Iterator<Item = f64>| {
+            let mut d = Distribution::millis();
+            v.for_each(|x| d.record_ms(x));
+            d.p50_p99_max()
+        };
+        let two = |v: &[f64]| {
+            let [p50, p99, _] = dist(&mut v.iter().copied());
+            [p50, p99]
+        };
+        if messages == 0 || per.iter().all(Vec::is_empty) {
+            return None;
+        }
+        Some(ObserverTimes {
+            messages,
+            first_ms: two(per.first()?),
+            last_ms: two(per.last()?),
+            all_ms: dist(&mut per.iter().flatten().copied()),
+        })
+    }
+}
+
+/// A proctor's pointer from the console that sent it to each observer, from the pointer
+/// console's `[relay seq, unix ns]` sends (the site's relay number of each pointer it relayed
+/// back to that console) and each observer's `[relay seq, unix ns]` arrivals in the order they
+/// joined (all on this machine's one wall clock); None if nothing matched.
+pub fn annotation_delay(sent: &[[u64; 2]], arrivals: &[Vec<[u64; 2]>]) -> Option<ObserverTimes> {
+    let sent: std::collections::HashMap<u64, u64> = sent.iter().map(|&[n, t]| (n, t)).collect();
+    let per: Vec<Vec<f64>> = arrivals
+        .iter()
+        .map(|list| {
+            list.iter()
+                .filter_map(|[seq, at]| Some(at.saturating_sub(*sent.get(seq)?) as f64 * 1e-6))
+                .collect()
+        })
+        .collect();
+    ObserverTimes::of(&per, sent.len())
+}
+
+/// How much later than the quickest of the observers each got the same site state (or relayed
+/// annotation), over those every observer got, from each observer's `[seq, unix ns]` arrivals
+/// (their reports' `state_arrivals` or `relayed_arrivals`, wall-clock times on this one
+/// machine) in the order they joined; None with fewer than two observers or no message that all
+/// of them got.
+pub fn state_lag(arrivals: &[Vec<[u64; 2]>]) -> Option<ObserverTimes> {
     use std::collections::BTreeMap;
     if arrivals.len() < 2 {
         return None;
@@ -78,38 +127,19 @@ pub fn state_lag(arrivals: &[Vec<[u64; 2]>]) -> Option<StateLag> {
                 .or_insert_with(|| vec![None; arrivals.len()])[i] = Some(at);
         }
     }
-    let (mut first, mut last, mut all) = (
-        Distribution::millis(),
-        Distribution::millis(),
-        Distribution::millis(),
-    );
-    let mut states = 0;
+    let mut per = vec![Vec::new(); arrivals.len()];
+    let mut messages = 0;
     for times in by_seq.values() {
         let Some(times) = times.iter().copied().collect::<Option<Vec<u64>>>() else {
             continue;
         };
         let quickest = times.iter().copied().min().unwrap_or(0);
-        let lag = |t: u64| t.saturating_sub(quickest) as f64 * 1e-6;
-        first.record_ms(lag(times[0]));
-        last.record_ms(lag(times[times.len() - 1]));
-        for &t in &times {
-            all.record_ms(lag(t));
+        for (i, &t) in times.iter().enumerate() {
+            per[i].push(t.saturating_sub(quickest) as f64 * 1e-6);
         }
-        states += 1;
+        messages += 1;
     }
-    if states == 0 {
-        return None;
-    }
-    let two = |d: &Distribution| {
-        let [p50, p99, _] = d.p50_p99_max();
-        [p50, p99]
-    };
-    Some(StateLag {
-        states,
-        first_ms: two(&first),
-        last_ms: two(&last),
-        all_ms: all.p50_p99_max(),
-    })
+    ObserverTimes::of(&per, messages)
 }
 
 /// The namespace and the veth pair, removed when dropped.
@@ -235,22 +265,35 @@ fn site(
 /// Side of the simulated planes with video, pixels.
 const VIDEO_PIXELS: usize = 512;
 
+/// Every how many ms the `--annotate` pointer console points: 20 a second, a hand's motion as
+/// the console page sends it (at most the site's 40 a second per sender,
+/// `gateway_core::proctor::RATE_PER_S`).
+const POINT_EVERY_MS: u64 = 50;
+
+/// Observer console `i` (the pointer console with `i` = None).
 fn observer(
     exe: &Path,
     pki: &Path,
     dir: &Path,
     connect: &str,
-    i: usize,
+    i: Option<usize>,
     video: &str,
 ) -> anyhow::Result<Child> {
+    let i = i.map_or("pointer".to_string(), |i| i.to_string());
     let script = dir.join("idle.toml");
     if !script.exists() {
         std::fs::write(&script, "[[segments]]\nt_s = 0.0\n")?;
     }
     let _ = std::fs::remove_file(dir.join(format!("observer-{i}.json")));
-    Command::new(exe)
-        .args(["remote", "--quiet", "--no-viewer", "--identity", "observer"])
-        .args(["--connect", connect, "--site-name", SITE_IP])
+    let mut c = Command::new(exe);
+    c.args(["remote", "--quiet", "--no-viewer"]);
+    if i == "pointer" {
+        c.args(["--identity", "pointer"]);
+        c.args(["--point-every-ms", &POINT_EVERY_MS.to_string()]);
+    } else {
+        c.args(["--identity", "observer"]);
+    }
+    c.args(["--connect", connect, "--site-name", SITE_IP])
         .args(["--video-connect", &format!("{SITE_IP}:{}", SITE_PORT + 1)])
         .args(["--video", video])
         .arg("--report")
@@ -280,7 +323,21 @@ fn pki(dir: &Path) -> anyhow::Result<PathBuf> {
     }
     let site = ca.issue(certs::Role::Site, 2, &[SITE_IP.to_string()])?;
     certs::pki::write_identity(&pki, "site", &site)?;
+    // The `--annotate` pointer console: a proctor of its own (the observers share one
+    // certificate, which holds at most half the site's sessions, `Gate::MAX_SESSIONS_PER_CERTIFICATE`).
+    let pointer = ca.issue(certs::Role::Observer, 2, &[])?;
+    certs::pki::write_identity(&pki, "pointer", &pointer)?;
     Ok(pki)
+}
+
+/// What a fan-out run measures besides the uplink.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FanoutOptions {
+    /// Fluoroscopy on (both planes).
+    pub video: bool,
+    /// One more console (an observer's certificate) points on plane A 20 times a second, and
+    /// the observers' arrivals of what the site relays are compared ([`annotation_delay`]).
+    pub annotate: bool,
 }
 
 /// Measure for each count in `counts`, direct and through a router, over `window_s` each.
@@ -288,7 +345,7 @@ pub fn run(
     exe: &Path,
     counts: &[usize],
     window_s: f64,
-    video: bool,
+    opts: FanoutOptions,
 ) -> anyhow::Result<Vec<FanoutPoint>> {
     let dir = std::env::temp_dir().join(format!("netem-fanout-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -298,7 +355,7 @@ pub fn run(
     let mut points = Vec::new();
     for router in [false, true] {
         for &n in counts {
-            points.push(point(exe, &ns, &dir, &pki, n, router, window_s, video)?);
+            points.push(point(exe, &ns, &dir, &pki, n, router, window_s, opts)?);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -314,7 +371,7 @@ fn point(
     n: usize,
     via_router: bool,
     window_s: f64,
-    video: bool,
+    FanoutOptions { video, annotate }: FanoutOptions,
 ) -> anyhow::Result<FanoutPoint> {
     let site_started = Instant::now();
     let mut site = site(exe, ns, dir, pki, 600.0, video)?;
@@ -347,9 +404,17 @@ fn point(
             r.endpoint.clone()
         });
     let path = if via_router { "zenoh" } else { "link" };
+    let pointer = if annotate {
+        Some(observer(exe, pki, dir, &connect, None, path)?)
+    } else {
+        None
+    };
     let mut observers = Vec::new();
     for i in 0..n {
-        observers.push((observer(exe, pki, dir, &connect, i, path)?, Instant::now()));
+        observers.push((
+            observer(exe, pki, dir, &connect, Some(i), path)?,
+            Instant::now(),
+        ));
     }
     // Every observer hand-shakes and settles.
     std::thread::sleep(Duration::from_secs_f64(3.0 + 0.1 * n as f64));
@@ -368,7 +433,7 @@ fn point(
         }
     }
     let mut seen = Vec::new();
-    let mut arrivals = Vec::new();
+    let (mut arrivals, mut relayed) = (Vec::new(), Vec::new());
     for (i, (mut o, started)) in observers.into_iter().enumerate() {
         let by = Instant::now() + Duration::from_secs(10);
         while o.try_wait()?.is_none() && Instant::now() < by {
@@ -384,11 +449,15 @@ fn point(
         let shown = |p: usize| r["fluoro"]["shown"][p].as_f64().unwrap_or(0.0);
         let age = |k: usize| r["fluoro"]["age_ms"][k].as_f64().unwrap_or(f64::NAN);
         seen.push(((shown(0) + shown(1)) / 2.0 / lived, age(0), age(1)));
-        arrivals.push(
-            serde_json::from_value::<Vec<[u64; 2]>>(r["state_arrivals"].clone())
-                .unwrap_or_default(),
-        );
+        arrivals.push(pairs(&r["state_arrivals"]));
+        relayed.push(pairs(&r["relayed_arrivals"]));
     }
+    let sent = match pointer {
+        Some(p) => Some(pairs(
+            &stop_for_report(p, &dir.join("observer-pointer.json"))?["pointers_sent"],
+        )),
+        None => None,
+    };
     drop(router);
     // SIGINT: the site writes its report (the sessions it established) and exits.
     // SAFETY: signalling our own child.
@@ -399,7 +468,19 @@ fn point(
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("site.json")).unwrap_or_default())
             .unwrap_or_default();
-    let observer_sessions = report["sessions"]["observer"].as_u64().unwrap_or(0) as usize;
+    let observer_sessions =
+        report["sessions"]["observer"].as_u64().unwrap_or(0) as usize - usize::from(annotate);
+    let annotation_delay = sent
+        .as_ref()
+        .and_then(|sent| annotation_delay(sent, &relayed));
+    anyhow::ensure!(
+        !annotate || annotation_delay.is_some(),
+        "no relayed pointer of the {} the pointer console saw relayed reached an observer \
+         (the site relayed {}, refused {})",
+        sent.as_ref().map_or(0, Vec::len),
+        report["proctor"]["relayed"],
+        report["proctor"]["refused"]
+    );
     let site_frames = report["fluoro"]["frames_sent"][0].as_f64().unwrap_or(0.0)
         + report["fluoro"]["frames_sent"][1].as_f64().unwrap_or(0.0);
     let fps: Vec<f64> = seen.iter().map(|s| s.0).collect();
@@ -431,7 +512,32 @@ fn point(
             seen.iter().map(|s| s.2).fold(f64::NAN, f64::max),
         ],
         state_lag: state_lag(&arrivals),
+        annotation_lag: if annotate { state_lag(&relayed) } else { None },
+        annotation_delay,
     })
+}
+
+/// `[u64; 2]` pairs from a report's list (none if it has none).
+fn pairs(v: &serde_json::Value) -> Vec<[u64; 2]> {
+    serde_json::from_value(v.clone()).unwrap_or_default()
+}
+
+/// SIGINT `child`, wait up to 10 s for it to write its report at `path`, and read it.
+fn stop_for_report(mut child: Child, path: &Path) -> anyhow::Result<serde_json::Value> {
+    // SAFETY: signalling our own child.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let by = Instant::now() + Duration::from_secs(10);
+    while child.try_wait()?.is_none() && Instant::now() < by {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    Ok(std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default())
 }
 
 #[cfg(test)]
@@ -449,12 +555,32 @@ mod tests {
             vec![[1, 106 * ms], [2, 200 * ms], [3, 304 * ms]],
         ];
         let lag = state_lag(&a).unwrap();
-        assert_eq!(lag.states, 2);
+        assert_eq!(lag.messages, 2);
         assert!((lag.all_ms[2] - 6.0).abs() < 0.1, "{lag:?}");
         // The first: 0 and 1 ms late; the last: 6 and 0.
         assert!(lag.first_ms[1] <= 1.1 && lag.first_ms[1] >= 0.9, "{lag:?}");
         assert!((lag.last_ms[1] - 6.0).abs() < 0.1, "{lag:?}");
         assert_eq!(state_lag(&a[..1]), None);
         assert_eq!(state_lag(&[vec![[1, 0]], vec![[2, 0]]]), None);
+    }
+
+    #[test]
+    fn an_annotations_delay_runs_from_its_send_to_each_observers_arrival_of_the_same_number() {
+        let ms = 1_000_000;
+        // Relayed pointers 1..=3 sent at 100, 150, 200 ms; the first observer got 1 and 2 after
+        // 4 and 5 ms, the last 1..=3 after 10, 12 and 30 ms; a relay number the pointer
+        // console did not send (another's message) is ignored.
+        let sent = [[1, 100 * ms], [2, 150 * ms], [3, 200 * ms]];
+        let a = vec![
+            vec![[1, 104 * ms], [2, 155 * ms], [9, 999 * ms]],
+            vec![[1, 110 * ms], [2, 162 * ms], [3, 230 * ms]],
+        ];
+        let d = annotation_delay(&sent, &a).unwrap();
+        assert_eq!(d.messages, 3);
+        assert!((d.first_ms[1] - 5.0).abs() < 0.1, "{d:?}");
+        assert!((d.last_ms[0] - 12.0).abs() < 0.1, "{d:?}");
+        assert!((d.all_ms[2] - 30.0).abs() < 0.1, "{d:?}");
+        assert_eq!(annotation_delay(&sent, &[vec![[7, 0]]]), None);
+        assert_eq!(annotation_delay(&[], &a), None);
     }
 }

@@ -98,6 +98,10 @@ enum Command {
         /// the site's signed frames published once.
         #[arg(long)]
         video: bool,
+        /// One more console points 20 times a second: how soon each observer gets what the
+        /// site relays (the 32nd against the first, and from the pointing console).
+        #[arg(long)]
+        annotate: bool,
     },
     /// A stroke network on one machine: `sites` sites, each with `operators` operator consoles
     /// (the first drives, the others are backups) and `observers` observer consoles, all
@@ -345,8 +349,14 @@ fn main() -> ExitCode {
             observers,
             window_s,
             video,
+            annotate,
         } => emit(
-            netem_tests::fanout::run(&exe(), &observers, window_s, video),
+            netem_tests::fanout::run(
+                &exe(),
+                &observers,
+                window_s,
+                netem_tests::fanout::FanoutOptions { video, annotate },
+            ),
             None,
             |_| Vec::new(),
         ),

@@ -95,6 +95,11 @@ pub struct RemoteSettings {
     pub video_connect: Option<std::net::SocketAddr>,
     /// Where the fluoroscopy comes from. Default [`VideoPath::Link`].
     pub video: VideoPath,
+    /// Send a live pointer on plane A this often, as a proctor's moving hand would, without
+    /// a page (None, the default: only what the page sends). For measuring how annotations
+    /// reach the other consoles (`netem-tests fanout --annotate`, issue #18); at least
+    /// [`RemoteConfig::MIN_POINT_EVERY`], the site's per-sender rate.
+    pub point_every: Option<Duration>,
     /// Test-only faults.
     #[cfg(feature = "fault-injection")]
     pub faults: Faults,
@@ -121,6 +126,7 @@ impl Default for RemoteSettings {
             video: VideoPath::Link,
             site_name: None,
             ask_for_authority: true,
+            point_every: None,
             #[cfg(feature = "fault-injection")]
             faults: Faults::default(),
         }
@@ -174,6 +180,14 @@ pub enum ConfigError {
     /// No usable site name.
     #[error("site name {0:?}: give a DNS name or IP address of the site (one its certificate carries), at most 253 characters")]
     SiteName(String),
+    /// A pointer period below the site's per-sender rate.
+    #[error("the pointer period must be at least {min:?} (the site relays at most 40 proctor messages a second from one console), got {got:?}")]
+    PointEvery {
+        /// Shortest accepted.
+        min: Duration,
+        /// Given.
+        got: Duration,
+    },
     /// The video link's address cannot be derived.
     #[error("no video link address: {0:?} is not an IP address and port to derive one from (give --video-connect)")]
     NoVideoAddress(Option<String>),
@@ -205,6 +219,10 @@ impl RemoteConfig {
     pub fn period(&self) -> Duration {
         self.period
     }
+
+    /// Shortest pointer period accepted: 25 ms, the site's per-sender rate
+    /// (`gateway_core::proctor::RATE_PER_S`, 40 a second).
+    pub const MIN_POINT_EVERY: Duration = Duration::from_millis(25);
 
     /// The site's name the Hello gives.
     pub fn site_name(&self) -> &str {
@@ -241,6 +259,12 @@ impl TryFrom<RemoteSettings> for RemoteConfig {
         }
         if let Some(a) = s.igtl.filter(|a| !a.ip().is_loopback()) {
             return Err(ConfigError::IgtlNotLoopback(a));
+        }
+        if let Some(got) = s.point_every.filter(|d| *d < Self::MIN_POINT_EVERY) {
+            return Err(ConfigError::PointEvery {
+                min: Self::MIN_POINT_EVERY,
+                got,
+            });
         }
         let video_addr = match s.video {
             VideoPath::Zenoh => None,
@@ -376,6 +400,10 @@ mod tests {
                 igtl: Some("192.168.1.20:18944".parse().unwrap()),
                 ..Default::default()
             },
+            RemoteSettings {
+                point_every: Some(Duration::from_millis(24)),
+                ..Default::default()
+            },
         ];
         let errors: Vec<String> = bad
             .into_iter()
@@ -391,5 +419,11 @@ mod tests {
             errors[6].contains("OpenIGTLink must be on a loopback"),
             "{errors:?}"
         );
+        assert!(errors[7].contains("pointer period"), "{errors:?}");
+        let at_the_rate = RemoteSettings {
+            point_every: Some(RemoteConfig::MIN_POINT_EVERY),
+            ..Default::default()
+        };
+        assert!(RemoteConfig::try_from(at_the_rate).is_ok());
     }
 }

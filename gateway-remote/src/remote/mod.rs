@@ -100,25 +100,33 @@ pub struct RemoteReport {
     pub authority_released: u64,
     /// The participants list as last received from the site.
     pub participants: Vec<gateway_core::gate::Participant>,
-    /// The last [`STATE_ARRIVALS_KEPT`] authenticated site states: `[seq, wall-clock Unix ns
+    /// The last [`ARRIVALS_KEPT`] authenticated site states: `[seq, wall-clock Unix ns
     /// when this console opened it]`, oldest first. Consoles on one machine share its wall
     /// clock, so the harness compares when each got the same state (`netem-tests fanout`:
     /// the 32nd observer against the first, issue #18); never used for a decision.
     pub state_arrivals: Vec<[u64; 2]>,
+    /// The last [`ARRIVALS_KEPT`] relayed chat and telestration messages the site sent this
+    /// console: `[the site's relay seq, wall-clock Unix ns when this console opened it]`, oldest
+    /// first (as `state_arrivals`: for the harness's annotation lag, never for a decision).
+    pub relayed_arrivals: Vec<[u64; 2]>,
+    /// The last [`ARRIVALS_KEPT`] pointers this console sent by itself
+    /// (`RemoteSettings::point_every`) that the site relayed back: `[the site's relay seq,
+    /// wall-clock Unix ns when this console sent it]`.
+    pub pointers_sent: Vec<[u64; 2]>,
 }
 
-/// States whose arrival a report keeps: 2000, 20 s of states at the site's 100 Hz, about
+/// Arrivals a report keeps of each kind: 2000, 20 s of states at the site's 100 Hz, about
 /// 50 kB of JSON; older ones are dropped as new ones come, so a long session stays bounded.
-pub const STATE_ARRIVALS_KEPT: usize = 2000;
+pub const ARRIVALS_KEPT: usize = 2000;
 
-/// The arrivals a report keeps: the newest [`STATE_ARRIVALS_KEPT`].
+/// The arrivals a report keeps: the newest [`ARRIVALS_KEPT`].
 #[derive(Debug, Default)]
-pub struct StateArrivals(std::collections::VecDeque<[u64; 2]>);
+pub struct Arrivals(std::collections::VecDeque<[u64; 2]>);
 
-impl StateArrivals {
-    /// State `seq` was opened at wall-clock `unix_ns`.
-    pub fn on_state(&mut self, seq: u64, unix_ns: u64) {
-        if self.0.len() == STATE_ARRIVALS_KEPT {
+impl Arrivals {
+    /// Message `seq` came (or went) at wall-clock `unix_ns`.
+    pub fn push(&mut self, seq: u64, unix_ns: u64) {
+        if self.0.len() == ARRIVALS_KEPT {
             self.0.pop_front();
         }
         self.0.push_back([seq, unix_ns]);
@@ -136,19 +144,16 @@ mod tests {
 
     #[test]
     fn state_arrivals_keep_the_newest_and_stay_bounded() {
-        let mut a = StateArrivals::default();
-        for seq in 0..(3 * STATE_ARRIVALS_KEPT as u64) {
-            a.on_state(seq, 1_000 + seq);
+        let mut a = Arrivals::default();
+        for seq in 0..(3 * ARRIVALS_KEPT as u64) {
+            a.push(seq, 1_000 + seq);
         }
         let kept = a.to_vec();
-        assert_eq!(kept.len(), STATE_ARRIVALS_KEPT);
+        assert_eq!(kept.len(), ARRIVALS_KEPT);
         assert_eq!(
             kept[0],
-            [
-                2 * STATE_ARRIVALS_KEPT as u64,
-                1_000 + 2 * STATE_ARRIVALS_KEPT as u64
-            ]
+            [2 * ARRIVALS_KEPT as u64, 1_000 + 2 * ARRIVALS_KEPT as u64]
         );
-        assert_eq!(kept.last().unwrap()[0], 3 * STATE_ARRIVALS_KEPT as u64 - 1);
+        assert_eq!(kept.last().unwrap()[0], 3 * ARRIVALS_KEPT as u64 - 1);
     }
 }

@@ -115,7 +115,8 @@ struct CommandLoop {
     igtl: Option<(Arc<gateway_link::igtl::Feed>, gateway_link::igtl::Server)>,
     next_igtl_pose: Instant,
     console: Option<Arc<Console>>,
-    _relayed: zenoh::pubsub::Subscriber<()>,
+    /// The relay subscriber and, with `point_every`, the pointer thread.
+    relayed: (zenoh::pubsub::Subscriber<()>, Option<open::Pointing>),
     link_window: LinkWindow,
     live_verdict: LiveVerdict,
     next_console_status: Instant,
@@ -457,6 +458,9 @@ impl CommandLoop {
 
     /// Say goodbye, stop the helpers, and write the report.
     fn finish(mut self) -> anyhow::Result<RemoteReport> {
+        if let Some(p) = self.relayed.1.as_mut() {
+            p.stop();
+        }
         self.put(RemoteBody::Goodbye)?;
         self.token = None;
         self.log(2, "goodbye sent; session ends".into());
@@ -487,6 +491,8 @@ impl CommandLoop {
         report.recording = recorder.map(Recorder::finish);
         report.states_received = site.received.load(Ordering::Relaxed);
         report.state_arrivals = site.arrivals.lock().map(|a| a.to_vec()).unwrap_or_default();
+        report.relayed_arrivals = site.relayed.lock().map(|a| a.to_vec()).unwrap_or_default();
+        report.pointers_sent = site.pointed.lock().map(|a| a.to_vec()).unwrap_or_default();
         report.probes_answered = site.probes_answered.load(Ordering::Relaxed);
         report.frames_seen = self.frames_seen;
         report.fluoro = sink.stats();
