@@ -4,8 +4,8 @@
 //! ```text
 //! remote → site  Hello  { t_c, n_c, E_c, cert_c, sig_c = ECDSA_c(h_c) }
 //!                h_c = SHA-256("TSG-HELLO-3" | t_c | n_c | E_c | SHA-256(cert_c) | len | site)
-//! site → remote  Accept { id, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
-//!                h_s = SHA-256("TSG-ACCEPT-3" | h_c | id | n_s | E_s | SHA-256(cert_s))
+//! site → remote  Accept { id, σ, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
+//!                h_s = SHA-256("TSG-ACCEPT-4" | h_c | id | σ | n_s | E_s | SHA-256(cert_s))
 //! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-3" | id)
 //! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-3" | id)
 //! ```
@@ -24,7 +24,10 @@
 //! - the two directions have their own keys. `k_up` authenticates every remote → site message
 //!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` seals every site → remote
 //!   message after the handshake (state, probes: `wire::seal`), so a console believes only
-//!   what the site sent for its session.
+//!   what the site sent for its session;
+//! - `σ`, the stream of what the site signs once for every observer in this run
+//!   (`gateway_core::protocol::signed`), is bound to the session: an observer believes only
+//!   signed messages of its Accept's stream, so a router cannot replay another run's.
 //!
 //! Each side checks the other's certificate against the CA and its role ([`verify_peer`]) and
 //! the signature with the certificate's key. Ephemeral keys give forward secrecy.
@@ -46,7 +49,7 @@ use crate::pki::Identity;
 use crate::{CertError, Role};
 
 const HELLO_LABEL: &[u8] = b"TSG-HELLO-3";
-const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-3";
+const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-4";
 const UP_LABEL: &[u8] = b"TSG-UP-3";
 const DOWN_LABEL: &[u8] = b"TSG-DOWN-3";
 
@@ -174,7 +177,7 @@ fn hello_hash(
 /// `h_s`: what the site signs, the whole transcript.
 fn accept_hash(
     hello: &[u8; 32],
-    session: SessionId,
+    (session, stream): (SessionId, u64),
     nonce: &[u8; 32],
     ephemeral: &[u8; 32],
     cert_der: &[u8],
@@ -183,6 +186,7 @@ fn accept_hash(
         ACCEPT_LABEL,
         hello,
         &session.0.to_le_bytes(),
+        &stream.to_le_bytes(),
         nonce,
         ephemeral,
         &sha256(&[cert_der]),
@@ -236,6 +240,8 @@ pub struct Established {
     pub key: SessionKey,
     /// The key for site → remote messages: the site seals state and probes with it.
     pub down_key: SessionKey,
+    /// The stream of what the site signs once for every observer in this run (the Accept's).
+    pub stream: u64,
     /// The verified peer.
     pub peer: PeerIdentity,
     /// The Hello's digest (`h_c`), for the site's freshness and replay check.
@@ -305,7 +311,7 @@ impl ClientHandshake {
         }
         let transcript = accept_hash(
             &self.hello_hash,
-            accept.session,
+            (accept.session, accept.stream),
             &accept.server_nonce,
             &accept.ephemeral_public,
             &accept.certificate,
@@ -332,21 +338,23 @@ impl ClientHandshake {
             session: accept.session,
             key,
             down_key,
+            stream: accept.stream,
             peer,
             hello: Digest(self.hello_hash),
         })
     }
 }
 
-/// The site's side: verify a Hello and answer it with a fresh session. Whether the Hello is
-/// fresh and new is the gate's decision (`gateway_core::gate::Gate::admit`), from
-/// [`Established::hello`] and the Hello's time.
+/// The site's side: verify a Hello and answer it with a fresh session, bound to `stream`, the
+/// run's stream of what the site signs once for every observer. Whether the Hello is fresh and
+/// new is the gate's decision (`gateway_core::gate::Gate::admit`), from [`Established::hello`]
+/// and the Hello's time.
 pub fn accept(
     signer: &Signer,
     hello: &Hello,
     ca_der: &[u8],
     now_secs: i64,
-    session: SessionId,
+    (session, stream): (SessionId, u64),
 ) -> Result<(Accept, Established), CertError> {
     let peer = verify_peer(&hello.certificate, ca_der, now_secs, Usage::Client)?;
     let hello_hash = hello_hash(
@@ -366,7 +374,7 @@ pub fn accept(
     let (private, ephemeral_public) = ephemeral(&signer.rng)?;
     let transcript = accept_hash(
         &hello_hash,
-        session,
+        (session, stream),
         &server_nonce,
         &ephemeral_public,
         &signer.cert_der,
@@ -376,6 +384,7 @@ pub fn accept(
     Ok((
         Accept {
             session,
+            stream,
             client_nonce: hello.client_nonce,
             server_nonce,
             ephemeral_public,
@@ -386,6 +395,7 @@ pub fn accept(
             session,
             key,
             down_key,
+            stream,
             peer,
             hello: Digest(hello_hash),
         },
@@ -436,10 +446,16 @@ mod tests {
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (client, hello) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert_eq!(hello.sent_unix_ms, NOW_MS);
-        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), SessionId(77)).unwrap();
+        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), (SessionId(77), 9)).unwrap();
         assert_eq!(at_site.peer.role, Role::Operator);
+        // The observers' signed stream is signed into the Accept: changed by a router on the
+        // way (to another run's, whose signed messages it would replay), it does not verify.
+        let mut restreamed = acc.clone();
+        restreamed.stream = 10;
+        assert!(client.verify(&restreamed, &ca, unix_now()).is_err());
         let at_remote = client.finish(&acc, &ca, unix_now()).unwrap();
         assert_eq!(at_remote.session, SessionId(77));
+        assert_eq!((at_remote.stream, at_site.stream), (9, 9));
         assert_eq!(
             at_remote.hello, at_site.hello,
             "both ends hash the same Hello"
@@ -453,23 +469,23 @@ mod tests {
         // A Hello whose signed content was changed is refused: its key, its time.
         let mut forged = hello.clone();
         forged.ephemeral_public[0] ^= 1;
-        assert!(accept(&site, &forged, &ca, unix_now(), SessionId(1)).is_err());
+        assert!(accept(&site, &forged, &ca, unix_now(), (SessionId(1), 9)).is_err());
         let mut retimed = hello.clone();
         retimed.sent_unix_ms += 60_000;
-        assert!(accept(&site, &retimed, &ca, unix_now(), SessionId(1)).is_err());
+        assert!(accept(&site, &retimed, &ca, unix_now(), (SessionId(1), 9)).is_err());
         // A replayed Hello hashes the same (the gate refuses it by that digest) and, were it
         // let through, its session's key is one the replayer cannot know.
-        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), SessionId(78)).unwrap();
+        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), (SessionId(78), 9)).unwrap();
         assert_eq!(replayed.hello, at_site.hello);
         assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
         // An operator cannot pose as the site: its certificate names no site (it is a client's),
         // and an Accept signed with it is refused by the remote (its role is not `site`).
         let (client2, hello2) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert!(matches!(
-            accept(&op, &hello2, &ca, unix_now(), SessionId(2)),
+            accept(&op, &hello2, &ca, unix_now(), (SessionId(2), 9)),
             Err(CertError::OtherSite(_))
         ));
-        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), SessionId(2)).unwrap();
+        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), (SessionId(2), 9)).unwrap();
         fake.certificate = op.cert_der().to_vec();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
     }
@@ -495,8 +511,8 @@ mod tests {
         assert!(a.names().contains(&"::1".to_string()), "{:?}", a.names());
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (_, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
-        assert!(accept(&a, &hello, &ca, unix_now(), SessionId(1)).is_ok());
-        match accept(&b, &hello, &ca, unix_now(), SessionId(2)) {
+        assert!(accept(&a, &hello, &ca, unix_now(), (SessionId(1), 9)).is_ok());
+        match accept(&b, &hello, &ca, unix_now(), (SessionId(2), 9)) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
         }
@@ -507,7 +523,7 @@ mod tests {
         let mut rogue_b =
             Signer::new(&pki.issue(Role::Site, 5, &["b.example".into()]).unwrap()).unwrap();
         rogue_b.names.push("a.example".into());
-        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), SessionId(3)).unwrap();
+        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), (SessionId(3), 9)).unwrap();
         match client.finish(&from_b, &ca, unix_now()) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
@@ -516,7 +532,7 @@ mod tests {
         let mut renamed = hello.clone();
         renamed.site = "b.example".into();
         assert!(matches!(
-            accept(&b, &renamed, &ca, unix_now(), SessionId(3)),
+            accept(&b, &renamed, &ca, unix_now(), (SessionId(3), 9)),
             Err(CertError::Handshake("bad signature"))
         ));
     }
@@ -545,7 +561,7 @@ mod tests {
             signature: observer.sign(&[&h]).unwrap(),
             ..hello.clone()
         };
-        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), SessionId(5)).unwrap();
+        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), (SessionId(5), 9)).unwrap();
         assert_eq!(at_site.peer.role, Role::Observer);
         let refused = client.finish(&acc, &ca, unix_now());
         assert!(matches!(

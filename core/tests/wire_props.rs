@@ -160,6 +160,7 @@ proptest! {
             SiteToRemote::Reject(reason.clone()),
             SiteToRemote::Accept(Accept {
                 session: SessionId(session),
+                stream: id ^ 7,
                 client_nonce: [1; 32],
                 server_nonce: [2; 32],
                 ephemeral_public: [3; 32],

@@ -64,7 +64,7 @@ pub struct RelayIo {
     /// supervisor's field target, axes parallel (`imaging::twin`), so an image's centre in the
     /// robot base frame is this plus the configured isocentre.
     pub patient_origin_mm: [f64; 3],
-    /// This run's stream id (random: [`random_stream`]), which the site's sealed scene names.
+    /// This run's stream id (random: [`random_stream`]), which the site's scene names.
     pub stream: u64,
     /// Frames for the consoles that take their video through the routers, if on.
     pub fanout: Option<Fanout>,

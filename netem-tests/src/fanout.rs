@@ -28,6 +28,9 @@ pub struct FanoutPoint {
     pub router: bool,
     /// Bytes per second the site sent (its veth's counter), over the window.
     pub site_uplink_bytes_per_s: f64,
+    /// Packets per second the site sent and was sent (its veth's counters), over the window:
+    /// with the bytes, what the transport itself costs (acknowledgements of what comes in).
+    pub site_packets_per_s: [f64; 2],
     /// The site process's CPU over the window, % of one core.
     pub site_cpu_percent: f64,
     /// Observer sessions the site established: all of them (else the point is an error).
@@ -193,13 +196,17 @@ impl Netns {
         Ok(ns)
     }
 
-    /// Bytes the site has sent: what the host's end of the pair received.
-    fn site_sent(&self) -> anyhow::Result<u64> {
-        let p = format!("/sys/class/net/{}/statistics/rx_bytes", self.host_if);
-        Ok(std::fs::read_to_string(&p)
-            .with_context(|| p.clone())?
-            .trim()
-            .parse()?)
+    /// The bytes and the packets the site has sent (what the host's end of the pair
+    /// received), and the packets it was sent.
+    fn site_counters(&self) -> anyhow::Result<[u64; 3]> {
+        let read = |name: &str| -> anyhow::Result<u64> {
+            let p = format!("/sys/class/net/{}/statistics/{name}", self.host_if);
+            Ok(std::fs::read_to_string(&p)
+                .with_context(|| p.clone())?
+                .trim()
+                .parse()?)
+        };
+        Ok([read("rx_bytes")?, read("rx_packets")?, read("tx_packets")?])
     }
 }
 
@@ -418,10 +425,10 @@ fn point(
     }
     // Every observer hand-shakes and settles.
     std::thread::sleep(Duration::from_secs_f64(3.0 + 0.1 * n as f64));
-    let (b0, c0, t0) = (ns.site_sent()?, cpu_s(site.id())?, Instant::now());
+    let (b0, c0, t0) = (ns.site_counters()?, cpu_s(site.id())?, Instant::now());
     std::thread::sleep(Duration::from_secs_f64(window_s));
     let (b1, c1, dt) = (
-        ns.site_sent()?,
+        ns.site_counters()?,
         cpu_s(site.id())?,
         t0.elapsed().as_secs_f64(),
     );
@@ -498,7 +505,8 @@ fn point(
     Ok(FanoutPoint {
         observers: n,
         router: via_router,
-        site_uplink_bytes_per_s: (b1 - b0) as f64 / dt,
+        site_uplink_bytes_per_s: (b1[0] - b0[0]) as f64 / dt,
+        site_packets_per_s: [(b1[1] - b0[1]) as f64 / dt, (b1[2] - b0[2]) as f64 / dt],
         site_cpu_percent: 100.0 * (c1 - c0) / dt,
         observer_sessions,
         video,

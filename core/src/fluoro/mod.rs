@@ -178,7 +178,7 @@ pub enum FrameError {
     /// A sealed frame whose signature is not the site's.
     #[error("the frame's signature is not the site's")]
     Signature,
-    /// A signed frame of a stream the site's sealed scene does not name (a replay of another
+    /// A signed frame of a stream the site's scene does not name (a replay of another
     /// run, or before the first scene).
     #[error("a frame of a stream the site does not name")]
     Unbound,

@@ -105,7 +105,7 @@ pub fn open_with<'a>(
     Ok(msg)
 }
 
-/// Which stream of frames a console shows from the routers: the one the site's latest sealed
+/// Which stream of frames a console shows from the routers: the one the site's latest authentic
 /// scene names. Until a scene has named one, nothing is shown.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Binding {
@@ -113,7 +113,7 @@ pub struct Binding {
 }
 
 impl Binding {
-    /// The site's sealed scene named `stream` (None: its relay is off).
+    /// The site's scene named `stream` (None: its relay is off).
     pub fn on_scene(&mut self, stream: Option<u64>) {
         self.stream = stream;
     }

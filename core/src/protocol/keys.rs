@@ -16,6 +16,7 @@
 //! tsg/<site>/down/state        site → remotes, state (sealed per session)
 //! tsg/<site>/down/state/signed site → observers, state (signed once)
 //! tsg/<site>/down/scene        site → remotes, the 3D scene
+//! tsg/<site>/down/scene/signed     site → observers, the same signed once
 //! tsg/<site>/down/proctor      site → remotes, relayed chat and telestration
 //! tsg/<site>/down/proctor/signed   site → observers, the same signed once
 //! tsg/<site>/down/roster       site → remotes, the participants list
@@ -157,6 +158,12 @@ impl SiteKeys {
     /// published only while some console subscribes.
     pub fn signed_state(&self) -> String {
         format!("{}/down/state/signed", self.space)
+    }
+
+    /// Site → observers: the 3D scene signed once for all of them (`protocol::signed`),
+    /// published only while some console subscribes.
+    pub fn signed_scene(&self) -> String {
+        format!("{}/down/scene/signed", self.space)
     }
 
     /// Site → observers: the participants list signed once for all of them

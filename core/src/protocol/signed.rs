@@ -1,5 +1,5 @@
 //! What the site publishes once for every observer console (issue #18), signed by the site:
-//! the state, the participants list and the relayed chat and telestration.
+//! the state, the scene, the participants list and the relayed chat and telestration.
 //!
 //! Every console must believe only what the site sent. For the consoles that may act on it
 //! (operators, staff) a message is sealed per session ([`super::wire::seal`]): one HMAC tag for
@@ -17,18 +17,18 @@
 //! | 5 | signature length `n` |
 //! | 6 … 6+n | ECDSA P-256 SHA-256 signature, ASN.1 DER, over the label `TSG-DOWN-1`, the site's key name and the rest |
 //! | 6+n … 14+n | the stream, `u64` little-endian (random per run of the site) |
-//! | 14+n … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Roster` or `Proctor`) |
+//! | 14+n … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Scene`, `Roster` or `Proctor`) |
 //!
 //! A signature says who made a message, not when, nor for which run of the site or for which
 //! session: a router could replay the messages of an earlier run, whose numbers may be higher
-//! than the new run's. The site's scene, sealed per session, names the stream of this run
-//! ([`super::site_to_remote::SiteScene::state_stream`]); an observer believes only messages of
-//! the stream its own session's latest scene named ([`Binding`]), and of each kind only one
-//! newer than the newest it has (by the state's and the relayed message's sequence numbers and
-//! the participants list's site time, each counted up by the site).
+//! than the new run's. The site's Accept names the stream of this run
+//! ([`super::site_to_remote::Accept::stream`], covered by its signature over the handshake); an
+//! observer believes only messages of its session's Accept's stream ([`Binding`]), and of each
+//! kind only one newer than the newest it has (by the state's and the relayed message's
+//! sequence numbers and the scene's and the participants list's site time, each counted up by
+//! the site).
 
 use super::wire::{self, SiteToRemote};
-use super::SessionId;
 use crate::fluoro::sealed::{self, MAX_SIGNATURE_LEN};
 use crate::fluoro::FrameError;
 
@@ -42,13 +42,12 @@ pub enum Refusal {
     /// hold for this site's key.
     #[error("signed message: {0}")]
     Seal(FrameError),
-    /// Signed, but of a stream this session's latest sealed scene does not name (another run
-    /// of the site, or no scene yet).
-    #[error("signed message of a stream the site's scene does not name")]
+    /// Signed, but of a stream this session's Accept does not name (another run of the site).
+    #[error("signed message of a stream the site's Accept does not name")]
     Unbound,
-    /// Signed, but not a message the site signs (a state, a participants list, a relayed
-    /// proctor message), or not one this build reads.
-    #[error("signed message is not a state, participants list or relayed message")]
+    /// Signed, but not a message the site signs (a state, a scene, a participants list, a
+    /// relayed proctor message), or not one this build reads.
+    #[error("signed message is not a state, scene, participants list or relayed message")]
     NotSignable,
     /// Not newer than the newest of its kind believed.
     #[error("signed message not newer than the newest of its kind")]
@@ -80,6 +79,8 @@ impl Refusal {
 pub enum Kind {
     /// [`SiteToRemote::State`], by its `seq`.
     State,
+    /// [`SiteToRemote::Scene`], by its `site_time_ns`.
+    Scene,
     /// [`SiteToRemote::Roster`], by its `site_time_ns`.
     Roster,
     /// [`SiteToRemote::Proctor`], by the relay's `seq`.
@@ -87,12 +88,13 @@ pub enum Kind {
 }
 
 impl Kind {
-    const ALL: usize = 3;
+    const ALL: usize = 4;
 
     /// The kind of `msg` and its number in that kind's order, if the site signs it.
     pub fn of(msg: &SiteToRemote) -> Option<(Kind, u64)> {
         match msg {
             SiteToRemote::State(s) => Some((Kind::State, s.seq)),
+            SiteToRemote::Scene(s) => Some((Kind::Scene, s.site_time_ns)),
             SiteToRemote::Roster(r) => Some((Kind::Roster, r.site_time_ns)),
             SiteToRemote::Proctor(p) => Some((Kind::Proctor, p.seq)),
             _ => None,
@@ -135,33 +137,20 @@ pub fn open(bytes: &[u8], site: &str, public_key: &[u8]) -> Result<(u64, SiteToR
     Ok((u64::from_le_bytes(*stream), msg))
 }
 
-/// Which signed messages an observer believes: of the stream its session's latest sealed scene
-/// named, and of each kind newer than the newest believed. Until a scene of the session in use
-/// has named one, none.
+/// Which signed messages an observer believes: of the stream its session's Accept named, and
+/// of each kind newer than the newest believed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Binding {
-    /// The stream the latest sealed scene named, and the session it was sealed for.
-    bound: Option<(SessionId, u64)>,
     /// The newest believed of each kind: its stream and number (kept across sessions, so that
     /// the same run's older messages stay refused after a re-handshake).
     newest: [Option<(u64, u64)>; Kind::ALL],
 }
 
 impl Binding {
-    /// A scene sealed for `session` named `stream` (None: an older site that names none).
-    pub fn on_scene(&mut self, session: SessionId, stream: Option<u64>) {
-        self.bound = stream.map(|s| (session, s));
-    }
-
-    /// Whether to believe `msg` of `stream`, opened ([`open`]) while `session` was in use; if
-    /// so it is now the newest of its kind.
-    pub fn admit(
-        &mut self,
-        session: SessionId,
-        stream: u64,
-        msg: &SiteToRemote,
-    ) -> Result<(), Refusal> {
-        if self.bound != Some((session, stream)) {
+    /// Whether to believe `msg` of `stream` ([`open`]) for a session whose Accept named
+    /// `accepted`; if so it is now the newest of its kind.
+    pub fn admit(&mut self, accepted: u64, stream: u64, msg: &SiteToRemote) -> Result<(), Refusal> {
+        if stream != accepted {
             return Err(Refusal::Unbound);
         }
         let (kind, n) = Kind::of(msg).ok_or(Refusal::NotSignable)?;
@@ -179,6 +168,7 @@ mod tests {
     use super::*;
     use crate::fluoro::sealed::tests::key;
     use crate::protocol::site_to_remote::{ProbeMsg, Roster, SiteState};
+    use crate::protocol::SessionId;
     use ring::rand::SystemRandom;
     use ring::signature::{EcdsaKeyPair, KeyPair};
 
@@ -226,16 +216,16 @@ mod tests {
         }))
     }
 
-    /// Open and admit, as a console does.
+    /// Open and admit, as a console does whose Accept named `accepted`.
     fn believe(
         b: &mut Binding,
-        session: SessionId,
+        accepted: u64,
         bytes: &[u8],
         site: &str,
         pk: &[u8],
     ) -> Result<SiteToRemote, Refusal> {
         let (stream, msg) = open(bytes, site, pk)?;
-        b.admit(session, stream, &msg)?;
+        b.admit(accepted, stream, &msg)?;
         Ok(msg)
     }
 
@@ -243,67 +233,53 @@ mod tests {
     fn an_observer_believes_the_sites_messages_of_its_run_in_order_and_nothing_else() {
         let (site, other) = (key(), key());
         let pk = site.public_key().as_ref();
-        let (s1, s2) = (SessionId(1), SessionId(2));
         let mut b = Binding::default();
         let s5 = signed(&site, "a", 7, &st(5));
-        // No scene yet: no stream named, nothing believed.
-        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Err(Refusal::Unbound));
-        b.on_scene(s1, Some(7));
-        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Ok(st(5)));
+        assert_eq!(believe(&mut b, 7, &s5, "a", pk), Ok(st(5)));
         // The same again, or an older one: not newer.
-        assert_eq!(believe(&mut b, s1, &s5, "a", pk), Err(Refusal::Old));
+        assert_eq!(believe(&mut b, 7, &s5, "a", pk), Err(Refusal::Old));
         let s4 = signed(&site, "a", 7, &st(4));
-        assert_eq!(believe(&mut b, s1, &s4, "a", pk), Err(Refusal::Old));
+        assert_eq!(believe(&mut b, 7, &s4, "a", pk), Err(Refusal::Old));
         // Each kind in its own order: a participants list numbered below the newest state's is
         // believed, then not again.
         let r3 = signed(&site, "a", 7, &roster(3));
-        assert_eq!(believe(&mut b, s1, &r3, "a", pk), Ok(roster(3)));
-        assert_eq!(believe(&mut b, s1, &r3, "a", pk), Err(Refusal::Old));
+        assert_eq!(believe(&mut b, 7, &r3, "a", pk), Ok(roster(3)));
+        assert_eq!(believe(&mut b, 7, &r3, "a", pk), Err(Refusal::Old));
         // Another site's key; this site's state shown in another site's space; one bit off.
         let s6 = signed(&site, "a", 7, &st(6));
         let forged = signed(&other, "a", 7, &st(6));
         let refused = |r: Result<SiteToRemote, Refusal>| r.map_err(|e| (e.name(), e.forged()));
         assert_eq!(
-            refused(believe(&mut b, s1, &forged, "a", pk)),
+            refused(believe(&mut b, 7, &forged, "a", pk)),
             Err(("signature", true))
         );
         assert_eq!(
-            refused(believe(&mut b, s1, &s6, "b", pk)),
+            refused(believe(&mut b, 7, &s6, "b", pk)),
             Err(("signature", true))
         );
         let mut flipped = s6.clone();
         let last = flipped.len() - 1;
         flipped[last] ^= 1;
         assert_eq!(
-            refused(believe(&mut b, s1, &flipped, "a", pk)),
+            refused(believe(&mut b, 7, &flipped, "a", pk)),
             Err(("signature", true))
         );
-        assert_eq!(believe(&mut b, s1, &s6, "a", pk), Ok(st(6)));
-        // A re-handshake with the same run: the stream was named for the old session, so
-        // nothing is believed for the new one until its own scene names it; an older state of
-        // the run that a router holds back and replays stays refused after that.
-        let s7 = signed(&site, "a", 7, &st(7));
-        assert_eq!(believe(&mut b, s2, &s7, "a", pk), Err(Refusal::Unbound));
-        b.on_scene(s2, Some(7));
-        assert_eq!(believe(&mut b, s2, &s5, "a", pk), Err(Refusal::Old));
-        assert_eq!(believe(&mut b, s2, &s7, "a", pk), Ok(st(7)));
-        // The site restarted: its new run's scene names a new stream. A replayed state of the
+        assert_eq!(believe(&mut b, 7, &s6, "a", pk), Ok(st(6)));
+        // A re-handshake with the same run (its Accept names the same stream): an older state
+        // of the run that a router held back and replays stays refused.
+        assert_eq!(believe(&mut b, 7, &s5, "a", pk), Err(Refusal::Old));
+        // The site restarted: the new run's Accept names a new stream. A replayed state of the
         // old run (numbered far higher) is refused; the new run's first state is believed.
         let replayed = signed(&site, "a", 7, &st(90_000));
-        b.on_scene(s2, Some(8));
         assert_eq!(
-            believe(&mut b, s2, &replayed, "a", pk),
+            believe(&mut b, 8, &replayed, "a", pk),
             Err(Refusal::Unbound)
         );
         assert!(!Refusal::Unbound.forged() && !Refusal::Old.forged());
         assert_eq!(
-            believe(&mut b, s2, &signed(&site, "a", 8, &st(1)), "a", pk),
+            believe(&mut b, 8, &signed(&site, "a", 8, &st(1)), "a", pk),
             Ok(st(1))
         );
-        // A scene that names no stream unbinds.
-        b.on_scene(s2, None);
-        let s2_ = signed(&site, "a", 8, &st(2));
-        assert_eq!(believe(&mut b, s2, &s2_, "a", pk), Err(Refusal::Unbound));
     }
 
     #[test]

@@ -9,6 +9,10 @@ use crate::supervisor::{Authority, Status};
 pub struct Accept {
     /// The session id the site assigned.
     pub session: SessionId,
+    /// The stream of what the site signs once for every observer in this run of the site
+    /// (random per run, `protocol::signed`): covered by the Accept's signature, so an observer
+    /// believes signed messages of this stream only, for this session.
+    pub stream: u64,
     /// The client's nonce, echoed.
     pub client_nonce: [u8; 32],
     /// Fresh random nonce.
@@ -259,11 +263,6 @@ pub struct SiteScene {
     /// the site has no fluoroscopy.
     #[serde(default)]
     pub fluoro_stream: Option<u64>,
-    /// The stream of what the site signs once for every observer (its states, participants
-    /// lists and relayed proctor messages; random per run): the only one whose signed messages
-    /// an observer believes (`protocol::signed`).
-    #[serde(default)]
-    pub state_stream: Option<u64>,
     /// The site's policy for a console's link, as in force (issue #17): a console's pre-flight
     /// judges against it. None from a site that did not publish it.
     #[serde(default)]

@@ -1,7 +1,7 @@
 //! What the site sends this console (state, probes, scene, participants list, relayed proctor
 //! messages), believed only once sealed for this session under its site → remote key
 //! (`wire::unseal`, issue #13) or, for an observer, signed once by the site for every observer
-//! and of the stream this session's scene names (`protocol::signed`, issue #18). Anything else
+//! and of the stream this session's Accept names (`protocol::signed`, issue #18). Anything else
 //! is refused and counted: the console shows it as a fault, never as a healthy link.
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -35,8 +35,8 @@ pub(crate) struct Downlink {
     current: Arc<RwLock<Current>>,
     unauthenticated: Arc<AtomicU64>,
     not_for_session: Arc<AtomicU64>,
-    /// Which signed messages to believe: the stream the latest scene sealed for this session
-    /// named, and the newest of each kind.
+    /// Which signed messages to believe: the newest of each kind (of the stream the session's
+    /// Accept named).
     binding: Arc<Mutex<Binding>>,
 }
 
@@ -85,8 +85,7 @@ impl Downlink {
         }
     }
 
-    /// The message in `bytes` if the site sealed it for this session. A scene names the
-    /// stream of the site's signed messages for this session.
+    /// The message in `bytes` if the site sealed it for this session.
     pub(crate) fn open(&self, bytes: &[u8]) -> Option<SiteToRemote> {
         let Ok((session, key)) = self.current.read().map(|c| (c.session, c.down.clone())) else {
             return None;
@@ -96,12 +95,7 @@ impl Downlink {
                 self.unauthenticated.fetch_add(1, Ordering::Relaxed);
                 None
             }
-            Ok(msg) => {
-                if let (SiteToRemote::Scene(s), Ok(mut b)) = (&msg, self.binding.lock()) {
-                    b.on_scene(session, s.state_stream);
-                }
-                Some(msg)
-            }
+            Ok(msg) => Some(msg),
             Err(WireError::NotForSession) => {
                 self.not_for_session.fetch_add(1, Ordering::Relaxed);
                 None
@@ -114,19 +108,19 @@ impl Downlink {
     }
 
     /// A message the site signed once for every observer (`protocol::signed`), if it holds
-    /// under the site's key of the session in use, is of the stream the site's latest scene
-    /// sealed for this session names, and is the newest of its kind. A signature that does not
-    /// hold, or a signed body that is not such a message, is counted as unauthenticated; one of
-    /// another run, before the first scene or overtaken by a newer one is not forged.
+    /// under the site's key of the session in use, is of the stream the session's Accept
+    /// named, and is the newest of its kind. A signature that does not hold, or a signed body
+    /// that is not such a message, is counted as unauthenticated; one of another run or
+    /// overtaken by a newer one is not forged.
     pub(crate) fn open_signed(&self, bytes: &[u8], site: &str) -> Option<SiteToRemote> {
-        let (session, key) = {
+        let (accepted, key) = {
             let c = self.current.read().ok()?;
-            (c.session, c.site_key.clone())
+            (c.stream, c.site_key.clone())
         };
         // The signature is checked without a lock held (46 µs here).
         let admitted = signed::open(bytes, site, &key).and_then(|(stream, msg)| {
             let mut b = self.binding.lock().map_err(|_| signed::Refusal::Unbound)?;
-            b.admit(session, stream, &msg).map(|()| msg)
+            b.admit(accepted, stream, &msg).map(|()| msg)
         });
         match admitted {
             Ok(msg) => Some(msg),

@@ -5,7 +5,7 @@
 //! Nothing is shown unless it is the site's: every message is checked with the public key of
 //! the certificate whose Accept this console verified, for the key space it hand-shook in
 //! (`gateway_core::fluoro::sealed::open`), and only frames of the stream the site's latest
-//! sealed scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
+//! scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
 //! refused). What passes goes to the same [`FrameIngest`] as the direct link's frames (the
 //! viewer's latest-wins slots). The check (a SHA-256 over the frame and an ECDSA verification,
 //! about a millisecond for a 200 kB frame) runs on a thread of its own, not in zenoh's callback,

@@ -138,6 +138,8 @@ pub(crate) struct Current {
     /// The site's public key (its certificate's, from the Accept verified): the frames it signs
     /// for the routers are checked with it.
     pub(crate) site_key: Arc<Vec<u8>>,
+    /// The stream of what the site signs once for every observer, as its Accept named it.
+    pub(crate) stream: u64,
 }
 
 impl Current {
@@ -147,6 +149,7 @@ impl Current {
             key: Arc::new(est.key.hmac()),
             down: Arc::new(est.down_key.hmac()),
             site_key: Arc::new(est.peer.public_key.clone()),
+            stream: est.stream,
         }
     }
 }

@@ -62,8 +62,8 @@ fn keep<T>(
     }
 }
 
-/// The newest scene and participants list the site sent this console, as they come (the scene
-/// always sealed for its session; the list, for an observer, signed once for every observer).
+/// The newest scene and participants list the site sent this console, as they come (sealed for
+/// its session or, for an observer, signed once for every observer).
 pub(crate) struct SiteViews {
     /// The site's 3D scene (its arm, magnet, keep-out volumes, twin, and the policy for this
     /// link, issue #17), for the console's 3D view.
@@ -97,8 +97,8 @@ pub(crate) fn site_views(
     role: certs::Role,
     downlink: &Downlink,
 ) -> anyhow::Result<SiteViews> {
-    let sealed = (Taken::Sealed, space.scene());
-    let (scene, scenes) = keep_latest(z, sealed, downlink, |m| match m {
+    let scenes = Taken::for_role(role, space, space.scene(), space.signed_scene());
+    let (scene, scenes) = keep_latest(z, scenes, downlink, |m| match m {
         SiteToRemote::Scene(s) => Some(s),
         _ => None,
     })?;
@@ -127,6 +127,7 @@ mod tests {
             key: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"up")),
             down: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, down)),
             site_key: Arc::new(Vec::new()),
+            stream: 0,
         }
     }
 

@@ -44,6 +44,9 @@ pub struct Handshakes {
     pub clock: EpochClock,
     /// Set to stop.
     pub shutdown: Arc<AtomicBool>,
+    /// This run's stream of what the site signs once for every observer, named in every
+    /// Accept.
+    pub signed_stream: u64,
 }
 
 impl Handshakes {
@@ -77,7 +80,7 @@ impl Handshakes {
                 &hello,
                 &self.ca_der,
                 certs::identity::unix_now(),
-                id,
+                (id, self.signed_stream),
             )
         });
         let (accept, est) = match accepted {

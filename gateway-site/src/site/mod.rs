@@ -268,6 +268,9 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     } else {
         None
     };
+    // What the site signs once for every observer is of this run's stream, which every Accept
+    // names (`protocol::signed`): a router cannot replay another run's.
+    let signed_stream = crate::relay::random_stream();
     let handshakes_refused = Arc::new(AtomicU64::new(0));
     let handshakes_dropped = Arc::new(AtomicU64::new(0));
     let handshake_thread = handshake::spawn(
@@ -281,6 +284,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             recorder: rec.clone(),
             clock,
             shutdown: io.shutdown.clone(),
+            signed_stream,
         },
     )?;
     let (publisher, publisher_thread) =
@@ -330,6 +334,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             proctor_dropped,
             igtl: igtl.as_ref().map(|(feed, _)| feed.clone()),
             fanout,
+            signed_stream,
         },
     )?;
     control.run();

@@ -26,6 +26,9 @@ pub enum Outbound {
     SignedState,
     /// The 3D scene for the consoles (InteractiveLow, dropped under congestion).
     Scene,
+    /// The scene's signed body for the observers, published once on `scene/signed`
+    /// (InteractiveLow, dropped under congestion).
+    SignedScene,
     /// A relayed chat or telestration message (InteractiveLow, dropped under congestion).
     Proctor,
     /// A relayed message's signed body for the observers, signed and published once on
@@ -93,6 +96,7 @@ pub fn spawn(
     let state_pub = dropping(space.state(), Priority::InteractiveHigh)?;
     let signed_state_pub = dropping(space.signed_state(), Priority::InteractiveHigh)?;
     let scene_pub = dropping(space.scene(), Priority::InteractiveLow)?;
+    let signed_scene_pub = dropping(space.signed_scene(), Priority::InteractiveLow)?;
     let roster_pub = dropping(space.roster(), Priority::InteractiveLow)?;
     let signed_roster_pub = dropping(space.signed_roster(), Priority::InteractiveLow)?;
     let proctor_pub = dropping(space.proctor_down(), Priority::InteractiveLow)?;
@@ -136,6 +140,10 @@ pub fn spawn(
                         continue;
                     }
                     Outbound::Scene => &scene_pub,
+                    Outbound::SignedScene => {
+                        signing.publish(&signed_scene_pub, &bytes);
+                        continue;
+                    }
                     Outbound::Roster => &roster_pub,
                     Outbound::SignedRoster => {
                         signing.publish(&signed_roster_pub, &bytes);

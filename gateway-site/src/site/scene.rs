@@ -117,7 +117,6 @@ pub fn build(
         poses,
         fluoro_stream,
         // Set by the control loop, which holds the stream of its signed states.
-        state_stream: None,
         // What a console's link is judged by (issue #17: its pre-flight reads it here).
         policy: Some(settings.link_policy()),
         magnet_rotation: {

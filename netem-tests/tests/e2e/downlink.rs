@@ -89,6 +89,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
                 SiteToRemote::Reject("handshake refused: forged by the squatter".into()),
                 SiteToRemote::Accept(wire::Accept {
                     session: SessionId(0xBAD),
+                    stream: 0xBAD,
                     client_nonce: [0; 32],
                     server_nonce: [1; 32],
                     ephemeral_public: [2; 32],

@@ -247,6 +247,7 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
         SiteToRemote::Accept(a) => {
             let mut w = Writer::new(T_ACCEPT);
             w.u64(a.session.0);
+            w.u64(a.stream);
             w.bytes(&a.client_nonce);
             w.bytes(&a.server_nonce);
             w.bytes(&a.ephemeral_public);
@@ -413,6 +414,7 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
     let msg = match kind {
         T_ACCEPT => SiteToRemote::Accept(Accept {
             session: SessionId(r.u64()?),
+            stream: r.u64()?,
             client_nonce: r.array()?,
             server_nonce: r.array()?,
             ephemeral_public: r.array()?,
@@ -700,7 +702,6 @@ mod tests {
                 axis: [0.5, 0.26, -0.83],
             }],
             fluoro_stream: Some(0x1234_5678_9abc_def0),
-            state_stream: Some(u64::MAX - 1),
             policy: Some(crate::supervisor::SupervisorConfig::default())
                 .and_then(|c| {
                     crate::supervisor::Settings::new(

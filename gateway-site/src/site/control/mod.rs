@@ -80,6 +80,9 @@ pub struct Wiring {
     pub proctor_dropped: Arc<AtomicU64>,
     /// The fluoroscopy fan-out through the routers, if `fluoro.fanout` is on.
     pub fanout: Option<crate::relay::Fanout>,
+    /// This run's stream of what the site signs once for every observer (random per run;
+    /// every Accept names it: `protocol::signed`).
+    pub signed_stream: u64,
 }
 
 /// What the loop shares with the fluoroscopy relay's thread.
@@ -122,8 +125,9 @@ pub struct ControlLoop {
     work: Distribution,
     // Publishing and recording cadence.
     state_every: u64,
-    /// This run's stream of signed states (random per run), which the scene names.
-    state_stream: u64,
+    /// This run's stream of what is signed once for every observer (random per run), which
+    /// every Accept names.
+    signed_stream: u64,
     /// Ticks between scenes for the consoles' 3D view ([`super::scene::SCENE_RATE_HZ`]).
     scene_every: u64,
     /// The participants list as last built (the consoles and the panel show it).
@@ -242,6 +246,7 @@ impl ControlLoop {
         }
         let dt = period.as_secs_f64();
         let prev_state = sup.state();
+        let signed_stream = wiring.signed_stream;
         let mut control = ControlLoop {
             gate: Gate::with_policy(config.policy()),
             sup,
@@ -262,7 +267,7 @@ impl ControlLoop {
             periods: Distribution::micros(),
             work: Distribution::micros(),
             state_every: ((1.0 / config.file.state.rate_hz) / dt).round().max(1.0) as u64,
-            state_stream: crate::relay::random_stream(),
+            signed_stream,
             scene_every: ((1.0 / super::scene::SCENE_RATE_HZ) / dt).round().max(1.0) as u64,
             roster: Vec::new(),
             roster_cadence: gateway_core::gate::RosterCadence::new(

@@ -93,7 +93,7 @@ impl ControlLoop {
     /// thread's) as `signed`, and sealed for every other open session as `sealed`: each console
     /// checks it came from this site (`protocol::signed`, `wire::seal`).
     pub(super) fn publish_to_all(&mut self, msg: SiteToRemote, sealed: Outbound, signed: Outbound) {
-        let body = gateway_core::protocol::signed::body(self.state_stream, &msg);
+        let body = gateway_core::protocol::signed::body(self.signed_stream, &msg);
         self.wiring.publisher.send(signed, body);
         let bytes = self.gate.seal_for_all_but_observers(&msg);
         self.wiring.publisher.send(sealed, bytes);
@@ -124,7 +124,7 @@ impl ControlLoop {
         if self.report.ticks.is_multiple_of(self.scene_every) {
             let wire = self.relay.wire.try_lock().ok().and_then(|w| w.clone());
             let field = (out.status.target_field_t, out.status.clearance_m);
-            let mut scene = crate::site::scene::build(
+            let scene = crate::site::scene::build(
                 now,
                 field,
                 fk,
@@ -132,11 +132,11 @@ impl ControlLoop {
                 wire,
                 (self.relay.stream, &self.relay.planes),
             );
-            scene.state_stream = Some(self.state_stream);
-            let sealed = self
-                .gate
-                .seal_for_all(&SiteToRemote::Scene(Box::new(scene)));
-            self.wiring.publisher.send(Outbound::Scene, sealed);
+            self.publish_to_all(
+                SiteToRemote::Scene(Box::new(scene)),
+                Outbound::Scene,
+                Outbound::SignedScene,
+            );
         }
         if self.roster_cadence.due(
             self.report.ticks,
