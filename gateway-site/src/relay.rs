@@ -190,7 +190,8 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
         },
         config.rate_hz,
         config.min_rate_hz,
-    );
+    )
+    .starting_low();
     let stream = io.stream;
     let planes = io.source.planes().clamp(1, 2);
     // Where each plane's frames lie, for the OpenIGTLink server: the same geometry the scene

@@ -91,6 +91,17 @@ impl Adapter {
         }
     }
 
+    /// Start at the lowest quality instead, and probe up from there (issue #17: "start low and
+    /// probe up"). A new connection's congestion window is small: on the catalog's
+    /// `continental` link (25 ms one way) the first second's frames at quality 80 (about
+    /// 200 kB each) were up to 450 ms old when shown, the p99 of the whole 12 s run; starting
+    /// at 30 it was 170–302 ms (docs/netem.md). Full size and rate from the start: the
+    /// stale-view policy needs frequent frames more than sharp ones.
+    pub fn starting_low(mut self) -> Self {
+        self.quality = self.min_quality;
+        self
+    }
+
     /// The current choice.
     pub fn current(&self) -> Adaptation {
         Adaptation {
@@ -191,6 +202,42 @@ impl Adapter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn starting_low_it_probes_up_to_the_configured_quality_on_a_healthy_link() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0).starting_low();
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        assert_eq!(
+            a.current(),
+            Adaptation {
+                quality: 30,
+                rate_hz: 15.0,
+                downscale: 0
+            }
+        );
+        let mut shown = 0;
+        for w in 0..12u64 {
+            for i in 0..15u64 {
+                a.on_sent(t(w as f64 + i as f64 / 15.0));
+            }
+            shown += 15;
+            a.on_shown_total(shown);
+            a.on_commands_total(100 * (w + 1));
+            a.on_rtt(Duration::from_millis(50));
+            a.tick(t(w as f64 + 1.0));
+        }
+        // +5 a healthy second, up to the configured 80 and no further.
+        assert_eq!(a.current().quality, 80);
+        assert_eq!((a.current().rate_hz, a.current().downscale), (15.0, 0));
+        // Lossless (min = max): starting low is the configured quality.
+        assert_eq!(
+            Adapter::new(90, 90, 15.0, 2.0)
+                .starting_low()
+                .current()
+                .quality,
+            90
+        );
+    }
 
     #[test]
     fn the_adapter_backs_off_under_loss_and_recovers() {
