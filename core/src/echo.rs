@@ -15,7 +15,7 @@ use std::time::Duration;
 use crate::gate::heard::Echo;
 use crate::time::Time;
 
-/// Send times kept: 512, 25 s of observer beats (every 50 ms) or 2.5 s of commands at 200 Hz;
+/// Send times kept: 512, 102 s of observer beats (every 200 ms) or 2.5 s of commands at 200 Hz;
 /// an echo of a number older than that is not timed.
 pub const KEPT: usize = 512;
 

@@ -3,7 +3,8 @@
 //!
 //! Every console sends a heartbeat the site can judge: the authority holder its commands at
 //! its fixed rate, another operator console a command every 50 ms (refused as `NoAuthority`,
-//! and counted), an observer a numbered beat every 50 ms. The site judges them without trusting
+//! and counted), an observer a numbered beat every [`OBSERVER_BEAT_EVERY`]. Each is judged at
+//! its role's [`Pace`]. The site judges them without trusting
 //! anything the console says about itself: how
 //! long since the last authenticated message, how many arrived in the last whole second, and,
 //! from the gaps in their sequence numbers, how many were lost on the way. Only authenticated
@@ -14,6 +15,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use super::CertRole;
 use crate::time::Time;
 
 /// The window a rate and a loss are counted over: 1 s.
@@ -27,13 +29,63 @@ pub const LATE_AFTER: Duration = Duration::from_millis(100);
 /// silent well before its transport's lease (2 s by default) lets the site take it as gone.
 pub const SILENT_AFTER: Duration = Duration::from_millis(500);
 
+/// An observer console's beat period: 200 ms, five a second. An observer commands nothing, so
+/// the site need not hear it at the command TTL: its beats only show its link in the
+/// participants list and time its round trip ([`Echo`]). Through a router every beat the site
+/// receives costs its uplink a transport acknowledgement: at twenty a second, 32 observers
+/// grew the site's uplink by about 21 kB/s (248 packets/s, docs/scale.md), against the
+/// issue's goal that it stay flat as observers join (issue #18).
+pub const OBSERVER_BEAT_EVERY: Duration = Duration::from_millis(200);
+
 /// More than this share of a window's commands lost, the link is `lossy`: 2 % (at 200 Hz, four
 /// commands a second; the harness's `lossy-wifi` loses more).
 pub const LOSSY_ABOVE: f64 = 0.02;
 
+/// When a console of a role is `late` and when `silent`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pace {
+    /// Silent this long, the console is `late`.
+    pub late_after: Duration,
+    /// Silent this long, the console is `silent`.
+    pub silent_after: Duration,
+}
+
+impl Pace {
+    /// A console that commands or may be granted command (operator, staff): [`LATE_AFTER`] and
+    /// [`SILENT_AFTER`].
+    pub const COMMANDING: Pace = Pace {
+        late_after: LATE_AFTER,
+        silent_after: SILENT_AFTER,
+    };
+
+    /// An observer: `late` after two beats missed (400 ms; a console beating on time from its
+    /// 200 Hz loop is 200–205 ms apart, and this machine stalls a sleeping thread by up to
+    /// ~65 ms now and then), `silent` after five (1 s), still before the transport's lease
+    /// (2 s).
+    pub const WATCHING: Pace = Pace {
+        late_after: Duration::from_millis(2 * OBSERVER_BEAT_EVERY.as_millis() as u64),
+        silent_after: Duration::from_millis(5 * OBSERVER_BEAT_EVERY.as_millis() as u64),
+    };
+
+    /// The pace a session of `role` is judged at.
+    pub fn of(role: CertRole) -> Pace {
+        match role {
+            CertRole::Observer => Pace::WATCHING,
+            _ => Pace::COMMANDING,
+        }
+    }
+}
+
+impl Default for Pace {
+    fn default() -> Self {
+        Pace::COMMANDING
+    }
+}
+
 /// One console as heard.
 #[derive(Debug, Clone, Default)]
 pub struct Heard {
+    pace: Pace,
     last: Option<Time>,
     /// The highest sequence number heard, and when it first came.
     newest: Option<(u64, Time)>,
@@ -95,13 +147,13 @@ pub struct Echo {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Health {
-    /// Heard within the command TTL, at most 2 % lost.
+    /// Heard within its [`Pace::late_after`], at most 2 % lost.
     Good,
     /// More than [`LOSSY_ABOVE`] of the last second's commands lost.
     Lossy,
-    /// Nothing for [`LATE_AFTER`].
+    /// Nothing for its [`Pace::late_after`] ([`LATE_AFTER`] for a commanding console).
     Late,
-    /// Nothing for [`SILENT_AFTER`], or never heard.
+    /// Nothing for its [`Pace::silent_after`], or never heard.
     Silent,
 }
 
@@ -111,6 +163,14 @@ impl Health {
 }
 
 impl Heard {
+    /// A console not heard yet, judged at `pace`.
+    pub fn new(pace: Pace) -> Self {
+        Heard {
+            pace,
+            ..Heard::default()
+        }
+    }
+
     /// Whether any authenticated message of this console has arrived.
     pub fn ever(&self) -> bool {
         self.last.is_some()
@@ -181,8 +241,8 @@ impl Heard {
         };
         let word = match ago {
             None => Health::Silent,
-            Some(a) if a >= SILENT_AFTER => Health::Silent,
-            Some(a) if a >= LATE_AFTER => Health::Late,
+            Some(a) if a >= self.pace.silent_after => Health::Silent,
+            Some(a) if a >= self.pace.late_after => Health::Late,
             _ if loss.is_some_and(|l| l > LOSSY_ABOVE) => Health::Lossy,
             _ => Health::Good,
         };
@@ -269,6 +329,24 @@ mod tests {
         h.on_message(ms(50), Some(8));
         assert_eq!(h.health(ms(50)).echo, Some(Echo { seq: 8, held_us: 0 }));
         assert_eq!(Heard::default().health(ms(1)).echo, None);
+    }
+
+    #[test]
+    fn an_observer_is_judged_at_its_beats_pace() {
+        let mut h = Heard::new(Pace::of(CertRole::Observer));
+        for i in 0..10u64 {
+            h.on_message(ms(i * 200), Some(i + 1));
+        }
+        // Last beat at 1800 ms.
+        assert_eq!(h.health(ms(1800 + 399)).word, Health::Good);
+        assert_eq!(h.health(ms(1800 + 400)).word, Health::Late);
+        assert_eq!(h.health(ms(1800 + 999)).word, Health::Late);
+        assert_eq!(h.health(ms(1800 + 1000)).word, Health::Silent);
+        for role in [CertRole::Operator, CertRole::Staff] {
+            assert_eq!(Pace::of(role), Pace::COMMANDING);
+        }
+        assert!(Pace::WATCHING.late_after >= 2 * OBSERVER_BEAT_EVERY);
+        assert!(Pace::WATCHING.silent_after < Duration::from_secs(2));
     }
 
     #[test]

@@ -98,7 +98,7 @@ impl Gate {
 
     /// A session from which no authenticated message came this long after its admission is
     /// closed: 10 s. A console sends its first command or beat as soon as it holds the Accept
-    /// (every 50 ms at the least, [`heard`]), so a real one is heard one round trip later;
+    /// (every 200 ms at the least, [`heard`]), so a real one is heard one round trip later;
     /// 10 s is eight times the longest round trip the harness has measured (`satellite-lossy`,
     /// 1.27 s with 10 % loss) and five times the transport's lease. Until
     /// this, a session whose console never declared its presence token stayed in the table for
@@ -239,7 +239,7 @@ impl Gate {
                 certificate,
                 admitted: at,
                 proctor: crate::proctor::Bucket::default(),
-                heard: heard::Heard::default(),
+                heard: heard::Heard::new(heard::Pace::of(role)),
             },
         );
         Ok((sup_role, evicted))

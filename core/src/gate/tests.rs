@@ -671,7 +671,7 @@ fn the_roster_says_who_is_connected_how_well_they_are_heard_and_who_asks_for_con
     admit(&mut g, other, CertRole::Operator, &key(3)).unwrap();
     admit(&mut g, obs, CertRole::Observer, &key(2)).unwrap();
     // One second: the holder at 200 Hz, the other operator console losing a tenth of its
-    // commands, the observer beating at 10 Hz; then the observer falls silent.
+    // commands, the observer beating at its 5 Hz; then the observer falls silent.
     for i in 0..200u64 {
         let at = Time::from_millis(i * 5);
         g.open(at, &envelope(op, command(op, i + 1), &key(1)))
@@ -680,8 +680,8 @@ fn the_roster_says_who_is_connected_how_well_they_are_heard_and_who_asks_for_con
             g.open(at, &envelope(other, command(other, i + 1), &key(3)))
                 .unwrap();
         }
-        if i % 20 == 0 {
-            let beat = RemoteBody::Beat { seq: i / 20 + 1 };
+        if i % 40 == 0 {
+            let beat = RemoteBody::Beat { seq: i / 40 + 1 };
             assert_eq!(g.open_proctor(at, &envelope(obs, beat, &key(2))), Ok(None));
         }
     }
@@ -715,10 +715,28 @@ fn the_roster_says_who_is_connected_how_well_they_are_heard_and_who_asks_for_con
         o.health
     );
     assert_eq!(w.role, CertRole::Observer);
-    assert_eq!(w.health.per_s, 10);
-    // The observer's last beat was at 900 ms: silent for the command TTL is late.
-    assert_eq!(w.health.word, Health::Late);
-    assert_eq!(w.health.heard_ms_ago, Some(100));
+    assert_eq!(w.health.per_s, 5);
+    // The observer's last beat was at 800 ms: 200 ms is one beat, not late for an observer,
+    // though it is for the operator consoles, judged at the command TTL.
+    assert_eq!(w.health.word, Health::Good);
+    assert_eq!(w.health.heard_ms_ago, Some(200));
+    let mut at = |ms| {
+        let roster = g.roster(Time::from_millis(ms), Authority::Remote(op), None, rtt);
+        let word = |s| {
+            roster
+                .iter()
+                .find(|p| p.session == crate::panel::short(s))
+                .unwrap()
+                .health
+                .word
+        };
+        (word(op), word(obs))
+    };
+    assert_eq!(at(1150), (Health::Late, Health::Good));
+    // Two beats missed: late; five: silent.
+    assert_eq!(at(1200), (Health::Late, Health::Late));
+    assert_eq!(at(1799), (Health::Silent, Health::Late));
+    assert_eq!(at(1800), (Health::Silent, Health::Silent));
 }
 
 #[test]

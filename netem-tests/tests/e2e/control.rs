@@ -66,9 +66,10 @@ fn an_observer_cannot_command() {
     assert_eq!(num(&s, &["accepted"]), 0.0, "{s}");
     assert_eq!(num(&s, &["max_magnet_travel_m"]), 0.0, "{s}");
     assert_eq!(num(&s, &["sessions", "observer"]), 1.0, "{s}");
-    // The console beat (twenty a second) and sent no command.
+    // The console beat (five a second, `heard::OBSERVER_BEAT_EVERY`, for the 3 s it ran) and
+    // sent no command.
     assert_eq!(num(&rm, &["commands_sent"]), 0.0, "{rm}");
-    assert!(num(&rm, &["beats_sent"]) > 40.0, "{rm}");
+    assert!(num(&rm, &["beats_sent"]) > 10.0, "{rm}");
     // None of the observer's puts on the command key reached the site.
     assert_eq!(
         num(&s, &["malformed"]),

@@ -255,14 +255,15 @@ fn a_proctor_asks_for_control_the_operator_hands_over_and_every_console_shows_wh
         "{proctor_report}"
     );
     assert_eq!(proctor_report["had_authority"], true);
-    // The site heard the observer's beats (all but the last few in flight when it stopped).
+    // The site heard the observer's beats (five a second, `heard::OBSERVER_BEAT_EVERY`, for
+    // the 3–5 s it ran; all but the last few in flight when it stopped).
     let watcher_report = read(&dir.0.join("watcher.json"));
     let (sent, heard) = (
         num(&watcher_report, &["beats_sent"]),
         num(&s, &["proctor", "beats"]),
     );
     assert!(
-        sent > 20.0 && heard >= sent - 5.0 && heard <= sent,
+        sent > 8.0 && heard >= sent - 5.0 && heard <= sent,
         "the observer sent {sent} beats, the site counted {heard}"
     );
 

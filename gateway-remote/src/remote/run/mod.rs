@@ -20,6 +20,7 @@ use certs::session::Established;
 use certs::Role;
 use gateway_core::console::AuthorityIntent;
 use gateway_core::echo::EchoRtt;
+use gateway_core::gate::heard::OBSERVER_BEAT_EVERY;
 use gateway_core::latency::LinkWindow;
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::remote_to_site::{ShownFrame, TeleopCommand};
@@ -45,11 +46,12 @@ mod tell;
 
 use open::{Clocks, FromSiteFeeds};
 
-/// An observer console's beat period: 50 ms, twenty a second, half the site's `late`
-/// threshold (`gateway_core::gate::heard::LATE_AFTER`, 100 ms), so that `late` means a beat
-/// missed. At 100 ms, the threshold itself, a console beating on time (taken from a 200 Hz
-/// loop, so 100–105 ms apart) showed `late` at the end of every period: seen in CI as an
-/// observer's `late` in the participants list of an otherwise quiet run.
+/// An operator console's heartbeat while it does not hold authority: a command every 50 ms,
+/// half the site's `late` threshold for it (`gateway_core::gate::heard::LATE_AFTER`, 100 ms),
+/// so that `late` means a command missed. At 100 ms, the threshold itself, a console on time
+/// (taken from a 200 Hz loop, so 100–105 ms apart) showed `late` at the end of every period:
+/// seen in CI in the participants list of an otherwise quiet run. An observer beats at its own
+/// pace (`gateway_core::gate::heard::OBSERVER_BEAT_EVERY`).
 const BEAT_EVERY: Duration = Duration::from_millis(50);
 
 /// Connect, hand-shake, and send commands until `shutdown` (or the configured duration).
@@ -442,12 +444,12 @@ impl CommandLoop {
         Ok(())
     }
 
-    /// An observer's heartbeat, every [`BEAT_EVERY`].
+    /// An observer's heartbeat, every [`OBSERVER_BEAT_EVERY`].
     fn beat(&mut self) -> anyhow::Result<()> {
         if self.identity.role != Role::Observer || Instant::now() < self.next_beat {
             return Ok(());
         }
-        self.next_beat = Instant::now() + BEAT_EVERY;
+        self.next_beat = Instant::now() + OBSERVER_BEAT_EVERY;
         self.beat_seq += 1;
         let beat = self.seal(RemoteBody::Beat { seq: self.beat_seq })?;
         let _ = self.beat_up.put(beat).wait();
