@@ -4,8 +4,8 @@
 //! ```text
 //! remote → site  Hello  { t_c, n_c, E_c, cert_c, sig_c = ECDSA_c(h_c) }
 //!                h_c = SHA-256("TSG-HELLO-3" | t_c | n_c | E_c | SHA-256(cert_c) | len | site)
-//! site → remote  Accept { id, σ, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
-//!                h_s = SHA-256("TSG-ACCEPT-4" | h_c | id | σ | n_s | E_s | SHA-256(cert_s))
+//! site → remote  Accept { id, σ, t_s, n_c, n_s, E_s, cert_s, sig_s = ECDSA_s(h_s) }
+//!                h_s = SHA-256("TSG-ACCEPT-5" | h_c | id | σ | t_s | n_s | E_s | SHA-256(cert_s))
 //! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-3" | id)
 //! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-3" | id)
 //! ```
@@ -27,7 +27,12 @@
 //!   what the site sent for its session;
 //! - `σ`, the stream of what the site signs once for every observer in this run
 //!   (`gateway_core::protocol::signed`), is bound to the session: an observer believes only
-//!   signed messages of its Accept's stream, so a router cannot replay another run's.
+//!   signed messages of its Accept's stream, so a router cannot replay another run's;
+//! - `t_s`, the site's time when it signed (its own clock, ns since it started), answers the
+//!   console's fresh nonce, so the console knows how far the site's clock had run at the
+//!   least and refuses any later message of the site that is too old to show as live
+//!   (`gateway_core::protocol::site_clock`: one a router held back, or replayed from earlier
+//!   in the same run).
 //!
 //! Each side checks the other's certificate against the CA and its role ([`verify_peer`]) and
 //! the signature with the certificate's key. Ephemeral keys give forward secrecy.
@@ -49,7 +54,7 @@ use crate::pki::Identity;
 use crate::{CertError, Role};
 
 const HELLO_LABEL: &[u8] = b"TSG-HELLO-3";
-const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-4";
+const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-5";
 const UP_LABEL: &[u8] = b"TSG-UP-3";
 const DOWN_LABEL: &[u8] = b"TSG-DOWN-3";
 
@@ -177,7 +182,7 @@ fn hello_hash(
 /// `h_s`: what the site signs, the whole transcript.
 fn accept_hash(
     hello: &[u8; 32],
-    (session, stream): (SessionId, u64),
+    grant: &Grant,
     nonce: &[u8; 32],
     ephemeral: &[u8; 32],
     cert_der: &[u8],
@@ -185,8 +190,9 @@ fn accept_hash(
     sha256(&[
         ACCEPT_LABEL,
         hello,
-        &session.0.to_le_bytes(),
-        &stream.to_le_bytes(),
+        &grant.session.0.to_le_bytes(),
+        &grant.stream.to_le_bytes(),
+        &grant.site_time_ns.to_le_bytes(),
         nonce,
         ephemeral,
         &sha256(&[cert_der]),
@@ -242,6 +248,8 @@ pub struct Established {
     pub down_key: SessionKey,
     /// The stream of what the site signs once for every observer in this run (the Accept's).
     pub stream: u64,
+    /// The site's time when it signed the Accept, ns.
+    pub site_time_ns: u64,
     /// The verified peer.
     pub peer: PeerIdentity,
     /// The Hello's digest (`h_c`), for the site's freshness and replay check.
@@ -311,7 +319,7 @@ impl ClientHandshake {
         }
         let transcript = accept_hash(
             &self.hello_hash,
-            (accept.session, accept.stream),
+            &Grant::of(accept),
             &accept.server_nonce,
             &accept.ephemeral_public,
             &accept.certificate,
@@ -339,14 +347,37 @@ impl ClientHandshake {
             key,
             down_key,
             stream: accept.stream,
+            site_time_ns: accept.site_time_ns,
             peer,
             hello: Digest(self.hello_hash),
         })
     }
 }
 
-/// The site's side: verify a Hello and answer it with a fresh session, bound to `stream`, the
-/// run's stream of what the site signs once for every observer. Whether the Hello is fresh and
+/// What the site grants in an Accept, under its signature: the session, this run's stream of
+/// what the site signs once for every observer, and the site's time as it signs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Grant {
+    /// The fresh session's id.
+    pub session: SessionId,
+    /// The run's stream (`gateway_core::protocol::signed`).
+    pub stream: u64,
+    /// The site's clock, ns (`gateway_core::protocol::site_clock`).
+    pub site_time_ns: u64,
+}
+
+impl Grant {
+    fn of(accept: &Accept) -> Self {
+        Grant {
+            session: accept.session,
+            stream: accept.stream,
+            site_time_ns: accept.site_time_ns,
+        }
+    }
+}
+
+/// The site's side: verify a Hello and answer it with the `grant` (a fresh session, bound to
+/// the run's stream, stamped with the site's time). Whether the Hello is fresh and
 /// new is the gate's decision (`gateway_core::gate::Gate::admit`), from [`Established::hello`]
 /// and the Hello's time.
 pub fn accept(
@@ -354,8 +385,13 @@ pub fn accept(
     hello: &Hello,
     ca_der: &[u8],
     now_secs: i64,
-    (session, stream): (SessionId, u64),
+    grant: Grant,
 ) -> Result<(Accept, Established), CertError> {
+    let Grant {
+        session,
+        stream,
+        site_time_ns,
+    } = grant;
     let peer = verify_peer(&hello.certificate, ca_der, now_secs, Usage::Client)?;
     let hello_hash = hello_hash(
         hello.sent_unix_ms,
@@ -374,7 +410,7 @@ pub fn accept(
     let (private, ephemeral_public) = ephemeral(&signer.rng)?;
     let transcript = accept_hash(
         &hello_hash,
-        (session, stream),
+        &grant,
         &server_nonce,
         &ephemeral_public,
         &signer.cert_der,
@@ -385,6 +421,7 @@ pub fn accept(
         Accept {
             session,
             stream,
+            site_time_ns,
             client_nonce: hello.client_nonce,
             server_nonce,
             ephemeral_public,
@@ -396,6 +433,7 @@ pub fn accept(
             key,
             down_key,
             stream,
+            site_time_ns,
             peer,
             hello: Digest(hello_hash),
         },
@@ -417,6 +455,15 @@ mod tests {
     use ring::hmac;
 
     const NOW_MS: i64 = 1_800_000_000_000;
+
+    /// Session `n` of the run's stream 9, signed at the site's 5 s.
+    fn grant(n: u64) -> Grant {
+        Grant {
+            session: SessionId(n),
+            stream: 9,
+            site_time_ns: 5_000_000_000,
+        }
+    }
 
     #[test]
     fn a_frame_the_site_signs_opens_with_the_key_of_its_certificate_as_the_console_reads_it() {
@@ -446,16 +493,25 @@ mod tests {
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (client, hello) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert_eq!(hello.sent_unix_ms, NOW_MS);
-        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), (SessionId(77), 9)).unwrap();
+        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), grant(77)).unwrap();
         assert_eq!(at_site.peer.role, Role::Operator);
         // The observers' signed stream is signed into the Accept: changed by a router on the
         // way (to another run's, whose signed messages it would replay), it does not verify.
         let mut restreamed = acc.clone();
         restreamed.stream = 10;
         assert!(client.verify(&restreamed, &ca, unix_now()).is_err());
+        // So is the site's time: set back by a router, it would let older messages of the
+        // run pass as fresh.
+        let mut retimed_accept = acc.clone();
+        retimed_accept.site_time_ns -= 3_000_000_000;
+        assert!(client.verify(&retimed_accept, &ca, unix_now()).is_err());
         let at_remote = client.finish(&acc, &ca, unix_now()).unwrap();
         assert_eq!(at_remote.session, SessionId(77));
         assert_eq!((at_remote.stream, at_site.stream), (9, 9));
+        assert_eq!(
+            (at_remote.site_time_ns, at_site.site_time_ns),
+            (5_000_000_000, 5_000_000_000)
+        );
         assert_eq!(
             at_remote.hello, at_site.hello,
             "both ends hash the same Hello"
@@ -469,23 +525,23 @@ mod tests {
         // A Hello whose signed content was changed is refused: its key, its time.
         let mut forged = hello.clone();
         forged.ephemeral_public[0] ^= 1;
-        assert!(accept(&site, &forged, &ca, unix_now(), (SessionId(1), 9)).is_err());
+        assert!(accept(&site, &forged, &ca, unix_now(), grant(1)).is_err());
         let mut retimed = hello.clone();
         retimed.sent_unix_ms += 60_000;
-        assert!(accept(&site, &retimed, &ca, unix_now(), (SessionId(1), 9)).is_err());
+        assert!(accept(&site, &retimed, &ca, unix_now(), grant(1)).is_err());
         // A replayed Hello hashes the same (the gate refuses it by that digest) and, were it
         // let through, its session's key is one the replayer cannot know.
-        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), (SessionId(78), 9)).unwrap();
+        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), grant(78)).unwrap();
         assert_eq!(replayed.hello, at_site.hello);
         assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
         // An operator cannot pose as the site: its certificate names no site (it is a client's),
         // and an Accept signed with it is refused by the remote (its role is not `site`).
         let (client2, hello2) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert!(matches!(
-            accept(&op, &hello2, &ca, unix_now(), (SessionId(2), 9)),
+            accept(&op, &hello2, &ca, unix_now(), grant(2)),
             Err(CertError::OtherSite(_))
         ));
-        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), (SessionId(2), 9)).unwrap();
+        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), grant(2)).unwrap();
         fake.certificate = op.cert_der().to_vec();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
     }
@@ -511,8 +567,8 @@ mod tests {
         assert!(a.names().contains(&"::1".to_string()), "{:?}", a.names());
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (_, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
-        assert!(accept(&a, &hello, &ca, unix_now(), (SessionId(1), 9)).is_ok());
-        match accept(&b, &hello, &ca, unix_now(), (SessionId(2), 9)) {
+        assert!(accept(&a, &hello, &ca, unix_now(), grant(1)).is_ok());
+        match accept(&b, &hello, &ca, unix_now(), grant(2)) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
         }
@@ -523,7 +579,7 @@ mod tests {
         let mut rogue_b =
             Signer::new(&pki.issue(Role::Site, 5, &["b.example".into()]).unwrap()).unwrap();
         rogue_b.names.push("a.example".into());
-        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), (SessionId(3), 9)).unwrap();
+        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), grant(3)).unwrap();
         match client.finish(&from_b, &ca, unix_now()) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
@@ -532,7 +588,7 @@ mod tests {
         let mut renamed = hello.clone();
         renamed.site = "b.example".into();
         assert!(matches!(
-            accept(&b, &renamed, &ca, unix_now(), (SessionId(3), 9)),
+            accept(&b, &renamed, &ca, unix_now(), grant(3)),
             Err(CertError::Handshake("bad signature"))
         ));
     }
@@ -561,7 +617,7 @@ mod tests {
             signature: observer.sign(&[&h]).unwrap(),
             ..hello.clone()
         };
-        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), (SessionId(5), 9)).unwrap();
+        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), grant(5)).unwrap();
         assert_eq!(at_site.peer.role, Role::Observer);
         let refused = client.finish(&acc, &ca, unix_now());
         assert!(matches!(

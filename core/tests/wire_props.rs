@@ -161,6 +161,7 @@ proptest! {
             SiteToRemote::Accept(Accept {
                 session: SessionId(session),
                 stream: id ^ 7,
+                site_time_ns: id.rotate_left(7),
                 client_nonce: [1; 32],
                 server_nonce: [2; 32],
                 ephemeral_public: [3; 32],

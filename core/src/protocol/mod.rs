@@ -7,6 +7,7 @@
 pub mod keys;
 pub mod remote_to_site;
 pub mod signed;
+pub mod site_clock;
 pub mod site_to_remote;
 pub mod wire;
 

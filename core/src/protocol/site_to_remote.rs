@@ -13,6 +13,9 @@ pub struct Accept {
     /// (random per run, `protocol::signed`): covered by the Accept's signature, so an observer
     /// believes signed messages of this stream only, for this session.
     pub stream: u64,
+    /// The site's time when it signed this Accept, ns: covered by the signature, so the
+    /// console can tell how old the site's messages are at the least ([`super::site_clock`]).
+    pub site_time_ns: u64,
     /// The client's nonce, echoed.
     pub client_nonce: [u8; 32],
     /// Fresh random nonce.
@@ -102,6 +105,23 @@ pub enum SiteToRemote {
     Proctor(Box<crate::proctor::Relayed>),
     /// Who is connected, with roles, authority and link health, for every console (issue #15).
     Roster(Box<Roster>),
+}
+
+impl SiteToRemote {
+    /// The site's time stamped on the message, ns: when it was built (a state, scene or list),
+    /// when the site relayed it (a proctor message), sent it (a probe) or signed it (an
+    /// Accept). None for a Reject, which carries none.
+    pub fn site_time_ns(&self) -> Option<u64> {
+        match self {
+            SiteToRemote::Accept(a) => Some(a.site_time_ns),
+            SiteToRemote::Reject(_) => None,
+            SiteToRemote::Probe(p) => Some(p.t1_ns),
+            SiteToRemote::State(s) => Some(s.site_time_ns),
+            SiteToRemote::Scene(s) => Some(s.site_time_ns),
+            SiteToRemote::Proctor(r) => Some(r.at_ns),
+            SiteToRemote::Roster(r) => Some(r.site_time_ns),
+        }
+    }
 }
 
 /// The participants list as the site sends it to every console, a few times a second.

@@ -11,8 +11,10 @@ use certs::session::{ClientHandshake, Signer};
 use certs::{Role, TlsFiles};
 use gateway_core::pacing::HelloPacing;
 use gateway_core::protocol::keys::{self, SiteKeys};
+use gateway_core::protocol::site_clock::SiteClock;
 use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
 use gateway_core::protocol::SessionId;
+use gateway_core::time::Time;
 
 /// The remote never had a session with the site: it could not connect, or the handshake got
 /// no answer that verified within the connect timeout. Distinct from every other failure (the
@@ -140,6 +142,12 @@ pub(crate) struct Current {
     pub(crate) site_key: Arc<Vec<u8>>,
     /// The stream of what the site signs once for every observer, as its Accept named it.
     pub(crate) stream: u64,
+    /// The site's clock as its Accept stamped it, from `accepted` on: how old the site's
+    /// messages are at the least (`protocol::site_clock`).
+    pub(crate) site_clock: SiteClock,
+    /// When this console had the Accept (taken after it was verified: a later time only makes
+    /// the messages' least age lower).
+    pub(crate) accepted: Instant,
 }
 
 impl Current {
@@ -150,7 +158,15 @@ impl Current {
             down: Arc::new(est.down_key.hmac()),
             site_key: Arc::new(est.peer.public_key.clone()),
             stream: est.stream,
+            site_clock: SiteClock::new(est.site_time_ns, Time::ZERO),
+            accepted: Instant::now(),
         }
+    }
+
+    /// The console's time on the clock of [`Current::site_clock`] (zero at `accepted`).
+    pub(crate) fn since_accepted(&self) -> Time {
+        let ns = self.accepted.elapsed().as_nanos();
+        Time::from_nanos(u64::try_from(ns).unwrap_or(u64::MAX))
     }
 }
 

@@ -128,6 +128,11 @@ mod tests {
             down: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, down)),
             site_key: Arc::new(Vec::new()),
             stream: 0,
+            site_clock: gateway_core::protocol::site_clock::SiteClock::new(
+                0,
+                gateway_core::time::Time::ZERO,
+            ),
+            accepted: Instant::now(),
         }
     }
 

@@ -80,7 +80,11 @@ impl Handshakes {
                 &hello,
                 &self.ca_der,
                 certs::identity::unix_now(),
-                (id, self.signed_stream),
+                session::Grant {
+                    session: id,
+                    stream: self.signed_stream,
+                    site_time_ns: self.clock.now().as_nanos(),
+                },
             )
         });
         let (accept, est) = match accepted {

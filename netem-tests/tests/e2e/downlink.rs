@@ -51,6 +51,32 @@ fn forged_state(seq: u64) -> SiteToRemote {
     }))
 }
 
+/// An observer console through the router at `endpoint` for the site of `port`, running
+/// `script` for `duration_s` with a connect timeout of `timeout_ms` (the report's path is the
+/// caller's).
+fn observer_through(
+    endpoint: &str,
+    port: u16,
+    pki: &std::path::Path,
+    script: &std::path::Path,
+    (duration_s, timeout_ms): (u32, u32),
+) -> Command {
+    let mut c = Command::new(exe());
+    c.args(["remote", "--quiet", "--identity", "observer"])
+        .args(["--connect", endpoint])
+        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
+        .args(["--site-name", "localhost", "--no-viewer"])
+        .arg("--pki-dir")
+        .arg(pki)
+        .arg("--script")
+        .arg(script)
+        .args(["--duration-s", &duration_s.to_string()])
+        .args(["--connect-timeout-ms", &timeout_ms.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    c
+}
+
 #[test]
 fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on() {
     let (_serial, dir, pki, port) = setup("downlink");
@@ -90,6 +116,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
                 SiteToRemote::Accept(wire::Accept {
                     session: SessionId(0xBAD),
                     stream: 0xBAD,
+                    site_time_ns: 0xBAD,
                     client_nonce: [0; 32],
                     server_nonce: [1; 32],
                     ephemeral_public: [2; 32],
@@ -131,20 +158,9 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         certs::session::Signer::new(&certs::pki::load_identity(&pki, "rogue-router").unwrap())
             .unwrap();
     let script = script(&dir.0, 0.5);
-    let observer = Command::new(exe())
-        .args(["remote", "--quiet", "--identity", "observer"])
-        .args(["--connect", &router.endpoint])
-        .args(["--video-connect", &format!("127.0.0.1:{}", port + 1)])
-        .args(["--site-name", "localhost", "--no-viewer"])
-        .arg("--pki-dir")
-        .arg(&pki)
-        .arg("--script")
-        .arg(&script)
-        .args(["--duration-s", "12", "--connect-timeout-ms", "3000"])
+    let observer = observer_through(&router.endpoint, port, &pki, &script, (12, 3000))
         .arg("--report")
         .arg(dir.0.join("observer.json"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let _reap_observer = Reap(observer.id());
@@ -313,4 +329,126 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         "{events:?}"
     );
     let _ = out;
+}
+
+/// A compromised router replays the site's own signed states and lists, recorded earlier in the
+/// same run, to an observer console (issue #18). They are genuine: the site's signature, this
+/// run's stream; an observer that had nothing newer would have shown them as live (and, before
+/// the site's time was in the Accept, did). The observer refuses every one as too old by the
+/// site's clock as its Accept stamped it (`protocol::site_clock`), counts them apart from
+/// forgeries, and still takes the site's fresh messages.
+#[test]
+fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_old() {
+    use gateway_core::protocol::signed;
+    let (_serial, dir, pki, port) = setup("replayed");
+    let (rogue, site, router) = site_behind_a_router_with_a_rogue(&dir, &pki, port, "", 20.0);
+    let space = keys::SiteKeys::new("localhost").unwrap();
+    let site_key = certs::session::Signer::new(&certs::pki::load_identity(&pki, "site").unwrap())
+        .unwrap()
+        .public_key()
+        .to_vec();
+    // What the router carries, as a compromised one reads it (a client with an observer's
+    // certificate stands for it, as above).
+    let tap = zenoh_client(
+        &certs::pki::TlsFiles::in_dir(&pki, "observer"),
+        &router.endpoint,
+    );
+    let recorded = Arc::new(Mutex::new(Vec::<(String, Vec<u8>, Instant)>::new()));
+    let recording = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let observer_listed = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let _taps: Vec<_> = [space.signed_state(), space.signed_roster()]
+        .into_iter()
+        .map(|key| {
+            let (recorded, recording, listed) =
+                (recorded.clone(), recording.clone(), observer_listed.clone());
+            let (key_name, site_key) = (key.clone(), site_key.clone());
+            tap.declare_subscriber(key)
+                .callback(move |s| {
+                    let bytes = s.payload().to_bytes().to_vec();
+                    if let Ok((_, SiteToRemote::Roster(r))) =
+                        signed::open(&bytes, "localhost", &site_key)
+                    {
+                        if r.participants
+                            .iter()
+                            .any(|p| p.role == gateway_core::gate::CertRole::Observer)
+                        {
+                            listed.store(true, Ordering::Relaxed);
+                        }
+                    }
+                    if recording.load(Ordering::Relaxed) {
+                        recorded
+                            .lock()
+                            .unwrap()
+                            .push((key_name.clone(), bytes, Instant::now()));
+                    }
+                })
+                .wait()
+                .unwrap()
+        })
+        .collect();
+    // 1.5 s of the site's signed states (100 a second) and lists.
+    let by = Instant::now() + Duration::from_secs(15);
+    while recorded.lock().unwrap().len() < 150 {
+        assert!(
+            Instant::now() < by,
+            "no signed states through the router in 15 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    recording.store(false, Ordering::Relaxed);
+    let recorded = std::mem::take(&mut *recorded.lock().unwrap());
+    let newest = recorded.iter().map(|r| r.2).max().unwrap();
+    let script = script(&dir.0, 0.5);
+    let observer = observer_through(&router.endpoint, port, &pki, &script, (8, 5000))
+        .arg("--report")
+        .arg(dir.0.join("observer.json"))
+        .spawn()
+        .unwrap();
+    let _reap_observer = Reap(observer.id());
+    // Replay once the observer is in the site's list (its session open, its subscriptions
+    // declared a moment later) and every recorded message is at least 2.5 s old.
+    let by = Instant::now() + Duration::from_secs(10);
+    while !observer_listed.load(Ordering::Relaxed) {
+        assert!(Instant::now() < by, "the observer was not listed in 10 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    while newest.elapsed() < Duration::from_millis(2500) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut replayed = 0u64;
+    for _ in 0..3 {
+        for (key, bytes, _) in &recorded {
+            rogue.put(key, bytes.clone()).wait().unwrap();
+            replayed += 1;
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    wait_ok(observer);
+    drop(rogue);
+    let _ = site.finish(&dir.0.join("site.json"));
+    drop(router);
+    let obs = read(&dir.0.join("observer.json"));
+    let too_old = num(&obs, &["downlink_refused", "too_old"]);
+    println!(
+        "replayed {replayed} of the site's signed messages, the observer refused {too_old} as too old: {}",
+        obs["downlink_refused"]
+    );
+    assert!(replayed >= 450, "{replayed}");
+    // Every replay that reached it (the router carries them) was refused as too old, and
+    // nothing else was.
+    assert!(too_old >= 0.9 * replayed as f64, "{obs}");
+    assert!(too_old <= replayed as f64, "{obs}");
+    assert_eq!(
+        num(&obs, &["downlink_refused", "unauthenticated"]),
+        0.0,
+        "{obs}"
+    );
+    // The site's own fresh messages were believed, none of them near the limit on loopback.
+    assert!(num(&obs, &["states_received"]) > 200.0, "{obs}");
+    let oldest = num(&obs, &["downlink_refused", "oldest_believed_us"]);
+    assert!(
+        oldest < 500_000.0,
+        "a fresh message was {oldest} µs old at the least"
+    );
 }

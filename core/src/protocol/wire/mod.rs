@@ -248,6 +248,7 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             let mut w = Writer::new(T_ACCEPT);
             w.u64(a.session.0);
             w.u64(a.stream);
+            w.u64(a.site_time_ns);
             w.bytes(&a.client_nonce);
             w.bytes(&a.server_nonce);
             w.bytes(&a.ephemeral_public);
@@ -415,6 +416,7 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
         T_ACCEPT => SiteToRemote::Accept(Accept {
             session: SessionId(r.u64()?),
             stream: r.u64()?,
+            site_time_ns: r.u64()?,
             client_nonce: r.array()?,
             server_nonce: r.array()?,
             ephemeral_public: r.array()?,
