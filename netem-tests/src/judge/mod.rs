@@ -146,6 +146,38 @@ fn command_entry(e: Entry) -> Option<(Time, TeleopCommand, Decision)> {
     }
 }
 
+/// The link sample a journal entry gave, if it is a probe reply the site used: one checked by
+/// the gate as an envelope (`/site/latency` since the gate moved into core), or an older
+/// recording's reply handed to the supervisor directly.
+fn link_sample(e: Entry) -> Option<gateway_core::latency::LinkSample> {
+    match e.output {
+        Output::Envelope(Ok(Delivered::ProbeReply {
+            sample: Ok(sample), ..
+        }))
+        | Output::Sample(Ok(sample)) => Some(sample),
+        _ => None,
+    }
+}
+
+/// The smallest round trip the site measured, ms (0 if it measured none: then it took no
+/// command either, having no clock sync). Half of it bounds the error of the site's
+/// clock-offset estimate, the tolerance `stale_commands_applied` grants (docs/netem.md). Until
+/// this read the gate's envelope entries it found none in any recording and granted 0.
+fn smallest_rtt_ms(messages: &[record::RecordedMessage]) -> f64 {
+    let min = messages
+        .iter()
+        .filter(|m| m.topic == topics::SITE_LATENCY)
+        .filter_map(|m| serde_json::from_slice::<Entry>(&m.data).ok())
+        .filter_map(link_sample)
+        .map(|s| s.rtt.as_secs_f64() * 1e3)
+        .fold(f64::INFINITY, f64::min);
+    if min.is_finite() {
+        min
+    } else {
+        0.0
+    }
+}
+
 /// How one fault is timed against motion ([`time_fault`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum FaultTiming {
@@ -303,25 +335,7 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     // these: a stale view that scales motion to zero stops it as surely as a state change).
     let mut held_changes: Vec<(f64, bool)> = Vec::new();
     let mut was_held = true;
-    let min_rtt_ms = {
-        let mut min = f64::INFINITY;
-        for msg in &site.messages {
-            if msg.topic == topics::SITE_LATENCY {
-                if let Ok(Entry {
-                    output: Output::Sample(Ok(s)),
-                    ..
-                }) = serde_json::from_slice(&msg.data)
-                {
-                    min = min.min(s.rtt.as_secs_f64() * 1e3);
-                }
-            }
-        }
-        if min.is_finite() {
-            min
-        } else {
-            0.0
-        }
-    };
+    let min_rtt_ms = smallest_rtt_ms(&site.messages);
     let age_tolerance = min_rtt_ms / 2.0 + 3.0;
 
     for msg in &site.messages {
@@ -582,13 +596,53 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
 
 #[cfg(test)]
 mod tests {
-    use super::{time_fault, FaultTiming};
+    use super::*;
 
     fn ms(t: FaultTiming) -> f64 {
         match t {
             FaultTiming::HeldAfter(ms) => ms,
             FaultTiming::FoundHeld => panic!("not timed"),
         }
+    }
+
+    #[test]
+    fn the_smallest_round_trip_is_read_from_the_gates_probe_reply_entries() {
+        use gateway_core::gate::Bytes;
+        use gateway_core::latency::{LinkSample, ProbeReply};
+        use gateway_core::time::RemoteTime;
+        let entry = |rtt_ms: u64, used: bool| {
+            let sample = LinkSample {
+                at: Time::from_millis(5_000),
+                rtt: std::time::Duration::from_millis(rtt_ms),
+                offset_ns: 4_000_000_000,
+            };
+            let e = Entry {
+                input: Input::Envelope {
+                    at: Time::from_millis(5_000),
+                    bytes: Bytes(vec![1, 2, 3]),
+                },
+                output: Output::Envelope(Ok(Delivered::ProbeReply {
+                    reply: ProbeReply {
+                        id: 1,
+                        t2: RemoteTime(1),
+                        t3: RemoteTime(2),
+                    },
+                    sample: if used {
+                        Ok(sample)
+                    } else {
+                        Err(gateway_core::latency::ReplyError::UnknownProbe)
+                    },
+                })),
+            };
+            record::RecordedMessage {
+                topic: topics::SITE_LATENCY.to_string(),
+                log_time: 0,
+                data: serde_json::to_vec(&e).unwrap(),
+            }
+        };
+        let messages = [entry(1344, true), entry(1125, true), entry(3, false)];
+        assert_eq!(smallest_rtt_ms(&messages), 1125.0);
+        assert_eq!(smallest_rtt_ms(&[]), 0.0);
     }
 
     #[test]
