@@ -14,26 +14,36 @@ pub(super) fn state_name(code: u8) -> &'static str {
     State::from_code(code).map_or("?", State::name)
 }
 
+/// Site messages refused since they were last noted: forged or altered ones, and authentic ones
+/// too old to show (held back on the way or replayed from earlier in the run,
+/// `protocol::site_clock`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(super) struct RefusedNow {
+    pub(super) forged: bool,
+    pub(super) too_old: bool,
+}
+
 /// The link as the status line shows it: up only while authenticated state keeps coming;
-/// forged messages arriving are a fault of their own, never a healthy link.
-pub(super) fn link_word(since_authentic: Duration, forged_now: bool) -> &'static str {
-    match (
-        since_authentic <= gateway_core::console::SITE_STATE_STALE_AFTER,
-        forged_now,
-    ) {
-        (true, false) => "up",
-        (true, true) => "up+FORGED",
-        (false, true) => "UNAUTHENTICATED",
-        (false, false) => "STALE",
+/// forged messages arriving are a fault of their own, never a healthy link, and so are
+/// authentic ones that come too old to show.
+pub(super) fn link_word(since_authentic: Duration, refused: RefusedNow) -> &'static str {
+    let fresh = since_authentic <= gateway_core::console::SITE_STATE_STALE_AFTER;
+    match (fresh, refused.forged, refused.too_old) {
+        (true, false, false) => "up",
+        (true, true, _) => "up+FORGED",
+        (false, true, _) => "UNAUTHENTICATED",
+        (true, false, true) => "up+TOO-OLD",
+        (false, false, true) => "HELD BACK",
+        (false, false, false) => "STALE",
     }
 }
 
-/// The link as the console page is told of it: core's windowed health, and whether forged or
-/// altered site messages are arriving now.
+/// The link as the console page is told of it: core's windowed health, and whether forged,
+/// altered or too old site messages are arriving now.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct LinkNow {
     pub(super) health: LinkHealth,
-    pub(super) forged_now: bool,
+    pub(super) refused: RefusedNow,
 }
 
 /// The pre-flight's verdict kept up on the console page (issue #17): [`LiveJudge`]'s figures
@@ -107,7 +117,7 @@ pub(super) fn console_status(
         scene,
         roster,
     } = from_site;
-    let (health, forged_now) = (link.health, link.forged_now);
+    let (health, refused) = (link.health, link.refused);
     let site = latest.map(|(s, received)| {
         serde_json::json!({
             "state": state_name(s.state),
@@ -120,7 +130,7 @@ pub(super) fn console_status(
             "speed_scale": s.speed_scale,
             "rtt_ms": s.rtt_ns.map(|n| n as f64 * 1e-6),
             "view_age_ms": s.view_age_ns.map(|n| n as f64 * 1e-6),
-            "link": link_word(received.elapsed(), forged_now),
+            "link": link_word(received.elapsed(), refused),
             "since_state_ms": received.elapsed().as_secs_f64() * 1e3,
             "down_jitter_ms": health.down_jitter_ms,
             "down_loss": health.down_loss,
@@ -133,7 +143,14 @@ pub(super) fn console_status(
         "session": gateway_core::panel::short(session),
         "controls": !console.read_only(),
         "site": site,
-        "link": latest.map_or(if forged_now { "UNAUTHENTICATED" } else { "waiting" }, |(_, r)| link_word(r.elapsed(), forged_now)),
+        "link": latest.map_or(
+            match (refused.forged, refused.too_old) {
+                (true, _) => "UNAUTHENTICATED",
+                (false, true) => "HELD BACK",
+                (false, false) => "waiting",
+            },
+            |(_, r)| link_word(r.elapsed(), refused),
+        ),
         "sent": {
             "deadman": sent.deadman, "twist": sent.twist, "guidewire": sent.guidewire, "catheter": sent.catheter,
             "mode": match sent.mode {
@@ -151,4 +168,23 @@ pub(super) fn console_status(
         "verdict": verdict,
     })
     .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_link_word_tells_forged_from_held_back_from_stale() {
+        let (fresh, stale) = (Duration::from_millis(20), Duration::from_millis(600));
+        let r = |forged, too_old| RefusedNow { forged, too_old };
+        assert_eq!(link_word(fresh, r(false, false)), "up");
+        assert_eq!(link_word(stale, r(false, false)), "STALE");
+        // Forgeries win: they are the graver fault.
+        assert_eq!(link_word(fresh, r(true, true)), "up+FORGED");
+        assert_eq!(link_word(stale, r(true, true)), "UNAUTHENTICATED");
+        // The site's own messages coming too old: beside fresh ones, or instead of them.
+        assert_eq!(link_word(fresh, r(false, true)), "up+TOO-OLD");
+        assert_eq!(link_word(stale, r(false, true)), "HELD BACK");
+    }
 }

@@ -52,12 +52,12 @@ fn forged_state(seq: u64) -> SiteToRemote {
 }
 
 /// An observer console through the router at `endpoint` for the site of `port`, running
-/// `script` for `duration_s` with a connect timeout of `timeout_ms` (the report's path is the
-/// caller's).
+/// `script` for `duration_s` with a connect timeout of `timeout_ms`, recording into
+/// `dir/observer-recordings` (the report's path is the caller's).
 fn observer_through(
-    endpoint: &str,
-    port: u16,
+    (endpoint, port): (&str, u16),
     pki: &std::path::Path,
+    dir: &std::path::Path,
     script: &std::path::Path,
     (duration_s, timeout_ms): (u32, u32),
 ) -> Command {
@@ -70,6 +70,8 @@ fn observer_through(
         .arg(pki)
         .arg("--script")
         .arg(script)
+        .arg("--record-dir")
+        .arg(dir.join("observer-recordings"))
         .args(["--duration-s", &duration_s.to_string()])
         .args(["--connect-timeout-ms", &timeout_ms.to_string()])
         .stdout(Stdio::null())
@@ -158,7 +160,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         certs::session::Signer::new(&certs::pki::load_identity(&pki, "rogue-router").unwrap())
             .unwrap();
     let script = script(&dir.0, 0.5);
-    let observer = observer_through(&router.endpoint, port, &pki, &script, (12, 3000))
+    let observer = observer_through((&router.endpoint, port), &pki, &dir.0, &script, (12, 3000))
         .arg("--report")
         .arg(dir.0.join("observer.json"))
         .spawn()
@@ -399,7 +401,7 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     let recorded = std::mem::take(&mut *recorded.lock().unwrap());
     let newest = recorded.iter().map(|r| r.2).max().unwrap();
     let script = script(&dir.0, 0.5);
-    let observer = observer_through(&router.endpoint, port, &pki, &script, (8, 5000))
+    let observer = observer_through((&router.endpoint, port), &pki, &dir.0, &script, (8, 5000))
         .arg("--report")
         .arg(dir.0.join("observer.json"))
         .spawn()
@@ -450,5 +452,23 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     assert!(
         oldest < 500_000.0,
         "a fresh message was {oldest} µs old at the least"
+    );
+    // The console's recording says so, as a warning, apart from forgeries.
+    let rec = std::fs::read(recording_in(&dir.0.join("observer-recordings"))).unwrap();
+    let events: Vec<String> = gateway_core::record::scan(&rec)
+        .messages
+        .iter()
+        .filter(|m| m.topic == gateway_core::record::topics::REMOTE_EVENT)
+        .map(|m| String::from_utf8_lossy(&m.data).into_owned())
+        .collect();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.contains("refused as TOO OLD") && e.contains("\"level\":3")),
+        "{events:?}"
+    );
+    assert!(
+        !events.iter().any(|e| e.contains("UNAUTHENTICATED")),
+        "{events:?}"
     );
 }

@@ -123,8 +123,9 @@ struct CommandLoop {
     live_verdict: LiveVerdict,
     next_console_status: Instant,
     next_status: Instant,
-    unauthenticated_seen: u64,
-    next_forgery_note: Instant,
+    /// Forged or altered site messages, and authentic ones too old to show, as last noted.
+    forgeries: tell::RefusalNote,
+    held_back: tell::RefusalNote,
     recorder: Option<Recorder>,
     rec: Option<RecordHandle>,
 
@@ -181,8 +182,8 @@ impl CommandLoop {
         self.beat()?;
         self.tell_igtl(latest.as_ref());
         self.tell_page(&sample, latest.as_ref());
-        let forged_now = self.note_forgeries();
-        self.print_status(&sample, latest.as_ref(), forged_now);
+        let refused = self.note_refusals();
+        self.print_status(&sample, latest.as_ref(), refused);
         Ok(())
     }
 

@@ -10,7 +10,7 @@ use gateway_core::supervisor::Reason;
 use super::CommandLoop;
 use crate::input::OperatorInput;
 use crate::remote::igtl::{igtl_pose, IGTL_RATE_HZ};
-use crate::remote::status::{console_status, link_word, state_name, FromSite, LinkNow};
+use crate::remote::status::{console_status, link_word, state_name, FromSite, LinkNow, RefusedNow};
 
 impl CommandLoop {
     /// The poses and state for this console's OpenIGTLink clients, at their rate.
@@ -63,9 +63,13 @@ impl CommandLoop {
             self.report.commands_sent,
             latest.map_or(0, |(s, _)| s.accepted),
         );
+        let counts = self.downlink.counts();
         let link = LinkNow {
             health,
-            forged_now: self.downlink.counts().unauthenticated > self.unauthenticated_seen,
+            refused: RefusedNow {
+                forged: self.forgeries.growing(counts.unauthenticated),
+                too_old: self.held_back.growing(counts.too_old),
+            },
         };
         let clock = self.clocks.clock;
         // A participants list not timed before: this console's round trip by its echo.
@@ -134,24 +138,31 @@ impl CommandLoop {
         ));
     }
 
-    /// Forged or altered site messages are a fault the operator must see, and recorded. Whether
-    /// any arrived since the last note.
-    pub(super) fn note_forgeries(&mut self) -> bool {
-        let refused = self.downlink.counts().unauthenticated;
-        let forged_now = refused > self.unauthenticated_seen;
-        if forged_now && Instant::now() >= self.next_forgery_note {
-            self.next_forgery_note = Instant::now() + Duration::from_secs(1);
-            let text = format!(
-                "UNAUTHENTICATED site messages refused: {} so far (not sealed for this session by the site: forged or altered on the way; not shown)",
-                refused
-            );
-            self.log(4, text.clone());
-            if self.config.status_every.is_some() {
-                eprintln!("remote: {text}");
-            }
-            self.unauthenticated_seen = refused;
+    /// Refused site messages are a fault the operator must see, and recorded: forged or
+    /// altered ones, and authentic ones too old to show. Which kinds arrived since last noted.
+    pub(super) fn note_refusals(&mut self) -> RefusedNow {
+        let counts = self.downlink.counts();
+        let (forged, note) = self.forgeries.check(counts.unauthenticated);
+        if let Some(n) = note {
+            self.tell_refusal(4, format!(
+                "UNAUTHENTICATED site messages refused: {n} so far (not sealed for this session by the site: forged or altered on the way; not shown)"
+            ));
         }
-        forged_now
+        let (too_old, note) = self.held_back.check(counts.too_old);
+        if let Some(n) = note {
+            self.tell_refusal(3, format!(
+                "site messages refused as TOO OLD: {n} so far (the site's own, but at least {} s old by its clock as its Accept stamped it: held back on the way or replayed from earlier in the run; not shown)",
+                gateway_core::protocol::site_clock::MAX_AGE.as_secs()
+            ));
+        }
+        RefusedNow { forged, too_old }
+    }
+
+    fn tell_refusal(&self, level: u8, text: String) {
+        self.log(level, text.clone());
+        if self.config.status_every.is_some() {
+            eprintln!("remote: {text}");
+        }
     }
 
     /// The terminal's status line, every `status_every`.
@@ -159,7 +170,7 @@ impl CommandLoop {
         &mut self,
         sample: &OperatorInput,
         latest: Option<&(SiteState, Instant)>,
-        forged_now: bool,
+        refused: RefusedNow,
     ) {
         let Some(every) = self.config.status_every else {
             return;
@@ -178,15 +189,48 @@ impl CommandLoop {
                 s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 1e-6)),
                 s.rtt_ns.map_or("-".into(), |n| format!("{:.1}ms", n as f64 * 0.5e-6)),
                 s.view_age_ns.map_or("-".into(), |n| format!("{:.0}ms", n as f64 * 1e-6)),
-                link_word(received.elapsed(), forged_now),
+                link_word(received.elapsed(), refused),
                 if sample.deadman { "held" } else { "released" },
                 Reason::from_bits_truncate(s.reasons).names().join(",")
             ),
-            None if forged_now => eprintln!(
+            None if refused.forged => eprintln!(
                 "remote[{}]: NO AUTHENTICATED SITE STATE (unauthenticated messages refused)",
+                name
+            ),
+            None if refused.too_old => eprintln!(
+                "remote[{}]: NO FRESH SITE STATE (the site's messages arrive too old: held back)",
                 name
             ),
             None => eprintln!("remote[{}]: waiting for site state", name),
         }
+    }
+}
+
+/// A count of refused site messages, noted (logged and recorded) at most once a second while
+/// it grows.
+pub(super) struct RefusalNote {
+    seen: u64,
+    next: Instant,
+}
+
+impl RefusalNote {
+    pub(super) fn new(now: Instant) -> Self {
+        Self { seen: 0, next: now }
+    }
+
+    /// Whether `count` grew since it was last noted.
+    pub(super) fn growing(&self, count: u64) -> bool {
+        count > self.seen
+    }
+
+    /// Whether `count` grew, and the count to note now if a second has passed since the last.
+    pub(super) fn check(&mut self, count: u64) -> (bool, Option<u64>) {
+        let growing = self.growing(count);
+        if growing && Instant::now() >= self.next {
+            self.next = Instant::now() + Duration::from_secs(1);
+            self.seen = count;
+            return (true, Some(count));
+        }
+        (growing, None)
     }
 }
