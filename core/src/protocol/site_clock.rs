@@ -16,6 +16,10 @@
 //! it. The bound never exceeds the true age (the path's delay only makes the true age larger),
 //! so a fresh message is never refused; one at least [`MAX_AGE`] old is.
 //!
+//! Not `fluoro::clock::SiteClock`, the console's estimate of the site's clock from the states
+//! themselves, which shows a frame's age: an estimate taken from the messages cannot tell that
+//! all of them were held back; a bound from the Accept can.
+//!
 //! [`Accept::site_time_ns`]: super::site_to_remote::Accept::site_time_ns
 
 use std::time::Duration;
@@ -25,8 +29,10 @@ use crate::time::Time;
 /// A message from the site at least this old is refused: 2 s. Four times the console's own
 /// stale limit (`console::SITE_STATE_STALE_AFTER`, 500 ms), so a slow path shows as a stale
 /// site before anything is refused; the transport's lease (2 s), after which the site takes a
-/// silent console as gone; above the slowest site → console one-way delay the harness has
-/// measured, half of `satellite-lossy`'s 1.27 s round trip (docs/netem.md).
+/// silent console as gone. On the harness's worst path, `satellite-lossy` (300 ms one way,
+/// 10 % loss), QUIC's recovery delivers a few messages later than this: in one run 16 were
+/// refused, and the oldest believed was 1.87 s old at the least; nothing a console should
+/// show as live.
 pub const MAX_AGE: Duration = Duration::from_secs(2);
 
 /// How much faster the console's clock may run than the site's, ppm: 500, the frequency
@@ -36,7 +42,7 @@ pub const DRIFT_PPM: u64 = 500;
 
 /// What a console knows of the site's clock from the Accept of its session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SiteClock {
+pub struct SiteClockBound {
     accept_ns: u64,
     received: Time,
 }
@@ -48,7 +54,7 @@ pub struct TooOld {
     pub least_age: Duration,
 }
 
-impl SiteClock {
+impl SiteClockBound {
     /// The site signed an Accept at its time `accept_site_time_ns`, which the console had by
     /// its time `received` (a later time only makes the bound lower).
     pub fn new(accept_site_time_ns: u64, received: Time) -> Self {
@@ -61,9 +67,10 @@ impl SiteClock {
     /// The least age at the console's `now` of a message the site stamped `site_time_ns`.
     pub fn least_age(&self, now: Time, site_time_ns: u64) -> Duration {
         let since = now.saturating_since(self.received).as_nanos();
-        let since = u64::try_from(since).unwrap_or(u64::MAX);
-        let ran = since - since / 1_000_000 * DRIFT_PPM - since % 1_000_000 * DRIFT_PPM / 1_000_000;
-        let site_now = self.accept_ns.saturating_add(ran);
+        let ran = since - since * u128::from(DRIFT_PPM) / 1_000_000;
+        let site_now = self
+            .accept_ns
+            .saturating_add(u64::try_from(ran).unwrap_or(u64::MAX));
         Duration::from_nanos(site_now.saturating_sub(site_time_ns))
     }
 
@@ -91,7 +98,7 @@ mod tests {
     #[test]
     fn a_message_sent_after_the_accept_and_carried_quickly_is_young() {
         // The site signed the Accept at its 100 s; the console had it at its 5 s.
-        let c = SiteClock::new(100 * S, ms(5_000));
+        let c = SiteClockBound::new(100 * S, ms(5_000));
         // 1 s later a state the site stamped 100.98 s: at least 20 ms old (less the drift).
         let age = c.least_age(ms(6_000), 100 * S + 980_000_000);
         assert!(
@@ -106,7 +113,7 @@ mod tests {
 
     #[test]
     fn a_message_from_before_the_accept_replayed_is_refused() {
-        let c = SiteClock::new(100 * S, ms(5_000));
+        let c = SiteClockBound::new(100 * S, ms(5_000));
         // A state of 3 s before the Accept, replayed to a console that has nothing newer.
         let refused = c.check(ms(5_010), 97 * S).unwrap_err();
         assert!(refused.least_age >= Duration::from_secs(3), "{refused:?}");
@@ -117,7 +124,7 @@ mod tests {
 
     #[test]
     fn a_message_held_back_on_the_way_is_refused_once_held_long_enough() {
-        let c = SiteClock::new(100 * S, ms(5_000));
+        let c = SiteClockBound::new(100 * S, ms(5_000));
         // Stamped 10 s into the session, held back by a path: 1.9 s passes, 2.1 s does not.
         assert!(c.check(ms(16_900), 110 * S).is_ok());
         let refused = c.check(ms(17_100), 110 * S).unwrap_err();
@@ -126,7 +133,7 @@ mod tests {
 
     #[test]
     fn the_drift_allowance_grows_with_the_time_since_the_accept() {
-        let c = SiteClock::new(0, ms(0));
+        let c = SiteClockBound::new(0, ms(0));
         // An hour later the bound is 1.8 s below the console's own elapsed time.
         let hour = 3_600 * S;
         let age = c.least_age(Time::from_nanos(hour), 0);
@@ -157,7 +164,7 @@ mod tests {
             let site_at = |c: u64| 50 * S + c - c / 1_000_000 * 400;
             let signed_at = next(60 * S);
             let received = signed_at + next(300_000_000);
-            let clock = SiteClock::new(site_at(signed_at), Time::from_nanos(received));
+            let clock = SiteClockBound::new(site_at(signed_at), Time::from_nanos(received));
             let stamped = received + next(3_600 * S);
             let arrived = stamped + next(1_500_000_000);
             let true_age = Duration::from_nanos(site_at(arrived) - site_at(stamped));

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::signed::{self, Binding};
-use gateway_core::protocol::site_clock::SiteClock;
+use gateway_core::protocol::site_clock::SiteClockBound;
 use gateway_core::protocol::site_to_remote::SiteState;
 use gateway_core::protocol::wire::{self, SiteToRemote, WireError};
 use gateway_core::time::Time;
@@ -166,7 +166,11 @@ impl Downlink {
 
     /// `msg`, an authentic message of the site, if it is young enough to show as live at the
     /// console's `now` by the site's clock as the Accept stamped it; counted otherwise.
-    fn young(&self, msg: SiteToRemote, (clock, now): (SiteClock, Time)) -> Option<SiteToRemote> {
+    fn young(
+        &self,
+        msg: SiteToRemote,
+        (clock, now): (SiteClockBound, Time),
+    ) -> Option<SiteToRemote> {
         let Some(stamped) = msg.site_time_ns() else {
             return Some(msg);
         };
@@ -260,7 +264,7 @@ mod tests {
             down: Arc::new(down.clone()),
             site_key: Arc::new(site_key),
             stream: 9,
-            site_clock: SiteClock::new(100 * S, Time::ZERO),
+            site_clock: SiteClockBound::new(100 * S, Time::ZERO),
             accepted: Instant::now(),
         };
         (Downlink::new(Arc::new(RwLock::new(current))), down)

@@ -11,7 +11,7 @@ use certs::session::{ClientHandshake, Signer};
 use certs::{Role, TlsFiles};
 use gateway_core::pacing::HelloPacing;
 use gateway_core::protocol::keys::{self, SiteKeys};
-use gateway_core::protocol::site_clock::SiteClock;
+use gateway_core::protocol::site_clock::SiteClockBound;
 use gateway_core::protocol::wire::{self, RemoteToSite, SiteToRemote};
 use gateway_core::protocol::SessionId;
 use gateway_core::time::Time;
@@ -144,7 +144,7 @@ pub(crate) struct Current {
     pub(crate) stream: u64,
     /// The site's clock as its Accept stamped it, from `accepted` on: how old the site's
     /// messages are at the least (`protocol::site_clock`).
-    pub(crate) site_clock: SiteClock,
+    pub(crate) site_clock: SiteClockBound,
     /// When this console had the Accept (taken after it was verified: a later time only makes
     /// the messages' least age lower).
     pub(crate) accepted: Instant,
@@ -158,7 +158,7 @@ impl Current {
             down: Arc::new(est.down_key.hmac()),
             site_key: Arc::new(est.peer.public_key.clone()),
             stream: est.stream,
-            site_clock: SiteClock::new(est.site_time_ns, Time::ZERO),
+            site_clock: SiteClockBound::new(est.site_time_ns, Time::ZERO),
             accepted: Instant::now(),
         }
     }

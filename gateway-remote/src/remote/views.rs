@@ -128,7 +128,7 @@ mod tests {
             down: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, down)),
             site_key: Arc::new(Vec::new()),
             stream: 0,
-            site_clock: gateway_core::protocol::site_clock::SiteClock::new(
+            site_clock: gateway_core::protocol::site_clock::SiteClockBound::new(
                 0,
                 gateway_core::time::Time::ZERO,
             ),
