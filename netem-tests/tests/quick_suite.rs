@@ -63,6 +63,19 @@ fn the_quick_suite_passes_and_reports_its_fields() {
         ] {
             assert!(checks.iter().any(|c| c["name"] == must), "{name}: {must}");
         }
+        if name == "duplicate-reorder-storm" {
+            // The video link tolerates reordering (link/src/video/mod.rs, `REORDER_RTTS`): with
+            // quinn's loss thresholds every late packet was a loss and the frame age p99 was
+            // 844–1435 ms here; with the link's, 149–273 ms.
+            let p99 = checks
+                .iter()
+                .find(|c| c["name"] == "frame_age_p99_ms")
+                .and_then(|c| c["value"].as_f64());
+            assert!(
+                p99.is_some_and(|ms| ms < 500.0),
+                "{name}: frame age p99 {p99:?} ms, not under 500 ms: reordered packets taken for lost?"
+            );
+        }
         let html = std::fs::read_to_string(out.join(format!("{name}.html"))).unwrap();
         assert!(html.matches("<svg").count() >= 3, "{name}: plots");
         // Through stock zenoh routers (issue #18): the run says so, and the killed hub router

@@ -142,6 +142,33 @@ pub(crate) enum End {
     Console,
 }
 
+/// How far behind in packet numbers an unacknowledged packet may fall before the site's end of
+/// the link calls it lost (quinn's default: 3, RFC 9002 §6.1.1's `kPacketThreshold`, which
+/// allows a larger one where reordering is expected).
+///
+/// The fluoroscopy frames are bursts of 15–250 kB sent at the link's pace; a path that reorders
+/// by 15 ms holds a packet back behind tens of its successors. At 3, each such packet was resent
+/// for nothing and each cut the congestion window. With [`REORDER_RTTS`] at 3, on the catalog's
+/// `duplicate-reorder-storm` (30 % of packets 15 ms late, 5 ms jitter, no loss; 2026-12-24):
+/// 100 packets gave frame ages p50/p99 89–116 / 139–202 ms at 14.7–14.9 frames/s (seven runs
+/// of eight; docs/fluoroscopy.md has the eighth), 3 packets 118–150 / 922–975 ms at 8.6–9.6.
+const REORDER_PACKETS: u32 = 100;
+
+/// How long after a later packet was acknowledged an unacknowledged one is called lost, as a
+/// factor of the RTT (quinn's default: 9/8, RFC 9002 §6.1.2's `kTimeThreshold`).
+///
+/// Reordering is a delay in milliseconds, not in round trips: on a path with a 10 ms RTT, 15 ms
+/// of it needs more than twice the RTT. RFC 8985 (RACK) widens its window by up to one more RTT
+/// when it sees spurious retransmissions; quinn cannot adapt it, so the link fixes it at three.
+/// `duplicate-reorder-storm`, four runs of each interleaved with the site report's
+/// `packets_lost`: quinn's defaults declared 189–223 of 1261–1551 packets lost on a path that
+/// lost none and cut the window 176–192 times (frame age p99 730–1489 ms, 8.8–10.7 frames/s);
+/// these settings 5–9 of 11065–18803, 4–9 cuts (139–202 ms, 14.7–14.9 frames/s). 2 RTTs gave
+/// p99 503 ms, 4 RTTs 201 ms. The cost is a later resend of what a lossy path really lost: in
+/// the same sitting `lossy-wifi` (5 % loss), `metro-5g`, `continental` and `asymmetric` stayed
+/// within their spread between runs (docs/fluoroscopy.md, "Loss detection").
+const REORDER_RTTS: f32 = 3.0;
+
 pub(crate) fn transport(end: End) -> Arc<quinn::TransportConfig> {
     let mut t = quinn::TransportConfig::default();
     match end {
@@ -160,6 +187,8 @@ pub(crate) fn transport(end: End) -> Arc<quinn::TransportConfig> {
         }
     }
     t.send_window(16 << 20);
+    t.packet_threshold(REORDER_PACKETS);
+    t.time_threshold(REORDER_RTTS);
     t.max_concurrent_bidi_streams(quinn::VarInt::from_u32(0));
     // No datagrams either way: the link does not use them, and quinn's default would buffer
     // 1.25 MB of them per connection that nobody reads (found by the hostile-console test).

@@ -46,6 +46,13 @@ pub struct ServerStats {
     pub reset: u64,
     /// Bytes sent whole.
     pub bytes: u64,
+    /// QUIC packets sent to consoles, as quinn counts them, over the connections that ended.
+    pub packets_sent: u64,
+    /// Of those, the packets quinn declared lost (and so resent, and cut its congestion window
+    /// for): a path that only reorders should lose none (`REORDER_RTTS`).
+    pub packets_lost: u64,
+    /// The times quinn cut a congestion window, over the connections that ended.
+    pub congestion_events: u64,
 }
 
 #[derive(Default)]
@@ -60,6 +67,9 @@ pub(crate) struct ServerCounters {
     superseded: AtomicU64,
     reset: AtomicU64,
     bytes: AtomicU64,
+    packets_sent: AtomicU64,
+    packets_lost: AtomicU64,
+    congestion_events: AtomicU64,
 }
 
 impl ServerCounters {
@@ -187,6 +197,9 @@ impl VideoServer {
             superseded: n(&c.superseded),
             reset: n(&c.reset),
             bytes: n(&c.bytes),
+            packets_sent: n(&c.packets_sent),
+            packets_lost: n(&c.packets_lost),
+            congestion_events: n(&c.congestion_events),
         }
     }
 }
@@ -270,6 +283,14 @@ async fn accept_loop(
             }
             for f in feeds {
                 f.abort();
+            }
+            let path = conn.stats().path;
+            for (counter, v) in [
+                (&counters.packets_sent, path.sent_packets),
+                (&counters.packets_lost, path.lost_packets),
+                (&counters.congestion_events, path.congestion_events),
+            ] {
+                counter.fetch_add(v, Ordering::Relaxed);
             }
         });
     }

@@ -152,7 +152,10 @@ fn an_operator_receives_the_frames_and_a_site_certificate_or_another_ca_is_refus
     assert_eq!((op.connections, op.received, op.too_large), (1, 3, 0));
     assert!(op.bytes > 300_000);
     assert!(op.buffers.rcvbuf > 0);
+    // quinn's own counts of the connection are added when it ends: 300 kB are over 200 packets.
+    assert!(wait_until(|| server.stats().packets_sent > 200));
     let s = server.finish();
+    assert!(s.packets_lost <= s.packets_sent && s.congestion_events <= s.packets_lost);
     assert_eq!(s.connections, 1, "only the operator was kept");
     // Observers (proctors) and staff may watch.
     for role in ["observer", "staff"] {
