@@ -15,6 +15,8 @@ use gateway_site::config::SiteConfig;
 use gateway_site::drivers::Drivers;
 use gateway_site::site::{SiteIo, SiteReport};
 
+use crate::ports::free_port;
+
 /// Percentiles in ms.
 #[derive(Debug, Clone, Serialize)]
 pub struct Stats {
@@ -103,12 +105,6 @@ pub struct LatencyResult {
     pub control_path_1khz_video_off_ms: Stats,
     /// Control-path p99 with video / without, at 1 kHz (issue #17's goal: ≤ 1.1).
     pub video_ratio_1khz_p99: f64,
-}
-
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::UdpSocket::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
 }
 
 /// One in-process teleoperation session of `seconds`: the control-path samples and the site's

@@ -21,6 +21,7 @@ pub mod fanout;
 pub mod judge;
 pub mod latency;
 pub mod network;
+pub mod ports;
 pub mod preflight;
 pub mod relay;
 pub mod report;

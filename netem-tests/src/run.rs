@@ -48,12 +48,7 @@ fn wall_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// A free UDP port on loopback (bound and released).
-pub(crate) fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::UdpSocket::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
-}
+pub(crate) use crate::ports::free_port;
 
 fn only_mcap(dir: &Path) -> anyhow::Result<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)

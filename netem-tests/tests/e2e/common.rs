@@ -40,16 +40,10 @@ impl Drop for TempDir {
     }
 }
 
-/// A free UDP port on loopback whose next port is free too: zenoh listens on the first, the
-/// video link on the second (bound and released; QUIC listens on UDP).
+/// A free port on loopback whose next port is free too: zenoh listens on the first, the video
+/// link on the second (below the kernel's ephemeral range: `netem_tests::ports`).
 pub fn free_port() -> u16 {
-    loop {
-        let a = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-        let port = a.local_addr().unwrap().port();
-        if port < u16::MAX && std::net::UdpSocket::bind(("127.0.0.1", port + 1)).is_ok() {
-            return port;
-        }
-    }
+    netem_tests::ports::free_ports(2).unwrap()
 }
 
 /// A site configuration in `dir`. The staff panel page is served on a port of its own
