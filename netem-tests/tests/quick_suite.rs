@@ -64,16 +64,17 @@ fn the_quick_suite_passes_and_reports_its_fields() {
             assert!(checks.iter().any(|c| c["name"] == must), "{name}: {must}");
         }
         if name == "duplicate-reorder-storm" {
-            // The video link tolerates reordering (link/src/video/mod.rs, `REORDER_RTTS`): with
-            // quinn's loss thresholds every late packet was a loss and the frame age p99 was
-            // 844–1435 ms here; with the link's, 149–273 ms.
-            let p99 = checks
-                .iter()
-                .find(|c| c["name"] == "frame_age_p99_ms")
-                .and_then(|c| c["value"].as_f64());
+            // The video link takes reordered packets for late, not lost (link/src/video/mod.rs,
+            // `REORDER_RTTS`): with quinn's defaults 14-15 % of its packets were declared lost
+            // on this path that loses none, with the link's 0.05 %.
+            let [sent, lost] = [0, 1].map(|i| {
+                report["metrics"]["video_packets_sent_lost"][i]
+                    .as_u64()
+                    .unwrap()
+            });
             assert!(
-                p99.is_some_and(|ms| ms < 500.0),
-                "{name}: frame age p99 {p99:?} ms, not under 500 ms: reordered packets taken for lost?"
+                sent > 1000 && lost * 100 < sent * 2,
+                "{name}: {lost} of {sent} video packets declared lost on a path that loses none"
             );
         }
         let html = std::fs::read_to_string(out.join(format!("{name}.html"))).unwrap();

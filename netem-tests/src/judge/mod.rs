@@ -77,6 +77,9 @@ pub struct Metrics {
     pub remote_error: Option<String>,
     /// Live frames the remote showed per second, per plane.
     pub frames_per_s: [f64; 2],
+    /// The video link's QUIC packets sent by the site and, of those, declared lost by quinn
+    /// (the site report's `fluoro.link.packets_sent` / `packets_lost`).
+    pub video_packets_sent_lost: [u64; 2],
 }
 
 /// A stop.
@@ -521,6 +524,9 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
             shown(1) / scenario.duration_s,
         ]
     });
+    let link = &out.site_report["fluoro"]["link"];
+    m.video_packets_sent_lost =
+        ["packets_sent", "packets_lost"].map(|k| link[k].as_u64().unwrap_or(0));
     complete(scenario, out, &m, st.period.as_secs_f64())?;
 
     let e = &scenario.expect;
