@@ -91,24 +91,14 @@ impl Adapter {
         }
     }
 
-    /// Start at the lowest quality and half the image side instead, and probe up from there
-    /// (issue #17: "start low and probe up"). A new connection's congestion window is small: on
-    /// the catalog's `continental` link (25 ms one way) the first second's frames at quality 80
-    /// (about 200 kB each) were up to 450 ms old when shown, the p99 of the whole 12 s run;
-    /// starting at 30 it was 170–302 ms (docs/netem.md), still the first second's frames:
-    /// up to 457 ms old where the rest of the run stayed under 225 ms. Starting at half the
-    /// side as well, the first window's frames are a quarter of the bytes: p50 / p99 104–107 /
-    /// 198–200 ms against 117–118 / 290–300 ms at full size, 14.6–14.8 frames/s either way, two
-    /// runs each interleaved (2026-12-24; `lan` unchanged at 102–114 ms p99). A quarter of the
-    /// side was worse: the first window's step down then halved the rate (13.2 frames/s).
-    /// The full rate from the start: the stale-view policy needs frequent frames more than
-    /// sharp ones. A healthy first second brings the full side back. Lossless (the minimum
-    /// quality is the maximum) starts as configured, full size: exact pixels were asked for.
+    /// Start at the lowest quality instead, and probe up from there (issue #17: "start low and
+    /// probe up"). A new connection's congestion window is small: on the catalog's
+    /// `continental` link (25 ms one way) the first second's frames at quality 80 (about
+    /// 200 kB each) were up to 450 ms old when shown, the p99 of the whole 12 s run; starting
+    /// at 30 it was 170–302 ms (docs/netem.md). Full size and rate from the start: the
+    /// stale-view policy needs frequent frames more than sharp ones.
     pub fn starting_low(mut self) -> Self {
         self.quality = self.min_quality;
-        if self.min_quality < self.max_quality {
-            self.shift = 1;
-        }
         self
     }
 
@@ -222,7 +212,7 @@ mod tests {
             Adaptation {
                 quality: 30,
                 rate_hz: 15.0,
-                downscale: 1
+                downscale: 0
             }
         );
         let mut shown = 0;
@@ -235,16 +225,18 @@ mod tests {
             a.on_commands_total(100 * (w + 1));
             a.on_rtt(Duration::from_millis(50));
             a.tick(t(w as f64 + 1.0));
-            if w == 0 {
-                assert_eq!(a.current().downscale, 0, "a healthy second: the full side");
-            }
         }
         // +5 a healthy second, up to the configured 80 and no further.
         assert_eq!(a.current().quality, 80);
         assert_eq!((a.current().rate_hz, a.current().downscale), (15.0, 0));
-        // Lossless (min = max): starting low is the configured quality, full size.
-        let lossless = Adapter::new(90, 90, 15.0, 2.0).starting_low().current();
-        assert_eq!((lossless.quality, lossless.downscale), (90, 0));
+        // Lossless (min = max): starting low is the configured quality.
+        assert_eq!(
+            Adapter::new(90, 90, 15.0, 2.0)
+                .starting_low()
+                .current()
+                .quality,
+            90
+        );
     }
 
     #[test]
