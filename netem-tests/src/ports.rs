@@ -5,7 +5,8 @@
 //! own sockets) may be given it: the site then failed to listen, "Address already in use" (the
 //! quick suite's `router-redundant-site-dials` broke so on 2026-12-24, 1.7 s into the run). The
 //! ports here come from below that range, which the kernel never hands out by itself, and each
-//! is handed out once per process; one is taken only if UDP and TCP both bind to it now.
+//! is handed out once per process (until the range's 12 000-odd ports wrap); one is taken only if
+//! UDP and TCP both bind to it now.
 
 use std::net::{Ipv4Addr, TcpListener, UdpSocket};
 use std::sync::atomic::{AtomicU32, Ordering};

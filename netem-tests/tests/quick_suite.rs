@@ -66,14 +66,16 @@ fn the_quick_suite_passes_and_reports_its_fields() {
         if name == "duplicate-reorder-storm" {
             // The video link takes reordered packets for late, not lost (link/src/video/mod.rs,
             // `REORDER_RTTS`): with quinn's defaults 14-15 % of its packets were declared lost
-            // on this path that loses none, with the link's 0.05 %.
+            // on this path that loses none, with the link's 0.05 %. The floor on packets sent
+            // only says video ran: the adapter's slow mode (docs/fluoroscopy.md) sent 652 in a
+            // catalog run, with 2 lost.
             let [sent, lost] = [0, 1].map(|i| {
                 report["metrics"]["video_packets_sent_lost"][i]
                     .as_u64()
                     .unwrap()
             });
             assert!(
-                sent > 1000 && lost * 100 < sent * 2,
+                sent > 200 && lost * 100 < sent * 2,
                 "{name}: {lost} of {sent} video packets declared lost on a path that loses none"
             );
         }
@@ -132,11 +134,12 @@ fn the_quick_suite_passes_and_reports_its_fields() {
             "router-redundant",
             "router-redundant-site-dials",
             "flapping-below-ttl-datagrams",
+            "duplicate-reorder-storm",
         ]
         .iter()
         .all(|n| runs.iter().any(|r| r["scenario"] == *n)),
         "the quick suite runs the hub-and-spoke and the redundant routers, dialled and dialling, \
-         and commands in datagrams"
+         commands in datagrams, and the reordering storm"
     );
 }
 

@@ -150,8 +150,10 @@ pub(crate) enum End {
 /// by 15 ms holds a packet back behind tens of its successors. At 3, each such packet was resent
 /// for nothing and each cut the congestion window. With [`REORDER_RTTS`] at 3, on the catalog's
 /// `duplicate-reorder-storm` (30 % of packets 15 ms late, 5 ms jitter, no loss; 2026-12-24):
-/// 100 packets gave frame ages p50/p99 89–116 / 139–202 ms at 14.7–14.9 frames/s (seven runs
-/// of eight; docs/fluoroscopy.md has the eighth), 3 packets 118–150 / 922–975 ms at 8.6–9.6.
+/// 100 packets gave frame ages p50/p99 89–116 / 139–202 ms at 14.7–14.9 frames/s in seven of
+/// eight single runs, 3 packets 118–150 / 922–975 ms at 8.6–9.6. Of thirteen runs that day
+/// (quick suites and the catalog's included), three fell into the adapter's slow mode at
+/// 6.6–8.1 frames/s with 1–2 packets lost, and one to 9.3 (docs/fluoroscopy.md).
 const REORDER_PACKETS: u32 = 100;
 
 /// How long after a later packet was acknowledged an unacknowledged one is called lost, as a
