@@ -13,6 +13,7 @@
 //! a `foxglove.CompressedImage` in protobuf, its bytes as sent (bulk: dropped first if the disk is
 //! slow).
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -20,7 +21,9 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use gateway_core::fluoro::{self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind};
+use gateway_core::fluoro::{
+    self, codec, frame_id, Adaptation, Adapter, Codec, FrameHeader, Kind, Verdict, Window,
+};
 use gateway_core::record::proto::CompressedImage;
 use gateway_core::record::topics;
 use gateway_core::time::Time;
@@ -143,12 +146,30 @@ pub struct RelayStats {
     pub capture_to_encoded_ms: [f64; 3],
     /// Bytes per frame: mean.
     pub mean_frame_bytes: f64,
-    /// Adaptation changes, in order: (site time s, quality, image side divisor, rate Hz).
-    pub adaptations: Vec<(f64, u8, u16, f64)>,
+    /// Adaptation changes, in order, with the window that made each (and the windows that
+    /// moved the RTT floor, which change nothing).
+    pub adaptations: Vec<AdaptationChange>,
+    /// How many windows reached each verdict.
+    pub verdicts: BTreeMap<Verdict, u64>,
     /// The video link.
     pub link: ServerStats,
     /// The fan-out through the routers (zero when off).
     pub fanout: FanoutStats,
+}
+
+/// One adaptation change in [`RelayStats::adaptations`].
+#[derive(Debug, Clone, Serialize)]
+pub struct AdaptationChange {
+    /// Site time, s.
+    pub at_s: f64,
+    /// Lossy quality.
+    pub quality: u8,
+    /// The image side is divided by this.
+    pub divisor: u16,
+    /// Frames per second per plane.
+    pub rate_hz: f64,
+    /// The window that decided it.
+    pub window: Window,
 }
 
 /// A stream id for this run of the relay.
@@ -271,10 +292,19 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             ns => adapter.on_rtt(Duration::from_nanos(ns)),
         }
         let at = clock.now();
-        if let Some(a) = adapter.tick(at) {
-            stats
-                .adaptations
-                .push((at.as_secs_f64(), a.quality, 1 << a.downscale, a.rate_hz));
+        let changed = adapter.tick(at);
+        if let Some(window) = adapter.take_window() {
+            *stats.verdicts.entry(window.verdict).or_default() += 1;
+            if changed.is_some() || window.verdict == Verdict::ForeignQueue {
+                let a = adapter.current();
+                stats.adaptations.push(AdaptationChange {
+                    at_s: at.as_secs_f64(),
+                    quality: a.quality,
+                    divisor: 1 << a.downscale,
+                    rate_hz: a.rate_hz,
+                    window,
+                });
+            }
         }
         if !io.xray_on.load(Ordering::Relaxed) {
             stats.paused_pulses += 1;

@@ -24,6 +24,12 @@ use crate::time::Time;
 ///   queue). One step down: quality ×⅔ to `min_quality`; then the frame side halved (down to a
 ///   quarter); then the rate halved to `min_rate`. Size before rate, because the stale-view
 ///   policy needs frequent frames more than sharp ones.
+/// - a standing queue that two such steps down in a row did not shorten (the window's RTT is not
+///   half the margin below the smallest of those windows') is not one the frames build: on
+///   `duplicate-reorder-storm` the control path's own loss recovery holds its RTT at 35–48 ms on a
+///   10 ms path with the video at a quarter of its side (docs/fluoroscopy.md). The floor moves up to
+///   it ([`Verdict::ForeignQueue`]) and the window holds; without this the adapter stepped down
+///   to the lowest rate and stayed there.
 /// - **healthy** when ≥ 90 % were shown and the RTT has no standing queue: one step up, in the
 ///   reverse order (rate ×1.25, then the side doubled, then quality +5).
 /// - a console that sends commands ([`Adapter::on_commands_total`]) and has been shown frames
@@ -50,6 +56,44 @@ pub struct Adapter {
     commands_total: u64,
     window_rtt: Option<Duration>,
     rtt_history: VecDeque<Duration>,
+    /// Consecutive windows stepped down for the RTT alone, and the smallest RTT among them.
+    queue_steps: Option<(u8, Duration)>,
+    last: Option<Window>,
+}
+
+/// What a window decided, and on what.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// ≥ 90 % of the pulses shown and no standing queue: one step up.
+    Healthy,
+    /// 70–90 % shown and no standing queue: no change.
+    Steady,
+    /// Fewer than 70 % shown: one step down.
+    Unshown,
+    /// A standing queue in the RTT: one step down.
+    Queue,
+    /// A standing queue that stepping down did not shorten: the floor moves up to it, no change.
+    ForeignQueue,
+    /// A console that commands and was shown frames before was shown none: two steps down.
+    NothingShown,
+    /// Nothing sent or shown (no console, or one still starting): no change.
+    Idle,
+}
+
+/// The last window's figures, for the site's report.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Window {
+    /// What it decided.
+    pub verdict: Verdict,
+    /// Pulses sent in it.
+    pub sent: u32,
+    /// Distinct pulses the console reported shown in it.
+    pub shown: u32,
+    /// Its smallest RTT, ms (none without a measurement).
+    pub rtt_ms: Option<f64>,
+    /// The RTT floor it was judged against, ms.
+    pub floor_ms: Option<f64>,
 }
 
 /// The adapter's current choice.
@@ -67,6 +111,8 @@ impl Adapter {
     /// Largest [`Adaptation::downscale`].
     pub const MAX_DOWNSCALE: u8 = 2;
     const RTT_WINDOWS: usize = 30;
+    /// Steps down for the RTT alone before a queue that does not shorten is taken as foreign.
+    const QUEUE_STEPS: u8 = 2;
 
     /// Start at the configured `quality` and `rate_hz`, full size.
     pub fn new(quality: u8, min_quality: u8, rate_hz: f64, min_rate_hz: f64) -> Self {
@@ -88,6 +134,8 @@ impl Adapter {
             commands_total: 0,
             window_rtt: None,
             rtt_history: VecDeque::with_capacity(Self::RTT_WINDOWS),
+            queue_steps: None,
+            last: None,
         }
     }
 
@@ -138,17 +186,39 @@ impl Adapter {
         self.window_rtt = Some(self.window_rtt.map_or(rtt, |r| r.min(rtt)));
     }
 
-    fn queue_standing(&mut self) -> bool {
-        let Some(r) = self.window_rtt.take() else {
-            return false;
-        };
+    /// The window's smallest RTT, the floor it is judged against and the margin above it; the
+    /// RTT joins the history.
+    fn take_rtt(&mut self) -> Option<(Duration, Duration, Duration)> {
+        let r = self.window_rtt.take()?;
         let floor = self.rtt_history.iter().copied().min().unwrap_or(r).min(r);
         if self.rtt_history.len() == Self::RTT_WINDOWS {
             self.rtt_history.pop_front();
         }
         self.rtt_history.push_back(r);
         let margin = (floor / 2).max(Duration::from_millis(20));
-        r > floor + margin
+        Some((r, floor, margin))
+    }
+
+    /// Whether a standing queue that the RTT alone found is one the frames build: false once
+    /// [`Self::QUEUE_STEPS`] steps down in a row have not brought the RTT half the margin below
+    /// the smallest it was during them.
+    fn queue_is_ours(&mut self, r: Duration, margin: Duration) -> bool {
+        match self.queue_steps {
+            Some((n, least)) if n >= Self::QUEUE_STEPS && r + margin / 2 > least => {
+                self.rtt_history.clear();
+                self.rtt_history.push_back(r);
+                self.queue_steps = None;
+                false
+            }
+            Some((n, least)) => {
+                self.queue_steps = Some((n + 1, least.min(r)));
+                true
+            }
+            None => {
+                self.queue_steps = Some((1, r));
+                true
+            }
+        }
     }
 
     fn step_down(&mut self) {
@@ -171,6 +241,11 @@ impl Adapter {
         }
     }
 
+    /// The verdict and figures of the window the last [`Adapter::tick`] closed, once.
+    pub fn take_window(&mut self) -> Option<Window> {
+        self.last.take()
+    }
+
     /// Re-evaluate at `now`; returns the new choice when it changed.
     pub fn tick(&mut self, now: Time) -> Option<Adaptation> {
         let start = self.window_start?;
@@ -178,18 +253,50 @@ impl Adapter {
             return None;
         }
         let before = self.current();
-        let queue = self.queue_standing();
-        if self.sent > 0 && self.shown == 0 && self.commands > 0 && self.shown_total > 0 {
-            self.step_down();
-            self.step_down();
-        } else if self.sent > 0 && self.shown > 0 {
-            let ratio = f64::from(self.shown) / f64::from(self.sent);
-            if ratio < 0.7 || queue {
-                self.step_down();
-            } else if ratio >= 0.9 {
-                self.step_up();
-            }
+        let rtt = self.take_rtt();
+        let queue = rtt.is_some_and(|(r, floor, margin)| r > floor + margin);
+        let verdict =
+            if self.sent > 0 && self.shown == 0 && self.commands > 0 && self.shown_total > 0 {
+                Verdict::NothingShown
+            } else if self.sent > 0 && self.shown > 0 {
+                let ratio = f64::from(self.shown) / f64::from(self.sent);
+                if ratio < 0.7 {
+                    Verdict::Unshown
+                } else if queue {
+                    let (r, _, margin) = rtt.expect("a queue has an RTT");
+                    if self.queue_is_ours(r, margin) {
+                        Verdict::Queue
+                    } else {
+                        Verdict::ForeignQueue
+                    }
+                } else if ratio >= 0.9 {
+                    Verdict::Healthy
+                } else {
+                    Verdict::Steady
+                }
+            } else {
+                Verdict::Idle
+            };
+        if verdict != Verdict::Queue {
+            self.queue_steps = None;
         }
+        match verdict {
+            Verdict::NothingShown => {
+                self.step_down();
+                self.step_down();
+            }
+            Verdict::Unshown | Verdict::Queue => self.step_down(),
+            Verdict::Healthy => self.step_up(),
+            Verdict::Steady | Verdict::ForeignQueue | Verdict::Idle => {}
+        }
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        self.last = Some(Window {
+            verdict,
+            sent: self.sent,
+            shown: self.shown,
+            rtt_ms: rtt.map(|(r, _, _)| ms(r)),
+            floor_ms: rtt.map(|(_, f, _)| ms(f)),
+        });
         self.window_start = Some(now);
         self.sent = 0;
         self.shown = 0;
@@ -359,5 +466,57 @@ mod tests {
         // Within the margin (floor 40 ms, margin 20 ms): not a queue.
         let x = window(&mut a, 8.0, &[59]).unwrap();
         assert_eq!(x.quality, 45);
+    }
+
+    #[test]
+    fn a_queue_that_stepping_down_does_not_shorten_is_not_the_frames_own() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0).starting_low();
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        let mut shown = 0;
+        let mut window = |a: &mut Adapter, s: f64, rtt_ms: u64| {
+            for k in 0..15u32 {
+                a.on_sent(t(s + f64::from(k) / 15.0));
+                shown += 1;
+                a.on_shown_total(shown);
+                a.on_rtt(Duration::from_millis(rtt_ms));
+            }
+            a.on_commands_total(100 * (s as u64 + 1));
+            let changed = a.tick(t(s + 1.0));
+            (changed, a.take_window().unwrap())
+        };
+        // The first window on a quiet path (16 ms), then the control path's own recovery holds
+        // the RTT at 45-48 ms whatever the frames do (duplicate-reorder-storm, docs/netem.md).
+        let (_, w) = window(&mut a, 0.0, 16);
+        assert_eq!(w.verdict, Verdict::Healthy);
+        let (x, w) = window(&mut a, 1.0, 47);
+        assert_eq!((w.verdict, x.unwrap().downscale), (Verdict::Queue, 0));
+        assert_eq!((w.rtt_ms, w.floor_ms), (Some(47.0), Some(16.0)));
+        let (x, w) = window(&mut a, 2.0, 45);
+        assert_eq!((w.verdict, x.unwrap().downscale), (Verdict::Queue, 1));
+        // Quality down, then a quarter of the pixels, and still 48 ms (not 10 ms below 45): the
+        // floor moves up.
+        let (x, w) = window(&mut a, 3.0, 48);
+        assert_eq!((w.verdict, x), (Verdict::ForeignQueue, None));
+        // Judged against 48 ms from now on: healthy, and back up to full size, then quality.
+        let (x, w) = window(&mut a, 4.0, 46);
+        assert_eq!((w.verdict, w.floor_ms), (Verdict::Healthy, Some(46.0)));
+        assert_eq!(x.unwrap().downscale, 0);
+        let (x, _) = window(&mut a, 5.0, 47);
+        assert_eq!(x.unwrap().quality, 35);
+        // A queue the frames do build on top of the new floor is still seen, and one that
+        // shortens as they step down keeps them stepping: 120 → 100 → 75 ms.
+        for (s, rtt, verdict) in [
+            (6.0, 120, Verdict::Queue),
+            (7.0, 100, Verdict::Queue),
+            (8.0, 75, Verdict::Queue),
+        ] {
+            let (x, w) = window(&mut a, s, rtt);
+            assert_eq!(w.verdict, verdict, "at {s} s");
+            assert!(x.is_some());
+        }
+        // A window without commands or frames decides nothing and breaks the run of steps.
+        assert_eq!(a.tick(t(20.0)), None);
+        assert_eq!(a.take_window().map(|w| w.verdict), Some(Verdict::Idle));
+        assert_eq!(a.take_window(), None, "a window is taken once");
     }
 }

@@ -40,7 +40,7 @@ pub mod feed;
 pub mod sealed;
 mod shown;
 
-pub use adapt::{Adaptation, Adapter};
+pub use adapt::{Adaptation, Adapter, Verdict, Window};
 pub use clock::SiteClock;
 pub use shown::ShownPlanes;
 
