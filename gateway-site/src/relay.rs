@@ -285,6 +285,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             stats.late_skipped += 1;
             next = Instant::now() + period;
         }
+        adapter.on_consoles(link.consoles());
         adapter.on_shown_total(io.shown_pulses.load(Ordering::Relaxed));
         adapter.on_commands_total(io.commands_accepted.load(Ordering::Relaxed));
         match io.rtt_ns.load(Ordering::Relaxed) {

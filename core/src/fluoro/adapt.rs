@@ -58,6 +58,10 @@ pub struct Adapter {
     rtt_history: VecDeque<Duration>,
     /// Consecutive windows stepped down for the RTT alone, and the smallest RTT among them.
     queue_steps: Option<(u8, Duration)>,
+    /// Consoles on the video link, as last reported.
+    consoles: usize,
+    /// The downscale a first console starts at.
+    console_start_shift: u8,
     last: Option<Window>,
 }
 
@@ -135,6 +139,8 @@ impl Adapter {
             window_rtt: None,
             rtt_history: VecDeque::with_capacity(Self::RTT_WINDOWS),
             queue_steps: None,
+            consoles: 0,
+            console_start_shift: 0,
             last: None,
         }
     }
@@ -143,11 +149,31 @@ impl Adapter {
     /// probe up"). A new connection's congestion window is small: on the catalog's
     /// `continental` link (25 ms one way) the first second's frames at quality 80 (about
     /// 200 kB each) were up to 450 ms old when shown, the p99 of the whole 12 s run; starting
-    /// at 30 it was 170–302 ms (docs/netem.md). Full size and rate from the start: the
-    /// stale-view policy needs frequent frames more than sharp ones.
+    /// at 30 it was 170–302 ms (docs/netem.md). And when the first console connects
+    /// ([`Adapter::on_consoles`]), at half the image side too: at quality 30 and full size
+    /// the first half second of teleop on `continental` still showed frames up to 400 ms old
+    /// (docs/fluoroscopy.md). Not before a console comes: with none, the adapter never steps
+    /// up, and the site would record its fluoroscopy at half the side.
     pub fn starting_low(mut self) -> Self {
         self.quality = self.min_quality;
+        self.console_start_shift = 1;
         self
+    }
+
+    /// How many consoles the video link has now. When the first one comes, the image side
+    /// starts at [`Adapter::starting_low`]'s and a new window begins, so that pulses sent
+    /// before it could be shown are not counted as lost.
+    pub fn on_consoles(&mut self, consoles: usize) {
+        if self.consoles == 0 && consoles > 0 {
+            self.shift = self.shift.max(self.console_start_shift);
+            self.window_start = None;
+            self.sent = 0;
+            self.shown = 0;
+            self.commands = 0;
+            self.window_rtt = None;
+            self.queue_steps = None;
+        }
+        self.consoles = consoles;
     }
 
     /// The current choice.
@@ -518,5 +544,43 @@ mod tests {
         assert_eq!(a.tick(t(20.0)), None);
         assert_eq!(a.take_window().map(|w| w.verdict), Some(Verdict::Idle));
         assert_eq!(a.take_window(), None, "a window is taken once");
+    }
+
+    #[test]
+    fn the_first_console_starts_at_half_the_side_and_no_console_keeps_full_size() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0).starting_low();
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        // No console: full size, whatever is sent (the recording keeps the whole image).
+        for k in 0..45u32 {
+            a.on_consoles(0);
+            a.on_sent(t(f64::from(k) / 15.0));
+            a.tick(t(f64::from(k) / 15.0));
+        }
+        assert_eq!(a.current().downscale, 0);
+        // The first console: half the side, and a window that starts now. The fifteen pulses
+        // sent since 2 s, before it came, are not counted: its first window is fifteen of
+        // fifteen shown (healthy), not fifteen of thirty (a step down).
+        a.on_consoles(1);
+        assert_eq!(a.current().downscale, 1);
+        let mut shown = 0;
+        for w in 0..2u32 {
+            for k in 0..15u32 {
+                a.on_sent(t(3.0 + f64::from(w) + f64::from(k) / 15.0));
+                shown += 1;
+                a.on_shown_total(shown);
+            }
+            a.on_commands_total(u64::from(w + 1) * 100);
+            a.tick(t(4.0 + f64::from(w)));
+        }
+        assert_eq!(a.take_window().unwrap().verdict, Verdict::Healthy);
+        assert_eq!((a.current().downscale, a.current().quality), (0, 35));
+        // A second console, and the first leaving, change nothing; only 0 → 1 starts low.
+        a.on_consoles(2);
+        a.on_consoles(1);
+        assert_eq!(a.current().downscale, 0);
+        // Not starting low: no change of size at all.
+        let mut b = Adapter::new(80, 30, 15.0, 2.0);
+        b.on_consoles(1);
+        assert_eq!(b.current().downscale, 0);
     }
 }
