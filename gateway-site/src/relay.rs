@@ -46,6 +46,8 @@ pub struct RelayIo {
     /// Distinct pulses the operator's accepted commands reported shown, so far (the control loop
     /// counts them: [`gateway_core::fluoro::pulse_of`]).
     pub shown_pulses: Arc<AtomicU64>,
+    /// The newest pulse they reported shown.
+    pub newest_shown_pulse: Arc<AtomicU64>,
     /// Commands accepted from the operator so far (the control loop counts them).
     pub commands_accepted: Arc<AtomicU64>,
     /// The site's RTT estimate, ns (0: none), written by the control loop every tick.
@@ -286,7 +288,10 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             next = Instant::now() + period;
         }
         adapter.on_consoles(link.consoles());
-        adapter.on_shown_total(io.shown_pulses.load(Ordering::Relaxed));
+        adapter.on_shown(
+            io.shown_pulses.load(Ordering::Relaxed),
+            io.newest_shown_pulse.load(Ordering::Relaxed),
+        );
         adapter.on_commands_total(io.commands_accepted.load(Ordering::Relaxed));
         match io.rtt_ns.load(Ordering::Relaxed) {
             0 => {}
@@ -349,8 +354,7 @@ fn relay_loop(config: FluoroConfig, mut io: RelayIo, link: &VideoServer) -> Rela
             stats.source_empty += 1;
             continue;
         }
-        pulse += 1;
-        adapter.on_sent(clock.now());
+        pulse = adapter.on_sent(clock.now());
         for mut f in frames {
             if downscale > 0 {
                 let (w, h, px) = fluoro::downscale(f.width, f.height, &f.pixels, downscale);

@@ -12,12 +12,19 @@ use crate::time::Time;
 /// shown, and whether the round trip the site measures has a standing queue in it.
 ///
 /// Frame ids are [`frame_id`]`(pulse, plane)`, so the pulse a reported frame belongs to is
-/// [`pulse_of`] its id; the control loop counts the distinct pulses the accepted commands
-/// report (at the command rate, many times per pulse, so none is missed) and hands the running
-/// total to [`Adapter::on_shown_total`]; it hands the site's RTT to [`Adapter::on_rtt`].
+/// [`pulse_of`] its id; the adapter numbers the pulses ([`Adapter::on_sent`] returns the
+/// number), the control loop counts the distinct pulses the accepted commands report (at the
+/// command rate, many times per pulse, so none is missed) and hands the running total and the
+/// newest to [`Adapter::on_shown`]; it hands the site's RTT to [`Adapter::on_rtt`].
+///
+/// A window judges the pulses up to the newest one shown (those after it may still be on their
+/// way): the share of them shown is what a console lost to supersession, not to the path's
+/// length. Judged against every pulse sent in the window instead, a 150 ms RTT (`intercontinental`)
+/// left the last 3–4 pulses of each window unreported, and the first windows stepped down
+/// for a loss that was not there (docs/fluoroscopy.md).
 ///
 /// Every `window` (1 s):
-/// - **congested** when fewer than 70 % of the pulses sent were shown, or when even the smallest
+/// - **congested** when fewer than 70 % of those pulses were shown, or when even the smallest
 ///   RTT of the window is above the floor (the smallest per-window RTT of the last 30 windows) by
 ///   more than max(20 ms, half the floor): a queue that does not drain — the frames are filling a
 ///   bottleneck that the control stream shares (zenoh's priorities order only the sender's own
@@ -52,6 +59,14 @@ pub struct Adapter {
     sent: u32,
     shown: u32,
     shown_total: u64,
+    /// The last pulse sent.
+    pulse: u64,
+    /// The newest pulse reported shown.
+    newest_shown: u64,
+    /// Pulses up to this one have been judged (or came before the console).
+    judged_to: u64,
+    /// A first console came and has not been shown a pulse yet.
+    awaiting_first: bool,
     commands: u32,
     commands_total: u64,
     window_rtt: Option<Duration>,
@@ -92,6 +107,8 @@ pub struct Window {
     pub verdict: Verdict,
     /// Pulses sent in it.
     pub sent: u32,
+    /// Pulses it judged: those after the last window's newest shown, up to its own.
+    pub due: u64,
     /// Distinct pulses the console reported shown in it.
     pub shown: u32,
     /// Its smallest RTT, ms (none without a measurement).
@@ -134,6 +151,10 @@ impl Adapter {
             sent: 0,
             shown: 0,
             shown_total: 0,
+            pulse: 0,
+            newest_shown: 0,
+            judged_to: 0,
+            awaiting_first: false,
             commands: 0,
             commands_total: 0,
             window_rtt: None,
@@ -172,6 +193,8 @@ impl Adapter {
             self.commands = 0;
             self.window_rtt = None;
             self.queue_steps = None;
+            self.judged_to = self.pulse;
+            self.awaiting_first = true;
         }
         self.consoles = consoles;
     }
@@ -185,18 +208,30 @@ impl Adapter {
         }
     }
 
-    /// A pulse (its frames on every plane) was sent at `now`.
-    pub fn on_sent(&mut self, now: Time) {
+    /// A pulse (its frames on every plane) is sent at `now`: its number, from 1, for the frame
+    /// ids.
+    pub fn on_sent(&mut self, now: Time) -> u64 {
         self.window_start.get_or_insert(now);
         self.sent += 1;
+        self.pulse += 1;
+        self.pulse
     }
 
-    /// The running count of distinct pulses the remote has reported shown.
-    pub fn on_shown_total(&mut self, total: u64) {
+    /// The running count of distinct pulses the remote has reported shown, and the newest.
+    pub fn on_shown(&mut self, total: u64, newest: u64) {
         if total > self.shown_total {
             self.shown += (total - self.shown_total).min(u64::from(u32::MAX)) as u32;
             self.shown_total = total;
         }
+        let newest = newest.min(self.pulse);
+        if self.awaiting_first && newest > self.judged_to {
+            // Its first pulse shown: those between its connection and this one were sent
+            // before it could take them (its streams were opening).
+            self.awaiting_first = false;
+            self.judged_to = newest - 1;
+            self.shown = 1;
+        }
+        self.newest_shown = self.newest_shown.max(newest);
     }
 
     /// The running count of commands accepted from the operator's console.
@@ -285,7 +320,8 @@ impl Adapter {
             if self.sent > 0 && self.shown == 0 && self.commands > 0 && self.shown_total > 0 {
                 Verdict::NothingShown
             } else if self.sent > 0 && self.shown > 0 {
-                let ratio = f64::from(self.shown) / f64::from(self.sent);
+                let due = self.newest_shown.saturating_sub(self.judged_to).max(1);
+                let ratio = (f64::from(self.shown) / due as f64).min(1.0);
                 if ratio < 0.7 {
                     Verdict::Unshown
                 } else if queue {
@@ -319,10 +355,12 @@ impl Adapter {
         self.last = Some(Window {
             verdict,
             sent: self.sent,
+            due: self.newest_shown.saturating_sub(self.judged_to),
             shown: self.shown,
             rtt_ms: rtt.map(|(r, _, _)| ms(r)),
             floor_ms: rtt.map(|(_, f, _)| ms(f)),
         });
+        self.judged_to = self.judged_to.max(self.newest_shown);
         self.window_start = Some(now);
         self.sent = 0;
         self.shown = 0;
@@ -354,7 +392,7 @@ mod tests {
                 a.on_sent(t(w as f64 + i as f64 / 15.0));
             }
             shown += 15;
-            a.on_shown_total(shown);
+            a.on_shown(shown, a.pulse);
             a.on_commands_total(100 * (w + 1));
             a.on_rtt(Duration::from_millis(50));
             a.tick(t(w as f64 + 1.0));
@@ -384,7 +422,7 @@ mod tests {
                 a.on_sent(t(s + f64::from(k) / 15.0));
                 if pulse % shown_every == 0 {
                     shown += 1;
-                    a.on_shown_total(shown);
+                    a.on_shown(shown, pulse);
                 }
             }
             a.tick(t(s + 1.0))
@@ -470,9 +508,9 @@ mod tests {
         let mut shown = 0;
         let mut window = |a: &mut Adapter, s: f64, rtt_ms: &[u64]| {
             for k in 0..15u32 {
-                a.on_sent(t(s + f64::from(k) / 15.0));
+                let p = a.on_sent(t(s + f64::from(k) / 15.0));
                 shown += 1;
-                a.on_shown_total(shown);
+                a.on_shown(shown, p);
                 a.on_rtt(Duration::from_millis(rtt_ms[k as usize % rtt_ms.len()]));
             }
             a.tick(t(s + 1.0))
@@ -501,9 +539,9 @@ mod tests {
         let mut shown = 0;
         let mut window = |a: &mut Adapter, s: f64, rtt_ms: u64| {
             for k in 0..15u32 {
-                a.on_sent(t(s + f64::from(k) / 15.0));
+                let p = a.on_sent(t(s + f64::from(k) / 15.0));
                 shown += 1;
-                a.on_shown_total(shown);
+                a.on_shown(shown, p);
                 a.on_rtt(Duration::from_millis(rtt_ms));
             }
             a.on_commands_total(100 * (s as u64 + 1));
@@ -565,9 +603,9 @@ mod tests {
         let mut shown = 0;
         for w in 0..2u32 {
             for k in 0..15u32 {
-                a.on_sent(t(3.0 + f64::from(w) + f64::from(k) / 15.0));
+                let p = a.on_sent(t(3.0 + f64::from(w) + f64::from(k) / 15.0));
                 shown += 1;
-                a.on_shown_total(shown);
+                a.on_shown(shown, p);
             }
             a.on_commands_total(u64::from(w + 1) * 100);
             a.tick(t(4.0 + f64::from(w)));
@@ -582,5 +620,65 @@ mod tests {
         let mut b = Adapter::new(80, 30, 15.0, 2.0);
         b.on_consoles(1);
         assert_eq!(b.current().downscale, 0);
+    }
+
+    #[test]
+    fn pulses_still_on_their_way_are_not_counted_unshown() {
+        // 150 ms RTT and a frame's way: each report names the pulse sent 6 pulses (400 ms)
+        // before. Judged against every pulse sent in the window that was 9 of 15 (a step down);
+        // judged up to the newest shown, every pulse was shown.
+        let mut a = Adapter::new(80, 30, 15.0, 2.0).starting_low();
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        a.on_consoles(1);
+        let mut shown = 0;
+        for w in 0..3u32 {
+            for k in 0..15u32 {
+                let p = a.on_sent(t(f64::from(w) + f64::from(k) / 15.0));
+                if p > 6 {
+                    shown += 1;
+                    a.on_shown(shown, p - 6);
+                }
+            }
+            a.on_commands_total(u64::from(w + 1) * 100);
+            a.tick(t(f64::from(w) + 1.0));
+            let window = a.take_window().unwrap();
+            assert_eq!(window.verdict, Verdict::Healthy, "window {w}: {window:?}");
+            assert_eq!(window.shown as u64, window.due);
+        }
+        // Superseded pulses on the same path still count: every other one shown.
+        for k in 0..15u32 {
+            let p = a.on_sent(t(3.0 + f64::from(k) / 15.0));
+            if p.is_multiple_of(2) {
+                shown += 1;
+                a.on_shown(shown, p - 6);
+            }
+        }
+        a.on_commands_total(400);
+        a.tick(t(4.0));
+        assert_eq!(a.take_window().unwrap().verdict, Verdict::Unshown);
+    }
+
+    #[test]
+    fn pulses_sent_before_a_new_console_took_its_first_are_not_counted() {
+        let mut a = Adapter::new(80, 30, 15.0, 2.0).starting_low();
+        let t = |s: f64| Time::from_nanos((s * 1e9) as u64);
+        a.on_consoles(1);
+        // Its streams take 9 pulses to open: the first it is shown is pulse 10, then all.
+        let mut shown = 0;
+        for k in 1..=15u32 {
+            let p = a.on_sent(t(f64::from(k) / 15.0));
+            if p >= 10 {
+                shown += 1;
+                a.on_shown(shown, p);
+            }
+        }
+        a.on_commands_total(100);
+        a.tick(t(1.1));
+        let w = a.take_window().unwrap();
+        assert_eq!(
+            (w.verdict, w.shown, w.due),
+            (Verdict::Healthy, 6, 6),
+            "{w:?}"
+        );
     }
 }

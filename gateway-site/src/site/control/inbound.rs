@@ -154,8 +154,10 @@ impl ControlLoop {
                 let pulse = command
                     .shown_frame
                     .map(|f| gateway_core::fluoro::pulse_of(f.id));
-                if let Some(p) = pulse.filter(|p| *p > self.relay.newest_shown_pulse) {
-                    self.relay.newest_shown_pulse = p;
+                let newest = &self.relay.newest_shown_pulse;
+                if let Some(p) = pulse.filter(|p| *p > newest.load(Ordering::Relaxed)) {
+                    // The newest first: the relay reads the count, then the newest.
+                    newest.store(p, Ordering::Relaxed);
                     self.relay.shown_pulses.fetch_add(1, Ordering::Relaxed);
                 }
                 if self.apply_latency_ms.is_some() {
