@@ -4,8 +4,12 @@
 //! The rules (issue #7, `docs/fluoroscopy.md`), each a test below in simulated time:
 //! - **latest wins**: only the newest offered frame is ever started; every frame offered while
 //!   another was in flight or waiting and then replaced is counted `superseded`;
-//! - **one in flight**: a frame is started only when the previous one is done (acknowledged
-//!   whole by the console, or abandoned), so nothing stale waits in a send buffer;
+//! - **a few in flight, as the path needs** ([`Feed::set_max_in_flight`], 1 by default): a
+//!   frame is started only while fewer than that many are unfinished (acknowledged whole by the
+//!   console, or abandoned), so little waits in a send buffer. With one, a slot sends one frame
+//!   per round trip at best: about 6 a second at 150 ms (`intercontinental`, docs/netem.md);
+//! - **the newest done makes the older worthless**: a frame still in flight when a newer one
+//!   was acknowledged is reset;
 //! - **reset on stall**: a frame still in flight `stall` after it started is abandoned (reset)
 //!   as soon as a newer one is waiting, never before: the newest frame always arrives, however
 //!   slowly (a roadmap, a replay's last frame);
@@ -15,6 +19,7 @@
 //! frame, [`Feed::poll`] whenever something happened or [`Feed::deadline`] passed, and
 //! [`Feed::finished`] when a started frame was acknowledged or failed.
 
+use std::collections::VecDeque;
 use std::time::Duration;
 
 use crate::time::Time;
@@ -54,7 +59,11 @@ pub struct Feed {
     newest: Option<u64>,
     /// The last sequence number started, or the one before the first this console may get.
     last: Option<u64>,
-    in_flight: Option<InFlight>,
+    /// Unfinished frames, oldest first.
+    in_flight: VecDeque<InFlight>,
+    max_in_flight: usize,
+    /// The newest frame acknowledged whole.
+    newest_done: Option<u64>,
     counts: FeedCounts,
 }
 
@@ -67,9 +76,20 @@ impl Feed {
             stall,
             newest: current,
             last: current.map(|s| s.saturating_sub(1)),
-            in_flight: None,
+            in_flight: VecDeque::new(),
+            max_in_flight: 1,
+            newest_done: None,
             counts: FeedCounts::default(),
         }
+    }
+
+    /// Most frames in flight at once.
+    pub const MAX_IN_FLIGHT: usize = 4;
+
+    /// Allow up to `n` frames in flight (1 to [`Feed::MAX_IN_FLIGHT`]); those already in
+    /// flight finish either way.
+    pub fn set_max_in_flight(&mut self, n: usize) {
+        self.max_in_flight = n.clamp(1, Self::MAX_IN_FLIGHT);
     }
 
     /// The relay offered frame `seq` (sequence numbers grow; an older one is ignored).
@@ -82,13 +102,16 @@ impl Feed {
     /// What to do now, if anything.
     pub fn poll(&mut self, now: Time) -> Option<FeedAction> {
         let newest = self.newest?;
-        if let Some(f) = self.in_flight {
+        if let Some(&f) = self.in_flight.front() {
             let stalled = now.saturating_since(f.since) >= self.stall;
-            if stalled && newest > f.seq {
-                self.in_flight = None;
+            let outdone = self.newest_done.is_some_and(|d| d > f.seq);
+            if (stalled && newest > f.seq) || outdone {
+                self.in_flight.pop_front();
                 self.counts.reset += 1;
                 return Some(FeedAction::Reset(f.seq));
             }
+        }
+        if self.in_flight.len() >= self.max_in_flight {
             return None;
         }
         if self.last.is_some_and(|l| newest <= l) {
@@ -97,7 +120,7 @@ impl Feed {
         let skipped = newest - self.last.map_or(1, |l| l + 1);
         self.counts.superseded += skipped;
         self.last = Some(newest);
-        self.in_flight = Some(InFlight {
+        self.in_flight.push_back(InFlight {
             seq: newest,
             since: now,
         });
@@ -106,10 +129,11 @@ impl Feed {
 
     /// The frame `seq` that was started is done: acknowledged whole (`ok`) or failed.
     pub fn finished(&mut self, seq: u64, ok: bool) {
-        if self.in_flight.is_some_and(|f| f.seq == seq) {
-            self.in_flight = None;
+        if let Some(i) = self.in_flight.iter().position(|f| f.seq == seq) {
+            self.in_flight.remove(i);
             if ok {
                 self.counts.sent += 1;
+                self.newest_done = self.newest_done.max(Some(seq));
             } else {
                 self.counts.reset += 1;
             }
@@ -119,13 +143,13 @@ impl Feed {
     /// When to poll again without news: the stall deadline of the frame in flight while a
     /// newer one waits (None: only an offer or a finished frame can change anything).
     pub fn deadline(&self) -> Option<Time> {
-        let f = self.in_flight?;
+        let f = self.in_flight.front()?;
         (self.newest? > f.seq).then(|| f.since + self.stall)
     }
 
-    /// The sequence number in flight, if any.
+    /// The oldest sequence number in flight, if any.
     pub fn in_flight(&self) -> Option<u64> {
-        self.in_flight.map(|f| f.seq)
+        self.in_flight.front().map(|f| f.seq)
     }
 
     /// The counters.
@@ -210,30 +234,37 @@ mod tests {
     }
 
     /// Offers at a steady rate over a link that takes `transfer` per frame: every offer is
-    /// accounted for exactly once, at most one is in flight at any time, and the newest offer is
-    /// the last one started.
+    /// accounted for exactly once, never more than the maximum is in flight, and the newest offer
+    /// is the last one started.
     #[test]
     fn every_offer_is_sent_superseded_or_reset_exactly_once() {
-        for (period, transfer, stall) in [(10, 3, 1000), (10, 35, 1000), (66, 1500, 1000)] {
+        for (period, transfer, stall, max) in [
+            (10, 3, 1000, 1),
+            (10, 35, 1000, 1),
+            (66, 1500, 1000, 1),
+            (66, 150, 1000, 3),
+            (10, 35, 1000, 4),
+            (66, 1500, 1000, 4),
+        ] {
             let mut f = Feed::new(None, Duration::from_millis(stall));
-            let mut done_at: Option<(u64, u64)> = None;
+            f.set_max_in_flight(max);
+            let mut done_at: Vec<(u64, u64)> = Vec::new();
             let offers = 200;
             let mut t = 0;
             while t < offers * period + 10 * transfer + 2 * stall {
                 if t % period == 0 && t / period < offers {
                     f.offer(t / period + 1);
                 }
-                if let Some((seq, at)) = done_at {
-                    if at <= t {
-                        f.finished(seq, true);
-                        done_at = None;
-                    }
+                for &(seq, _) in done_at.iter().filter(|(_, at)| *at <= t) {
+                    f.finished(seq, true);
                 }
+                done_at.retain(|(_, at)| *at > t);
                 while let Some(a) = f.poll(ms(t)) {
                     match a {
-                        FeedAction::Start(seq) => done_at = Some((seq, t + transfer)),
-                        FeedAction::Reset(_) => done_at = None,
+                        FeedAction::Start(seq) => done_at.push((seq, t + transfer)),
+                        FeedAction::Reset(seq) => done_at.retain(|(s, _)| *s != seq),
                     }
+                    assert!(f.in_flight.len() <= max, "never more than {max} in flight");
                 }
                 t += 1;
             }
@@ -242,5 +273,55 @@ mod tests {
             assert_eq!(f.last, Some(offers), "the newest was started");
             assert!(c.sent >= 1);
         }
+    }
+
+    #[test]
+    fn on_a_long_path_frames_go_out_a_period_apart_and_a_newer_done_resets_the_older() {
+        // 150 ms per frame (a round trip), one offered every 66 ms.
+        let mut one = Feed::new(None, STALL);
+        let mut three = Feed::new(None, STALL);
+        three.set_max_in_flight(3);
+        let run = |f: &mut Feed| {
+            let mut done_at: Vec<(u64, u64)> = Vec::new();
+            for t in 0..6600u64 {
+                if t % 66 == 0 {
+                    f.offer(t / 66 + 1);
+                }
+                for &(seq, _) in done_at.iter().filter(|(_, at)| *at <= t) {
+                    f.finished(seq, true);
+                }
+                done_at.retain(|(_, at)| *at > t);
+                while let Some(a) = f.poll(ms(t)) {
+                    if let FeedAction::Start(seq) = a {
+                        done_at.push((seq, t + 150));
+                    }
+                }
+            }
+            f.counts().sent
+        };
+        // 6.6 s: one in flight sends one frame per 150 ms at best (about 44); three send nearly
+        // every one of the 100 offered.
+        let (a, b) = (run(&mut one), run(&mut three));
+        assert!(a <= 45, "{a}");
+        assert!(b >= 95, "{b}");
+
+        // Frames 1 and 2 in flight; 2 is acknowledged first: 1 is worthless and reset.
+        let mut f = Feed::new(None, STALL);
+        f.set_max_in_flight(2);
+        f.offer(1);
+        assert_eq!(f.poll(ms(0)), Some(FeedAction::Start(1)));
+        f.offer(2);
+        assert_eq!(f.poll(ms(66)), Some(FeedAction::Start(2)));
+        f.offer(3);
+        assert_eq!(f.poll(ms(132)), None, "two in flight: the third waits");
+        f.finished(2, true);
+        assert_eq!(f.poll(ms(140)), Some(FeedAction::Reset(1)));
+        assert_eq!(f.poll(ms(140)), Some(FeedAction::Start(3)));
+        f.finished(1, true);
+        assert_eq!(
+            f.counts().sent,
+            1,
+            "a late acknowledgement of a reset frame is not counted"
+        );
     }
 }

@@ -17,11 +17,14 @@
 //! - **one unidirectional stream per frame**: the 64-byte [`FrameHeader`] and the payload; the
 //!   receiver reads it whole (at most [`MAX_FRAME_BYTES`]) and hands it to the console's
 //!   [`FrameIngest`] (the remote's viewer), which checks it.
-//! - **latest frame wins** per plane and kind, one frame in flight (the rules are core's
+//! - **latest frame wins** per plane and kind, one frame in flight on a short path and one
+//!   more per 60 ms of RTT on a long one, at most 4 (the rules are core's
 //!   [`gateway_core::fluoro::feed::Feed`], tested there in simulated time; [`server`] drives it): a frame is done when the
 //!   console has acknowledged all of it (quinn's `stopped`), not when quinn has buffered it, so
-//!   nothing stale waits in the send buffer; the cost is at most one frame per slot per round
-//!   trip (about 5 per second per plane at a 160 ms RTT). The relay replaces a frame not yet
+//!   little waits in the send buffer; with one in flight a slot sends at most one frame per
+//!   round trip (about 6 per second per plane at 150 ms), so a long path pipelines. The newest
+//!   frame's stream goes first, and a frame still in flight when a newer one was acknowledged is
+//!   reset. The relay replaces a frame not yet
 //!   started (it is counted superseded); a frame still going out after [`STALL`] is reset as soon as a newer
 //!   one is waiting, and the newer goes instead. Nothing old is ever queued, and the newest
 //!   frame always arrives.

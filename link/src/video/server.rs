@@ -1,15 +1,17 @@
 //! The site's end of the fluoroscopy link: listens, keeps the consoles whose role may watch, and
 //! sends each of them the newest frame of every slot, as core's [`Feed`] decides.
 
+use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use quinn::crypto::rustls::QuicServerConfig;
 use serde::Serialize;
-use tokio::sync::watch;
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinSet;
 
 use certs::identity::Usage;
 use certs::{Role, TlsFiles};
@@ -297,7 +299,9 @@ async fn accept_loop(
 }
 
 /// Send one slot's frames to one console, as [`Feed`] decides; `current` is the slot's newest
-/// offer when the console joined (it gets that one at once).
+/// offer when the console joined (it gets that one at once). Each frame goes on its own stream,
+/// in a task of its own, so that on a long path several are in flight
+/// ([`frames_in_flight`]); a newer frame's stream has the higher priority, so it is sent first.
 async fn feed(
     conn: quinn::Connection,
     mut rx: watch::Receiver<Offer>,
@@ -307,86 +311,125 @@ async fn feed(
     let clock = EpochClock::starting_now();
     let mut policy = Feed::new(current, STALL);
     let mut counted = Default::default();
+    let mut sends: JoinSet<(u64, Result<usize, ()>)> = JoinSet::new();
+    let mut cancels: HashMap<u64, oneshot::Sender<()>> = HashMap::new();
+    let mut min_rtt = Duration::MAX;
     loop {
-        let Some(FeedAction::Start(seq)) = policy.poll(clock.now()) else {
-            // Nothing in flight and nothing newer: wait for the relay's next offer.
-            if rx.changed().await.is_err() {
-                return;
-            }
-            if let Some((seq, _)) = rx.borrow_and_update().as_ref() {
-                policy.offer(*seq);
-            }
-            continue;
-        };
-        // `Start` is the newest offer the policy knows; the watch may already hold a newer one
-        // (offered since the poll): then that one is offered to the policy, the started one
-        // is abandoned unsent, and the loop starts the newer one at once.
-        let (current, msg) = match rx.borrow_and_update().as_ref() {
-            Some((s, m)) => (Some(*s), (*s == seq).then(|| m.clone())),
-            None => (None, None),
-        };
-        let Some(msg) = msg else {
-            policy.finished(seq, false);
-            if let Some(newer) = current {
-                policy.offer(newer);
-            }
-            continue;
-        };
-        c.add(&mut counted, policy.counts());
-        let Ok(mut stream) = conn.open_uni().await else {
-            return;
-        };
-        // Done when the console has acknowledged all of it (`stopped`), not when quinn has
-        // buffered it: only then is at most one frame per slot in flight, none queued in the
-        // send buffer behind it.
-        let outcome = {
-            let mut send = Box::pin(async {
-                stream.write_all(&msg).await.map_err(|_| ())?;
-                stream.finish().map_err(|_| ())?;
-                match stream.stopped().await {
-                    Ok(None) => Ok(()),
-                    _ => Err(()),
+        // The smallest RTT seen, not the current one: a queue that the frames themselves build
+        // must not let more of them in flight.
+        min_rtt = min_rtt.min(conn.rtt());
+        policy.set_max_in_flight(frames_in_flight(min_rtt));
+        while let Some(action) = policy.poll(clock.now()) {
+            match action {
+                FeedAction::Start(seq) => {
+                    // `Start` is the newest offer the policy knows; the watch may already hold a
+                    // newer one (offered since): then the started one is abandoned unsent and the
+                    // newer one offered, to be started by the next poll.
+                    let (newest, msg) = match rx.borrow_and_update().as_ref() {
+                        Some((s, m)) => (Some(*s), (*s == seq).then(|| m.clone())),
+                        None => (None, None),
+                    };
+                    let Some(msg) = msg else {
+                        policy.finished(seq, false);
+                        if let Some(newer) = newest {
+                            policy.offer(newer);
+                        }
+                        continue;
+                    };
+                    let Ok(stream) = conn.open_uni().await else {
+                        return;
+                    };
+                    // Newer frames first; both planes of a pulse alike (their slots count offers
+                    // in step). Wraps after 2^31 offers (four years at 15 a second): then one
+                    // frame goes out behind an older one.
+                    let _ = stream.set_priority(seq as i32);
+                    let (cancel, cancelled) = oneshot::channel();
+                    cancels.insert(seq, cancel);
+                    sends.spawn(async move { (seq, send_frame(stream, msg, cancelled).await) });
                 }
-            });
-            loop {
-                let stall = policy.deadline().map(|t| clock.instant(t));
-                tokio::select! {
-                    r = &mut send => break Some(r),
-                    newer = rx.changed() => {
-                        if newer.is_err() {
-                            return;
-                        }
-                        if let Some((s, _)) = rx.borrow_and_update().as_ref() {
-                            policy.offer(*s);
-                        }
+                FeedAction::Reset(seq) => {
+                    if let Some(cancel) = cancels.remove(&seq) {
+                        let _ = cancel.send(());
                     }
-                    _ = sleep_until(stall) => {}
                 }
-                if let Some(FeedAction::Reset(_)) = policy.poll(clock.now()) {
-                    break None;
-                }
-            }
-        };
-        match outcome {
-            Some(Ok(())) => {
-                policy.finished(seq, true);
-                c.bytes.fetch_add(msg.len() as u64, Ordering::Relaxed);
-            }
-            // The console stopped the stream (too large for it) or the link went: go on unless
-            // the connection is gone.
-            Some(Err(())) => {
-                policy.finished(seq, false);
-                if conn.close_reason().is_some() {
-                    c.add(&mut counted, policy.counts());
-                    return;
-                }
-            }
-            None => {
-                let _ = stream.reset(quinn::VarInt::from_u32(0));
             }
         }
         c.add(&mut counted, policy.counts());
+        let stall = policy.deadline().map(|t| clock.instant(t));
+        tokio::select! {
+            newer = rx.changed() => {
+                if newer.is_err() {
+                    return;
+                }
+                if let Some((s, _)) = rx.borrow_and_update().as_ref() {
+                    policy.offer(*s);
+                }
+            }
+            Some(done) = sends.join_next(), if !sends.is_empty() => {
+                let Ok((seq, outcome)) = done else { continue };
+                cancels.remove(&seq);
+                match outcome {
+                    Ok(bytes) => {
+                        policy.finished(seq, true);
+                        c.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+                    }
+                    // The console stopped the stream (too large for it), it was reset, or the
+                    // link went: go on unless the connection is gone.
+                    Err(()) => {
+                        policy.finished(seq, false);
+                        if conn.close_reason().is_some() {
+                            c.add(&mut counted, policy.counts());
+                            return;
+                        }
+                    }
+                }
+            }
+            _ = sleep_until(stall) => {}
+        }
     }
+}
+
+/// How many frames of a slot may be in flight on a path of this RTT: one more for every
+/// [`PIPELINE_RTT`] of it, up to [`Feed::MAX_IN_FLIGHT`]. One frame per slot per round trip
+/// gave about 6 frames/s at 150 ms (`intercontinental`, docs/fluoroscopy.md). Not bounded by
+/// the congestion window as well: a video link is mostly application-limited, quinn does not
+/// grow the window then, and with that bound `intercontinental` fell back to 11.7–12.8
+/// frames/s with p99 489–495 ms (against 13.7–13.8 frames/s, p99 389–427 ms without).
+fn frames_in_flight(rtt: Duration) -> usize {
+    1 + (rtt.as_nanos() / PIPELINE_RTT.as_nanos()) as usize
+}
+
+/// The RTT per extra frame in flight: a pulse's period at 15 pulses/s, the rate
+/// `../shared/MISSION.md` and the 2025 AJNR study ask for (66.7 ms), less a margin for the
+/// frame's own transfer time.
+const PIPELINE_RTT: Duration = Duration::from_millis(60);
+
+/// Send one frame on `stream`; done when the console has acknowledged all of it (`stopped`),
+/// not when quinn has buffered it. Reset when `cancelled` fires.
+async fn send_frame(
+    mut stream: quinn::SendStream,
+    msg: Arc<Vec<u8>>,
+    mut cancelled: oneshot::Receiver<()>,
+) -> Result<usize, ()> {
+    let outcome = {
+        let send = async {
+            stream.write_all(&msg).await.map_err(|_| ())?;
+            stream.finish().map_err(|_| ())?;
+            match stream.stopped().await {
+                Ok(None) => Ok(msg.len()),
+                _ => Err(()),
+            }
+        };
+        tokio::pin!(send);
+        tokio::select! {
+            r = &mut send => Some(r),
+            Ok(()) = &mut cancelled => None,
+        }
+    };
+    outcome.unwrap_or_else(|| {
+        let _ = stream.reset(quinn::VarInt::from_u32(0));
+        Err(())
+    })
 }
 
 /// Sleep until `at`, or forever without a deadline.
@@ -394,5 +437,21 @@ async fn sleep_until(at: Option<Instant>) {
     match at {
         Some(at) => tokio::time::sleep_until(at.into()).await,
         None => std::future::pending().await,
+    }
+}
+
+#[cfg(test)]
+mod pipeline_tests {
+    use super::*;
+
+    #[test]
+    fn frames_in_flight_follow_the_rtt() {
+        let ms = Duration::from_millis;
+        // One more per 60 ms of RTT: 1 on a LAN and at 50 ms, 3 at 150 ms, 11 at 600 ms
+        // (Feed::set_max_in_flight caps it at Feed::MAX_IN_FLIGHT).
+        assert_eq!(frames_in_flight(ms(1)), 1);
+        assert_eq!(frames_in_flight(ms(50)), 1);
+        assert_eq!(frames_in_flight(ms(150)), 3);
+        assert_eq!(frames_in_flight(ms(600)), 11);
     }
 }
