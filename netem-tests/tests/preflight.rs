@@ -86,11 +86,12 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
         "the site's participants list named this console: {m}"
     );
 
-    // Poor Wi-Fi (5 % loss and bursts, Pareto jitter): never GO, the reasons say what the video
-    // gets, and the late messages (QUIC's retransmissions) are measured. The
-    // issue asks for DEGRADED; measured here it is NO-GO, because a console that is not driving
-    // gets the frames at the size the site sends before its adaptation (full size: ~190 kB,
-    // 0.8 frames/s, 860 ms old), while a driving console's reports shrink them (docs/netem.md).
+    // Poor Wi-Fi (5 % loss and bursts, Pareto jitter): never GO, and the reasons say why. The
+    // issue asks for DEGRADED. Until 2026-12-24 it was NO-GO for the video: a console that is not
+    // driving got full-size frames (~190 kB, 0.8 frames/s, 860 ms old). Since the first console
+    // starts at half the side, it measured 14.4-14.8 frames/s at p99 199 ms, and DEGRADED for
+    // the late messages alone (docs/fluoroscopy.md). Whatever the video gets, a reason names it
+    // whenever it is under the rate or past the stale-view limit.
     let wifi = through("lossy-wifi");
     assert!(
         matches!(
@@ -102,7 +103,18 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
         wifi.verdict()
     );
     let why = reasons(&wifi);
-    assert!(why.iter().any(|r| r.contains("frames")), "{why:?}");
+    assert!(
+        why.iter().any(|r| r.contains("later than the fastest")),
+        "{why:?}"
+    );
+    let mw = &wifi.output["measured"];
+    let slowest = (0..2)
+        .map(|p| mw["frames_per_s"][p].as_f64().unwrap_or(0.0))
+        .fold(f64::INFINITY, f64::min);
+    let p99 = mw["frame_age_ms"][1].as_f64().unwrap_or(f64::INFINITY);
+    if slowest < gateway_core::preflight::MIN_FRAMES_PER_S || p99 > 300.0 {
+        assert!(why.iter().any(|r| r.contains("frames")), "{why:?} {mw}");
+    }
     // Its late messages measured as such: states at p99 far later than the fastest (83–442 ms
     // measured, against 4–5 ms on the LAN).
     let late = |r: &PreflightRun| {
