@@ -156,7 +156,7 @@ impl ControlLoop {
                     .map(|f| gateway_core::fluoro::pulse_of(f.id));
                 let newest = &self.relay.newest_shown_pulse;
                 if let Some(p) = pulse.filter(|p| *p > newest.load(Ordering::Relaxed)) {
-                    // The newest first: the relay reads the count, then the newest.
+                    // Relaxed: the relay may see the two a pulse apart; it caps the ratio at 1.
                     newest.store(p, Ordering::Relaxed);
                     self.relay.shown_pulses.fetch_add(1, Ordering::Relaxed);
                 }
