@@ -28,6 +28,29 @@ pub const MIN_FRAMES_PER_S: f64 = 12.0;
 /// that arrived are said to have arrived, with their rate still to measure.
 pub const MIN_RATE_WINDOW_S: f64 = 1.0;
 
+/// How much later than the fastest a message may come, at p99, on a link fit to steer over:
+/// 50 ms, the IP delay variation ITU-T Y.1541 (12/2011, table 1) bounds for its interactive
+/// classes 0 and 1 (IPDV: a quantile of the one-way delay minus its minimum, which is what
+/// [`Measured::down_delay_spread_ms`] is). On QUIC's reliable streams a lost packet is not
+/// missing but late by a retransmission, so this is where a lossy link shows: `lossy-wifi`'s
+/// 5 % loss measured 61-299 ms here at p99 in sixteen runs of seventeen, the LAN 1.0-2.6 ms
+/// (2026-12-25, docs/netem.md).
+///
+/// Judged at the 99th percentile, not the standard's 99.9th: a 5 s pre-flight has about 500
+/// states, whose 99.9th percentile is the slowest one, and a scheduling stall of a loaded
+/// machine can make that alone (up to ~65 ms on the 2-core test machine, docs/scale.md).
+pub const MAX_DELAY_VARIATION_MS: f64 = 50.0;
+
+/// How much later than the fastest a message is counted late: 25 ms, a quarter of the default
+/// command TTL (100 ms, MISSION.md), twice the 10-15 ms that quinn takes to find a packet lost
+/// and resend it on a Wi-Fi hop of a few ms (RFC 9002 §6.1: three later packets acknowledged,
+/// or 9/8 of the RTT). More than [`LOSSY_ABOVE`] of the states that late is a lossy link seen
+/// through QUIC's retransmissions, which no percentile of a 5 s window tells reliably:
+/// `lossy-wifi`'s p99 fell to 48.5 ms in one run of seventeen, where 8-15 % of its states came
+/// more than 20 ms late and none of the LAN's did (2026-12-25, docs/netem.md). A stall of a
+/// loaded machine (up to ~65 ms, docs/scale.md) makes a handful of states late, under 1 %.
+pub const LATE_AFTER_MS: f64 = 25.0;
+
 /// What a pre-flight run measured.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Measured {
@@ -42,6 +65,9 @@ pub struct Measured {
     /// How late the site's states arrived against the earliest one (one-way delay above its
     /// minimum), ms: p50, p99. A command that late on the way up outlives its TTL.
     pub down_delay_spread_ms: [f64; 2],
+    /// Share of the site's states that came more than [`LATE_AFTER_MS`] later than the
+    /// earliest one.
+    pub down_late_share: f64,
     /// Share of the site's states lost on the way down.
     pub down_loss: f64,
     /// Share of this console's messages the site did not hear (its participants list), if it
@@ -210,6 +236,16 @@ pub fn judge(m: &Measured, s: &Settings) -> Verdict {
     if spread >= ttl {
         degraded.push(format!(
             "messages up to {spread:.0} ms later than the fastest at p99 (loss recovered by retransmission, or jitter): commands that late outlive their {ttl:.0} ms TTL, stops to expect"
+        ));
+    } else if spread > MAX_DELAY_VARIATION_MS {
+        degraded.push(format!(
+            "messages up to {spread:.0} ms later than the fastest at p99, over the {MAX_DELAY_VARIATION_MS:.0} ms ITU-T Y.1541 allows an interactive link (loss recovered by retransmission, or jitter): commands that late spend most of their {ttl:.0} ms TTL on the way, stops to expect"
+        ));
+    } else if m.down_late_share > LOSSY_ABOVE {
+        degraded.push(format!(
+            "{:.1} % of messages came more than {LATE_AFTER_MS:.0} ms later than the fastest (over {:.0} % is a lossy link: a lost packet that QUIC resends holds back what follows it, or jitter): stops to expect",
+            m.down_late_share * 100.0,
+            LOSSY_ABOVE * 100.0
         ));
     }
     for (dir, loss) in [("down", Some(m.down_loss)), ("up", m.up_loss)] {
@@ -451,11 +487,11 @@ impl LiveJudge {
         };
         let rtt_ms = p50_p99(self.rtts.iter().map(|(_, r)| *r));
         let min_delay = self.delays.iter().map(|(_, d)| *d).min().unwrap_or(0);
-        let spread = p50_p99(
-            self.delays
-                .iter()
-                .map(|(_, d)| (d - min_delay) as f64 * 1e-6),
-        );
+        let late_ms = self
+            .delays
+            .iter()
+            .map(|(_, d)| (d - min_delay) as f64 * 1e-6);
+        let spread = p50_p99(late_ms.clone());
         let health = sample.health;
         Measured {
             window_s,
@@ -463,6 +499,7 @@ impl LiveJudge {
             rtt_ms,
             down_jitter_ms: health.map_or(0.0, |h| h.down_jitter_ms),
             down_delay_spread_ms: spread.unwrap_or([0.0; 2]),
+            down_late_share: late_share(late_ms),
             down_loss: health.map_or(0.0, |h| h.down_loss),
             up_loss: sample.up_loss,
             frames_per_s,
@@ -474,6 +511,21 @@ impl LiveJudge {
             clock_offset_ms: None,
             clock_error_ms: None,
         }
+    }
+}
+
+/// The share of `late_ms` (each message's delay above the earliest one's) over
+/// [`LATE_AFTER_MS`]; 0 for none.
+pub fn late_share(late_ms: impl Iterator<Item = f64>) -> f64 {
+    let (mut n, mut late) = (0usize, 0usize);
+    for ms in late_ms {
+        n += 1;
+        late += usize::from(ms > LATE_AFTER_MS);
+    }
+    if n == 0 {
+        0.0
+    } else {
+        late as f64 / n as f64
     }
 }
 
@@ -512,6 +564,7 @@ mod tests {
             rtt_ms: Some([1.6, 2.4]),
             down_jitter_ms: 0.3,
             down_delay_spread_ms: [0.4, 3.0],
+            down_late_share: 0.0,
             down_loss: 0.0,
             up_loss: Some(0.0),
             frames_per_s: [15.0, 15.0],
@@ -569,6 +622,23 @@ mod tests {
                 "outlive their 100 ms TTL",
             ),
             (
+                // lossy-wifi's 5 % loss, retransmitted: late, but inside the TTL.
+                Measured {
+                    down_delay_spread_ms: [3.3, 64.2],
+                    ..lan()
+                },
+                "over the 50 ms ITU-T Y.1541 allows",
+            ),
+            (
+                // The one run in seventeen whose p99 was under the bound: its share late.
+                Measured {
+                    down_delay_spread_ms: [2.4, 48.5],
+                    down_late_share: 0.08,
+                    ..lan()
+                },
+                "8.0 % of messages came more than 25 ms later than the fastest",
+            ),
+            (
                 Measured {
                     frames_per_s: [15.0, 7.9],
                     ..lan()
@@ -594,6 +664,38 @@ mod tests {
             assert_eq!(v.verdict, Level::Degraded, "{says}: {v:?}");
             assert!(v.reasons.iter().any(|r| r.contains(says)), "{says}: {v:?}");
         }
+    }
+
+    #[test]
+    fn delay_variation_up_to_the_y1541_bound_is_go() {
+        let m = Measured {
+            down_delay_spread_ms: [2.0, MAX_DELAY_VARIATION_MS],
+            ..lan()
+        };
+        let v = judge(&m, &settings());
+        assert_eq!(v.verdict, Level::Go, "{v:?}");
+        let m = Measured {
+            down_delay_spread_ms: [2.0, MAX_DELAY_VARIATION_MS + 0.5],
+            ..lan()
+        };
+        assert_eq!(judge(&m, &settings()).verdict, Level::Degraded);
+        // Late messages up to the lossy share are GO too, one more is not.
+        let m = Measured {
+            down_late_share: LOSSY_ABOVE,
+            ..lan()
+        };
+        assert_eq!(judge(&m, &settings()).verdict, Level::Go);
+        let m = Measured {
+            down_late_share: LOSSY_ABOVE + 0.001,
+            ..lan()
+        };
+        assert_eq!(judge(&m, &settings()).verdict, Level::Degraded);
+    }
+
+    #[test]
+    fn the_late_share_counts_what_is_over_the_bound() {
+        assert_eq!(late_share([].into_iter()), 0.0);
+        assert_eq!(late_share([0.0, 25.0, 25.1, 300.0].into_iter()), 0.5);
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! `gateway-remote preflight` through the harness (issue #17): real site and pre-flight
 //! processes over QUIC + mTLS through the impairment relay, one scenario's link at a time.
-//! GO on `lan`, not GO on `lossy-wifi` (late messages, the video), NO-GO on `satellite` (the
-//! latency hold) and when the site is down, each with its exit code and its reasons.
+//! GO on `lan`, DEGRADED or worse on `lossy-wifi` (late messages, the video), NO-GO on
+//! `satellite` (the latency hold) and when the site is down, each with its exit code and its
+//! reasons.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -89,9 +90,14 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
     // Poor Wi-Fi (5 % loss and bursts, Pareto jitter): never GO, and the reasons say why. The
     // issue asks for DEGRADED. Until 2026-12-24 it was NO-GO for the video: a console that is not
     // driving got full-size frames (~190 kB, 0.8 frames/s, 860 ms old). Since the first console
-    // starts at half the side, it measured 14.4-14.8 frames/s at p99 199 ms, and DEGRADED for
-    // the late messages alone (docs/fluoroscopy.md). Whatever the video gets, a reason names it
-    // whenever it is under the rate or past the stale-view limit.
+    // starts at half the side, it gets 12-15 frames/s, and the late messages are what the loss
+    // shows as: QUIC resends what was lost, so nothing goes missing, but states come later than
+    // the fastest. In seventeen runs (2026-12-25) the p99 was 61-299 ms, over the 50 ms of
+    // ITU-T Y.1541, and once 48.5 ms, under it; 11-15 % of the states came more than 20 ms late
+    // in every run, none on the LAN, so over 2 % more than 25 ms late is DEGRADED as well. The
+    // 100 ms TTL alone, the only bound before, let two CI runs through without the reason and
+    // one run here GO. Whatever the video gets, a reason names it whenever it is under the
+    // rate or past the stale-view limit.
     let wifi = through("lossy-wifi");
     assert!(
         matches!(
@@ -115,8 +121,9 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
     if slowest < gateway_core::preflight::MIN_FRAMES_PER_S || p99 > 300.0 {
         assert!(why.iter().any(|r| r.contains("frames")), "{why:?} {mw}");
     }
-    // Its late messages measured as such: states at p99 far later than the fastest (83–442 ms
-    // measured, against 4–5 ms on the LAN).
+    // Its late messages measured as such: states at p99 far later than the fastest (48-299 ms
+    // measured, against 1.0-2.6 ms on the LAN), and a share of them late, where the LAN has none
+    // but a stall of the machine's.
     let late = |r: &PreflightRun| {
         r.output["measured"]["down_delay_spread_ms"][1]
             .as_f64()
@@ -127,6 +134,13 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
         "{} vs {}",
         late(&wifi),
         late(&lan)
+    );
+    let share = |r: &PreflightRun| r.output["measured"]["down_late_share"].as_f64().unwrap();
+    assert!(
+        share(&wifi) > gateway_core::gate::heard::LOSSY_ABOVE && share(&lan) < 0.01,
+        "late share {} on lossy-wifi, {} on the LAN",
+        share(&wifi),
+        share(&lan)
     );
 
     // A geostationary hop: the session stands (the handshake got through at ~560 ms RTT), and

@@ -270,6 +270,11 @@ pub fn measure(
         } else {
             [s50, s99]
         },
+        down_late_share: gateway_core::preflight::late_share(
+            delays
+                .iter()
+                .map(|d| (d - min_delay.unwrap_or(0)) as f64 * 1e-6),
+        ),
         down_loss: states.loss_fraction(),
         up_loss,
         frames_per_s: shown.map(|n| n as f64 / window_s),
