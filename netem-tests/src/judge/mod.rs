@@ -10,19 +10,18 @@ use std::collections::HashMap;
 
 use serde::Serialize;
 
-use gateway_core::protocol::remote_to_site::TeleopCommand;
-use gateway_core::record::journal::{Delivered, Entry, Input, Output};
 use gateway_core::record::{self, topics};
-use gateway_core::supervisor::{Decision, Event, EventKind, Reason, State};
-use gateway_core::time::Time;
+use gateway_core::supervisor::State;
 
 use crate::run::{Broken, RunOutput};
 use crate::scenario::{Fault, Scenario};
 
 mod expect;
+mod journal;
 mod windows;
 
 use expect::expected_checks;
+use journal::{smallest_rtt_ms, Run, Tally};
 use windows::{fault_windows, sent_times};
 
 /// One pass criterion.
@@ -130,57 +129,6 @@ fn pct(v: &[f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-fn state_index(s: State) -> u8 {
-    s.code()
-}
-
-/// A recorded command and the decision on it: the envelope form the site records (issue #12:
-/// the raw bytes through the session gate) or the decoded form of earlier recordings.
-fn command_entry(e: Entry) -> Option<(Time, TeleopCommand, Decision)> {
-    match (e.input, e.output) {
-        (
-            Input::Envelope { at, .. },
-            Output::Envelope(Ok(Delivered::Command { command, decision })),
-        ) => Some((at, command, decision)),
-        (Input::Command { at, command }, Output::Decision(decision)) => {
-            Some((at, command, decision))
-        }
-        _ => None,
-    }
-}
-
-/// The link sample a journal entry gave, if it is a probe reply the site used: one checked by
-/// the gate as an envelope (`/site/latency` since the gate moved into core), or an older
-/// recording's reply handed to the supervisor directly.
-fn link_sample(e: Entry) -> Option<gateway_core::latency::LinkSample> {
-    match e.output {
-        Output::Envelope(Ok(Delivered::ProbeReply {
-            sample: Ok(sample), ..
-        }))
-        | Output::Sample(Ok(sample)) => Some(sample),
-        _ => None,
-    }
-}
-
-/// The smallest round trip the site measured, ms (0 if it measured none: then it took no
-/// command either, having no clock sync). Half of it bounds the error of the site's
-/// clock-offset estimate, the tolerance `stale_commands_applied` grants (docs/netem.md). Until
-/// this read the gate's envelope entries it found none in any recording and granted 0.
-fn smallest_rtt_ms(messages: &[record::RecordedMessage]) -> f64 {
-    let min = messages
-        .iter()
-        .filter(|m| m.topic == topics::SITE_LATENCY)
-        .filter_map(|m| serde_json::from_slice::<Entry>(&m.data).ok())
-        .filter_map(link_sample)
-        .map(|s| s.rtt.as_secs_f64() * 1e3)
-        .fold(f64::INFINITY, f64::min);
-    if min.is_finite() {
-        min
-    } else {
-        0.0
-    }
-}
-
 /// How one fault is timed against motion ([`time_fault`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum FaultTiming {
@@ -284,195 +232,35 @@ pub fn judge(scenario: &Scenario, out: &RunOutput) -> anyhow::Result<Verdict> {
     )
     .map_err(|e| anyhow::anyhow!("recorded config: {e}"))?;
     let st = &config.settings;
-    let ttl = st.command_ttl.as_secs_f64() * 1e3;
-    let max_age = st.command_max_age.as_secs_f64() * 1e3;
-    let policy = |rtt_s: f64| {
-        if rtt_s <= st.rtt_full {
-            1.0
-        } else if rtt_s <= st.rtt_floor {
-            1.0 - (1.0 - st.floor_scale) * (rtt_s - st.rtt_full) / (st.rtt_floor - st.rtt_full)
-        } else if rtt_s <= st.rtt_hold {
-            st.floor_scale
-        } else {
-            0.0
-        }
-    };
-    let epoch = header.epoch_unix_ns;
-    let t0 = out.t0_unix_ns;
-    let scen_s = |site_ns: u64| (epoch + site_ns) as f64 * 1e-9 - t0 as f64 * 1e-9;
-
-    // The remote's send times by sequence number.
     let sent_wall = sent_times(&out.remote_recording);
-
-    // Fault windows in scenario seconds: (start, end, label).
     let windows = fault_windows(scenario);
-    // The remote says goodbye at the end of its run: the stop that follows is the session's end.
-    let end_window = (
-        scenario.duration_s - 0.5,
-        f64::INFINITY,
-        "session end".to_string(),
-    );
-    // A stop is explained by a window if it falls within it or up to a second after it ends.
-    let explained =
-        |t: f64| t >= end_window.0 || windows.iter().any(|(a, b, _)| t >= *a && t <= b + 1.0);
-
-    let mut m = Metrics::default();
-    let mut series = Series::default();
-    let mut stale_applied = 0u64;
-    let mut order_violations = 0u64;
-    let mut last_seq: HashMap<u64, u64> = HashMap::new();
-    let mut one_way = Vec::new();
-    let mut view_ages = Vec::new();
-    let mut rtts = Vec::new();
-    let mut policy_violations = 0u64;
-    let mut teleop_ticks = 0u64;
-    let mut last_held_accept: Option<u64> = None;
-    let mut released_since_stop = true;
-    let mut rearm_violations = 0u64;
-    // The last two tick times: a stop event follows the tick that stopped, and the interval that
-    // matters is the one before that tick.
-    let mut ticks_at: (Option<u64>, Option<u64>) = (None, None);
-    let mut stop_margin_max = f64::NEG_INFINITY;
-    let mut reached_teleop = false;
-    // Scenario times at which motion went from allowed to held (fault → stop is judged on
-    // these: a stale view that scales motion to zero stops it as surely as a state change).
-    let mut held_changes: Vec<(f64, bool)> = Vec::new();
-    let mut was_held = true;
-    let min_rtt_ms = smallest_rtt_ms(&site.messages);
-    let age_tolerance = min_rtt_ms / 2.0 + 3.0;
-
-    for msg in &site.messages {
-        match msg.topic.as_str() {
-            topics::SITE_COMMAND => {
-                let Some((at, command, decision)) = serde_json::from_slice::<Entry>(&msg.data)
-                    .ok()
-                    .and_then(command_entry)
-                else {
-                    // Never skipped silently: a command channel the judge cannot read would
-                    // make every command check below vacuous.
-                    anyhow::bail!(
-                        "a /site/command record at {} ns is not a command entry this judge reads",
-                        msg.log_time
-                    );
-                };
-                match decision {
-                    Decision::Accepted { .. } => {
-                        m.accepted += 1;
-                        if let Some(sent) = sent_wall.get(&command.seq) {
-                            let age = (epoch + at.as_nanos()) as f64 * 1e-6 - *sent as f64 * 1e-6;
-                            one_way.push(age);
-                            if age > max_age + age_tolerance {
-                                stale_applied += 1;
-                            }
-                        }
-                        let last = last_seq.entry(command.session.0).or_insert(0);
-                        if command.seq <= *last {
-                            order_violations += 1;
-                        }
-                        *last = command.seq;
-                        if command.deadman {
-                            last_held_accept = Some(at.as_nanos());
-                        } else {
-                            released_since_stop = true;
-                        }
-                    }
-                    Decision::Rejected(r) => {
-                        *m.rejected.entry(r.name().to_string()).or_insert(0) += 1;
-                    }
-                }
-            }
-            topics::SITE_TICK => {
-                let Ok(Entry {
-                    input: Input::Tick { at, measured, .. },
-                    output: Output::Tick { output, .. },
-                }) = serde_json::from_slice::<Entry>(&msg.data)
-                else {
-                    continue;
-                };
-                m.ticks += 1;
-                let s = &output.status;
-                // Motion held: out of Teleop, or scaled to zero (latency hold, stale view).
-                let held =
-                    s.state != State::Teleop || s.latency_scale <= 0.0 || s.view_scale <= 0.0;
-                if held != was_held {
-                    held_changes.push((scen_s(at.as_nanos()), held));
-                }
-                was_held = held;
-                if s.state == State::Teleop {
-                    teleop_ticks += 1;
-                    if let Some(v) = s.view_age {
-                        view_ages.push(v.as_secs_f64() * 1e3);
-                    }
-                }
-                if let Some(rtt) = s.rtt {
-                    let r = rtt.as_secs_f64();
-                    rtts.push(r * 1e3);
-                    if s.latency_scale > policy(r) + 1e-9 {
-                        policy_violations += 1;
-                    }
-                    if m.ticks.is_multiple_of(25) {
-                        series.scale_vs_rtt.push((r * 1e3, s.latency_scale));
-                    }
-                }
-                if let Some(q) = measured.q {
-                    let e = (q - s.q).amax().to_degrees();
-                    m.tracking_error_max_deg = m.tracking_error_max_deg.max(e);
-                }
-                ticks_at = (ticks_at.1, Some(at.as_nanos()));
-            }
-            topics::SITE_EVENT => {
-                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&msg.data) else {
-                    continue;
-                };
-                let Ok(ev) = serde_json::from_value::<Event>(v["event"].clone()) else {
-                    continue;
-                };
-                let EventKind::StateChanged { from, to, reason } = ev.kind else {
-                    continue;
-                };
-                let at = ev.at.as_nanos();
-                series.states.push((scen_s(at), state_index(to)));
-                if to == State::Teleop {
-                    reached_teleop = true;
-                    if !released_since_stop {
-                        rearm_violations += 1;
-                    }
-                }
-                if matches!(
-                    to,
-                    State::Stopping | State::Hold | State::EStop | State::Fault
-                ) && from == State::Teleop
-                {
-                    let t = scen_s(at);
-                    let since =
-                        last_held_accept.map_or(f64::NAN, |l| (at - l.min(at)) as f64 * 1e-6);
-                    let before = if ticks_at.1 == Some(at) {
-                        ticks_at.0
-                    } else {
-                        ticks_at.1
-                    };
-                    let interval = before.map_or(0.0, |p| (at - p.min(at)) as f64 * 1e-6);
-                    let released = reason.contains(Reason::DEADMAN_RELEASED);
-                    // A release is itself the first half of the re-arm.
-                    released_since_stop = released;
-                    if reason.contains(Reason::COMMAND_EXPIRED) && since.is_finite() {
-                        // The deadman: the stop comes at the first tick after the TTL.
-                        stop_margin_max = stop_margin_max
-                            .max(since - (ttl + interval.max(st.period.as_secs_f64() * 1e3) + 1.0));
-                    }
-                    if !released {
-                        m.stops.push(StopInfo {
-                            t_s: t,
-                            cause: reason.names(),
-                            since_last_command_ms: since,
-                            explained: explained(t),
-                        });
-                    }
-                }
-            }
-            _ => {}
-        }
-    }
+    let run = Run {
+        settings: st,
+        epoch_unix_ns: header.epoch_unix_ns,
+        t0_unix_ns: out.t0_unix_ns,
+        sent_wall: &sent_wall,
+        windows: &windows,
+        // The remote says goodbye at the end of its run.
+        session_end_s: scenario.duration_s - 0.5,
+        age_tolerance_ms: smallest_rtt_ms(&site.messages) / 2.0 + 3.0,
+    };
+    let (ttl, max_age, age_tolerance) = (run.ttl_ms(), run.max_age_ms(), run.age_tolerance_ms);
+    let Tally {
+        mut m,
+        mut series,
+        stale_applied,
+        order_violations,
+        policy_violations,
+        rearm_violations,
+        stop_margin_max,
+        reached_teleop,
+        teleop_ticks,
+        held_changes,
+        mut one_way,
+        mut view_ages,
+        mut rtts,
+        ..
+    } = Tally::read(&run, &site.messages)?;
     // Fault → stop: the first stop after each fault that found the site in Teleop.
     for (a, b, label) in &windows {
         let start = if label == "site paused" { *b } else { *a };
@@ -609,46 +397,6 @@ mod tests {
             FaultTiming::HeldAfter(ms) => ms,
             FaultTiming::FoundHeld => panic!("not timed"),
         }
-    }
-
-    #[test]
-    fn the_smallest_round_trip_is_read_from_the_gates_probe_reply_entries() {
-        use gateway_core::gate::Bytes;
-        use gateway_core::latency::{LinkSample, ProbeReply};
-        use gateway_core::time::RemoteTime;
-        let entry = |rtt_ms: u64, used: bool| {
-            let sample = LinkSample {
-                at: Time::from_millis(5_000),
-                rtt: std::time::Duration::from_millis(rtt_ms),
-                offset_ns: 4_000_000_000,
-            };
-            let e = Entry {
-                input: Input::Envelope {
-                    at: Time::from_millis(5_000),
-                    bytes: Bytes(vec![1, 2, 3]),
-                },
-                output: Output::Envelope(Ok(Delivered::ProbeReply {
-                    reply: ProbeReply {
-                        id: 1,
-                        t2: RemoteTime(1),
-                        t3: RemoteTime(2),
-                    },
-                    sample: if used {
-                        Ok(sample)
-                    } else {
-                        Err(gateway_core::latency::ReplyError::UnknownProbe)
-                    },
-                })),
-            };
-            record::RecordedMessage {
-                topic: topics::SITE_LATENCY.to_string(),
-                log_time: 0,
-                data: serde_json::to_vec(&e).unwrap(),
-            }
-        };
-        let messages = [entry(1344, true), entry(1125, true), entry(3, false)];
-        assert_eq!(smallest_rtt_ms(&messages), 1125.0);
-        assert_eq!(smallest_rtt_ms(&[]), 0.0);
     }
 
     #[test]

@@ -42,6 +42,7 @@ use crate::input::{InputSource, OperatorInput};
 use crate::viewer::{Console, FrameSink};
 
 mod open;
+mod proctoring;
 mod tell;
 
 use open::{Clocks, FromSiteFeeds};
@@ -118,7 +119,7 @@ struct CommandLoop {
     next_igtl_pose: Instant,
     console: Option<Arc<Console>>,
     /// The relay subscriber and, with `point_every`, the pointer thread.
-    relayed: (zenoh::pubsub::Subscriber<()>, Option<open::Pointing>),
+    relayed: (zenoh::pubsub::Subscriber<()>, Option<proctoring::Pointing>),
     link_window: LinkWindow,
     live_verdict: LiveVerdict,
     next_console_status: Instant,
