@@ -58,8 +58,14 @@ pub struct Measured {
     pub window_s: f64,
     /// Hello sent → Accept verified, ms.
     pub handshake_ms: f64,
-    /// Round-trip time of the QUIC/mTLS path, ms: p50, p99 (None: nothing measured it).
+    /// Round-trip time of the QUIC/mTLS path, ms: p50, p99 (None: nothing measured it). The
+    /// pre-flight times it by its beats' echo in the site's participants list, the control
+    /// path's figure; QUIC's estimate on the video link where it has no echo.
     pub rtt_ms: Option<[f64; 2]>,
+    /// QUIC's RTT estimate on the video link, ms: p50, p99 (None without one). Not judged: the
+    /// frames' own queue on that connection can inflate it (`lossy-wifi`: ~185 ms at p50 in
+    /// about one run of six, against 6-13 ms by the echo, 2026-12-25).
+    pub video_rtt_ms: Option<[f64; 2]>,
     /// RFC 3550 interarrival jitter of the site's states on the way down, ms.
     pub down_jitter_ms: f64,
     /// How late the site's states arrived against the earliest one (one-way delay above its
@@ -497,6 +503,7 @@ impl LiveJudge {
             window_s,
             handshake_ms: self.handshake_ms,
             rtt_ms,
+            video_rtt_ms: None,
             down_jitter_ms: health.map_or(0.0, |h| h.down_jitter_ms),
             down_delay_spread_ms: spread.unwrap_or([0.0; 2]),
             down_late_share: late_share(late_ms),
@@ -562,6 +569,7 @@ mod tests {
             window_s: 5.0,
             handshake_ms: 12.0,
             rtt_ms: Some([1.6, 2.4]),
+            video_rtt_ms: None,
             down_jitter_ms: 0.3,
             down_delay_spread_ms: [0.4, 3.0],
             down_late_share: 0.0,

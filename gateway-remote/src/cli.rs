@@ -451,8 +451,8 @@ pub fn run_preflight(a: PreflightArgs) -> ExitCode {
         if let Some(m) = &measured {
             let pair =
                 |v: Option<[f64; 2]>| v.map_or("-".into(), |[a, b]| format!("{a:.1} / {b:.1}"));
-            println!("  handshake {:.0} ms; RTT p50/p99 {} ms; state jitter {:.1} ms, late p50/p99 {:.1} / {:.1} ms ({:.1} % over {:.0} ms), lost {:.1} % down, {} up",
-                m.handshake_ms, pair(m.rtt_ms), m.down_jitter_ms, m.down_delay_spread_ms[0], m.down_delay_spread_ms[1], m.down_late_share * 100.0, gateway_core::preflight::LATE_AFTER_MS, m.down_loss * 100.0,
+            println!("  handshake {:.0} ms; RTT p50/p99 {} ms (video link's QUIC estimate {} ms); state jitter {:.1} ms, late p50/p99 {:.1} / {:.1} ms ({:.1} % over {:.0} ms), lost {:.1} % down, {} up",
+                m.handshake_ms, pair(m.rtt_ms), pair(m.video_rtt_ms), m.down_jitter_ms, m.down_delay_spread_ms[0], m.down_delay_spread_ms[1], m.down_late_share * 100.0, gateway_core::preflight::LATE_AFTER_MS, m.down_loss * 100.0,
                 m.up_loss.map_or("-".into(), |l| format!("{:.1} %", l * 100.0)));
             println!("  video {:.1} / {:.1} frames/s (A / B), age p50/p99 {} ms, {:.1} Mbit/s; clock offset {} ms over {:.1} s",
                 m.frames_per_s[0], m.frames_per_s[1], pair(m.frame_age_ms), m.video_mbit_s,

@@ -114,6 +114,12 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
         "{why:?}"
     );
     let mw = &wifi.output["measured"];
+    // Its RTT is the control path's, timed by the beats' echo (6.4-7.1 ms at p50 in three
+    // runs): QUIC's estimate on the video link, which the judge took until 2026-12-25, was
+    // ~185 ms at p50 in about three runs of seventeen, its frames' own queue in it.
+    let rtt_p50 = mw["rtt_ms"][0].as_f64().unwrap();
+    assert!(rtt_p50 < 50.0, "lossy-wifi RTT p50 {rtt_p50} ms: {mw}");
+    assert!(mw["video_rtt_ms"][0].as_f64().is_some(), "{mw}");
     let slowest = (0..2)
         .map(|p| mw["frames_per_s"][p].as_f64().unwrap_or(0.0))
         .fold(f64::INFINITY, f64::min);

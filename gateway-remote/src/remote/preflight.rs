@@ -8,11 +8,12 @@
 //! Nothing it sends can move anything: no command, no authority request; beats only count the
 //! console as heard (`core::gate`).
 //!
-//! With the site's video link (`--video link`) the RTT is QUIC's estimate on that connection
-//! and the frames are as it delivers them. Through the routers (`--video zenoh`, issue #18) the
-//! frames are the site's signed ones from its fluoro key, and the RTT is timed by the beats'
-//! echo in the site's participants list ([`gateway_core::echo`]): an observer behind routers
-//! has neither a video connection nor the site's clock probes.
+//! The RTT is timed by the beats' echo in the site's participants list
+//! ([`gateway_core::echo`]), the control path's round trip: an observer has no clock probes of
+//! the site's, and QUIC's estimate on the video link (`--video link`, reported as
+//! `video_rtt_ms`) is inflated by that connection's own queue of frames on a lossy link. With
+//! the video link the frames are as it delivers them; through the routers (`--video zenoh`,
+//! issue #18) they are the site's signed ones from its fluoro key.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -120,7 +121,7 @@ pub fn measure(
     let downlink = Downlink::new(current.clone());
     let token = alive_token(&z, &space, session)?;
     let clock = EpochClock::new(Instant::now());
-    // The path's RTT as QUIC estimates it, ns (0: none yet), for the frames' age.
+    // The path's newest RTT, ns (0: none yet), for the frames' age.
     let rtt_ns = Arc::new(AtomicU64::new(0));
     let w = Arc::new(Window {
         on: AtomicBool::new(false),
@@ -181,28 +182,39 @@ pub fn measure(
         )
     };
     let mut beat = 0u64;
-    let mut rtts = Distribution::millis();
-    let mut tick = |measuring: bool, rtts: &mut Distribution| -> anyhow::Result<()> {
+    let (mut rtts, mut video_rtts) = (Distribution::millis(), Distribution::millis());
+    let mut tick = |measuring: bool,
+                    rtts: &mut Distribution,
+                    video_rtts: &mut Distribution|
+     -> anyhow::Result<()> {
         beat += 1;
         let _ = beat_up.put(seal(RemoteBody::Beat { seq: beat })?).wait();
         echo.on_sent(beat, clock.at(Instant::now()));
-        let rtt = match &video {
+        // The newest participants list, once: this console's echo in it (the control path's
+        // round trip, which the video link's frames do not queue behind).
+        let echoed = roster.lock().ok().and_then(|r| {
+            let (list, came) = r.as_ref()?;
+            if roster_seen == Some(*came) {
+                return None;
+            }
+            roster_seen = Some(*came);
+            let mine = list.participants.iter().find(|p| p.session == me)?;
+            echo.on_echo(clock.at(*came), mine.health.echo.as_ref()?)
+        });
+        let quic = match &video {
             Video::Link(v) => v.rtt(),
-            // The newest participants list, once: this console's echo in it.
-            Video::Routers(_) => roster.lock().ok().and_then(|r| {
-                let (list, came) = r.as_ref()?;
-                if roster_seen == Some(*came) {
-                    return None;
-                }
-                roster_seen = Some(*came);
-                let mine = list.participants.iter().find(|p| p.session == me)?;
-                echo.on_echo(clock.at(*came), mine.health.echo.as_ref()?)
-            }),
+            Video::Routers(_) => None,
         };
-        if let Some(r) = rtt {
+        // The frames' age needs a current figure at every state: QUIC's where there is one.
+        if let Some(r) = quic.or(echoed) {
             rtt_ns.store(r.as_nanos() as u64, Ordering::Relaxed);
-            if measuring {
+        }
+        if measuring {
+            if let Some(r) = echoed {
                 rtts.record_us(r.as_secs_f64() * 1e6);
+            }
+            if let Some(r) = quic {
+                video_rtts.record_us(r.as_secs_f64() * 1e6);
             }
         }
         std::thread::sleep(BEAT_EVERY);
@@ -213,13 +225,13 @@ pub fn measure(
     while w.seen.iter().any(|n| n.load(Ordering::Relaxed) == 0)
         && waiting.elapsed() < FIRST_FRAMES_WITHIN
     {
-        tick(false, &mut rtts)?;
+        tick(false, &mut rtts, &mut video_rtts)?;
     }
     let bytes_before = video.bytes();
     w.on.store(true, Ordering::Relaxed);
     let started = Instant::now();
     while started.elapsed() < window {
-        tick(true, &mut rtts)?;
+        tick(true, &mut rtts, &mut video_rtts)?;
     }
     w.on.store(false, Ordering::Relaxed);
     let window_s = started.elapsed().as_secs_f64();
@@ -245,10 +257,15 @@ pub fn measure(
         .lock()
         .map(|f| (f.0, f.1.clone()))
         .unwrap_or(([0; 2], Distribution::millis()));
-    let rtt_ms = (!rtts.is_empty()).then(|| {
-        let [p50, p99, _] = rtts.p50_p99_max();
-        [p50, p99]
-    });
+    let p50_p99 = |d: &Distribution| {
+        (!d.is_empty()).then(|| {
+            let [p50, p99, _] = d.p50_p99_max();
+            [p50, p99]
+        })
+    };
+    let video_rtt_ms = p50_p99(&video_rtts);
+    // By the echo; by QUIC's estimate only where no echo came (a site that lists no echo).
+    let rtt_ms = p50_p99(&rtts).or(video_rtt_ms);
     let min_delay = delays.iter().min().copied();
     let mut spread = Distribution::millis();
     for d in &delays {
@@ -264,6 +281,7 @@ pub fn measure(
         window_s,
         handshake_ms,
         rtt_ms,
+        video_rtt_ms,
         down_jitter_ms: states.jitter_ns * 1e-6,
         down_delay_spread_ms: if delays.is_empty() {
             [0.0; 2]

@@ -766,7 +766,8 @@ fn a_preflight_through_a_router_times_its_round_trip_by_the_echo_and_counts_the_
             "zenoh",
         ],
     );
-    // The same observer, direct, in the same run: QUIC's estimate on the video link.
+    // The same observer, direct, in the same run: the echo too, and QUIC's estimate on its
+    // video link beside it.
     let direct_endpoint = format!("quic/127.0.0.1:{port}");
     let (direct_code, direct) = preflight_as_observer(&pki, &["--connect", &direct_endpoint]);
     drop(router);
@@ -774,13 +775,15 @@ fn a_preflight_through_a_router_times_its_round_trip_by_the_echo_and_counts_the_
     let _ = site.finish(&dir.0.join("site.json"));
     let figure = |v: &serde_json::Value, key: &str, i: usize| v["measured"][key][i].as_f64();
     println!(
-        "pre-flight through a router (echo RTT) vs direct (video link RTT): RTT p50/p99 \
-         {:?}/{:?} vs {:?}/{:?} ms; frames/s A {:?} vs {:?}; frame age p50 {:?} vs {:?} ms; \
+        "pre-flight through a router vs direct (echo RTT): RTT p50/p99 {:?}/{:?} vs {:?}/{:?} \
+         ms (direct, the video link's QUIC estimate: {:?}/{:?} ms); frames/s A {:?} vs {:?}; frame age p50 {:?} vs {:?} ms; \
          verdicts {} ({routed_code:?}) vs {} ({direct_code:?})",
         figure(&routed, "rtt_ms", 0),
         figure(&routed, "rtt_ms", 1),
         figure(&direct, "rtt_ms", 0),
         figure(&direct, "rtt_ms", 1),
+        figure(&direct, "video_rtt_ms", 0),
+        figure(&direct, "video_rtt_ms", 1),
         figure(&routed, "frames_per_s", 0),
         figure(&direct, "frames_per_s", 0),
         figure(&routed, "frame_age_ms", 0),
@@ -810,4 +813,6 @@ fn a_preflight_through_a_router_times_its_round_trip_by_the_echo_and_counts_the_
     assert!(figure(&routed, "frame_age_ms", 0).is_some(), "{routed}");
     assert_ne!(routed["verdict"]["verdict"], "NO-GO", "{routed}");
     assert!(figure(&direct, "rtt_ms", 0).is_some(), "{direct}");
+    assert!(figure(&direct, "video_rtt_ms", 0).is_some(), "{direct}");
+    assert!(routed["measured"]["video_rtt_ms"].is_null(), "{routed}");
 }
