@@ -113,9 +113,13 @@ fn twenty_thousand_replayed_hellos_open_nothing_leave_memory_flat_and_teleop_run
     );
     // Every replay was answered, and refused as a replay.
     assert_eq!(by_kind.get("replayed hello"), Some(&REPLAYS), "{by_kind:?}");
-    // Memory stays flat: under 6 MiB over the measured 15 000 (420 bytes a Hello).
+    // Memory stays flat: under 6 MiB over the measured 15 000 (420 bytes a Hello), against the
+    // higher of the two earlier readings: the allocator gives memory back now and then, and one
+    // CI run (2026-12-25) read 70472 → 64232 → 74392 KiB, a dip of 6 MiB at the half, not a
+    // growth (3.9 MiB over the start).
+    let before = rss_start.max(rss_half);
     assert!(
-        rss_end < rss_half + 6 * 1024,
+        rss_end < before + 6 * 1024,
         "site RSS grew {rss_start} → {rss_half} → {rss_end} KiB"
     );
     // A console that starts after the flood still gets its session (the table is not full).
