@@ -46,8 +46,9 @@ pub const MAX_DELAY_VARIATION_MS: f64 = 50.0;
 /// and resend it on a Wi-Fi hop of a few ms (RFC 9002 §6.1: three later packets acknowledged,
 /// or 9/8 of the RTT). More than [`LOSSY_ABOVE`] of the states that late is a lossy link seen
 /// through QUIC's retransmissions, which no percentile of a 5 s window tells reliably:
-/// `lossy-wifi`'s p99 fell to 48.5 ms in one run of seventeen, where 8-15 % of its states came
-/// more than 20 ms late and none of the LAN's did (2026-12-25, docs/netem.md). A stall of a
+/// `lossy-wifi`'s p99 fell to 48.5 ms in one run of seventeen, where 11-15 % of its states came
+/// more than 20 ms late in the runs that counted them and none of the LAN's did (2026-12-25;
+/// over 25 ms: 9.0-12.4 %, the LAN 0 %, docs/netem.md). A stall of a
 /// loaded machine (up to ~65 ms, docs/scale.md) makes a handful of states late, under 1 %.
 pub const LATE_AFTER_MS: f64 = 25.0;
 
@@ -64,7 +65,7 @@ pub struct Measured {
     pub rtt_ms: Option<[f64; 2]>,
     /// QUIC's RTT estimate on the video link, ms: p50, p99 (None without one). Not judged: the
     /// frames' own queue on that connection can inflate it (`lossy-wifi`: ~185 ms at p50 in
-    /// about one run of six, against 6-13 ms by the echo, 2026-12-25).
+    /// about 3 runs of 17, 6-13 ms in the others; 6.4-7.1 ms by the echo, 2026-12-25).
     pub video_rtt_ms: Option<[f64; 2]>,
     /// RFC 3550 interarrival jitter of the site's states on the way down, ms.
     pub down_jitter_ms: f64,

@@ -94,7 +94,8 @@ fn preflight_says_go_degraded_and_no_go_where_it_should() {
     // shows as: QUIC resends what was lost, so nothing goes missing, but states come later than
     // the fastest. In seventeen runs (2026-12-25) the p99 was 61-299 ms, over the 50 ms of
     // ITU-T Y.1541, and once 48.5 ms, under it; 11-15 % of the states came more than 20 ms late
-    // in every run, none on the LAN, so over 2 % more than 25 ms late is DEGRADED as well. The
+    // in the four runs that counted them (over 25 ms: 9.0-12.4 % in five more), none on the LAN,
+    // so over 2 % more than 25 ms late is DEGRADED as well. The
     // 100 ms TTL alone, the only bound before, let two CI runs through without the reason and
     // one run here GO. Whatever the video gets, a reason names it whenever it is under the
     // rate or past the stale-view limit.
