@@ -8,6 +8,8 @@
 //!                h_s = SHA-256("TSG-ACCEPT-5" | h_c | id | σ | t_s | n_s | E_s | SHA-256(cert_s))
 //! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-3" | id)
 //! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-3" | id)
+//! k_box  = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-FLUORO-KEY-1" | id)
+//! Accept.fluoro_key = AES-256-GCM(k_box, nonce = 0, aad = h_s, K_f)
 //! ```
 //!
 //! Each signature covers a hash of the transcript so far, the way TLS 1.3's CertificateVerify
@@ -25,6 +27,12 @@
 //!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` seals every site → remote
 //!   message after the handshake (state, probes: `wire::seal`), so a console believes only
 //!   what the site sent for its session;
+//! - `K_f`, the key this run of the site encrypts the frames it publishes for the routers with
+//!   (`gateway_core::fluoro::secret`), reaches only the sessions the site admits: it travels
+//!   in the Accept encrypted under `k_box`, which only the two ends of this handshake derive
+//!   (a key used once, so the zero nonce is safe). The signature cannot cover it (`k_box`
+//!   comes from `h_s`), but AES-GCM's tag under `k_box`, with `h_s` as associated data, binds
+//!   it to this transcript: whoever alters it or moves it to another Accept is refused;
 //! - `σ`, the stream of what the site signs once for every observer in this run
 //!   (`gateway_core::protocol::signed`), is bound to the session: an observer believes only
 //!   signed messages of its Accept's stream, so a router cannot replay another run's;
@@ -37,6 +45,7 @@
 //! Each side checks the other's certificate against the CA and its role ([`verify_peer`]) and
 //! the signature with the certificate's key. Ephemeral keys give forward secrecy.
 
+use ring::aead;
 use ring::agreement::{self, EphemeralPrivateKey, UnparsedPublicKey, X25519};
 use ring::digest::{digest, SHA256};
 use ring::hkdf;
@@ -45,7 +54,9 @@ use ring::signature::{
     self, EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1, ECDSA_P256_SHA256_ASN1_SIGNING,
 };
 
+use gateway_core::fluoro::secret::FrameKey;
 use gateway_core::gate::{Digest, SessionKey};
+use gateway_core::protocol::site_to_remote::FLUORO_KEY_BOX_LEN;
 use gateway_core::protocol::wire::{Accept, Hello};
 use gateway_core::protocol::SessionId;
 
@@ -57,6 +68,7 @@ const HELLO_LABEL: &[u8] = b"TSG-HELLO-3";
 const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-5";
 const UP_LABEL: &[u8] = b"TSG-UP-3";
 const DOWN_LABEL: &[u8] = b"TSG-DOWN-3";
+const BOX_LABEL: &[u8] = b"TSG-FLUORO-KEY-1";
 
 /// A loaded signing identity: certificate DER and ECDSA key.
 pub struct Signer {
@@ -199,13 +211,20 @@ fn accept_hash(
     ])
 }
 
-/// The session's two keys: remote → site, site → remote.
+/// The session's keys: remote → site, site → remote, and the one the fluoroscopy key travels
+/// under in the Accept.
+struct Derived {
+    up: SessionKey,
+    down: SessionKey,
+    fluoro_box: SessionKey,
+}
+
 fn derive(
     private: EphemeralPrivateKey,
     peer_public: &[u8; 32],
     transcript: &[u8; 32],
     session: SessionId,
-) -> Result<(SessionKey, SessionKey), CertError> {
+) -> Result<Derived, CertError> {
     let salt = hkdf::Salt::new(hkdf::HKDF_SHA256, transcript);
     let id = session.0.to_le_bytes();
     agreement::agree_ephemeral(
@@ -223,10 +242,62 @@ fn derive(
                     .map_err(|_| CertError::Handshake("key derivation"))?;
                 Ok::<_, CertError>(SessionKey(key))
             };
-            Ok((key(UP_LABEL)?, key(DOWN_LABEL)?))
+            Ok(Derived {
+                up: key(UP_LABEL)?,
+                down: key(DOWN_LABEL)?,
+                fluoro_box: key(BOX_LABEL)?,
+            })
         },
     )
     .map_err(|_| CertError::Handshake("key agreement"))?
+}
+
+/// AES-256-GCM under the session's box key, which is used for this one message (so the
+/// nonce may be fixed), with the transcript's hash as associated data.
+fn box_key(key: &SessionKey) -> aead::LessSafeKey {
+    aead::LessSafeKey::new(
+        aead::UnboundKey::new(&aead::AES_256_GCM, &key.0).expect("a 32-byte AES-256 key"),
+    )
+}
+
+fn seal_fluoro_key(
+    key: &SessionKey,
+    transcript: &[u8; 32],
+    frames: &FrameKey,
+) -> Result<[u8; FLUORO_KEY_BOX_LEN], CertError> {
+    let mut out = [0u8; FLUORO_KEY_BOX_LEN];
+    out[..32].copy_from_slice(&frames.0);
+    let tag = box_key(key)
+        .seal_in_place_separate_tag(
+            aead::Nonce::assume_unique_for_key([0; 12]),
+            aead::Aad::from(transcript),
+            &mut out[..32],
+        )
+        .map_err(|_| CertError::Handshake("sealing the fluoroscopy key"))?;
+    out[32..].copy_from_slice(tag.as_ref());
+    Ok(out)
+}
+
+fn open_fluoro_key(
+    key: &SessionKey,
+    transcript: &[u8; 32],
+    sealed: &[u8; FLUORO_KEY_BOX_LEN],
+) -> Result<FrameKey, CertError> {
+    let mut b = *sealed;
+    let mut frames = FrameKey([0; 32]);
+    let opened = match box_key(key).open_in_place(
+        aead::Nonce::assume_unique_for_key([0; 12]),
+        aead::Aad::from(transcript),
+        &mut b,
+    ) {
+        Ok(k) => {
+            frames.0.copy_from_slice(k);
+            Ok(())
+        }
+        Err(_) => Err(CertError::Handshake("the fluoroscopy key does not open")),
+    };
+    zeroize::Zeroize::zeroize(&mut b);
+    opened.map(|()| frames)
 }
 
 /// The remote's half-finished handshake.
@@ -248,6 +319,9 @@ pub struct Established {
     pub down_key: SessionKey,
     /// The stream of what the site signs once for every observer in this run (the Accept's).
     pub stream: u64,
+    /// This run's key for the frames the site publishes through the routers (from the Accept,
+    /// opened with this session's box key).
+    pub frame_key: FrameKey,
     /// The site's time when it signed the Accept, ns.
     pub site_time_ns: u64,
     /// The verified peer.
@@ -336,17 +410,19 @@ impl ClientHandshake {
         now_secs: i64,
     ) -> Result<Established, CertError> {
         let (peer, transcript) = self.verify(accept, ca_der, now_secs)?;
-        let (key, down_key) = derive(
+        let keys = derive(
             self.private,
             &accept.ephemeral_public,
             &transcript,
             accept.session,
         )?;
+        let frame_key = open_fluoro_key(&keys.fluoro_box, &transcript, &accept.fluoro_key)?;
         Ok(Established {
             session: accept.session,
-            key,
-            down_key,
+            key: keys.up,
+            down_key: keys.down,
             stream: accept.stream,
+            frame_key,
             site_time_ns: accept.site_time_ns,
             peer,
             hello: Digest(self.hello_hash),
@@ -377,7 +453,8 @@ impl Grant {
 }
 
 /// The site's side: verify a Hello and answer it with the `grant` (a fresh session, bound to
-/// the run's stream, stamped with the site's time). Whether the Hello is fresh and
+/// the run's stream, stamped with the site's time) and the run's `frame_key`, for this
+/// session only. Whether the Hello is fresh and
 /// new is the gate's decision (`gateway_core::gate::Gate::admit`), from [`Established::hello`]
 /// and the Hello's time.
 pub fn accept(
@@ -386,6 +463,7 @@ pub fn accept(
     ca_der: &[u8],
     now_secs: i64,
     grant: Grant,
+    frame_key: &FrameKey,
 ) -> Result<(Accept, Established), CertError> {
     let Grant {
         session,
@@ -416,7 +494,8 @@ pub fn accept(
         &signer.cert_der,
     );
     let signature = signer.sign(&[&transcript])?;
-    let (key, down_key) = derive(private, &hello.ephemeral_public, &transcript, session)?;
+    let keys = derive(private, &hello.ephemeral_public, &transcript, session)?;
+    let fluoro_key = seal_fluoro_key(&keys.fluoro_box, &transcript, frame_key)?;
     Ok((
         Accept {
             session,
@@ -427,12 +506,14 @@ pub fn accept(
             ephemeral_public,
             certificate: signer.cert_der.clone(),
             signature,
+            fluoro_key,
         },
         Established {
             session,
-            key,
-            down_key,
+            key: keys.up,
+            down_key: keys.down,
             stream,
+            frame_key: frame_key.clone(),
             site_time_ns,
             peer,
             hello: Digest(hello_hash),
@@ -465,6 +546,11 @@ mod tests {
         }
     }
 
+    /// The run's key for routed frames.
+    fn frames() -> FrameKey {
+        FrameKey([7; 32])
+    }
+
     #[test]
     fn a_frame_the_site_signs_opens_with_the_key_of_its_certificate_as_the_console_reads_it() {
         use gateway_core::fluoro::sealed;
@@ -493,7 +579,7 @@ mod tests {
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (client, hello) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert_eq!(hello.sent_unix_ms, NOW_MS);
-        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), grant(77)).unwrap();
+        let (acc, at_site) = accept(&site, &hello, &ca, unix_now(), grant(77), &frames()).unwrap();
         assert_eq!(at_site.peer.role, Role::Operator);
         // The observers' signed stream is signed into the Accept: changed by a router on the
         // way (to another run's, whose signed messages it would replay), it does not verify.
@@ -521,29 +607,64 @@ mod tests {
         // One key per direction.
         assert_eq!(at_remote.down_key, at_site.down_key);
         assert_ne!(at_site.key, at_site.down_key);
+        // The run's frame key reached the console, and only as a sealed box: not in the
+        // Accept in the clear.
+        assert_eq!(
+            (&at_remote.frame_key, &at_site.frame_key),
+            (&frames(), &frames())
+        );
+        let wire = gateway_core::protocol::wire::encode_site_to_remote(
+            &gateway_core::protocol::wire::SiteToRemote::Accept(acc.clone()),
+        );
+        assert!(!wire.windows(32).any(|w| w == frames().0));
 
         // A Hello whose signed content was changed is refused: its key, its time.
         let mut forged = hello.clone();
         forged.ephemeral_public[0] ^= 1;
-        assert!(accept(&site, &forged, &ca, unix_now(), grant(1)).is_err());
+        assert!(accept(&site, &forged, &ca, unix_now(), grant(1), &frames()).is_err());
         let mut retimed = hello.clone();
         retimed.sent_unix_ms += 60_000;
-        assert!(accept(&site, &retimed, &ca, unix_now(), grant(1)).is_err());
+        assert!(accept(&site, &retimed, &ca, unix_now(), grant(1), &frames()).is_err());
         // A replayed Hello hashes the same (the gate refuses it by that digest) and, were it
         // let through, its session's key is one the replayer cannot know.
-        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), grant(78)).unwrap();
+        let (_, replayed) = accept(&site, &hello, &ca, unix_now(), grant(78), &frames()).unwrap();
         assert_eq!(replayed.hello, at_site.hello);
         assert!(hmac::verify(&replayed.key.hmac(), b"command", tag.as_ref()).is_err());
         // An operator cannot pose as the site: its certificate names no site (it is a client's),
         // and an Accept signed with it is refused by the remote (its role is not `site`).
         let (client2, hello2) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
         assert!(matches!(
-            accept(&op, &hello2, &ca, unix_now(), grant(2)),
+            accept(&op, &hello2, &ca, unix_now(), grant(2), &frames()),
             Err(CertError::OtherSite(_))
         ));
-        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), grant(2)).unwrap();
+        let (mut fake, _) = accept(&site, &hello2, &ca, unix_now(), grant(2), &frames()).unwrap();
+        let genuine = fake.clone();
         fake.certificate = op.cert_der().to_vec();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
+        // The frame key's box is bound to its own handshake: one byte changed, or the box of
+        // another session's Accept, and the console refuses the Accept.
+        for moved in [
+            {
+                let mut a = genuine.clone();
+                a.fluoro_key[40] ^= 1;
+                a
+            },
+            {
+                let mut a = genuine.clone();
+                a.fluoro_key = acc.fluoro_key;
+                a
+            },
+        ] {
+            let (c, h) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
+            let (mut mine, _) = accept(&site, &h, &ca, unix_now(), grant(3), &frames()).unwrap();
+            mine.fluoro_key = moved.fluoro_key;
+            match c.finish(&mine, &ca, unix_now()) {
+                Err(CertError::Handshake(why)) => {
+                    assert_eq!(why, "the fluoroscopy key does not open")
+                }
+                other => panic!("{:?}", other.map(|e| e.session)),
+            }
+        }
     }
 
     #[test]
@@ -567,8 +688,8 @@ mod tests {
         assert!(a.names().contains(&"::1".to_string()), "{:?}", a.names());
         let op = Signer::new(&pki.issue(Role::Operator, 5, &[]).unwrap()).unwrap();
         let (_, hello) = ClientHandshake::start(&op, NOW_MS, "a.example").unwrap();
-        assert!(accept(&a, &hello, &ca, unix_now(), grant(1)).is_ok());
-        match accept(&b, &hello, &ca, unix_now(), grant(2)) {
+        assert!(accept(&a, &hello, &ca, unix_now(), grant(1), &frames()).is_ok());
+        match accept(&b, &hello, &ca, unix_now(), grant(2), &frames()) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
         }
@@ -579,7 +700,7 @@ mod tests {
         let mut rogue_b =
             Signer::new(&pki.issue(Role::Site, 5, &["b.example".into()]).unwrap()).unwrap();
         rogue_b.names.push("a.example".into());
-        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), grant(3)).unwrap();
+        let (from_b, _) = accept(&rogue_b, &hello, &ca, unix_now(), grant(3), &frames()).unwrap();
         match client.finish(&from_b, &ca, unix_now()) {
             Err(CertError::OtherSite(name)) => assert_eq!(name, "a.example"),
             other => panic!("{:?}", other.map(|_| ())),
@@ -588,7 +709,7 @@ mod tests {
         let mut renamed = hello.clone();
         renamed.site = "b.example".into();
         assert!(matches!(
-            accept(&b, &renamed, &ca, unix_now(), grant(3)),
+            accept(&b, &renamed, &ca, unix_now(), grant(3), &frames()),
             Err(CertError::Handshake("bad signature"))
         ));
     }
@@ -617,7 +738,8 @@ mod tests {
             signature: observer.sign(&[&h]).unwrap(),
             ..hello.clone()
         };
-        let (acc, at_site) = accept(&site, &resigned, &ca, unix_now(), grant(5)).unwrap();
+        let (acc, at_site) =
+            accept(&site, &resigned, &ca, unix_now(), grant(5), &frames()).unwrap();
         assert_eq!(at_site.peer.role, Role::Observer);
         let refused = client.finish(&acc, &ca, unix_now());
         assert!(matches!(

@@ -167,6 +167,7 @@ proptest! {
                 ephemeral_public: [3; 32],
                 certificate: vec![4; (id % 3000) as usize],
                 signature: vec![5; 72],
+                fluoro_key: [6; 48],
             }),
         ] {
             let bytes = encode_site_to_remote(&msg);

@@ -75,31 +75,45 @@ pub struct RelayIo {
     pub fanout: Option<Fanout>,
 }
 
-/// Every frame once on zenoh, signed by the site, for the consoles that take their video through
-/// the routers (issue #18, `gateway_core::fluoro::sealed`): the router copies it to each of them.
+/// Every frame once on zenoh, encrypted with this run's frame key and signed by the site, for
+/// the consoles that take their video through the routers (issue #18,
+/// `gateway_core::fluoro::sealed`): the router copies it to each of them, and only the sessions
+/// the site admitted hold the key to read it (issue #13, `gateway_core::fluoro::secret`).
 pub struct Fanout {
     /// On the site's `fluoro` key (DataLow, drop).
     pub publisher: zenoh::pubsub::Publisher<'static>,
     /// The site's certificate key.
     pub signer: Arc<certs::session::Signer>,
-    /// The site's key name (bound into every signature).
+    /// The site's key name (bound into every signature and every encryption).
     pub key_name: String,
+    /// This run's frame key ([`random_frame_key`]), which every Accept carries for its session.
+    pub frame_key: Arc<fluoro::secret::FrameKey>,
+    /// For each frame's nonce.
+    pub rng: ring::rand::SystemRandom,
 }
 
 impl Fanout {
-    /// Sign and publish `msg` if any console subscribes (zenoh's matching status: nothing is
-    /// signed or sent otherwise).
+    /// Encrypt, sign and publish `msg` if any console subscribes (zenoh's matching status:
+    /// nothing is encrypted, signed or sent otherwise).
     fn publish(&self, msg: &[u8], stats: &mut FanoutStats) {
+        use ring::rand::SecureRandom;
         use zenoh::Wait;
         if !crate::site::publish::subscribed(&self.publisher) {
             return;
         }
-        let digest = fluoro::sealed::digest(&self.key_name, msg);
+        let mut nonce = [0u8; fluoro::secret::NONCE_LEN];
+        if self.rng.fill(&mut nonce).is_err() {
+            // Never a fixed nonce: without randomness the frame is not sent.
+            stats.sign_errors += 1;
+            return;
+        }
+        let envelope = fluoro::secret::encrypt(&self.frame_key, &self.key_name, nonce, msg);
+        let digest = fluoro::sealed::digest(&self.key_name, &envelope);
         let sealed = self
             .signer
             .sign_digest(&digest)
             .ok()
-            .and_then(|sig| fluoro::sealed::seal(&sig, msg).ok());
+            .and_then(|sig| fluoro::sealed::seal(&sig, &envelope).ok());
         let Some(sealed) = sealed else {
             stats.sign_errors += 1;
             return;
@@ -119,7 +133,7 @@ pub struct FanoutStats {
     pub frames: u64,
     /// Their bytes, signatures included.
     pub bytes: u64,
-    /// Frames the key could not sign.
+    /// Frames not sent for want of a signature or of randomness for their nonce.
     pub sign_errors: u64,
     /// Frames zenoh refused.
     pub put_errors: u64,
@@ -172,6 +186,17 @@ pub struct AdaptationChange {
     pub rate_hz: f64,
     /// The window that decided it.
     pub window: Window,
+}
+
+/// A frame key for this run of the site: 32 bytes from the system's generator (a site that has
+/// none does not start).
+pub fn random_frame_key() -> anyhow::Result<fluoro::secret::FrameKey> {
+    use ring::rand::SecureRandom;
+    let mut key = fluoro::secret::FrameKey([0; 32]);
+    ring::rand::SystemRandom::new()
+        .fill(&mut key.0)
+        .map_err(|_| anyhow::anyhow!("no randomness for the frame key"))?;
+    Ok(key)
 }
 
 /// A stream id for this run of the relay.

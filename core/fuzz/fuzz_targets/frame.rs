@@ -1,13 +1,15 @@
-//! A fluoroscopy frame message as the console receives it from the video link: the seal
-//! (`fluoro::sealed::open`), the frame header (`FrameHeader::decode`), then the payload's codec
+//! A fluoroscopy frame message as the console receives it from the video link or the routers:
+//! the seal (`fluoro::sealed::open`), the routed frame's envelope (`fluoro::secret::decrypt`),
+//! the frame header (`FrameHeader::decode`), then the payload's codec
 //! with the size the header claims (`fluoro::codec::decode`, bounded by it).
 #![no_main]
 
-use gateway_core::fluoro::{codec, sealed, FrameHeader};
+use gateway_core::fluoro::{codec, sealed, secret, FrameHeader};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
     let _ = sealed::open(data, "site", &[4; 65]);
+    let _ = secret::decrypt(&secret::FrameKey([4; 32]), "site", data);
     if let Ok((header, payload)) = FrameHeader::decode(data) {
         if let Ok(pixels) = codec::decode(&header, payload) {
             let n = usize::from(header.width) * usize::from(header.height);

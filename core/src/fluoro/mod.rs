@@ -29,7 +29,8 @@
 //! | 60–63 | reserved | zero |
 //!
 //! On the direct video link the frame is authenticated by the link's mutual TLS; through the
-//! routers it is signed by the site ([`sealed`]), since it is published once for every console.
+//! routers it is encrypted for the admitted sessions ([`secret`]) and signed by the site
+//! ([`sealed`]), since it is published once for every console.
 //! Either way the age the supervisor uses is computed at the site from its own capture log, by
 //! the id the remote reports (docs/security.md).
 
@@ -38,6 +39,7 @@ mod clock;
 pub mod codec;
 pub mod feed;
 pub mod sealed;
+pub mod secret;
 mod shown;
 
 pub use adapt::{Adaptation, Adapter, Verdict, Window};
@@ -182,6 +184,12 @@ pub enum FrameError {
     /// run, or before the first scene).
     #[error("a frame of a stream the site does not name")]
     Unbound,
+    /// A signed message from the routers that is not an encrypted frame ([`secret`]).
+    #[error("not an encrypted frame")]
+    Cipher,
+    /// An encrypted frame that does not open with this session's frame key ([`secret`]).
+    #[error("the frame does not decrypt with this session's key")]
+    Decrypt,
 }
 
 impl FrameError {
@@ -204,6 +212,8 @@ impl FrameError {
             FrameError::Seal => "seal",
             FrameError::Signature => "signature",
             FrameError::Unbound => "unbound_stream",
+            FrameError::Cipher => "cipher",
+            FrameError::Decrypt => "decrypt",
         }
     }
 }

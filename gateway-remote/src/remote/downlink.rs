@@ -263,6 +263,7 @@ mod tests {
             key: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"up")),
             down: Arc::new(down.clone()),
             site_key: Arc::new(site_key),
+            frame_key: Arc::new(gateway_core::fluoro::secret::FrameKey([0; 32])),
             stream: 9,
             site_clock: SiteClockBound::new(100 * S, Time::ZERO),
             accepted: Instant::now(),

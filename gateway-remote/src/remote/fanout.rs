@@ -1,14 +1,17 @@
 //! Fluoroscopy through the routers (`--video zenoh`, issue #18): the frames the site publishes
-//! once on its `fluoro` key, signed with its certificate's key, which a router copies to every
-//! console that subscribes, so the site's uplink does not grow with the observers.
+//! once on its `fluoro` key, encrypted with its run's frame key and signed with its
+//! certificate's key, which a router copies to every console that subscribes, so the site's
+//! uplink does not grow with the observers.
 //!
 //! Nothing is shown unless it is the site's: every message is checked with the public key of
 //! the certificate whose Accept this console verified, for the key space it hand-shook in
-//! (`gateway_core::fluoro::sealed::open`), and only frames of the stream the site's latest
+//! (`gateway_core::fluoro::sealed::open`), then decrypted with the frame key that Accept
+//! carried for this session (`gateway_core::fluoro::secret::decrypt`: a certificate the site
+//! did not admit, revoked for one, holds no key and reads nothing), and only frames of the stream the site's latest
 //! scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
 //! refused). What passes goes to the same [`FrameIngest`] as the direct link's frames (the
 //! viewer's latest-wins slots). The check (a SHA-256 over the frame and an ECDSA verification,
-//! about a millisecond for a 200 kB frame) runs on a thread of its own, not in zenoh's callback,
+//! about a millisecond for a 200 kB frame, then AES-256-GCM) runs on a thread of its own, not in zenoh's callback,
 //! behind a queue of [`QUEUE`] messages; a message that finds it full is counted and dropped.
 
 use std::collections::BTreeMap;
@@ -21,7 +24,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use zenoh::Wait;
 
-use gateway_core::fluoro::{sealed, FrameHeader};
+use gateway_core::fluoro::{sealed, secret, FrameHeader};
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::wire::SiteScene;
 use gateway_link::video::FrameIngest;
@@ -42,7 +45,8 @@ pub struct RouterVideoStats {
     pub bytes: u64,
     /// Signed by the site, of the stream it names: handed to the viewer.
     pub passed: u64,
-    /// Refused, by reason (`seal`, `signature`, `unbound_stream`, a header error's name).
+    /// Refused, by reason (`seal`, `signature`, `cipher`, `decrypt`, `unbound_stream`, a header
+    /// error's name).
     pub refused: BTreeMap<&'static str, u64>,
     /// Dropped because the check's queue was full.
     pub queue_full: u64,
@@ -93,7 +97,10 @@ impl RouterVideo {
                             Err(RecvTimeoutError::Timeout) => continue,
                             Err(RecvTimeoutError::Disconnected) => break,
                         };
-                        let Ok(key) = current.read().map(|c| c.site_key.clone()) else {
+                        let Ok((key, frame_key)) = current
+                            .read()
+                            .map(|c| (c.site_key.clone(), c.frame_key.clone()))
+                        else {
                             break;
                         };
                         let stream = scene
@@ -102,12 +109,12 @@ impl RouterVideo {
                             .and_then(|s| s.as_ref().map(|(s, _)| s.fluoro_stream));
                         let mut binding = sealed::Binding::default();
                         binding.on_scene(stream.flatten());
-                        let checked = sealed::open(&bytes, &site, &key).and_then(|msg| {
-                            let (h, _) = FrameHeader::decode(msg)?;
+                        let checked = sealed::open(&bytes, &site, &key).and_then(|envelope| {
+                            let msg = secret::decrypt(&frame_key, &site, envelope)?;
+                            let (h, _) = FrameHeader::decode(&msg)?;
                             binding.check(h.stream)?;
                             Ok(msg)
                         });
-                        let passed = checked.as_ref().ok().map(|m| m.len());
                         if let Ok(mut s) = stats.lock() {
                             s.received += 1;
                             s.bytes += bytes.len() as u64;
@@ -116,9 +123,7 @@ impl RouterVideo {
                                 Err(e) => *s.refused.entry(e.name()).or_default() += 1,
                             }
                         }
-                        if let Some(len) = passed {
-                            let mut msg = bytes;
-                            msg.drain(..msg.len() - len);
+                        if let Ok(msg) = checked {
                             ingest.ingest(msg, at);
                         }
                     }

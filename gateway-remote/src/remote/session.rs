@@ -140,6 +140,9 @@ pub(crate) struct Current {
     /// The site's public key (its certificate's, from the Accept verified): the frames it signs
     /// for the routers are checked with it.
     pub(crate) site_key: Arc<Vec<u8>>,
+    /// The site's key for the frames it publishes through the routers, from the Accept (only
+    /// the sessions the site admits have it: `gateway_core::fluoro::secret`).
+    pub(crate) frame_key: Arc<gateway_core::fluoro::secret::FrameKey>,
     /// The stream of what the site signs once for every observer, as its Accept named it.
     pub(crate) stream: u64,
     /// The site's clock as its Accept stamped it, from `accepted` on: how old the site's
@@ -157,6 +160,7 @@ impl Current {
             key: Arc::new(est.key.hmac()),
             down: Arc::new(est.down_key.hmac()),
             site_key: Arc::new(est.peer.public_key.clone()),
+            frame_key: Arc::new(est.frame_key.clone()),
             stream: est.stream,
             site_clock: SiteClockBound::new(est.site_time_ns, Time::ZERO),
             accepted: Instant::now(),

@@ -127,6 +127,7 @@ mod tests {
             key: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"up")),
             down: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, down)),
             site_key: Arc::new(Vec::new()),
+            frame_key: Arc::new(gateway_core::fluoro::secret::FrameKey([0; 32])),
             stream: 0,
             site_clock: gateway_core::protocol::site_clock::SiteClockBound::new(
                 0,

@@ -47,6 +47,9 @@ pub struct Handshakes {
     /// This run's stream of what the site signs once for every observer, named in every
     /// Accept.
     pub signed_stream: u64,
+    /// This run's key for the frames published through the routers: each Accept carries it,
+    /// sealed for its session alone (`certs::session`).
+    pub frame_key: Arc<gateway_core::fluoro::secret::FrameKey>,
 }
 
 impl Handshakes {
@@ -85,6 +88,7 @@ impl Handshakes {
                     stream: self.signed_stream,
                     site_time_ns: self.clock.now().as_nanos(),
                 },
+                &self.frame_key,
             )
         });
         let (accept, est) = match accepted {

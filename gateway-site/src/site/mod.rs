@@ -252,8 +252,10 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
 
-    // Every frame once on zenoh, signed, for the consoles whose video comes through the
-    // routers (issue #18); below everything else at a router, dropped rather than queued.
+    // Every frame once on zenoh, encrypted for the admitted sessions and signed, for the
+    // consoles whose video comes through the routers (issues #18, #13); below everything else
+    // at a router, dropped rather than queued. The key is this run's, given only in Accepts.
+    let frame_key = Arc::new(crate::relay::random_frame_key()?);
     let fanout = if config.file.fluoro.enabled && config.file.fluoro.fanout {
         Some(crate::relay::Fanout {
             publisher: z
@@ -264,6 +266,8 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 .map_err(|e| anyhow::anyhow!("publisher: {e}"))?,
             signer: signer.clone(),
             key_name: space.name().to_string(),
+            frame_key: frame_key.clone(),
+            rng: ring::rand::SystemRandom::new(),
         })
     } else {
         None
@@ -285,6 +289,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             clock,
             shutdown: io.shutdown.clone(),
             signed_stream,
+            frame_key,
         },
     )?;
     let (publisher, publisher_thread) =

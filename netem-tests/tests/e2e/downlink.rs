@@ -124,6 +124,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
                     ephemeral_public: [2; 32],
                     certificate: vec![3; 300],
                     signature: vec![4; 70],
+                    fluoro_key: [5; 48],
                 }),
             ];
             for a in answers {

@@ -1,14 +1,16 @@
-//! Fluoroscopy through a stock router (issue #18): the site publishes every frame once, signed,
-//! and the router copies it to the observers that take their video that way (`--video zenoh`),
-//! while the operator keeps the direct video link. A router (here a rogue one the router relays
-//! everything to) can drop frames but not paint its own.
+//! Fluoroscopy through a stock router (issue #18): the site publishes every frame once,
+//! encrypted for the sessions it admitted and signed, and the router copies it to the observers
+//! that take their video that way (`--video zenoh`), while the operator keeps the direct video
+//! link. A router (here a rogue one the router relays everything to) can drop frames but not
+//! paint its own, and a certificate the site revoked, which the router lets subscribe (zenoh
+//! checks no revocation list), reads no frame (issue #13).
 
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use gateway_core::fluoro::{sealed, FrameHeader};
+use gateway_core::fluoro::{sealed, secret, FrameHeader};
 use gateway_core::protocol::keys;
 use gateway_link::zenoh_config::TlsFiles;
 use zenoh::Wait;
@@ -18,9 +20,18 @@ use crate::common::*;
 #[test]
 fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_are_refused() {
     let (_serial, dir, pki, port) = setup("fanout");
-    // Small planes: this test is about who may paint them, not about their size.
-    let (rogue, site, router) =
-        site_behind_a_router_with_a_rogue(&dir, &pki, port, "[fluoro]\npixels = 256\n", 14.0);
+    // Carol's observer certificate is revoked at the site; the router, which knows nothing of
+    // that, lets her subscribe. Small planes: this test is about who may paint and read them,
+    // not about their size.
+    let carol = issue_as(&pki, certs::Role::Observer, "carol");
+    let carol_fp = certs::identity::fingerprint(&carol.cert_der().unwrap());
+    let (rogue, site, router) = site_behind_a_router_with_a_rogue(
+        &dir,
+        &pki,
+        port,
+        &format!("revoked_certificates = [\"{carol_fp}\"]\n[fluoro]\npixels = 256\n"),
+        14.0,
+    );
     router
         .wait_for_sites(
             &TlsFiles::in_dir(&pki, "observer"),
@@ -29,19 +40,27 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
         )
         .unwrap_or_else(|e| panic!("{e:#}"));
     let space = keys::SiteKeys::new("localhost").unwrap();
-    // The forger takes the newest genuine frame from an observer's session on the router (a
-    // router peer of the same region does not hear the site, a peer too, through zenohd: the
-    // routing note in docs/scale.md; any console could hand it the frames anyway).
-    let tap = zenoh_client(&TlsFiles::in_dir(&pki, "observer"), &router.endpoint);
+    // Carol's client on the router, which the forger also takes the newest genuine frame from
+    // (a router peer of the same region does not hear the site, a peer too, through zenohd:
+    // the routing note in docs/scale.md; any console could hand it the frames anyway).
+    let tap = zenoh_client(&TlsFiles::in_dir(&pki, "carol"), &router.endpoint);
     let genuine = Arc::new(Mutex::new(None::<Vec<u8>>));
+    // What reached Carol signed by the site, and how much of it she could read as a frame.
+    let (signed_seen, readable) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     // (The site's own frames only: the tap hears the forgeries too.)
     let site_key = site_public_key(&pki);
     let _frames = {
         let (genuine, key) = (genuine.clone(), site_key.clone());
+        let (signed_seen, readable) = (signed_seen.clone(), readable.clone());
         tap.declare_subscriber(space.fluoro())
             .callback(move |s| {
                 let b = s.payload().to_bytes().to_vec();
-                if sealed::open(&b, "localhost", &key).is_ok() {
+                if let Ok(inside) = sealed::open(&b, "localhost", &key) {
+                    signed_seen.fetch_add(1, Ordering::Relaxed);
+                    // A frame message where the header would be, or anywhere inside.
+                    let plain = FrameHeader::decode(inside).is_ok()
+                        || inside.windows(4).any(|w| w == b"TSGF");
+                    readable.fetch_add(u64::from(plain), Ordering::Relaxed);
                     *genuine.lock().unwrap() = Some(b);
                 }
             })
@@ -77,9 +96,10 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
         .unwrap();
     let _reap = Reap(observer.id());
 
-    // Forge once a genuine frame has been seen: for 4 s at 20 Hz, (1) garbage, (2) the frame
-    // message unsealed, (3) a genuine sealed frame with one pixel byte changed, (4) the same
-    // frame re-signed with the rogue's own certificate key (of the CA, but not the site's).
+    // Forge once a genuine frame has been seen: for 4 s at 20 Hz, (1) garbage, (2) a frame
+    // message unsealed, (3) a genuine sealed frame with one byte of its ciphertext changed,
+    // (4) the genuine envelope re-signed with the rogue's own certificate key (of the CA, but
+    // not the site's), (5) a frame the rogue encrypted under a key of its own and signed.
     let seen_by = Instant::now() + Duration::from_secs(8);
     while genuine.lock().unwrap().is_none() {
         if Instant::now() > seen_by {
@@ -99,26 +119,32 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     let until = Instant::now() + Duration::from_secs(4);
     while Instant::now() < until {
         let real = genuine.lock().unwrap().clone().unwrap();
-        let msg = sealed::open(&real, "localhost", &site_key).unwrap();
-        let (h, _) = FrameHeader::decode(msg).unwrap();
-        // Newer than anything the site sent, so latest-wins would take it if it were believed.
-        let mut newer = h;
-        newer.id += 1_000_000;
-        let newer_msg = newer.encode(&msg[gateway_core::fluoro::HEADER_LEN..]);
+        let envelope = sealed::open(&real, "localhost", &site_key)
+            .unwrap()
+            .to_vec();
         let mut flipped = real.clone();
         let last = flipped.len() - 1;
         flipped[last] ^= 0x55;
-        let resigned = sealed::seal(
-            &rogue_signer
-                .sign_digest(&sealed::digest("localhost", &newer_msg))
-                .unwrap(),
-            &newer_msg,
-        )
-        .unwrap();
-        for bytes in [vec![0xAB; 300], newer_msg.clone(), flipped, resigned] {
+        let resign = |body: &[u8]| {
+            sealed::seal(
+                &rogue_signer
+                    .sign_digest(&sealed::digest("localhost", body))
+                    .unwrap(),
+                body,
+            )
+            .unwrap()
+        };
+        let resigned = resign(&envelope);
+        let own = resign(&secret::encrypt(
+            &secret::FrameKey([0x42; 32]),
+            "localhost",
+            [0; 12],
+            &frame_message(),
+        ));
+        for bytes in [vec![0xAB; 300], frame_message(), flipped, resigned, own] {
             rogue.put(space.fluoro(), bytes).wait().unwrap();
         }
-        forged.fetch_add(4, Ordering::Relaxed);
+        forged.fetch_add(5, Ordering::Relaxed);
         std::thread::sleep(Duration::from_millis(50));
     }
     let op_out = wait_ok(operator);
@@ -130,8 +156,13 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     let op = read(&dir.0.join("operator.json"));
     let ob = read(&dir.0.join("observer.json"));
     let routed = &ob["video_routers"];
+    let (signed_seen, readable) = (
+        signed_seen.load(Ordering::Relaxed),
+        readable.load(Ordering::Relaxed),
+    );
     println!(
-        "forged {}; observer through the router: {routed}, shown {}; operator (direct link) shown {}; site fan-out {}",
+        "forged {}; revoked Carol on the router: {signed_seen} frames signed by the site, {readable} readable; \
+         observer through the router: {routed}, shown {}; operator (direct link) shown {}; site fan-out {}",
         forged.load(Ordering::Relaxed),
         ob["fluoro"]["shown"],
         op["fluoro"]["shown"],
@@ -153,9 +184,13 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
         "garbage and unsealed frames: {routed}"
     );
     assert!(
-        refused("signature") >= 10.0,
-        "altered and re-signed frames: {routed}"
+        refused("signature") >= 15.0,
+        "altered, re-signed and the rogue's own frames: {routed}"
     );
+    // Carol, revoked, had every frame the site published (as many as the admitted observer
+    // was shown), each signed by the site, and could read none of them.
+    assert!(signed_seen >= 60, "{signed_seen}");
+    assert_eq!(readable, 0, "of {signed_seen}");
     // Before the site's first scene names its stream (5 a second), nothing is shown.
     assert!(refused("unbound_stream") <= 6.0, "{routed}");
     // The operator kept the direct link (nothing of it through the routers) and drove.
@@ -165,6 +200,27 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     // The site signed and published frames once for the routers while someone subscribed.
     assert!(num(&s, &["fluoro", "fanout", "frames"]) >= 60.0, "{s}");
     assert_eq!(num(&s, &["fluoro", "fanout", "sign_errors"]), 0.0, "{s}");
+}
+
+/// A frame message for plane A of stream 1 (what the rogue would have a console paint).
+fn frame_message() -> Vec<u8> {
+    FrameHeader {
+        plane: 0,
+        planes: 2,
+        kind: gateway_core::fluoro::Kind::Live,
+        codec: gateway_core::fluoro::Codec::Jpeg,
+        bits: 8,
+        quality: 50,
+        width: 2,
+        height: 2,
+        window_lo: 0,
+        window_hi: 255,
+        stream: 1,
+        id: 1_000_000,
+        captured: gateway_core::time::Time::ZERO,
+        encoded: gateway_core::time::Time::ZERO,
+    }
+    .encode(&[0, 255, 0, 255])
 }
 
 /// The site's certificate's public key, as the console takes it from the verified Accept.

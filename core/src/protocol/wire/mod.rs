@@ -254,6 +254,7 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             w.bytes(&a.ephemeral_public);
             w.blob(&a.certificate);
             w.blob(&a.signature);
+            w.bytes(&a.fluoro_key);
             w.0
         }
         SiteToRemote::Reject(reason) => {
@@ -422,6 +423,7 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
             ephemeral_public: r.array()?,
             certificate: r.blob("certificate", MAX_CERT_LEN)?,
             signature: r.blob("signature", MAX_SIGNATURE_LEN)?,
+            fluoro_key: r.array()?,
         }),
         T_REJECT => {
             let b = r.blob("reason", 1024)?;
