@@ -328,12 +328,13 @@ pub enum RttFrom {
     /// it measures only while the console holds authority.
     #[serde(rename = "the site's probes")]
     SiteProbes,
-    /// The video link's QUIC estimate (a console not driving; the connection also carries the
-    /// frames, so its own queue can inflate it under loss).
+    /// The video link's QUIC estimate, when no participants list has come for
+    /// [`LiveJudge::ECHO_FRESH`] (the connection also carries the frames, so its own queue can
+    /// inflate it under loss).
     #[serde(rename = "the video link")]
     VideoLink,
     /// The participants list's echo of this console's newest numbered message
-    /// ([`crate::echo`]): an observer through routers, with neither of the others.
+    /// ([`crate::echo`]): any console not driving (the pre-flight's figure too).
     #[serde(rename = "the participants list's echo")]
     Echo,
     /// None of them has one.
@@ -382,6 +383,8 @@ pub struct LiveJudge {
     last_state: Option<u64>,
     last_frames: [Option<u64>; 2],
     rtt_from: RttFrom,
+    /// When the participants list's echo last timed a round trip.
+    last_echo: Option<Time>,
 }
 
 impl LiveJudge {
@@ -403,13 +406,22 @@ impl LiveJudge {
             last_state: None,
             last_frames: [None; 2],
             rtt_from: RttFrom::None,
+            last_echo: None,
         }
     }
 
+    /// How long an echo keeps the RTT's source on the echo when samples without one come: 1 s,
+    /// four participants lists at the site's 4 Hz (`gateway-site`'s `ROSTER_RATE_HZ`). Past
+    /// that the list has stopped coming and the video link's figure, if any, stands in.
+    pub const ECHO_FRESH: Duration = Duration::from_secs(1);
+
     /// Where the RTT in the window comes from: the site's probes whenever it has them (the
-    /// figure the site's supervisor acts on), else the video link, else the participants
-    /// list's echo. A change of source starts the RTT window over: they are not the same
-    /// path's figure.
+    /// figure the site's supervisor acts on), else the participants list's echo (the same
+    /// zenoh path as control, what the pre-flight times too), else the video link (QUIC's
+    /// estimate on the connection that carries the frames, which its own queue of frames
+    /// inflates under loss: about 185 ms p50 against the echo's 7 ms on `lossy-wifi` in 3 of
+    /// 17 pre-flight runs, docs/netem.md). A change of source starts the RTT window over: they
+    /// are not the same path's figure.
     pub fn rtt_from(&self) -> RttFrom {
         self.rtt_from
     }
@@ -418,16 +430,25 @@ impl LiveJudge {
     pub fn observe(&mut self, now: Time, sample: &LiveSample) -> Measured {
         push(&mut self.counts, (now, sample.shown, sample.video_bytes));
         let finite = |r: &f64| r.is_finite() && *r >= 0.0;
+        let echo = sample.echo_rtt_ms.filter(finite);
+        if echo.is_some() {
+            self.last_echo = Some(now);
+        }
+        let echo_fresh = self
+            .last_echo
+            .is_some_and(|t| now.saturating_since(t) <= Self::ECHO_FRESH);
         let (rtt, from) = match (
             sample.probe_rtt_ms.filter(finite),
+            echo,
             sample.video_rtt_ms.filter(finite),
-            sample.echo_rtt_ms.filter(finite),
         ) {
             (Some(r), _, _) => (Some(r), RttFrom::SiteProbes),
-            (None, Some(r), _) => (Some(r), RttFrom::VideoLink),
-            (None, None, Some(r)) => (Some(r), RttFrom::Echo),
-            // Nothing new (the echo comes four times a second, the samples ten): the source
-            // stays what it was.
+            (None, Some(r), _) => (Some(r), RttFrom::Echo),
+            // No new echo in this sample (it comes four times a second, the samples ten), but
+            // one lately: the echo stays the source and nothing is added.
+            (None, None, _) if echo_fresh => (None, RttFrom::Echo),
+            (None, None, Some(r)) => (Some(r), RttFrom::VideoLink),
+            // Nothing at all: the source stays what it was.
             (None, None, None) => (None, self.rtt_from),
         };
         if from != self.rtt_from {
@@ -806,16 +827,48 @@ mod tests {
             live.counts.len() <= 102 && live.ages.len() <= 202,
             "{live:?}"
         );
-        // The site's probes while this console holds authority; when it hands over, the video
-        // link's figure, and only it (the window of the other path is not mixed in).
+        // The site's probes while this console holds authority; when it hands over, the
+        // participants list's echo (the control path's), and only it (the window of the other
+        // path is not mixed in), though its video link has a figure too.
         assert_eq!(live.rtt_from(), RttFrom::SiteProbes);
         let handed_over = LiveSample {
             probe_rtt_ms: None,
             ..clean(300)
         };
         let m = live.observe(at(300), &handed_over);
+        assert_eq!(live.rtt_from(), RttFrom::Echo);
+        assert_eq!(m.rtt_ms, Some([3.5, 3.5]));
+        // A console not driving on a lossy link: QUIC's estimate on the video connection
+        // inflated by its queue of frames (185 ms), the echo 7 ms, one sample in three with a
+        // new echo. The inflated figure never enters the window.
+        let lossy = |i: u64| LiveSample {
+            probe_rtt_ms: None,
+            video_rtt_ms: Some(185.0),
+            echo_rtt_ms: i.is_multiple_of(3).then_some(7.0),
+            ..clean(i)
+        };
+        let mut m = live.observe(at(301), &lossy(301));
+        for i in 302..=330 {
+            m = live.observe(at(i), &lossy(i));
+            assert_eq!(live.rtt_from(), RttFrom::Echo, "sample {i}");
+        }
+        assert_eq!(m.rtt_ms, Some([7.0, 7.0]));
+        // The lists stop coming (a second and more without an echo): the video link stands in.
+        let no_echo = |i: u64| LiveSample {
+            echo_rtt_ms: None,
+            ..lossy(i)
+        };
+        for i in 331..=340 {
+            live.observe(at(i), &no_echo(i));
+            assert_eq!(
+                live.rtt_from(),
+                RttFrom::Echo,
+                "{i}: within 1 s of the last echo"
+            );
+        }
+        let m = live.observe(at(341), &no_echo(341));
         assert_eq!(live.rtt_from(), RttFrom::VideoLink);
-        assert_eq!(m.rtt_ms, Some([2.5, 2.5]));
+        assert_eq!(m.rtt_ms, Some([185.0, 185.0]));
         // An observer through routers: no probes, no video link of its own; the participants
         // list's echo, which comes less often than the samples. A sample without a new echo
         // keeps the source and adds nothing.
@@ -825,13 +878,13 @@ mod tests {
             echo_rtt_ms: echo,
             ..clean(i)
         };
-        let m = live.observe(at(301), &through_routers(301, Some(4.0)));
+        let m = live.observe(at(351), &through_routers(351, Some(4.0)));
         assert_eq!(live.rtt_from(), RttFrom::Echo);
         assert_eq!(m.rtt_ms, Some([4.0, 4.0]));
-        let m = live.observe(at(302), &through_routers(302, None));
+        let m = live.observe(at(352), &through_routers(352, None));
         assert_eq!(live.rtt_from(), RttFrom::Echo);
         assert_eq!(m.rtt_ms, Some([4.0, 4.0]));
-        let m = live.observe(at(303), &through_routers(303, Some(6.0)));
+        let m = live.observe(at(353), &through_routers(353, Some(6.0)));
         assert_eq!(m.rtt_ms, Some([4.0, 6.0]));
     }
 

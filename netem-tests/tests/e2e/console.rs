@@ -791,7 +791,8 @@ fn the_console_page_keeps_the_preflight_verdict_up_by_the_sites_published_policy
     let m = &v["measured"];
     assert!(m["rtt_ms"][0].as_f64().is_some(), "{v}");
     assert!(
-        ["the site's probes", "the video link"].contains(&v["rtt_from"].as_str().unwrap()),
+        ["the site's probes", "the participants list's echo"]
+            .contains(&v["rtt_from"].as_str().unwrap()),
         "{v}"
     );
     assert!(m["frames_per_s"][0].as_f64().unwrap() > 3.0, "{v}");

@@ -472,8 +472,9 @@ fn through_the_harness_at_continental_delay_a_drawing_reaches_the_other_proctor_
     let (a50, a99, arrived, verdict) = drawing_latency(&dir.0.join("chromium"), &urls, &names);
     stop_all(remotes);
     let relayed: Vec<_> = relays.into_iter().map(|r| r.finish()).collect();
-    // An observer with its own video link: QUIC's estimate on it.
-    assert_rtt_from(&verdict, "the video link");
+    // An observer with its own video link: timed by the participants list's echo (the
+    // control path's), not by QUIC's estimate on the link that carries the frames.
+    assert_rtt_from(&verdict, "the participants list's echo");
     interrupt(&site.child);
     let s = site.finish(&dir.0.join("site.json"));
     eprintln!(
