@@ -8,8 +8,8 @@
 //!                h_s = SHA-256("TSG-ACCEPT-5" | h_c | id | σ | t_s | n_s | E_s | SHA-256(cert_s))
 //! k_up   = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-UP-3" | id)
 //! k_down = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-DOWN-3" | id)
-//! k_box  = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-FLUORO-KEY-1" | id)
-//! Accept.fluoro_key = AES-256-GCM(k_box, nonce = 0, aad = h_s, K_f)
+//! k_box  = HKDF-SHA256(salt = h_s, IKM = X25519(E_c, E_s), info = "TSG-RUN-KEY-1" | id)
+//! Accept.run_key = AES-256-GCM(k_box, nonce = 0, aad = h_s, K_r)
 //! ```
 //!
 //! Each signature covers a hash of the transcript so far, the way TLS 1.3's CertificateVerify
@@ -27,8 +27,8 @@
 //!   with HMAC-SHA256 (`gateway_core::protocol::wire`); `k_down` seals every site → remote
 //!   message after the handshake (state, probes: `wire::seal`), so a console believes only
 //!   what the site sent for its session;
-//! - `K_f`, the key this run of the site encrypts the frames it publishes for the routers with
-//!   (`gateway_core::fluoro::secret`), reaches only the sessions the site admits: it travels
+//! - `K_r`, the key this run of the site encrypts everything it publishes on `down/**` with
+//!   (frames, state, participants, chat: `gateway_core::secret`), reaches only the sessions the site admits: it travels
 //!   in the Accept encrypted under `k_box`, which only the two ends of this handshake derive
 //!   (a key used once, so the zero nonce is safe). The signature cannot cover it (`k_box`
 //!   comes from `h_s`), but AES-GCM's tag under `k_box`, with `h_s` as associated data, binds
@@ -54,11 +54,11 @@ use ring::signature::{
     self, EcdsaKeyPair, KeyPair, ECDSA_P256_SHA256_ASN1, ECDSA_P256_SHA256_ASN1_SIGNING,
 };
 
-use gateway_core::fluoro::secret::FrameKey;
 use gateway_core::gate::{Digest, SessionKey};
-use gateway_core::protocol::site_to_remote::FLUORO_KEY_BOX_LEN;
+use gateway_core::protocol::site_to_remote::RUN_KEY_BOX_LEN;
 use gateway_core::protocol::wire::{Accept, Hello};
 use gateway_core::protocol::SessionId;
+use gateway_core::secret::RunKey;
 
 use crate::identity::{verify_peer, PeerIdentity, Usage};
 use crate::pki::Identity;
@@ -68,7 +68,7 @@ const HELLO_LABEL: &[u8] = b"TSG-HELLO-3";
 const ACCEPT_LABEL: &[u8] = b"TSG-ACCEPT-5";
 const UP_LABEL: &[u8] = b"TSG-UP-3";
 const DOWN_LABEL: &[u8] = b"TSG-DOWN-3";
-const BOX_LABEL: &[u8] = b"TSG-FLUORO-KEY-1";
+const BOX_LABEL: &[u8] = b"TSG-RUN-KEY-1";
 
 /// A loaded signing identity: certificate DER and ECDSA key.
 pub struct Signer {
@@ -211,12 +211,12 @@ fn accept_hash(
     ])
 }
 
-/// The session's keys: remote → site, site → remote, and the one the fluoroscopy key travels
+/// The session's keys: remote → site, site → remote, and the one the run key travels
 /// under in the Accept.
 struct Derived {
     up: SessionKey,
     down: SessionKey,
-    fluoro_box: SessionKey,
+    run_box: SessionKey,
 }
 
 fn derive(
@@ -245,7 +245,7 @@ fn derive(
             Ok(Derived {
                 up: key(UP_LABEL)?,
                 down: key(DOWN_LABEL)?,
-                fluoro_box: key(BOX_LABEL)?,
+                run_box: key(BOX_LABEL)?,
             })
         },
     )
@@ -260,44 +260,44 @@ fn box_key(key: &SessionKey) -> aead::LessSafeKey {
     )
 }
 
-fn seal_fluoro_key(
+fn seal_run_key(
     key: &SessionKey,
     transcript: &[u8; 32],
-    frames: &FrameKey,
-) -> Result<[u8; FLUORO_KEY_BOX_LEN], CertError> {
-    let mut out = [0u8; FLUORO_KEY_BOX_LEN];
-    out[..32].copy_from_slice(&frames.0);
+    run: &RunKey,
+) -> Result<[u8; RUN_KEY_BOX_LEN], CertError> {
+    let mut out = [0u8; RUN_KEY_BOX_LEN];
+    out[..32].copy_from_slice(&run.0);
     let tag = box_key(key)
         .seal_in_place_separate_tag(
             aead::Nonce::assume_unique_for_key([0; 12]),
             aead::Aad::from(transcript),
             &mut out[..32],
         )
-        .map_err(|_| CertError::Handshake("sealing the fluoroscopy key"))?;
+        .map_err(|_| CertError::Handshake("sealing the run key"))?;
     out[32..].copy_from_slice(tag.as_ref());
     Ok(out)
 }
 
-fn open_fluoro_key(
+fn open_run_key(
     key: &SessionKey,
     transcript: &[u8; 32],
-    sealed: &[u8; FLUORO_KEY_BOX_LEN],
-) -> Result<FrameKey, CertError> {
+    sealed: &[u8; RUN_KEY_BOX_LEN],
+) -> Result<RunKey, CertError> {
     let mut b = *sealed;
-    let mut frames = FrameKey([0; 32]);
+    let mut run = RunKey([0; 32]);
     let opened = match box_key(key).open_in_place(
         aead::Nonce::assume_unique_for_key([0; 12]),
         aead::Aad::from(transcript),
         &mut b,
     ) {
         Ok(k) => {
-            frames.0.copy_from_slice(k);
+            run.0.copy_from_slice(k);
             Ok(())
         }
-        Err(_) => Err(CertError::Handshake("the fluoroscopy key does not open")),
+        Err(_) => Err(CertError::Handshake("the run key does not open")),
     };
     zeroize::Zeroize::zeroize(&mut b);
-    opened.map(|()| frames)
+    opened.map(|()| run)
 }
 
 /// The remote's half-finished handshake.
@@ -319,9 +319,9 @@ pub struct Established {
     pub down_key: SessionKey,
     /// The stream of what the site signs once for every observer in this run (the Accept's).
     pub stream: u64,
-    /// This run's key for the frames the site publishes through the routers (from the Accept,
+    /// This run of the site's key for what it publishes on `down/**` (from the Accept,
     /// opened with this session's box key).
-    pub frame_key: FrameKey,
+    pub run_key: RunKey,
     /// The site's time when it signed the Accept, ns.
     pub site_time_ns: u64,
     /// The verified peer.
@@ -416,13 +416,13 @@ impl ClientHandshake {
             &transcript,
             accept.session,
         )?;
-        let frame_key = open_fluoro_key(&keys.fluoro_box, &transcript, &accept.fluoro_key)?;
+        let run_key = open_run_key(&keys.run_box, &transcript, &accept.run_key)?;
         Ok(Established {
             session: accept.session,
             key: keys.up,
             down_key: keys.down,
             stream: accept.stream,
-            frame_key,
+            run_key,
             site_time_ns: accept.site_time_ns,
             peer,
             hello: Digest(self.hello_hash),
@@ -453,7 +453,7 @@ impl Grant {
 }
 
 /// The site's side: verify a Hello and answer it with the `grant` (a fresh session, bound to
-/// the run's stream, stamped with the site's time) and the run's `frame_key`, for this
+/// the run's stream, stamped with the site's time) and the run's `run_key`, for this
 /// session only. Whether the Hello is fresh and
 /// new is the gate's decision (`gateway_core::gate::Gate::admit`), from [`Established::hello`]
 /// and the Hello's time.
@@ -463,7 +463,7 @@ pub fn accept(
     ca_der: &[u8],
     now_secs: i64,
     grant: Grant,
-    frame_key: &FrameKey,
+    run_key: &RunKey,
 ) -> Result<(Accept, Established), CertError> {
     let Grant {
         session,
@@ -495,7 +495,7 @@ pub fn accept(
     );
     let signature = signer.sign(&[&transcript])?;
     let keys = derive(private, &hello.ephemeral_public, &transcript, session)?;
-    let fluoro_key = seal_fluoro_key(&keys.fluoro_box, &transcript, frame_key)?;
+    let run_key_box = seal_run_key(&keys.run_box, &transcript, run_key)?;
     Ok((
         Accept {
             session,
@@ -506,14 +506,14 @@ pub fn accept(
             ephemeral_public,
             certificate: signer.cert_der.clone(),
             signature,
-            fluoro_key,
+            run_key: run_key_box,
         },
         Established {
             session,
             key: keys.up,
             down_key: keys.down,
             stream,
-            frame_key: frame_key.clone(),
+            run_key: run_key.clone(),
             site_time_ns,
             peer,
             hello: Digest(hello_hash),
@@ -547,8 +547,8 @@ mod tests {
     }
 
     /// The run's key for routed frames.
-    fn frames() -> FrameKey {
-        FrameKey([7; 32])
+    fn frames() -> RunKey {
+        RunKey([7; 32])
     }
 
     #[test]
@@ -610,7 +610,7 @@ mod tests {
         // The run's frame key reached the console, and only as a sealed box: not in the
         // Accept in the clear.
         assert_eq!(
-            (&at_remote.frame_key, &at_site.frame_key),
+            (&at_remote.run_key, &at_site.run_key),
             (&frames(), &frames())
         );
         let wire = gateway_core::protocol::wire::encode_site_to_remote(
@@ -646,21 +646,21 @@ mod tests {
         for moved in [
             {
                 let mut a = genuine.clone();
-                a.fluoro_key[40] ^= 1;
+                a.run_key[40] ^= 1;
                 a
             },
             {
                 let mut a = genuine.clone();
-                a.fluoro_key = acc.fluoro_key;
+                a.run_key = acc.run_key;
                 a
             },
         ] {
             let (c, h) = ClientHandshake::start(&op, NOW_MS, "localhost").unwrap();
             let (mut mine, _) = accept(&site, &h, &ca, unix_now(), grant(3), &frames()).unwrap();
-            mine.fluoro_key = moved.fluoro_key;
+            mine.run_key = moved.run_key;
             match c.finish(&mine, &ca, unix_now()) {
                 Err(CertError::Handshake(why)) => {
-                    assert_eq!(why, "the fluoroscopy key does not open")
+                    assert_eq!(why, "the run key does not open")
                 }
                 other => panic!("{:?}", other.map(|e| e.session)),
             }

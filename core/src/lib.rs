@@ -61,6 +61,7 @@ pub mod preflight;
 pub mod proctor;
 pub mod protocol;
 pub mod record;
+pub mod secret;
 pub mod session_watch;
 pub mod sim;
 pub mod steer;

@@ -8,6 +8,16 @@ use gateway_core::protocol::SessionId;
 use gateway_core::time::RemoteTime;
 use proptest::prelude::*;
 
+/// The run key and the site's key name the tests seal under, as a console has them from its
+/// Accept.
+fn run() -> gateway_core::secret::RunKey {
+    gateway_core::secret::RunKey([0; 32])
+}
+const SITE: &str = "localhost";
+fn sealer() -> gateway_core::secret::Sealer {
+    gateway_core::secret::Sealer::new(&run(), SITE)
+}
+
 fn key() -> ring::hmac::Key {
     ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"0123456789abcdef0123456789abcdef")
 }
@@ -167,18 +177,18 @@ proptest! {
                 ephemeral_public: [3; 32],
                 certificate: vec![4; (id % 3000) as usize],
                 signature: vec![5; 72],
-                fluoro_key: [6; 48],
+                run_key: [6; 48],
             }),
         ] {
             let bytes = encode_site_to_remote(&msg);
             prop_assert!(same(&decode_site_to_remote(&bytes).unwrap(), &msg));
             if matches!(msg, SiteToRemote::State(_) | SiteToRemote::Probe(_)) {
-                let sealed = seal(&msg, [(SessionId(session), &key())]);
-                prop_assert!(same(&unseal(&sealed, SessionId(session), &key()).unwrap(), &msg));
+                let sealed = seal(&msg, [(SessionId(session), &key())], &mut sealer());
+                prop_assert!(same(&unseal(&sealed, SessionId(session), &key(), &run(), SITE).unwrap(), &msg));
                 let mut flipped = sealed.clone();
                 let at = (id as usize) % flipped.len();
                 flipped[at] ^= 1 << (session % 8);
-                prop_assert!(unseal(&flipped, SessionId(session), &key()).is_err());
+                prop_assert!(unseal(&flipped, SessionId(session), &key(), &run(), SITE).is_err());
             }
         }
     }
@@ -189,7 +199,7 @@ proptest! {
         let _ = decode_site_to_remote(&bytes);
         let _ = envelope_session(&bytes);
         let _ = verify_tag(&key(), &bytes);
-        let _ = unseal(&bytes, SessionId(1), &key());
+        let _ = unseal(&bytes, SessionId(1), &key(), &run(), SITE);
     }
 
     #[test]

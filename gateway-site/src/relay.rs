@@ -78,7 +78,7 @@ pub struct RelayIo {
 /// Every frame once on zenoh, encrypted with this run's frame key and signed by the site, for
 /// the consoles that take their video through the routers (issue #18,
 /// `gateway_core::fluoro::sealed`): the router copies it to each of them, and only the sessions
-/// the site admitted hold the key to read it (issue #13, `gateway_core::fluoro::secret`).
+/// the site admitted hold the key to read it (issue #13, `gateway_core::secret`).
 pub struct Fanout {
     /// On the site's `fluoro` key (DataLow, drop).
     pub publisher: zenoh::pubsub::Publisher<'static>,
@@ -86,8 +86,8 @@ pub struct Fanout {
     pub signer: Arc<certs::session::Signer>,
     /// The site's key name (bound into every signature and every encryption).
     pub key_name: String,
-    /// This run's frame key ([`random_frame_key`]), which every Accept carries for its session.
-    pub frame_key: Arc<fluoro::secret::FrameKey>,
+    /// This run's frame key ([`random_run_key`]), which every Accept carries for its session.
+    pub run_key: Arc<gateway_core::secret::RunKey>,
     /// For each frame's nonce.
     pub rng: ring::rand::SystemRandom,
 }
@@ -101,13 +101,19 @@ impl Fanout {
         if !crate::site::publish::subscribed(&self.publisher) {
             return;
         }
-        let mut nonce = [0u8; fluoro::secret::NONCE_LEN];
+        let mut nonce = [0u8; gateway_core::secret::NONCE_LEN];
         if self.rng.fill(&mut nonce).is_err() {
             // Never a fixed nonce: without randomness the frame is not sent.
             stats.sign_errors += 1;
             return;
         }
-        let envelope = fluoro::secret::encrypt(&self.frame_key, &self.key_name, nonce, msg);
+        let envelope = gateway_core::secret::encrypt(
+            &self.run_key,
+            gateway_core::secret::Purpose::Frame,
+            &self.key_name,
+            nonce,
+            msg,
+        );
         let digest = fluoro::sealed::digest(&self.key_name, &envelope);
         let sealed = self
             .signer
@@ -190,9 +196,9 @@ pub struct AdaptationChange {
 
 /// A frame key for this run of the site: 32 bytes from the system's generator (a site that has
 /// none does not start).
-pub fn random_frame_key() -> anyhow::Result<fluoro::secret::FrameKey> {
+pub fn random_run_key() -> anyhow::Result<gateway_core::secret::RunKey> {
     use ring::rand::SecureRandom;
-    let mut key = fluoro::secret::FrameKey([0; 32]);
+    let mut key = gateway_core::secret::RunKey([0; 32]);
     ring::rand::SystemRandom::new()
         .fill(&mut key.0)
         .map_err(|_| anyhow::anyhow!("no randomness for the frame key"))?;

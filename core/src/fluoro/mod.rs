@@ -29,7 +29,7 @@
 //! | 60–63 | reserved | zero |
 //!
 //! On the direct video link the frame is authenticated by the link's mutual TLS; through the
-//! routers it is encrypted for the admitted sessions ([`secret`]) and signed by the site
+//! routers it is encrypted for the admitted sessions ([`crate::secret`]) and signed by the site
 //! ([`sealed`]), since it is published once for every console.
 //! Either way the age the supervisor uses is computed at the site from its own capture log, by
 //! the id the remote reports (docs/security.md).
@@ -39,7 +39,6 @@ mod clock;
 pub mod codec;
 pub mod feed;
 pub mod sealed;
-pub mod secret;
 mod shown;
 
 pub use adapt::{Adaptation, Adapter, Verdict, Window};
@@ -184,12 +183,22 @@ pub enum FrameError {
     /// run, or before the first scene).
     #[error("a frame of a stream the site does not name")]
     Unbound,
-    /// A signed message from the routers that is not an encrypted frame ([`secret`]).
+    /// A signed message from the routers that is not an encrypted frame ([`crate::secret`]).
     #[error("not an encrypted frame")]
     Cipher,
-    /// An encrypted frame that does not open with this session's frame key ([`secret`]).
+    /// An encrypted frame that does not open with this session's run key ([`crate::secret`]).
     #[error("the frame does not decrypt with this session's key")]
     Decrypt,
+}
+
+impl From<crate::secret::SecretError> for FrameError {
+    fn from(e: crate::secret::SecretError) -> Self {
+        match e {
+            crate::secret::SecretError::NotEnvelope => FrameError::Cipher,
+            crate::secret::SecretError::Version(v) => FrameError::Version(v),
+            crate::secret::SecretError::Decrypt => FrameError::Decrypt,
+        }
+    }
 }
 
 impl FrameError {

@@ -357,28 +357,43 @@ impl Gate {
     }
 
     /// `msg` sealed for every open session (the state for the consoles): each can check that
-    /// the site sent it, none can forge it for another ([`wire::seal`]).
-    pub fn seal_for_all(&self, msg: &SiteToRemote) -> Vec<u8> {
-        wire::seal(msg, self.sessions.iter().map(|(s, e)| (*s, &e.down)))
+    /// the site sent it, none can forge it for another, and only sessions the site admitted
+    /// can read it (encrypted by `cipher` under the run key: [`wire::seal`]).
+    pub fn seal_for_all(&self, msg: &SiteToRemote, cipher: &mut crate::secret::Sealer) -> Vec<u8> {
+        wire::seal(
+            msg,
+            self.sessions.iter().map(|(s, e)| (*s, &e.down)),
+            cipher,
+        )
     }
 
     /// `msg` sealed for every open session but the observers' (the state, the participants
     /// list, relayed proctor messages: observers take them signed once for all of them,
     /// `protocol::signed`, so that their number does not grow every message by a tag each).
-    pub fn seal_for_all_but_observers(&self, msg: &SiteToRemote) -> Vec<u8> {
+    pub fn seal_for_all_but_observers(
+        &self,
+        msg: &SiteToRemote,
+        cipher: &mut crate::secret::Sealer,
+    ) -> Vec<u8> {
         wire::seal(
             msg,
             self.sessions
                 .iter()
                 .filter(|(_, e)| e.role != CertRole::Observer)
                 .map(|(s, e)| (*s, &e.down)),
+            cipher,
         )
     }
 
     /// `msg` sealed for `session` alone (its clock probe), if that session is open.
-    pub fn seal_for(&self, session: SessionId, msg: &SiteToRemote) -> Option<Vec<u8>> {
+    pub fn seal_for(
+        &self,
+        session: SessionId,
+        msg: &SiteToRemote,
+        cipher: &mut crate::secret::Sealer,
+    ) -> Option<Vec<u8>> {
         let entry = self.sessions.get(&session)?;
-        Some(wire::seal(msg, [(session, &entry.down)]))
+        Some(wire::seal(msg, [(session, &entry.down)], cipher))
     }
 
     /// A session ended (goodbye or lost presence). Returns whether it was open.

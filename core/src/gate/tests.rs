@@ -2,6 +2,16 @@ use super::*;
 use crate::protocol::remote_to_site::TeleopCommand;
 use crate::time::RemoteTime;
 
+/// The run key and the site's key name the tests seal under, as a console has them from its
+/// Accept.
+fn run() -> crate::secret::RunKey {
+    crate::secret::RunKey([0; 32])
+}
+const SITE: &str = "localhost";
+fn sealer() -> crate::secret::Sealer {
+    crate::secret::Sealer::new(&run(), SITE)
+}
+
 fn key(b: u8) -> SessionKey {
     SessionKey([b; 32])
 }
@@ -559,25 +569,37 @@ fn the_site_seals_for_open_sessions_only_each_under_its_own_key() {
         id: 3,
         t1_ns: 4,
     });
-    let sealed = g.seal_for_all(&state);
+    let sealed = g.seal_for_all(&state, &mut sealer());
     let (down_a, down_b) = (down(&key(1)).hmac(), down(&key(2)).hmac());
-    assert_eq!(wire::unseal(&sealed, a, &down_a), Ok(state.clone()));
-    assert_eq!(wire::unseal(&sealed, b, &down_b), Ok(state.clone()));
+    assert_eq!(
+        wire::unseal(&sealed, a, &down_a, &run(), SITE),
+        Ok(state.clone())
+    );
+    assert_eq!(
+        wire::unseal(&sealed, b, &down_b, &run(), SITE),
+        Ok(state.clone())
+    );
     // Sealed with the site → remote key, not the remote → site one.
     assert_eq!(
-        wire::unseal(&sealed, a, &key(1).hmac()),
+        wire::unseal(&sealed, a, &key(1).hmac(), &run(), SITE),
         Err(WireError::BadTag)
     );
     // A probe goes to its session alone; a closed session gets nothing.
-    let probe = g.seal_for(a, &state).unwrap();
+    let probe = g.seal_for(a, &state, &mut sealer()).unwrap();
     assert_eq!(
-        wire::unseal(&probe, b, &down_b),
+        wire::unseal(&probe, b, &down_b, &run(), SITE),
         Err(WireError::NotForSession)
     );
     g.close(b);
-    assert_eq!(g.seal_for(b, &state), None);
+    assert_eq!(g.seal_for(b, &state, &mut sealer()), None);
     assert_eq!(
-        wire::unseal(&g.seal_for_all(&state), b, &down_b),
+        wire::unseal(
+            &g.seal_for_all(&state, &mut sealer()),
+            b,
+            &down_b,
+            &run(),
+            SITE
+        ),
         Err(WireError::NotForSession)
     );
 }

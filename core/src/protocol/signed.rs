@@ -16,8 +16,18 @@
 //! | 4 | version 1 |
 //! | 5 | signature length `n` |
 //! | 6 … 6+n | ECDSA P-256 SHA-256 signature, ASN.1 DER, over the label `TSG-DOWN-1`, the site's key name and the rest |
-//! | 6+n … 14+n | the stream, `u64` little-endian (random per run of the site) |
-//! | 14+n … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Scene`, `Roster` or `Proctor`) |
+//! | 6+n … | the body, encrypted under the run key ([`crate::secret`], [`Purpose::Signed`]) |
+//!
+//! The body, once decrypted:
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 0–7 | the stream, `u64` little-endian (random per run of the site) |
+//! | 8 … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Scene`, `Roster` or `Proctor`) |
+//!
+//! The site signs the envelope, so a console checks the signature before it decrypts; only a
+//! session the site admitted has the run key (its Accept carried it), so an observer
+//! certificate the site revoked, which a router still lets subscribe, reads nothing.
 //!
 //! A signature says who made a message, not when, nor for which run of the site or for which
 //! session: a router could replay the messages of an earlier run, whose numbers may be higher
@@ -31,6 +41,7 @@
 use super::wire::{self, SiteToRemote};
 use crate::fluoro::sealed::{self, MAX_SIGNATURE_LEN};
 use crate::fluoro::FrameError;
+use crate::secret::{self, Purpose, RunKey};
 
 const MAGIC: [u8; 4] = *b"TSGD";
 const LABEL: &[u8] = b"TSG-DOWN-1";
@@ -59,6 +70,8 @@ impl Refusal {
     pub fn name(&self) -> &'static str {
         match self {
             Refusal::Seal(FrameError::Signature) => "signature",
+            Refusal::Seal(FrameError::Decrypt) => "decrypt",
+            Refusal::Seal(FrameError::Cipher) => "cipher",
             Refusal::Seal(_) => "seal",
             Refusal::Unbound => "unbound_stream",
             Refusal::NotSignable => "not_signable",
@@ -67,8 +80,8 @@ impl Refusal {
     }
 
     /// Whether the message was forged or altered on the way (a signature that does not hold,
-    /// or a signed body that is not a message the site signs), not merely late or of another
-    /// run.
+    /// a signed body that does not decrypt with this session's run key or is not a message the
+    /// site signs), not merely late or of another run.
     pub fn forged(&self) -> bool {
         matches!(self, Refusal::Seal(_) | Refusal::NotSignable)
     }
@@ -124,11 +137,26 @@ pub fn seal(signature: &[u8], body: &[u8]) -> Result<Vec<u8>, Refusal> {
     sealed::seal_with(MAGIC, signature, body).map_err(Refusal::Seal)
 }
 
-/// Check `bytes` from the site named `site`, whose certificate's public key is `public_key`:
-/// its stream and message if the site signed it (whether to believe it is [`Binding`]'s).
-/// Stateless, so that a console checks signatures without holding a lock.
-pub fn open(bytes: &[u8], site: &str, public_key: &[u8]) -> Result<(u64, SiteToRemote), Refusal> {
-    let body = sealed::open_with(MAGIC, LABEL, bytes, site, public_key).map_err(Refusal::Seal)?;
+/// The body ([`body`]) encrypted under this run's key with `nonce` (random: the site's shell
+/// draws it), for the site named `site`: what the site signs ([`digest`]).
+pub fn encrypt(run: &RunKey, site: &str, nonce: [u8; secret::NONCE_LEN], body: &[u8]) -> Vec<u8> {
+    secret::encrypt(run, Purpose::Signed, site, nonce, body)
+}
+
+/// Check `bytes` from the site named `site`, whose certificate's public key is `public_key`,
+/// and decrypt them with the run key `run` from this session's Accept: the stream and message
+/// if the site signed them (whether to believe it is [`Binding`]'s). Stateless, so that a
+/// console checks signatures without holding a lock.
+pub fn open(
+    bytes: &[u8],
+    site: &str,
+    public_key: &[u8],
+    run: &RunKey,
+) -> Result<(u64, SiteToRemote), Refusal> {
+    let envelope =
+        sealed::open_with(MAGIC, LABEL, bytes, site, public_key).map_err(Refusal::Seal)?;
+    let body = secret::decrypt(run, Purpose::Signed, site, envelope)
+        .map_err(|e| Refusal::Seal(e.into()))?;
     let (stream, msg) = body.split_first_chunk::<8>().ok_or(Refusal::NotSignable)?;
     let msg = wire::decode_site_to_remote(msg).map_err(|_| Refusal::NotSignable)?;
     if Kind::of(&msg).is_none() {
@@ -199,10 +227,22 @@ mod tests {
         }
     }
 
+    /// This run's key, as the console has it from its Accept.
+    fn run() -> RunKey {
+        RunKey([5; 32])
+    }
+
+    /// `body` encrypted under `run_key` and signed with `k`, as the site publishes it.
+    fn signed_body(k: &EcdsaKeyPair, site: &str, run_key: &RunKey, body: &[u8]) -> Vec<u8> {
+        let envelope = encrypt(run_key, site, [9; 12], body);
+        let sig = k
+            .sign(&SystemRandom::new(), &digest(site, &envelope))
+            .unwrap();
+        seal(sig.as_ref(), &envelope).unwrap()
+    }
+
     fn signed(k: &EcdsaKeyPair, site: &str, stream: u64, msg: &SiteToRemote) -> Vec<u8> {
-        let b = body(stream, msg);
-        let sig = k.sign(&SystemRandom::new(), &digest(site, &b)).unwrap();
-        seal(sig.as_ref(), &b).unwrap()
+        signed_body(k, site, &run(), &body(stream, msg))
     }
 
     fn st(seq: u64) -> SiteToRemote {
@@ -224,7 +264,7 @@ mod tests {
         site: &str,
         pk: &[u8],
     ) -> Result<SiteToRemote, Refusal> {
-        let (stream, msg) = open(bytes, site, pk)?;
+        let (stream, msg) = open(bytes, site, pk, &run())?;
         b.admit(accepted, stream, &msg)?;
         Ok(msg)
     }
@@ -264,6 +304,28 @@ mod tests {
             refused(believe(&mut b, 7, &flipped, "a", pk)),
             Err(("signature", true))
         );
+        // Signed by the site but under another run's key (or read by a console that has none):
+        // it does not open; nor does a body the site signed unencrypted.
+        let other_key = signed_body(&site, "a", &RunKey([6; 32]), &body(7, &st(6)));
+        assert_eq!(
+            refused(believe(&mut b, 7, &other_key, "a", pk)),
+            Err(("decrypt", true))
+        );
+        let plain_body = body(7, &st(6));
+        let plain = seal(
+            site.sign(&SystemRandom::new(), &digest("a", &plain_body))
+                .unwrap()
+                .as_ref(),
+            &plain_body,
+        )
+        .unwrap();
+        assert_eq!(
+            refused(believe(&mut b, 7, &plain, "a", pk)),
+            Err(("cipher", true))
+        );
+        // The state in the clear is nowhere in what the site publishes.
+        let clear = wire::encode_site_to_remote(&st(6));
+        assert!(!s6.windows(clear.len()).any(|w| w == clear));
         assert_eq!(believe(&mut b, 7, &s6, "a", pk), Ok(st(6)));
         // A re-handshake with the same run (its Accept names the same stream): an older state
         // of the run that a router held back and replays stays refused.
@@ -287,7 +349,10 @@ mod tests {
         let site = key();
         let pk = site.public_key().as_ref();
         for bytes in [&b""[..], b"TSGD", b"TSGD\x01\x00", b"TSGS\x01\x01x"] {
-            assert!(matches!(open(bytes, "a", pk), Err(Refusal::Seal(_))));
+            assert!(matches!(
+                open(bytes, "a", pk, &run()),
+                Err(Refusal::Seal(_))
+            ));
         }
         // Signed by the site but not a message it signs: a body too short for a stream, junk,
         // or a message it only ever seals per session (a probe).
@@ -301,11 +366,8 @@ mod tests {
             [1u64.to_le_bytes().to_vec(), b"junk".to_vec()].concat(),
             [1u64.to_le_bytes().to_vec(), probe].concat(),
         ] {
-            let sig = site
-                .sign(&SystemRandom::new(), &digest("a", &body))
-                .unwrap();
-            let bytes = seal(sig.as_ref(), &body).unwrap();
-            assert_eq!(open(&bytes, "a", pk), Err(Refusal::NotSignable));
+            let bytes = signed_body(&site, "a", &run(), &body);
+            assert_eq!(open(&bytes, "a", pk, &run()), Err(Refusal::NotSignable));
         }
         assert!(seal(&[1; 73], b"x").is_err());
     }

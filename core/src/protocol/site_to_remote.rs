@@ -26,15 +26,15 @@ pub struct Accept {
     pub certificate: Vec<u8>,
     /// ECDSA P-256 signature over the handshake transcript.
     pub signature: Vec<u8>,
-    /// This run's key for the frames published through the routers
-    /// (`fluoro::secret::FrameKey`), encrypted for this session: AES-256-GCM under a key only
+    /// This run of the site's key for everything it publishes on `down/**`
+    /// ([`crate::secret::RunKey`]), encrypted for this session: AES-256-GCM under a key only
     /// the two ends of this handshake derive, with the transcript's hash as associated data
     /// (`certs::session`), then its tag.
-    pub fluoro_key: [u8; FLUORO_KEY_BOX_LEN],
+    pub run_key: [u8; RUN_KEY_BOX_LEN],
 }
 
-/// Bytes of [`Accept::fluoro_key`]: the 32-byte key and AES-GCM's 16-byte tag.
-pub const FLUORO_KEY_BOX_LEN: usize = 48;
+/// Bytes of [`Accept::run_key`]: the 32-byte key and AES-GCM's 16-byte tag.
+pub const RUN_KEY_BOX_LEN: usize = 48;
 
 /// A probe the site sends for the four-timestamp exchange.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -101,16 +101,18 @@ impl Downlink {
 
     /// The message in `bytes` if the site sealed it for this session.
     pub(crate) fn open(&self, bytes: &[u8]) -> Option<SiteToRemote> {
-        let Ok((session, key, clock)) = self.current.read().map(|c| {
+        let Ok((session, key, run, site, clock)) = self.current.read().map(|c| {
             (
                 c.session,
                 c.down.clone(),
+                c.run_key.clone(),
+                c.site.clone(),
                 (c.site_clock, c.since_accepted()),
             )
         }) else {
             return None;
         };
-        match wire::unseal(bytes, session, &key) {
+        match wire::unseal(bytes, session, &key, &run, &site) {
             Ok(SiteToRemote::Probe(p)) if p.session != session => {
                 self.unauthenticated.fetch_add(1, Ordering::Relaxed);
                 None
@@ -133,17 +135,18 @@ impl Downlink {
     /// that is not such a message, is counted as unauthenticated; one of another run or
     /// overtaken by a newer one is not forged.
     pub(crate) fn open_signed(&self, bytes: &[u8], site: &str) -> Option<SiteToRemote> {
-        let (accepted, key, clock) = {
+        let (accepted, key, run, clock) = {
             let c = self.current.read().ok()?;
             (
                 c.stream,
                 c.site_key.clone(),
+                c.run_key.clone(),
                 (c.site_clock, c.since_accepted()),
             )
         };
         // The signature is checked without a lock held (46 µs here); the age before the
         // order, so a message too old to show never becomes the newest of its kind.
-        let admitted = signed::open(bytes, site, &key).and_then(|(stream, msg)| {
+        let admitted = signed::open(bytes, site, &key, &run).and_then(|(stream, msg)| {
             if stream != accepted {
                 return Err(signed::Refusal::Unbound);
             }
@@ -246,6 +249,16 @@ mod tests {
     use gateway_core::protocol::SessionId;
     use std::time::Instant;
 
+    /// The run key and the site's key name the tests seal under, as a console has them from its
+    /// Accept.
+    fn run() -> gateway_core::secret::RunKey {
+        gateway_core::secret::RunKey([0; 32])
+    }
+    const SITE: &str = "localhost";
+    fn sealer() -> gateway_core::secret::Sealer {
+        gateway_core::secret::Sealer::new(&run(), SITE)
+    }
+
     const S: u64 = 1_000_000_000;
 
     fn roster(site_time_ns: u64) -> SiteToRemote {
@@ -263,7 +276,8 @@ mod tests {
             key: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"up")),
             down: Arc::new(down.clone()),
             site_key: Arc::new(site_key),
-            frame_key: Arc::new(gateway_core::fluoro::secret::FrameKey([0; 32])),
+            run_key: Arc::new(gateway_core::secret::RunKey([0; 32])),
+            site: SITE.into(),
             stream: 9,
             site_clock: SiteClockBound::new(100 * S, Time::ZERO),
             accepted: Instant::now(),
@@ -274,7 +288,7 @@ mod tests {
     #[test]
     fn a_sealed_message_from_before_the_accept_is_refused_as_too_old() {
         let (d, down) = session(Vec::new());
-        let seal = |m: &SiteToRemote| wire::seal(m, [(SessionId(7), &down)]);
+        let seal = |m: &SiteToRemote| wire::seal(m, [(SessionId(7), &down)], &mut sealer());
         // Sent a little before the Accept was signed: the path was quick, it is young.
         assert!(d.open(&seal(&roster(100 * S - 50_000_000))).is_some());
         // From 3 s before it, replayed by a router: authentic, of this session, and refused.
@@ -291,13 +305,13 @@ mod tests {
         let pki = Pki::create("CA", 5).unwrap();
         let site = Signer::new(&pki.issue(certs::Role::Site, 5, &[]).unwrap()).unwrap();
         let (d, _) = session(site.public_key().to_vec());
-        let sign = |m: &SiteToRemote| {
-            let body = signed::body(9, m);
-            let sig = site
-                .sign_digest(&signed::digest("localhost", &body))
-                .unwrap();
-            signed::seal(&sig, &body).unwrap()
+        // Encrypted under the run key, then signed, as the site publishes it.
+        let sign_body = |body: &[u8]| {
+            let envelope = signed::encrypt(&run(), SITE, [3; 12], body);
+            let sig = site.sign_digest(&signed::digest(SITE, &envelope)).unwrap();
+            signed::seal(&sig, &envelope).unwrap()
         };
+        let sign = |m: &SiteToRemote| sign_body(&signed::body(9, m));
         // A router replays the list of 5 s before the Accept, to an observer that has nothing
         // newer: it was signed by the site for this run, and still it is not shown.
         assert!(d.open_signed(&sign(&roster(95 * S)), "localhost").is_none());
@@ -308,12 +322,18 @@ mod tests {
             .open_signed(&sign(&roster(100 * S)), "localhost")
             .is_some());
         // Of another run: refused as unbound, not as old, whatever its time.
-        let body = signed::body(10, &roster(50 * S));
-        let sig = site
-            .sign_digest(&signed::digest("localhost", &body))
-            .unwrap();
-        let other_run = signed::seal(&sig, &body).unwrap();
+        let other_run = sign_body(&signed::body(10, &roster(50 * S)));
         assert!(d.open_signed(&other_run, "localhost").is_none());
         assert_eq!(d.counts().too_old, 1);
+        // Signed by the site but not encrypted, or under another run's key: not the site's
+        // message for this session, counted as unauthenticated.
+        let body = signed::body(9, &roster(101 * S));
+        let plain = signed::seal(
+            &site.sign_digest(&signed::digest(SITE, &body)).unwrap(),
+            &body,
+        )
+        .unwrap();
+        assert!(d.open_signed(&plain, "localhost").is_none());
+        assert_eq!(d.counts().unauthenticated, 1);
     }
 }

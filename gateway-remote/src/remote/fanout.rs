@@ -6,7 +6,7 @@
 //! Nothing is shown unless it is the site's: every message is checked with the public key of
 //! the certificate whose Accept this console verified, for the key space it hand-shook in
 //! (`gateway_core::fluoro::sealed::open`), then decrypted with the frame key that Accept
-//! carried for this session (`gateway_core::fluoro::secret::decrypt`: a certificate the site
+//! carried for this session (`gateway_core::secret::decrypt`: a certificate the site
 //! did not admit, revoked for one, holds no key and reads nothing), and only frames of the stream the site's latest
 //! scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
 //! refused). What passes goes to the same [`FrameIngest`] as the direct link's frames (the
@@ -24,9 +24,10 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use zenoh::Wait;
 
-use gateway_core::fluoro::{sealed, secret, FrameHeader};
+use gateway_core::fluoro::{sealed, FrameHeader};
 use gateway_core::protocol::keys::SiteKeys;
 use gateway_core::protocol::wire::SiteScene;
+use gateway_core::secret;
 use gateway_link::video::FrameIngest;
 
 use super::session::Current;
@@ -97,9 +98,9 @@ impl RouterVideo {
                             Err(RecvTimeoutError::Timeout) => continue,
                             Err(RecvTimeoutError::Disconnected) => break,
                         };
-                        let Ok((key, frame_key)) = current
+                        let Ok((key, run_key)) = current
                             .read()
-                            .map(|c| (c.site_key.clone(), c.frame_key.clone()))
+                            .map(|c| (c.site_key.clone(), c.run_key.clone()))
                         else {
                             break;
                         };
@@ -110,7 +111,8 @@ impl RouterVideo {
                         let mut binding = sealed::Binding::default();
                         binding.on_scene(stream.flatten());
                         let checked = sealed::open(&bytes, &site, &key).and_then(|envelope| {
-                            let msg = secret::decrypt(&frame_key, &site, envelope)?;
+                            let msg =
+                                secret::decrypt(&run_key, secret::Purpose::Frame, &site, envelope)?;
                             let (h, _) = FrameHeader::decode(&msg)?;
                             binding.check(h.stream)?;
                             Ok(msg)

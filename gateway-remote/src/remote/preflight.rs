@@ -117,7 +117,7 @@ pub fn measure(
     } = connect(&config, &site_name)?;
     let handshake_ms = handshake_time.as_secs_f64() * 1e3;
     let session = est.session;
-    let current = Arc::new(RwLock::new(Current::of(&est)));
+    let current = Arc::new(RwLock::new(Current::of(&est, &space)));
     let downlink = Downlink::new(current.clone());
     let token = alive_token(&z, &space, session)?;
     let clock = EpochClock::new(Instant::now());

@@ -141,8 +141,11 @@ pub(crate) struct Current {
     /// for the routers are checked with it.
     pub(crate) site_key: Arc<Vec<u8>>,
     /// The site's key for the frames it publishes through the routers, from the Accept (only
-    /// the sessions the site admits have it: `gateway_core::fluoro::secret`).
-    pub(crate) frame_key: Arc<gateway_core::fluoro::secret::FrameKey>,
+    /// the sessions the site admits have it: `gateway_core::secret`).
+    pub(crate) run_key: Arc<gateway_core::secret::RunKey>,
+    /// The site's key name (the space this console hand-shook in): bound into what the site
+    /// encrypts, signs and seals.
+    pub(crate) site: Arc<str>,
     /// The stream of what the site signs once for every observer, as its Accept named it.
     pub(crate) stream: u64,
     /// The site's clock as its Accept stamped it, from `accepted` on: how old the site's
@@ -154,13 +157,14 @@ pub(crate) struct Current {
 }
 
 impl Current {
-    pub(crate) fn of(est: &certs::session::Established) -> Self {
+    pub(crate) fn of(est: &certs::session::Established, space: &SiteKeys) -> Self {
         Current {
             session: est.session,
             key: Arc::new(est.key.hmac()),
             down: Arc::new(est.down_key.hmac()),
             site_key: Arc::new(est.peer.public_key.clone()),
-            frame_key: Arc::new(est.frame_key.clone()),
+            run_key: Arc::new(est.run_key.clone()),
+            site: space.name().into(),
             stream: est.stream,
             site_clock: SiteClockBound::new(est.site_time_ns, Time::ZERO),
             accepted: Instant::now(),

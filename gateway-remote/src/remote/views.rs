@@ -121,13 +121,24 @@ mod tests {
     use gateway_core::protocol::SessionId;
     use std::sync::RwLock;
 
+    /// The run key and the site's key name the tests seal under, as a console has them from its
+    /// Accept.
+    fn run() -> gateway_core::secret::RunKey {
+        gateway_core::secret::RunKey([0; 32])
+    }
+    const SITE: &str = "localhost";
+    fn sealer() -> gateway_core::secret::Sealer {
+        gateway_core::secret::Sealer::new(&run(), SITE)
+    }
+
     fn current(session: u64, down: &[u8]) -> super::super::session::Current {
         super::super::session::Current {
             session: SessionId(session),
             key: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, b"up")),
             down: Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, down)),
             site_key: Arc::new(Vec::new()),
-            frame_key: Arc::new(gateway_core::fluoro::secret::FrameKey([0; 32])),
+            run_key: Arc::new(gateway_core::secret::RunKey([0; 32])),
+            site: SITE.into(),
             stream: 0,
             site_clock: gateway_core::protocol::site_clock::SiteClockBound::new(
                 0,
@@ -159,7 +170,7 @@ mod tests {
         let shared = Arc::new(RwLock::new(current(1, b"old")));
         let downlink = Downlink::new(shared.clone());
         let latest = Mutex::new(None);
-        let old = wire::seal(&roster(1), [(SessionId(1), &old_key)]);
+        let old = wire::seal(&roster(1), [(SessionId(1), &old_key)], &mut sealer());
         keep(&latest, &downlink, (&Taken::Sealed, &old), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 1);
         // The switch: the new session's key first, then forget (`switch_to`'s order).
@@ -172,13 +183,14 @@ mod tests {
         assert!(latest.lock().unwrap().is_none());
         assert_eq!(downlink.counts().not_for_session, 1);
         // ...and the new session's is.
-        let new = wire::seal(&roster(2), [(SessionId(2), &new_key)]);
+        let new = wire::seal(&roster(2), [(SessionId(2), &new_key)], &mut sealer());
         keep(&latest, &downlink, (&Taken::Sealed, &new), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 2);
         // Something of another kind on the key is not a roster: the newest stays.
         let state_like = wire::seal(
             &SiteToRemote::Reject("x".into()),
             [(SessionId(2), &new_key)],
+            &mut sealer(),
         );
         keep(&latest, &downlink, (&Taken::Sealed, &state_like), pick, now);
         assert_eq!(latest.lock().unwrap().as_ref().unwrap().0.site_time_ns, 2);
@@ -196,7 +208,7 @@ mod tests {
         let shared = Arc::new(RwLock::new(current(1, b"old")));
         let downlink = Downlink::new(shared.clone());
         let latest = Arc::new(Mutex::new(None));
-        let old = wire::seal(&roster(1), [(SessionId(1), &old_key)]);
+        let old = wire::seal(&roster(1), [(SessionId(1), &old_key)], &mut sealer());
         let store = latest.lock().unwrap();
         let subscriber = {
             let (latest, downlink) = (latest.clone(), downlink.clone());

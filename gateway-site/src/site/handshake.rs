@@ -49,7 +49,7 @@ pub struct Handshakes {
     pub signed_stream: u64,
     /// This run's key for the frames published through the routers: each Accept carries it,
     /// sealed for its session alone (`certs::session`).
-    pub frame_key: Arc<gateway_core::fluoro::secret::FrameKey>,
+    pub run_key: Arc<gateway_core::secret::RunKey>,
 }
 
 impl Handshakes {
@@ -88,7 +88,7 @@ impl Handshakes {
                     stream: self.signed_stream,
                     site_time_ns: self.clock.now().as_nanos(),
                 },
-                &self.frame_key,
+                &self.run_key,
             )
         });
         let (accept, est) = match accepted {

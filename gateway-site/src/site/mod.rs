@@ -255,7 +255,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
     // Every frame once on zenoh, encrypted for the admitted sessions and signed, for the
     // consoles whose video comes through the routers (issues #18, #13); below everything else
     // at a router, dropped rather than queued. The key is this run's, given only in Accepts.
-    let frame_key = Arc::new(crate::relay::random_frame_key()?);
+    let run_key = Arc::new(crate::relay::random_run_key()?);
     let fanout = if config.file.fluoro.enabled && config.file.fluoro.fanout {
         Some(crate::relay::Fanout {
             publisher: z
@@ -266,7 +266,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
                 .map_err(|e| anyhow::anyhow!("publisher: {e}"))?,
             signer: signer.clone(),
             key_name: space.name().to_string(),
-            frame_key: frame_key.clone(),
+            run_key: run_key.clone(),
             rng: ring::rand::SystemRandom::new(),
         })
     } else {
@@ -289,11 +289,16 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             clock,
             shutdown: io.shutdown.clone(),
             signed_stream,
-            frame_key,
+            run_key: run_key.clone(),
         },
     )?;
-    let (publisher, publisher_thread) =
-        publish::spawn(&z, &space, signer.clone(), io.shutdown.clone())?;
+    let (publisher, publisher_thread) = publish::spawn(
+        &z,
+        &space,
+        signer.clone(),
+        run_key.clone(),
+        io.shutdown.clone(),
+    )?;
     let _token = z
         .liveliness()
         .declare_token(space.alive_site())
@@ -340,6 +345,7 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
             igtl: igtl.as_ref().map(|(feed, _)| feed.clone()),
             fanout,
             signed_stream,
+            sealer: gateway_core::secret::Sealer::new(&run_key, space.name()),
         },
     )?;
     control.run();

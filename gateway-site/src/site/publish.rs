@@ -81,6 +81,7 @@ pub fn spawn(
     z: &zenoh::Session,
     space: &keys::SiteKeys,
     signer: Arc<certs::session::Signer>,
+    run_key: Arc<gateway_core::secret::RunKey>,
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<(Publisher, JoinHandle<()>)> {
     let (tx, rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
@@ -104,6 +105,8 @@ pub fn spawn(
     let signing = Signing {
         signer,
         key_name: space.name().to_string(),
+        run_key,
+        rng: ring::rand::SystemRandom::new(),
     };
     let (proctor_tx, proctor_rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
     {
@@ -169,28 +172,39 @@ pub fn spawn(
     ))
 }
 
-/// What signs the observers' messages: the site's certificate key and its key name.
+/// What encrypts and signs the observers' messages: the run key, the site's certificate key and
+/// its key name.
 #[derive(Clone)]
 struct Signing {
     signer: Arc<certs::session::Signer>,
     key_name: String,
+    run_key: Arc<gateway_core::secret::RunKey>,
+    rng: ring::rand::SystemRandom,
 }
 
 impl Signing {
-    /// Sign `body` ([`gateway_core::protocol::signed::body`]) and publish it, if any console
-    /// subscribes (zenoh's matching status: nothing is signed or sent otherwise). ECDSA P-256
-    /// signing is tens of µs: it happens here, never on the control thread.
+    /// Encrypt `body` ([`gateway_core::protocol::signed::body`]) under the run key, sign the
+    /// envelope and publish it, if any console subscribes (zenoh's matching status: nothing is
+    /// signed or sent otherwise). ECDSA P-256 signing is tens of µs: it happens here, never on
+    /// the control thread.
     fn publish(&self, publisher: &zenoh::pubsub::Publisher<'static>, body: &[u8]) {
         use gateway_core::protocol::signed;
+        use ring::rand::SecureRandom;
         if !subscribed(publisher) {
             return;
         }
-        let digest = signed::digest(&self.key_name, body);
+        let mut nonce = [0u8; gateway_core::secret::NONCE_LEN];
+        if self.rng.fill(&mut nonce).is_err() {
+            // Never a fixed nonce: without randomness nothing is sent.
+            return;
+        }
+        let envelope = signed::encrypt(&self.run_key, &self.key_name, nonce, body);
+        let digest = signed::digest(&self.key_name, &envelope);
         if let Some(bytes) = self
             .signer
             .sign_digest(&digest)
             .ok()
-            .and_then(|sig| signed::seal(&sig, body).ok())
+            .and_then(|sig| signed::seal(&sig, &envelope).ok())
         {
             let _ = publisher.put(bytes).wait();
         }

@@ -147,6 +147,16 @@ mod tests {
     use gateway_core::protocol::wire::{encode_site_to_remote, seal, unseal, SiteToRemote};
     use gateway_core::protocol::SessionId;
 
+    /// The run key and the site's key name the tests seal under, as a console has them from its
+    /// Accept.
+    fn run() -> gateway_core::secret::RunKey {
+        gateway_core::secret::RunKey([0; 32])
+    }
+    const SITE: &str = "localhost";
+    fn sealer() -> gateway_core::secret::Sealer {
+        gateway_core::secret::Sealer::new(&run(), SITE)
+    }
+
     #[test]
     fn the_largest_scene_fits_a_seal_and_opens() {
         let arm = ArmModel::default();
@@ -197,7 +207,7 @@ mod tests {
             "{inner} bytes"
         );
         let k = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[3; 32]);
-        let sealed = seal(&msg, [(SessionId(1), &k)]);
-        assert_eq!(unseal(&sealed, SessionId(1), &k), Ok(msg));
+        let sealed = seal(&msg, [(SessionId(1), &k)], &mut sealer());
+        assert_eq!(unseal(&sealed, SessionId(1), &k, &run(), SITE), Ok(msg));
     }
 }

@@ -22,6 +22,16 @@ use gateway_core::protocol::{keys, SessionId};
 
 use crate::common::*;
 
+/// The run key and the site's key name the tests seal under, as a console has them from its
+/// Accept.
+fn run() -> gateway_core::secret::RunKey {
+    gateway_core::secret::RunKey([0; 32])
+}
+const SITE: &str = "localhost";
+fn sealer() -> gateway_core::secret::Sealer {
+    gateway_core::secret::Sealer::new(&run(), SITE)
+}
+
 /// A state that says all is well and nobody holds authority, except that it says `Fault`: a
 /// state this run never reaches, so its name in the console's report would be the forgery.
 fn forged_state(seq: u64) -> SiteToRemote {
@@ -124,7 +134,7 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
                     ephemeral_public: [2; 32],
                     certificate: vec![3; 300],
                     signature: vec![4; 70],
-                    fluoro_key: [5; 48],
+                    run_key: [5; 48],
                 }),
             ];
             for a in answers {
@@ -238,13 +248,13 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
         });
         for bytes in [
             wire::encode_site_to_remote(&state),
-            wire::seal(&state, [(session, &made_up)]),
+            wire::seal(&state, [(session, &made_up)], &mut sealer()),
         ] {
             rogue.put(space.state(), bytes).wait().unwrap();
         }
         for bytes in [
             wire::encode_site_to_remote(&probe),
-            wire::seal(&probe, [(session, &made_up)]),
+            wire::seal(&probe, [(session, &made_up)], &mut sealer()),
         ] {
             rogue.put(space.probe(), bytes).wait().unwrap();
         }
@@ -342,14 +352,9 @@ fn forged_site_states_and_probes_are_refused_by_the_console_and_teleop_runs_on()
 /// forgeries, and still takes the site's fresh messages.
 #[test]
 fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_old() {
-    use gateway_core::protocol::signed;
     let (_serial, dir, pki, port) = setup("replayed");
     let (rogue, site, router) = site_behind_a_router_with_a_rogue(&dir, &pki, port, "", 20.0);
     let space = keys::SiteKeys::new("localhost").unwrap();
-    let site_key = certs::session::Signer::new(&certs::pki::load_identity(&pki, "site").unwrap())
-        .unwrap()
-        .public_key()
-        .to_vec();
     // What the router carries, as a compromised one reads it (a client with an observer's
     // certificate stands for it, as above).
     let tap = zenoh_client(
@@ -362,22 +367,11 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     let _taps: Vec<_> = [space.signed_state(), space.signed_roster()]
         .into_iter()
         .map(|key| {
-            let (recorded, recording, listed) =
-                (recorded.clone(), recording.clone(), observer_listed.clone());
-            let (key_name, site_key) = (key.clone(), site_key.clone());
+            let (recorded, recording) = (recorded.clone(), recording.clone());
+            let key_name = key.clone();
             tap.declare_subscriber(key)
                 .callback(move |s| {
                     let bytes = s.payload().to_bytes().to_vec();
-                    if let Ok((_, SiteToRemote::Roster(r))) =
-                        signed::open(&bytes, "localhost", &site_key)
-                    {
-                        if r.participants
-                            .iter()
-                            .any(|p| p.role == gateway_core::gate::CertRole::Observer)
-                        {
-                            listed.store(true, Ordering::Relaxed);
-                        }
-                    }
                     if recording.load(Ordering::Relaxed) {
                         recorded
                             .lock()
@@ -389,6 +383,22 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
                 .unwrap()
         })
         .collect();
+    // The router cannot read the participants list (encrypted for admitted sessions:
+    // `gateway_core::secret`); it sees the observer's presence token come, which the console
+    // declares once its session is open.
+    let _presence = {
+        let (listed, site_alive) = (observer_listed.clone(), space.alive_site());
+        tap.liveliness()
+            .declare_subscriber(space.alive_all())
+            .callback(move |s| {
+                if s.kind() == zenoh::sample::SampleKind::Put && s.key_expr().as_str() != site_alive
+                {
+                    listed.store(true, Ordering::Relaxed);
+                }
+            })
+            .wait()
+            .unwrap()
+    };
     // 1.5 s of the site's signed states (100 a second) and lists.
     let by = Instant::now() + Duration::from_secs(15);
     while recorded.lock().unwrap().len() < 150 {
@@ -408,7 +418,7 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
         .spawn()
         .unwrap();
     let _reap_observer = Reap(observer.id());
-    // Replay once the observer is in the site's list (its session open, its subscriptions
+    // Replay once the observer's presence token is up (its session open, its subscriptions
     // declared a moment later) and every recorded message is at least 2.5 s old.
     let by = Instant::now() + Duration::from_secs(10);
     while !observer_listed.load(Ordering::Relaxed) {

@@ -10,8 +10,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use gateway_core::fluoro::{sealed, secret, FrameHeader};
+use gateway_core::fluoro::{sealed, FrameHeader};
 use gateway_core::protocol::keys;
+use gateway_core::protocol::wire::SiteToRemote;
+use gateway_core::secret;
 use gateway_link::zenoh_config::TlsFiles;
 use zenoh::Wait;
 
@@ -63,6 +65,24 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
                     readable.fetch_add(u64::from(plain), Ordering::Relaxed);
                     *genuine.lock().unwrap() = Some(b);
                 }
+            })
+            .wait()
+            .unwrap()
+    };
+    // Everything else the site publishes for the consoles (state, scene, participants list,
+    // probes, relayed chat: sealed per session, or signed once for the observers), as Carol
+    // receives it: how many, and how many with a site message inside in the clear.
+    let (down_seen, down_plain) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let _down = {
+        let (seen, plain) = (down_seen.clone(), down_plain.clone());
+        tap.declare_subscriber(space.down_all())
+            .callback(move |s| {
+                if s.key_expr().as_str().ends_with("/fluoro") {
+                    return;
+                }
+                let b = s.payload().to_bytes();
+                seen.fetch_add(1, Ordering::Relaxed);
+                plain.fetch_add(u64::from(site_message_inside(&b)), Ordering::Relaxed);
             })
             .wait()
             .unwrap()
@@ -136,7 +156,8 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
         };
         let resigned = resign(&envelope);
         let own = resign(&secret::encrypt(
-            &secret::FrameKey([0x42; 32]),
+            &secret::RunKey([0x42; 32]),
+            secret::Purpose::Frame,
             "localhost",
             [0; 12],
             &frame_message(),
@@ -160,8 +181,13 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
         signed_seen.load(Ordering::Relaxed),
         readable.load(Ordering::Relaxed),
     );
+    let (down_seen, down_plain) = (
+        down_seen.load(Ordering::Relaxed),
+        down_plain.load(Ordering::Relaxed),
+    );
     println!(
         "forged {}; revoked Carol on the router: {signed_seen} frames signed by the site, {readable} readable; \
+         {down_seen} other messages of the site, {down_plain} with a message in the clear; \
          observer through the router: {routed}, shown {}; operator (direct link) shown {}; site fan-out {}",
         forged.load(Ordering::Relaxed),
         ob["fluoro"]["shown"],
@@ -191,6 +217,18 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     // was shown), each signed by the site, and could read none of them.
     assert!(signed_seen >= 60, "{signed_seen}");
     assert_eq!(readable, 0, "of {signed_seen}");
+    // Nor the state, the participants list or anything else the site published: the
+    // operator's sealed states alone are 100 a second for 10 s. (The check finds a message
+    // in the clear behind a prefix, as the seals carried them before.)
+    let clear = gateway_core::protocol::wire::encode_site_to_remote(&SiteToRemote::Roster(
+        Box::new(gateway_core::protocol::wire::Roster {
+            site_time_ns: 1,
+            participants: Vec::new(),
+        }),
+    ));
+    assert!(site_message_inside(&[&[0x14u8; 9][..], &clear].concat()));
+    assert!(down_seen >= 500, "{down_seen}");
+    assert_eq!(down_plain, 0, "of {down_seen}");
     // Before the site's first scene names its stream (5 a second), nothing is shown.
     assert!(refused("unbound_stream") <= 6.0, "{routed}");
     // The operator kept the direct link (nothing of it through the routers) and drove.
@@ -200,6 +238,18 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     // The site signed and published frames once for the routers while someone subscribed.
     assert!(num(&s, &["fluoro", "fanout", "frames"]) >= 60.0, "{s}");
     assert_eq!(num(&s, &["fluoro", "fanout", "sign_errors"]), 0.0, "{s}");
+}
+
+/// Whether `bytes` carry a site → remote message (a probe, state, scene, proctor message or
+/// participants list) in the clear anywhere inside: its wire header, magic `TS`, the version,
+/// the type. Before the site encrypted them, every sealed and signed message did, after its
+/// seal's or signature's prefix. (A chance match in 4 random bytes: about one in 10⁹.)
+fn site_message_inside(bytes: &[u8]) -> bool {
+    use gateway_core::protocol::wire::{MAGIC, VERSION};
+    bytes
+        .windows(4)
+        .skip(1)
+        .any(|w| w[..2] == MAGIC && w[2] == VERSION && (18..=23).contains(&w[3]) && w[3] != 20)
 }
 
 /// A frame message for plane A of stream 1 (what the rogue would have a console paint).

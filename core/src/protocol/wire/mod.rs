@@ -91,6 +91,10 @@ pub enum WireError {
     /// A sealed message carries no tag for this session (the site does not count it open).
     #[error("sealed for other sessions, not this one")]
     NotForSession,
+    /// A sealed message whose tag holds but whose inner message does not decrypt with the
+    /// run key this session's Accept carried ([`crate::secret`]).
+    #[error("sealed message does not decrypt: {0}")]
+    Secret(crate::secret::SecretError),
 }
 
 // Message type bytes.
@@ -254,7 +258,7 @@ pub fn encode_site_to_remote(msg: &SiteToRemote) -> Vec<u8> {
             w.bytes(&a.ephemeral_public);
             w.blob(&a.certificate);
             w.blob(&a.signature);
-            w.bytes(&a.fluoro_key);
+            w.bytes(&a.run_key);
             w.0
         }
         SiteToRemote::Reject(reason) => {
@@ -343,12 +347,14 @@ fn seal_tag(key: &ring::hmac::Key, inner: &[u8], session: SessionId) -> ring::hm
 }
 
 /// Seal a site → remote message for the sessions in `keys` (their site → remote keys): the
-/// encoded message, then a tag per session. At most [`MAX_SEALED_FOR`] sessions are taken.
+/// encoded message encrypted under the run key (`cipher`, [`crate::secret::Sealer`]), then a
+/// tag per session over that. At most [`MAX_SEALED_FOR`] sessions are taken.
 pub fn seal<'k>(
     msg: &SiteToRemote,
     keys: impl IntoIterator<Item = (SessionId, &'k ring::hmac::Key)>,
+    cipher: &mut crate::secret::Sealer,
 ) -> Vec<u8> {
-    let inner = encode_site_to_remote(msg);
+    let inner = cipher.encrypt(&encode_site_to_remote(msg));
     let tags: Vec<(SessionId, ring::hmac::Tag)> = keys
         .into_iter()
         .take(MAX_SEALED_FOR)
@@ -364,14 +370,17 @@ pub fn seal<'k>(
     w.0
 }
 
-/// Open a sealed message as `session`, whose site → remote key is `key`: the message only if
-/// its tag for this session verifies (constant-time, by ring). Anything unsealed is refused
-/// ([`WireError::NotSealed`]); a seal without this session's tag is
-/// [`WireError::NotForSession`].
+/// Open a sealed message as `session`, whose site → remote key is `key`, from the site named
+/// `site` whose run key its Accept carried (`run`): the message only if its tag for this
+/// session verifies (constant-time, by ring) and it then decrypts. Anything unsealed is
+/// refused ([`WireError::NotSealed`]); a seal without this session's tag is
+/// [`WireError::NotForSession`]; one that does not decrypt, [`WireError::Secret`].
 pub fn unseal(
     bytes: &[u8],
     session: SessionId,
     key: &ring::hmac::Key,
+    run: &crate::secret::RunKey,
+    site: &str,
 ) -> Result<SiteToRemote, WireError> {
     let (kind, mut r) = header(bytes)?;
     if kind != T_SEALED {
@@ -382,7 +391,7 @@ pub fn unseal(
             other => Err(WireError::UnknownType(other)),
         };
     }
-    let inner = r.blob("sealed message", MAX_SEALED_LEN)?;
+    let inner = r.blob("sealed message", MAX_SEALED_LEN + crate::secret::OVERHEAD)?;
     let n = r.u8()? as usize;
     if n > MAX_SEALED_FOR {
         return Err(WireError::TooLong("seal tags"));
@@ -400,6 +409,8 @@ pub fn unseal(
     let mut signed = inner.clone();
     signed.extend_from_slice(&session.0.to_le_bytes());
     ring::hmac::verify(key, &signed, tag).map_err(|_| WireError::BadTag)?;
+    let inner = crate::secret::decrypt(run, crate::secret::Purpose::Sealed, site, &inner)
+        .map_err(WireError::Secret)?;
     match decode_site_to_remote(&inner)? {
         msg @ (SiteToRemote::State(_)
         | SiteToRemote::Probe(_)
@@ -423,7 +434,7 @@ pub fn decode_site_to_remote(bytes: &[u8]) -> Result<SiteToRemote, WireError> {
             ephemeral_public: r.array()?,
             certificate: r.blob("certificate", MAX_CERT_LEN)?,
             signature: r.blob("signature", MAX_SIGNATURE_LEN)?,
-            fluoro_key: r.array()?,
+            run_key: r.array()?,
         }),
         T_REJECT => {
             let b = r.blob("reason", 1024)?;
@@ -550,6 +561,30 @@ mod tests {
     use super::*;
     use crate::protocol::remote_to_site::{ModeRequest, ShownFrame, TeleopCommand};
 
+    /// The run key and the site's key name the tests seal under, as a console has them from its
+    /// Accept.
+    fn run() -> crate::secret::RunKey {
+        crate::secret::RunKey([0; 32])
+    }
+    const SITE: &str = "localhost";
+    fn sealer() -> crate::secret::Sealer {
+        crate::secret::Sealer::new(&run(), SITE)
+    }
+
+    /// `msg` sealed for session 5 under `k`, then opened as it.
+    fn sealed_and_opened(
+        msg: &SiteToRemote,
+        k: &ring::hmac::Key,
+    ) -> Result<SiteToRemote, WireError> {
+        unseal(
+            &seal(msg, [(SessionId(5), k)], &mut sealer()),
+            SessionId(5),
+            k,
+            &run(),
+            SITE,
+        )
+    }
+
     fn key() -> ring::hmac::Key {
         ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[7u8; 32])
     }
@@ -642,13 +677,26 @@ mod tests {
         });
         let k5 = key();
         let k6 = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &[6u8; 32]);
-        let bytes = seal(&probe, [(SessionId(5), &k5), (SessionId(6), &k6)]);
-        assert_eq!(unseal(&bytes, SessionId(5), &k5), Ok(probe.clone()));
-        assert_eq!(unseal(&bytes, SessionId(6), &k6), Ok(probe.clone()));
-        // Another session's key under this session's tag, and a session it was not sealed for.
-        assert_eq!(unseal(&bytes, SessionId(5), &k6), Err(WireError::BadTag));
+        let bytes = seal(
+            &probe,
+            [(SessionId(5), &k5), (SessionId(6), &k6)],
+            &mut sealer(),
+        );
         assert_eq!(
-            unseal(&bytes, SessionId(7), &k5),
+            unseal(&bytes, SessionId(5), &k5, &run(), SITE),
+            Ok(probe.clone())
+        );
+        assert_eq!(
+            unseal(&bytes, SessionId(6), &k6, &run(), SITE),
+            Ok(probe.clone())
+        );
+        // Another session's key under this session's tag, and a session it was not sealed for.
+        assert_eq!(
+            unseal(&bytes, SessionId(5), &k6, &run(), SITE),
+            Err(WireError::BadTag)
+        );
+        assert_eq!(
+            unseal(&bytes, SessionId(7), &k5, &run(), SITE),
             Err(WireError::NotForSession)
         );
         // Any single altered byte is refused by a session it touches (another session's tag
@@ -656,7 +704,10 @@ mod tests {
         for i in 0..bytes.len() {
             let mut b = bytes.clone();
             b[i] ^= 0x01;
-            let opened = [unseal(&b, SessionId(5), &k5), unseal(&b, SessionId(6), &k6)];
+            let opened = [
+                unseal(&b, SessionId(5), &k5, &run(), SITE),
+                unseal(&b, SessionId(6), &k6, &run(), SITE),
+            ];
             assert!(opened.iter().any(Result::is_err), "byte {i}");
             for o in opened.into_iter().flatten() {
                 assert_eq!(o, probe, "byte {i}");
@@ -664,18 +715,49 @@ mod tests {
         }
         // The message without its seal, as a forger without the key would send it.
         assert_eq!(
-            unseal(&encode_site_to_remote(&probe), SessionId(5), &k5),
+            unseal(
+                &encode_site_to_remote(&probe),
+                SessionId(5),
+                &k5,
+                &run(),
+                SITE
+            ),
             Err(WireError::NotSealed)
         );
         // A tag moved to another session does not verify there.
         let mut moved = bytes.clone();
         let at = moved.len() - 2 * (8 + TAG_LEN);
         moved[at..at + 8].copy_from_slice(&7u64.to_le_bytes());
-        assert_eq!(unseal(&moved, SessionId(7), &k6), Err(WireError::BadTag));
-        // Handshake answers are never sealed contents.
-        let reject = seal(&SiteToRemote::Reject("no".into()), [(SessionId(5), &k5)]);
         assert_eq!(
-            unseal(&reject, SessionId(5), &k5),
+            unseal(&moved, SessionId(7), &k6, &run(), SITE),
+            Err(WireError::BadTag)
+        );
+        // The message is not in the clear in the seal, and a session whose Accept carried
+        // another run key (or none) cannot read it, though its tag holds.
+        let clear = encode_site_to_remote(&probe);
+        assert!(!bytes.windows(clear.len()).any(|w| w == clear));
+        assert_eq!(
+            unseal(
+                &bytes,
+                SessionId(5),
+                &k5,
+                &crate::secret::RunKey([1; 32]),
+                SITE
+            ),
+            Err(WireError::Secret(crate::secret::SecretError::Decrypt))
+        );
+        assert_eq!(
+            unseal(&bytes, SessionId(5), &k5, &run(), "another-site"),
+            Err(WireError::Secret(crate::secret::SecretError::Decrypt))
+        );
+        // Handshake answers are never sealed contents.
+        let reject = seal(
+            &SiteToRemote::Reject("no".into()),
+            [(SessionId(5), &k5)],
+            &mut sealer(),
+        );
+        assert_eq!(
+            unseal(&reject, SessionId(5), &k5, &run(), SITE),
             Err(WireError::InvalidField("sealed message"))
         );
     }
@@ -728,10 +810,13 @@ mod tests {
             ],
         };
         let msg = SiteToRemote::Scene(Box::new(scene.clone()));
-        let sealed = seal(&msg, [(SessionId(5), &k)]);
-        assert_eq!(unseal(&sealed, SessionId(5), &k), Ok(msg.clone()));
+        let sealed = seal(&msg, [(SessionId(5), &k)], &mut sealer());
         assert_eq!(
-            unseal(&encode_site_to_remote(&msg), SessionId(5), &k),
+            unseal(&sealed, SessionId(5), &k, &run(), SITE),
+            Ok(msg.clone())
+        );
+        assert_eq!(
+            unseal(&encode_site_to_remote(&msg), SessionId(5), &k, &run(), SITE),
             Err(WireError::NotSealed)
         );
         // Sealed by the site but not a scene it could have made: refused on decoding.
@@ -764,9 +849,13 @@ mod tests {
             bad_plane,
             bad_rotation,
         ] {
-            let b = seal(&SiteToRemote::Scene(Box::new(bad)), [(SessionId(5), &k)]);
+            let b = seal(
+                &SiteToRemote::Scene(Box::new(bad)),
+                [(SessionId(5), &k)],
+                &mut sealer(),
+            );
             assert_eq!(
-                unseal(&b, SessionId(5), &k),
+                unseal(&b, SessionId(5), &k, &run(), SITE),
                 Err(WireError::InvalidField("scene"))
             );
         }
@@ -785,7 +874,16 @@ mod tests {
         let all: Vec<_> = (0..MAX_SEALED_FOR as u64)
             .map(|s| (SessionId(s), &k))
             .collect();
-        assert_eq!(unseal(&seal(&msg, all), SessionId(5), &k), Ok(msg));
+        assert_eq!(
+            unseal(
+                &seal(&msg, all, &mut sealer()),
+                SessionId(5),
+                &k,
+                &run(),
+                SITE
+            ),
+            Ok(msg)
+        );
     }
 
     #[test]
@@ -815,8 +913,8 @@ mod tests {
         let all: Vec<_> = (0..MAX_SEALED_FOR as u64)
             .map(|s| (SessionId(s), &k))
             .collect();
-        let sealed = seal(&relayed, all);
-        assert_eq!(unseal(&sealed, SessionId(5), &k), Ok(relayed));
+        let sealed = seal(&relayed, all, &mut sealer());
+        assert_eq!(unseal(&sealed, SessionId(5), &k, &run(), SITE), Ok(relayed));
         // A relayed message the site could not have made (a point outside the image) is refused.
         let bad = SiteToRemote::Proctor(Box::new(Relayed {
             seq: 1,
@@ -830,7 +928,7 @@ mod tests {
             },
         }));
         assert_eq!(
-            unseal(&seal(&bad, [(SessionId(5), &k)]), SessionId(5), &k),
+            sealed_and_opened(&bad, &k),
             Err(WireError::InvalidField("proctor message"))
         );
     }
@@ -868,8 +966,8 @@ mod tests {
         let all: Vec<_> = (0..MAX_SEALED_FOR as u64)
             .map(|s| (SessionId(s), &k))
             .collect();
-        let sealed = seal(&roster, all);
-        assert_eq!(unseal(&sealed, SessionId(7), &k), Ok(roster));
+        let sealed = seal(&roster, all, &mut sealer());
+        assert_eq!(unseal(&sealed, SessionId(7), &k, &run(), SITE), Ok(roster));
         // A name longer than a session's, or a figure that is not a number, is refused.
         let mut bad = participant(0);
         bad.rtt_ms = Some(f32::NAN);
@@ -878,7 +976,7 @@ mod tests {
             participants: vec![bad],
         }));
         assert_eq!(
-            unseal(&seal(&bad, [(SessionId(5), &k)]), SessionId(5), &k),
+            sealed_and_opened(&bad, &k),
             Err(WireError::InvalidField("roster"))
         );
         let mut long = participant(0);
@@ -887,6 +985,6 @@ mod tests {
             site_time_ns: 1,
             participants: vec![long],
         }));
-        assert!(unseal(&seal(&long, [(SessionId(5), &k)]), SessionId(5), &k).is_err());
+        assert!(sealed_and_opened(&long, &k).is_err());
     }
 }

@@ -282,7 +282,7 @@ impl CommandLoop {
         self.echo = EchoRtt::new();
         self.roster_timed = None;
         if let Ok(mut c) = self.current.write() {
-            *c = Current::of(est);
+            *c = Current::of(est, &self.space);
         }
         // Nor may the old session's scene judge the new verdict or draw the new site: a
         // restarted site may publish another policy, arm and keep-out volumes.

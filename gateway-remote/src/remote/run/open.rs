@@ -138,7 +138,7 @@ impl CommandLoop {
             handshake_time,
         } = connect(&config, &site_name)?;
         let session = first.session;
-        let current = Arc::new(RwLock::new(Current::of(&first)));
+        let current = Arc::new(RwLock::new(Current::of(&first, &space)));
         let downlink = Downlink::new(current.clone());
         let token = Some(alive_token(&z, &space, session)?);
         let up = Arc::new(gateway_link::zenoh_config::control_publisher(

@@ -83,6 +83,9 @@ pub struct Wiring {
     /// This run's stream of what the site signs once for every observer (random per run;
     /// every Accept names it: `protocol::signed`).
     pub signed_stream: u64,
+    /// What encrypts the messages sealed per session under this run's key (every Accept
+    /// carries the key: `gateway_core::secret`).
+    pub sealer: gateway_core::secret::Sealer,
 }
 
 /// What the loop shares with the fluoroscopy relay's thread.
@@ -456,7 +459,7 @@ impl ControlLoop {
                 t1_ns: p.t1.as_nanos(),
             });
             // Sealed for the authority holder alone: no other console can answer it.
-            if let Some(sealed) = self.gate.seal_for(session, &msg) {
+            if let Some(sealed) = self.gate.seal_for(session, &msg, &mut self.wiring.sealer) {
                 self.wiring.publisher.send(Outbound::Probe, sealed);
             }
         }

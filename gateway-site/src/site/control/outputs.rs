@@ -95,7 +95,9 @@ impl ControlLoop {
     pub(super) fn publish_to_all(&mut self, msg: SiteToRemote, sealed: Outbound, signed: Outbound) {
         let body = gateway_core::protocol::signed::body(self.signed_stream, &msg);
         self.wiring.publisher.send(signed, body);
-        let bytes = self.gate.seal_for_all_but_observers(&msg);
+        let bytes = self
+            .gate
+            .seal_for_all_but_observers(&msg, &mut self.wiring.sealer);
         self.wiring.publisher.send(sealed, bytes);
     }
 
