@@ -546,7 +546,7 @@ mod tests {
         }
     }
 
-    /// The run's key for routed frames.
+    /// The site's run key in these tests.
     fn frames() -> RunKey {
         RunKey([7; 32])
     }
@@ -607,7 +607,7 @@ mod tests {
         // One key per direction.
         assert_eq!(at_remote.down_key, at_site.down_key);
         assert_ne!(at_site.key, at_site.down_key);
-        // The run's frame key reached the console, and only as a sealed box: not in the
+        // The run key reached the console, and only as a sealed box: not in the
         // Accept in the clear.
         assert_eq!(
             (&at_remote.run_key, &at_site.run_key),
@@ -641,7 +641,7 @@ mod tests {
         let genuine = fake.clone();
         fake.certificate = op.cert_der().to_vec();
         assert!(client2.finish(&fake, &ca, unix_now()).is_err());
-        // The frame key's box is bound to its own handshake: one byte changed, or the box of
+        // The run key's box is bound to its own handshake: one byte changed, or the box of
         // another session's Accept, and the console refuses the Accept.
         for moved in [
             {

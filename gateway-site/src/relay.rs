@@ -75,7 +75,7 @@ pub struct RelayIo {
     pub fanout: Option<Fanout>,
 }
 
-/// Every frame once on zenoh, encrypted with this run's frame key and signed by the site, for
+/// Every frame once on zenoh, encrypted under this run's key and signed by the site, for
 /// the consoles that take their video through the routers (issue #18,
 /// `gateway_core::fluoro::sealed`): the router copies it to each of them, and only the sessions
 /// the site admitted hold the key to read it (issue #13, `gateway_core::secret`).
@@ -86,7 +86,7 @@ pub struct Fanout {
     pub signer: Arc<certs::session::Signer>,
     /// The site's key name (bound into every signature and every encryption).
     pub key_name: String,
-    /// This run's frame key ([`random_run_key`]), which every Accept carries for its session.
+    /// This run's key ([`random_run_key`]), which every Accept carries for its session.
     pub run_key: Arc<gateway_core::secret::RunKey>,
     /// For each frame's nonce.
     pub rng: ring::rand::SystemRandom,
@@ -194,14 +194,14 @@ pub struct AdaptationChange {
     pub window: Window,
 }
 
-/// A frame key for this run of the site: 32 bytes from the system's generator (a site that has
-/// none does not start).
+/// A key for this run of the site (`gateway_core::secret`): 32 bytes from the system's
+/// generator (a site that has none does not start).
 pub fn random_run_key() -> anyhow::Result<gateway_core::secret::RunKey> {
     use ring::rand::SecureRandom;
     let mut key = gateway_core::secret::RunKey([0; 32]);
     ring::rand::SystemRandom::new()
         .fill(&mut key.0)
-        .map_err(|_| anyhow::anyhow!("no randomness for the frame key"))?;
+        .map_err(|_| anyhow::anyhow!("no randomness for the run key"))?;
     Ok(key)
 }
 

@@ -1,18 +1,18 @@
 //! Fluoroscopy through the routers (`--video zenoh`, issue #18): the frames the site publishes
-//! once on its `fluoro` key, encrypted with its run's frame key and signed with its
-//! certificate's key, which a router copies to every console that subscribes, so the site's
+//! once on its `fluoro` key, encrypted under its run key and signed with its certificate's
+//! key, which a router copies to every console that subscribes, so the site's
 //! uplink does not grow with the observers.
 //!
 //! Nothing is shown unless it is the site's: every message is checked with the public key of
 //! the certificate whose Accept this console verified, for the key space it hand-shook in
-//! (`gateway_core::fluoro::sealed::open`), then decrypted with the frame key that Accept
-//! carried for this session (`gateway_core::secret::decrypt`: a certificate the site
-//! did not admit, revoked for one, holds no key and reads nothing), and only frames of the stream the site's latest
-//! scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
+//! (`gateway_core::fluoro::sealed::open`), then decrypted with the run key that Accept carried
+//! for this session (`gateway_core::secret::decrypt`: a certificate the site did not admit,
+//! revoked for one, holds no key and reads nothing), and only frames of the stream the site's
+//! latest scene names pass (`sealed::Binding`: a router replaying an earlier run's frames is
 //! refused). What passes goes to the same [`FrameIngest`] as the direct link's frames (the
 //! viewer's latest-wins slots). The check (a SHA-256 over the frame and an ECDSA verification,
-//! about a millisecond for a 200 kB frame, then AES-256-GCM) runs on a thread of its own, not in zenoh's callback,
-//! behind a queue of [`QUEUE`] messages; a message that finds it full is counted and dropped.
+//! about a millisecond for a 200 kB frame, then AES-256-GCM) runs on a thread of its own, not
+//! in zenoh's callback, behind a queue of [`QUEUE`] messages; a message that finds it full is counted and dropped.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -140,8 +140,8 @@ pub(crate) struct Current {
     /// The site's public key (its certificate's, from the Accept verified): the frames it signs
     /// for the routers are checked with it.
     pub(crate) site_key: Arc<Vec<u8>>,
-    /// The site's key for the frames it publishes through the routers, from the Accept (only
-    /// the sessions the site admits have it: `gateway_core::secret`).
+    /// The site's run key, from the Accept: everything the site publishes on `down/**` is
+    /// encrypted under it (only the sessions the site admits have it: `gateway_core::secret`).
     pub(crate) run_key: Arc<gateway_core::secret::RunKey>,
     /// The site's key name (the space this console hand-shook in): bound into what the site
     /// encrypts, signs and seals.

@@ -47,8 +47,8 @@ pub struct Handshakes {
     /// This run's stream of what the site signs once for every observer, named in every
     /// Accept.
     pub signed_stream: u64,
-    /// This run's key for the frames published through the routers: each Accept carries it,
-    /// sealed for its session alone (`certs::session`).
+    /// This run's key, under which the site encrypts everything it publishes on `down/**`:
+    /// each Accept carries it, sealed for its session alone (`certs::session`).
     pub run_key: Arc<gateway_core::secret::RunKey>,
 }
 

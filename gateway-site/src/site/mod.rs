@@ -252,10 +252,12 @@ pub fn run(config: SiteConfig, io: SiteIo) -> anyhow::Result<SiteReport> {
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
 
-    // Every frame once on zenoh, encrypted for the admitted sessions and signed, for the
-    // consoles whose video comes through the routers (issues #18, #13); below everything else
-    // at a router, dropped rather than queued. The key is this run's, given only in Accepts.
+    // This run's key: everything published on `down/**` is encrypted under it, and only the
+    // Accepts carry it (issue #13, `gateway_core::secret`).
     let run_key = Arc::new(crate::relay::random_run_key()?);
+    // Every frame once on zenoh, encrypted and signed, for the consoles whose video comes
+    // through the routers (issue #18); below everything else at a router, dropped rather than
+    // queued.
     let fanout = if config.file.fluoro.enabled && config.file.fluoro.fanout {
         Some(crate::relay::Fanout {
             publisher: z
