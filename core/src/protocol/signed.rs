@@ -16,18 +16,15 @@
 //! | 4 | version 1 |
 //! | 5 | signature length `n` |
 //! | 6 … 6+n | ECDSA P-256 SHA-256 signature, ASN.1 DER, over the label `TSG-DOWN-1`, the site's key name and the rest |
-//! | 6+n … | the body, encrypted under the run key ([`crate::secret`], [`Purpose::Signed`]) |
+//! | 6+n … 14+n | the stream, `u64` little-endian (random per run of the site) |
+//! | 14+n … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Scene`, `Roster` or `Proctor`), encrypted under the run key ([`crate::secret`], [`Purpose::Signed`]) |
 //!
-//! The body, once decrypted:
-//!
-//! | bytes | field |
-//! |---|---|
-//! | 0–7 | the stream, `u64` little-endian (random per run of the site) |
-//! | 8 … | the message ([`super::wire::encode_site_to_remote`] of a `State`, `Scene`, `Roster` or `Proctor`) |
-//!
-//! The site signs the envelope, so a console checks the signature before it decrypts; only a
-//! session the site admitted has the run key (its Accept carried it), so an observer
-//! certificate the site revoked, which a router still lets subscribe, reads nothing.
+//! The site signs the stream and the envelope, so a console checks the signature before it
+//! decrypts; only a session the site admitted has the run key (its Accept carried it), so an
+//! observer certificate the site revoked, which a router still lets subscribe, reads nothing.
+//! The stream stays in the clear (every Accept names it anyway) so that a message of another
+//! run of the site, which has another run key, is refused as of another run before any
+//! decryption, never counted as a forgery.
 //!
 //! A signature says who made a message, not when, nor for which run of the site or for which
 //! session: a router could replay the messages of an earlier run, whose numbers may be higher
@@ -137,32 +134,41 @@ pub fn seal(signature: &[u8], body: &[u8]) -> Result<Vec<u8>, Refusal> {
     sealed::seal_with(MAGIC, signature, body).map_err(Refusal::Seal)
 }
 
-/// The body ([`body`]) encrypted under this run's key with `nonce` (random: the site's shell
-/// draws it), for the site named `site`: what the site signs ([`digest`]).
+/// The body ([`body`]) with its message encrypted under this run's key with `nonce` (random:
+/// the site's shell draws it), for the site named `site`: what the site signs ([`digest`]).
 pub fn encrypt(run: &RunKey, site: &str, nonce: [u8; secret::NONCE_LEN], body: &[u8]) -> Vec<u8> {
-    secret::encrypt(run, Purpose::Signed, site, nonce, body)
+    let (stream, msg) = body.split_at(body.len().min(8));
+    [
+        stream,
+        &secret::encrypt(run, Purpose::Signed, site, nonce, msg),
+    ]
+    .concat()
 }
 
 /// Check `bytes` from the site named `site`, whose certificate's public key is `public_key`,
-/// and decrypt them with the run key `run` from this session's Accept: the stream and message
-/// if the site signed them (whether to believe it is [`Binding`]'s). Stateless, so that a
-/// console checks signatures without holding a lock.
+/// for a session whose Accept named the stream `accepted` and carried the run key `run`: the
+/// stream and message if the site signed them for that run (whether to believe it is
+/// [`Binding`]'s). A message of another run is [`Refusal::Unbound`] before any decryption.
+/// Stateless, so that a console checks signatures without holding a lock.
 pub fn open(
     bytes: &[u8],
     site: &str,
     public_key: &[u8],
-    run: &RunKey,
+    (accepted, run): (u64, &RunKey),
 ) -> Result<(u64, SiteToRemote), Refusal> {
-    let envelope =
-        sealed::open_with(MAGIC, LABEL, bytes, site, public_key).map_err(Refusal::Seal)?;
-    let body = secret::decrypt(run, Purpose::Signed, site, envelope)
+    let body = sealed::open_with(MAGIC, LABEL, bytes, site, public_key).map_err(Refusal::Seal)?;
+    let (stream, envelope) = body.split_first_chunk::<8>().ok_or(Refusal::NotSignable)?;
+    let stream = u64::from_le_bytes(*stream);
+    if stream != accepted {
+        return Err(Refusal::Unbound);
+    }
+    let msg = secret::decrypt(run, Purpose::Signed, site, envelope)
         .map_err(|e| Refusal::Seal(e.into()))?;
-    let (stream, msg) = body.split_first_chunk::<8>().ok_or(Refusal::NotSignable)?;
-    let msg = wire::decode_site_to_remote(msg).map_err(|_| Refusal::NotSignable)?;
+    let msg = wire::decode_site_to_remote(&msg).map_err(|_| Refusal::NotSignable)?;
     if Kind::of(&msg).is_none() {
         return Err(Refusal::NotSignable);
     }
-    Ok((u64::from_le_bytes(*stream), msg))
+    Ok((stream, msg))
 }
 
 /// Which signed messages an observer believes: of the stream its session's Accept named, and
@@ -264,7 +270,7 @@ mod tests {
         site: &str,
         pk: &[u8],
     ) -> Result<SiteToRemote, Refusal> {
-        let (stream, msg) = open(bytes, site, pk, &run())?;
+        let (stream, msg) = open(bytes, site, pk, (accepted, &run()))?;
         b.admit(accepted, stream, &msg)?;
         Ok(msg)
     }
@@ -338,6 +344,14 @@ mod tests {
             Err(Refusal::Unbound)
         );
         assert!(!Refusal::Unbound.forged() && !Refusal::Old.forged());
+        // The restarted site's own messages (its new stream, its new run key) reaching a
+        // console still on the old session: of another run, not forged, though they do not
+        // decrypt with the old key.
+        let new_run = signed_body(&site, "a", &RunKey([8; 32]), &body(8, &st(2)));
+        assert_eq!(
+            refused(believe(&mut b, 7, &new_run, "a", pk)),
+            Err(("unbound_stream", false))
+        );
         assert_eq!(
             believe(&mut b, 8, &signed(&site, "a", 8, &st(1)), "a", pk),
             Ok(st(1))
@@ -350,7 +364,7 @@ mod tests {
         let pk = site.public_key().as_ref();
         for bytes in [&b""[..], b"TSGD", b"TSGD\x01\x00", b"TSGS\x01\x01x"] {
             assert!(matches!(
-                open(bytes, "a", pk, &run()),
+                open(bytes, "a", pk, (1, &run())),
                 Err(Refusal::Seal(_))
             ));
         }
@@ -361,13 +375,26 @@ mod tests {
             id: 1,
             t1_ns: 1,
         }));
+        let short = seal(
+            site.sign(&SystemRandom::new(), &digest("a", &[1; 4]))
+                .unwrap()
+                .as_ref(),
+            &[1; 4],
+        )
+        .unwrap();
+        assert_eq!(
+            open(&short, "a", pk, (1, &run())),
+            Err(Refusal::NotSignable)
+        );
         for body in [
-            vec![1u8; 4],
             [1u64.to_le_bytes().to_vec(), b"junk".to_vec()].concat(),
             [1u64.to_le_bytes().to_vec(), probe].concat(),
         ] {
             let bytes = signed_body(&site, "a", &run(), &body);
-            assert_eq!(open(&bytes, "a", pk, &run()), Err(Refusal::NotSignable));
+            assert_eq!(
+                open(&bytes, "a", pk, (1, &run())),
+                Err(Refusal::NotSignable)
+            );
         }
         assert!(seal(&[1; 73], b"x").is_err());
     }

@@ -146,16 +146,14 @@ impl Downlink {
         };
         // The signature is checked without a lock held (46 µs here); the age before the
         // order, so a message too old to show never becomes the newest of its kind.
-        let admitted = signed::open(bytes, site, &key, &run).and_then(|(stream, msg)| {
-            if stream != accepted {
-                return Err(signed::Refusal::Unbound);
-            }
-            let Some(msg) = self.young(msg, clock) else {
-                return Ok(None);
-            };
-            let mut b = self.binding.lock().map_err(|_| signed::Refusal::Unbound)?;
-            b.admit(accepted, stream, &msg).map(|()| Some(msg))
-        });
+        let admitted =
+            signed::open(bytes, site, &key, (accepted, &run)).and_then(|(stream, msg)| {
+                let Some(msg) = self.young(msg, clock) else {
+                    return Ok(None);
+                };
+                let mut b = self.binding.lock().map_err(|_| signed::Refusal::Unbound)?;
+                b.admit(accepted, stream, &msg).map(|()| Some(msg))
+            });
         match admitted {
             Ok(msg) => msg,
             Err(e) => {
