@@ -47,16 +47,21 @@ impl Key {
 
 const T0: u64 = 1_800_000_000_000_000_000;
 
-/// A closed recording of `n` tick-like messages with a checkpoint every `every` messages.
-fn recording(key: &Key, n: u64, every: u64) -> Vec<u8> {
-    let mut w = RecordWriter::create(
+/// A site recording in memory, its header written, signed by `key`.
+fn writer(key: &Key) -> RecordWriter<Cursor<Vec<u8>>> {
+    RecordWriter::create(
         Cursor::new(Vec::new()),
         [7u8; 16],
         &schema::SITE_CHANNELS,
         &key.header(),
         T0,
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// A closed recording of `n` tick-like messages with a checkpoint every `every` messages.
+fn recording(key: &Key, n: u64, every: u64) -> Vec<u8> {
+    let mut w = writer(key);
     for i in 0..n {
         let t = T0 + i * 2_000_000;
         let topic = if i % 10 == 3 {
@@ -421,40 +426,227 @@ fn replay_reports_an_altered_decision_and_a_missing_event() {
 }
 
 /// The allocator of this test binary, which can say the largest single allocation a closure
-/// made on its own thread.
+/// made on its own thread, and the most it held at once.
 struct Watching;
 
+/// What the watched thread allocated: the largest single allocation, the bytes it holds now
+/// (less what it freed of what it held before) and the most at once.
+#[derive(Clone, Copy)]
+struct Watch {
+    on: bool,
+    largest: usize,
+    held: isize,
+    most: isize,
+}
+
 thread_local! {
-    static WATCH: std::cell::Cell<(bool, usize)> = const { std::cell::Cell::new((false, 0)) };
+    static WATCH: std::cell::Cell<Watch> = const {
+        std::cell::Cell::new(Watch { on: false, largest: 0, held: 0, most: 0 })
+    };
 }
 
 unsafe impl std::alloc::GlobalAlloc for Watching {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
         let _ = WATCH.try_with(|w| {
-            let (on, largest) = w.get();
-            if on {
-                w.set((on, largest.max(layout.size())));
+            let mut now = w.get();
+            if now.on {
+                now.largest = now.largest.max(layout.size());
+                now.held += layout.size() as isize;
+                now.most = now.most.max(now.held);
+                w.set(now);
             }
         });
         unsafe { std::alloc::System.alloc(layout) }
     }
 
+    // `realloc` is the trait's own: an alloc, a copy and a dealloc, both counted here.
     unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        let _ = WATCH.try_with(|w| {
+            let mut now = w.get();
+            if now.on {
+                now.held -= layout.size() as isize;
+                w.set(now);
+            }
+        });
         unsafe { std::alloc::System.dealloc(ptr, layout) }
     }
+}
+
+/// What `f` allocated on this thread: (the largest single allocation, the most held at once).
+fn watch(f: impl FnOnce()) -> (usize, usize) {
+    let off = Watch {
+        on: false,
+        largest: 0,
+        held: 0,
+        most: 0,
+    };
+    WATCH.with(|w| w.set(Watch { on: true, ..off }));
+    f();
+    WATCH.with(|w| {
+        let seen = w.get();
+        w.set(off);
+        (seen.largest, seen.most.max(0) as usize)
+    })
 }
 
 #[global_allocator]
 static ALLOCATOR: Watching = Watching;
 
 fn largest_allocation(f: impl FnOnce()) -> usize {
-    WATCH.with(|w| w.set((true, 0)));
-    f();
-    WATCH.with(|w| {
-        let (_, largest) = w.get();
-        w.set((false, 0));
-        largest
+    watch(f).0
+}
+
+/// A closed recording of `mib` MiB of incompressible messages of 1 MiB (images, as far as
+/// zstd is concerned), a checkpoint every 4, as the recorder closes a chunk at 1 s or 8 MiB.
+fn image_recording(key: &Key, mib: u64) -> Vec<u8> {
+    let mut w = writer(key);
+    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut image = vec![0u8; 1 << 20];
+    for i in 0..mib {
+        for b in image.chunks_mut(8) {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            b.copy_from_slice(&x.to_le_bytes()[..b.len()]);
+        }
+        let t = T0 + i * 66_000_000;
+        w.write(topics::SITE_FLUORO_A, t, &image).unwrap();
+        if (i + 1) % 4 == 0 {
+            w.checkpoint(t, &|m| key.sign(m)).unwrap();
+        }
+    }
+    w.finish(T0 + mib * 66_000_000, &|m| key.sign(m))
+        .unwrap()
+        .into_inner()
+}
+
+/// `record verify`, `info` and `replay` read a recording as they go (issue #13, defect 6: they
+/// read the whole file into memory, and a day's recording is tens of GB of images). Measured as
+/// a ratio in the same run: what verifying holds at once for a file ten times larger, against
+/// the smaller one, and against `scan`, which keeps every message as verify did before.
+#[test]
+fn verifying_holds_a_chunk_at_a_time_whatever_the_files_size() {
+    let key = Key::new();
+    let small = image_recording(&key, 16);
+    let big = image_recording(&key, 160);
+    let verify = |buf: &[u8]| {
+        watch(|| {
+            let v = record::verify_from(buf);
+            assert_eq!(v.integrity, Integrity::Intact, "{}", v.detail);
+            assert_eq!(v.verified_messages, 1 + buf.len() as u64 / (1 << 20));
+        })
+        .1
+    };
+    let (held_small, held_big) = (verify(&small), verify(&big));
+    let held_info = watch(|| {
+        let info = record::info_from(&big[..]);
+        assert_eq!(info.topics[topics::SITE_FLUORO_A].messages, 160);
     })
+    .1;
+    let held_scan = watch(|| assert!(record::scan(&big).closed)).1;
+    let mib = |n: usize| n as f64 / f64::from(1 << 20);
+    eprintln!(
+        "held at once: verify {:.1} MiB of a {:.0} MiB file, {:.1} MiB of a {:.0} MiB one \
+         (x{:.2}); info {:.1} MiB; scan {:.1} MiB",
+        mib(held_small),
+        mib(small.len()),
+        mib(held_big),
+        mib(big.len()),
+        held_big as f64 / held_small as f64,
+        mib(held_info),
+        mib(held_scan),
+    );
+    // The measure sees what is held: scan keeps every message of the file.
+    assert!(
+        held_scan as f64 >= 0.95 * big.len() as f64,
+        "scan held {held_scan}"
+    );
+    // Ten times the file, the same memory: a chunk and the reader's buffer, not the file.
+    assert!(
+        held_big as f64 <= 1.25 * held_small as f64,
+        "verify held {held_big} for {} bytes, {held_small} for {}",
+        big.len(),
+        small.len()
+    );
+    assert!(held_big < big.len() / 8 && held_info < big.len() / 8);
+}
+
+/// A source that gives a few bytes at a time (as a pipe or a slow disk may), or fails part way.
+struct Trickle<'a> {
+    buf: &'a [u8],
+    at: usize,
+    fail_at: usize,
+}
+
+impl std::io::Read for Trickle<'_> {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        if self.at >= self.fail_at {
+            return Err(std::io::Error::other("the disk went away"));
+        }
+        let n = (1 + self.at % 13)
+            .min(out.len())
+            .min(self.buf.len() - self.at)
+            .min(self.fail_at - self.at);
+        out[..n].copy_from_slice(&self.buf[self.at..self.at + n]);
+        self.at += n;
+        Ok(n)
+    }
+}
+
+#[test]
+fn reading_a_few_bytes_at_a_time_concludes_what_the_whole_file_does_and_a_failing_disk_is_said() {
+    let key = Key::new();
+    let full = recording(&key, 600, 50);
+    let cut = &full[..data_end(&full) * 3 / 5];
+    let mut flipped = full.clone();
+    flipped[full.len() / 2] ^= 0x20;
+    for (what, buf) in [("closed", &full[..]), ("cut", cut), ("flipped", &flipped)] {
+        let trickle = || Trickle {
+            buf,
+            at: 0,
+            fail_at: usize::MAX,
+        };
+        let whole = record::scan(buf);
+        let mut messages = Vec::new();
+        let end = record::read(trickle(), |item| {
+            if let record::Item::Message(_, m) = item {
+                messages.push(m);
+            }
+            std::ops::ControlFlow::Continue(())
+        });
+        assert_eq!(messages, whole.messages, "{what}");
+        assert_eq!(
+            (&end.error, end.closed),
+            (&whole.error, whole.closed),
+            "{what}"
+        );
+        let (a, b) = (record::verify(buf), record::verify_from(trickle()));
+        assert_eq!(
+            (a.integrity, a.verified_messages, &a.detail),
+            (b.integrity, b.verified_messages, &b.detail),
+            "{what}"
+        );
+    }
+    assert!(record::scan(&full).closed && !record::scan(cut).closed);
+    assert_eq!(record::verify(&flipped).integrity, Integrity::Altered);
+    // A disk that fails half way: what was checkpointed before is authentic, and the report
+    // says the file could not be read, not that it was cut or altered.
+    let v = record::verify_from(Trickle {
+        buf: &full,
+        at: 0,
+        fail_at: full.len() / 2,
+    });
+    assert_eq!(v.integrity, Integrity::Truncated, "{}", v.detail);
+    assert!(
+        v.detail.contains("reading the file: the disk went away"),
+        "{}",
+        v.detail
+    );
+    assert!(
+        v.verified_messages > 50 && v.verified_messages < 601,
+        "{}",
+        v.detail
+    );
 }
 
 /// What the fuzzer found (`core/fuzz`, target `recording`): a file with an uncompressed chunk

@@ -4,9 +4,12 @@
 //! replay diverged; 2 bad usage or an unreadable file; 3 (verify) truncated — authentic up to its
 //! last checkpoint, nothing after it.
 
+use std::collections::BTreeSet;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use gateway_core::gate::Digest;
 use gateway_core::record::journal::{Entry, Replay, ReplayReport};
 use gateway_core::record::{self, topics, Integrity};
 use gateway_core::supervisor::Supervisor;
@@ -22,13 +25,18 @@ pub enum RecordCommand {
         file: PathBuf,
     },
     /// Check the hash chain and signatures; with `--ca`, also that the signer's certificate was
-    /// issued by that CA (without it, only self-consistency is checked).
+    /// issued by that CA for the recording's gateway and was valid from the recording's start to
+    /// its last signed checkpoint (without it, only self-consistency is checked).
     Verify {
         /// The recording.
         file: PathBuf,
         /// The CA certificate (PEM) the signer's certificate must chain to.
         #[arg(long)]
         ca: Option<PathBuf>,
+        /// The site's configuration file: a signer whose certificate its
+        /// `network.revoked_certificates` lists is not trusted.
+        #[arg(long, requires = "ca")]
+        config: Option<PathBuf>,
     },
     /// Rewrite a truncated recording (after a crash) into a valid, closed file.
     Recover {
@@ -63,19 +71,20 @@ pub fn run(cmd: &RecordCommand) -> ExitCode {
         | RecordCommand::Export { file, .. }
         | RecordCommand::Replay { file } => file,
     };
-    let buf = match std::fs::read(path) {
-        Ok(b) => b,
+    // Read as it goes, never whole: a day's recording is tens of GB of images (issue #13).
+    let file = match std::fs::File::open(path) {
+        Ok(f) => f,
         Err(e) => {
             eprintln!("error: {}: {e}", path.display());
             return ExitCode::from(2);
         }
     };
     match cmd {
-        RecordCommand::Info { .. } => print_json(&record::info(&buf), ExitCode::SUCCESS),
-        RecordCommand::Verify { ca, .. } => verify(&buf, ca.as_deref()),
-        RecordCommand::Recover { out, .. } => recover(&buf, out),
-        RecordCommand::Export { topic, .. } => export(&buf, topic),
-        RecordCommand::Replay { .. } => match replay(&buf) {
+        RecordCommand::Info { .. } => print_json(&record::info_from(file), ExitCode::SUCCESS),
+        RecordCommand::Verify { ca, config, .. } => verify(file, ca.as_deref(), config.as_deref()),
+        RecordCommand::Recover { out, .. } => recover(file, out),
+        RecordCommand::Export { topic, .. } => export(file, topic),
+        RecordCommand::Replay { .. } => match replay_from(file) {
             Ok(report) => {
                 let code = if report.diverged == 0 {
                     ExitCode::SUCCESS
@@ -111,20 +120,27 @@ struct VerifyOutput {
     verification: record::Verification,
     /// What was concluded about the signer's certificate.
     signer: String,
-    /// Whether the signer is trusted (issued by `--ca`, its key the signing key).
+    /// Whether the signer is trusted (issued by `--ca` for this gateway, valid over the
+    /// recording, not revoked in `--config`, its key the signing key).
     signer_trusted: Option<bool>,
+    /// The UNIX times (s) the certificate was checked at: the recording's start and its last
+    /// signed checkpoint. They are the writer's own clock, recorded and signed but not attested
+    /// by anyone else: a recording cannot prove when it was made, so one signed with a key
+    /// that later leaked can claim any time (the revocation list says which keys to doubt).
+    signer_checked_at_unix_s: Option<[i64; 2]>,
 }
 
-fn verify(buf: &[u8], ca: Option<&Path>) -> ExitCode {
-    let v = record::verify(buf);
+fn verify(src: impl std::io::Read, ca: Option<&Path>, config: Option<&Path>) -> ExitCode {
+    let v = record::verify_from(src);
+    let at = checked_at(&v);
     let (signer, trusted) = match ca {
         None => (
             "not checked (pass --ca to check the signer)".to_string(),
             None,
         ),
-        Some(ca) => match check_signer(&v, ca) {
+        Some(ca) => match revoked_in(config).and_then(|revoked| check_signer(&v, ca, &revoked)) {
             Ok(role) => (
-                format!("certificate of role {role} issued by the CA"),
+                format!("certificate of role {role} issued by the CA, valid over the recording"),
                 Some(true),
             ),
             Err(e) => (format!("NOT TRUSTED: {e}"), Some(false)),
@@ -140,26 +156,64 @@ fn verify(buf: &[u8], ca: Option<&Path>) -> ExitCode {
             verification: v,
             signer,
             signer_trusted: trusted,
+            signer_checked_at_unix_s: ca.map(|_| at),
         },
         code,
     )
 }
 
-fn check_signer(v: &record::Verification, ca: &Path) -> Result<String, String> {
+/// The certificates a site's configuration file revokes (none without one).
+fn revoked_in(config: Option<&Path>) -> Result<BTreeSet<Digest>, String> {
+    match config {
+        None => Ok(BTreeSet::new()),
+        Some(path) => SiteConfig::load(path)
+            .map(|c| c.policy().revoked)
+            .map_err(|e| format!("{}: {e}", path.display())),
+    }
+}
+
+/// When the signer's certificate must have been valid: from the recording's start to its last
+/// signed checkpoint (UNIX s; the start alone when nothing is signed).
+fn checked_at(v: &record::Verification) -> [i64; 2] {
+    let s = |ns: u64| (ns / 1_000_000_000) as i64;
+    [
+        s(v.started_unix_ns),
+        s(v.verified_until_ns.max(v.started_unix_ns)),
+    ]
+}
+
+fn check_signer(
+    v: &record::Verification,
+    ca: &Path,
+    revoked: &BTreeSet<Digest>,
+) -> Result<String, String> {
     let pem = std::fs::read_to_string(ca).map_err(|e| format!("{}: {e}", ca.display()))?;
     let ca_der = certs::pki::pem_to_der(&pem, "CERTIFICATE").map_err(|e| e.to_string())?;
-    // The certificate must have been valid when the recording was made.
-    let at = (v.started_unix_ns / 1_000_000_000) as i64;
     // Checked as what it is (the site's a server certificate, every other role's a client's),
     // then against the gateway the recording names.
     let usage = match certs::identity::role_of(&v.certificate) {
         Ok(certs::Role::Site) => certs::identity::Usage::Server,
         _ => certs::identity::Usage::Client,
     };
-    let peer = certs::identity::verify_peer(&v.certificate, &ca_der, at, usage)
-        .map_err(|e| e.to_string())?;
+    // The certificate must have been valid over everything its key signed: at the start and at
+    // the last checkpoint (before, only at the start: a recording that went on after its
+    // certificate expired verified; issue #13, defect 6).
+    let [start, until] = checked_at(v);
+    let valid_at = |at: i64, when: &str| {
+        certs::identity::verify_peer(&v.certificate, &ca_der, at, usage)
+            .map_err(|e| format!("{e} (at {at}, when the recording says it {when})"))
+    };
+    let peer = valid_at(start, "started")?;
+    valid_at(until, "last signed a checkpoint")?;
     if peer.public_key != v.public_key {
         return Err("the signing key is not the certificate's key".into());
+    }
+    if revoked.contains(&certs::identity::fingerprint(&v.certificate)) {
+        return Err(
+            "the signer's certificate is revoked in the site's configuration: what \
+                    its key signed cannot be told from what was forged with it after it leaked"
+                .into(),
+        );
     }
     // The signer's role must be the gateway's the recording says it is: any certificate of the
     // CA could otherwise sign a "site" recording (issue #13, defect 6).
@@ -178,7 +232,7 @@ fn check_signer(v: &record::Verification, ca: &Path) -> Result<String, String> {
     Ok(role.to_string())
 }
 
-fn recover(buf: &[u8], out: &Path) -> ExitCode {
+fn recover(src: impl std::io::Read, out: &Path) -> ExitCode {
     let file = match std::fs::File::create(out) {
         Ok(f) => f,
         Err(e) => {
@@ -186,7 +240,7 @@ fn recover(buf: &[u8], out: &Path) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    match record::recover(buf, std::io::BufWriter::new(file)) {
+    match record::recover_from(src, std::io::BufWriter::new(file)) {
         Ok((mut w, r)) => {
             if let Err(e) = std::io::Write::flush(&mut w) {
                 eprintln!("error: {}: {e}", out.display());
@@ -201,9 +255,9 @@ fn recover(buf: &[u8], out: &Path) -> ExitCode {
     }
 }
 
-fn export(buf: &[u8], only: &[String]) -> ExitCode {
+fn export(src: impl std::io::Read, only: &[String]) -> ExitCode {
     let mut out = std::io::BufWriter::new(std::io::stdout().lock());
-    match export_to(buf, only, &mut out) {
+    match export_to(src, only, &mut out) {
         Ok(None) => ExitCode::SUCCESS,
         Ok(Some(e)) => {
             eprintln!("warning: reading stopped early: {e}");
@@ -213,33 +267,30 @@ fn export(buf: &[u8], only: &[String]) -> ExitCode {
     }
 }
 
-/// `record export`'s JSON lines into `out`; says why reading stopped early, if it did.
+/// `record export`'s JSON lines into `out`, one message at a time; says why reading stopped
+/// early, if it did.
 fn export_to(
-    buf: &[u8],
+    src: impl std::io::Read,
     only: &[String],
     out: &mut impl std::io::Write,
 ) -> std::io::Result<Option<String>> {
-    let scan = record::scan(buf);
-    // The images are protobuf (`foxglove.CompressedImage`): printed in the schema's JSON form.
-    let images: Vec<&str> = scan
-        .channels
-        .iter()
-        .filter(|c| {
-            c.message_encoding == "protobuf"
-                && c.schema
-                    .as_ref()
-                    .is_some_and(|s| s.0 == "foxglove.CompressedImage")
-        })
-        .map(|c| c.topic.as_str())
-        .collect();
-    for m in &scan.messages {
+    let mut failed = None;
+    let end = record::read(src, |item| {
+        let record::Item::Message(channel, m) = item else {
+            return ControlFlow::Continue(());
+        };
         if !only.is_empty() && !only.contains(&m.topic) {
-            continue;
+            return ControlFlow::Continue(());
         }
-        let image = images
-            .contains(&m.topic.as_str())
-            .then(|| record::proto::CompressedImage::decode(&m.data).ok())
-            .flatten();
+        // The images are protobuf (`foxglove.CompressedImage`): printed in the schema's JSON
+        // form.
+        let image = (channel.message_encoding == "protobuf"
+            && channel
+                .schema
+                .as_ref()
+                .is_some_and(|s| s.0 == "foxglove.CompressedImage"))
+        .then(|| record::proto::CompressedImage::decode(&m.data).ok())
+        .flatten();
         let message: serde_json::Value = match image {
             Some(image) => image.to_json(),
             None => serde_json::from_slice(&m.data)
@@ -247,25 +298,71 @@ fn export_to(
         };
         let line =
             serde_json::json!({ "topic": m.topic, "log_time_ns": m.log_time, "message": message });
-        writeln!(out, "{line}")?;
+        match writeln!(out, "{line}") {
+            Ok(()) => ControlFlow::Continue(()),
+            Err(e) => {
+                failed = Some(e);
+                ControlFlow::Break(())
+            }
+        }
+    });
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(end.error),
     }
-    Ok(scan.error)
 }
 
 /// Replay a site recording (also used by the tests and the harness).
 pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
+    replay_from(buf)
+}
+
+/// [`replay`] from one reading of `src`: every message is verified and replayed in the same
+/// pass, so what is replayed is what was verified, whatever the file's size and even if it is
+/// changed while being read.
+pub fn replay_from(src: impl std::io::Read) -> Result<ReplayReport, String> {
+    let mut verifier = record::Verifier::new();
+    let mut replay: Option<Replay> = None;
+    let mut events = Vec::new();
+    let mut failed: Option<String> = None;
+    let end = record::read(src, |item| {
+        let record::Item::Message(_, m) = item else {
+            return ControlFlow::Continue(());
+        };
+        if verifier.message(&m).is_break() {
+            return ControlFlow::Break(());
+        }
+        // After a message that cannot be replayed, the file is still read to the end: an
+        // altered recording is reported as such, as `record verify` would.
+        if failed.is_none() {
+            let fed = match &mut replay {
+                None => start_replay(&m).map(|r| replay = Some(r)),
+                Some(r) => feed(r, &mut events, &m),
+            };
+            failed = fed.err();
+        }
+        ControlFlow::Continue(())
+    });
     // Only what the signatures cover is replayed: an altered file is refused, not re-derived
     // (issue #13: replay did not verify first). A truncated one replays up to its end.
-    let v = record::verify(buf);
-    if v.integrity == Integrity::Altered {
+    if verifier.finish(&end).integrity == Integrity::Altered {
         return Err("the recording is altered (`record verify` says where); not replayed".into());
     }
-    let scan = record::scan(buf);
-    let header: record::Header = scan
-        .messages
-        .first()
-        .filter(|m| m.topic == topics::SESSION)
-        .and_then(|m| serde_json::from_slice(&m.data).ok())
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    let mut r = replay.ok_or("no recording header")?;
+    for e in &events {
+        r.event(e);
+    }
+    Ok(r.finish())
+}
+
+/// The replay a site recording's header (its first message) describes.
+fn start_replay(first: &record::RecordedMessage) -> Result<Replay, String> {
+    let header: record::Header = (first.topic == topics::SESSION)
+        .then(|| serde_json::from_slice(&first.data).ok())
+        .flatten()
         .ok_or("no recording header")?;
     if header.gateway != "site" {
         return Err(format!(
@@ -295,33 +392,37 @@ pub fn replay(buf: &[u8]) -> Result<ReplayReport, String> {
     let q0 = gateway_core::kinematics::JointVector::from_column_slice(&q0);
     let gate = gateway_core::gate::Gate::with_policy(config.policy());
     let sup = Supervisor::new(config.settings, config.arm, q0, (drives0[0], drives0[1]));
-    let mut r = Replay::with_gate(gate, sup);
-    let entry_topics = [
-        topics::SITE_COMMAND,
-        topics::SITE_TICK,
-        topics::SITE_SESSION,
-        topics::SITE_STAFF,
-        topics::SITE_LATENCY,
-        topics::SITE_FRAME,
-        topics::SITE_GATE,
-        topics::SITE_PROCTOR,
-    ];
-    let mut events = Vec::new();
-    for m in &scan.messages {
-        if entry_topics.contains(&m.topic.as_str()) {
-            let entry: Entry = serde_json::from_slice(&m.data)
-                .map_err(|e| format!("{} at {}: {e}", m.topic, m.log_time))?;
-            r.entry(&entry);
-        } else if m.topic == topics::SITE_EVENT {
-            let v: serde_json::Value =
-                serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
-            events.push(v.get("event").cloned().unwrap_or_default());
-        }
+    Ok(Replay::with_gate(gate, sup))
+}
+
+/// The topics whose messages are journal entries.
+const ENTRY_TOPICS: [&str; 8] = [
+    topics::SITE_COMMAND,
+    topics::SITE_TICK,
+    topics::SITE_SESSION,
+    topics::SITE_STAFF,
+    topics::SITE_LATENCY,
+    topics::SITE_FRAME,
+    topics::SITE_GATE,
+    topics::SITE_PROCTOR,
+];
+
+/// One message after the header: a journal entry replayed now, or an event kept to compare at
+/// the end.
+fn feed(
+    r: &mut Replay,
+    events: &mut Vec<serde_json::Value>,
+    m: &record::RecordedMessage,
+) -> Result<(), String> {
+    if ENTRY_TOPICS.contains(&m.topic.as_str()) {
+        let entry: Entry = serde_json::from_slice(&m.data)
+            .map_err(|e| format!("{} at {}: {e}", m.topic, m.log_time))?;
+        r.entry(&entry);
+    } else if m.topic == topics::SITE_EVENT {
+        let v: serde_json::Value = serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
+        events.push(v.get("event").cloned().unwrap_or_default());
     }
-    for e in &events {
-        r.event(e);
-    }
-    Ok(r.finish())
+    Ok(())
 }
 
 #[cfg(test)]
@@ -359,7 +460,7 @@ mod tests {
             let buf = recording(&dir, &pki, gateway, identity);
             let v = record::verify(&buf);
             assert_eq!(v.integrity, Integrity::Intact, "{gateway} by {identity}");
-            check_signer(&v, &ca)
+            check_signer(&v, &ca, &BTreeSet::new())
         };
         assert_eq!(check("site", "site").unwrap(), "site");
         assert_eq!(check("remote", "operator").unwrap(), "operator");
@@ -406,7 +507,7 @@ mod tests {
             .unwrap()
             .into_inner();
         let mut out = Vec::new();
-        assert_eq!(export_to(&buf, &[], &mut out).unwrap(), None);
+        assert_eq!(export_to(&buf[..], &[], &mut out).unwrap(), None);
         let lines: Vec<serde_json::Value> = String::from_utf8(out)
             .unwrap()
             .lines()
@@ -437,7 +538,7 @@ mod tests {
         );
         // --topic keeps only that channel.
         let mut out = Vec::new();
-        export_to(&buf, &[topics::SITE_EVENT.to_string()], &mut out).unwrap();
+        export_to(&buf[..], &[topics::SITE_EVENT.to_string()], &mut out).unwrap();
         assert_eq!(String::from_utf8(out).unwrap().lines().count(), 1);
     }
 

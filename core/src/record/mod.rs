@@ -4,7 +4,8 @@
 //! JSON Schemas, and the fluoroscopy images in Foxglove's protobuf `CompressedImage` ([`proto`]),
 //! so that Foxglove and the `mcap` libraries read it. This module is still sans-IO:
 //! [`RecordWriter`] writes into a `Write + Seek` sink the caller hands in (a file the shell opened,
-//! or a `Vec` in tests), the readers take byte slices, and signing is a callback — the shells own
+//! or a `Vec` in tests), the readers take a `Read` source the same way ([`read`], one chunk held
+//! at a time) or a byte slice, and signing is a callback — the shells own
 //! files, threads, clocks and keys (see `gateway_link::recorder`).
 //!
 //! ## Integrity (docs/recording.md)

@@ -1,7 +1,8 @@
 //! Reading a recording: scan, verify, recover, info.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::{Seek, Write};
+use std::io::{Read, Seek, Write};
+use std::ops::ControlFlow;
 
 use ring::signature::{UnparsedPublicKey, ECDSA_P256_SHA256_ASN1};
 use serde::Serialize;
@@ -48,28 +49,140 @@ pub struct Scan {
 /// second and 8 MiB apart, so 64 MiB is far above anything a gateway writes.
 pub const RECORD_LENGTH_LIMIT: usize = 64 << 20;
 
-/// Read every message that can be read, in file order, stopping at the first damaged or missing
-/// record. Chunk CRCs are checked before any of a chunk's messages is used, and the data- and
-/// summary-section CRCs of a closed file are checked too.
+/// One thing read from a recording, in file order ([`read`]).
+#[derive(Debug)]
+pub enum Item<'a> {
+    /// A channel, the first time it is declared.
+    Channel(&'a ChannelInfo),
+    /// A message, with the channel it is on.
+    Message(&'a ChannelInfo, RecordedMessage),
+}
+
+/// How [`read`] ended.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct End {
+    /// The error that ended reading early, if any (a truncated or damaged file, or the source's
+    /// own read error).
+    pub error: Option<String>,
+    /// The file ends with a footer and the MCAP magic (it was closed). False when the visitor
+    /// stopped the reading or the source failed: the end was not reached.
+    pub closed: bool,
+}
+
+/// The most [`read`] asks of its source at a time. The reader's own hint can be a whole chunk;
+/// asking for at most this keeps what a damaged length field makes it allocate to what the file
+/// really holds.
+const READ_BLOCK: usize = 1 << 20;
+
+/// Read every message that can be read from `src`, in file order, handing each to `visit` as it
+/// comes, stopping at the first damaged or missing record or when `visit` breaks. Chunk CRCs are
+/// checked before any of a chunk's messages is used, and the data- and summary-section CRCs of a
+/// closed file are checked too.
 ///
-/// A file the `mcap` reader itself fails on stops the scan there like any damage, with what was
-/// read before it kept: fuzzing found that mcap 0.26's reader overflows a subtraction on an
+/// What is held at once is one record (a chunk, compressed and decompressed: at most 8 MiB as the
+/// writer closes them, [`RECORD_LENGTH_LIMIT`] at most for any file), the channels, and the
+/// file's first and last bytes, whatever the file's size: `record verify` of a day's recording
+/// (tens of GB of images) no longer reads it into memory (issue #13, defect 6;
+/// `core/tests/record_memory.rs` measures it). After an error the rest of `src` is still read,
+/// without parsing, to learn whether the file was closed, so a file damaged inside is told from
+/// one cut short.
+///
+/// A file the `mcap` reader itself fails on stops the reading there like any damage, with what
+/// was read before it kept: fuzzing found that mcap 0.26's reader overflows a subtraction on an
 /// uncompressed chunk whose record runs past the chunk's end (`core/fuzz`, target `recording`;
 /// a panic with overflow checks, a wrapped length without them, which the workspace's profiles
 /// turn into the same panic), so the reader runs behind `catch_unwind`.
-pub fn scan(buf: &[u8]) -> Scan {
-    let mut out = Scan {
-        closed: buf.ends_with(mcap::MAGIC) && mcap::read::footer(buf).is_ok(),
-        ..Default::default()
+pub fn read<R: Read>(mut src: R, mut visit: impl FnMut(Item<'_>) -> ControlFlow<()>) -> End {
+    let mut ends = Ends::default();
+    let mut end = End::default();
+    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_into(&mut src, &mut visit, &mut ends)
+    }));
+    let stop = match read {
+        Ok(stop) => stop,
+        Err(_) => Stop::Damaged(
+            "the MCAP reader failed on a malformed record (not a recording this gateway wrote intact)"
+                .into(),
+        ),
     };
-    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| scan_into(buf, &mut out)));
-    if read.is_err() {
-        out.error = Some("the MCAP reader failed on a malformed record (not a recording this gateway wrote intact)".into());
+    match stop {
+        Stop::Visitor => return end,
+        Stop::Source(e) => {
+            end.error = Some(format!("reading the file: {e}"));
+            return end;
+        }
+        Stop::Damaged(e) => end.error = Some(e),
+        Stop::Done => {}
     }
-    out
+    // The reader stops at the footer without taking the end magic, or at the damage: the rest of
+    // the file says whether it was closed.
+    let mut block = vec![0; 64 << 10];
+    loop {
+        match src.read(&mut block) {
+            Ok(0) => break,
+            Ok(n) => ends.push(&block[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => {
+                end.error.get_or_insert(format!("reading the file: {e}"));
+                return end;
+            }
+        }
+    }
+    end.closed = ends.closed();
+    end
 }
 
-fn scan_into(buf: &[u8], out: &mut Scan) {
+/// Why [`read_into`] stopped.
+enum Stop {
+    /// The end of the records.
+    Done,
+    /// The visitor broke.
+    Visitor,
+    /// A damaged or missing record.
+    Damaged(String),
+    /// The source failed.
+    Source(std::io::Error),
+}
+
+/// A file's first bytes and its last, all that [`mcap::read::footer`] looks at.
+#[derive(Default)]
+struct Ends {
+    head: Vec<u8>,
+    tail: std::collections::VecDeque<u8>,
+    len: u64,
+}
+
+impl Ends {
+    /// More than the footer record (1 + 8 + 20 bytes) and the end magic.
+    const TAIL: usize = 64;
+
+    fn push(&mut self, bytes: &[u8]) {
+        let head = (mcap::MAGIC.len() - self.head.len().min(mcap::MAGIC.len())).min(bytes.len());
+        self.head.extend_from_slice(&bytes[..head]);
+        let keep = bytes.len().min(Self::TAIL);
+        self.tail.extend(&bytes[bytes.len() - keep..]);
+        let over = self.tail.len().saturating_sub(Self::TAIL);
+        self.tail.drain(..over);
+        self.len += bytes.len() as u64;
+    }
+
+    /// As `buf.ends_with(MAGIC) && footer(buf).is_ok()` on the whole file: the magic at both
+    /// ends and a footer record before the last.
+    fn closed(&self) -> bool {
+        // The head, as much of it as the tail does not hold already, then the tail: the whole
+        // file when it is short, else its first bytes and its last.
+        let before_tail = self.len.saturating_sub(Self::TAIL as u64);
+        let head = &self.head[..self.head.len().min(before_tail as usize)];
+        let file: Vec<u8> = head.iter().chain(&self.tail).copied().collect();
+        file.ends_with(mcap::MAGIC) && mcap::read::footer(&file).is_ok()
+    }
+}
+
+fn read_into<R: Read>(
+    src: &mut R,
+    visit: &mut impl FnMut(Item<'_>) -> ControlFlow<()>,
+    ends: &mut Ends,
+) -> Stop {
     use mcap::records::Record;
     use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
@@ -80,68 +193,96 @@ fn scan_into(buf: &[u8], out: &mut Scan) {
         .with_validate_summary_section_crc(true)
         .with_record_length_limit(RECORD_LENGTH_LIMIT);
     let mut reader = LinearReader::new_with_options(options);
-    let mut rest = buf;
     let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
-    let mut channels: HashMap<u16, usize> = HashMap::new();
+    let mut channels: Vec<ChannelInfo> = Vec::new();
+    let mut by_id: HashMap<u16, usize> = HashMap::new();
     while let Some(event) = reader.next_event() {
         let record = match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
-                let n = need.min(rest.len());
-                reader.insert(n).copy_from_slice(&rest[..n]);
+                let into = reader.insert(need.clamp(1, READ_BLOCK));
+                let n = loop {
+                    match src.read(into) {
+                        Ok(n) => break n,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                        Err(e) => return Stop::Source(e),
+                    }
+                };
+                ends.push(&into[..n]);
                 reader.notify_read(n);
-                rest = &rest[n..];
                 continue;
             }
             Ok(LinearReadEvent::Record { data, opcode }) => {
                 use mcap::records::op;
                 if ![op::SCHEMA, op::CHANNEL, op::MESSAGE].contains(&opcode) {
-                    continue; // nothing a scan uses, and nothing to trust a length in
+                    continue; // nothing a reader uses, and nothing to trust a length in
                 }
                 if !lengths_fit(opcode, data) {
-                    out.error = Some(format!(
+                    return Stop::Damaged(format!(
                         "a length inside record 0x{opcode:02x} runs past the record's end"
                     ));
-                    break;
                 }
                 mcap::read::parse_record(opcode, data)
             }
             Err(e) => Err(e),
         };
-        match record {
+        let flow = match record {
             Ok(Record::Schema { header, data }) => {
                 schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+                ControlFlow::Continue(())
             }
-            Ok(Record::Channel(c)) => {
-                if let std::collections::hash_map::Entry::Vacant(slot) = channels.entry(c.id) {
-                    slot.insert(out.channels.len());
-                    out.channels.push(ChannelInfo {
+            Ok(Record::Channel(c)) => match by_id.entry(c.id) {
+                std::collections::hash_map::Entry::Vacant(slot) => {
+                    slot.insert(channels.len());
+                    channels.push(ChannelInfo {
                         topic: c.topic,
                         message_encoding: c.message_encoding,
                         schema: schemas.get(&c.schema_id).cloned(),
                     });
+                    visit(Item::Channel(&channels[channels.len() - 1]))
                 }
-            }
+                std::collections::hash_map::Entry::Occupied(_) => ControlFlow::Continue(()),
+            },
             Ok(Record::Message { header, data }) => {
-                let Some(&i) = channels.get(&header.channel_id) else {
-                    out.error = Some(format!(
+                let Some(&i) = by_id.get(&header.channel_id) else {
+                    return Stop::Damaged(format!(
                         "message on undeclared channel {}",
                         header.channel_id
                     ));
-                    break;
                 };
-                out.messages.push(RecordedMessage {
-                    topic: out.channels[i].topic.clone(),
-                    log_time: header.log_time,
-                    data: data.into_owned(),
-                });
+                let channel = &channels[i];
+                visit(Item::Message(
+                    channel,
+                    RecordedMessage {
+                        topic: channel.topic.clone(),
+                        log_time: header.log_time,
+                        data: data.into_owned(),
+                    },
+                ))
             }
-            Ok(_) => {}
-            Err(e) => {
-                out.error = Some(e.to_string());
-                break;
-            }
+            Ok(_) => ControlFlow::Continue(()),
+            Err(e) => return Stop::Damaged(e.to_string()),
+        };
+        if flow.is_break() {
+            return Stop::Visitor;
         }
     }
+    Stop::Done
+}
+
+/// Read every message that can be read, in file order, into memory ([`read`] collected; for
+/// recordings a test or the harness already holds).
+pub fn scan(buf: &[u8]) -> Scan {
+    let mut out = Scan::default();
+    let end = read(buf, |item| {
+        match item {
+            Item::Channel(c) => out.channels.push(c.clone()),
+            Item::Message(_, m) => out.messages.push(m),
+        }
+        ControlFlow::Continue(())
+    });
+    out.error = end.error;
+    out.closed = end.closed;
+    out
 }
 
 /// Whether every length-prefixed field of a Schema, Channel or Message record
@@ -242,120 +383,190 @@ pub struct Verification {
 /// Check a recording's hash chain and signatures (the key is the one in its header; the caller
 /// checks that header's certificate against the CA, and that its key is this key).
 pub fn verify(buf: &[u8]) -> Verification {
-    let scan = scan(buf);
-    let mut v = Verification {
-        integrity: Integrity::Altered,
-        detail: String::new(),
-        gateway: String::new(),
-        messages: 0,
-        checkpoints: 0,
-        verified_messages: 0,
-        verified_until_ns: 0,
-        started_unix_ns: 0,
-        certificate: Vec::new(),
-        public_key: Vec::new(),
-    };
-    let Some(first) = scan.messages.first() else {
-        v.detail = format!(
-            "no readable message{}",
-            scan.error.map(|e| format!(" ({e})")).unwrap_or_default()
-        );
-        return v;
-    };
-    let header: Header = match (first.topic == topics::SESSION)
-        .then(|| serde_json::from_slice(&first.data).ok())
-        .flatten()
-    {
-        Some(h) => h,
-        None => {
-            v.detail = "the first message is not a recording header".into();
-            return v;
-        }
-    };
-    v.gateway = header.gateway.clone();
-    v.started_unix_ns = header.epoch_unix_ns;
-    let (Some(file_id), Some(public_key), Some(certificate)) = (
-        unhex(&header.file_id).and_then(|b| <[u8; 16]>::try_from(b).ok()),
-        unhex(&header.public_key),
-        unhex(&header.certificate),
-    ) else {
-        v.detail = "the header's file id, key or certificate is malformed".into();
-        return v;
-    };
-    if header.format != FORMAT {
-        v.detail = format!("unknown format {:?}", header.format);
-        return v;
+    verify_from(buf)
+}
+
+/// [`verify`] reading from `src` as it goes ([`read`]): a file of any size in the memory of a
+/// chunk.
+pub fn verify_from<R: Read>(src: R) -> Verification {
+    let mut verifier = Verifier::new();
+    let end = read(src, |item| match item {
+        Item::Message(_, m) => verifier.message(&m),
+        Item::Channel(_) => ControlFlow::Continue(()),
+    });
+    verifier.finish(&end)
+}
+
+/// The hash chain and signatures checked one message at a time, for a reader that also does
+/// something else with each message in the same pass (`record replay` replays exactly the
+/// messages it verified, from one reading of the file).
+pub struct Verifier {
+    v: Verification,
+    /// The file id, the key and the chain so far, once the header has been read.
+    chain: Option<([u8; 16], UnparsedPublicKey<Vec<u8>>, Chain)>,
+    closed_by_final: bool,
+    /// Why the recording is altered, once it is known.
+    altered: Option<String>,
+}
+
+impl Default for Verifier {
+    fn default() -> Self {
+        Self::new()
     }
-    v.public_key = public_key.clone();
-    v.certificate = certificate;
-    let key = UnparsedPublicKey::new(&ECDSA_P256_SHA256_ASN1, public_key);
-    let mut chain = Chain::new(&file_id);
-    let mut closed_by_final = false;
-    for (i, m) in scan.messages.iter().enumerate() {
-        if closed_by_final {
-            v.detail = format!("message {i} follows the final checkpoint");
-            return v;
+}
+
+impl Verifier {
+    /// Before the first message.
+    pub fn new() -> Self {
+        Self {
+            v: Verification {
+                integrity: Integrity::Altered,
+                detail: String::new(),
+                gateway: String::new(),
+                messages: 0,
+                checkpoints: 0,
+                verified_messages: 0,
+                verified_until_ns: 0,
+                started_unix_ns: 0,
+                certificate: Vec::new(),
+                public_key: Vec::new(),
+            },
+            chain: None,
+            closed_by_final: false,
+            altered: None,
+        }
+    }
+
+    /// Take the next message in file order; breaks once the recording is known to be altered
+    /// (nothing after that point can be believed, so there is no reason to read on).
+    pub fn message(&mut self, m: &RecordedMessage) -> ControlFlow<()> {
+        if self.altered.is_some() {
+            return ControlFlow::Break(());
+        }
+        match self.take(m) {
+            Ok(()) => ControlFlow::Continue(()),
+            Err(why) => {
+                self.altered = Some(why);
+                ControlFlow::Break(())
+            }
+        }
+    }
+
+    fn take(&mut self, m: &RecordedMessage) -> Result<(), String> {
+        let Some((file_id, key, chain)) = &mut self.chain else {
+            return self.header(m);
+        };
+        let v = &mut self.v;
+        if self.closed_by_final {
+            return Err(format!(
+                "message {} follows the final checkpoint",
+                v.messages + v.checkpoints
+            ));
         }
         if m.topic != topics::CHAIN {
             chain.push(&m.topic, m.log_time, &m.data);
             v.messages += 1;
-            continue;
+            return Ok(());
         }
-        let cp: Checkpoint = match serde_json::from_slice(&m.data) {
-            Ok(c) => c,
-            Err(e) => {
-                v.detail = format!("checkpoint {} is malformed: {e}", v.checkpoints + 1);
-                return v;
-            }
-        };
-        let signed = Chain::signed_bytes(&file_id, cp.count, &chain.head(), cp.final_);
+        let cp: Checkpoint = serde_json::from_slice(&m.data)
+            .map_err(|e| format!("checkpoint {} is malformed: {e}", v.checkpoints + 1))?;
+        let signed = Chain::signed_bytes(file_id, cp.count, &chain.head(), cp.final_);
         let sig_ok = unhex(&cp.signature).is_some_and(|s| key.verify(&signed, &s).is_ok());
         if cp.count != chain.count() || cp.head != hex(&chain.head()) || !sig_ok {
-            v.detail = format!(
+            return Err(format!(
                 "checkpoint {} (covering {} messages) does not match the {} messages before it: \
                  a message was altered, inserted or removed",
                 v.checkpoints + 1,
                 cp.count,
                 chain.count()
-            );
-            return v;
+            ));
         }
         v.checkpoints += 1;
         v.verified_messages = chain.count();
         v.verified_until_ns = m.log_time;
-        closed_by_final = cp.final_;
+        self.closed_by_final = cp.final_;
+        Ok(())
     }
-    let tail = v.messages - v.verified_messages;
-    match (&scan.error, scan.closed, closed_by_final) {
-        (Some(e), true, _) => {
+
+    /// The first message: the recording's header, which the chain starts with.
+    fn header(&mut self, first: &RecordedMessage) -> Result<(), String> {
+        let v = &mut self.v;
+        let header: Header = (first.topic == topics::SESSION)
+            .then(|| serde_json::from_slice(&first.data).ok())
+            .flatten()
+            .ok_or("the first message is not a recording header")?;
+        v.gateway = header.gateway.clone();
+        v.started_unix_ns = header.epoch_unix_ns;
+        let (Some(file_id), Some(public_key), Some(certificate)) = (
+            unhex(&header.file_id).and_then(|b| <[u8; 16]>::try_from(b).ok()),
+            unhex(&header.public_key),
+            unhex(&header.certificate),
+        ) else {
+            return Err("the header's file id, key or certificate is malformed".into());
+        };
+        if header.format != FORMAT {
+            return Err(format!("unknown format {:?}", header.format));
+        }
+        v.public_key = public_key.clone();
+        v.certificate = certificate;
+        let key = UnparsedPublicKey::new(&ECDSA_P256_SHA256_ASN1, public_key);
+        let mut chain = Chain::new(&file_id);
+        chain.push(&first.topic, first.log_time, &first.data);
+        v.messages += 1;
+        self.chain = Some((file_id, key, chain));
+        Ok(())
+    }
+
+    /// The conclusion, once [`read`] has ended as `end` says.
+    pub fn finish(self, end: &End) -> Verification {
+        let mut v = self.v;
+        if let Some(why) = self.altered {
             v.integrity = Integrity::Altered;
-            v.detail = format!("the file is damaged inside: {e}");
+            v.detail = why;
+            return v;
         }
-        (None, true, true) => {
-            v.integrity = Integrity::Intact;
+        if self.chain.is_none() {
             v.detail = format!(
-                "{} messages, {} signed checkpoints, closed",
-                v.messages, v.checkpoints
+                "no readable message{}",
+                end.error
+                    .as_ref()
+                    .map(|e| format!(" ({e})"))
+                    .unwrap_or_default()
             );
+            return v;
         }
-        (None, true, false) => {
-            v.integrity = Integrity::Truncated;
-            v.detail = format!(
-                "closed without a final checkpoint (recovered?): {} of {} messages verified, {tail} unsigned",
-                v.verified_messages, v.messages
-            );
+        let tail = v.messages - v.verified_messages;
+        match (&end.error, end.closed, self.closed_by_final) {
+            (Some(e), true, _) => {
+                v.integrity = Integrity::Altered;
+                v.detail = format!("the file is damaged inside: {e}");
+            }
+            (None, true, true) => {
+                v.integrity = Integrity::Intact;
+                v.detail = format!(
+                    "{} messages, {} signed checkpoints, closed",
+                    v.messages, v.checkpoints
+                );
+            }
+            (None, true, false) => {
+                v.integrity = Integrity::Truncated;
+                v.detail = format!(
+                    "closed without a final checkpoint (recovered?): {} of {} messages verified, {tail} unsigned",
+                    v.verified_messages, v.messages
+                );
+            }
+            (err, false, _) => {
+                v.integrity = Integrity::Truncated;
+                v.detail = format!(
+                    "not closed{}: {} of {} messages verified, {tail} after the last checkpoint",
+                    err.as_ref().map(|e| format!(" ({e})")).unwrap_or_default(),
+                    v.verified_messages,
+                    v.messages
+                );
+            }
         }
-        (err, false, _) => {
-            v.integrity = Integrity::Truncated;
-            v.detail = format!(
-                "not closed{}: {} of {} messages verified, {tail} after the last checkpoint",
-                err.as_ref().map(|e| format!(" ({e})")).unwrap_or_default(),
-                v.verified_messages,
-                v.messages
-            );
-        }
+        v
     }
-    v
 }
 
 /// What [`recover`] did.
@@ -373,48 +584,75 @@ pub struct Recovery {
 /// Messages, topics, schemas and log times are kept exactly, so [`verify`] of the result checks
 /// the chain up to the last checkpoint the original had; no new checkpoint is signed.
 pub fn recover<W: Write + Seek>(buf: &[u8], sink: W) -> Result<(W, Recovery), RecordError> {
-    let scan = scan(buf);
+    recover_from(buf, sink)
+}
+
+/// [`recover`] reading from `src` as it goes ([`read`]), each message written as it is read.
+/// What the original's reading ended with is written last, as the `tsg-recovered` metadata.
+pub fn recover_from<R: Read, W: Write + Seek>(
+    src: R,
+    sink: W,
+) -> Result<(W, Recovery), RecordError> {
     let mut w = write_options().create(sink)?;
-    let mut ids: HashMap<&str, u16> = HashMap::new();
-    for c in &scan.channels {
-        let schema_id = match &c.schema {
-            Some((name, enc, data)) => w.add_schema(name, enc, data)?,
-            None => 0,
-        };
-        let id = w.add_channel(schema_id, &c.topic, &c.message_encoding, &BTreeMap::new())?;
-        ids.insert(c.topic.as_str(), id);
+    let mut ids: HashMap<String, u16> = HashMap::new();
+    let mut messages: u64 = 0;
+    let mut failed: Option<RecordError> = None;
+    let mut copy = |item: Item<'_>| -> Result<(), RecordError> {
+        match item {
+            Item::Channel(c) => {
+                let schema_id = match &c.schema {
+                    Some((name, enc, data)) => w.add_schema(name, enc, data)?,
+                    None => 0,
+                };
+                let id =
+                    w.add_channel(schema_id, &c.topic, &c.message_encoding, &BTreeMap::new())?;
+                ids.insert(c.topic.clone(), id);
+            }
+            Item::Message(_, m) => {
+                let Some(&channel_id) = ids.get(m.topic.as_str()) else {
+                    return Err(RecordError::UnknownTopic(m.topic));
+                };
+                w.write_to_known_channel(
+                    &mcap::records::MessageHeader {
+                        channel_id,
+                        sequence: messages as u32,
+                        log_time: m.log_time,
+                        publish_time: m.log_time,
+                    },
+                    &m.data,
+                )?;
+                messages += 1;
+            }
+        }
+        Ok(())
+    };
+    let end = read(src, |item| match copy(item) {
+        Ok(()) => ControlFlow::Continue(()),
+        Err(e) => {
+            failed = Some(e);
+            ControlFlow::Break(())
+        }
+    });
+    if let Some(e) = failed {
+        return Err(e);
     }
     let mut meta = BTreeMap::new();
     meta.insert(
         "original_error".to_string(),
-        scan.error.clone().unwrap_or_default(),
+        end.error.clone().unwrap_or_default(),
     );
-    meta.insert("messages".to_string(), scan.messages.len().to_string());
+    meta.insert("messages".to_string(), messages.to_string());
     w.write_metadata(&mcap::records::Metadata {
         name: "tsg-recovered".into(),
         metadata: meta,
     })?;
-    for (seq, m) in scan.messages.iter().enumerate() {
-        let Some(&channel_id) = ids.get(m.topic.as_str()) else {
-            return Err(RecordError::UnknownTopic(m.topic.clone()));
-        };
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id,
-                sequence: seq as u32,
-                log_time: m.log_time,
-                publish_time: m.log_time,
-            },
-            &m.data,
-        )?;
-    }
     w.finish()?;
     Ok((
         w.into_inner(),
         Recovery {
-            messages: scan.messages.len() as u64,
-            original_error: scan.error,
-            original_closed: scan.closed,
+            messages,
+            original_error: end.error,
+            original_closed: end.closed,
         },
     ))
 }
@@ -451,31 +689,43 @@ pub struct Info {
 
 /// Summarize a recording.
 pub fn info(buf: &[u8]) -> Info {
-    let scan = scan(buf);
+    info_from(buf)
+}
+
+/// [`info`] reading from `src` as it goes ([`read`]).
+pub fn info_from<R: Read>(src: R) -> Info {
     let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();
-    for c in &scan.channels {
-        topics.entry(c.topic.clone()).or_default().schema =
-            c.schema.as_ref().map(|s| s.0.clone()).unwrap_or_default();
-    }
-    for m in &scan.messages {
-        let t = topics.entry(m.topic.clone()).or_default();
-        if t.messages == 0 {
-            t.first_ns = m.log_time;
+    let mut header = None;
+    let mut span: Option<(u64, u64)> = None;
+    let end = read(src, |item| {
+        match item {
+            Item::Channel(c) => {
+                topics.entry(c.topic.clone()).or_default().schema =
+                    c.schema.as_ref().map(|s| s.0.clone()).unwrap_or_default();
+            }
+            Item::Message(_, m) => {
+                if span.is_none() && m.topic == topics::SESSION {
+                    header = serde_json::from_slice(&m.data).ok();
+                }
+                let (first, last) = span.get_or_insert((m.log_time, m.log_time));
+                *first = (*first).min(m.log_time);
+                *last = (*last).max(m.log_time);
+                let t = topics.entry(m.topic).or_default();
+                if t.messages == 0 {
+                    t.first_ns = m.log_time;
+                }
+                t.messages += 1;
+                t.bytes += m.data.len() as u64;
+                t.last_ns = t.last_ns.max(m.log_time);
+            }
         }
-        t.messages += 1;
-        t.bytes += m.data.len() as u64;
-        t.last_ns = t.last_ns.max(m.log_time);
-    }
-    let first = scan.messages.iter().map(|m| m.log_time).min().unwrap_or(0);
-    let last = scan.messages.iter().map(|m| m.log_time).max().unwrap_or(0);
+        ControlFlow::Continue(())
+    });
+    let (first, last) = span.unwrap_or((0, 0));
     Info {
-        header: scan
-            .messages
-            .first()
-            .filter(|m| m.topic == topics::SESSION)
-            .and_then(|m| serde_json::from_slice(&m.data).ok()),
-        closed: scan.closed,
-        error: scan.error,
+        header,
+        closed: end.closed,
+        error: end.error,
         duration_s: (last - first) as f64 * 1e-9,
         topics,
     }
