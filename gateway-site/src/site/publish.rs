@@ -2,7 +2,7 @@
 //! zenoh put can wait on locks shared with zenoh's own threads, and the real-time loop must
 //! never wait on them. Log lines go the same way (printing can block on the stderr lock).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -53,6 +53,9 @@ pub struct Publisher {
     pub dropped: u64,
     /// Of those, relayed proctor messages.
     pub proctor_dropped: u64,
+    /// Observers' messages not sent because no nonce could be drawn or the signing failed
+    /// (counted by the publishing threads).
+    pub unsigned: Arc<AtomicU64>,
 }
 
 impl Publisher {
@@ -107,7 +110,9 @@ pub fn spawn(
         key_name: space.name().to_string(),
         run_key,
         rng: ring::rand::SystemRandom::new(),
+        unsigned: Arc::new(AtomicU64::new(0)),
     };
+    let unsigned = signing.unsigned.clone();
     let (proctor_tx, proctor_rx) = sync_channel::<(Outbound, Vec<u8>)>(256);
     {
         let shutdown = shutdown.clone();
@@ -167,6 +172,7 @@ pub fn spawn(
             proctor_tx,
             dropped: 0,
             proctor_dropped: 0,
+            unsigned,
         },
         thread,
     ))
@@ -180,6 +186,8 @@ struct Signing {
     key_name: String,
     run_key: Arc<gateway_core::secret::RunKey>,
     rng: ring::rand::SystemRandom,
+    /// What could not be encrypted or signed, and so was not sent.
+    unsigned: Arc<AtomicU64>,
 }
 
 impl Signing {
@@ -194,19 +202,20 @@ impl Signing {
             return;
         }
         let mut nonce = [0u8; gateway_core::secret::NONCE_LEN];
-        if self.rng.fill(&mut nonce).is_err() {
-            // Never a fixed nonce: without randomness nothing is sent.
-            return;
-        }
-        let envelope = signed::encrypt(&self.run_key, &self.key_name, nonce, body);
-        let digest = signed::digest(&self.key_name, &envelope);
-        if let Some(bytes) = self
-            .signer
-            .sign_digest(&digest)
-            .ok()
-            .and_then(|sig| signed::seal(&sig, &envelope).ok())
-        {
-            let _ = publisher.put(bytes).wait();
+        // Never a fixed nonce: without randomness nothing is sent, and that is counted.
+        let sealed = self.rng.fill(&mut nonce).ok().and_then(|()| {
+            let envelope = signed::encrypt(&self.run_key, &self.key_name, nonce, body);
+            let digest = signed::digest(&self.key_name, &envelope);
+            let sig = self.signer.sign_digest(&digest).ok()?;
+            signed::seal(&sig, &envelope).ok()
+        });
+        match sealed {
+            Some(bytes) => {
+                let _ = publisher.put(bytes).wait();
+            }
+            None => {
+                self.unsigned.fetch_add(1, Ordering::Relaxed);
+            }
         }
     }
 }

@@ -83,6 +83,9 @@ pub struct SiteReport {
     pub inbound_dropped: u64,
     /// Outbound messages dropped because the publisher's queue was full.
     pub outbound_dropped: u64,
+    /// The observers' signed messages not sent because no nonce could be drawn or signing
+    /// failed (expected 0: ring's system generator and key do not fail on a sound machine).
+    pub outbound_unsigned: u64,
     /// Whether the control loop ran with real-time priority.
     pub realtime: bool,
     /// zenoh runtime threads at real-time priority at the end (they carry control and state;

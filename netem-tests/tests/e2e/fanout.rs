@@ -238,6 +238,9 @@ fn observers_take_signed_fluoroscopy_through_the_router_and_a_routers_forgeries_
     // The site signed and published frames once for the routers while someone subscribed.
     assert!(num(&s, &["fluoro", "fanout", "frames"]) >= 60.0, "{s}");
     assert_eq!(num(&s, &["fluoro", "fanout", "sign_errors"]), 0.0, "{s}");
+    // And every signed state, scene and list it meant for the observers went out: none lost to a
+    // failed nonce or signature (the field is there: `num` fails on a missing one).
+    assert_eq!(num(&s, &["outbound_unsigned"]), 0.0, "{s}");
 }
 
 /// Whether `bytes` carry a site → remote message (a probe, state, scene, proctor message or

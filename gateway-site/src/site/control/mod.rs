@@ -528,6 +528,7 @@ impl ControlLoop {
         let mut report = std::mem::take(&mut self.report);
         report.fluoro = self.relay.thread.take().and_then(|r| r.join().ok());
         report.outbound_dropped = self.wiring.publisher.dropped;
+        report.outbound_unsigned = self.wiring.publisher.unsigned.load(Ordering::Relaxed);
         report.accepted = self.sup.accepted();
         for r in Rejection::ALL {
             report.rejected.insert(r.name(), self.sup.rejected().get(r));
