@@ -59,6 +59,20 @@ impl Run {
     }
 }
 
+/// A control tick at `at` with the arm at `q` and the drives healthy.
+fn tick_input(at: Time, q: Option<gateway_core::kinematics::JointVector>) -> Input {
+    Input::Tick {
+        at,
+        estop_pressed: false,
+        measured: Measured {
+            q,
+            guidewire_current_a: 0.1,
+            catheter_current_a: 0.1,
+            driver_fault: false,
+        },
+    }
+}
+
 /// The certificate on the site's revoked list in this session.
 const REVOKED: Digest = Digest([0xBB; 32]);
 
@@ -180,16 +194,7 @@ fn session() -> (Run, [u64; 4]) {
                 }
             }
         }
-        let out = run.call(Input::Tick {
-            at: now,
-            estop_pressed: false,
-            measured: Measured {
-                q,
-                guidewire_current_a: 0.1,
-                catheter_current_a: 0.1,
-                driver_fault: false,
-            },
-        });
+        let out = run.call(tick_input(now, q));
         let Output::Tick {
             output,
             probe,
@@ -210,19 +215,9 @@ fn session() -> (Run, [u64; 4]) {
     run.envelope(ms(2100), envelope(operator, RemoteBody::Goodbye, &key));
     // The console that never sent anything: open until 10 s after its admission at 1 ms,
     // closed by the first tick after (gate and supervisor both).
-    let idle = |at: Time| Input::Tick {
-        at,
-        estop_pressed: false,
-        measured: Measured {
-            q,
-            guidewire_current_a: 0.1,
-            catheter_current_a: 0.1,
-            driver_fault: false,
-        },
-    };
-    run.call(idle(ms(10_000)));
+    run.call(tick_input(ms(10_000), q));
     assert_eq!(run.gate.role(SILENT), Some(CertRole::Observer));
-    run.call(idle(ms(10_002)));
+    run.call(tick_input(ms(10_002), q));
     assert_eq!(run.gate.role(SILENT), None);
     assert_eq!(run.gate.counts().never_heard_closed, 1);
     (run, refused)
@@ -301,4 +296,161 @@ fn an_altered_refusal_or_a_forged_accept_in_the_journal_is_a_divergence() {
         at.contains(&(i as u64)) && at.contains(&(j as u64)),
         "{at:?}"
     );
+}
+
+/// Issue #13, defect 3: presence is not authenticated (any participant may hold tokens under
+/// the presence prefix; through a router the site cannot tell whose went), so a presence loss
+/// ends only a session that has already gone quiet. Here every console's token is made to
+/// vanish at 1.2 s while each keeps sending: the authority holder its commands, a backup operator
+/// console its commands every 50 ms, an observer its beats every 200 ms. None is closed, the
+/// holder keeps driving; each is closed once it falls silent (observer 1 s, operators 500 ms:
+/// `gate::heard::Pace`). An observer silent since its first beat is closed at once, as before.
+/// Before the gate kept heard sessions, all four were closed at 1.2 s. And the other way: an
+/// observer that dies at 1 s while somebody holds a token under its key (so no presence loss
+/// ever comes) is closed 10 s after its last beat (`Gate::SILENT_CLOSE`); before, never.
+#[test]
+fn a_presence_loss_ends_no_session_that_is_still_heard_and_one_that_falls_silent_closes() {
+    use gateway_core::supervisor::Authority;
+    let mut run = Run {
+        gate: Gate::new(),
+        sup: supervisor(),
+        journal: Vec::new(),
+        events: Vec::new(),
+    };
+    let ms = Time::from_millis;
+    let wall = 1_800_000_000_000i64;
+    let (holder, backup, watcher, quiet, ghost) = (
+        SessionId(0x1001),
+        SessionId(0x1002),
+        SessionId(0x1003),
+        SessionId(0x1004),
+        SessionId(0x1005),
+    );
+    let key = |s: SessionId| SessionKey([s.0 as u8; 32]);
+    for (session, role) in [
+        (holder, CertRole::Operator),
+        (backup, CertRole::Operator),
+        (watcher, CertRole::Observer),
+        (quiet, CertRole::Observer),
+        (ghost, CertRole::Observer),
+    ] {
+        let d = session.0 as u8;
+        let out = run.call(Input::Admit {
+            at: ms(1),
+            session,
+            role,
+            key: key(session),
+            down_key: SessionKey([!d; 32]),
+            hello: HelloStamp {
+                digest: Digest([d; 32]),
+                sent_unix_ms: wall - 30,
+                received_unix_ms: wall,
+                certificate: Digest([d; 32]),
+            },
+        });
+        assert!(matches!(out, Output::Admission(Ok(_))), "{out:?}");
+    }
+    run.envelope(
+        ms(1),
+        envelope(holder, RemoteBody::RequestAuthority, &key(holder)),
+    );
+    run.call(Input::Staff {
+        at: ms(1),
+        action: StaffAction::Arm,
+    });
+    let beat = |run: &mut Run, session: SessionId, at: Time, seq: u64| {
+        let bytes = envelope(session, RemoteBody::Beat { seq }, &key(session));
+        run.call(Input::Proctor {
+            at,
+            bytes: Bytes(bytes),
+        })
+    };
+    beat(&mut run, watcher, ms(5), 1);
+    let bytes = envelope(quiet, RemoteBody::Beat { seq: 1 }, &key(quiet));
+    run.call(Input::Proctor {
+        at: ms(5),
+        bytes: Bytes(bytes),
+    });
+    let (mut seq, mut backup_seq, mut q) = (0, 0, None);
+    let (mut accepted_after_spoof, mut closed_at) = (0, std::collections::BTreeMap::new());
+    for tick in 1..=6000u64 {
+        let now = ms(2 * tick);
+        let t = 2 * tick;
+        if tick % 2 == 0 && t < 6000 {
+            seq += 1;
+            let c = command(holder, seq, now, true);
+            let out = run.envelope(now, envelope(holder, RemoteBody::Command(c), &key(holder)));
+            if t > 1200 {
+                if let Output::Envelope(Ok(Delivered::Command { decision, .. })) = out {
+                    accepted_after_spoof +=
+                        u64::from(matches!(decision, Decision::Accepted { .. }));
+                }
+            }
+        }
+        if t % 50 == 0 && t <= 4000 {
+            backup_seq += 1;
+            let c = command(backup, backup_seq, now, false);
+            run.envelope(now, envelope(backup, RemoteBody::Command(c), &key(backup)));
+        }
+        if t % 200 == 0 && t <= 4000 {
+            beat(&mut run, watcher, now, t / 200 + 1);
+        }
+        if t % 200 == 0 && t <= 1000 {
+            beat(&mut run, ghost, now, t / 200);
+        }
+        if t == 1200 {
+            for s in [holder, backup, watcher] {
+                let out = run.call(Input::Close {
+                    at: now,
+                    session: s,
+                });
+                assert_eq!(out, Output::PresenceDeferred, "{s:?} is heard");
+            }
+            // Silent since its beat at 5 ms: closed at once.
+            assert_eq!(
+                run.call(Input::Close {
+                    at: now,
+                    session: quiet
+                }),
+                Output::Done
+            );
+            assert_eq!(run.gate.role(quiet), None);
+        }
+        let out = run.call(tick_input(now, q));
+        let Output::Tick { output, probe, .. } = out else {
+            panic!("a tick answers with Output::Tick")
+        };
+        q = Some(output.setpoint.q);
+        if let Some(p) = probe.filter(|_| t < 6000) {
+            let (t2, t3) = reply_times(p.t1);
+            let body = RemoteBody::ProbeReply { id: p.id, t2, t3 };
+            run.envelope(
+                now + std::time::Duration::from_millis(20),
+                envelope(holder, body, &key(holder)),
+            );
+        }
+        for s in [holder, backup, watcher, ghost] {
+            if run.gate.role(s).is_none() {
+                closed_at.entry(s).or_insert(t);
+            }
+        }
+        if t == 3990 {
+            // 2.8 s after every token went: everyone still open, the holder driving.
+            assert_eq!(run.gate.len(), 4);
+            assert_eq!(run.sup.authority(), Authority::Remote(holder));
+        }
+    }
+    assert!(accepted_after_spoof > 1000, "{accepted_after_spoof}");
+    // Each closed once silent for its pace: the backup's last command at 4000 ms, the
+    // watcher's last beat at 4000 ms, the holder's last command at 5996 ms.
+    assert_eq!(closed_at[&backup], 4500);
+    assert_eq!(closed_at[&watcher], 5000);
+    assert_eq!(closed_at[&holder], 6496);
+    assert_eq!(closed_at[&ghost], 11_000);
+    assert_eq!(run.gate.counts().silent_closed, 1);
+    assert_eq!(run.sup.authority(), Authority::Staff);
+    assert_eq!(run.gate.counts().presence_kept, 3);
+    assert_eq!(run.gate.counts().absent_closed, 3);
+    let report = replay_with(Gate::new(), &run.journal, &run.events);
+    assert_eq!(report.diverged, 0, "{:#?}", report.divergences);
 }

@@ -176,6 +176,18 @@ impl Heard {
         self.last.is_some()
     }
 
+    /// When the newest authenticated message came, if any did.
+    pub fn last(&self) -> Option<Time> {
+        self.last
+    }
+
+    /// Whether nothing authenticated came for its pace's `silent_after` before `now` (or ever):
+    /// the participants list's `silent`.
+    pub fn silent(&self, now: Time) -> bool {
+        self.last
+            .is_none_or(|l| now.saturating_since(l) >= self.pace.silent_after)
+    }
+
     /// An authenticated message arrived at `at`; `seq` is a command's sequence number.
     pub fn on_message(&mut self, at: Time, seq: Option<u64>) {
         self.roll(at);

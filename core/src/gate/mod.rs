@@ -70,6 +70,8 @@ struct Entry {
     proctor: crate::proctor::Bucket,
     /// How well it is heard.
     heard: heard::Heard,
+    /// Its presence token went while it was still heard ([`Gate::keep_on_presence_loss`]).
+    presence_gone: bool,
 }
 
 /// The session table and the envelope check.
@@ -240,6 +242,7 @@ impl Gate {
                 admitted: at,
                 proctor: crate::proctor::Bucket::default(),
                 heard: heard::Heard::new(heard::Pace::of(role)),
+                presence_gone: false,
             },
         );
         Ok((sup_role, evicted))
@@ -401,23 +404,84 @@ impl Gate {
         self.sessions.remove(&session).is_some()
     }
 
+    /// A session's presence token vanished at `at`: whether the session is kept open because
+    /// it is still heard (an authenticated message within its pace's `silent_after`:
+    /// [`heard::SILENT_AFTER`] for a console that commands, five beats for an observer).
+    ///
+    /// Presence is not authenticated: the ACL lets every participant hold tokens under the
+    /// site's presence prefix, and through a router the site cannot tell whose token went
+    /// (issue #13, defect 3: "only its own owner (or the site) can end it"). What a console
+    /// cannot forge for another is its authenticated heartbeat, so presence alone ends only a
+    /// session that has already gone quiet: a console that really died or lost its link fell
+    /// silent before its transport's lease (2 s) let its token go, and closes at once; one whose
+    /// token was spoofed away keeps its session for as long as it is heard, and is closed by
+    /// [`Self::close_absent`] once it is not. False for an unknown or silent session (the
+    /// caller closes it as before).
+    pub fn keep_on_presence_loss(&mut self, at: Time, session: SessionId) -> bool {
+        let Some(e) = self.sessions.get_mut(&session) else {
+            return false;
+        };
+        if e.heard.silent(at) {
+            return false;
+        }
+        e.presence_gone = true;
+        self.counts.presence_kept += 1;
+        true
+    }
+
+    /// Close the sessions whose presence went while they were heard and that have since fallen
+    /// silent, as of `at`, and return them (the supervisor closes them too:
+    /// `record::journal::tick`).
+    pub fn close_absent(&mut self, at: Time) -> Vec<SessionId> {
+        let gone = self.close_where(|e| e.presence_gone && e.heard.silent(at));
+        self.counts.absent_closed += gone.len() as u64;
+        gone
+    }
+
+    /// A session heard before and silent this long since is closed whatever its presence
+    /// says: 10 s, [`Self::NEVER_HEARD_CLOSE`], five times the transport's lease. Every console
+    /// sends at least five authenticated messages a second ([`heard`]), so this is a console
+    /// that is gone; its presence token normally went 2 s after its last message, but the ACL
+    /// lets any participant declare a token under any session's presence key, and zenoh reports
+    /// a key gone only with its last token, so a token held for a dead session kept it in the
+    /// table (and its authority with staff's stopped arm) for good.
+    pub const SILENT_CLOSE: std::time::Duration = Self::NEVER_HEARD_CLOSE;
+
+    /// Close the sessions heard before and silent for [`Self::SILENT_CLOSE`] as of `at`, and
+    /// return them (the supervisor closes them too: `record::journal::tick`).
+    pub fn close_long_silent(&mut self, at: Time) -> Vec<SessionId> {
+        let quiet = self.close_where(|e| {
+            e.heard
+                .last()
+                .is_some_and(|l| at.saturating_since(l) >= Self::SILENT_CLOSE)
+        });
+        self.counts.silent_closed += quiet.len() as u64;
+        quiet
+    }
+
     /// Close the sessions from which nothing authenticated came within
     /// [`Self::NEVER_HEARD_CLOSE`] of their admission, as of `at`, and return them (the
     /// supervisor closes them too: `record::journal::tick`).
     pub fn close_never_heard(&mut self, at: Time) -> Vec<SessionId> {
-        let quiet: Vec<SessionId> = self
-            .sessions
-            .iter()
-            .filter(|(_, e)| {
-                !e.heard.ever() && at.saturating_since(e.admitted) >= Self::NEVER_HEARD_CLOSE
-            })
-            .map(|(s, _)| *s)
-            .collect();
-        for s in &quiet {
-            self.sessions.remove(s);
-        }
+        let quiet = self.close_where(|e| {
+            !e.heard.ever() && at.saturating_since(e.admitted) >= Self::NEVER_HEARD_CLOSE
+        });
         self.counts.never_heard_closed += quiet.len() as u64;
         quiet
+    }
+
+    /// Remove the sessions `gone` says, and return them in session-id order.
+    fn close_where(&mut self, gone: impl Fn(&Entry) -> bool) -> Vec<SessionId> {
+        let closed: Vec<SessionId> = self
+            .sessions
+            .iter()
+            .filter(|(_, e)| gone(e))
+            .map(|(s, _)| *s)
+            .collect();
+        for s in &closed {
+            self.sessions.remove(s);
+        }
+        closed
     }
 
     /// The role of an open session.

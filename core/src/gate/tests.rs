@@ -332,8 +332,12 @@ fn a_session_never_heard_from_is_closed_and_its_place_freed_one_heard_stays() {
     assert_eq!(g.len(), 1);
     assert_eq!(g.role(real), Some(CertRole::Operator));
     assert_eq!(g.counts().never_heard_closed, 32);
-    // Silent since 9 s, but heard once: presence and goodbye close it, not this.
+    // Silent since 9 s, but heard once: not this rule's.
     assert_eq!(g.close_never_heard(Time::from_millis(60_000)), vec![]);
+    // Silent for `SILENT_CLOSE` since it was last heard, at 9 s: closed whatever its presence.
+    assert_eq!(g.close_long_silent(Time::from_millis(18_999)), vec![]);
+    assert_eq!(g.close_long_silent(Time::from_millis(19_000)), vec![real]);
+    assert_eq!((g.len(), g.counts().silent_closed), (0, 1));
 }
 
 #[test]

@@ -252,6 +252,14 @@ pub struct GateCounts {
     /// Hellos forgotten early to make room in a full freshness memory for a certificate with
     /// fewer remembered ([`Freshness::check`]).
     pub hellos_forgotten: u64,
+    /// Sessions heard before and then silent for [`Gate::SILENT_CLOSE`], closed.
+    pub silent_closed: u64,
+    /// Presence losses not acted on because the session was still heard
+    /// ([`Gate::keep_on_presence_loss`]).
+    pub presence_kept: u64,
+    /// Of the sessions whose presence went while they were heard, those closed once they fell
+    /// silent ([`Gate::close_absent`]).
+    pub absent_closed: u64,
     /// Proctor messages relayed.
     pub proctor_relayed: u64,
     /// Proctor messages refused (gate, limits, role, rate).

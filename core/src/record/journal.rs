@@ -167,8 +167,9 @@ pub enum Output {
     Proctor(Result<Option<crate::proctor::Relayed>, crate::proctor::ProctorRefusal>),
     /// Nothing to return (`register_session`, a session closed, `on_frame_captured`).
     Done,
-    /// A presence loss was not acted on: the session holds authority and its commands are
-    /// still arriving (`Supervisor::presence_lost`).
+    /// A presence loss was not acted on: the session is still heard (`Gate::keep_on_presence_loss`;
+    /// closed once it falls silent), or it holds authority and its commands are still arriving
+    /// (`Supervisor::presence_lost`).
     PresenceDeferred,
     /// The decision on a command.
     Decision(Decision),
@@ -356,7 +357,12 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, alarms: &mut Alarms, input: 
             Output::Done
         }
         Input::Close { at, session } => {
-            if sup.presence_lost(*at, *session) {
+            // Presence is a hint: a session the gate still hears stays open, whoever's token
+            // went (`Gate::keep_on_presence_loss`); the supervisor's own rule for a holder still
+            // commanding stays behind it.
+            if gate.keep_on_presence_loss(*at, *session) {
+                Output::PresenceDeferred
+            } else if sup.presence_lost(*at, *session) {
                 gate.close(*session);
                 Output::Done
             } else {
@@ -442,7 +448,12 @@ pub fn tick(
     measured: &Measured,
 ) -> (TickOutput, Option<Probe>) {
     sup.on_estop_input(at, estop_pressed);
-    for session in gate.close_never_heard(at) {
+    for session in gate
+        .close_never_heard(at)
+        .into_iter()
+        .chain(gate.close_long_silent(at))
+        .chain(gate.close_absent(at))
+    {
         sup.close_session(at, session);
     }
     let output = sup.tick(at, measured);

@@ -63,6 +63,14 @@ pub struct SiteReport {
     /// Sessions closed because nothing authenticated ever came from them
     /// (`gateway_core::gate::Gate::NEVER_HEARD_CLOSE`).
     pub never_heard_closed: u64,
+    /// Sessions heard before and then silent for 10 s, closed whatever their presence
+    /// (`gateway_core::gate::Gate::SILENT_CLOSE`).
+    pub silent_closed: u64,
+    /// Presence losses not acted on because the session was still heard (a spoofed token, or
+    /// a token lost while the console's messages still came).
+    pub presence_kept: u64,
+    /// Of those sessions, the ones closed once they fell silent.
+    pub absent_closed: u64,
     /// Sessions closed to make room in a full table for a certificate with fewer sessions
     /// open (`gateway_core::gate::Gate::admit_protecting`).
     pub sessions_evicted: u64,

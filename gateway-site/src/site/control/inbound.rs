@@ -72,10 +72,14 @@ impl ControlLoop {
                 Inbound::Alive(session, false) => {
                     let at = self.wiring.clock.now();
                     if let Output::PresenceDeferred = self.call(Input::Close { at, session }) {
-                        // Presence is not authenticated: a holder whose commands keep coming
-                        // is alive whatever its token says (closed when they stop).
-                        let detail = format!("session {:016x} still commanding", session.0);
-                        self.security(at, "presence_lost_while_commanding", detail);
+                        // Presence is not authenticated: a console whose commands or beats
+                        // keep coming is alive whatever its token says (closed once it falls
+                        // silent, `Gate::keep_on_presence_loss`).
+                        let detail = format!(
+                            "session {:016x} lost its presence token but is still heard: kept until it falls silent",
+                            session.0
+                        );
+                        self.security(at, "presence_lost_while_heard", detail);
                     }
                 }
                 Inbound::Alive(_, true) => {}

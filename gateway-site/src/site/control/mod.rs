@@ -543,6 +543,9 @@ impl ControlLoop {
         report.handshakes_refused = gate.admissions_refused;
         report.replayed_hellos = gate.replayed_hellos;
         report.never_heard_closed = gate.never_heard_closed;
+        report.silent_closed = gate.silent_closed;
+        report.presence_kept = gate.presence_kept;
+        report.absent_closed = gate.absent_closed;
         report.sessions_evicted = gate.evicted;
         report.hellos_forgotten = gate.hellos_forgotten;
         report.sessions_open_at_end = self.gate.len();
