@@ -483,3 +483,71 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
         "{events:?}"
     );
 }
+
+/// Issue #13, defect 3, with real processes: zenoh reports a presence key gone only when its
+/// last token goes, and the ACL lets any participant declare tokens under any session's key. A
+/// client with an observer's certificate on the router declares a token under a real observer
+/// console's presence key; the console is then killed (SIGKILL, no goodbye). Its own token goes
+/// with its transport, the other stays, so no presence loss ever reaches the site: before
+/// `Gate::SILENT_CLOSE` the dead session stayed open to the end of the run. Now it is closed
+/// 10 s after its last beat, counted as `silent_closed`.
+#[test]
+fn a_token_held_under_a_dead_consoles_presence_key_keeps_its_session_open_no_longer_than_10_s() {
+    let (_serial, dir, pki, port) = setup("ghost");
+    let (_rogue, site, router) = site_behind_a_router_with_a_rogue(&dir, &pki, port, "", 24.0);
+    let space = keys::SiteKeys::new("localhost").unwrap();
+    let tap = zenoh_client(
+        &certs::pki::TlsFiles::in_dir(&pki, "observer"),
+        &router.endpoint,
+    );
+    let presence = Arc::new(Mutex::new(None::<String>));
+    let _presence = {
+        let (seen, site_alive) = (presence.clone(), space.alive_site());
+        tap.liveliness()
+            .declare_subscriber(space.alive_all())
+            .callback(move |s| {
+                let key = s.key_expr().as_str();
+                if s.kind() == zenoh::sample::SampleKind::Put && key != site_alive {
+                    seen.lock().unwrap().get_or_insert(key.to_string());
+                }
+            })
+            .wait()
+            .unwrap()
+    };
+    let script = script(&dir.0, 0.5);
+    let mut observer =
+        observer_through((&router.endpoint, port), &pki, &dir.0, &script, (60, 5000))
+            .spawn()
+            .unwrap();
+    let reap = Reap(observer.id());
+    let by = Instant::now() + Duration::from_secs(10);
+    let key = loop {
+        if let Some(k) = presence.lock().unwrap().clone() {
+            break k;
+        }
+        assert!(Instant::now() < by, "the observer's presence never came");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let held = tap.liveliness().declare_token(key.clone()).wait().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let killed_at = Instant::now();
+    observer.kill().unwrap();
+    observer.wait().unwrap();
+    reap.done();
+    let s = site.finish(&dir.0.join("site.json"));
+    println!(
+        "token held under {key}; the observer killed {:.1} s before the site's end: silent_closed {}, presence_kept {}, open at end {}",
+        killed_at.elapsed().as_secs_f64(),
+        s["silent_closed"],
+        s["presence_kept"],
+        s["sessions_open_at_end"]
+    );
+    drop(held);
+    drop(router);
+    // The site ran on for more than 10 s after the kill (24 s in all; the observer was up by
+    // about 4 s and killed 2 s later).
+    assert!(killed_at.elapsed() > Duration::from_secs(11), "{s}");
+    assert_eq!(num(&s, &["sessions", "observer"]), 1.0, "{s}");
+    assert_eq!(num(&s, &["silent_closed"]), 1.0, "{s}");
+    assert_eq!(num(&s, &["sessions_open_at_end"]), 0.0, "{s}");
+}
