@@ -449,6 +449,15 @@ fn a_presence_loss_ends_no_session_that_is_still_heard_and_one_that_falls_silent
     assert_eq!(closed_at[&ghost], 11_000);
     assert_eq!(run.gate.counts().silent_closed, 1);
     assert_eq!(run.sup.authority(), Authority::Staff);
+    // Closed in the gate and the supervisor alike: the holder's next command opens nothing.
+    let late = command(holder, seq + 1, ms(12_001), true);
+    assert_eq!(
+        run.envelope(
+            ms(12_001),
+            envelope(holder, RemoteBody::Command(late), &key(holder))
+        ),
+        Output::Envelope(Err(Refusal::UnknownSession))
+    );
     assert_eq!(run.gate.counts().presence_kept, 3);
     assert_eq!(run.gate.counts().absent_closed, 3);
     let report = replay_with(Gate::new(), &run.journal, &run.events);

@@ -871,64 +871,6 @@ fn a_new_authority_holder_is_measured_by_its_own_clock() {
     assert_eq!(sup.clock().offset().unwrap().0, 2_000_000_000);
 }
 
-#[test]
-fn a_lost_presence_ends_nothing_while_the_holder_commands_and_ends_it_when_commands_stop() {
-    // Issue #13, defect 3: presence is not authenticated, so a vanished token (or a spoofed
-    // one, through a router) must not end the session of an operator whose authenticated
-    // commands keep coming. Others' sessions close at once.
-    let (mut sup, a) = synced(no_view_config());
-    let observer = SessionId(99);
-    sup.register_session(Time::ZERO, observer, Role::Observer);
-    let t = Time::from_millis(1000);
-    let mut seq = 0;
-    let mut send = |sup: &mut Supervisor, now: Time| {
-        seq += 1;
-        sup.on_command(now, &command(a, seq, now - ms(5)))
-    };
-    assert!(matches!(send(&mut sup, t), Decision::Accepted { .. }));
-    assert!(
-        !sup.presence_lost(t + ms(10), a),
-        "deferred: A is commanding"
-    );
-    assert!(
-        sup.presence_lost(t + ms(10), observer),
-        "an observer closes at once"
-    );
-    // A keeps commanding for 2 s: nothing ends.
-    let mut now = t + ms(10);
-    for _ in 0..400 {
-        now = now + ms(5);
-        assert!(matches!(send(&mut sup, now), Decision::Accepted { .. }));
-        sup.tick(now, &Measured::default());
-        assert_eq!(sup.authority(), Authority::Remote(a));
-    }
-    assert!(sup.take_closed().is_empty());
-    // A's commands stop: within the TTL plus a tick the session is closed and authority is
-    // the staff's, as for a lost link.
-    let last = now;
-    while now < last + ms(100) {
-        now = now + ms(2);
-        sup.tick(now, &Measured::default());
-        assert_eq!(
-            sup.authority(),
-            Authority::Remote(a),
-            "still within the TTL"
-        );
-    }
-    now = now + ms(2);
-    sup.tick(now, &Measured::default());
-    assert_eq!(sup.authority(), Authority::Staff);
-    assert_eq!(sup.take_closed(), vec![a]);
-    assert_eq!(
-        sup.on_command(now, &command(a, 1000, now)),
-        Decision::Rejected(Rejection::WrongSession)
-    );
-    // A holder that is not commanding closes at once.
-    let (mut sup, a) = synced(no_view_config());
-    assert!(sup.presence_lost(Time::from_millis(1000), a));
-    assert_eq!(sup.authority(), Authority::Staff);
-}
-
 /// One command from `s` (deadman as given, sent 5 ms before it arrives), then one tick, with the
 /// due probe answered by the holder (its clock 5 s ahead, as in [`synced`]).
 fn drive(sup: &mut Supervisor, s: SessionId, seq: u64, now: Time, deadman: bool) -> Decision {

@@ -69,8 +69,8 @@ pub enum Input {
         /// Its role.
         role: Role,
     },
-    /// A session's presence vanished (`presence_lost`: closed at once, or deferred while it
-    /// holds authority and its commands keep coming).
+    /// A session's presence vanished (closed at once, or kept while it is still heard:
+    /// `Gate::keep_on_presence_loss`).
     Close {
         /// When.
         at: Time,
@@ -167,9 +167,8 @@ pub enum Output {
     Proctor(Result<Option<crate::proctor::Relayed>, crate::proctor::ProctorRefusal>),
     /// Nothing to return (`register_session`, a session closed, `on_frame_captured`).
     Done,
-    /// A presence loss was not acted on: the session is still heard (`Gate::keep_on_presence_loss`;
-    /// closed once it falls silent), or it holds authority and its commands are still arriving
-    /// (`Supervisor::presence_lost`).
+    /// A presence loss was not acted on: the session is still heard
+    /// (`Gate::keep_on_presence_loss`; closed once it falls silent).
     PresenceDeferred,
     /// The decision on a command.
     Decision(Decision),
@@ -358,15 +357,14 @@ pub fn apply(gate: &mut Gate, sup: &mut Supervisor, alarms: &mut Alarms, input: 
         }
         Input::Close { at, session } => {
             // Presence is a hint: a session the gate still hears stays open, whoever's token
-            // went (`Gate::keep_on_presence_loss`); the supervisor's own rule for a holder still
-            // commanding stays behind it.
+            // went (`Gate::keep_on_presence_loss`), the authority holder's among them while its
+            // commands come.
             if gate.keep_on_presence_loss(*at, *session) {
                 Output::PresenceDeferred
-            } else if sup.presence_lost(*at, *session) {
-                gate.close(*session);
-                Output::Done
             } else {
-                Output::PresenceDeferred
+                gate.close(*session);
+                sup.close_session(*at, *session);
+                Output::Done
             }
         }
         Input::RequestAuthority { at, session } => {
@@ -457,9 +455,6 @@ pub fn tick(
         sup.close_session(at, session);
     }
     let output = sup.tick(at, measured);
-    for session in sup.take_closed() {
-        gate.close(session);
-    }
     let probe = sup.poll_probe(at);
     (output, probe)
 }

@@ -23,11 +23,9 @@ impl Supervisor {
         );
     }
 
-    /// A remote session ended (an authenticated goodbye, or its presence is gone).
+    /// A remote session ended: an authenticated goodbye, or the session gate closed it (its
+    /// presence gone while it was silent, or silent too long: `Gate::keep_on_presence_loss`).
     pub fn close_session(&mut self, at: Time, session: SessionId) {
-        if self.absent_holder == Some(session) {
-            self.absent_holder = None;
-        }
         if self.sessions.remove(&session).is_none() {
             return;
         }
@@ -45,49 +43,6 @@ impl Supervisor {
             self.set_authority(at, Authority::Staff);
             self.stop(at, Reason::AUTHORITY_LOST);
         }
-    }
-
-    /// A session's presence (its liveliness token) vanished. Presence is not authenticated:
-    /// any participant may hold tokens under the presence prefix, and through a router the
-    /// site cannot tell whose token went (issue #13, defect 3). So it closes a session at once
-    /// unless that session holds authority and its commands are still arriving (the newest
-    /// accepted one younger than the command TTL): then the session is plainly alive, and it
-    /// is closed only when its commands stop for a TTL (checked every tick), which the TTL's
-    /// stop has already made safe. Returns whether the session was closed now.
-    pub fn presence_lost(&mut self, at: Time, session: SessionId) -> bool {
-        if self.holder_commanding(at, session) {
-            self.absent_holder = Some(session);
-            return false;
-        }
-        self.close_session(at, session);
-        true
-    }
-
-    /// Whether `session` holds authority and its newest accepted command is younger than the
-    /// command TTL at `at`.
-    fn holder_commanding(&self, at: Time, session: SessionId) -> bool {
-        self.authority == Authority::Remote(session)
-            && self.latest.is_some_and(|c| {
-                c.command.session == session
-                    && at.saturating_since(c.received_at) <= self.settings.command_ttl
-            })
-    }
-
-    /// Close the absent holder once its commands stopped (every tick).
-    pub(super) fn close_absent_holder(&mut self, now: Time) {
-        let Some(session) = self.absent_holder else {
-            return;
-        };
-        if !self.holder_commanding(now, session) {
-            self.close_session(now, session);
-            self.closed.push(session);
-        }
-    }
-
-    /// Sessions the supervisor closed on its own (an absent holder whose commands stopped), for
-    /// the session gate to forget too.
-    pub fn take_closed(&mut self) -> Vec<SessionId> {
-        std::mem::take(&mut self.closed)
     }
 
     /// The remote asks for authority; the answer follows the site's policy. A request never

@@ -289,11 +289,6 @@ pub struct Supervisor {
     pending: Option<SessionId>,
     /// The staff revoked or took over: requests wait for a grant until they give it.
     staff_reserved: bool,
-    /// The authority holder whose presence vanished while its commands kept arriving: closed
-    /// when they stop ([`Supervisor::presence_lost`]).
-    absent_holder: Option<SessionId>,
-    /// Sessions the supervisor closed on its own since the last [`Supervisor::take_closed`].
-    closed: Vec<SessionId>,
     clock: ClockSync,
     latest: Option<Accepted>,
     local: Option<LocalInput>,
@@ -348,8 +343,6 @@ impl Supervisor {
             sessions: HashMap::new(),
             pending: None,
             staff_reserved: false,
-            absent_holder: None,
-            closed: Vec::new(),
             clock: ClockSync::new(clock),
             latest: None,
             local: None,

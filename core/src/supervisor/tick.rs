@@ -347,7 +347,6 @@ impl Supervisor {
 
     /// One control tick at `now` with this tick's measurements.
     pub fn tick(&mut self, now: Time, measured: &Measured) -> TickOutput {
-        self.close_absent_holder(now);
         self.check_faults(now, measured);
         let (latency_scale, rtt) = self.latency_policy(now);
         let (view_scale, view_age) = self.view_policy();

@@ -61,6 +61,28 @@ fn forged_state(seq: u64) -> SiteToRemote {
     }))
 }
 
+/// The first console presence key (not the site's) that `tap` sees declared, once it is: what
+/// a router, or any client on it, learns of who joined.
+fn first_console_presence(
+    tap: &zenoh::Session,
+    space: &keys::SiteKeys,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Option<String>>>) {
+    let seen = Arc::new(Mutex::new(None::<String>));
+    let (first, site_alive) = (seen.clone(), space.alive_site());
+    let subscriber = tap
+        .liveliness()
+        .declare_subscriber(space.alive_all())
+        .callback(move |s| {
+            let key = s.key_expr().as_str();
+            if s.kind() == zenoh::sample::SampleKind::Put && key != site_alive {
+                first.lock().unwrap().get_or_insert(key.to_string());
+            }
+        })
+        .wait()
+        .unwrap();
+    (subscriber, seen)
+}
+
 /// An observer console through the router at `endpoint` for the site of `port`, running
 /// `script` for `duration_s` with a connect timeout of `timeout_ms`, recording into
 /// `dir/observer-recordings` (the report's path is the caller's).
@@ -363,7 +385,6 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     );
     let recorded = Arc::new(Mutex::new(Vec::<(String, Vec<u8>, Instant)>::new()));
     let recording = Arc::new(std::sync::atomic::AtomicBool::new(true));
-    let observer_listed = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let _taps: Vec<_> = [space.signed_state(), space.signed_roster()]
         .into_iter()
         .map(|key| {
@@ -386,19 +407,7 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     // The router cannot read the participants list (encrypted for admitted sessions:
     // `gateway_core::secret`); it sees the observer's presence token come, which the console
     // declares once its session is open.
-    let _presence = {
-        let (listed, site_alive) = (observer_listed.clone(), space.alive_site());
-        tap.liveliness()
-            .declare_subscriber(space.alive_all())
-            .callback(move |s| {
-                if s.kind() == zenoh::sample::SampleKind::Put && s.key_expr().as_str() != site_alive
-                {
-                    listed.store(true, Ordering::Relaxed);
-                }
-            })
-            .wait()
-            .unwrap()
-    };
+    let (_presence, observer_listed) = first_console_presence(&tap, &space);
     // 1.5 s of the site's signed states (100 a second) and lists.
     let by = Instant::now() + Duration::from_secs(15);
     while recorded.lock().unwrap().len() < 150 {
@@ -421,7 +430,7 @@ fn the_sites_own_messages_replayed_from_earlier_in_the_run_are_refused_as_too_ol
     // Replay once the observer's presence token is up (its session open, its subscriptions
     // declared a moment later) and every recorded message is at least 2.5 s old.
     let by = Instant::now() + Duration::from_secs(10);
-    while !observer_listed.load(Ordering::Relaxed) {
+    while observer_listed.lock().unwrap().is_none() {
         assert!(Instant::now() < by, "the observer was not listed in 10 s");
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -500,20 +509,7 @@ fn a_token_held_under_a_dead_consoles_presence_key_keeps_its_session_open_no_lon
         &certs::pki::TlsFiles::in_dir(&pki, "observer"),
         &router.endpoint,
     );
-    let presence = Arc::new(Mutex::new(None::<String>));
-    let _presence = {
-        let (seen, site_alive) = (presence.clone(), space.alive_site());
-        tap.liveliness()
-            .declare_subscriber(space.alive_all())
-            .callback(move |s| {
-                let key = s.key_expr().as_str();
-                if s.kind() == zenoh::sample::SampleKind::Put && key != site_alive {
-                    seen.lock().unwrap().get_or_insert(key.to_string());
-                }
-            })
-            .wait()
-            .unwrap()
-    };
+    let (_presence, presence) = first_console_presence(&tap, &space);
     let script = script(&dir.0, 0.5);
     let mut observer =
         observer_through((&router.endpoint, port), &pki, &dir.0, &script, (60, 5000))
